@@ -1,0 +1,177 @@
+"""Load and validate a CAD part (STL, PLY, OBJ) in metres.
+
+A CAD file carries no units; the caller says which (``mm`` by default, the CAD norm).  Every
+problem with the file is an :class:`~tmpl.errors.InputError` naming the file and what was wrong.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = ["Part", "load_part", "UNITS", "SUPPORTED_SUFFIXES"]
+
+UNITS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
+SUPPORTED_SUFFIXES = (".stl", ".ply", ".obj")
+_MIN_SIZE_M, _MAX_SIZE_M = 5e-3, 5.0
+
+
+@dataclass
+class Part:
+    """A validated part in its own frame (``obj``), in metres.
+
+    Attributes
+    ----------
+    name : str
+        The file's stem, used as the object's name in detections.
+    path : pathlib.Path
+    sha256 : str
+        Hex digest of the file's bytes (provenance).
+    units : str
+        The units the file was read in (``mm``, ``cm`` or ``m``).
+    mesh : trimesh.Trimesh
+        Vertices in metres, in the object frame.
+    """
+
+    name: str
+    path: Path
+    sha256: str
+    units: str
+    mesh: object
+
+    @property
+    def diameter(self):
+        """Largest distance between two vertices (m), as BOP defines a model's diameter."""
+        hull = self.mesh.convex_hull.vertices
+        if len(hull) > 3000:
+            hull = hull[np.linspace(0, len(hull) - 1, 3000).astype(int)]
+        d = np.sqrt(((hull[:, None, :] - hull[None, :, :]) ** 2).sum(-1))
+        return float(d.max())
+
+    @property
+    def has_colour(self):
+        """Whether the mesh carries vertex colours or a texture of its own."""
+        kind = getattr(self.mesh.visual, "kind", None)
+        return kind in ("vertex", "texture", "face")
+
+    def vertex_subsample(self, n=2000, seed=0):
+        """Up to `n` points on the surface (m, object frame), shape (n, 3), for overlays and metrics."""
+        verts = np.asarray(self.mesh.vertices)
+        if len(verts) <= n:
+            return verts.copy()
+        rng = np.random.default_rng(seed)
+        return verts[np.sort(rng.choice(len(verts), n, replace=False))]
+
+
+def _sha256(path):
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _check_stl_bytes(path, data):
+    """Refuse empty, truncated and non-STL files before trimesh guesses at them."""
+    if len(data) == 0:
+        raise InputError(f"{path}: file is empty")
+    head = data[:512].lstrip().lower()
+    if head.startswith(b"solid") and b"facet" in data[:4096].lower():
+        text = data.decode("ascii", errors="replace").lower()
+        if "endsolid" not in text[-4096:]:
+            raise InputError(f"{path}: ASCII STL is truncated (no 'endsolid')")
+        return
+    if len(data) < 84:
+        raise InputError(f"{path}: not an STL file ({len(data)} bytes, shorter than a binary STL header)")
+    (n,) = struct.unpack("<I", data[80:84])
+    expected = 84 + 50 * n
+    if len(data) < expected:
+        if _looks_like_text(data):
+            raise InputError(f"{path}: not an STL file (text that is not ASCII STL)")
+        raise InputError(f"{path}: binary STL is truncated: header says {n} triangles "
+                         f"({expected} bytes), file has {len(data)} bytes")
+    if n == 0:
+        raise InputError(f"{path}: STL has no faces")
+
+
+def _looks_like_text(data):
+    sample = data[:4096]
+    try:
+        sample.decode("utf-8")
+    except UnicodeDecodeError:
+        return False
+    return True
+
+
+def load_part(path, units="mm"):
+    """Load a CAD part and convert it to metres.
+
+    Parameters
+    ----------
+    path : str or path-like
+        An STL, PLY or OBJ file.
+    units : {'mm', 'cm', 'm'}
+        The unit the file's coordinates are in.
+
+    Returns
+    -------
+    Part
+
+    Raises
+    ------
+    InputError
+        Missing or unreadable file, unsupported suffix, empty or truncated STL, text that is not a
+        mesh, NaN/infinite vertices, no faces, or unknown units.
+
+    Warns
+    -----
+    UserWarning
+        When the part's size after conversion is below 5 mm or above 5 m.
+    """
+    import trimesh
+
+    path = Path(path)
+    if units not in UNITS:
+        raise InputError(f"--units: expected one of {', '.join(UNITS)}, got {units!r}")
+    if path.suffix.lower() not in SUPPORTED_SUFFIXES:
+        raise InputError(f"{path}: unsupported model format {path.suffix!r} (expected STL, PLY or OBJ)")
+    if not path.is_file():
+        raise InputError(f"{path}: model file not found")
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise InputError(f"{path}: cannot read model file ({e.strerror})") from None
+    if path.suffix.lower() == ".stl":
+        _check_stl_bytes(path, data)
+    elif len(data) == 0:
+        raise InputError(f"{path}: file is empty")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            mesh = trimesh.load(path, force="mesh", process=False)
+    except Exception as e:  # trimesh raises many types on malformed files
+        raise InputError(f"{path}: cannot parse mesh ({type(e).__name__}: {e})") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise InputError(f"{path}: mesh has no faces")
+    verts = np.asarray(mesh.vertices, dtype=float)
+    if not np.all(np.isfinite(verts)):
+        bad = int((~np.isfinite(verts).all(axis=1)).sum())
+        raise InputError(f"{path}: {bad} vertex/vertices are NaN or infinite")
+    if np.any(mesh.faces >= len(verts)) or np.any(mesh.faces < 0):
+        raise InputError(f"{path}: faces index vertices that do not exist")
+    mesh.apply_scale(UNITS[units])
+    if mesh.area <= 0:
+        raise InputError(f"{path}: mesh has zero surface area (degenerate faces only)")
+    part = Part(name=path.stem, path=path, sha256=_sha256(path), units=units, mesh=mesh)
+    size = float(np.max(mesh.extents))
+    if size < _MIN_SIZE_M or size > _MAX_SIZE_M:
+        warnings.warn(f"{path}: part is {size * 1000:.1f} mm across after reading it in {units}; "
+                      f"is --units right?", UserWarning, stacklevel=2)
+    return part

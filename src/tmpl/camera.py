@@ -1,0 +1,146 @@
+"""Pinhole camera intrinsics, BOP ``camera.json`` I/O, projection, and the OpenGL<->OpenCV flip.
+
+Cameras follow the OpenCV convention: x right, y down, z forward (the optical axis).  Pixel
+coordinates are ``(x = column, y = row)`` with a pixel's centre at integer coordinates.  Nothing
+here imports the rest of tmpl except the error type.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = ["Camera", "DEFAULT_CAMERA", "load_camera", "T_cv_gl", "gl_pose_from_cv"]
+
+_FIELDS = ("fx", "fy", "cx", "cy", "width", "height")
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole intrinsics (pixels) and image size.
+
+    Attributes
+    ----------
+    fx, fy : float
+        Focal lengths in pixels.
+    cx, cy : float
+        Principal point in pixels (x = column, y = row).
+    width, height : int
+        Image size in pixels.
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    def __post_init__(self):
+        vals = [self.fx, self.fy, self.cx, self.cy, self.width, self.height]
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals):
+            raise InputError(f"camera: every field must be a finite number, got {vals}")
+        if self.fx <= 0 or self.fy <= 0 or self.width <= 0 or self.height <= 0:
+            raise InputError(f"camera: fx, fy, width and height must be positive, got {vals}")
+
+    @property
+    def K(self):
+        """The 3x3 intrinsic matrix, float64."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @classmethod
+    def from_K(cls, K, width, height):
+        """Build from a 3x3 intrinsic matrix (skew must be zero)."""
+        K = np.asarray(K, dtype=float)
+        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height))
+
+    def to_dict(self):
+        """The BOP ``camera.json`` fields."""
+        return {f: getattr(self, f) for f in _FIELDS}
+
+    def shifted(self, x0, y0, width, height):
+        """The same camera viewing only the window ``[x0, x0 + width) x [y0, y0 + height)``."""
+        return replace(self, cx=self.cx - x0, cy=self.cy - y0, width=int(width), height=int(height))
+
+    def project(self, p_cam):
+        """Project points in the camera frame to pixels.
+
+        Parameters
+        ----------
+        p_cam : array_like, shape (N, 3)
+            Points in this camera's frame (metres), z > 0.
+
+        Returns
+        -------
+        uv : ndarray, shape (N, 2)
+            Pixel coordinates (x, y).
+        """
+        p = np.asarray(p_cam, dtype=float)
+        z = p[:, 2]
+        return np.stack([self.fx * p[:, 0] / z + self.cx, self.fy * p[:, 1] / z + self.cy], axis=1)
+
+    def ray(self, u, v):
+        """Unit direction (3,) in the camera frame of the ray through pixel (u, v)."""
+        d = np.array([(u - self.cx) / self.fx, (v - self.cy) / self.fy, 1.0])
+        return d / np.linalg.norm(d)
+
+
+DEFAULT_CAMERA = Camera(fx=572.4114, fy=573.57043, cx=319.5, cy=239.5, width=640, height=480)
+"""A 640x480 camera with a ~58 degree horizontal field of view (Kinect-like focal length)."""
+
+
+def load_camera(path):
+    """Read a BOP ``camera.json`` (fields fx, fy, cx, cy, width, height; optional depth_scale).
+
+    Also accepts a ``{"cam_K": [9 values], "width", "height"}`` record.
+
+    Raises
+    ------
+    InputError
+        If the file is missing, not JSON, or lacks a field.
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: camera file not found") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(f"{path}: not a readable JSON camera file ({e})") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: expected a JSON object with fields {', '.join(_FIELDS)}")
+    if "cam_K" in data and "fx" not in data:
+        K = np.asarray(data["cam_K"], dtype=float).reshape(3, 3)
+        data = dict(data, fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2])
+    missing = [f for f in _FIELDS if f not in data]
+    if missing:
+        raise InputError(f"{path}: camera file lacks field(s) {', '.join(missing)}")
+    try:
+        return Camera(*(float(data[f]) for f in _FIELDS[:4]), int(data["width"]), int(data["height"]))
+    except (TypeError, ValueError) as e:
+        raise InputError(f"{path}: bad camera field ({e})") from None
+
+
+def T_cv_gl():
+    """The OpenGL<->OpenCV camera flip, diag(1, -1, -1, 1); it is its own inverse.
+
+    OpenGL cameras look down -z with y up; OpenCV cameras look down +z with y down.  So
+    ``p_cv = T_cv_gl() @ p_gl`` for points in the two camera frames.  This is the only place the
+    flip is written.
+    """
+    return np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def gl_pose_from_cv(T_cam_obj):
+    """The OpenGL camera pose in the object (world) frame for an OpenCV ``T_cam_obj``.
+
+    pyrender places cameras by ``T_obj_glcam``; ``T_obj_glcam = inv(T_cam_obj) @ T_cv_gl``.
+    """
+    from .frames import invert_T
+
+    return invert_T(T_cam_obj) @ T_cv_gl()

@@ -1,0 +1,191 @@
+"""Hinterstoisser's colour-gradient (LINE-2D) features.
+
+Pipeline (Hinterstoisser et al., "Gradient Response Maps for Real-Time Detection of Texture-Less
+Objects", PAMI 2012, Sec. 3):
+
+1. Gaussian smoothing, Sobel gradients on each colour channel; per pixel keep the channel with the
+   largest gradient magnitude (eq. 3).
+2. Quantise the orientation into 8 bins over [0, pi), ignoring polarity (22.5 degrees each).
+3. Keep a pixel only if its magnitude exceeds a threshold and at least `vote` of the 9 pixels of its
+   3x3 neighbourhood fall in the same bin (majority vote); it takes that bin.
+4. Template features: strong gradients (a higher threshold, local maxima of magnitude) on and inside
+   the silhouette, scattered over the template by farthest-point selection.
+
+Orientation maps are returned as bit masks (``1 << bin``, 0 for none), the form that spreading
+(OR over a T x T neighbourhood) works on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+__all__ = ["FeatureParams", "quantized_orientations", "extract_features", "spread", "N_BINS"]
+
+N_BINS = 8
+
+
+@dataclass(frozen=True)
+class FeatureParams:
+    """Gradient and feature-selection parameters (stored in every database).
+
+    Attributes
+    ----------
+    blur_ksize : int
+        Gaussian kernel size (odd, pixels) applied before the Sobel filter.
+    weak_threshold : float
+        Minimum gradient magnitude (Sobel 3x3 units on 8-bit images) for a pixel's orientation.
+    strong_threshold : float
+        Minimum magnitude for a template feature.
+    vote : int
+        Pixels of the 3x3 neighbourhood that must share the bin (of 9).
+    num_features : int
+        Features per template and pyramid level.
+    pyramid_levels : int
+        Pyramid levels (level l is the image downsampled 2**l times).
+    """
+
+    blur_ksize: int = 7
+    weak_threshold: float = 10.0
+    strong_threshold: float = 55.0
+    vote: int = 5
+    num_features: int = 63
+    pyramid_levels: int = 2
+
+    def to_dict(self):
+        return asdict(self)
+
+
+def _gradients(image, blur_ksize):
+    """Per-pixel strongest-channel Sobel gradient: (dx, dy, magnitude), float32 (H, W) each."""
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = img[..., None]
+    smooth = cv2.GaussianBlur(img, (blur_ksize, blur_ksize), 0).astype(np.float32)
+    if smooth.ndim == 2:
+        smooth = smooth[..., None]
+    dx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3)
+    dy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=3)
+    if dx.ndim == 2:
+        return dx, dy, np.sqrt(dx * dx + dy * dy)
+    mag2 = dx * dx + dy * dy
+    best = np.argmax(mag2, axis=2)[..., None]
+    dxb = np.take_along_axis(dx, best, 2)[..., 0]
+    dyb = np.take_along_axis(dy, best, 2)[..., 0]
+    return dxb, dyb, np.sqrt(np.take_along_axis(mag2, best, 2)[..., 0])
+
+
+def quantized_orientations(image, params=FeatureParams()):
+    """Quantised gradient orientations of an image.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W[, 3]), uint8
+        RGB or grey.
+    params : FeatureParams
+
+    Returns
+    -------
+    bits : ndarray, shape (H, W), uint8
+        ``1 << bin`` where the pixel has a reliable orientation, else 0.  Bin ``b`` covers
+        orientations ``[b, b + 1) * 22.5`` degrees modulo 180 (x right, y down).
+    magnitude : ndarray, shape (H, W), float32
+        Gradient magnitude of the strongest channel.
+    """
+    dx, dy, mag = _gradients(image, params.blur_ksize)
+    angle = np.arctan2(dy, dx)  # (-pi, pi]
+    bins16 = np.floor(angle * (16.0 / (2.0 * np.pi))).astype(np.int32) & 15
+    raw = (bins16 & 7).astype(np.uint8)
+    onehot = (raw[None, :, :] == np.arange(N_BINS, dtype=np.uint8)[:, None, None]).astype(np.uint8)
+    counts = np.stack([cv2.boxFilter(c, cv2.CV_8U, (3, 3), normalize=False, borderType=cv2.BORDER_REPLICATE)
+                       for c in onehot])
+    winner = np.argmax(counts, axis=0).astype(np.uint8)
+    ok = (np.max(counts, axis=0) >= params.vote) & (mag > params.weak_threshold)
+    bits = np.where(ok, np.left_shift(np.uint8(1), winner), np.uint8(0)).astype(np.uint8)
+    return bits, mag
+
+
+def _scatter(xy, strength, n):
+    """Farthest-point selection of `n` of the candidate points, strongest first.
+
+    Parameters
+    ----------
+    xy : ndarray, shape (M, 2)
+    strength : ndarray, shape (M,)
+        Tie-breaker: among equally distant candidates the stronger wins.
+
+    Returns
+    -------
+    idx : ndarray of int, shape (min(n, M),)
+    """
+    m = len(xy)
+    if m <= n:
+        return np.argsort(-strength, kind="stable")
+    pts = xy.astype(np.float64)
+    bias = 1e-3 * strength / max(float(strength.max()), 1e-9)
+    chosen = [int(np.argmax(strength))]
+    d2 = ((pts - pts[chosen[0]]) ** 2).sum(1)
+    for _ in range(n - 1):
+        nxt = int(np.argmax(np.sqrt(d2) + bias))
+        chosen.append(nxt)
+        d2 = np.minimum(d2, ((pts - pts[nxt]) ** 2).sum(1))
+    return np.array(chosen)
+
+
+def extract_features(image, mask, params=FeatureParams(), num_features=None):
+    """Template features of one rendered view at one pyramid level.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W[, 3]), uint8
+        The rendered view (RGB), background black.
+    mask : ndarray, shape (H, W), bool
+        Where the part is.
+    params : FeatureParams
+    num_features : int, optional
+        Overrides ``params.num_features``.
+
+    Returns
+    -------
+    features : ndarray, shape (N, 3), int16
+        ``(x, y, bin)`` per feature, pixel coordinates of `image`; ``N <= num_features`` (fewer when
+        the view has fewer strong gradients).  Candidates lie on the silhouette (the mask grown by one
+        pixel) or inside it, are local maxima of the gradient magnitude, above the strong threshold.
+    """
+    n = params.num_features if num_features is None else num_features
+    bits, mag = quantized_orientations(image, params)
+    region = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    local_max = mag >= cv2.dilate(mag, np.ones((3, 3), np.uint8))
+    cand = region & local_max & (bits > 0) & (mag > params.strong_threshold)
+    ys, xs = np.nonzero(cand)
+    if len(xs) == 0:
+        return np.zeros((0, 3), np.int16)
+    idx = _scatter(np.stack([xs, ys], 1), mag[ys, xs], n)
+    b = np.log2(bits[ys[idx], xs[idx]]).astype(np.int16)
+    return np.stack([xs[idx], ys[idx], b], axis=1).astype(np.int16)
+
+
+def spread(bits, T):
+    """OR the orientation bits over a T x T neighbourhood (Hinterstoisser eq. 4).
+
+    Pixel ``(x, y)`` of the result holds every orientation present in
+    ``[x, x + T) x [y, y + T)`` of the input (the window starts at the pixel, as in the paper and
+    OpenCV), so a template feature matches an image orientation up to T - 1 pixels right or below.
+
+    Parameters
+    ----------
+    bits : ndarray, shape (H, W), uint8
+    T : int
+
+    Returns
+    -------
+    spread : ndarray, shape (H, W), uint8
+    """
+    h, w = bits.shape
+    out = np.zeros_like(bits)
+    for dy in range(T):
+        for dx in range(T):
+            out[: h - dy, : w - dx] |= bits[dy:, dx:]
+    return out

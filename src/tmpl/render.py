@@ -1,0 +1,125 @@
+"""Headless rendering of a part with pyrender (EGL; Mesa llvmpipe on the CPU).
+
+Colour, depth and mask of the part at a pose ``T_cam_obj`` seen by an OpenCV camera.  A part that
+carries vertex colours or a texture renders in its own colours; a bare CAD part renders in one
+matte grey, flat-shaded, so that faces meeting at an edge differ in brightness.  Two directional
+lights move with the camera (a head light and a key light from the upper left) so that edges show
+whatever the viewpoint.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .camera import gl_pose_from_cv
+from .frames import exp_so3, make_T
+
+__all__ = ["Renderer", "Render", "import_pyrender"]
+
+_GREY = (0.72, 0.72, 0.72, 1.0)
+
+
+def import_pyrender():
+    """Import pyrender headless: EGL unless the user chose a platform, numpy 2 shim for np.infty."""
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    if not hasattr(np, "infty"):
+        np.infty = np.inf  # pyrender 0.1.45 still refers to the alias numpy 2 removed
+    import pyrender
+
+    return pyrender
+
+
+class Render:
+    """One rendered view.
+
+    Attributes
+    ----------
+    colour : ndarray, shape (H, W, 3), uint8
+        RGB.
+    depth : ndarray, shape (H, W), float32
+        Camera-frame z in metres; 0 where the part is absent.
+    """
+
+    __slots__ = ("colour", "depth")
+
+    def __init__(self, colour, depth):
+        self.colour = colour
+        self.depth = depth
+
+    @property
+    def mask(self):
+        """Boolean (H, W): where the part is."""
+        return self.depth > 0
+
+
+class Renderer:
+    """Renders one part; create one per process (it holds an OpenGL context).
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        The part in metres, object frame.
+    uniform_colour : bool or None
+        Force the uniform grey (True) or the part's own colours (False); None decides from the mesh.
+    """
+
+    def __init__(self, mesh, uniform_colour=None):
+        pyrender = import_pyrender()
+        self._pr = pyrender
+        kind = getattr(mesh.visual, "kind", None)
+        own_colours = kind in ("vertex", "texture", "face") if uniform_colour is None else not uniform_colour
+        if own_colours:
+            pm = pyrender.Mesh.from_trimesh(mesh, smooth=True)
+        else:
+            material = pyrender.MetallicRoughnessMaterial(baseColorFactor=_GREY, metallicFactor=0.0,
+                                                          roughnessFactor=1.0)
+            pm = pyrender.Mesh.from_trimesh(mesh, material=material, smooth=False)
+        self.scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.12, 0.12, 0.12])
+        self.scene.add(pm)
+        self._cam_node = None
+        self._head = self.scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=1.2))
+        self._key = self.scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=1.8))
+        # Key light direction in the OpenGL camera frame: from the upper left, 40 degrees off axis.
+        self._key_in_cam = make_T(exp_so3(np.deg2rad([30.0, -25.0, 0.0])), np.zeros(3))
+        self._renderer = _offscreen(pyrender)
+
+    def render(self, T_cam_obj, camera):
+        """Render the part at ``T_cam_obj`` (4, 4) seen by `camera` (its full image).
+
+        Returns
+        -------
+        Render
+        """
+        pr = self._pr
+        if self._cam_node is not None:
+            self.scene.remove_node(self._cam_node)
+        pose_gl = gl_pose_from_cv(T_cam_obj)
+        cam = pr.IntrinsicsCamera(camera.fx, camera.fy, camera.cx, camera.cy, znear=0.01, zfar=100.0)
+        self._cam_node = self.scene.add(cam, pose=pose_gl)
+        self.scene.set_pose(self._head, pose_gl)
+        self.scene.set_pose(self._key, pose_gl @ self._key_in_cam)
+        self._renderer.viewport_width = camera.width
+        self._renderer.viewport_height = camera.height
+        colour, depth = self._renderer.render(self.scene)
+        return Render(np.ascontiguousarray(colour[..., :3]), depth)
+
+    def close(self):
+        """Release this part's scene; its GPU buffers go with the next render of another scene."""
+        self.scene = None
+        self._renderer = None
+
+
+_OFFSCREEN = []
+
+
+def _offscreen(pyrender):
+    """The process's one offscreen renderer, created on first use and kept until exit.
+
+    pyrender's ``OffscreenRenderer.delete`` terminates the EGL display, which breaks every other
+    context of the process; so a process keeps one renderer and resizes its viewport per call.
+    """
+    if not _OFFSCREEN:
+        _OFFSCREEN.append(pyrender.OffscreenRenderer(64, 64))
+    return _OFFSCREEN[0]

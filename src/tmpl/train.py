@@ -1,0 +1,306 @@
+"""Offline training: viewing sphere -> renders -> LINE-2D features -> template database.
+
+Each view is rendered in a window of the training image just large enough for the part's bounding
+sphere at that distance (the same intrinsics, principal point shifted), so rendering costs what the
+part covers rather than the whole image; the window origin is aligned to the coarsest pyramid level
+so every level's coordinates agree with the full training image.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field, replace
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from .cad import load_part
+from .camera import DEFAULT_CAMERA, Camera
+from .errors import InputError
+from .features import FeatureParams
+from .frames import make_T
+from .templates import TemplateDB, save_db
+from .viewsphere import angular_spacing, default_distances, sample_views
+
+__all__ = ["TrainConfig", "TrainResult", "train", "plan_views", "view_windows", "render_and_extract",
+           "default_workers"]
+
+_MARGIN_PX = 10
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every training parameter, with its default.
+
+    Attributes
+    ----------
+    level : int
+        Icosphere subdivision level (2: 162 viewpoints on the sphere, ~15 degrees apart).
+    sphere : {'upper', 'full'}
+        Viewpoints over the upper hemisphere (z >= 0 in the object frame) or the whole sphere.
+    distances : tuple of float or None
+        Camera-to-part-centre distances (m); None picks three so that the part spans about 50%, 35%
+        and 25% of the shorter image side.
+    inplane_step_deg, inplane_range_deg : float
+        In-plane rotations ``-range, -range + step, ..., +range`` (degrees); range >= 180 covers the
+        full circle.
+    units : {'mm', 'cm', 'm'}
+        Units of the CAD file.
+    camera : Camera
+        Training intrinsics and image size.
+    features : FeatureParams
+    min_features : int
+        Views with fewer features than this at any pyramid level are left out (too little edge
+        structure to match reliably).
+    """
+
+    level: int = 2
+    sphere: str = "upper"
+    distances: tuple | None = None
+    inplane_step_deg: float = 15.0
+    inplane_range_deg: float = 30.0
+    units: str = "mm"
+    camera: Camera = DEFAULT_CAMERA
+    features: FeatureParams = field(default_factory=FeatureParams)
+    min_features: int = 16
+
+    def sampling_dict(self, distances):
+        return {"level": self.level, "sphere": self.sphere, "distances_m": list(map(float, distances)),
+                "inplane_step_deg": self.inplane_step_deg, "inplane_range_deg": self.inplane_range_deg,
+                "min_features": self.min_features}
+
+
+@dataclass
+class TrainResult:
+    """What `train` made: the database, where it went, and figures about the run."""
+
+    db: TemplateDB
+    path: Path | None
+    n_views: int
+    n_dropped: int
+    spacing_deg: float
+    seconds: float
+
+    @property
+    def templates_per_s(self):
+        return len(self.db) / self.seconds if self.seconds > 0 else float("inf")
+
+
+def default_workers():
+    """The cores this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def _bounding_sphere(mesh):
+    centre = np.asarray(mesh.bounding_box.centroid, dtype=float)
+    radius = float(np.linalg.norm(np.asarray(mesh.vertices) - centre, axis=1).max())
+    return centre, radius
+
+
+def plan_views(part, config):
+    """The views to render for `part`: (ViewSet, centre (3,), radius (m), distances)."""
+    centre, radius = _bounding_sphere(part.mesh)
+    distances = config.distances or default_distances(radius, config.camera)
+    distances = [float(d) for d in distances]
+    close = [d for d in distances if d <= radius * 1.05]
+    if close:
+        raise InputError(f"--distances: {close[0]:g} m puts the camera inside the part "
+                         f"(its bounding sphere has radius {radius:.3f} m)")
+    try:
+        views = sample_views(config.level, distances, config.inplane_step_deg, config.inplane_range_deg,
+                             config.sphere, centre)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    return views, centre, radius, distances
+
+
+def view_windows(camera, radius, distances, align):
+    """Per distance, the window ``(x0, y0, w, h)`` of the training image that holds the part.
+
+    The window covers the bounding sphere's projection (a part on the optical axis) plus a margin,
+    and its origin and size are multiples of `align` pixels.
+    """
+    out = []
+    for d in distances:
+        r_px = max(camera.fx, camera.fy) * radius / math.sqrt(d * d - radius * radius) + _MARGIN_PX
+        x0 = int(math.floor((camera.cx - r_px) / align) * align)
+        y0 = int(math.floor((camera.cy - r_px) / align) * align)
+        x1 = int(math.ceil((camera.cx + r_px + 1) / align) * align)
+        y1 = int(math.ceil((camera.cy + r_px + 1) / align) * align)
+        out.append((x0, y0, x1 - x0, y1 - y0))
+    return out
+
+
+def render_and_extract(renderer, T_cam_obj, camera, window, params):
+    """Render one view in its window and extract its features at every pyramid level.
+
+    Returns
+    -------
+    bbox : ndarray, shape (4,), int32
+        ``[x, y, w, h]`` of the part's mask in training-image pixels (all zeros if not visible).
+    feats : list of ndarray
+        Per level, ``(n, 3)`` int16 (x, y, bin) relative to ``bbox[:2] >> level``.
+    """
+    import cv2
+
+    from .features import extract_features
+
+    x0, y0, w, h = window
+    r = renderer.render(T_cam_obj, camera.shifted(x0, y0, w, h))
+    mask = r.mask
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return np.zeros(4, np.int32), [np.zeros((0, 3), np.int16)] * params.pyramid_levels
+    bbox = np.array([x0 + xs.min(), y0 + ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1], np.int32)
+    img, m = r.colour, mask.astype(np.uint8) * 255
+    feats = []
+    for level in range(params.pyramid_levels):
+        if level:
+            img = cv2.pyrDown(img)
+            m = cv2.pyrDown(m)
+        f = extract_features(img, m > 127, params).astype(np.int32)
+        f[:, 0] += (x0 >> level) - (int(bbox[0]) >> level)
+        f[:, 1] += (y0 >> level) - (int(bbox[1]) >> level)
+        feats.append(f.astype(np.int16))
+    return bbox, feats
+
+
+# --- worker process state -------------------------------------------------------------------------
+_W = {}
+
+
+def _init_worker(mesh, camera, params):
+    from .render import Renderer
+
+    _W["renderer"] = Renderer(mesh)
+    _W["camera"] = camera
+    _W["params"] = params
+
+
+def _work(chunk):
+    out = []
+    for T, window in chunk:
+        out.append(render_and_extract(_W["renderer"], T, _W["camera"], window, _W["params"]))
+    return out
+
+
+def _chunks(views, windows, size):
+    items = [(make_T(views.R_cam_obj[i], views.t_cam_obj[i]), windows[views.distance_index[i]])
+             for i in range(len(views))]
+    return [items[i:i + size] for i in range(0, len(items), size)]
+
+
+def train(model_path, config=TrainConfig(), output=None, workers=None, progress=False, log=None):
+    """Train the template database of one part.
+
+    Parameters
+    ----------
+    model_path : str or path-like
+        STL, PLY or OBJ file in ``config.units``.
+    config : TrainConfig
+    output : str or path-like, optional
+        Where to write the HDF5 database (atomically).  None keeps it in memory only.
+    workers : int, optional
+        Processes rendering and extracting in parallel (default: the machine's cores).  The result
+        is the same for any number of workers.
+    progress : bool
+        Show a tqdm progress bar over views (on stderr).
+    log : callable, optional
+        Called with one-line messages about the plan (views, spacing).
+
+    Returns
+    -------
+    TrainResult
+
+    Raises
+    ------
+    InputError
+        Bad model file, bad parameters, or an unwritable output.
+    """
+    from tqdm import tqdm
+
+    log = log or (lambda msg: None)
+    if output is not None:
+        _check_writable(Path(output))
+    part = load_part(model_path, config.units)
+    params = config.features
+    views, centre, radius, distances = plan_views(part, config)
+    spacing = float(np.degrees(np.median(angular_spacing(views.viewpoints))))
+    log(f"{part.name}: {len(part.mesh.faces)} faces, diameter {part.diameter * 1000:.1f} mm; "
+        f"{len(views.viewpoints)} viewpoints ({spacing:.1f} deg apart) x {len(distances)} distances "
+        f"({', '.join(f'{d:.3f}' for d in distances)} m) x {len(views.inplane)} in-plane rotations "
+        f"= {len(views)} views")
+    windows = view_windows(config.camera, radius, distances, align=2 ** (params.pyramid_levels + 1))
+    workers = default_workers() if workers is None else max(1, int(workers))
+    chunks = _chunks(views, windows, size=8)
+    t0 = time.perf_counter()
+    results = []
+    bar = tqdm(total=len(views), unit="view", disable=not progress, leave=False)
+    try:
+        if workers == 1:
+            _init_worker(part.mesh, config.camera, params)
+            try:
+                for c in chunks:
+                    results.extend(_work(c))
+                    bar.update(len(c))
+            finally:
+                _W.pop("renderer").close()
+        else:
+            with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker,
+                                     initargs=(part.mesh, config.camera, params)) as ex:
+                for out in ex.map(_work, chunks):
+                    results.extend(out)
+                    bar.update(len(out))
+    finally:
+        bar.close()
+    db, dropped = _assemble(part, config, views, distances, centre, results)
+    path = save_db(db, output) if output is not None else None
+    seconds = time.perf_counter() - t0
+    return TrainResult(db=db, path=path, n_views=len(views), n_dropped=dropped, spacing_deg=spacing,
+                       seconds=seconds)
+
+
+def _check_writable(path):
+    """Fail before any rendering when `path` cannot be written (probes with a temporary file)."""
+    import tempfile
+
+    if path.is_dir():
+        raise InputError(f"{path}: output is a directory")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(prefix=path.name + ".tmp-", dir=path.parent):
+            pass
+    except OSError as e:
+        raise InputError(f"{path}: cannot write output ({e.strerror or e})") from None
+
+
+def _assemble(part, config, views, distances, centre, results):
+    params = config.features
+    keep = [i for i, (bbox, feats) in enumerate(results)
+            if bbox[2] > 0 and min(len(f) for f in feats) >= config.min_features]
+    if not keep:
+        raise InputError(f"{part.path}: no view of the part has {config.min_features} or more strong "
+                         f"gradient features; is the part visible at these distances?")
+    keep = np.array(keep)
+    cam = config.camera
+    meta = {
+        "model_file": part.path.name, "model_sha256": part.sha256, "model_units": part.units,
+        "diameter_m": part.diameter, "sampling": config.sampling_dict(distances),
+        "features": params.to_dict(),
+    }
+    db = TemplateDB(
+        name=part.name, camera=cam, R_cam_obj=views.R_cam_obj[keep], t_cam_obj=views.t_cam_obj[keep],
+        bbox=np.stack([results[i][0] for i in keep]),
+        centre_px=np.tile([cam.cx, cam.cy], (len(keep), 1)),
+        viewpoint_index=views.viewpoint_index[keep], distance_index=views.distance_index[keep],
+        inplane_index=views.inplane_index[keep], distance_m=views.distances[views.distance_index[keep]],
+        features=[[results[i][1][level] for i in keep] for level in range(params.pyramid_levels)],
+        model_vertices=part.vertex_subsample(), model_centre=centre, meta=meta)
+    return db, len(views) - len(keep)

@@ -1,0 +1,86 @@
+import h5py
+import numpy as np
+import pytest
+
+from tmpl.errors import InputError
+from tmpl.templates import FORMAT_VERSION, load_db, save_db
+
+
+def test_round_trip_keeps_everything(trained, tmp_path):
+    db = trained.db
+    back = load_db(trained.path)
+    assert back.name == db.name == "block"
+    assert back.camera == db.camera
+    for key in ("R_cam_obj", "t_cam_obj", "bbox", "centre_px", "viewpoint_index", "distance_index",
+                "inplane_index", "distance_m", "model_vertices", "model_centre"):
+        np.testing.assert_array_equal(getattr(back, key), getattr(db, key), err_msg=key)
+    assert back.pyramid_levels == db.pyramid_levels == 2
+    for level in range(2):
+        assert len(back.features[level]) == len(db)
+        for a, b in zip(back.features[level], db.features[level]):
+            np.testing.assert_array_equal(a, b)
+    assert back.meta["model_sha256"] == db.meta["model_sha256"] and len(db.meta["model_sha256"]) == 64
+    assert back.meta["sampling"]["distances_m"] == [0.30]
+    assert back.meta["features"]["num_features"] == 63
+    assert back.diameter == pytest.approx(db.diameter)
+    # Re-saving the loaded database gives the same content.
+    again = load_db(save_db(back, tmp_path / "again.h5"))
+    np.testing.assert_array_equal(again.bbox, db.bbox)
+
+
+def test_provenance_attributes(trained):
+    with h5py.File(trained.path) as f:
+        assert f.attrs["format"] == FORMAT_VERSION
+        assert f.attrs["units_stored"] == "m"
+        assert "T_a_b maps points from frame b into frame a" in f.attrs["frame_convention"]
+        assert f.attrs["model_units"] == "mm"
+        assert f.attrs["n_templates"] == len(trained.db)
+
+
+def test_unknown_format_version_is_refused(trained, tmp_path):
+    path = tmp_path / "future.h5"
+    save_db(trained.db, path)
+    with h5py.File(path, "a") as f:
+        f.attrs["format"] = FORMAT_VERSION + 1
+    with pytest.raises(InputError, match=f"unknown database format version {FORMAT_VERSION + 1}"):
+        load_db(path)
+
+
+def test_not_a_database(tmp_path):
+    txt = tmp_path / "x.h5"
+    txt.write_text("hello")
+    with pytest.raises(InputError, match="not an HDF5 file"):
+        load_db(txt)
+    other = tmp_path / "other.h5"
+    with h5py.File(other, "w") as f:
+        f["a"] = 1
+    with pytest.raises(InputError, match="not a tmpl template database"):
+        load_db(other)
+    with pytest.raises(InputError, match="not found"):
+        load_db(tmp_path / "missing.h5")
+
+
+def test_failed_write_leaves_nothing(trained, tmp_path, monkeypatch):
+    import tmpl.templates as T
+
+    def boom(f, db):
+        f.attrs["format"] = 1
+        raise KeyboardInterrupt  # an interrupted run, half-way through writing
+
+    monkeypatch.setattr(T, "_write", boom)
+    target = tmp_path / "db.h5"
+    with pytest.raises(KeyboardInterrupt):
+        save_db(trained.db, target)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_failed_write_keeps_the_previous_database(trained, tmp_path, monkeypatch):
+    import tmpl.templates as T
+
+    target = save_db(trained.db, tmp_path / "db.h5")
+    before = target.read_bytes()
+    monkeypatch.setattr(T, "_write", lambda f, db: (_ for _ in ()).throw(RuntimeError("disk full")))
+    with pytest.raises(RuntimeError):
+        save_db(trained.db, target)
+    assert target.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["db.h5"]
