@@ -61,20 +61,19 @@ class FeatureParams:
 def _gradients(image, blur_ksize):
     """Per-pixel strongest-channel Sobel gradient: (dx, dy, magnitude), float32 (H, W) each."""
     img = np.asarray(image)
-    if img.ndim == 2:
-        img = img[..., None]
-    smooth = cv2.GaussianBlur(img, (blur_ksize, blur_ksize), 0).astype(np.float32)
-    if smooth.ndim == 2:
-        smooth = smooth[..., None]
+    smooth = cv2.GaussianBlur(img, (blur_ksize, blur_ksize), 0)
     dx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3)
     dy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=3)
     if dx.ndim == 2:
-        return dx, dy, np.sqrt(dx * dx + dy * dy)
+        return dx, dy, cv2.magnitude(dx, dy)
     mag2 = dx * dx + dy * dy
-    best = np.argmax(mag2, axis=2)[..., None]
-    dxb = np.take_along_axis(dx, best, 2)[..., 0]
-    dyb = np.take_along_axis(dy, best, 2)[..., 0]
-    return dxb, dyb, np.sqrt(np.take_along_axis(mag2, best, 2)[..., 0])
+    best, bdx, bdy = mag2[..., 0], dx[..., 0], dy[..., 0]
+    for c in range(1, dx.shape[2]):
+        take = mag2[..., c] > best
+        best = np.where(take, mag2[..., c], best)
+        bdx = np.where(take, dx[..., c], bdx)
+        bdy = np.where(take, dy[..., c], bdy)
+    return bdx, bdy, np.sqrt(best)
 
 
 def quantized_orientations(image, params=FeatureParams()):
@@ -95,14 +94,13 @@ def quantized_orientations(image, params=FeatureParams()):
         Gradient magnitude of the strongest channel.
     """
     dx, dy, mag = _gradients(image, params.blur_ksize)
-    angle = np.arctan2(dy, dx)  # (-pi, pi]
-    bins16 = np.floor(angle * (16.0 / (2.0 * np.pi))).astype(np.int32) & 15
-    raw = (bins16 & 7).astype(np.uint8)
-    onehot = (raw[None, :, :] == np.arange(N_BINS, dtype=np.uint8)[:, None, None]).astype(np.uint8)
-    counts = np.stack([cv2.boxFilter(c, cv2.CV_8U, (3, 3), normalize=False, borderType=cv2.BORDER_REPLICATE)
-                       for c in onehot])
-    winner = np.argmax(counts, axis=0).astype(np.uint8)
-    ok = (np.max(counts, axis=0) >= params.vote) & (mag > params.weak_threshold)
+    angle = cv2.phase(dx, dy, angleInDegrees=True)  # [0, 360), ~0.3 degree accuracy
+    raw = ((angle * (16.0 / 360.0)).astype(np.int32) & 7).astype(np.uint8)
+    onehot = (raw[..., None] == np.arange(N_BINS, dtype=np.uint8)).view(np.uint8)
+    counts = cv2.boxFilter(onehot, cv2.CV_8U, (3, 3), normalize=False, borderType=cv2.BORDER_REPLICATE)
+    winner = np.argmax(counts, axis=2).astype(np.uint8)
+    votes = np.take_along_axis(counts, winner[..., None], 2)[..., 0]
+    ok = (votes >= params.vote) & (mag > params.weak_threshold)
     bits = np.where(ok, np.left_shift(np.uint8(1), winner), np.uint8(0)).astype(np.uint8)
     return bits, mag
 
@@ -123,15 +121,40 @@ def _scatter(xy, strength, n):
     m = len(xy)
     if m <= n:
         return np.argsort(-strength, kind="stable")
-    pts = xy.astype(np.float64)
+    x = xy[:, 0].astype(np.float64)
+    y = xy[:, 1].astype(np.float64)
     bias = 1e-3 * strength / max(float(strength.max()), 1e-9)
-    chosen = [int(np.argmax(strength))]
-    d2 = ((pts - pts[chosen[0]]) ** 2).sum(1)
-    for _ in range(n - 1):
-        nxt = int(np.argmax(np.sqrt(d2) + bias))
-        chosen.append(nxt)
-        d2 = np.minimum(d2, ((pts - pts[nxt]) ** 2).sum(1))
-    return np.array(chosen)
+    chosen = np.empty(n, np.int64)
+    chosen[0] = int(np.argmax(strength))
+    d2 = (x - x[chosen[0]]) ** 2 + (y - y[chosen[0]]) ** 2
+    tmp = np.empty_like(d2)
+    for k in range(1, n):
+        nxt = int(np.argmax(np.sqrt(d2, out=tmp) + bias))
+        chosen[k] = nxt
+        np.minimum(d2, (x - x[nxt]) ** 2 + (y - y[nxt]) ** 2, out=d2)
+    return chosen
+
+
+def _vote_at(dx, dy, ys, xs, vote):
+    """The 3x3 majority-vote bin at selected pixels, as `quantized_orientations` computes it.
+
+    Returns
+    -------
+    bins : ndarray of uint8, shape (M,)
+        The winning bin, or 255 where fewer than `vote` neighbours agree.
+    """
+    h, w = dx.shape
+    oy, ox = np.mgrid[-1:2, -1:2]
+    ny = np.clip(ys[:, None] + oy.ravel(), 0, h - 1)  # BORDER_REPLICATE, as the box filter
+    nx = np.clip(xs[:, None] + ox.ravel(), 0, w - 1)
+    gx = np.ascontiguousarray(dx[ny, nx], np.float32).reshape(-1, 1)
+    gy = np.ascontiguousarray(dy[ny, nx], np.float32).reshape(-1, 1)
+    angle = cv2.phase(gx, gy, angleInDegrees=True).reshape(-1, 9)
+    raw = (angle * (16.0 / 360.0)).astype(np.int32) & 7
+    counts = (raw[..., None] == np.arange(N_BINS)).sum(axis=1)
+    winner = np.argmax(counts, axis=1)
+    ok = counts[np.arange(len(winner)), winner] >= vote
+    return np.where(ok, winner, 255).astype(np.uint8)
 
 
 def extract_features(image, mask, params=FeatureParams(), num_features=None):
@@ -152,19 +175,21 @@ def extract_features(image, mask, params=FeatureParams(), num_features=None):
     features : ndarray, shape (N, 3), int16
         ``(x, y, bin)`` per feature, pixel coordinates of `image`; ``N <= num_features`` (fewer when
         the view has fewer strong gradients).  Candidates lie on the silhouette (the mask grown by one
-        pixel) or inside it, are local maxima of the gradient magnitude, above the strong threshold.
+        pixel) or inside it, are local maxima of the gradient magnitude above the strong threshold,
+        and have a reliable orientation; the orientation is the one `quantized_orientations` gives.
     """
     n = params.num_features if num_features is None else num_features
-    bits, mag = quantized_orientations(image, params)
+    dx, dy, mag = _gradients(image, params.blur_ksize)
     region = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     local_max = mag >= cv2.dilate(mag, np.ones((3, 3), np.uint8))
-    cand = region & local_max & (bits > 0) & (mag > params.strong_threshold)
-    ys, xs = np.nonzero(cand)
+    ys, xs = np.nonzero(region & local_max & (mag > params.strong_threshold))
+    bins = _vote_at(dx, dy, ys, xs, params.vote)
+    ok = bins != 255
+    ys, xs, bins = ys[ok], xs[ok], bins[ok]
     if len(xs) == 0:
         return np.zeros((0, 3), np.int16)
     idx = _scatter(np.stack([xs, ys], 1), mag[ys, xs], n)
-    b = np.log2(bits[ys[idx], xs[idx]]).astype(np.int16)
-    return np.stack([xs[idx], ys[idx], b], axis=1).astype(np.int16)
+    return np.stack([xs[idx], ys[idx], bins[idx]], axis=1).astype(np.int16)
 
 
 def spread(bits, T):

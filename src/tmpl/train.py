@@ -159,15 +159,23 @@ def render_and_extract(renderer, T_cam_obj, camera, window, params):
     if len(xs) == 0:
         return np.zeros(4, np.int32), [np.zeros((0, 3), np.int16)] * params.pyramid_levels
     bbox = np.array([x0 + xs.min(), y0 + ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1], np.int32)
-    img, m = r.colour, mask.astype(np.uint8) * 255
+    # Features only need the part's box plus the filters' reach; keep the crop on the pyramid grid.
+    a = 2 ** params.pyramid_levels
+    pad = params.blur_ksize + 4
+    cx0 = max(0, (xs.min() - pad) // a * a)
+    cy0 = max(0, (ys.min() - pad) // a * a)
+    cx1, cy1 = min(w, xs.max() + pad + 1), min(h, ys.max() + pad + 1)
+    img = r.colour[cy0:cy1, cx0:cx1]
+    m = mask[cy0:cy1, cx0:cx1].astype(np.uint8) * 255
+    ox, oy = x0 + cx0, y0 + cy0
     feats = []
     for level in range(params.pyramid_levels):
         if level:
             img = cv2.pyrDown(img)
             m = cv2.pyrDown(m)
         f = extract_features(img, m > 127, params).astype(np.int32)
-        f[:, 0] += (x0 >> level) - (int(bbox[0]) >> level)
-        f[:, 1] += (y0 >> level) - (int(bbox[1]) >> level)
+        f[:, 0] += (ox >> level) - (int(bbox[0]) >> level)
+        f[:, 1] += (oy >> level) - (int(bbox[1]) >> level)
         feats.append(f.astype(np.int16))
     return bbox, feats
 
@@ -177,7 +185,11 @@ _W = {}
 
 
 def _init_worker(mesh, camera, params):
+    import cv2
+
     from .render import Renderer
+
+    cv2.setNumThreads(1)  # parallelism comes from the worker processes
 
     _W["renderer"] = Renderer(mesh)
     _W["camera"] = camera
@@ -189,6 +201,50 @@ def _work(chunk):
     for T, window in chunk:
         out.append(render_and_extract(_W["renderer"], T, _W["camera"], window, _W["params"]))
     return out
+
+
+def _render_only(chunk):
+    for T, window in chunk:
+        _W["renderer"].render(T, _W["camera"].shifted(*window))
+    return len(chunk)
+
+
+def _run_pool(fn, part, config, chunks, workers, on_result):
+    if workers == 1:
+        _init_worker(part.mesh, config.camera, config.features)
+        try:
+            for c in chunks:
+                on_result(fn(c))
+        finally:
+            _W.pop("renderer").close()
+        return
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker,
+                             initargs=(part.mesh, config.camera, config.features)) as ex:
+        for out in ex.map(fn, chunks):
+            on_result(out)
+
+
+def _prepare(model_path, config):
+    part = load_part(model_path, config.units)
+    views, centre, radius, distances = plan_views(part, config)
+    windows = view_windows(config.camera, radius, distances, align=2 ** (config.features.pyramid_levels + 1))
+    return part, views, centre, distances, _chunks(views, windows, size=8)
+
+
+def render_rate(model_path, config=TrainConfig(), workers=None):
+    """Benchmark baseline: render the very views `train` renders, and nothing else.
+
+    Returns
+    -------
+    n_views : int
+    seconds : float
+        Wall time of the rendering, worker start-up included (as in `train`).
+    """
+    part, views, _, _, chunks = _prepare(model_path, config)
+    workers = default_workers() if workers is None else max(1, int(workers))
+    t0 = time.perf_counter()
+    _run_pool(_render_only, part, config, chunks, workers, lambda n: None)
+    return len(views), time.perf_counter() - t0
 
 
 def _chunks(views, windows, size):
@@ -229,35 +285,23 @@ def train(model_path, config=TrainConfig(), output=None, workers=None, progress=
     log = log or (lambda msg: None)
     if output is not None:
         _check_writable(Path(output))
-    part = load_part(model_path, config.units)
-    params = config.features
-    views, centre, radius, distances = plan_views(part, config)
+    part, views, centre, distances, chunks = _prepare(model_path, config)
     spacing = float(np.degrees(np.median(angular_spacing(views.viewpoints))))
     log(f"{part.name}: {len(part.mesh.faces)} faces, diameter {part.diameter * 1000:.1f} mm; "
         f"{len(views.viewpoints)} viewpoints ({spacing:.1f} deg apart) x {len(distances)} distances "
         f"({', '.join(f'{d:.3f}' for d in distances)} m) x {len(views.inplane)} in-plane rotations "
         f"= {len(views)} views")
-    windows = view_windows(config.camera, radius, distances, align=2 ** (params.pyramid_levels + 1))
     workers = default_workers() if workers is None else max(1, int(workers))
-    chunks = _chunks(views, windows, size=8)
     t0 = time.perf_counter()
     results = []
     bar = tqdm(total=len(views), unit="view", disable=not progress, leave=False)
+
+    def collect(out):
+        results.extend(out)
+        bar.update(len(out))
+
     try:
-        if workers == 1:
-            _init_worker(part.mesh, config.camera, params)
-            try:
-                for c in chunks:
-                    results.extend(_work(c))
-                    bar.update(len(c))
-            finally:
-                _W.pop("renderer").close()
-        else:
-            with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker,
-                                     initargs=(part.mesh, config.camera, params)) as ex:
-                for out in ex.map(_work, chunks):
-                    results.extend(out)
-                    bar.update(len(out))
+        _run_pool(_work, part, config, chunks, workers, collect)
     finally:
         bar.close()
     db, dropped = _assemble(part, config, views, distances, centre, results)
