@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np
+from numba import njit, prange
 
 __all__ = ["FeatureParams", "quantized_orientations", "extract_features", "spread", "N_BINS"]
 
@@ -58,22 +59,84 @@ class FeatureParams:
         return asdict(self)
 
 
+# Boundaries between the 8 bins over [0, 180) degrees: unit vectors at k * 22.5 degrees, k = 1..7.
+_BOUNDS = np.array([[np.cos(k * np.pi / 8), np.sin(k * np.pi / 8)] for k in range(1, 8)])
+
+
+@njit(cache=True, inline="always")
+def _bin_of(gx, gy, bounds):
+    """Orientation bin (0..7, polarity ignored) of the gradient (gx, gy), x right, y down."""
+    if gy < 0 or (gy == 0 and gx < 0):
+        gx, gy = -gx, -gy
+    b = 0
+    for k in range(7):
+        # angle(g) >= k-th boundary  <=>  cross(boundary, g) >= 0, both in the upper half-plane
+        if bounds[k, 0] * gy - bounds[k, 1] * gx >= 0:
+            b += 1
+    return b
+
+
+@njit(cache=True, parallel=True)
+def _sobel_strongest(smooth, out_gx, out_gy, out_mag):
+    """Sobel 3x3 on every channel (borders replicated); keep the strongest channel per pixel."""
+    h, w, nc = smooth.shape
+    for y in prange(h):
+        y0, y2 = max(y - 1, 0), min(y + 1, h - 1)
+        for x in range(w):
+            x0, x2 = max(x - 1, 0), min(x + 1, w - 1)
+            best, bx, by = -1.0, 0.0, 0.0
+            for c in range(nc):
+                a00 = np.float32(smooth[y0, x0, c]); a01 = np.float32(smooth[y0, x, c]); a02 = np.float32(smooth[y0, x2, c])
+                a10 = np.float32(smooth[y, x0, c]); a12 = np.float32(smooth[y, x2, c])
+                a20 = np.float32(smooth[y2, x0, c]); a21 = np.float32(smooth[y2, x, c]); a22 = np.float32(smooth[y2, x2, c])
+                gx = (a02 + 2 * a12 + a22) - (a00 + 2 * a10 + a20)
+                gy = (a20 + 2 * a21 + a22) - (a00 + 2 * a01 + a02)
+                m = gx * gx + gy * gy
+                if m > best:
+                    best, bx, by = m, gx, gy
+            out_gx[y, x] = bx
+            out_gy[y, x] = by
+            out_mag[y, x] = np.sqrt(best)
+
+
+@njit(cache=True, parallel=True)
+def _quantize(gx, gy, mag, weak, vote, bounds, out_bits):
+    h, w = gx.shape
+    raw = np.empty((h, w), np.uint8)
+    for y in prange(h):
+        for x in range(w):
+            raw[y, x] = _bin_of(gx[y, x], gy[y, x], bounds)
+    for y in prange(h):
+        counts = np.zeros(8, np.int32)
+        for x in range(w):
+            out_bits[y, x] = 0
+            if mag[y, x] <= weak:
+                continue
+            counts[:] = 0
+            for yy in range(y - 1, y + 2):
+                cy = min(max(yy, 0), h - 1)  # borders replicated
+                for xx in range(x - 1, x + 2):
+                    counts[raw[cy, min(max(xx, 0), w - 1)]] += 1
+            b = 0
+            for k in range(1, 8):
+                if counts[k] > counts[b]:
+                    b = k
+            if counts[b] >= vote:
+                out_bits[y, x] = 1 << b
+
+
 def _gradients(image, blur_ksize):
-    """Per-pixel strongest-channel Sobel gradient: (dx, dy, magnitude), float32 (H, W) each."""
+    """Per-pixel strongest-channel Sobel gradient: (gx, gy, magnitude), float32 (H, W) each."""
     img = np.asarray(image)
     smooth = cv2.GaussianBlur(img, (blur_ksize, blur_ksize), 0)
-    dx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3)
-    dy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=3)
-    if dx.ndim == 2:
-        return dx, dy, cv2.magnitude(dx, dy)
-    mag2 = dx * dx + dy * dy
-    best, bdx, bdy = mag2[..., 0], dx[..., 0], dy[..., 0]
-    for c in range(1, dx.shape[2]):
-        take = mag2[..., c] > best
-        best = np.where(take, mag2[..., c], best)
-        bdx = np.where(take, dx[..., c], bdx)
-        bdy = np.where(take, dy[..., c], bdy)
-    return bdx, bdy, np.sqrt(best)
+    if smooth.ndim == 2:
+        smooth = smooth[..., None]
+    h, w = smooth.shape[:2]
+    gx = np.empty((h, w), np.float32)
+    gy = np.empty((h, w), np.float32)
+    mag = np.empty((h, w), np.float32)
+    _sobel_strongest(np.ascontiguousarray(smooth), gx, gy, mag)
+    return gx, gy, mag
 
 
 def quantized_orientations(image, params=FeatureParams()):
@@ -93,16 +156,40 @@ def quantized_orientations(image, params=FeatureParams()):
     magnitude : ndarray, shape (H, W), float32
         Gradient magnitude of the strongest channel.
     """
-    dx, dy, mag = _gradients(image, params.blur_ksize)
-    angle = cv2.phase(dx, dy, angleInDegrees=True)  # [0, 360), ~0.3 degree accuracy
-    raw = ((angle * (16.0 / 360.0)).astype(np.int32) & 7).astype(np.uint8)
-    onehot = (raw[..., None] == np.arange(N_BINS, dtype=np.uint8)).view(np.uint8)
-    counts = cv2.boxFilter(onehot, cv2.CV_8U, (3, 3), normalize=False, borderType=cv2.BORDER_REPLICATE)
-    winner = np.argmax(counts, axis=2).astype(np.uint8)
-    votes = np.take_along_axis(counts, winner[..., None], 2)[..., 0]
-    ok = (votes >= params.vote) & (mag > params.weak_threshold)
-    bits = np.where(ok, np.left_shift(np.uint8(1), winner), np.uint8(0)).astype(np.uint8)
+    gx, gy, mag = _gradients(image, params.blur_ksize)
+    bits = np.empty(gx.shape, np.uint8)
+    _quantize(gx, gy, mag, np.float32(params.weak_threshold), params.vote, _BOUNDS, bits)
     return bits, mag
+
+
+@njit(cache=True)
+def _vote_at_kernel(gx, gy, ys, xs, vote, bounds, out):
+    h, w = gx.shape
+    counts = np.zeros(8, np.int32)
+    for i in range(len(ys)):
+        counts[:] = 0
+        for yy in range(ys[i] - 1, ys[i] + 2):
+            for xx in range(xs[i] - 1, xs[i] + 2):
+                cy, cx = min(max(yy, 0), h - 1), min(max(xx, 0), w - 1)
+                counts[_bin_of(gx[cy, cx], gy[cy, cx], bounds)] += 1
+        b = 0
+        for k in range(1, 8):
+            if counts[k] > counts[b]:
+                b = k
+        out[i] = b if counts[b] >= vote else 255
+
+
+def _vote_at(gx, gy, ys, xs, vote):
+    """The 3x3 majority-vote bin at selected pixels, exactly as `quantized_orientations` gives it.
+
+    Returns
+    -------
+    bins : ndarray of uint8, shape (M,)
+        The winning bin, or 255 where fewer than `vote` neighbours agree.
+    """
+    out = np.empty(len(ys), np.uint8)
+    _vote_at_kernel(gx, gy, ys.astype(np.int64), xs.astype(np.int64), vote, _BOUNDS, out)
+    return out
 
 
 def _scatter(xy, strength, n):
@@ -209,8 +296,10 @@ def spread(bits, T):
     spread : ndarray, shape (H, W), uint8
     """
     h, w = bits.shape
-    out = np.zeros_like(bits)
-    for dy in range(T):
-        for dx in range(T):
-            out[: h - dy, : w - dx] |= bits[dy:, dx:]
+    rows = bits.copy()
+    for dx in range(1, T):  # separable: OR along x, then along y
+        rows[:, : w - dx] |= bits[:, dx:]
+    out = rows.copy()
+    for dy in range(1, T):
+        out[: h - dy] |= rows[dy:]
     return out

@@ -103,7 +103,7 @@ def look_at_pose(direction, distance, inplane, centre=np.zeros(3)):
     return R_cam_obj, -R_cam_obj @ C
 
 
-def default_distances(radius, camera, fractions=(0.5, 0.35, 0.25)):
+def default_distances(radius, camera, fractions=(0.5, 0.42, 0.35, 0.29, 0.24)):
     """Distances (m) at which the part's bounding sphere spans the given shares of the image.
 
     Parameters

@@ -1,0 +1,412 @@
+"""LINE-2D matching: spread orientations, response maps, linearized memories, coarse-to-fine search.
+
+Hinterstoisser et al., PAMI 2012, Sec. 3-4.  For one image:
+
+1. An image pyramid (``cv2.pyrDown``); at each level the quantised orientations
+   (:func:`tmpl.features.quantized_orientations`) are spread over a T x T window (eq. 4).
+2. Eight response maps per level: ``S_o(x) = max_{b in spread(x)} LUT[|o - b|]`` (eq. 5), the
+   similarity of template orientation o with the best orientation near x, in 0..4.
+3. At the coarsest level the response maps are linearized (T x T interleaved memories, Sec. 4.2) so
+   that one template feature adds a contiguous run of memory to the score of every grid position
+   (stride T): all templates at all positions in one numba kernel.
+4. Candidates above the threshold are refined level by level in a small window at stride 1 on the
+   (non-linearized) response maps of that level.
+
+The score of a template at a position is ``100 * sum_f S_{o_f}(x + p_f) / (4 * n)``: 100 when every
+feature finds its own orientation nearby.  :func:`similarity_bruteforce` evaluates that definition
+directly, for tests.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numba import njit, prange
+
+from .features import FeatureParams, quantized_orientations, spread
+
+__all__ = ["MatchParams", "LUT", "MAX_SIMILARITY", "ImagePyramid", "PreparedLevel", "prepare_level",
+           "response_maps", "linearize", "coarse_scores", "best_per_position", "refine", "similarity_bruteforce"]
+
+MAX_SIMILARITY = 4
+# Similarity of a template orientation with an image orientation, by circular bin distance 0..4
+# (0 and 22.5 degrees apart score; 45 degrees or more do not): stricter than |cos| so that clutter,
+# which has every orientation somewhere nearby, does not score high.
+_BY_DISTANCE = np.array([4, 1, 0, 0, 0], np.uint8)
+
+
+def _build_lut():
+    lut = np.zeros((8, 256), np.uint8)
+    for o in range(8):
+        for v in range(256):
+            best = 0
+            for b in range(8):
+                if v & (1 << b):
+                    d = abs(o - b)
+                    best = max(best, _BY_DISTANCE[min(d, 8 - d)])
+            lut[o, v] = best
+    return lut
+
+
+LUT = _build_lut()
+"""``LUT[o, bits]``: similarity (0..4) of template orientation o with a spread orientation set."""
+
+
+@dataclass(frozen=True)
+class MatchParams:
+    """Matching parameters.
+
+    Attributes
+    ----------
+    T : tuple of int
+        Spreading size per pyramid level (level 0 first); levels beyond the tuple use the last.
+    candidates_per_position : int
+        At the coarsest level, the best templates kept per grid position.
+    max_candidates : int
+        Candidates refined at finer levels (the best by coarse score).
+    """
+
+    T: tuple = (5, 8)
+    candidates_per_position: int = 3
+    max_candidates: int = 1000
+
+    def T_at(self, level):
+        return self.T[min(level, len(self.T) - 1)]
+
+
+def response_maps(spread_bits):
+    """The eight response maps of a spread orientation image.
+
+    Parameters
+    ----------
+    spread_bits : ndarray, shape (H, W), uint8
+
+    Returns
+    -------
+    maps : ndarray, shape (8, H, W), uint8
+        ``maps[o, y, x] = LUT[o, spread_bits[y, x]]``.
+    """
+    return np.stack([cv2.LUT(spread_bits, LUT[o]) for o in range(8)])
+
+
+def linearize(maps, T):
+    """Linearized memories of response maps (Hinterstoisser Sec. 4.2).
+
+    Parameters
+    ----------
+    maps : ndarray, shape (8, H, W), uint8
+        H and W multiples of T.
+    T : int
+
+    Returns
+    -------
+    lin : ndarray, shape (8, T, T, (H // T) * (W // T)), uint8
+        ``lin[o, ry, rx, gy * (W // T) + gx] = maps[o, gy * T + ry, gx * T + rx]``.
+    """
+    n, h, w = maps.shape
+    hs, ws = h // T, w // T
+    return np.ascontiguousarray(
+        maps.reshape(n, hs, T, ws, T).transpose(0, 2, 4, 1, 3).reshape(n, T, T, hs * ws))
+
+
+class ImagePyramid:
+    """Spread response maps of one image at every level, computed once and shared by all parts.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W[, 3]), uint8
+    levels : int
+    feature_params : FeatureParams
+        Gradient thresholds (from the database).
+    match_params : MatchParams
+    """
+
+    def __init__(self, image, levels, feature_params, match_params):
+        self.levels = levels
+        self.params = match_params
+        self.maps = []
+        self.lin = []
+        self.shape = []
+        img = image
+        for level in range(levels):
+            if level:
+                img = cv2.pyrDown(img)
+            T = match_params.T_at(level)
+            bits, _ = quantized_orientations(img, feature_params)
+            h, w = bits.shape
+            H, W = -(-h // T) * T, -(-w // T) * T  # pad to multiples of T (no orientation there)
+            padded = np.zeros((H, W), np.uint8)
+            padded[:h, :w] = bits
+            maps = response_maps(spread(padded, T))
+            self.maps.append(maps)
+            self.shape.append((h, w))
+            self.lin.append(linearize(maps, T) if level == levels - 1 else None)
+
+
+@dataclass
+class PreparedLevel:
+    """One pyramid level's features of every template, flattened for the kernels.
+
+    Attributes
+    ----------
+    fx, fy, fo : ndarray of int32, shape (M,)
+        Feature offsets (>= 0) from the template's anchor and orientation bins.
+    offsets : ndarray of int64, shape (N + 1,)
+    width, height : ndarray of int32, shape (N,)
+        Extent of the features (max offset + 1).
+    shift : ndarray of int32, shape (N, 2)
+        The anchor's position relative to the level's bbox corner: stored features minus ``shift``.
+    """
+
+    fx: np.ndarray
+    fy: np.ndarray
+    fo: np.ndarray
+    offsets: np.ndarray
+    width: np.ndarray
+    height: np.ndarray
+    shift: np.ndarray
+
+    @property
+    def n_features(self):
+        return np.diff(self.offsets).astype(np.int32)
+
+
+def prepare_level(features):
+    """Flatten a list of (n, 3) feature arrays (x, y, bin) into a PreparedLevel."""
+    counts = np.array([len(f) for f in features], np.int64)
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    allf = np.concatenate(features).astype(np.int32) if len(features) else np.zeros((0, 3), np.int32)
+    shift = np.array([f[:, :2].min(0) if len(f) else (0, 0) for f in features], np.int32).reshape(-1, 2)
+    rep = np.repeat(np.arange(len(features)), counts)
+    fx = allf[:, 0] - shift[rep, 0]
+    fy = allf[:, 1] - shift[rep, 1]
+    width = np.array([fx[offsets[i]:offsets[i + 1]].max() + 1 if counts[i] else 1 for i in range(len(features))], np.int32)
+    height = np.array([fy[offsets[i]:offsets[i + 1]].max() + 1 if counts[i] else 1 for i in range(len(features))], np.int32)
+    return PreparedLevel(fx.astype(np.int32), fy.astype(np.int32), allf[:, 2].astype(np.int32), offsets,
+                         width, height, shift)
+
+
+@njit(parallel=True, cache=True, boundscheck=False)
+def _coarse_kernel(lin, T, hs, ws, fx, fy, fo, offsets, width, height, out):
+    n_t = len(offsets) - 1
+    L = hs * ws
+    for t in prange(n_t):
+        acc = out[t]
+        acc[:] = 0
+        acc8 = np.zeros(L, np.uint8)
+        k0 = offsets[t]
+        while k0 < offsets[t + 1]:
+            # Up to 63 features of at most 4 each sum within a byte: add bytes (wide SIMD), then widen.
+            k1 = min(k0 + 63, offsets[t + 1])
+            acc8[:] = 0
+            for k in range(k0, k1):
+                x, y, o = fx[k], fy[k], fo[k]
+                start = (y // T) * ws + (x // T)
+                n = L - start
+                # Local slices let LLVM see contiguous, in-bounds runs and vectorise the loop.
+                dst = acc8[:n]
+                src = lin[o, y % T, x % T, start:L]
+                for i in range(n):
+                    dst[i] = dst[i] + src[i]
+            for i in range(L):
+                acc[i] = acc[i] + acc8[i]
+            k0 = k1
+        # Positions where the template does not fit inside the image score nothing.
+        gw = ws - (width[t] - 1) // T
+        gh = hs - (height[t] - 1) // T
+        for gy in range(hs):
+            for gx in range(ws):
+                if gy >= gh or gx >= gw:
+                    acc[gy * ws + gx] = 0
+
+
+def coarse_scores(pyr, prepared):
+    """Raw similarity sums of every template at every grid position of the coarsest level.
+
+    Returns
+    -------
+    sums : ndarray, shape (N, hs, ws), uint16
+        ``sums[t, gy, gx]`` is template t's summed similarity with its anchor at level pixel
+        ``(gx * T, gy * T)``.
+    """
+    level = pyr.levels - 1
+    T = pyr.params.T_at(level)
+    lin = pyr.lin[level]
+    H, W = pyr.maps[level].shape[1:]
+    hs, ws = H // T, W // T
+    n_t = len(prepared.offsets) - 1
+    out = np.empty((n_t, hs * ws), np.uint16)
+    _coarse_kernel(lin, T, hs, ws, prepared.fx, prepared.fy, prepared.fo, prepared.offsets,
+                   prepared.width, prepared.height, out)
+    return out.reshape(n_t, hs, ws)
+
+
+@njit(parallel=True, cache=True)
+def _best_per_position_kernel(sums, n_feat, need, k, out_t, out_s):
+    n_t, P = sums.shape
+    block = 64  # positions per task: rows of `sums` are read contiguously
+    for b in prange((P + block - 1) // block):
+        p0, p1 = b * block, min((b + 1) * block, P)
+        for p in range(p0, p1):
+            for j in range(k):
+                out_t[p, j] = -1
+                out_s[p, j] = -1.0
+        for t in range(n_t):
+            row = sums[t, p0:p1]
+            nt = need[t]
+            inv = 1.0 / n_feat[t]
+            for q in range(p1 - p0):
+                v = row[q]
+                if v < nt:
+                    continue
+                p = p0 + q
+                sc = v * inv
+                if sc <= out_s[p, k - 1]:
+                    continue
+                j = k - 1  # insertion into the sorted top-k list
+                while j > 0 and out_s[p, j - 1] < sc:
+                    out_s[p, j] = out_s[p, j - 1]
+                    out_t[p, j] = out_t[p, j - 1]
+                    j -= 1
+                out_s[p, j] = sc
+                out_t[p, j] = t
+
+
+def best_per_position(sums, n_features, threshold, k):
+    """The `k` best templates at each coarse grid position, among those scoring >= `threshold`.
+
+    Parameters
+    ----------
+    sums : ndarray, shape (N, hs, ws), uint16
+        From :func:`coarse_scores`.
+    n_features : ndarray of int, shape (N,)
+        Features per template at that level.
+    threshold : float
+        Minimum score, 0-100.
+    k : int
+
+    Returns
+    -------
+    t, gy, gx : ndarray of int64, shape (C,)
+        Template index and grid position of each candidate.
+    score : ndarray of float64, shape (C,)
+        Coarse score, 0-100.
+    """
+    n_t, hs, ws = sums.shape
+    need = np.ceil(threshold / 100.0 * MAX_SIMILARITY * n_features - 1e-9).astype(np.int64)
+    out_t = np.empty((hs * ws, k), np.int64)
+    out_s = np.empty((hs * ws, k), np.float64)
+    _best_per_position_kernel(sums.reshape(n_t, hs * ws), n_features.astype(np.float64), need, k, out_t, out_s)
+    pos, j = np.nonzero(out_t >= 0)
+    t = out_t[pos, j]
+    return t, pos // ws, pos % ws, out_s[pos, j] * (100.0 / MAX_SIMILARITY)
+
+
+@njit(parallel=True, cache=True)
+def _refine_kernel(maps, h, w, cand_t, cand_x, cand_y, win, step, fx, fy, fo, offsets, width, height,
+                   best_sum, best_x, best_y):
+    for c in prange(len(cand_t)):
+        t = cand_t[c]
+        bs = -1
+        sx = 0.0
+        sy = 0.0
+        nt = 0
+        for dy in range(0, win, step):
+            y0 = cand_y[c] + dy
+            if y0 < 0 or y0 + height[t] > h:
+                continue
+            for dx in range(0, win, step):
+                x0 = cand_x[c] + dx
+                if x0 < 0 or x0 + width[t] > w:
+                    continue
+                s = 0
+                for k in range(offsets[t], offsets[t + 1]):
+                    s += maps[fo[k], y0 + fy[k], x0 + fx[k]]
+                if s > bs:
+                    bs = s
+                    sx = x0
+                    sy = y0
+                    nt = 1
+                elif s == bs:
+                    sx += x0
+                    sy += y0
+                    nt += 1
+        best_sum[c] = bs
+        if nt > 0:
+            best_x[c] = sx / nt
+            best_y[c] = sy / nt
+
+
+def refine(pyr, level, prepared, cand_t, cand_x, cand_y, win):
+    """Best position of each candidate in a ``win x win`` window at one level.
+
+    The window is searched at stride 2 first (spreading by T >= 2 makes every score plateau at least
+    two pixels wide, so the stride cannot step over it), then at stride 1 around the best.
+
+    Parameters
+    ----------
+    cand_t : ndarray of int, shape (C,)
+        Template indices.
+    cand_x, cand_y : ndarray of int, shape (C,)
+        Top-left of each search window (level pixels, anchor coordinates).
+    win : int
+
+    Returns
+    -------
+    sums : ndarray of int32, shape (C,)
+        Best summed similarity (-1 where the template fits nowhere in the window).
+    x, y : ndarray of float64, shape (C,)
+        Anchor position of the best score (mean over ties: spreading makes plateaus).
+    """
+    t = cand_t.astype(np.int64)
+    x, y = cand_x.astype(np.int64), cand_y.astype(np.int64)
+    if win > 5:
+        _, bx, by = _refine_pass(pyr, level, prepared, t, x, y, win, 2)
+        x = np.round(bx).astype(np.int64) - 2
+        y = np.round(by).astype(np.int64) - 2
+        win = 5
+    return _refine_pass(pyr, level, prepared, t, x, y, win, 1)
+
+
+def _refine_pass(pyr, level, prepared, t, x, y, win, step):
+    h, w = pyr.shape[level]
+    c = len(t)
+    best_sum = np.empty(c, np.int32)
+    bx = x.astype(np.float64)
+    by = y.astype(np.float64)
+    _refine_kernel(pyr.maps[level], h, w, t, x, y, win, step, prepared.fx, prepared.fy, prepared.fo,
+                   prepared.offsets, prepared.width, prepared.height, best_sum, bx, by)
+    return best_sum, bx, by
+
+
+def similarity_bruteforce(image, features, x, y, T, feature_params=FeatureParams()):
+    """The similarity score (0-100) of one template at one anchor position, straight from its
+    definition, with no response maps or linear memories (for tests).
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W[, 3]), uint8
+    features : ndarray, shape (n, 3)
+        (x, y, bin) relative to the anchor.
+    x, y : int
+        Anchor position (pixels of `image`).
+    T : int
+        Spreading size.
+    """
+    bits, _ = quantized_orientations(image, feature_params)
+    h, w = bits.shape
+    total = 0
+    for fx, fy, o in features:
+        best = 0
+        px, py = x + fx, y + fy
+        for yy in range(py, min(py + T, h)):
+            for xx in range(px, min(px + T, w)):
+                v = bits[yy, xx]
+                for b in range(8):
+                    if v & (1 << b):
+                        d = abs(int(o) - b)
+                        best = max(best, int(_BY_DISTANCE[min(d, 8 - d)]))
+        total += best
+    return 100.0 * total / (MAX_SIMILARITY * len(features))
