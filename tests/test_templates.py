@@ -12,7 +12,7 @@ def test_round_trip_keeps_everything(trained, tmp_path):
     assert back.name == db.name == "block"
     assert back.camera == db.camera
     for key in ("R_cam_obj", "t_cam_obj", "bbox", "centre_px", "viewpoint_index", "distance_index",
-                "inplane_index", "distance_m", "model_vertices", "model_centre"):
+                "inplane_index", "distance_m", "model_vertices", "model_centre", "model_surface"):
         np.testing.assert_array_equal(getattr(back, key), getattr(db, key), err_msg=key)
     assert back.pyramid_levels == db.pyramid_levels == 2
     for level in range(2):

@@ -61,6 +61,13 @@ class Part:
         kind = getattr(self.mesh.visual, "kind", None)
         return kind in ("vertex", "texture", "face")
 
+    def surface_samples(self, n=3000, seed=0):
+        """`n` points spread uniformly (by area) over the surface (m, object frame), shape (n, 3)."""
+        import trimesh
+
+        pts, _ = trimesh.sample.sample_surface(self.mesh, n, seed=seed)
+        return np.asarray(pts, dtype=float)
+
     def vertex_subsample(self, n=2000, seed=0):
         """Up to `n` points on the surface (m, object frame), shape (n, 3), for overlays and metrics."""
         verts = np.asarray(self.mesh.vertices)

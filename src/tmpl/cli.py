@@ -81,6 +81,89 @@ def train(
 
 
 @app.command()
+def detect(
+    image: Path = typer.Argument(..., help="PNG or JPEG image, colour or grey, any size."),
+    db: List[Path] = typer.Option(..., "--db", help="Template database (repeat for several parts)."),
+    camera: Optional[Path] = typer.Option(None, help="Test camera (BOP camera.json); default the training camera."),
+    threshold: float = typer.Option(70.0, help="Minimum score, 0-100."),
+    top: int = typer.Option(10, "--top", help="Detections kept at most, best first."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the detection JSON here instead of stdout."),
+    overlay: Optional[Path] = typer.Option(None, help="Draw the detections into this PNG."),
+):
+    """Find trained parts in IMAGE: box, score and coarse 6D pose per find (detection JSON)."""
+    import json
+
+    from .camera import load_camera
+    from .detect import DetectParams, Detector, detect as run_detect
+    from .formats import detections_record, write_json_atomic
+
+    try:
+        if not 0.0 <= threshold <= 100.0:
+            raise InputError(f"--threshold: expected 0..100, got {threshold:g}")
+        if top < 1:
+            raise InputError(f"--top: expected at least 1, got {top}")
+        img = read_image(image)
+        cam = load_camera(camera) if camera else None
+        detector = Detector(db, DetectParams(threshold=threshold, top_k=top))
+        dets, ms = run_detect(img, detector, cam)
+        cam_used = cam or detector.parts[0].db.camera
+        record = detections_record(image.name, img.shape, cam_used, dets, ms)
+        if json_out:
+            write_json_atomic(record, json_out)
+        else:
+            typer.echo(json.dumps(record, indent=1))
+        if overlay:
+            write_overlay(overlay, img, dets, cam_used, detector)
+    except InputError as e:
+        _fail(str(e))
+    if json_out or overlay:
+        typer.echo(f"{len(dets)} detection(s) in {ms:.1f} ms" + (f" -> {json_out}" if json_out else ""), err=True)
+
+
+def read_image(path):
+    """Read a PNG/JPEG as RGB (or grey) uint8; InputError when it cannot be read."""
+    import cv2
+
+    from .detect import as_rgb
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: image not found")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        raise InputError(f"{path}: not a readable image (expected PNG or JPEG)")
+    if img.ndim == 3 and img.shape[2] >= 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+    try:
+        return as_rgb(img)
+    except InputError as e:
+        raise InputError(f"{path}: {e}") from None
+
+
+def write_overlay(path, img, dets, camera, detector):
+    """Draw detections into a PNG (written atomically)."""
+    import os
+    import tempfile
+
+    import cv2
+
+    from .overlay import draw_detections
+
+    models = {p.db.name: (p.db.model_surface, p.db.diameter) for p in detector.parts}
+    out = draw_detections(img, dets, camera, models)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".tmp-", suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        if not cv2.imwrite(tmp, cv2.cvtColor(out, cv2.COLOR_RGB2BGR)):
+            raise InputError(f"{path}: cannot write overlay image")
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+@app.command()
 def info(db: Path = typer.Argument(..., help="A template database from 'tmpl train'.")):
     """Print what a template database holds."""
     from .templates import load_db

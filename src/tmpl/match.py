@@ -34,7 +34,7 @@ MAX_SIMILARITY = 4
 # Similarity of a template orientation with an image orientation, by circular bin distance 0..4
 # (0 and 22.5 degrees apart score; 45 degrees or more do not): stricter than |cos| so that clutter,
 # which has every orientation somewhere nearby, does not score high.
-_BY_DISTANCE = np.array([4, 1, 0, 0, 0], np.uint8)
+_BY_DISTANCE = np.array([4, 2, 0, 0, 0], np.uint8)
 
 
 def _build_lut():

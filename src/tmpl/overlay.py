@@ -35,7 +35,7 @@ def draw_detections(image, detections, camera, models):
     camera : tmpl.camera.Camera
         The camera the poses are expressed in.
     models : dict
-        ``name -> (vertices (V, 3) m in the object frame, diameter m)``.
+        ``name -> (surface points (S, 3) m in the object frame, diameter m)``.
 
     Returns
     -------

@@ -6,7 +6,8 @@ Layout (format 1)::
                                    model_name, model_file, model_sha256, model_units, diameter_m,
                                    camera (JSON: fx, fy, cx, cy, width, height),
                                    sampling (JSON), features (JSON), n_templates, pyramid_levels
-    /model/vertices         (V, 3) float64, m, object frame: a surface subsample for overlays/metrics
+    /model/vertices         (V, 3) float64, m, object frame: a subsample of the mesh's vertices (metrics)
+    /model/surface          (S, 3) float64, m, object frame: points spread over the surface (overlays)
     /model/centre           (3,) float64, m: the point every template view looks at
     /templates/R_cam_obj    (N, 3, 3) float64
     /templates/t_cam_obj    (N, 3) float64, m
@@ -80,6 +81,7 @@ class TemplateDB:
     features: list
     model_vertices: np.ndarray
     model_centre: np.ndarray
+    model_surface: np.ndarray
     meta: dict = field(default_factory=dict)
     path: Path | None = None
 
@@ -145,6 +147,7 @@ def _write(f, db):
     g = f.create_group("model")
     g.create_dataset("vertices", data=np.asarray(db.model_vertices, np.float64))
     g.create_dataset("centre", data=np.asarray(db.model_centre, np.float64))
+    g.create_dataset("surface", data=np.asarray(db.model_surface, np.float64))
     t = f.create_group("templates")
     t.create_dataset("R_cam_obj", data=np.asarray(db.R_cam_obj, np.float64))
     t.create_dataset("t_cam_obj", data=np.asarray(db.t_cam_obj, np.float64))
@@ -218,4 +221,5 @@ def _read(f, path):
         distance_index=t["distance_index"][()], inplane_index=t["inplane_index"][()],
         distance_m=t["distance_m"][()], features=features,
         model_vertices=f["model"]["vertices"][()], model_centre=f["model"]["centre"][()],
+        model_surface=f["model"]["surface"][()],
         meta=meta, path=path)

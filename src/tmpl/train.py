@@ -265,7 +265,9 @@ def train(model_path, config=TrainConfig(), output=None, workers=None, progress=
         Where to write the HDF5 database (atomically).  None keeps it in memory only.
     workers : int, optional
         Processes rendering and extracting in parallel (default: the machine's cores).  The result
-        is the same for any number of workers.
+        is the same for any number of workers.  Workers are spawned (a fresh interpreter each, so
+        no OpenGL state is shared): a script calling `train` with several workers needs the usual
+        ``if __name__ == "__main__":`` guard.
     progress : bool
         Show a tqdm progress bar over views (on stderr).
     log : callable, optional
@@ -306,6 +308,7 @@ def train(model_path, config=TrainConfig(), output=None, workers=None, progress=
         bar.close()
     db, dropped = _assemble(part, config, views, distances, centre, results)
     path = save_db(db, output) if output is not None else None
+    db.path = path
     seconds = time.perf_counter() - t0
     return TrainResult(db=db, path=path, n_views=len(views), n_dropped=dropped, spacing_deg=spacing,
                        seconds=seconds)
@@ -346,5 +349,6 @@ def _assemble(part, config, views, distances, centre, results):
         viewpoint_index=views.viewpoint_index[keep], distance_index=views.distance_index[keep],
         inplane_index=views.inplane_index[keep], distance_m=views.distances[views.distance_index[keep]],
         features=[[results[i][1][level] for i in keep] for level in range(params.pyramid_levels)],
-        model_vertices=part.vertex_subsample(), model_centre=centre, meta=meta)
+        model_vertices=part.vertex_subsample(), model_centre=centre, model_surface=part.surface_samples(),
+        meta=meta)
     return db, len(views) - len(keep)

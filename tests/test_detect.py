@@ -1,0 +1,209 @@
+"""Detection: planted targets at poses between templates, the fast matcher against brute force,
+odd image sizes, and the CLI's bad inputs."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from scenes import between_pose, clutter, plant
+from tmpl.camera import DEFAULT_CAMERA, Camera
+from tmpl.cli import app
+from tmpl.detect import DetectParams, Detector, nms
+from tmpl.frames import make_T, rotation_angle
+from tmpl.match import ImagePyramid, coarse_scores, prepare_level, refine, similarity_bruteforce
+
+from conftest import ROOT
+
+BRACKET = ROOT / "cad" / "bracket.stl"
+
+
+@pytest.fixture(scope="module")
+def bracket_db(tmp_path_factory):
+    """The shipped bracket: level-2 viewpoints (15.9 deg), in-plane +-20 deg step 10, three
+    distances 15% apart."""
+    from tmpl.train import TrainConfig, train
+
+    cfg = TrainConfig(level=2, distances=(0.26, 0.30, 0.345), inplane_step_deg=10, inplane_range_deg=20)
+    out = tmp_path_factory.mktemp("bracket") / "bracket.h5"
+    return train(BRACKET, cfg, out, workers=2).db
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    from tmpl.cad import load_part
+    from tmpl.render import Renderer
+
+    return Renderer(load_part(BRACKET).mesh)
+
+
+def errors(det, T, db, camera=DEFAULT_CAMERA):
+    """(rotation error deg, centre error px, translation error as a share of the distance)."""
+    centre = T[:3, :3] @ db.model_centre + T[:3, 3]
+    uv = camera.project(centre[None])[0]
+    return (np.degrees(rotation_angle(det.R_cam_obj, T[:3, :3])), np.linalg.norm(det.centre_px - uv),
+            np.linalg.norm(det.t_cam_obj - T[:3, 3]) / np.linalg.norm(T[:3, 3]))
+
+
+def test_template_pose_is_found_exactly(bracket_db, renderer):
+    det = Detector([bracket_db])
+    for i in (5, 400, 1000):
+        T = make_T(bracket_db.R_cam_obj[i], bracket_db.t_cam_obj[i])
+        img = renderer.render(T, DEFAULT_CAMERA).colour
+        best = det.detect(img, top_k=1)[0]
+        assert best.score == pytest.approx(100.0)
+        rot, centre, trans = errors(best, T, bracket_db)
+        assert rot < 1.0 and centre < 4.0 and trans < 0.01
+
+
+@pytest.mark.parametrize("occlude, min_rate", [(0.0, 0.8), (0.15, 0.5)])
+def test_planted_between_template_poses_over_clutter(bracket_db, renderer, occlude, min_rate):
+    """Poses halfway between neighbouring viewpoints and in-plane steps, at distances between the
+    trained ones, off the optical axis, over clutter with noise (sigma 4) and, in the second case, a
+    strip covering 15% of the part.  The best detection must have its rotation within the template
+    spacing (15.9 deg viewpoints + half the 10 deg in-plane step), its centre within 8 px and its
+    translation within 12% of the distance (distances are 15% apart) in most trials; the rest are
+    mostly 180-degree flips of the L-bracket's silhouette (see the note on issue 3)."""
+    det = Detector([bracket_db], DetectParams(threshold=60))
+    rng = np.random.default_rng(2024)
+    good = []
+    for _ in range(16):
+        T = between_pose(bracket_db, rng)
+        img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(rng), rng, noise=4.0, occlude=occlude)
+        found = det.detect(img, top_k=1)
+        if not found:
+            good.append(False)
+            continue
+        rot, centre, trans = errors(found[0], T, bracket_db)
+        good.append(rot <= 15.9 + 5.0 and centre <= 8.0 and trans <= 0.12)
+    assert np.mean(good) >= min_rate, f"{sum(good)} of {len(good)} planted parts found"
+
+
+def test_fast_matcher_equals_bruteforce_similarity(bracket_db, renderer):
+    """Linearized-memory scores at every coarse grid position and stride-1 refinement scores equal
+    the similarity computed from its definition."""
+    rng = np.random.default_rng(5)
+    T = between_pose(bracket_db, rng)
+    img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(rng), rng)
+    img = np.ascontiguousarray(img[:200, :248])  # small case: a crop
+    det = Detector([bracket_db])
+    part = det.parts[0]
+    pyr = ImagePyramid(img, 2, part.feature_params, det.params.match)
+    sel = [3, 77, 640]
+    lvl1 = prepare_level([bracket_db.features[1][i] for i in sel])
+    sums = coarse_scores(pyr, lvl1)
+    T1 = det.params.match.T_at(1)
+    small = cv2.pyrDown(img)
+    for j, i in enumerate(sel):
+        f = np.column_stack([lvl1.fx[lvl1.offsets[j]:lvl1.offsets[j + 1]], lvl1.fy[lvl1.offsets[j]:lvl1.offsets[j + 1]],
+                             lvl1.fo[lvl1.offsets[j]:lvl1.offsets[j + 1]]])
+        for gy in range(0, sums.shape[1], 3):
+            for gx in range(0, sums.shape[2], 2):
+                fits = gx * T1 + f[:, 0].max() < small.shape[1] and gy * T1 + f[:, 1].max() < small.shape[0]
+                ref = similarity_bruteforce(small, f, gx * T1, gy * T1, T1, part.feature_params) if fits else 0.0
+                got = 100.0 * sums[j, gy, gx] / (4 * len(f))
+                if fits:
+                    assert got == pytest.approx(ref), (i, gx, gy)
+    lvl0 = prepare_level([bracket_db.features[0][i] for i in sel])
+    T0 = det.params.match.T_at(0)
+    for j in range(len(sel)):
+        f = np.column_stack([lvl0.fx[lvl0.offsets[j]:lvl0.offsets[j + 1]], lvl0.fy[lvl0.offsets[j]:lvl0.offsets[j + 1]],
+                             lvl0.fo[lvl0.offsets[j]:lvl0.offsets[j + 1]]])
+        s, bx, by = refine(pyr, 0, lvl0, np.array([j]), np.array([10]), np.array([12]), 4)
+        best = max(similarity_bruteforce(img, f, x, y, T0, part.feature_params)
+                   for y in range(12, 16) for x in range(10, 14)
+                   if x + f[:, 0].max() < img.shape[1] and y + f[:, 1].max() < img.shape[0])
+        assert 100.0 * s[0] / (4 * len(f)) == pytest.approx(best)
+
+
+@pytest.mark.parametrize("shape", [(400, 600, 3), (480, 641, 3), (333, 517), (97, 131, 3)])
+def test_any_image_size_and_grey(bracket_db, renderer, shape):
+    h, w = shape[:2]
+    cam = Camera(DEFAULT_CAMERA.fx, DEFAULT_CAMERA.fy, w / 2 - 0.5, h / 2 - 0.5, w, h)
+    T = make_T(bracket_db.R_cam_obj[600], bracket_db.t_cam_obj[600])
+    img = renderer.render(T, cam).colour
+    if len(shape) == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    found = Detector([bracket_db]).detect(img, cam)
+    if h >= 300:
+        assert found and found[0].score > 90
+        assert errors(found[0], T, bracket_db, cam)[1] < 3.0
+    else:
+        assert isinstance(found, list)  # the part does not fit: nothing found, and no crash
+
+
+def test_other_focal_length_scales_the_distance(bracket_db, renderer):
+    cam = Camera(2 * DEFAULT_CAMERA.fx, 2 * DEFAULT_CAMERA.fy, DEFAULT_CAMERA.cx, DEFAULT_CAMERA.cy, 640, 480)
+    i = 700
+    T = make_T(bracket_db.R_cam_obj[i], bracket_db.t_cam_obj[i])
+    T[:3, 3] = T[:3, 3] * 2.0  # twice the focal length at twice the distance: nearly the same image
+    best = Detector([bracket_db]).detect(renderer.render(T, cam).colour, cam)[0]
+    rot, centre, trans = errors(best, T, bracket_db, cam)
+    # Only the perspective differs (the part's depth relief is half as large relative to its
+    # distance), so a neighbouring template may win; the distance must double.
+    assert rot < 8.0 and centre < 4.0 and trans < 0.02
+
+
+def test_nms_across_positions():
+    boxes = np.array([[0, 0, 10, 10], [1, 1, 10, 10], [50, 50, 10, 10], [2, 0, 10, 10]], float)
+    scores = np.array([90, 95, 80, 70])
+    assert nms(boxes, scores, 0.5, 10) == [1, 2]
+    assert nms(boxes, scores, 0.5, 1) == [1]
+
+
+# --- the command line ------------------------------------------------------------------------------
+
+def invoke(args):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def test_cli_writes_json_and_overlay(bracket_db, renderer, tmp_path):
+    T = make_T(bracket_db.R_cam_obj[300], bracket_db.t_cam_obj[300])
+    img = renderer.render(T, DEFAULT_CAMERA).colour
+    png = tmp_path / "scene.png"
+    cv2.imwrite(str(png), img[..., ::-1])
+    res = invoke(["detect", png, "--db", bracket_db.path, "--json", tmp_path / "d.json",
+                  "--overlay", tmp_path / "o.png", "--top", "3"])
+    assert res.exit_code == 0, res.output
+    rec = json.loads((tmp_path / "d.json").read_text())
+    assert rec["format"] == 1 and rec["image"] == "scene.png" and (rec["width"], rec["height"]) == (640, 480)
+    assert np.allclose(rec["K"], DEFAULT_CAMERA.K)
+    d = rec["detections"][0]
+    assert d["object"] == "bracket" and d["template_id"] == 300 and d["score"] == pytest.approx(100.0)
+    assert np.allclose(d["R_cam_obj"], T[:3, :3], atol=1e-6) and np.allclose(d["t_cam_obj"], T[:3, 3], atol=2e-3)
+    assert [r["score"] for r in rec["detections"]] == sorted((r["score"] for r in rec["detections"]), reverse=True)
+    overlay = cv2.imread(str(tmp_path / "o.png"))
+    assert overlay.shape == (480, 640, 3) and np.abs(overlay.astype(int) - img[..., ::-1]).sum() > 0
+    # stdout carries the same JSON when --json is not given
+    res = invoke(["detect", png, "--db", bracket_db.path, "--top", "1"])
+    assert json.loads(res.stdout)["detections"][0]["template_id"] == 300
+
+
+def refused(res, *words):
+    assert res.exit_code == 2, res.output
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("tmpl: error: "), res.stderr
+    for w in words:
+        assert w in lines[0]
+
+
+def test_cli_bad_inputs(bracket_db, tmp_path):
+    db = bracket_db.path
+    refused(invoke(["detect", tmp_path / "none.png", "--db", db]), "none.png", "not found")
+    empty = tmp_path / "empty.png"
+    empty.write_bytes(b"")
+    refused(invoke(["detect", empty, "--db", db]), "empty.png", "not a readable image")
+    junk = tmp_path / "junk.png"
+    junk.write_text("not an image")
+    refused(invoke(["detect", junk, "--db", db]), "junk.png", "not a readable image")
+    good = tmp_path / "good.png"
+    cv2.imwrite(str(good), np.zeros((50, 60, 3), np.uint8))
+    notdb = tmp_path / "x.h5"
+    notdb.write_text("no")
+    refused(invoke(["detect", good, "--db", notdb]), "x.h5", "not an HDF5 file")
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"fx": 500, "fy": 500, "cx": 320}))
+    refused(invoke(["detect", good, "--db", db, "--camera", cam]), "cam.json", "cy", "width", "height")
+    refused(invoke(["detect", good, "--db", db, "--threshold", "120"]), "--threshold")
