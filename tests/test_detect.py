@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from scenes import between_pose, clutter, plant
+from tmpl.sim.scenes import between_pose, clutter, plant
 from tmpl.camera import DEFAULT_CAMERA, Camera
 from tmpl.cli import app
 from tmpl.detect import DetectParams, Detector, nms
@@ -122,7 +122,7 @@ def test_fast_matcher_equals_bruteforce_similarity(bracket_db, renderer):
 def test_any_image_size_and_grey(bracket_db, renderer, shape):
     h, w = shape[:2]
     cam = Camera(DEFAULT_CAMERA.fx, DEFAULT_CAMERA.fy, w / 2 - 0.5, h / 2 - 0.5, w, h)
-    T = make_T(bracket_db.R_cam_obj[600], bracket_db.t_cam_obj[600])
+    T = make_T(bracket_db.R_cam_obj[1000], bracket_db.t_cam_obj[1000])
     img = renderer.render(T, cam).colour
     if len(shape) == 2:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)

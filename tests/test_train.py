@@ -39,7 +39,7 @@ def test_features_project_onto_their_own_silhouette(trained, part_stl):
         np.testing.assert_array_equal(db.bbox[i], [xs.min(), ys.min(), np.ptp(xs) + 1, np.ptp(ys) + 1])
         for level, grow in ((0, 1), (1, 3)):
             f = db.features[level][i].astype(int)
-            assert len(f) >= 16
+            assert len(f) >= 16 >> level
             x = ((db.bbox[i, 0] >> level) + f[:, 0]) << level
             y = ((db.bbox[i, 1] >> level) + f[:, 1]) << level
             region = cv2.dilate(r.mask.astype(np.uint8), np.ones((2 * grow + 1,) * 2, np.uint8)) > 0

@@ -50,7 +50,7 @@ def train(
     distances: Optional[str] = typer.Option(None, help="Comma-separated camera distances in metres (default: from the part's size)."),
     inplane_step: float = typer.Option(15.0, help="In-plane rotation step (degrees)."),
     inplane_range: float = typer.Option(30.0, help="In-plane rotations span -range..+range (degrees); 180 = full circle."),
-    features: int = typer.Option(63, help="Features per template and pyramid level."),
+    features: int = typer.Option(63, help="Features per template at full resolution (half as many per coarser pyramid level)."),
     camera: Optional[Path] = typer.Option(None, help="Training camera (BOP camera.json); default 640x480."),
     workers: Optional[int] = typer.Option(None, help="Parallel processes (default: all cores)."),
     progress: bool = typer.Option(True, help="Show a progress bar."),

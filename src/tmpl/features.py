@@ -9,7 +9,7 @@ Objects", PAMI 2012, Sec. 3):
 3. Keep a pixel only if its magnitude exceeds a threshold and at least `vote` of the 9 pixels of its
    3x3 neighbourhood fall in the same bin (majority vote); it takes that bin.
 4. Template features: strong gradients (a higher threshold, local maxima of magnitude) on and inside
-   the silhouette, scattered over the template by farthest-point selection.
+   the silhouette, taken strongest first with the largest spacing that still yields the count.
 
 Orientation maps are returned as bit masks (``1 << bin``, 0 for none), the form that spreading
 (OR over a T x T neighbourhood) works on.
@@ -43,7 +43,8 @@ class FeatureParams:
     vote : int
         Pixels of the 3x3 neighbourhood that must share the bin (of 9).
     num_features : int
-        Features per template and pyramid level.
+        Features per template at pyramid level 0; level l takes ``num_features >> l`` (half as many
+        per halving of the resolution, as OpenCV's LINE does).
     pyramid_levels : int
         Pyramid levels (level l is the image downsampled 2**l times).
     """
@@ -160,6 +161,83 @@ def quantized_orientations(image, params=FeatureParams()):
     bits = np.empty(gx.shape, np.uint8)
     _quantize(gx, gy, mag, np.float32(params.weak_threshold), params.vote, _BOUNDS, bits)
     return bits, mag
+
+
+@njit(cache=True)
+def _vote_at_kernel(gx, gy, ys, xs, vote, bounds, out):
+    h, w = gx.shape
+    counts = np.zeros(8, np.int32)
+    for i in range(len(ys)):
+        counts[:] = 0
+        for yy in range(ys[i] - 1, ys[i] + 2):
+            for xx in range(xs[i] - 1, xs[i] + 2):
+                cy, cx = min(max(yy, 0), h - 1), min(max(xx, 0), w - 1)
+                counts[_bin_of(gx[cy, cx], gy[cy, cx], bounds)] += 1
+        b = 0
+        for k in range(1, 8):
+            if counts[k] > counts[b]:
+                b = k
+        out[i] = b if counts[b] >= vote else 255
+
+
+def _vote_at(gx, gy, ys, xs, vote):
+    """The 3x3 majority-vote bin at selected pixels, exactly as `quantized_orientations` gives it.
+
+    Returns
+    -------
+    bins : ndarray of uint8, shape (M,)
+        The winning bin, or 255 where fewer than `vote` neighbours agree.
+    """
+    out = np.empty(len(ys), np.uint8)
+    _vote_at_kernel(gx, gy, ys.astype(np.int64), xs.astype(np.int64), vote, _BOUNDS, out)
+    return out
+
+
+@njit(cache=True)
+def _scatter_kernel(x, y, n, out):
+    m = len(x)
+    d = m // n + 1  # starting spacing (pixels), as OpenCV's selectScatteredFeatures
+    while True:
+        k = 0
+        d2 = d * d
+        for i in range(m):
+            ok = True
+            for j in range(k):
+                dx = x[i] - x[out[j]]
+                dy = y[i] - y[out[j]]
+                if dx * dx + dy * dy < d2:
+                    ok = False
+                    break
+            if ok:
+                out[k] = i
+                k += 1
+                if k == n:
+                    return k
+        if d <= 1:
+            return k
+        d -= 1
+
+
+def _scatter(xy, strength, n):
+    """`n` of the candidate points, strongest first, no two closer than a spacing that is as large
+    as still leaves `n` (Hinterstoisser / OpenCV's scattered selection).
+
+    Parameters
+    ----------
+    xy : ndarray, shape (M, 2)
+    strength : ndarray, shape (M,)
+
+    Returns
+    -------
+    idx : ndarray of int, shape (min(n, M),)
+        Into the candidates, strongest first.
+    """
+    order = np.argsort(-strength, kind="stable")
+    if len(order) <= n:
+        return order
+    out = np.empty(n, np.int64)
+    k = _scatter_kernel(xy[order, 0].astype(np.int64), xy[order, 1].astype(np.int64), n, out)
+    return order[out[:k]]
 
 
 @njit(cache=True)

@@ -31,10 +31,11 @@ __all__ = ["MatchParams", "LUT", "MAX_SIMILARITY", "ImagePyramid", "PreparedLeve
            "response_maps", "linearize", "coarse_scores", "best_per_position", "refine", "similarity_bruteforce"]
 
 MAX_SIMILARITY = 4
-# Similarity of a template orientation with an image orientation, by circular bin distance 0..4
-# (0 and 22.5 degrees apart score; 45 degrees or more do not): stricter than |cos| so that clutter,
-# which has every orientation somewhere nearby, does not score high.
-_BY_DISTANCE = np.array([4, 2, 0, 0, 0], np.uint8)
+# Similarity of a template orientation with an image orientation, by circular bin distance 0..4:
+# the same bin scores 4, a neighbouring bin 1, others 0 (OpenCV's LINE uses the same).  Stricter
+# than Hinterstoisser's |cos| so that clutter, which has every orientation somewhere nearby, does
+# not score high; on planted scenes it beat (4, 2, 0, 0, 0) and (4, 3, 0, 0, 0).
+_BY_DISTANCE = np.array([4, 1, 0, 0, 0], np.uint8)
 
 
 def _build_lut():

@@ -54,8 +54,8 @@ class TrainConfig:
         Training intrinsics and image size.
     features : FeatureParams
     min_features : int
-        Views with fewer features than this at any pyramid level are left out (too little edge
-        structure to match reliably).
+        Views with fewer features than this at level 0, or than ``min_features >> l`` at level l,
+        are left out (too little edge structure to match reliably).
     """
 
     level: int = 2
@@ -173,7 +173,7 @@ def render_and_extract(renderer, T_cam_obj, camera, window, params):
         if level:
             img = cv2.pyrDown(img)
             m = cv2.pyrDown(m)
-        f = extract_features(img, m > 127, params).astype(np.int32)
+        f = extract_features(img, m > 127, params, params.num_features >> level).astype(np.int32)
         f[:, 0] += (ox >> level) - (int(bbox[0]) >> level)
         f[:, 1] += (oy >> level) - (int(bbox[1]) >> level)
         feats.append(f.astype(np.int16))
@@ -331,7 +331,7 @@ def _check_writable(path):
 def _assemble(part, config, views, distances, centre, results):
     params = config.features
     keep = [i for i, (bbox, feats) in enumerate(results)
-            if bbox[2] > 0 and min(len(f) for f in feats) >= config.min_features]
+            if bbox[2] > 0 and all(len(f) >= config.min_features >> lvl for lvl, f in enumerate(feats))]
     if not keep:
         raise InputError(f"{part.path}: no view of the part has {config.min_features} or more strong "
                          f"gradient features; is the part visible at these distances?")

@@ -1,12 +1,17 @@
-"""Planted-target scenes for detection tests: the part rendered at known poses over clutter."""
+"""Planted-target scenes: a part rendered at a known pose over clutter, with noise and occlusion.
+
+Used by the detection tests and benchmarks; the ground truth is the pose that was rendered.
+"""
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from tmpl.frames import make_T
-from tmpl.viewsphere import look_at_pose
+from ..frames import make_T
+from ..viewsphere import icosphere_viewpoints, look_at_pose
+
+__all__ = ["clutter", "between_pose", "plant", "mask_bbox"]
 
 
 def clutter(rng, h=480, w=640):
@@ -34,8 +39,6 @@ def between_pose(db, rng, off_axis=0.12):
     """A pose between the database's template poses: a viewpoint halfway between two neighbouring
     viewpoints, an in-plane angle between two steps, a distance between the trained ones, and the
     part moved off the optical axis by up to `off_axis` of its distance."""
-    from tmpl.viewsphere import icosphere_viewpoints
-
     dirs = icosphere_viewpoints(db.meta["sampling"]["level"], db.meta["sampling"]["sphere"])
     i = int(rng.integers(len(dirs)))
     c = dirs @ dirs[i]
@@ -50,8 +53,35 @@ def between_pose(db, rng, off_axis=0.12):
     return make_T(R, t)
 
 
+def mask_bbox(mask):
+    """``[x, y, w, h]`` of a boolean mask (zeros when empty)."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return np.zeros(4)
+    return np.array([xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1], float)
+
+
 def plant(renderer, T_cam_obj, camera, background, rng, noise=4.0, occlude=0.0):
-    """Composite the part over `background`; optionally hide a share `occlude` of its box."""
+    """Composite the part over `background`; optionally hide a share `occlude` of its box.
+
+    Parameters
+    ----------
+    renderer : tmpl.render.Renderer
+    T_cam_obj : ndarray, shape (4, 4)
+    camera : tmpl.camera.Camera
+    background : ndarray, shape (H, W, 3), uint8
+    rng : numpy.random.Generator
+    noise : float
+        Standard deviation of the added Gaussian pixel noise.
+    occlude : float
+        Share of the part's box width hidden by a rectangle of random colour on its right.
+
+    Returns
+    -------
+    image : ndarray, shape (H, W, 3), uint8
+    mask : ndarray, shape (H, W), bool
+        Where the part was rendered (before occlusion).
+    """
     r = renderer.render(T_cam_obj, camera)
     img = background.copy()
     img[r.mask] = r.colour[r.mask]
