@@ -21,6 +21,8 @@ the rest of tmpl.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = [
@@ -156,10 +158,32 @@ def check_rigid(T, name="transform", tol=1e-6):
     return T
 
 
+def _left_matrix(p):
+    """4x4 matrix L with ``p * q == L @ q`` (Hamilton)."""
+    w, x, y, z = p
+    return np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
+
+
+def _right_matrix(q):
+    """4x4 matrix R with ``p * q == R @ p`` (Hamilton)."""
+    w, x, y, z = q
+    return np.array([[w, -x, -y, -z], [x, w, z, -y], [y, -z, w, x], [z, y, -x, w]])
+
+
 def quat_mul(p, q):
-    """Hamilton product ``p * q`` of quaternions (w, x, y, z), shape (..., 4)."""
+    """Hamilton product ``p * q`` of quaternions (w, x, y, z), shape (..., 4).
+
+    One operand may be a single quaternion (4,) and the other a batch (N, 4): the product is then one
+    matrix product (the filters' sigma points use this form).
+    """
     p = np.asarray(p, dtype=float)
     q = np.asarray(q, dtype=float)
+    if p.ndim == 1 and q.ndim == 1:
+        return _left_matrix(p) @ q
+    if p.ndim == 1 and q.ndim == 2:
+        return q @ _left_matrix(p).T
+    if q.ndim == 1 and p.ndim == 2:
+        return p @ _right_matrix(q).T
     pw, px, py, pz = np.moveaxis(p, -1, 0)
     qw, qx, qy, qz = np.moveaxis(q, -1, 0)
     return np.stack([
@@ -180,14 +204,17 @@ def quat_conj(q):
 def quat_canonical(q):
     """Normalise and flip the sign so that ``w >= 0``, shape (..., 4)."""
     q = np.asarray(q, dtype=float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    if q.ndim == 1:
+        n = math.sqrt(q @ q)
+        return q / (n if q[0] >= 0 else -n)
+    q = q / np.sqrt((q * q).sum(-1))[..., None]
     return np.where(q[..., :1] < 0, -q, q)
 
 
 def quat_from_rotvec(v):
     """Unit quaternion of a rotation vector, shape (..., 3) -> (..., 4)."""
     v = np.asarray(v, dtype=float)
-    theta = np.linalg.norm(v, axis=-1, keepdims=True)
+    theta = np.sqrt((v * v).sum(-1))[..., None]
     half = 0.5 * theta
     small = theta < 1e-8
     k = np.where(small, 0.5 - theta**2 / 48.0, np.sin(half) / np.where(small, 1.0, theta))
@@ -202,7 +229,7 @@ def quat_to_rotvec(q):
     q = quat_canonical(q)
     w = q[..., :1]
     xyz = q[..., 1:]
-    s = np.linalg.norm(xyz, axis=-1, keepdims=True)
+    s = np.sqrt((xyz * xyz).sum(-1))[..., None]
     theta = 2.0 * np.arctan2(s, w)
     small = s < 1e-8
     k = np.where(small, 2.0 / np.maximum(w, _EPS), theta / np.where(small, 1.0, s))
@@ -212,6 +239,8 @@ def quat_to_rotvec(q):
 def quat_from_matrix(R):
     """Unit quaternion (w >= 0) of a rotation matrix (Shepperd's method), (..., 3, 3) -> (..., 4)."""
     R = np.asarray(R, dtype=float)
+    if R.ndim == 2:
+        return _quat_from_matrix_one(R)
     m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
     tr = m00 + m11 + m22
     # Four candidate formulas; pick the numerically largest pivot per matrix.
@@ -225,6 +254,21 @@ def quat_from_matrix(R):
     idx = np.argmax(pivots, axis=-1)
     q = np.take_along_axis(cand, idx[..., None, None], axis=-2)[..., 0, :]
     return quat_canonical(q)
+
+
+def _quat_from_matrix_one(R):
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
+    tr = m00 + m11 + m22
+    best = max(tr, m00, m11, m22)
+    if best == tr:
+        q = (1 + tr, m21 - m12, m02 - m20, m10 - m01)
+    elif best == m00:
+        q = (m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20)
+    elif best == m11:
+        q = (m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21)
+    else:
+        q = (m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22)
+    return quat_canonical(np.array(q))
 
 
 def quat_to_matrix(q):

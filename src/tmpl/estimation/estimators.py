@@ -1,0 +1,266 @@
+"""Estimator I (base frame, fixed cameras stacked) and estimator II (hand frame, u_k input).
+
+Each estimator tracks one pose with a position :class:`~.kalman.KalmanFilter` and an orientation
+:class:`~.quat_ukf.QuatUKF`.  Beyond the paper, as a factory cell needs:
+
+- Measurement noise grows with distance (eq. 9): a camera's sigmas at ``reference_m`` are scaled by
+  ``(z / reference_m) ** exponent`` with z the measured depth, and further by
+  ``(100 / score) ** score_exponent`` (a detection scoring 50 counts as twice as noisy with the
+  default exponent 1; 0 switches the score off).  Sigmas are per camera axis; the covariance is
+  rotated into the estimator's frame.
+- Gating: a detection whose squared Mahalanobis distance (position and orientation innovations
+  together, 6 dof) exceeds ``gate_chi2`` (chi-square 6 dof at 0.999 by default) is rejected: a wrong
+  template is a gross outlier, not Gaussian noise.
+- Initialisation from the first accepted detection with a wide covariance (``init_scale`` times
+  its measurement sigmas); if every detection is rejected for ``reinit_after`` consecutive steps
+  that had detections, the filter restarts from the newest one (it had locked onto an outlier or lost
+  the object).
+- Steps with no detection predict only; covariances are kept symmetric positive definite.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..frames import invert_T, quat_from_matrix, quat_to_matrix
+from .kalman import KalmanFilter
+from .quat_ukf import QuatUKF
+
+__all__ = ["EstimatorParams", "PoseEstimate", "BaseEstimator", "HandEstimator", "CHI2_6_999"]
+
+CHI2_6_999 = 22.4577  # chi-square, 6 degrees of freedom, 0.999 quantile
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    """Estimator settings (defaults used by ``tmpl fuse``).
+
+    Attributes
+    ----------
+    gate_chi2 : float
+        Reject a detection above this squared Mahalanobis distance (6 dof); ``inf`` disables gating.
+    score_exponent : float
+        Measurement sigmas scale by ``(100 / score) ** score_exponent``.
+    init_scale : float
+        The first estimate's sigmas are this many times the detection's.
+    reinit_after : int
+        Restart after this many consecutive steps whose detections were all rejected.
+    kappa : float
+        UKF sigma-point spread.
+    mean_tol, mean_max_iter :
+        Intrinsic quaternion mean: convergence tolerance (rad) and iteration cap.
+    """
+
+    gate_chi2: float = CHI2_6_999
+    score_exponent: float = 1.0
+    init_scale: float = 10.0
+    reinit_after: int = 5
+    kappa: float = 1.0
+    mean_tol: float = 1e-12
+    mean_max_iter: int = 30
+
+
+@dataclass
+class PoseEstimate:
+    """A pose with its uncertainty, in one frame.
+
+    Attributes
+    ----------
+    t : ndarray, shape (3,)
+        Position (m).
+    q : ndarray, shape (4,)
+        Orientation (w, x, y, z), w >= 0.
+    P_t : ndarray, shape (3, 3)
+        m^2.
+    P_v : ndarray, shape (3, 3)
+        rad^2, left-perturbation rotation vector.
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    P_t: np.ndarray
+    P_v: np.ndarray
+
+    @property
+    def T(self):
+        """The pose as a 4x4 transform."""
+        T = np.eye(4)
+        T[:3, :3] = quat_to_matrix(self.q)
+        T[:3, 3] = self.t
+        return T
+
+    def as_tuple(self):
+        return self.t, self.q, self.P_t, self.P_v
+
+
+class _PoseFilter:
+    """Position KF + orientation UKF with gating and (re)initialisation."""
+
+    def __init__(self, params):
+        self.params = params
+        self.kf = None
+        self.ukf = None
+        self.rejected_steps = 0
+        self.n_rejected = 0
+
+    @property
+    def ready(self):
+        return self.kf is not None
+
+    def estimate(self):
+        if not self.ready:
+            return None
+        return PoseEstimate(self.kf.x.copy(), self.ukf.q.copy(), self.kf.P.copy(), self.ukf.P.copy())
+
+    def _init(self, z):
+        t, q, R_t, R_v = z
+        s2 = self.params.init_scale ** 2
+        p = self.params
+        self.kf = KalmanFilter(t, s2 * R_t)
+        self.ukf = QuatUKF(q, s2 * R_v, p.kappa, p.mean_tol, p.mean_max_iter)
+
+    def predict(self, R_u, t_u, Q_t, Q_v):
+        """Motion ``p -> R_u p + t_u``, ``R -> R_u R`` plus process noise (eq. 7, 8, 12)."""
+        if not self.ready:
+            return
+        self.kf.predict(R_u, t_u, Q_t)
+        self.ukf.predict(None if R_u is None else quat_from_matrix(R_u), Q_v)
+
+    def update(self, zs):
+        """Gate and fuse measurements ``(t, q, R_t, R_v)`` in this filter's frame.
+
+        Returns
+        -------
+        accepted : ndarray of bool, shape (m,)
+        """
+        if not zs:
+            return np.zeros(0, bool)
+        if not self.ready:
+            self._init(zs[0])
+        m = len(zs)
+        z_t = np.concatenate([z[0] for z in zs])
+        H = np.tile(np.eye(3), (m, 1))
+        R_t = _blocks([z[2] for z in zs])
+        inno = self._innovations(zs, z_t, H, R_t)
+        accepted = self._gate(*inno)
+        if not accepted.any():
+            self.rejected_steps += 1
+            self.n_rejected += m
+            if self.rejected_steps < self.params.reinit_after:
+                return accepted
+            self._init(zs[-1])
+            inno = self._innovations(zs, z_t, H, R_t)
+            accepted = self._gate(*inno)
+        self.rejected_steps = 0
+        self.n_rejected += int(m - accepted.sum())
+        rows = np.repeat(accepted, 3)
+        self.kf.update(z_t[rows], H[rows], R_t[np.ix_(rows, rows)])
+        nu_v, S_v, Pxz = inno[2:]
+        self.ukf.update_from(nu_v[rows], S_v[np.ix_(rows, rows)], Pxz[:, rows])
+        return accepted
+
+    def _innovations(self, zs, z_t, H, R_t):
+        nu_t, S_t = self.kf.innovation(z_t, H, R_t)
+        nu_v, S_v, Pxz = self.ukf.innovation(np.array([z[1] for z in zs]), np.array([z[3] for z in zs]))
+        return nu_t, S_t, nu_v, S_v, Pxz
+
+    def _gate(self, nu_t, S_t, nu_v, S_v, Pxz):
+        """Per detection: position and orientation squared Mahalanobis distances (3 + 3 dof) from
+        the diagonal blocks of the stacked innovation covariances, against ``gate_chi2``."""
+        m = len(nu_t) // 3
+        d2 = np.empty(m)
+        for j in range(m):
+            b = slice(3 * j, 3 * j + 3)
+            d2[j] = nu_t[b] @ np.linalg.solve(S_t[b, b], nu_t[b]) + nu_v[b] @ np.linalg.solve(S_v[b, b], nu_v[b])
+        self.last_d2 = d2
+        return d2 <= self.params.gate_chi2
+
+
+def _blocks(Rs):
+    m = len(Rs)
+    out = np.zeros((3 * m, 3 * m))
+    for j, R in enumerate(Rs):
+        out[3 * j:3 * j + 3, 3 * j:3 * j + 3] = R
+    return out
+
+
+def _measurement(det, spec, workspace, params, R_frame_cam, t_frame_cam):
+    """A detection mapped into the estimator's frame with its covariances."""
+    scale = workspace.noise_scale(det.t_cam_obj[2])
+    if params.score_exponent:
+        scale *= (100.0 / max(det.score, 1.0)) ** params.score_exponent
+    Rt_cam = np.diag((spec.sigma_t * scale) ** 2)
+    Rv_cam = np.diag((spec.sigma_v * scale) ** 2)
+    t = R_frame_cam @ det.t_cam_obj + t_frame_cam
+    q = quat_from_matrix(R_frame_cam @ det.R_cam_obj)
+    return t, q, R_frame_cam @ Rt_cam @ R_frame_cam.T, R_frame_cam @ Rv_cam @ R_frame_cam.T
+
+
+def _best_per_camera(detections, names, obj):
+    best = {}
+    for d in detections:
+        if d.camera in names and (obj is None or d.object == obj):
+            if d.camera not in best or d.score > best[d.camera].score:
+                best[d.camera] = d
+    return [best[n] for n in names if n in best]
+
+
+class BaseEstimator:
+    """Estimator I: ``T_base_obj`` from the fixed cameras, stacked (eq. 5), random walk (eq. 8, 13).
+
+    Parameters
+    ----------
+    workspace : tmpl.workspace.Workspace
+    params : EstimatorParams
+    obj : str, optional
+        Only detections of this object are used.
+    """
+
+    def __init__(self, workspace, params=EstimatorParams(), obj=None):
+        self.ws, self.params, self.obj = workspace, params, obj
+        self.filter = _PoseFilter(params)
+        self.Q_t = np.diag(workspace.process_base_t ** 2)
+        self.Q_v = np.diag(workspace.process_base_v ** 2)
+
+    def step(self, step):
+        """Predict, then update with this step's fixed-camera detections; returns PoseEstimate or None."""
+        self.filter.predict(None, None, self.Q_t, self.Q_v)
+        zs = []
+        for d in _best_per_camera(step.detections, self.ws.fixed, self.obj):
+            T = self.ws.cameras[d.camera].T_base_cam
+            zs.append(_measurement(d, self.ws.cameras[d.camera], self.ws, self.params, T[:3, :3], T[:3, 3]))
+        self.filter.update(zs)
+        return self.filter.estimate()
+
+
+class HandEstimator:
+    """Estimator II: ``T_hand_obj`` in the moving eye-in-hand frame.
+
+    Prediction with the camera displacement ``u_k = T_hand(k)_hand(k-1) = inv(T_base_hand(k)) @
+    T_base_hand(k-1)`` (eq. 7, 12) and the arm's motion noise ``process.hand``; update with the
+    eye-in-hand camera's detection.
+    """
+
+    def __init__(self, workspace, params=EstimatorParams(), obj=None):
+        self.ws, self.params, self.obj = workspace, params, obj
+        self.filter = _PoseFilter(params)
+        self.Q_t = np.diag(workspace.process_hand_t ** 2)
+        self.Q_v = np.diag(workspace.process_hand_v ** 2)
+        self.T_base_hand_prev = None
+
+    def step(self, step):
+        """Returns the estimate of ``T_hand_obj`` at this step (PoseEstimate) or None."""
+        if step.T_base_hand is None:
+            raise ValueError(f"step {step.k}: T_base_hand is required with an eye-in-hand camera")
+        if self.T_base_hand_prev is not None:
+            u = invert_T(step.T_base_hand) @ self.T_base_hand_prev
+            self.filter.predict(u[:3, :3], u[:3, 3], self.Q_t, self.Q_v)
+        self.T_base_hand_prev = step.T_base_hand
+        hand = self.ws.hand
+        zs = [_measurement(d, self.ws.cameras[hand], self.ws, self.params, np.eye(3), np.zeros(3))
+              for d in _best_per_camera(step.detections, [hand], self.obj)]
+        self.filter.update(zs)
+        return self.filter.estimate()
+

@@ -1,0 +1,178 @@
+"""The cell: cameras, their mounts and extrinsics, and the noise model (paper's Table I).
+
+Read from the workspace JSON of ../shared/CONVENTIONS.md.  Every problem is an InputError naming
+the file and the field.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .frames import check_rigid
+
+__all__ = ["CameraSpec", "Workspace", "load_workspace", "workspace_from_dict", "WORKSPACE_FORMAT"]
+
+WORKSPACE_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """One camera of the cell.
+
+    Attributes
+    ----------
+    name : str
+    mount : {'eye_in_hand', 'fixed'}
+    T_base_cam : ndarray, shape (4, 4) or None
+        Fixed cameras only.
+    sigma_t : ndarray, shape (3,)
+        Position measurement std (m) per camera axis at ``reference_m``.
+    sigma_v : ndarray, shape (3,)
+        Orientation measurement std (rad) per camera axis at ``reference_m``.
+    camera : dict or None
+        Optional camera.json fields, for the pipeline that detects as it goes.
+    """
+
+    name: str
+    mount: str
+    T_base_cam: np.ndarray | None
+    sigma_t: np.ndarray
+    sigma_v: np.ndarray
+    camera: dict | None = None
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """Cameras and noise model.
+
+    Attributes
+    ----------
+    cameras : dict of str -> CameraSpec
+    process_hand_t, process_hand_v : ndarray, shape (3,)
+        Std per step (m, rad) of the arm's motion, in the hand frame (estimator II).
+    process_base_t, process_base_v : ndarray, shape (3,)
+        Std per step (m, rad) of the base-frame random walk (estimator I).
+    reference_m, exponent : float
+        Measurement sigmas hold at ``reference_m`` and scale as ``(z / reference_m) ** exponent``.
+    """
+
+    cameras: dict
+    process_hand_t: np.ndarray
+    process_hand_v: np.ndarray
+    process_base_t: np.ndarray
+    process_base_v: np.ndarray
+    reference_m: float = 1.0
+    exponent: float = 1.0
+    source: str = field(default="workspace", compare=False)
+
+    @property
+    def hand(self):
+        """The eye-in-hand camera's name, or None."""
+        return next((n for n, c in self.cameras.items() if c.mount == "eye_in_hand"), None)
+
+    @property
+    def fixed(self):
+        """Names of the fixed cameras, in file order."""
+        return [n for n, c in self.cameras.items() if c.mount == "fixed"]
+
+    def noise_scale(self, z):
+        """The factor ``(z / reference_m) ** exponent`` for a measured depth z (m)."""
+        return (max(float(z), 1e-6) / self.reference_m) ** self.exponent
+
+    def to_dict(self):
+        """The workspace JSON object."""
+        cams = {}
+        for n, c in self.cameras.items():
+            d = {"mount": c.mount, "sigma_t": c.sigma_t.tolist(), "sigma_v": c.sigma_v.tolist()}
+            if c.T_base_cam is not None:
+                d["T_base_cam"] = c.T_base_cam.tolist()
+            if c.camera is not None:
+                d["camera"] = c.camera
+            cams[n] = d
+        return {"format": WORKSPACE_FORMAT, "cameras": cams,
+                "process": {"hand": {"sigma_t": self.process_hand_t.tolist(), "sigma_v": self.process_hand_v.tolist()},
+                            "base": {"sigma_t": self.process_base_t.tolist(), "sigma_v": self.process_base_v.tolist()}},
+                "noise_distance": {"reference_m": self.reference_m, "exponent": self.exponent}}
+
+
+def _sigmas(obj, key, where):
+    if key not in obj:
+        raise InputError(f"{where}: missing '{key}'")
+    try:
+        a = np.asarray(obj[key], dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}.{key}: expected 3 numbers, got {obj[key]!r}") from None
+    if a.shape != (3,) or not np.all(np.isfinite(a)) or np.any(a < 0):
+        raise InputError(f"{where}.{key}: expected 3 finite non-negative numbers, got {obj[key]!r}")
+    return a
+
+
+def workspace_from_dict(data, source="workspace"):
+    """Validate a workspace JSON object.
+
+    Raises
+    ------
+    InputError
+        Naming `source` and the offending field.
+    """
+    if not isinstance(data, dict):
+        raise InputError(f"{source}: expected a JSON object")
+    fmt = data.get("format")
+    if fmt != WORKSPACE_FORMAT:
+        raise InputError(f"{source}: unknown workspace format {fmt!r} (expected {WORKSPACE_FORMAT})")
+    cams = data.get("cameras")
+    if not isinstance(cams, dict) or not cams:
+        raise InputError(f"{source}: 'cameras' must be a non-empty object")
+    out = {}
+    for name, c in cams.items():
+        where = f"{source}: cameras.{name}"
+        if not isinstance(c, dict):
+            raise InputError(f"{where}: expected an object")
+        mount = c.get("mount")
+        if mount not in ("eye_in_hand", "fixed"):
+            raise InputError(f"{where}.mount: expected 'eye_in_hand' or 'fixed', got {mount!r}")
+        T = None
+        if mount == "fixed":
+            if "T_base_cam" not in c:
+                raise InputError(f"{where}: a fixed camera needs T_base_cam")
+            try:
+                T = check_rigid(np.asarray(c["T_base_cam"], dtype=float), f"{where}.T_base_cam")
+            except (TypeError, ValueError) as e:
+                raise InputError(str(e)) from None
+        out[name] = CameraSpec(name, mount, T, _sigmas(c, "sigma_t", where), _sigmas(c, "sigma_v", where),
+                               c.get("camera"))
+    if sum(c.mount == "eye_in_hand" for c in out.values()) > 1:
+        raise InputError(f"{source}: at most one eye_in_hand camera, got "
+                         f"{[n for n, c in out.items() if c.mount == 'eye_in_hand']}")
+    proc = data.get("process", {})
+    if not isinstance(proc, dict) or "hand" not in proc or "base" not in proc:
+        raise InputError(f"{source}: 'process' needs 'hand' and 'base' entries")
+    nd = data.get("noise_distance", {"reference_m": 1.0, "exponent": 1.0})
+    ref, exp = nd.get("reference_m", 1.0), nd.get("exponent", 1.0)
+    if not (isinstance(ref, (int, float)) and math.isfinite(ref) and ref > 0):
+        raise InputError(f"{source}: noise_distance.reference_m must be a positive number, got {ref!r}")
+    if not (isinstance(exp, (int, float)) and math.isfinite(exp)):
+        raise InputError(f"{source}: noise_distance.exponent must be a number, got {exp!r}")
+    return Workspace(out, _sigmas(proc["hand"], "sigma_t", f"{source}: process.hand"),
+                     _sigmas(proc["hand"], "sigma_v", f"{source}: process.hand"),
+                     _sigmas(proc["base"], "sigma_t", f"{source}: process.base"),
+                     _sigmas(proc["base"], "sigma_v", f"{source}: process.base"),
+                     float(ref), float(exp), source)
+
+
+def load_workspace(path):
+    """Read and validate a workspace JSON file."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: workspace file not found") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(f"{path}: not a readable JSON workspace ({e})") from None
+    return workspace_from_dict(data, str(path))

@@ -1,0 +1,255 @@
+"""Estimation stage: cross-implementation, reduction, recovery and consistency tests."""
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from tmpl.estimation.estimators import BaseEstimator, EstimatorParams, HandEstimator
+from tmpl.estimation.fusion import fuse, to_base
+from tmpl.estimation.kalman import KalmanFilter
+from tmpl.estimation.quat_ukf import QuatUKF, intrinsic_mean, left_error, sigma_points
+from tmpl.estimation.estimators import PoseEstimate
+from tmpl.estimation.run import run_estimation
+from tmpl.formats import Measurement, Step
+from tmpl.frames import (exp_so3, invert_T, log_so3, make_T, quat_from_matrix, quat_from_rotvec, quat_mul,
+                         quat_to_matrix, quat_to_rotvec)
+from tmpl.sim.cell import default_workspace, simulate_approach
+
+
+def random_spd(rng, n, scale):
+    A = rng.normal(size=(n, n)) * scale
+    return A @ A.T + np.eye(n) * scale ** 2 * 0.1
+
+
+def test_position_kf_equals_filterpy(rng):
+    from filterpy.kalman import KalmanFilter as FPKalman
+
+    x0, P0 = rng.normal(size=3), random_spd(rng, 3, 0.1)
+    ours = KalmanFilter(x0, P0)
+    ref = FPKalman(dim_x=3, dim_z=6)
+    ref.x, ref.P = x0.copy(), P0.copy()
+    for _ in range(50):
+        F = exp_so3(rng.normal(size=3) * 0.2)
+        u = rng.normal(size=3) * 0.05
+        Q = random_spd(rng, 3, 0.01)
+        ours.predict(F, u, Q)
+        ref.predict(u=u, B=np.eye(3), F=F, Q=Q)
+        H = np.tile(np.eye(3), (2, 1))
+        R = np.zeros((6, 6))
+        R[:3, :3], R[3:, 3:] = random_spd(rng, 3, 0.02), random_spd(rng, 3, 0.03)
+        z = H @ ours.x + rng.normal(size=6) * 0.02
+        ours.update(z, H, R)
+        ref.update(z, R=R, H=H)
+        np.testing.assert_allclose(ours.x, ref.x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(ours.P, ref.P, rtol=0, atol=1e-9)
+
+
+def test_sigma_points_recover_mean_and_covariance(rng):
+    q = quat_from_rotvec(rng.normal(size=3))
+    P = random_spd(rng, 3, 0.2)
+    Qs, W = sigma_points(q, P, kappa=1.0)
+    assert W.sum() == pytest.approx(1.0)
+    mean, E = intrinsic_mean(Qs, W, q0=Qs[3])
+    assert np.allclose(mean, q, atol=1e-12) or np.allclose(mean, -q, atol=1e-12)
+    np.testing.assert_allclose((E * W[:, None]).T @ E, P, atol=1e-12)
+
+
+def test_intrinsic_mean_is_the_karcher_mean(rng):
+    centre = quat_from_rotvec([2.0, -1.0, 0.5])
+    qs = quat_mul(quat_from_rotvec(rng.normal(size=(40, 3)) * 0.3), centre)
+    W = np.full(40, 1 / 40)
+    mean, E = intrinsic_mean(qs, W, tol=1e-14, max_iter=50)
+    np.testing.assert_allclose(W @ E, 0.0, atol=1e-12)  # the defining property
+    # A capped iteration still returns a unit quaternion closer to the answer than the start.
+    rough, _ = intrinsic_mean(qs, W, max_iter=1)
+    assert np.linalg.norm(left_error(rough[None], mean)) < np.linalg.norm(left_error(qs[:1], mean))
+
+
+def test_quaternion_ukf_reduces_to_linear_kf_for_small_angles(rng):
+    v0 = rng.normal(size=3) * 1e-4
+    P0 = random_spd(rng, 3, 1e-4)
+    ukf = QuatUKF(quat_from_rotvec(v0), P0)
+    kf = KalmanFilter(v0, P0)
+    Q = random_spd(rng, 3, 3e-5)
+    ukf.predict(None, Q)
+    kf.predict(Q=Q)
+    zs = rng.normal(size=(2, 3)) * 1e-4
+    Rs = np.array([random_spd(rng, 3, 5e-5), random_spd(rng, 3, 8e-5)])
+    ukf.update(quat_from_rotvec(zs), Rs)
+    R = np.zeros((6, 6))
+    R[:3, :3], R[3:, 3:] = Rs
+    kf.update(zs.ravel(), np.tile(np.eye(3), (2, 1)), R)
+    np.testing.assert_allclose(quat_to_rotvec(ukf.q), kf.x, atol=1e-8)
+    np.testing.assert_allclose(ukf.P, kf.P, rtol=1e-6, atol=1e-16)
+
+
+def test_ukf_prediction_with_known_rotation_is_exact(rng):
+    q, P = quat_from_rotvec(rng.normal(size=3)), random_spd(rng, 3, 0.1)
+    ukf = QuatUKF(q, P)
+    R_u = exp_so3(rng.normal(size=3))
+    ukf.predict(quat_from_matrix(R_u), None)
+    np.testing.assert_allclose(quat_to_matrix(ukf.q), R_u @ quat_to_matrix(q), atol=1e-12)
+    np.testing.assert_allclose(ukf.P, R_u @ P @ R_u.T, atol=1e-12)
+
+
+def test_tiny_covariance_measurement_pulls_the_state_onto_it(rng):
+    ukf = QuatUKF(quat_from_rotvec([0.3, 0.2, -0.1]), np.eye(3) * 0.2 ** 2)
+    z = quat_from_rotvec([-0.2, 0.4, 0.3])
+    ukf.update(z[None], np.eye(3)[None] * 1e-14)
+    assert np.linalg.norm(left_error(ukf.q[None], z)) < 1e-6
+    assert np.all(np.linalg.eigvalsh(ukf.P) < 1e-12)
+    kf = KalmanFilter([1.0, 2.0, 3.0], np.eye(3))
+    kf.update(np.array([0.1, 0.2, 0.3]), np.eye(3), np.eye(3) * 1e-14)
+    np.testing.assert_allclose(kf.x, [0.1, 0.2, 0.3], atol=1e-9)
+
+
+@pytest.mark.parametrize("angle", [np.pi - 1e-3, np.pi, np.pi - 0.05])
+def test_orientation_estimation_across_pi(rng, angle):
+    axis = np.array([0.3, -0.8, 0.5]) / np.linalg.norm([0.3, -0.8, 0.5])
+    R_true = exp_so3(angle * axis)
+    ukf = QuatUKF(quat_from_matrix(exp_so3(0.02 * rng.normal(size=3)) @ R_true), np.eye(3) * 0.05 ** 2)
+    sigma = 0.01
+    for _ in range(200):
+        ukf.predict(None, np.eye(3) * 1e-8)
+        z = quat_from_matrix(exp_so3(rng.normal(size=3) * sigma) @ R_true)  # either side of pi
+        ukf.update(z[None], np.eye(3)[None] * sigma ** 2)
+    err = np.linalg.norm(log_so3(quat_to_matrix(ukf.q) @ R_true.T))
+    assert err < 4 * sigma / np.sqrt(200) + 1e-3
+    # Fusing two estimates that sit on either side of pi stays between them, not at the identity.
+    a = PoseEstimate(np.zeros(3), quat_from_matrix(exp_so3([0, 0, 0.01]) @ R_true), np.eye(3), np.eye(3) * 1e-4)
+    b = PoseEstimate(np.zeros(3), quat_from_matrix(exp_so3([0, 0, -0.01]) @ R_true), np.eye(3), np.eye(3) * 1e-4)
+    f = fuse(a, b)
+    assert np.linalg.norm(log_so3(quat_to_matrix(f.q) @ R_true.T)) < 1e-6
+
+
+def test_fusion_weights_by_inverse_covariance():
+    a = PoseEstimate(np.array([0.0, 0, 0]), np.array([1.0, 0, 0, 0]), np.eye(3) * 1.0, np.eye(3) * 1.0)
+    b = PoseEstimate(np.array([3.0, 0, 0]), quat_from_rotvec([0.3, 0, 0]), np.eye(3) * 2.0, np.eye(3) * 2.0)
+    f = fuse(a, b)
+    np.testing.assert_allclose(f.t, [1.0, 0, 0])  # (1/1 * 0 + 1/2 * 3) / (1 + 1/2)
+    np.testing.assert_allclose(f.P_t, np.eye(3) * 2 / 3)
+    np.testing.assert_allclose(quat_to_rotvec(f.q), [0.1, 0, 0], atol=1e-12)
+    assert fuse(a, None) is a and fuse(None, b) is b
+
+
+def test_hand_estimate_maps_into_base(rng):
+    T_base_hand = make_T(exp_so3(rng.normal(size=3)), rng.normal(size=3))
+    e = PoseEstimate(rng.normal(size=3), quat_from_rotvec(rng.normal(size=3)), random_spd(rng, 3, 0.1),
+                     random_spd(rng, 3, 0.1))
+    b = to_base(e, T_base_hand)
+    np.testing.assert_allclose(b.T, T_base_hand @ e.T, atol=1e-12)
+    R = T_base_hand[:3, :3]
+    np.testing.assert_allclose(b.P_v, R @ e.P_v @ R.T)
+
+
+def _nees(est, T_true):
+    et = est.t - T_true[:3, 3]
+    ev = log_so3(T_true[:3, :3] @ quat_to_matrix(est.q).T)  # R_true = exp(ev) R_est
+    return et @ np.linalg.solve(est.P_t, et), ev @ np.linalg.solve(est.P_v, ev)
+
+
+def test_monte_carlo_nees_within_95_percent_bounds():
+    """30 runs of the simulated approach (hand 1.0 m -> 0.3 m, two fixed cameras ~1.2 m away,
+    0.01 m / 0.01 rad at 1 m, the part random-walking by the process noise so that both filters'
+    models hold): the run-averaged NEES of position and orientation, for each estimator, lies inside
+    the two-sided 95% chi-square bounds (3N dof) at most steps (95% expected)."""
+    ws = default_workspace()
+    runs, n_steps = 30, 80
+    nees = np.zeros((2, 2, runs, n_steps))  # estimator, (t, v), run, step
+    for r in range(runs):
+        sim = simulate_approach(ws, n_steps, np.random.default_rng(100 + r), random_walk=True)
+        base, hand = BaseEstimator(ws), HandEstimator(ws)
+        for k, (s, T) in enumerate(zip(sim.steps, sim.truth)):
+            nees[0, :, r, k] = _nees(base.step(s), T)
+            nees[1, :, r, k] = _nees(hand.step(s), invert_T(s.T_base_hand) @ T)
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * runs) / runs
+    avg = nees.mean(axis=2)[..., 5:]  # after the first steps
+    inside = ((avg >= lo) & (avg <= hi)).mean(axis=-1)
+    assert np.all(inside >= 0.85), inside
+    # Steps of one run are correlated, so the time average gets the per-step bounds, not tighter ones.
+    assert np.all((avg.mean(axis=-1) > lo) & (avg.mean(axis=-1) < hi)), avg.mean(axis=-1)
+
+
+def test_fused_std_below_both_estimators():
+    ws = default_workspace()
+    sim = simulate_approach(ws, 200, np.random.default_rng(3))
+    est, _, _ = run_estimation(sim.steps, ws)
+    T = sim.truth[-1]
+    half = est[100:]
+    std = {}
+    for key in ("base", "hand", "fused"):
+        e = [getattr(x, key) for x in half]
+        std[key] = np.array([x.t for x in e]).std(0), np.array([log_so3(quat_to_matrix(x.q) @ T[:3, :3].T) for x in e]).std(0)
+    for i in range(2):
+        assert np.all(std["fused"][i] < std["base"][i]) and np.all(std["fused"][i] < std["hand"][i]), std
+
+
+def test_outlier_is_gated_and_a_lost_track_restarts():
+    ws = default_workspace()
+    sim = simulate_approach(ws, 60, np.random.default_rng(9))
+    steps = sim.steps
+    # A wrong template on the torso camera at step 30: turned by 90 degrees.
+    d = next(d for d in steps[30].detections if d.camera == "torso")
+    d.R_cam_obj = exp_so3([0, np.pi / 2, 0]) @ d.R_cam_obj
+    base = BaseEstimator(ws)
+    for s in steps[:31]:
+        e = base.step(s)
+    assert base.filter.n_rejected == 1
+    assert np.linalg.norm(log_so3(quat_to_matrix(e.q) @ sim.truth[30][:3, :3].T)) < 0.02
+    # The part is moved for good: after `reinit_after` rejected steps the filter restarts on it.
+    moved = make_T(exp_so3([0, 0, 1.0]), [0.1, 0.1, 0]) @ sim.truth[0]
+    for s in steps[31:]:
+        for d in s.detections:
+            if d.camera != "hand":
+                T_c = invert_T(ws.cameras[d.camera].T_base_cam) @ moved
+                d.R_cam_obj, d.t_cam_obj = T_c[:3, :3], T_c[:3, 3]
+        e = base.step(s)
+    assert np.linalg.norm(e.t - moved[:3, 3]) < 0.01
+
+
+def random_steps(n, rng, ws):
+    """Random arm poses, depths, noise, outliers (10%) and dropouts (30%)."""
+    T_obj = make_T(exp_so3(rng.normal(size=3)), [0.6, 0, 0])
+    steps = []
+    for k in range(n):
+        T_bh = make_T(exp_so3(rng.normal(size=3)), T_obj[:3, 3] + rng.normal(size=3) * 0.5)
+        dets = []
+        for name, spec in ws.cameras.items():
+            if rng.random() < 0.3:
+                continue
+            T = invert_T(T_bh if spec.mount == "eye_in_hand" else spec.T_base_cam) @ T_obj
+            R, t = T[:3, :3], T[:3, 3]
+            if rng.random() < 0.1:
+                R = exp_so3(rng.normal(size=3) * 2) @ R
+                t = t + rng.normal(size=3) * 0.3
+            t = t + rng.normal(size=3) * 0.01
+            t[2] = abs(t[2]) + 0.05
+            dets.append(Measurement(name, "p", float(rng.uniform(1, 100)), exp_so3(rng.normal(size=3) * 0.01) @ R, t))
+        steps.append(Step(k, float(k), T_bh, dets))
+    return steps
+
+
+def _check_all(est):
+    for e in est:
+        for p in (e.base, e.hand, e.fused):
+            if p is None:
+                continue
+            for M in (p.P_t, p.P_v):
+                assert np.all(np.isfinite(M)) and np.allclose(M, M.T, atol=1e-15)
+                assert np.linalg.eigvalsh(M).min() > 0
+            assert np.all(np.isfinite(p.t)) and np.isclose(np.linalg.norm(p.q), 1.0) and p.q[0] >= 0
+
+
+def test_random_steps_keep_covariances_spd_and_numbers_finite():
+    ws = default_workspace()
+    est, _, _ = run_estimation(random_steps(3000, np.random.default_rng(11), ws), ws)
+    _check_all(est)
+
+
+@pytest.mark.slow
+def test_1e5_random_steps_keep_covariances_spd_and_numbers_finite():
+    ws = default_workspace()
+    rng = np.random.default_rng(12)
+    for chunk in range(10):
+        est, _, _ = run_estimation(random_steps(10_000, rng, ws), ws)
+        _check_all(est)
