@@ -84,12 +84,15 @@ def test_quaternion_ukf_reduces_to_linear_kf_for_small_angles(rng):
 
 
 def test_ukf_prediction_with_known_rotation_is_exact(rng):
+    """The sigma-point propagation through a known rotation equals the closed form the filter uses."""
     q, P = quat_from_rotvec(rng.normal(size=3)), random_spd(rng, 3, 0.1)
-    ukf = QuatUKF(q, P)
     R_u = exp_so3(rng.normal(size=3))
-    ukf.predict(quat_from_matrix(R_u), None)
-    np.testing.assert_allclose(quat_to_matrix(ukf.q), R_u @ quat_to_matrix(q), atol=1e-12)
-    np.testing.assert_allclose(ukf.P, R_u @ P @ R_u.T, atol=1e-12)
+    Q = random_spd(rng, 3, 0.01)
+    for unscented in (True, False):
+        ukf = QuatUKF(q, P)
+        ukf.predict(quat_from_matrix(R_u), Q, unscented=unscented)
+        np.testing.assert_allclose(quat_to_matrix(ukf.q), R_u @ quat_to_matrix(q), atol=1e-12)
+        np.testing.assert_allclose(ukf.P, R_u @ P @ R_u.T + Q, atol=1e-12)
 
 
 def test_tiny_covariance_measurement_pulls_the_state_onto_it(rng):

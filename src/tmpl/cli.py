@@ -164,6 +164,65 @@ def write_overlay(path, img, dets, camera, detector):
 
 
 @app.command()
+def fuse(
+    measurements: Path = typer.Argument(..., help="Measurements JSONL (one step per line)."),
+    workspace: Path = typer.Option(..., "--workspace", help="Workspace JSON: cameras and noise model."),
+    output: Path = typer.Option(..., "-o", "--output", help="Estimates JSONL to write."),
+    truth: Optional[Path] = typer.Option(None, help="True T_base_obj (JSON 4x4): print Table II."),
+    plot: Optional[Path] = typer.Option(None, help="Draw Figures 6-7 (position, quaternion over time) here."),
+    object_name: Optional[str] = typer.Option(None, "--object", help="Track only this object's detections."),
+    gate: float = typer.Option(22.46, help="Mahalanobis gate (chi-square, 6 dof); 0 disables gating."),
+    score_exponent: float = typer.Option(1.0, help="Sigmas scale by (100 / score) ** this; 0 ignores scores."),
+):
+    """Estimate the object's pose over time from several cameras: estimators I, II and their fusion."""
+    import numpy as np
+
+    from .estimation.estimators import EstimatorParams
+    from .estimation.report import format_table_ii, plot_run, table_ii
+    from .estimation.run import run_estimation
+    from .formats import estimate_record, read_measurements, write_jsonl_atomic
+    from .workspace import load_workspace
+
+    try:
+        ws = load_workspace(workspace)
+        steps = read_measurements(measurements, cameras=set(ws.cameras))
+        if ws.hand:
+            missing = next((s for s in steps if s.T_base_hand is None), None)
+            if missing is not None:
+                raise InputError(f"{measurements}: step k={missing.k} has no T_base_hand "
+                                 f"(the workspace has an eye-in-hand camera)")
+        T_true = _read_truth(truth) if truth else None
+        params = EstimatorParams(gate_chi2=gate if gate > 0 else float("inf"), score_exponent=score_exponent)
+        est, base, hand = run_estimation(steps, ws, params, object_name)
+        write_jsonl_atomic([estimate_record(e.k, e.stamp, e.as_dict()) for e in est], output)
+    except InputError as e:
+        _fail(str(e))
+    n_rej = sum(f.filter.n_rejected for f in (base, hand) if f is not None)
+    typer.echo(f"wrote {output}: {len(est)} steps, {n_rej} detection(s) rejected by the gate")
+    if T_true is not None:
+        typer.echo(format_table_ii(table_ii(est, T_true)))
+    if plot:
+        plot_run(est, T_true if T_true is not None else np.full((4, 4), np.nan), plot)
+        typer.echo(f"wrote {plot}")
+
+
+def _read_truth(path):
+    import json
+
+    import numpy as np
+
+    from .frames import check_rigid
+
+    try:
+        T = np.asarray(json.loads(Path(path).read_text()), dtype=float)
+        return check_rigid(T, f"{path}", 1e-4)
+    except FileNotFoundError:
+        raise InputError(f"{path}: truth file not found") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, TypeError, ValueError) as e:
+        raise InputError(f"{path}: expected a JSON 4x4 rigid transform T_base_obj ({e})") from None
+
+
+@app.command()
 def info(db: Path = typer.Argument(..., help="A template database from 'tmpl train'.")):
     """Print what a template database holds."""
     from .templates import load_db

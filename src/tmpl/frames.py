@@ -226,11 +226,12 @@ def quat_to_rotvec(q):
 
     ``q`` and ``-q`` give the same rotation vector.
     """
-    q = quat_canonical(q)
+    q = np.asarray(q, dtype=float)
+    q = np.where(q[..., :1] < 0, -q, q)   # q and -q: the same rotation; w >= 0 gives theta <= pi
     w = q[..., :1]
     xyz = q[..., 1:]
     s = np.sqrt((xyz * xyz).sum(-1))[..., None]
-    theta = 2.0 * np.arctan2(s, w)
+    theta = 2.0 * np.arctan2(s, w)        # atan2 ignores the norm: no normalisation needed
     small = s < 1e-8
     k = np.where(small, 2.0 / np.maximum(w, _EPS), theta / np.where(small, 1.0, s))
     return k * xyz
@@ -274,6 +275,12 @@ def _quat_from_matrix_one(R):
 def quat_to_matrix(q):
     """Rotation matrix of a unit quaternion, (..., 4) -> (..., 3, 3)."""
     q = np.asarray(q, dtype=float)
+    if q.ndim == 1:
+        n = math.sqrt(q @ q)
+        w, x, y, z = (q / n).tolist()
+        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = np.moveaxis(q, -1, 0)
     return np.stack([

@@ -155,10 +155,13 @@ class _PoseFilter:
             accepted = self._gate(*inno)
         self.rejected_steps = 0
         self.n_rejected += int(m - accepted.sum())
-        rows = np.repeat(accepted, 3)
-        self.kf.update(z_t[rows], H[rows], R_t[np.ix_(rows, rows)])
         nu_v, S_v, Pxz = inno[2:]
-        self.ukf.update_from(nu_v[rows], S_v[np.ix_(rows, rows)], Pxz[:, rows])
+        if not accepted.all():
+            rows = np.repeat(accepted, 3)
+            z_t, H, R_t = z_t[rows], H[rows], R_t[np.ix_(rows, rows)]
+            nu_v, S_v, Pxz = nu_v[rows], S_v[np.ix_(rows, rows)], Pxz[:, rows]
+        self.kf.update(z_t, H, R_t)
+        self.ukf.update_from(nu_v, S_v, Pxz)
         return accepted
 
     def _innovations(self, zs, z_t, H, R_t):

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..frames import quat_canonical, quat_conj, quat_from_rotvec, quat_mul, quat_to_rotvec
+from ..frames import quat_canonical, quat_conj, quat_from_rotvec, quat_mul, quat_to_matrix, quat_to_rotvec
 from .kalman import symmetrize
 
 __all__ = ["QuatUKF", "sigma_points", "intrinsic_mean", "left_error", "MAX_STD_RAD"]
@@ -83,22 +83,27 @@ def intrinsic_mean(qs, W, q0=None, tol=1e-12, max_iter=30):
     for _ in range(max_iter):
         E = left_error(qs, q)
         step = W @ E
+        if step @ step < tol * tol:
+            # Converged: the errors at q are those at the mean to within tol.
+            return quat_canonical(q), E
         q = quat_mul(quat_from_rotvec(step), q)
-        if np.linalg.norm(step) < tol:
-            break
     q = quat_canonical(q)
     return q, left_error(qs, q)
+
+
+def _spd3(P):
+    """Sylvester's criterion for a symmetric 3x3 matrix, with a small margin."""
+    (a, b, c), (_, d, e), (_, _, f) = P.tolist()
+    m2 = a * d - b * b
+    det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
+    return a > 1e-18 and m2 > 1e-36 and det > 1e-54
 
 
 def _cap(P):
     """Symmetrise; clip eigenvalues into [1e-18, MAX_STD_RAD**2] when needed."""
     P = symmetrize(P)
-    if np.trace(P) < MAX_STD_RAD ** 2:  # the largest eigenvalue is below the trace
-        try:
-            np.linalg.cholesky(P)
-            return P
-        except np.linalg.LinAlgError:
-            pass
+    if np.trace(P) < MAX_STD_RAD ** 2 and _spd3(P):  # the largest eigenvalue is below the trace
+        return P
     w, V = np.linalg.eigh(P)
     if w.min() > 1e-18 and w.max() <= MAX_STD_RAD ** 2:
         return P
@@ -126,12 +131,21 @@ class QuatUKF:
         self.nu = None
         self.S = None
 
-    def predict(self, q_u=None, Q=None):
-        """Propagate sigma points through ``q -> q_u * q`` and add process noise Q (eq. 19-24).
+    def predict(self, q_u=None, Q=None, unscented=False):
+        """Prediction ``q -> q_u * q`` plus process noise Q (eq. 19-24).
 
-        With ``q_u`` a known rotation (the camera displacement) the transform is exact; the sigma
-        points carry the covariance over to the new frame (``R_u P R_u^T``).
+        Both estimators' process models are rotations known exactly (the identity for estimator I,
+        the camera displacement for II), for which the unscented transform is exact:
+        ``q = q_u * q``, ``P = R_u P R_u^T + Q``.  That closed form is used unless `unscented` asks
+        for the sigma-point propagation (the two agree to rounding; see the tests).
         """
+        if not unscented:
+            if q_u is not None:
+                R_u = quat_to_matrix(q_u)
+                self.q = quat_canonical(quat_mul(q_u, self.q))
+                self.P = R_u @ self.P @ R_u.T
+            self.P = _cap(self.P if Q is None else self.P + Q)
+            return
         Qs, W = sigma_points(self.q, self.P, self.kappa)
         if q_u is not None:
             Qs = quat_mul(q_u, Qs)
@@ -158,10 +172,10 @@ class QuatUKF:
         """
         m = len(zs)
         Qs, W = sigma_points(self.q, self.P, self.kappa)
-        E = left_error(Qs, self.q)                     # state deviations (eq. 25)
         # Measurement model h_j(q) = q for every camera (measurements already in this frame):
-        # predicted measurement mean = intrinsic mean of the sigma points (eq. 26).
+        # predicted measurement mean = intrinsic mean of the sigma points (eq. 26), started at q.
         zhat, Z = intrinsic_mean(Qs, W, self.q, self.tol, self.max_iter)
+        E = Z if zhat @ self.q > 1 - 1e-15 else left_error(Qs, self.q)   # state deviations (eq. 25)
         Zs = np.tile(Z, (1, m))                        # (7, 3m) stacked residuals (eq. 27)
         S = (Zs * W[:, None]).T @ Zs                   # eq. 28
         S = S + _block_diag(Rs)

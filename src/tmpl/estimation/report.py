@@ -1,0 +1,108 @@
+"""The paper's Table II and Figures 6-7 from a run's estimates and the true pose.
+
+Errors are ``estimate - truth`` for position (base frame, m) and ``log(R_est @ R_true^T)`` for
+orientation (rad, base frame: the left-perturbation error, CONVENTIONS.md).  Over the last half of
+the run: the std of each estimate's error per axis, and the fused estimate's mean absolute error per
+axis.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..frames import log_so3, quat_to_matrix
+
+__all__ = ["errors", "table_ii", "format_table_ii", "plot_run"]
+
+AXES = ("x", "y", "z", "v0", "v1", "v2")
+
+
+def errors(estimates, key, T_true):
+    """(K, 6) errors of one estimate stream (NaN where not initialised).
+
+    Parameters
+    ----------
+    estimates : list of StepEstimate
+    key : {'base', 'hand', 'fused'}
+    T_true : ndarray, shape (4, 4) or (K, 4, 4)
+    """
+    T_true = np.broadcast_to(T_true, (len(estimates), 4, 4))
+    out = np.full((len(estimates), 6), np.nan)
+    for i, (s, T) in enumerate(zip(estimates, T_true)):
+        e = getattr(s, key)
+        if e is not None:
+            out[i, :3] = e.t - T[:3, 3]
+            out[i, 3:] = log_so3(quat_to_matrix(e.q) @ T[:3, :3].T)
+    return out
+
+
+def table_ii(estimates, T_true):
+    """Std of estimates I, II and fused, and the fused mean absolute error, per axis.
+
+    Returns
+    -------
+    table : dict
+        ``'std_base' | 'std_hand' | 'std_fused' | 'mean_err_fused' -> (6,)`` over x, y, z (m) and
+        v0, v1, v2 (rad), computed over the last half of the steps.
+    """
+    half = len(estimates) // 2
+    out = {}
+    for key in ("base", "hand", "fused"):
+        e = errors(estimates, key, T_true)[half:]
+        out[f"std_{key}"] = np.nanstd(e, axis=0)
+        if key == "fused":
+            out["mean_err_fused"] = np.nanmean(np.abs(e), axis=0)
+    return out
+
+
+def format_table_ii(table):
+    """Table II as text."""
+    rows = [("std estimate I (base)", "std_base"), ("std estimate II (hand)", "std_hand"),
+            ("std fused", "std_fused"), ("mean |error| fused", "mean_err_fused")]
+    lines = [f"{'':<24}" + "".join(f"{a:>9}" for a in AXES) + "    (x, y, z in m; v in rad; last half)"]
+    for label, key in rows:
+        lines.append(f"{label:<24}" + "".join(f"{v:>9.4f}" for v in table[key]))
+    return "\n".join(lines)
+
+
+def plot_run(estimates, T_true, path):
+    """Figures 6 and 7: position and quaternion components over time (I, II, fused, truth)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..frames import quat_canonical, quat_from_matrix
+
+    k = np.array([s.stamp for s in estimates])
+    T_true = np.broadcast_to(T_true, (len(estimates), 4, 4))
+    q_true = quat_canonical(quat_from_matrix(T_true[:, :3, :3]))
+    fig, axes = plt.subplots(2, 4, figsize=(16, 7))
+    styles = {"base": ("estimate I (base)", "tab:blue"), "hand": ("estimate II (hand)", "tab:orange"),
+              "fused": ("fused", "tab:green")}
+    for key, (label, col) in styles.items():
+        t = np.array([s_.t if s_ is not None else [np.nan] * 3 for s_ in (getattr(s, key) for s in estimates)])
+        q = np.array([_near(s_.q, qt) if s_ is not None else [np.nan] * 4
+                      for s_, qt in zip((getattr(s, key) for s in estimates), q_true)])
+        for i in range(3):
+            axes[0, i].plot(k, t[:, i], color=col, lw=1, label=label)
+        for i in range(4):
+            axes[1, i].plot(k, q[:, i], color=col, lw=1, label=label)
+    for i, name in enumerate("xyz"):
+        axes[0, i].plot(k, T_true[:, i, 3], "k--", lw=1, label="truth")
+        axes[0, i].set_title(f"position {name} (m)")
+    for i, name in enumerate("wxyz"):
+        axes[1, i].plot(k, q_true[:, i], "k--", lw=1, label="truth")
+        axes[1, i].set_title(f"quaternion {name}")
+    axes[0, 3].axis("off")
+    axes[0, 0].legend(loc="best", fontsize=8)
+    for ax in axes.ravel():
+        ax.set_xlabel("time (s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _near(q, ref):
+    """The sign of q closest to ref, so plotted components do not jump between q and -q."""
+    return q if q @ ref >= 0 else -q
