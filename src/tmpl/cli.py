@@ -142,25 +142,16 @@ def read_image(path):
 
 def write_overlay(path, img, dets, camera, detector):
     """Draw detections into a PNG (written atomically)."""
-    import os
-    import tempfile
-
     import cv2
 
+    from .atomic import atomic_output
     from .overlay import draw_detections
 
     models = {p.db.name: (p.db.model_surface, p.db.diameter) for p in detector.parts}
     out = draw_detections(img, dets, camera, models)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".tmp-", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        if not cv2.imwrite(tmp, cv2.cvtColor(out, cv2.COLOR_RGB2BGR)):
+    with atomic_output(path, suffix=".png") as tmp:
+        if not cv2.imwrite(str(tmp), cv2.cvtColor(out, cv2.COLOR_RGB2BGR)):
             raise InputError(f"{path}: cannot write overlay image")
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
 
 
 @app.command()

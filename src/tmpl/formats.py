@@ -6,11 +6,11 @@ Detection JSON (format 1) here; the measurement and estimate JSONL of the estima
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from .atomic import atomic_output
 
 __all__ = ["DETECTION_FORMAT", "detections_record", "write_json_atomic"]
 
@@ -36,19 +36,10 @@ def detections_record(image_name, image_shape, camera, detections, time_ms):
 
 
 def write_json_atomic(obj, path):
-    """Write JSON to `path` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".tmp-", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """Write JSON to `path` atomically (see :mod:`tmpl.atomic`)."""
+    with atomic_output(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=1) + "\n")
+    return Path(path)
 
 
 # --- measurements and estimates (tmpl fuse) --------------------------------------------------------
@@ -227,16 +218,9 @@ def estimate_record(k, stamp, estimates):
 
 
 def write_jsonl_atomic(records, path):
-    """Write one JSON object per line, through a temporary file and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".tmp-", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
+    """Write one JSON object per line, atomically (see :mod:`tmpl.atomic`)."""
+    with atomic_output(path) as tmp:
+        with open(tmp, "w") as f:
             for r in records:
                 f.write(json.dumps(r) + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return Path(path)

@@ -26,14 +26,13 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from . import __version__
+from .atomic import atomic_output
 from .camera import Camera
 from .errors import InputError
 
@@ -109,19 +108,9 @@ def save_db(db, path):
     import h5py
 
     path = Path(path)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".tmp-", dir=path.parent)
-        os.close(fd)
-    except OSError as e:
-        raise InputError(f"{path}: cannot write output ({e.strerror})") from None
-    try:
+    with atomic_output(path) as tmp:
         with h5py.File(tmp, "w") as f:
             _write(f, db)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

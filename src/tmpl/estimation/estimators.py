@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..frames import invert_T, quat_from_matrix, quat_to_matrix
-from .kalman import KalmanFilter
+from .kalman import KalmanFilter, block_diag3
 from .quat_ukf import QuatUKF
 
 __all__ = ["EstimatorParams", "PoseEstimate", "BaseEstimator", "HandEstimator", "CHI2_6_999"]
@@ -142,7 +142,7 @@ class _PoseFilter:
         m = len(zs)
         z_t = np.concatenate([z[0] for z in zs])
         H = np.tile(np.eye(3), (m, 1))
-        R_t = _blocks([z[2] for z in zs])
+        R_t = block_diag3([z[2] for z in zs])
         inno = self._innovations(zs, z_t, H, R_t)
         accepted = self._gate(*inno)
         if not accepted.any():
@@ -179,14 +179,6 @@ class _PoseFilter:
             d2[j] = nu_t[b] @ np.linalg.solve(S_t[b, b], nu_t[b]) + nu_v[b] @ np.linalg.solve(S_v[b, b], nu_v[b])
         self.last_d2 = d2
         return d2 <= self.params.gate_chi2
-
-
-def _blocks(Rs):
-    m = len(Rs)
-    out = np.zeros((3 * m, 3 * m))
-    for j, R in enumerate(Rs):
-        out[3 * j:3 * j + 3, 3 * j:3 * j + 3] = R
-    return out
 
 
 def _measurement(det, spec, workspace, params, R_frame_cam, t_frame_cam):

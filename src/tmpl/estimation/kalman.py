@@ -9,12 +9,21 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["KalmanFilter", "symmetrize"]
+__all__ = ["KalmanFilter", "symmetrize", "block_diag3"]
 
 
 def symmetrize(P):
     """``(P + P^T) / 2``."""
     return 0.5 * (P + P.T)
+
+
+def block_diag3(blocks):
+    """Block-diagonal (3m, 3m) matrix of m (3, 3) blocks (stacked cameras' noise)."""
+    m = len(blocks)
+    out = np.zeros((3 * m, 3 * m))
+    for j, B in enumerate(blocks):
+        out[3 * j:3 * j + 3, 3 * j:3 * j + 3] = B
+    return out
 
 
 class KalmanFilter:

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..frames import quat_canonical, quat_conj, quat_from_rotvec, quat_mul, quat_to_matrix, quat_to_rotvec
-from .kalman import symmetrize
+from .kalman import block_diag3, symmetrize
 
 __all__ = ["QuatUKF", "sigma_points", "intrinsic_mean", "left_error", "MAX_STD_RAD"]
 
@@ -178,7 +178,7 @@ class QuatUKF:
         E = Z if zhat @ self.q > 1 - 1e-15 else left_error(Qs, self.q)   # state deviations (eq. 25)
         Zs = np.tile(Z, (1, m))                        # (7, 3m) stacked residuals (eq. 27)
         S = (Zs * W[:, None]).T @ Zs                   # eq. 28
-        S = S + _block_diag(Rs)
+        S = S + block_diag3(Rs)
         Pxz = (E * W[:, None]).T @ Zs                  # eq. 29
         nu = np.concatenate([left_error(z[None], zhat)[0] for z in zs])
         return nu, symmetrize(S), Pxz
@@ -201,10 +201,3 @@ class QuatUKF:
         self.P = _cap(self.P - K @ S @ K.T)
         self.nu, self.S = nu, S
 
-
-def _block_diag(Rs):
-    m = len(Rs)
-    out = np.zeros((3 * m, 3 * m))
-    for j, R in enumerate(Rs):
-        out[3 * j:3 * j + 3, 3 * j:3 * j + 3] = R
-    return out
