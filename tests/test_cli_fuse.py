@@ -1,6 +1,8 @@
 """`tmpl fuse` end to end, and its bad inputs: one line with the line number, exit 2."""
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -121,3 +123,12 @@ def test_bad_workspace_and_truth(run_files, tmp_path):
             "t.json", "4x4")
     refused(invoke("fuse", tmp_path / "none.jsonl", "--workspace", d / "ws.json", "-o", tmp_path / "e.jsonl"),
             "none.jsonl", "not found")
+
+
+def test_fuse_stays_light():
+    """`tmpl fuse` imports neither the renderer, numba nor OpenCV (ARCHITECTURE.md)."""
+    code = ("import sys; from tmpl.cli import fuse; import tmpl.estimation.run, tmpl.formats, tmpl.workspace; "
+            "print([m for m in ('pyrender', 'numba', 'cv2', 'trimesh') if m in sys.modules])")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "[]"
