@@ -172,7 +172,9 @@ def test_cli_writes_json_and_overlay(bracket_db, renderer, tmp_path):
     assert np.allclose(rec["K"], DEFAULT_CAMERA.K)
     d = rec["detections"][0]
     assert d["object"] == "bracket" and d["template_id"] == 300 and d["score"] == pytest.approx(100.0)
-    assert np.allclose(d["R_cam_obj"], T[:3, :3], atol=1e-6) and np.allclose(d["t_cam_obj"], T[:3, 3], atol=2e-3)
+    # The template's own pose, corrected by the ray through a centre found to within a pixel or two.
+    assert np.degrees(rotation_angle(np.array(d["R_cam_obj"]), T[:3, :3])) < 0.5
+    assert np.allclose(d["t_cam_obj"], T[:3, 3], atol=3e-3)
     assert [r["score"] for r in rec["detections"]] == sorted((r["score"] for r in rec["detections"]), reverse=True)
     overlay = cv2.imread(str(tmp_path / "o.png"))
     assert overlay.shape == (480, 640, 3) and np.abs(overlay.astype(int) - img[..., ::-1]).sum() > 0

@@ -256,3 +256,23 @@ def test_1e5_random_steps_keep_covariances_spd_and_numbers_finite():
     for chunk in range(10):
         est, _, _ = run_estimation(random_steps(10_000, rng, ws), ws)
         _check_all(est)
+
+
+def test_gate_distance_equals_hand_computed_mahalanobis(rng):
+    from tmpl.estimation.estimators import _PoseFilter
+
+    f = _PoseFilter(EstimatorParams())
+    P_t, P_v = random_spd(rng, 3, 0.02), random_spd(rng, 3, 0.02)
+    f.kf = KalmanFilter(np.array([0.1, 0.2, 0.5]), P_t)
+    f.ukf = QuatUKF(quat_from_rotvec([0.3, -0.2, 0.1]), P_v)
+    zs = []
+    for _ in range(2):
+        R_t, R_v = random_spd(rng, 3, 0.01), random_spd(rng, 3, 0.01)
+        zs.append((f.kf.x + rng.normal(size=3) * 0.02, quat_mul(quat_from_rotvec(rng.normal(size=3) * 0.02), f.ukf.q),
+                   R_t, R_v))
+    expected = []
+    for t, q, R_t, R_v in zs:
+        y_t, y_v = t - f.kf.x, quat_to_rotvec(quat_mul(q, f.ukf.q * [1, -1, -1, -1]))
+        expected.append(y_t @ np.linalg.inv(P_t + R_t) @ y_t + y_v @ np.linalg.inv(P_v + R_v) @ y_v)
+    f.update(zs)
+    np.testing.assert_allclose(f.last_d2, expected, rtol=1e-9)

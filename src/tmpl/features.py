@@ -9,7 +9,7 @@ Objects", PAMI 2012, Sec. 3):
 3. Keep a pixel only if its magnitude exceeds a threshold and at least `vote` of the 9 pixels of its
    3x3 neighbourhood fall in the same bin (majority vote); it takes that bin.
 4. Template features: strong gradients (a higher threshold, local maxima of magnitude) on and inside
-   the silhouette, taken strongest first with the largest spacing that still yields the count.
+   the silhouette, scattered over the template by farthest-point selection.
 
 Orientation maps are returned as bit masks (``1 << bin``, 0 for none), the form that spreading
 (OR over a T x T neighbourhood) works on.
@@ -193,51 +193,34 @@ def _vote_at(gx, gy, ys, xs, vote):
     return out
 
 
-@njit(cache=True)
-def _scatter_kernel(x, y, n, out):
-    m = len(x)
-    d = m // n + 1  # starting spacing (pixels), as OpenCV's selectScatteredFeatures
-    while True:
-        k = 0
-        d2 = d * d
-        for i in range(m):
-            ok = True
-            for j in range(k):
-                dx = x[i] - x[out[j]]
-                dy = y[i] - y[out[j]]
-                if dx * dx + dy * dy < d2:
-                    ok = False
-                    break
-            if ok:
-                out[k] = i
-                k += 1
-                if k == n:
-                    return k
-        if d <= 1:
-            return k
-        d -= 1
-
-
 def _scatter(xy, strength, n):
-    """`n` of the candidate points, strongest first, no two closer than a spacing that is as large
-    as still leaves `n` (Hinterstoisser / OpenCV's scattered selection).
+    """Farthest-point selection of `n` of the candidate points, strongest first.
 
     Parameters
     ----------
     xy : ndarray, shape (M, 2)
     strength : ndarray, shape (M,)
+        Tie-breaker: among equally distant candidates the stronger wins.
 
     Returns
     -------
     idx : ndarray of int, shape (min(n, M),)
-        Into the candidates, strongest first.
     """
-    order = np.argsort(-strength, kind="stable")
-    if len(order) <= n:
-        return order
-    out = np.empty(n, np.int64)
-    k = _scatter_kernel(xy[order, 0].astype(np.int64), xy[order, 1].astype(np.int64), n, out)
-    return order[out[:k]]
+    m = len(xy)
+    if m <= n:
+        return np.argsort(-strength, kind="stable")
+    x = xy[:, 0].astype(np.float64)
+    y = xy[:, 1].astype(np.float64)
+    bias = 1e-3 * strength / max(float(strength.max()), 1e-9)
+    chosen = np.empty(n, np.int64)
+    chosen[0] = int(np.argmax(strength))
+    d2 = (x - x[chosen[0]]) ** 2 + (y - y[chosen[0]]) ** 2
+    tmp = np.empty_like(d2)
+    for k in range(1, n):
+        nxt = int(np.argmax(np.sqrt(d2, out=tmp) + bias))
+        chosen[k] = nxt
+        np.minimum(d2, (x - x[nxt]) ** 2 + (y - y[nxt]) ** 2, out=d2)
+    return chosen
 
 
 def extract_features(image, mask, params=FeatureParams(), num_features=None):

@@ -173,10 +173,11 @@ class _PoseFilter:
         """Per detection: position and orientation squared Mahalanobis distances (3 + 3 dof) from
         the diagonal blocks of the stacked innovation covariances, against ``gate_chi2``."""
         m = len(nu_t) // 3
-        d2 = np.empty(m)
-        for j in range(m):
-            b = slice(3 * j, 3 * j + 3)
-            d2[j] = nu_t[b] @ np.linalg.solve(S_t[b, b], nu_t[b]) + nu_v[b] @ np.linalg.solve(S_v[b, b], nu_v[b])
+        idx = np.arange(m)
+        blocks = lambda S: S.reshape(m, 3, m, 3)[idx, :, idx, :]   # the (m, 3, 3) diagonal blocks
+        y_t, y_v = nu_t.reshape(m, 3), nu_v.reshape(m, 3)
+        d2 = (np.einsum("mi,mi->m", y_t, np.linalg.solve(blocks(S_t), y_t[..., None])[..., 0])
+              + np.einsum("mi,mi->m", y_v, np.linalg.solve(blocks(S_v), y_v[..., None])[..., 0]))
         self.last_d2 = d2
         return d2 <= self.params.gate_chi2
 

@@ -180,7 +180,7 @@ class QuatUKF:
         S = (Zs * W[:, None]).T @ Zs                   # eq. 28
         S = S + block_diag3(Rs)
         Pxz = (E * W[:, None]).T @ Zs                  # eq. 29
-        nu = np.concatenate([left_error(z[None], zhat)[0] for z in zs])
+        nu = left_error(zs, zhat).ravel()
         return nu, symmetrize(S), Pxz
 
     def mahalanobis2(self, z, R):
