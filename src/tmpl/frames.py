@@ -214,11 +214,14 @@ def quat_canonical(q):
 def quat_from_rotvec(v):
     """Unit quaternion of a rotation vector, shape (..., 3) -> (..., 4)."""
     v = np.asarray(v, dtype=float)
-    theta = np.sqrt((v * v).sum(-1))[..., None]
+    theta = np.sqrt(np.einsum("...i,...i->...", v, v))
     half = 0.5 * theta
-    small = theta < 1e-8
-    k = np.where(small, 0.5 - theta**2 / 48.0, np.sin(half) / np.where(small, 1.0, theta))
-    return np.concatenate([np.cos(half), k * v], axis=-1)
+    # sin(theta / 2) / theta, with its series below 1e-8 rad
+    k = np.divide(np.sin(half), theta, out=np.full_like(theta, 0.5), where=theta > 1e-8)
+    out = np.empty(v.shape[:-1] + (4,))
+    out[..., 0] = np.cos(half)
+    out[..., 1:] = k[..., None] * v
+    return out
 
 
 def quat_to_rotvec(q):
@@ -227,14 +230,13 @@ def quat_to_rotvec(q):
     ``q`` and ``-q`` give the same rotation vector.
     """
     q = np.asarray(q, dtype=float)
-    q = np.where(q[..., :1] < 0, -q, q)   # q and -q: the same rotation; w >= 0 gives theta <= pi
-    w = q[..., :1]
+    w = q[..., 0]
     xyz = q[..., 1:]
-    s = np.sqrt((xyz * xyz).sum(-1))[..., None]
-    theta = 2.0 * np.arctan2(s, w)        # atan2 ignores the norm: no normalisation needed
-    small = s < 1e-8
-    k = np.where(small, 2.0 / np.maximum(w, _EPS), theta / np.where(small, 1.0, s))
-    return k * xyz
+    s = np.sqrt(np.einsum("...i,...i->...", xyz, xyz))
+    theta = 2.0 * np.arctan2(s, np.abs(w))   # w >= 0 side: theta <= pi; atan2 ignores the norm
+    k = np.divide(theta, s, out=np.full_like(s, 2.0), where=s > 1e-8)
+    k = np.where(w < 0, -k, k)
+    return k[..., None] * xyz
 
 
 def quat_from_matrix(R):

@@ -141,7 +141,7 @@ class _PoseFilter:
             self._init(zs[0])
         m = len(zs)
         z_t = np.concatenate([z[0] for z in zs])
-        H = np.tile(np.eye(3), (m, 1))
+        H = _stacked_identity(m)
         R_t = block_diag3([z[2] for z in zs])
         inno = self._innovations(zs, z_t, H, R_t)
         accepted = self._gate(*inno)
@@ -174,12 +174,23 @@ class _PoseFilter:
         the diagonal blocks of the stacked innovation covariances, against ``gate_chi2``."""
         m = len(nu_t) // 3
         idx = np.arange(m)
-        blocks = lambda S: S.reshape(m, 3, m, 3)[idx, :, idx, :]   # the (m, 3, 3) diagonal blocks
-        y_t, y_v = nu_t.reshape(m, 3), nu_v.reshape(m, 3)
-        d2 = (np.einsum("mi,mi->m", y_t, np.linalg.solve(blocks(S_t), y_t[..., None])[..., 0])
-              + np.einsum("mi,mi->m", y_v, np.linalg.solve(blocks(S_v), y_v[..., None])[..., 0]))
+        # The (m, 3, 3) diagonal blocks of both innovation covariances, solved in one batch.
+        blocks = np.concatenate([S_t.reshape(m, 3, m, 3)[idx, :, idx, :], S_v.reshape(m, 3, m, 3)[idx, :, idx, :]])
+        y = np.concatenate([nu_t.reshape(m, 3), nu_v.reshape(m, 3)])
+        q = np.einsum("mi,mi->m", y, np.linalg.solve(blocks, y[..., None])[..., 0])
+        d2 = q[:m] + q[m:]
         self.last_d2 = d2
         return d2 <= self.params.gate_chi2
+
+
+_H = {}
+
+
+def _stacked_identity(m):
+    """H = [I; I; ...] (3m, 3): every camera measures the position itself."""
+    if m not in _H:
+        _H[m] = np.tile(np.eye(3), (m, 1))
+    return _H[m]
 
 
 def _measurement(det, spec, workspace, params, R_frame_cam, t_frame_cam):
@@ -187,11 +198,12 @@ def _measurement(det, spec, workspace, params, R_frame_cam, t_frame_cam):
     scale = workspace.noise_scale(det.t_cam_obj[2])
     if params.score_exponent:
         scale *= (100.0 / max(det.score, 1.0)) ** params.score_exponent
-    Rt_cam = np.diag((spec.sigma_t * scale) ** 2)
-    Rv_cam = np.diag((spec.sigma_v * scale) ** 2)
+    s2 = scale * scale
     t = R_frame_cam @ det.t_cam_obj + t_frame_cam
     q = quat_from_matrix(R_frame_cam @ det.R_cam_obj)
-    return t, q, R_frame_cam @ Rt_cam @ R_frame_cam.T, R_frame_cam @ Rv_cam @ R_frame_cam.T
+    # R diag(sigma^2) R^T, with the diagonal as a column scaling
+    return (t, q, (R_frame_cam * (spec.sigma_t ** 2 * s2)) @ R_frame_cam.T,
+            (R_frame_cam * (spec.sigma_v ** 2 * s2)) @ R_frame_cam.T)
 
 
 def _best_per_camera(detections, names, obj):

@@ -52,7 +52,10 @@ def sigma_points(q, P, kappa=1.0):
     """
     n = 3
     L = np.linalg.cholesky((n + kappa) * P)
-    s = np.vstack([np.zeros(3), L.T, -L.T])
+    s = np.empty((2 * n + 1, n))
+    s[0] = 0.0
+    s[1:n + 1] = L.T
+    s[n + 1:] = -L.T
     W = np.full(2 * n + 1, 0.5 / (n + kappa))
     W[0] = kappa / (n + kappa)
     return quat_mul(quat_from_rotvec(s), q), W
@@ -176,10 +179,10 @@ class QuatUKF:
         # predicted measurement mean = intrinsic mean of the sigma points (eq. 26), started at q.
         zhat, Z = intrinsic_mean(Qs, W, self.q, self.tol, self.max_iter)
         E = Z if zhat @ self.q > 1 - 1e-15 else left_error(Qs, self.q)   # state deviations (eq. 25)
-        Zs = np.tile(Z, (1, m))                        # (7, 3m) stacked residuals (eq. 27)
-        S = (Zs * W[:, None]).T @ Zs                   # eq. 28
-        S = S + block_diag3(Rs)
-        Pxz = (E * W[:, None]).T @ Zs                  # eq. 29
+        # Stacked residuals (eq. 27): every camera's block is Z, so S and Pxz tile one 3x3 block.
+        ZW = Z * W[:, None]
+        S = np.tile(ZW.T @ Z, (m, m)) + block_diag3(Rs)   # eq. 28
+        Pxz = np.tile((E * W[:, None]).T @ Z, (1, m))     # eq. 29
         nu = left_error(zs, zhat).ravel()
         return nu, symmetrize(S), Pxz
 
