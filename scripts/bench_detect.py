@@ -23,6 +23,7 @@ from tmpl.baseline import LinemodBaseline
 from tmpl.cad import load_part
 from tmpl.camera import DEFAULT_CAMERA
 from tmpl.detect import DetectParams, Detector
+from tmpl.match import MatchParams
 from tmpl.render import Renderer
 from tmpl.sim.scenes import between_pose, clutter, mask_bbox, plant
 from tmpl.train import TrainConfig, train
@@ -43,6 +44,10 @@ def main():
     ap.add_argument("--images", type=int, default=40)
     ap.add_argument("--threshold", type=float, default=70.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--per-position", type=int, default=MatchParams().candidates_per_position,
+                    help="tmpl: coarse candidates kept per grid position")
+    ap.add_argument("--max-candidates", type=int, default=MatchParams().max_candidates,
+                    help="tmpl: candidates refined at full resolution")
     args = ap.parse_args()
 
     cfg = TrainConfig()
@@ -52,7 +57,8 @@ def main():
     lm = LinemodBaseline([(part.name, part, cfg)])
     print(f"{part.name}: {len(db)} tmpl templates, {lm.n_templates} linemod templates "
           f"(linemod trained in {time.perf_counter() - t0:.1f} s)")
-    ours = Detector([db], DetectParams(threshold=args.threshold, top_k=5))
+    mp = MatchParams(candidates_per_position=args.per_position, max_candidates=args.max_candidates)
+    ours = Detector([db], DetectParams(threshold=args.threshold, top_k=5, match=mp))
     renderer = Renderer(part.mesh)
     rng = np.random.default_rng(args.seed)
     scenes = []
@@ -69,7 +75,8 @@ def main():
             found = fn(img)
             ms = 1000 * (time.perf_counter() - t)
             rows[name].append((ms, bool(found) and iou(found[0].bbox, box) >= 0.5))
-    print(f"{args.images} images 640x480, threshold {args.threshold:g}")
+    print(f"{args.images} images 640x480, threshold {args.threshold:g}; tmpl keeps {args.per_position} "
+          f"candidates per coarse position, {args.max_candidates} at most")
     print(f"{'':<14}{'ms/image':>10}{'recall@1':>10}")
     med = {}
     for name, r in rows.items():

@@ -78,20 +78,15 @@ def _bin_of(gx, gy, bounds):
 
 
 @njit(cache=True, parallel=True)
-def _sobel_strongest(smooth, out_gx, out_gy, out_mag):
-    """Sobel 3x3 on every channel (borders replicated); keep the strongest channel per pixel."""
-    h, w, nc = smooth.shape
+def _strongest_channel(dx, dy, out_gx, out_gy, out_mag):
+    """Per pixel, the channel with the largest Sobel magnitude: its (gx, gy) and magnitude."""
+    h, w, nc = dx.shape
     for y in prange(h):
-        y0, y2 = max(y - 1, 0), min(y + 1, h - 1)
         for x in range(w):
-            x0, x2 = max(x - 1, 0), min(x + 1, w - 1)
             best, bx, by = -1.0, 0.0, 0.0
             for c in range(nc):
-                a00 = np.float32(smooth[y0, x0, c]); a01 = np.float32(smooth[y0, x, c]); a02 = np.float32(smooth[y0, x2, c])
-                a10 = np.float32(smooth[y, x0, c]); a12 = np.float32(smooth[y, x2, c])
-                a20 = np.float32(smooth[y2, x0, c]); a21 = np.float32(smooth[y2, x, c]); a22 = np.float32(smooth[y2, x2, c])
-                gx = (a02 + 2 * a12 + a22) - (a00 + 2 * a10 + a20)
-                gy = (a20 + 2 * a21 + a22) - (a00 + 2 * a01 + a02)
+                gx = np.float32(dx[y, x, c])
+                gy = np.float32(dy[y, x, c])
                 m = gx * gx + gy * gy
                 if m > best:
                     best, bx, by = m, gx, gy
@@ -127,16 +122,22 @@ def _quantize(gx, gy, mag, weak, vote, bounds, out_bits):
 
 
 def _gradients(image, blur_ksize):
-    """Per-pixel strongest-channel Sobel gradient: (gx, gy, magnitude), float32 (H, W) each."""
+    """Per-pixel strongest-channel Sobel gradient: (gx, gy, magnitude), float32 (H, W) each.
+
+    Gaussian blur, then OpenCV's 3x3 Sobel on every channel (borders replicated, int16), then the
+    channel with the largest magnitude per pixel.
+    """
     img = np.asarray(image)
-    smooth = cv2.GaussianBlur(img, (blur_ksize, blur_ksize), 0)
-    if smooth.ndim == 2:
-        smooth = smooth[..., None]
-    h, w = smooth.shape[:2]
+    smooth = cv2.GaussianBlur(img, (blur_ksize, blur_ksize), 0, borderType=cv2.BORDER_REPLICATE)
+    dx = cv2.Sobel(smooth, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    dy = cv2.Sobel(smooth, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    if dx.ndim == 2:
+        dx, dy = dx[..., None], dy[..., None]
+    h, w = dx.shape[:2]
     gx = np.empty((h, w), np.float32)
     gy = np.empty((h, w), np.float32)
     mag = np.empty((h, w), np.float32)
-    _sobel_strongest(np.ascontiguousarray(smooth), gx, gy, mag)
+    _strongest_channel(dx, dy, gx, gy, mag)
     return gx, gy, mag
 
 

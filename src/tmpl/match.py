@@ -89,7 +89,10 @@ def response_maps(spread_bits):
     maps : ndarray, shape (8, H, W), uint8
         ``maps[o, y, x] = LUT[o, spread_bits[y, x]]``.
     """
-    return np.stack([cv2.LUT(spread_bits, LUT[o]) for o in range(8)])
+    out = np.empty((8,) + spread_bits.shape, np.uint8)
+    for o in range(8):
+        cv2.LUT(spread_bits, LUT[o], dst=out[o])
+    return out
 
 
 def linearize(maps, T):
@@ -305,39 +308,49 @@ def best_per_position(sums, n_features, threshold, k):
     return t, pos // ws, pos % ws, out_s[pos, j] * (100.0 / MAX_SIMILARITY)
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=True, boundscheck=False)
 def _refine_kernel(maps, h, w, cand_t, cand_x, cand_y, win, step, fx, fy, fo, offsets, width, height,
                    best_sum, best_x, best_y):
+    nw = (win + step - 1) // step
     for c in prange(len(cand_t)):
         t = cand_t[c]
+        x0, y0 = cand_x[c], cand_y[c]
+        # Window positions (as multiples of `step`) where the whole template fits in the image.
+        ix0 = max(0, (-x0 + step - 1) // step)
+        ix1 = min(nw, (w - width[t] - x0) // step + 1)
+        iy0 = max(0, (-y0 + step - 1) // step)
+        iy1 = min(nw, (h - height[t] - y0) // step + 1)
+        best_sum[c] = -1
+        if ix1 <= ix0 or iy1 <= iy0:
+            continue
+        acc = np.zeros((nw, nw), np.int32)
+        for k in range(offsets[t], offsets[t + 1]):
+            plane = maps[fo[k]]
+            for iy in range(iy0, iy1):
+                row = plane[y0 + iy * step + fy[k]]
+                dst = acc[iy]
+                base = x0 + fx[k]
+                for ix in range(ix0, ix1):   # feature-major: rows of the response map in order
+                    dst[ix] += row[base + ix * step]
         bs = -1
         sx = 0.0
         sy = 0.0
         nt = 0
-        for dy in range(0, win, step):
-            y0 = cand_y[c] + dy
-            if y0 < 0 or y0 + height[t] > h:
-                continue
-            for dx in range(0, win, step):
-                x0 = cand_x[c] + dx
-                if x0 < 0 or x0 + width[t] > w:
-                    continue
-                s = 0
-                for k in range(offsets[t], offsets[t + 1]):
-                    s += maps[fo[k], y0 + fy[k], x0 + fx[k]]
-                if s > bs:
-                    bs = s
-                    sx = x0
-                    sy = y0
+        for iy in range(iy0, iy1):
+            for ix in range(ix0, ix1):
+                v = acc[iy, ix]
+                if v > bs:
+                    bs = v
+                    sx = x0 + ix * step
+                    sy = y0 + iy * step
                     nt = 1
-                elif s == bs:
-                    sx += x0
-                    sy += y0
+                elif v == bs:
+                    sx += x0 + ix * step
+                    sy += y0 + iy * step
                     nt += 1
         best_sum[c] = bs
-        if nt > 0:
-            best_x[c] = sx / nt
-            best_y[c] = sy / nt
+        best_x[c] = sx / nt
+        best_y[c] = sy / nt
 
 
 def refine(pyr, level, prepared, cand_t, cand_x, cand_y, win):
