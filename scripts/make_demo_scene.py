@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def main():
     part = load_part(ROOT / "cad" / "bracket.stl")
     centre = part.mesh.bounding_box.centroid
-    R, t = look_at_pose([0.6, -0.4, 0.6], 0.29, np.deg2rad(8.0), centre)
+    R, t = look_at_pose([0.5, -0.5, 0.7], 0.29, np.deg2rad(8.0), centre)
     T = make_T(R, t + np.array([0.03, -0.02, 0.0]))
     rng = np.random.default_rng(7)
     img, _ = plant(Renderer(part.mesh), T, DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)

@@ -104,7 +104,7 @@ def detect(
             raise InputError(f"--top: expected at least 1, got {top}")
         img = read_image(image)
         cam = load_camera(camera) if camera else None
-        detector = Detector(db, DetectParams(threshold=threshold, top_k=top))
+        detector = Detector(db, DetectParams(threshold=threshold, top_k=top)).warm_up()
         dets, ms = run_detect(img, detector, cam)
         cam_used = cam or detector.parts[0].db.camera
         record = detections_record(image.name, img.shape, cam_used, dets, ms)

@@ -131,6 +131,12 @@ class Detector:
         if not self.parts:
             raise InputError("detect: no database given")
 
+    def warm_up(self):
+        """Load (or compile) the numba kernels now, on a small blank image, so that the first real
+        frame is timed and served like every later one."""
+        self.detect(np.zeros((64, 64, 3), np.uint8))
+        return self
+
     @property
     def n_templates(self):
         return sum(len(p.db) for p in self.parts)
