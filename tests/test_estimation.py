@@ -276,3 +276,13 @@ def test_gate_distance_equals_hand_computed_mahalanobis(rng):
         expected.append(y_t @ np.linalg.inv(P_t + R_t) @ y_t + y_v @ np.linalg.inv(P_v + R_v) @ y_v)
     f.update(zs)
     np.testing.assert_allclose(f.last_d2, expected, rtol=1e-9)
+
+
+def test_closed_form_cholesky_matches_numpy(rng):
+    from tmpl.estimation.quat_ukf import _chol3
+
+    for _ in range(50):
+        A = random_spd(rng, 3, rng.uniform(1e-4, 1.0))
+        np.testing.assert_allclose(_chol3(A), np.linalg.cholesky(A), rtol=1e-10, atol=1e-15)
+    with pytest.raises(np.linalg.LinAlgError):
+        _chol3(-np.eye(3))

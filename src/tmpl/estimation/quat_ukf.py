@@ -16,6 +16,8 @@ the estimate is expressed in.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..frames import quat_canonical, quat_conj, quat_from_rotvec, quat_mul, quat_to_matrix, quat_to_rotvec
@@ -51,7 +53,7 @@ def sigma_points(q, P, kappa=1.0):
     W : ndarray, shape (7,)
     """
     n = 3
-    L = np.linalg.cholesky((n + kappa) * P)
+    L = _chol3((n + kappa) * P)
     s = np.empty((2 * n + 1, n))
     s[0] = 0.0
     s[1:n + 1] = L.T
@@ -92,6 +94,23 @@ def intrinsic_mean(qs, W, q0=None, tol=1e-12, max_iter=30):
         q = quat_mul(quat_from_rotvec(step), q)
     q = quat_canonical(q)
     return q, left_error(qs, q)
+
+
+def _chol3(A):
+    """Lower Cholesky factor of a symmetric positive definite 3x3 matrix (closed form; falls back to
+    numpy, which raises LinAlgError, when A is not positive definite)."""
+    (a, b, c), (_, d, e), (_, _, f) = A.tolist()
+    if a > 0:
+        l00 = math.sqrt(a)
+        l10, l20 = b / l00, c / l00
+        r = d - l10 * l10
+        if r > 0:
+            l11 = math.sqrt(r)
+            l21 = (e - l20 * l10) / l11
+            r2 = f - l20 * l20 - l21 * l21
+            if r2 > 0:
+                return np.array([[l00, 0.0, 0.0], [l10, l11, 0.0], [l20, l21, math.sqrt(r2)]])
+    return np.linalg.cholesky(A)
 
 
 def _spd3(P):
