@@ -214,6 +214,11 @@ def quat_canonical(q):
 def quat_from_rotvec(v):
     """Unit quaternion of a rotation vector, shape (..., 3) -> (..., 4)."""
     v = np.asarray(v, dtype=float)
+    if v.ndim == 1:  # scalar path: the filters call this once per update
+        x, y, z = v.tolist()
+        theta = math.sqrt(x * x + y * y + z * z)
+        k = math.sin(0.5 * theta) / theta if theta > 1e-8 else 0.5
+        return np.array([math.cos(0.5 * theta), k * x, k * y, k * z])
     theta = np.sqrt(np.einsum("...i,...i->...", v, v))
     half = 0.5 * theta
     # sin(theta / 2) / theta, with its series below 1e-8 rad
@@ -230,6 +235,12 @@ def quat_to_rotvec(q):
     ``q`` and ``-q`` give the same rotation vector.
     """
     q = np.asarray(q, dtype=float)
+    if q.ndim == 1:
+        w, x, y, z = q.tolist()
+        s = math.sqrt(x * x + y * y + z * z)
+        k = 2.0 * math.atan2(s, abs(w)) / s if s > 1e-8 else 2.0
+        k = -k if w < 0 else k
+        return np.array([k * x, k * y, k * z])
     w = q[..., 0]
     xyz = q[..., 1:]
     s = np.sqrt(np.einsum("...i,...i->...", xyz, xyz))

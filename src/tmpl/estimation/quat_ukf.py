@@ -217,7 +217,7 @@ class QuatUKF:
     def update_from(self, nu, S, Pxz):
         """The update (eq. 30-31) from an innovation computed by `innovation` (or a subset of its
         rows: gating computes the innovation once and drops the rejected cameras' blocks)."""
-        K = np.linalg.solve(S, Pxz.T).T                # K = Pxz S^-1
+        K = np.linalg.solve(S, Pxz.T).T                # K = Pxz S^-1 (S symmetric)
         dv = K @ nu
         self.q = quat_canonical(quat_mul(quat_from_rotvec(dv), self.q))
         self.P = _cap(self.P - K @ S @ K.T)
