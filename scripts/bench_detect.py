@@ -22,20 +22,13 @@ import numpy as np
 from tmpl.baseline import LinemodBaseline
 from tmpl.cad import load_part
 from tmpl.camera import DEFAULT_CAMERA
-from tmpl.detect import DetectParams, Detector
+from tmpl.detect import DetectParams, Detector, box_iou
 from tmpl.match import MatchParams
 from tmpl.render import Renderer
 from tmpl.sim.scenes import between_pose, clutter, mask_bbox, plant
 from tmpl.train import TrainConfig, train
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def iou(a, b):
-    x0, y0 = max(a[0], b[0]), max(a[1], b[1])
-    x1, y1 = min(a[0] + a[2], b[0] + b[2]), min(a[1] + a[3], b[1] + b[3])
-    inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
-    return inter / (a[2] * a[3] + b[2] * b[3] - inter)
 
 
 def main():
@@ -74,7 +67,7 @@ def main():
             t = time.perf_counter()
             found = fn(img)
             ms = 1000 * (time.perf_counter() - t)
-            rows[name].append((ms, bool(found) and iou(found[0].bbox, box) >= 0.5))
+            rows[name].append((ms, bool(found) and box_iou(found[0].bbox, box) >= 0.5))
     print(f"{args.images} images 640x480, threshold {args.threshold:g}; tmpl keeps {args.per_position} "
           f"candidates per coarse position, {args.max_candidates} at most")
     print(f"{'':<14}{'ms/image':>10}{'recall@1':>10}")

@@ -28,20 +28,13 @@ import numpy as np
 from tmpl.baseline import LinemodBaseline
 from tmpl.cad import load_part
 from tmpl.camera import Camera, load_camera
-from tmpl.detect import DetectParams, Detector
+from tmpl.detect import DetectParams, Detector, box_iou
 from tmpl.frames import rotation_angle
 from tmpl.templates import load_db
 from tmpl.train import TrainConfig, train
 
 ROOT = Path(__file__).resolve().parent.parent
 NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
-
-
-def iou(a, b):
-    x0, y0 = max(a[0], b[0]), max(a[1], b[1])
-    x1, y1 = min(a[0] + a[2], b[0] + b[2]), min(a[1] + a[3], b[1] + b[3])
-    inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
-    return inter / (a[2] * a[3] + b[2] * b[3] - inter)
 
 
 def mssd(R_e, t_e, R_g, t_g, pts):
@@ -112,7 +105,7 @@ def main():
                     results[method][name].append((False, np.nan, np.nan, False))
                     continue
                 d = mine[0]  # best first
-                ok = iou(d.bbox, gi["bbox_obj"]) >= 0.5
+                ok = box_iou(d.bbox, gi["bbox_obj"]) >= 0.5
                 e = mssd(d.R_cam_obj, d.t_cam_obj, R_g, t_g, pts[name] / 1000.0)
                 results[method][name].append((ok, np.degrees(rotation_angle(d.R_cam_obj, R_g)),
                                               1000 * np.linalg.norm(d.t_cam_obj - t_g), e <= 0.2 * diam[name]))

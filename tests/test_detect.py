@@ -209,3 +209,11 @@ def test_cli_bad_inputs(bracket_db, tmp_path):
     cam.write_text(json.dumps({"fx": 500, "fy": 500, "cx": 320}))
     refused(invoke(["detect", good, "--db", db, "--camera", cam]), "cam.json", "cy", "width", "height")
     refused(invoke(["detect", good, "--db", db, "--threshold", "120"]), "--threshold")
+
+
+def test_box_iou():
+    from tmpl.detect import box_iou
+
+    assert box_iou([0, 0, 10, 10], [0, 0, 10, 10]) == pytest.approx(1.0)
+    assert box_iou([0, 0, 10, 10], [5, 0, 10, 10]) == pytest.approx(50 / 150)
+    assert box_iou([0, 0, 10, 10], [20, 20, 5, 5]) == 0.0

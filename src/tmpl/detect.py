@@ -18,7 +18,7 @@ from .match import (MAX_SIMILARITY, ImagePyramid, MatchParams, best_per_position
 from .pose import coarse_pose
 from .templates import TemplateDB, load_db
 
-__all__ = ["DetectParams", "Detection", "Detector", "detect", "as_rgb", "nms"]
+__all__ = ["DetectParams", "Detection", "Detector", "detect", "as_rgb", "nms", "box_iou"]
 
 
 @dataclass(frozen=True)
@@ -234,6 +234,14 @@ class Detector:
         R, tvec = coarse_pose(db.R_cam_obj[ti], db.model_centre, db.distance_m[ti], u, v, camera, db.camera)
         bbox = np.array([corner_x, corner_y, db.bbox[ti, 2], db.bbox[ti, 3]], float)
         return Detection(db.name, ti, score, bbox, R, tvec, np.array([u, v]))
+
+
+def box_iou(a, b):
+    """Intersection over union of two ``[x, y, w, h]`` boxes."""
+    x0, y0 = max(a[0], b[0]), max(a[1], b[1])
+    x1, y1 = min(a[0] + a[2], b[0] + b[2]), min(a[1] + a[3], b[1] + b[3])
+    inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
+    return inter / (a[2] * a[3] + b[2] * b[3] - inter + 1e-12)
 
 
 def nms(boxes, scores, iou, limit):
