@@ -189,7 +189,10 @@ def _init_worker(mesh, camera, params):
 
     from .render import Renderer
 
-    cv2.setNumThreads(1)  # parallelism comes from the worker processes
+    import numba
+
+    cv2.setNumThreads(1)  # parallelism comes from the worker processes, not threads within them
+    numba.set_num_threads(1)
 
     _W["renderer"] = Renderer(mesh)
     _W["camera"] = camera
