@@ -14,7 +14,6 @@ Then:  tmpl fuse out/sim/measurements.jsonl --workspace out/sim/workspace.json -
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
