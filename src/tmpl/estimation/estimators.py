@@ -155,12 +155,13 @@ class _PoseFilter:
             accepted = self._gate(*inno)
         self.rejected_steps = 0
         self.n_rejected += int(m - accepted.sum())
-        nu_v, S_v, Pxz = inno[2:]
+        nu_t, S_t, nu_v, S_v, Pxz = inno
         if not accepted.all():
             rows = np.repeat(accepted, 3)
-            z_t, H, R_t = z_t[rows], H[rows], R_t[np.ix_(rows, rows)]
-            nu_v, S_v, Pxz = nu_v[rows], S_v[np.ix_(rows, rows)], Pxz[:, rows]
-        self.kf.update(z_t, H, R_t)
+            keep = np.ix_(rows, rows)
+            nu_t, S_t, H, R_t = nu_t[rows], S_t[keep], H[rows], R_t[keep]
+            nu_v, S_v, Pxz = nu_v[rows], S_v[keep], Pxz[:, rows]
+        self.kf.update_from(nu_t, S_t, H, R_t)
         self.ukf.update_from(nu_v, S_v, Pxz)
         return accepted
 

@@ -79,7 +79,11 @@ class KalmanFilter:
         H : ndarray, shape (m, n)
         R : ndarray, shape (m, m)
         """
-        y, S = self.innovation(z, H, R)
+        self.update_from(*self.innovation(z, H, R), H, R)
+
+    def update_from(self, y, S, H, R):
+        """The update (eq. 13-15) from an innovation computed by `innovation` (or the rows of it
+        that gating kept), so that it is not computed twice."""
         K = np.linalg.solve(S, H @ self.P).T          # K = P H^T S^-1 (eq. 13); S and P symmetric
         self.x = self.x + K @ y                       # eq. 14
         I_KH = np.eye(len(self.x)) - K @ H
