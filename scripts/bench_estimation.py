@@ -1,6 +1,8 @@
 #!/usr/bin/env python
 """Microseconds per estimator step with 3 cameras (target <= 200 us per estimator step).
 
+Also printed: the whole step of the cell, both estimators and their fusion.
+
 A simulated approach (eye-in-hand + two fixed cameras, all detecting every step) is run through
 estimator I (2 fixed cameras stacked), estimator II (the eye-in-hand camera) and the fusion.  As a
 side-by-side baseline, filterpy's KalmanFilter runs the position part of estimator I (predict +

@@ -135,6 +135,37 @@ def test_fusion_weights_by_inverse_covariance():
     assert fuse(a, None) is a and fuse(None, b) is b
 
 
+def test_fusion_equals_the_information_form_for_full_covariances(rng):
+    """fuse() computes K = P_a (P_a + P_b)^-1; the paper's eq. 33-34 use inverses: same numbers."""
+    for _ in range(20):
+        a = PoseEstimate(rng.normal(size=3), quat_from_rotvec(rng.normal(size=3)), random_spd(rng, 3, 0.01),
+                         random_spd(rng, 3, 0.01))
+        d = rng.normal(size=3) * 0.1
+        b = PoseEstimate(rng.normal(size=3), quat_mul(quat_from_rotvec(d), a.q), random_spd(rng, 3, 0.01),
+                         random_spd(rng, 3, 0.01))
+        f = fuse(a, b)
+        inv = np.linalg.inv
+        P_t = inv(inv(a.P_t) + inv(b.P_t))
+        P_v = inv(inv(a.P_v) + inv(b.P_v))
+        np.testing.assert_allclose(f.P_t, P_t, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(f.t, P_t @ (inv(a.P_t) @ a.t + inv(b.P_t) @ b.t), rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(f.P_v, P_v, rtol=1e-9, atol=1e-15)
+        expected = quat_mul(quat_from_rotvec(P_v @ inv(b.P_v) @ d), a.q)
+        np.testing.assert_allclose(f.q, expected * np.sign(expected[0]), atol=1e-12)
+
+
+def test_block_helpers_equal_numpy():
+    from scipy.linalg import block_diag
+
+    from tmpl.estimation.kalman import block_diag3, tile3
+
+    A = np.arange(9.0).reshape(3, 3)
+    Bs = [np.eye(3) * (j + 1) for j in range(3)]
+    np.testing.assert_array_equal(tile3(A, 2, 3), np.tile(A, (2, 3)))
+    np.testing.assert_array_equal(block_diag3(Bs), block_diag(*Bs))
+    np.testing.assert_array_equal(block_diag3(Bs, fill=A), np.tile(A, (3, 3)) + block_diag(*Bs))
+
+
 def test_hand_estimate_maps_into_base(rng):
     T_base_hand = make_T(exp_so3(rng.normal(size=3)), rng.normal(size=3))
     e = PoseEstimate(rng.normal(size=3), quat_from_rotvec(rng.normal(size=3)), random_spd(rng, 3, 0.1),

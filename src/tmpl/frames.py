@@ -179,7 +179,7 @@ def quat_mul(p, q):
     p = np.asarray(p, dtype=float)
     q = np.asarray(q, dtype=float)
     if p.ndim == 1 and q.ndim == 1:
-        return _left_matrix(p) @ q
+        return np.array(qmul_s(p.tolist(), q.tolist()))
     if p.ndim == 1 and q.ndim == 2:
         return q @ _left_matrix(p).T
     if q.ndim == 1 and p.ndim == 2:
@@ -205,8 +205,7 @@ def quat_canonical(q):
     """Normalise and flip the sign so that ``w >= 0``, shape (..., 4)."""
     q = np.asarray(q, dtype=float)
     if q.ndim == 1:
-        n = math.sqrt(q @ q)
-        return q / (n if q[0] >= 0 else -n)
+        return np.array(qcanon_s(q.tolist()))
     q = q / np.sqrt((q * q).sum(-1))[..., None]
     return np.where(q[..., :1] < 0, -q, q)
 
@@ -214,11 +213,8 @@ def quat_canonical(q):
 def quat_from_rotvec(v):
     """Unit quaternion of a rotation vector, shape (..., 3) -> (..., 4)."""
     v = np.asarray(v, dtype=float)
-    if v.ndim == 1:  # scalar path: the filters call this once per update
-        x, y, z = v.tolist()
-        theta = math.sqrt(x * x + y * y + z * z)
-        k = math.sin(0.5 * theta) / theta if theta > 1e-8 else 0.5
-        return np.array([math.cos(0.5 * theta), k * x, k * y, k * z])
+    if v.ndim == 1:
+        return np.array(qexp_s(v.tolist()))
     theta = np.sqrt(np.einsum("...i,...i->...", v, v))
     half = 0.5 * theta
     # sin(theta / 2) / theta, with its series below 1e-8 rad
@@ -236,11 +232,7 @@ def quat_to_rotvec(q):
     """
     q = np.asarray(q, dtype=float)
     if q.ndim == 1:
-        w, x, y, z = q.tolist()
-        s = math.sqrt(x * x + y * y + z * z)
-        k = 2.0 * math.atan2(s, abs(w)) / s if s > 1e-8 else 2.0
-        k = -k if w < 0 else k
-        return np.array([k * x, k * y, k * z])
+        return np.array(qlog_s(q.tolist()))
     w = q[..., 0]
     xyz = q[..., 1:]
     s = np.sqrt(np.einsum("...i,...i->...", xyz, xyz))
@@ -254,7 +246,7 @@ def quat_from_matrix(R):
     """Unit quaternion (w >= 0) of a rotation matrix (Shepperd's method), (..., 3, 3) -> (..., 4)."""
     R = np.asarray(R, dtype=float)
     if R.ndim == 2:
-        return _quat_from_matrix_one(R)
+        return np.array(q_from_R_s(R.ravel().tolist()))
     m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
     tr = m00 + m11 + m22
     # Four candidate formulas; pick the numerically largest pivot per matrix.
@@ -270,30 +262,11 @@ def quat_from_matrix(R):
     return quat_canonical(q)
 
 
-def _quat_from_matrix_one(R):
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
-    tr = m00 + m11 + m22
-    best = max(tr, m00, m11, m22)
-    if best == tr:
-        q = (1 + tr, m21 - m12, m02 - m20, m10 - m01)
-    elif best == m00:
-        q = (m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20)
-    elif best == m11:
-        q = (m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21)
-    else:
-        q = (m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22)
-    return quat_canonical(np.array(q))
-
-
 def quat_to_matrix(q):
     """Rotation matrix of a unit quaternion, (..., 4) -> (..., 3, 3)."""
     q = np.asarray(q, dtype=float)
     if q.ndim == 1:
-        n = math.sqrt(q @ q)
-        w, x, y, z = (q / n).tolist()
-        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        return np.array(R_from_q_s(q.tolist())).reshape(3, 3)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = np.moveaxis(q, -1, 0)
     return np.stack([
@@ -332,3 +305,71 @@ def rotation_between(a, b):
             ortho = np.cross(a, [0.0, 1.0, 0.0])
         return exp_so3(np.pi * ortho / np.linalg.norm(ortho))
     return exp_so3(axis / s * np.arctan2(s, c))
+
+
+# --- Scalar forms on plain sequences of floats ----------------------------------------------------
+# One quaternion (w, x, y, z), rotation vector (3) or row-major rotation matrix (9) at a time, in pure
+# Python: for single 3-vectors numpy's per-call overhead costs more than the arithmetic, and the
+# filters' per-step loop is made of such calls.  The array functions above use these for their
+# single-element paths, so there is one definition of each formula.
+
+def qmul_s(p, q):
+    """Hamilton product ``p * q`` -> 4-tuple."""
+    pw, px, py, pz = p
+    qw, qx, qy, qz = q
+    return (pw * qw - px * qx - py * qy - pz * qz, pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx, pw * qz + px * qy - py * qx + pz * qw)
+
+
+def qconj_s(q):
+    """Conjugate -> 4-tuple."""
+    return (q[0], -q[1], -q[2], -q[3])
+
+
+def qcanon_s(q):
+    """Normalised, ``w >= 0`` -> 4-tuple."""
+    w, x, y, z = q
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    n = n if w >= 0 else -n
+    return (w / n, x / n, y / n, z / n)
+
+
+def qexp_s(v):
+    """Unit quaternion of a rotation vector -> 4-tuple."""
+    x, y, z = v
+    theta = math.sqrt(x * x + y * y + z * z)
+    k = math.sin(0.5 * theta) / theta if theta > 1e-8 else 0.5
+    return (math.cos(0.5 * theta), k * x, k * y, k * z)
+
+
+def qlog_s(q):
+    """Rotation vector (theta in [0, pi]) of a unit quaternion; q and -q alike -> 3-tuple."""
+    w, x, y, z = q
+    s = math.sqrt(x * x + y * y + z * z)
+    k = 2.0 * math.atan2(s, abs(w)) / s if s > 1e-8 else 2.0
+    k = -k if w < 0 else k
+    return (k * x, k * y, k * z)
+
+
+def q_from_R_s(R):
+    """Unit quaternion (w >= 0) of a row-major 9-sequence rotation (Shepperd) -> 4-tuple."""
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = R
+    tr = m00 + m11 + m22
+    best = max(tr, m00, m11, m22)
+    if best == tr:
+        q = (1 + tr, m21 - m12, m02 - m20, m10 - m01)
+    elif best == m00:
+        q = (m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20)
+    elif best == m11:
+        q = (m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21)
+    else:
+        q = (m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22)
+    return qcanon_s(q)
+
+
+def R_from_q_s(q):
+    """Row-major rotation matrix (9-tuple) of a quaternion (normalised first)."""
+    w, x, y, z = qcanon_s(q)
+    return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))

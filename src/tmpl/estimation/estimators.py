@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..frames import invert_T, quat_from_matrix, quat_to_matrix
-from .kalman import KalmanFilter, block_diag3
+from ..frames import invert_T, q_from_R_s, qmul_s, quat_to_matrix
+from .kalman import KalmanFilter, block_diag3, mahalanobis3_s, symmetrize
 from .quat_ukf import QuatUKF
 
 __all__ = ["EstimatorParams", "PoseEstimate", "BaseEstimator", "HandEstimator", "CHI2_6_999"]
@@ -126,7 +126,7 @@ class _PoseFilter:
         if not self.ready:
             return
         self.kf.predict(R_u, t_u, Q_t)
-        self.ukf.predict(None if R_u is None else quat_from_matrix(R_u), Q_v)
+        self.ukf.predict(None if R_u is None else q_from_R_s(R_u.ravel().tolist()), Q_v)
 
     def update(self, zs):
         """Gate and fuse measurements ``(t, q, R_t, R_v)`` in this filter's frame.
@@ -140,7 +140,7 @@ class _PoseFilter:
         if not self.ready:
             self._init(zs[0])
         m = len(zs)
-        z_t = np.concatenate([z[0] for z in zs])
+        z_t = np.array([z[0] for z in zs]).ravel()
         H = _stacked_identity(m)
         R_t = block_diag3([z[2] for z in zs])
         inno = self._innovations(zs, z_t, H, R_t)
@@ -167,20 +167,19 @@ class _PoseFilter:
 
     def _innovations(self, zs, z_t, H, R_t):
         nu_t, S_t = self.kf.innovation(z_t, H, R_t)
-        nu_v, S_v, Pxz = self.ukf.innovation(np.array([z[1] for z in zs]), np.array([z[3] for z in zs]))
+        nu_v, S_v, Pxz = self.ukf.innovation([z[1] for z in zs], [z[3] for z in zs])
         return nu_t, S_t, nu_v, S_v, Pxz
 
     def _gate(self, nu_t, S_t, nu_v, S_v, Pxz):
         """Per detection: position and orientation squared Mahalanobis distances (3 + 3 dof) from
         the diagonal blocks of the stacked innovation covariances, against ``gate_chi2``."""
-        m = len(nu_t) // 3
-        idx = np.arange(m)
-        # The (m, 3, 3) diagonal blocks of both innovation covariances, solved in one batch.
-        blocks = np.concatenate([S_t.reshape(m, 3, m, 3)[idx, :, idx, :], S_v.reshape(m, 3, m, 3)[idx, :, idx, :]])
-        y = np.concatenate([nu_t.reshape(m, 3), nu_v.reshape(m, 3)])
-        q = np.einsum("mi,mi->m", y, np.linalg.solve(blocks, y[..., None])[..., 0])
-        d2 = q[:m] + q[m:]
-        self.last_d2 = d2
+        y_t, y_v = nu_t.tolist(), nu_v.tolist()
+        d2 = []
+        for j in range(0, len(y_t), 3):
+            b = slice(j, j + 3)
+            d2.append(mahalanobis3_s(y_t[b], S_t[b, b].ravel().tolist())
+                      + mahalanobis3_s(y_v[b], S_v[b, b].ravel().tolist()))
+        self.last_d2 = d2 = np.array(d2)
         return d2 <= self.params.gate_chi2
 
 
@@ -194,17 +193,31 @@ def _stacked_identity(m):
     return _H[m]
 
 
-def _measurement(det, spec, workspace, params, R_frame_cam, t_frame_cam):
-    """A detection mapped into the estimator's frame with its covariances."""
+class _Frame:
+    """Where a camera's measurements go: the camera's pose in the estimator's frame (None for the
+    estimator's own frame) and its noise covariances at the reference distance, rotated into it
+    (``R diag(sigma^2) R^T``; distance and score scale them by one factor)."""
+
+    def __init__(self, spec, T_frame_cam=None):
+        self.R = self.t = self.q = None
+        self.C_t, self.C_v = np.diag(spec.sigma_t ** 2), np.diag(spec.sigma_v ** 2)
+        if T_frame_cam is not None:
+            self.R, self.t = T_frame_cam[:3, :3], T_frame_cam[:3, 3]
+            self.q = q_from_R_s(self.R.ravel().tolist())
+            self.C_t = symmetrize(self.R @ self.C_t @ self.R.T)
+            self.C_v = symmetrize(self.R @ self.C_v @ self.R.T)
+
+
+def _measurement(det, frame, workspace, params):
+    """A detection mapped into the estimator's frame with its covariances ``(t, q, R_t, R_v)``."""
     scale = workspace.noise_scale(det.t_cam_obj[2])
     if params.score_exponent:
         scale *= (100.0 / max(det.score, 1.0)) ** params.score_exponent
     s2 = scale * scale
-    t = R_frame_cam @ det.t_cam_obj + t_frame_cam
-    q = quat_from_matrix(R_frame_cam @ det.R_cam_obj)
-    # R diag(sigma^2) R^T, with the diagonal as a column scaling
-    return (t, q, (R_frame_cam * (spec.sigma_t ** 2 * s2)) @ R_frame_cam.T,
-            (R_frame_cam * (spec.sigma_v ** 2 * s2)) @ R_frame_cam.T)
+    q = q_from_R_s(det.R_cam_obj.ravel().tolist())
+    if frame.R is None:
+        return det.t_cam_obj, q, frame.C_t * s2, frame.C_v * s2
+    return frame.R @ det.t_cam_obj + frame.t, qmul_s(frame.q, q), frame.C_t * s2, frame.C_v * s2
 
 
 def _best_per_camera(detections, names, obj):
@@ -232,15 +245,14 @@ class BaseEstimator:
         self.filter = _PoseFilter(params)
         self.Q_t = np.diag(workspace.process_base_t ** 2)
         self.Q_v = np.diag(workspace.process_base_v ** 2)
+        self.names = workspace.fixed
+        self.frames = {n: _Frame(workspace.cameras[n], workspace.cameras[n].T_base_cam) for n in self.names}
 
     def step(self, step):
         """Predict, then update with this step's fixed-camera detections; returns PoseEstimate or None."""
         self.filter.predict(None, None, self.Q_t, self.Q_v)
-        zs = []
-        for d in _best_per_camera(step.detections, self.ws.fixed, self.obj):
-            T = self.ws.cameras[d.camera].T_base_cam
-            zs.append(_measurement(d, self.ws.cameras[d.camera], self.ws, self.params, T[:3, :3], T[:3, 3]))
-        self.filter.update(zs)
+        self.filter.update([_measurement(d, self.frames[d.camera], self.ws, self.params)
+                            for d in _best_per_camera(step.detections, self.names, self.obj)])
         return self.filter.estimate()
 
 
@@ -258,6 +270,8 @@ class HandEstimator:
         self.Q_t = np.diag(workspace.process_hand_t ** 2)
         self.Q_v = np.diag(workspace.process_hand_v ** 2)
         self.T_base_hand_prev = None
+        self.names = [workspace.hand]
+        self.frame = _Frame(workspace.cameras[workspace.hand])
 
     def step(self, step):
         """Returns the estimate of ``T_hand_obj`` at this step (PoseEstimate) or None."""
@@ -267,9 +281,7 @@ class HandEstimator:
             u = invert_T(step.T_base_hand) @ self.T_base_hand_prev
             self.filter.predict(u[:3, :3], u[:3, 3], self.Q_t, self.Q_v)
         self.T_base_hand_prev = step.T_base_hand
-        hand = self.ws.hand
-        zs = [_measurement(d, self.ws.cameras[hand], self.ws, self.params, np.eye(3), np.zeros(3))
-              for d in _best_per_camera(step.detections, [hand], self.obj)]
-        self.filter.update(zs)
+        self.filter.update([_measurement(d, self.frame, self.ws, self.params)
+                            for d in _best_per_camera(step.detections, self.names, self.obj)])
         return self.filter.estimate()
 

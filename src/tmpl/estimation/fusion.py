@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..frames import quat_canonical, quat_from_matrix, quat_from_rotvec, quat_mul, quat_to_matrix
+from ..frames import q_from_R_s, qcanon_s, qconj_s, qexp_s, qlog_s, qmul_s
 from .estimators import PoseEstimate
-from .quat_ukf import left_error
+from .kalman import symmetrize
 
 __all__ = ["to_base", "fuse"]
 
@@ -34,22 +34,27 @@ def to_base(est_hand, T_base_hand):
     """
     R = T_base_hand[:3, :3]
     t = R @ est_hand.t + T_base_hand[:3, 3]
-    q = quat_canonical(quat_from_matrix(R @ quat_to_matrix(est_hand.q)))
-    return PoseEstimate(t, q, R @ est_hand.P_t @ R.T, R @ est_hand.P_v @ R.T)
+    q = np.array(qcanon_s(qmul_s(q_from_R_s(R.ravel().tolist()), est_hand.q.tolist())))
+    return PoseEstimate(t, q, symmetrize(R @ est_hand.P_t @ R.T), symmetrize(R @ est_hand.P_v @ R.T))
 
 
 def fuse(a, b):
     """Inverse-covariance weighted fusion of two estimates in the same frame (eq. 33-34).
 
     Either may be None; the other is then returned.
+
+    Computed as ``K = P_a (P_a + P_b)^-1``, ``x = x_a + K (x_b - x_a)``, ``P = (I - K) P_a``, which
+    equals ``P = (P_a^-1 + P_b^-1)^-1``, ``x = P (P_a^-1 x_a + P_b^-1 x_b)`` with one 3x3 solve per
+    part instead of three inverses (``(P_a^-1 + P_b^-1)^-1 P_b^-1 = P_a (P_a + P_b)^-1``).
     """
     if a is None or b is None:
         return a if b is None else b
-    Ia_t, Ib_t = np.linalg.inv(a.P_t), np.linalg.inv(b.P_t)
-    P_t = np.linalg.inv(Ia_t + Ib_t)
-    t = P_t @ (Ia_t @ a.t + Ib_t @ b.t)
-    Ia_v, Ib_v = np.linalg.inv(a.P_v), np.linalg.inv(b.P_v)
-    P_v = np.linalg.inv(Ia_v + Ib_v)
-    d = left_error(b.q[None], a.q)[0]
-    q = quat_canonical(quat_mul(quat_from_rotvec(P_v @ Ib_v @ d), a.q))
-    return PoseEstimate(t, q, 0.5 * (P_t + P_t.T), 0.5 * (P_v + P_v.T))
+    # Both parts' gains in one batched solve: K^T = (P_a + P_b)^-1 P_a (all symmetric).
+    A, B = np.empty((2, 3, 3)), np.empty((2, 3, 3))
+    A[0], A[1], B[0], B[1] = a.P_t + b.P_t, a.P_v + b.P_v, a.P_t, a.P_v
+    Kt = np.linalg.solve(A, B)
+    K_t, K_v = Kt[0].T, Kt[1].T
+    t = a.t + K_t @ (b.t - a.t)
+    d = qlog_s(qmul_s(b.q.tolist(), qconj_s(a.q.tolist())))     # b in the tangent space at a
+    q = np.array(qcanon_s(qmul_s(qexp_s((K_v @ d).tolist()), a.q.tolist())))
+    return PoseEstimate(t, q, symmetrize(a.P_t - K_t @ a.P_t), symmetrize(a.P_v - K_v @ a.P_v))

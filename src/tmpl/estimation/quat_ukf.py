@@ -16,12 +16,11 @@ the estimate is expressed in.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
-from ..frames import quat_canonical, quat_conj, quat_from_rotvec, quat_mul, quat_to_matrix, quat_to_rotvec
-from .kalman import block_diag3, symmetrize
+from ..frames import qcanon_s, qconj_s, qexp_s, qlog_s, qmul_s, quat_canonical, quat_conj, quat_mul, quat_to_rotvec, R_from_q_s
+from .kalman import block_diag3, chol3_s, symmetrize, tile3
 
 __all__ = ["QuatUKF", "sigma_points", "intrinsic_mean", "left_error", "MAX_STD_RAD"]
 
@@ -29,10 +28,52 @@ MAX_STD_RAD = 0.7
 """Orientation std is capped here (per principal axis) so that sigma points stay well inside the
 rotation-vector chart (|s| = sqrt(n + kappa) * std < pi)."""
 
+# The filter works on one 3x3 covariance and seven quaternions at a time; the per-quaternion algebra
+# runs on plain tuples (``tmpl.frames``' scalar forms), which is several times faster than numpy
+# calls on arrays this small.  The array functions below are thin wrappers over the same code.
+
 
 def left_error(qs, q_ref):
     """Rotation vectors ``log(q_i * q_ref^-1)``, shape (N, 4) -> (N, 3)."""
     return quat_to_rotvec(quat_mul(qs, quat_conj(q_ref)))
+
+
+def _weights(kappa, n=3):
+    """``W_0 = kappa / (n + kappa)``, ``W_i = 1 / (2 (n + kappa))`` (2n + 1 values)."""
+    return [kappa / (n + kappa)] + [0.5 / (n + kappa)] * (2 * n)
+
+
+def _sigma(q, P, kappa):
+    """Sigma quaternions (list of 7 4-tuples) of q (4-sequence) and P (row-major 9-sequence)."""
+    c = 3.0 + kappa
+    l00, _, _, l10, l11, _, l20, l21, l22 = chol3_s([c * p for p in P])
+    cols = ((l00, l10, l20), (0.0, l11, l21), (0.0, 0.0, l22))
+    return ([tuple(q)] + [qmul_s(qexp_s(s), q) for s in cols]
+            + [qmul_s(qexp_s((-s[0], -s[1], -s[2])), q) for s in cols])
+
+
+def _errors(qs, q_ref):
+    """``log(q_i * q_ref^-1)`` for a list of quaternions -> list of 3-tuples."""
+    qi = qconj_s(q_ref)
+    return [qlog_s(qmul_s(q, qi)) for q in qs]
+
+
+def _mean(qs, W, q, tol, max_iter):
+    """Intrinsic mean by gradient descent from q -> (canonical 4-tuple, list of error 3-tuples)."""
+    tol2 = tol * tol
+    for _ in range(max_iter):
+        E = _errors(qs, q)
+        sx = sy = sz = 0.0
+        for w, (x, y, z) in zip(W, E):
+            sx += w * x
+            sy += w * y
+            sz += w * z
+        if sx * sx + sy * sy + sz * sz < tol2:
+            # Converged: the errors at q are those at the mean to within tol.
+            return qcanon_s(q), E
+        q = qmul_s(qexp_s((sx, sy, sz)), q)
+    q = qcanon_s(q)
+    return q, _errors(qs, q)
 
 
 def sigma_points(q, P, kappa=1.0):
@@ -52,15 +93,8 @@ def sigma_points(q, P, kappa=1.0):
         ``chol((n + kappa) P)``.
     W : ndarray, shape (7,)
     """
-    n = 3
-    L = _chol3((n + kappa) * P)
-    s = np.empty((2 * n + 1, n))
-    s[0] = 0.0
-    s[1:n + 1] = L.T
-    s[n + 1:] = -L.T
-    W = np.full(2 * n + 1, 0.5 / (n + kappa))
-    W[0] = kappa / (n + kappa)
-    return quat_mul(quat_from_rotvec(s), q), W
+    Qs = _sigma(np.asarray(q, float).tolist(), np.asarray(P, float).ravel().tolist(), kappa)
+    return np.array(Qs), np.array(_weights(kappa))
 
 
 def intrinsic_mean(qs, W, q0=None, tol=1e-12, max_iter=30):
@@ -84,33 +118,15 @@ def intrinsic_mean(qs, W, q0=None, tol=1e-12, max_iter=30):
     E : ndarray, shape (N, 3)
         Error rotation vectors ``log(q_i * q^-1)`` at the returned mean.
     """
-    q = qs[0] if q0 is None else q0
-    for _ in range(max_iter):
-        E = left_error(qs, q)
-        step = W @ E
-        if step @ step < tol * tol:
-            # Converged: the errors at q are those at the mean to within tol.
-            return quat_canonical(q), E
-        q = quat_mul(quat_from_rotvec(step), q)
-    q = quat_canonical(q)
-    return q, left_error(qs, q)
+    qs = np.asarray(qs, float).tolist()
+    q, E = _mean(qs, np.asarray(W, float).tolist(), qs[0] if q0 is None else np.asarray(q0, float).tolist(),
+                 tol, max_iter)
+    return np.array(q), np.array(E).reshape(-1, 3)
 
 
 def _chol3(A):
-    """Lower Cholesky factor of a symmetric positive definite 3x3 matrix (closed form; falls back to
-    numpy, which raises LinAlgError, when A is not positive definite)."""
-    (a, b, c), (_, d, e), (_, _, f) = A.tolist()
-    if a > 0:
-        l00 = math.sqrt(a)
-        l10, l20 = b / l00, c / l00
-        r = d - l10 * l10
-        if r > 0:
-            l11 = math.sqrt(r)
-            l21 = (e - l20 * l10) / l11
-            r2 = f - l20 * l20 - l21 * l21
-            if r2 > 0:
-                return np.array([[l00, 0.0, 0.0], [l10, l11, 0.0], [l20, l21, math.sqrt(r2)]])
-    return np.linalg.cholesky(A)
+    """Lower Cholesky factor of a symmetric positive definite 3x3 matrix (closed form)."""
+    return np.array(chol3_s(np.asarray(A, float).ravel().tolist())).reshape(3, 3)
 
 
 def _spd3(P):
@@ -124,7 +140,7 @@ def _spd3(P):
 def _cap(P):
     """Symmetrise; clip eigenvalues into [1e-18, MAX_STD_RAD**2] when needed."""
     P = symmetrize(P)
-    if np.trace(P) < MAX_STD_RAD ** 2 and _spd3(P):  # the largest eigenvalue is below the trace
+    if P[0, 0] + P[1, 1] + P[2, 2] < MAX_STD_RAD ** 2 and _spd3(P):  # the largest eigenvalue is below the trace
         return P
     w, V = np.linalg.eigh(P)
     if w.min() > 1e-18 and w.max() <= MAX_STD_RAD ** 2:
@@ -150,6 +166,8 @@ class QuatUKF:
         self.q = quat_canonical(np.asarray(q, dtype=float))
         self.P = _cap(np.asarray(P, dtype=float))
         self.kappa, self.tol, self.max_iter = kappa, tol, max_iter
+        self._W = _weights(kappa)
+        self._Wa = np.array(self._W)
         self.nu = None
         self.S = None
 
@@ -163,16 +181,20 @@ class QuatUKF:
         """
         if not unscented:
             if q_u is not None:
-                R_u = quat_to_matrix(q_u)
-                self.q = quat_canonical(quat_mul(q_u, self.q))
+                q_u = np.asarray(q_u, float).tolist()
+                R_u = np.array(R_from_q_s(q_u)).reshape(3, 3)
+                self.q = np.array(qcanon_s(qmul_s(q_u, self.q.tolist())))
                 self.P = R_u @ self.P @ R_u.T
             self.P = _cap(self.P if Q is None else self.P + Q)
             return
-        Qs, W = sigma_points(self.q, self.P, self.kappa)
+        Qs = _sigma(self.q.tolist(), self.P.ravel().tolist(), self.kappa)
         if q_u is not None:
-            Qs = quat_mul(q_u, Qs)
-        self.q, E = intrinsic_mean(Qs, W, Qs[0], self.tol, self.max_iter)
-        P = (E * W[:, None]).T @ E
+            q_u = np.asarray(q_u, float).tolist()
+            Qs = [qmul_s(q_u, s) for s in Qs]
+        q, E = _mean(Qs, self._W, Qs[0], self.tol, self.max_iter)
+        E = np.array(E)
+        self.q = np.array(q)
+        P = (E.T * self._Wa) @ E
         self.P = _cap(P if Q is None else P + Q)
 
     def innovation(self, zs, Rs):
@@ -180,9 +202,9 @@ class QuatUKF:
 
         Parameters
         ----------
-        zs : ndarray, shape (m, 4)
-            Measured quaternions, in the estimate's frame.
-        Rs : ndarray, shape (m, 3, 3)
+        zs : array_like, shape (m, 4)
+            Measured quaternions, in the estimate's frame (an array or a list of 4-sequences).
+        Rs : array_like, shape (m, 3, 3)
             Their covariances (rad^2).
 
         Returns
@@ -193,17 +215,23 @@ class QuatUKF:
         Pxz : ndarray, shape (3, 3m)
         """
         m = len(zs)
-        Qs, W = sigma_points(self.q, self.P, self.kappa)
+        q = self.q.tolist()
+        Qs = _sigma(q, self.P.ravel().tolist(), self.kappa)
         # Measurement model h_j(q) = q for every camera (measurements already in this frame):
         # predicted measurement mean = intrinsic mean of the sigma points (eq. 26), started at q.
-        zhat, Z = intrinsic_mean(Qs, W, self.q, self.tol, self.max_iter)
-        E = Z if zhat @ self.q > 1 - 1e-15 else left_error(Qs, self.q)   # state deviations (eq. 25)
+        zhat, Z = _mean(Qs, self._W, q, self.tol, self.max_iter)
+        Za = np.array(Z)
+        ZW = Za.T * self._Wa
+        Szz = ZW @ Za                                                   # eq. 28, one camera's block
+        if sum(a * b for a, b in zip(zhat, q)) > 1 - 1e-15:             # state deviations (eq. 25)
+            Pxz = Szz
+        else:
+            Pxz = (np.array(_errors(Qs, q)).T * self._Wa) @ Za
         # Stacked residuals (eq. 27): every camera's block is Z, so S and Pxz tile one 3x3 block.
-        ZW = Z * W[:, None]
-        S = np.tile(ZW.T @ Z, (m, m)) + block_diag3(Rs)   # eq. 28
-        Pxz = np.tile((E * W[:, None]).T @ Z, (1, m))     # eq. 29
-        nu = left_error(zs, zhat).ravel()
-        return nu, symmetrize(S), Pxz
+        S = block_diag3(Rs, fill=Szz)                                   # eq. 28
+        zs = zs.tolist() if isinstance(zs, np.ndarray) else zs
+        nu = np.array(_errors(zs, zhat)).ravel()
+        return nu, symmetrize(S), (Pxz if m == 1 else tile3(Pxz, 1, m))  # eq. 29
 
     def mahalanobis2(self, z, R):
         """Squared Mahalanobis distance of one measured quaternion (3 dof), for gating."""
@@ -218,8 +246,7 @@ class QuatUKF:
         """The update (eq. 30-31) from an innovation computed by `innovation` (or a subset of its
         rows: gating computes the innovation once and drops the rejected cameras' blocks)."""
         K = np.linalg.solve(S, Pxz.T).T                # K = Pxz S^-1 (S symmetric)
-        dv = K @ nu
-        self.q = quat_canonical(quat_mul(quat_from_rotvec(dv), self.q))
-        self.P = _cap(self.P - K @ S @ K.T)
+        dv = (K @ nu).tolist()
+        self.q = np.array(qcanon_s(qmul_s(qexp_s(dv), self.q.tolist())))
+        self.P = _cap(self.P - K @ Pxz.T)              # K S K^T = Pxz S^-1 Pxz^T = K Pxz^T
         self.nu, self.S = nu, S
-
