@@ -6,7 +6,8 @@ database and into a cv2.linemod LINE detector (getDefaultLINE, addTemplate with 
 Both then run on the same 640x480 images: the part planted at poses between templates over
 synthetic clutter with noise.  Prints per-image milliseconds (median; tmpl from RGB image to final
 poses, linemod's match() plus the same NMS and pose code), their ratio, and recall: the share of
-images whose best detection overlaps the true box with IoU >= 0.5.
+images whose best detection overlaps the true box with IoU >= 0.5.  tmpl runs twice: ranking by
+significance (its default) and by score (plain LINE-2D ranking, as linemod ranks).
 
 Usage: python scripts/bench_detect.py [--model cad/bracket.stl] [--images 40] [--threshold 70]
 """
@@ -52,6 +53,7 @@ def main():
           f"(linemod trained in {time.perf_counter() - t0:.1f} s)")
     mp = MatchParams(candidates_per_position=args.per_position, max_candidates=args.max_candidates)
     ours = Detector([db], DetectParams(threshold=args.threshold, top_k=5, match=mp))
+    plain = Detector([db], DetectParams(threshold=args.threshold, top_k=5, match=mp, rank="score"))
     renderer = Renderer(part.mesh)
     rng = np.random.default_rng(args.seed)
     scenes = []
@@ -60,9 +62,10 @@ def main():
         img, mask = plant(renderer, T, DEFAULT_CAMERA, clutter(rng), rng, noise=4.0)
         scenes.append((img, mask_bbox(mask)))
     ours.detect(scenes[0][0])  # compile / load the numba kernels once
-    rows = {"tmpl": [], "cv2.linemod": []}
+    rows = {"tmpl": [], "tmpl rank=score": [], "cv2.linemod": []}
     for img, box in scenes:
         for name, fn in (("tmpl", lambda im: ours.detect(im, DEFAULT_CAMERA)),
+                         ("tmpl rank=score", lambda im: plain.detect(im, DEFAULT_CAMERA)),
                          ("cv2.linemod", lambda im: lm.detect(im, DEFAULT_CAMERA, args.threshold, top_k=5))):
             t = time.perf_counter()
             found = fn(img)
@@ -70,12 +73,12 @@ def main():
             rows[name].append((ms, bool(found) and box_iou(found[0].bbox, box) >= 0.5))
     print(f"{args.images} images 640x480, threshold {args.threshold:g}; tmpl keeps {args.per_position} "
           f"candidates per coarse position, {args.max_candidates} at most")
-    print(f"{'':<14}{'ms/image':>10}{'recall@1':>10}")
+    print(f"{'':<18}{'ms/image':>10}{'recall@1':>10}")
     med = {}
     for name, r in rows.items():
         a = np.array(r, float)
         med[name] = np.median(a[:, 0])
-        print(f"{name:<14}{med[name]:>10.1f}{a[:, 1].mean():>10.2f}")
+        print(f"{name:<18}{med[name]:>10.1f}{a[:, 1].mean():>10.2f}")
     print(f"speed ratio (linemod / tmpl): {med['cv2.linemod'] / med['tmpl']:.2f}x")
 
 

@@ -48,6 +48,7 @@ def main():
     ap.add_argument("--threshold", type=float, default=70.0)
     ap.add_argument("--level", type=int, default=2)
     ap.add_argument("--frames", type=int, default=0, help="use only the first N frames (0: all)")
+    ap.add_argument("--no-linemod", action="store_true", help="skip the cv2.linemod baseline (tmpl only)")
     args = ap.parse_args()
     if not args.data.is_dir():
         raise SystemExit(f"LM-O data not found at {args.data}")
@@ -73,9 +74,9 @@ def main():
         pts[name] = load_part(args.data / "models_eval" / f"obj_{oid:06d}.ply").mesh.vertices
         diam[name] = info[str(oid)]["diameter"] / 1000.0
     t = time.perf_counter()
-    lm = LinemodBaseline(parts)
-    print(f"tmpl: {sum(len(d) for d in dbs)} templates; cv2.linemod: {lm.n_templates} templates "
-          f"(trained in {time.perf_counter() - t:.0f} s)")
+    lm = None if args.no_linemod else LinemodBaseline(parts)
+    print(f"tmpl: {sum(len(d) for d in dbs)} templates"
+          + ("" if lm is None else f"; cv2.linemod: {lm.n_templates} templates (trained in {time.perf_counter() - t:.0f} s)"))
     ours = Detector(dbs, DetectParams(threshold=args.threshold, top_k=50, nms_iou=0.7))
 
     scene = args.data / "test" / "000002"
@@ -83,14 +84,14 @@ def main():
     gt_info = json.loads((scene / "scene_gt_info.json").read_text())
     cams = json.loads((scene / "scene_camera.json").read_text())
     frames = sorted(gt, key=int)[: args.frames or None]
-    results = {m: {n: [] for n in NAMES.values()} for m in ("tmpl", "cv2.linemod")}
+    results = {m: {n: [] for n in NAMES.values()} for m in ("tmpl",) + (() if lm is None else ("cv2.linemod",))}
     times = {m: [] for m in results}
     for fid in frames:
         img = cv2.imread(str(scene / "rgb" / f"{int(fid):06d}.png"))[..., ::-1].copy()
         K = np.array(cams[fid]["cam_K"]).reshape(3, 3)
         fcam = Camera.from_K(K, img.shape[1], img.shape[0])
         for method, fn in (("tmpl", lambda: ours.detect(img, fcam)),
-                           ("cv2.linemod", lambda: lm.detect(img, fcam, args.threshold, top_k=50, nms_iou=0.7))):
+                           ("cv2.linemod", lambda: lm.detect(img, fcam, args.threshold, top_k=50, nms_iou=0.7)))[:len(results)]:
             t = time.perf_counter()
             found = fn()
             times[method].append(time.perf_counter() - t)

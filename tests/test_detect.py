@@ -168,19 +168,26 @@ def test_cli_writes_json_and_overlay(bracket_db, renderer, tmp_path):
                   "--overlay", tmp_path / "o.png", "--top", "3"])
     assert res.exit_code == 0, res.output
     rec = json.loads((tmp_path / "d.json").read_text())
-    assert rec["format"] == 1 and rec["image"] == "scene.png" and (rec["width"], rec["height"]) == (640, 480)
+    assert rec["format"] == 2 and rec["image"] == "scene.png" and (rec["width"], rec["height"]) == (640, 480)
     assert np.allclose(rec["K"], DEFAULT_CAMERA.K)
     d = rec["detections"][0]
     assert d["object"] == "bracket" and d["template_id"] == 300 and d["score"] == pytest.approx(100.0)
     # The template's own pose, corrected by the ray through a centre found to within a pixel or two.
     assert np.degrees(rotation_angle(np.array(d["R_cam_obj"]), T[:3, :3])) < 0.5
     assert np.allclose(d["t_cam_obj"], T[:3, 3], atol=3e-3)
-    assert [r["score"] for r in rec["detections"]] == sorted((r["score"] for r in rec["detections"]), reverse=True)
+    z = [r["significance"] for r in rec["detections"]]
+    assert z == sorted(z, reverse=True) and z[0] > 0
     overlay = cv2.imread(str(tmp_path / "o.png"))
     assert overlay.shape == (480, 640, 3) and np.abs(overlay.astype(int) - img[..., ::-1]).sum() > 0
     # stdout carries the same JSON when --json is not given
     res = invoke(["detect", png, "--db", bracket_db.path, "--top", "1"])
     assert json.loads(res.stdout)["detections"][0]["template_id"] == 300
+    # --rank score: CONVENTIONS.md's format 1 exactly, sorted by score
+    res = invoke(["detect", png, "--db", bracket_db.path, "--top", "3", "--rank", "score"])
+    rec = json.loads(res.stdout)
+    assert rec["format"] == 1 and all("significance" not in r for r in rec["detections"])
+    assert [r["score"] for r in rec["detections"]] == sorted((r["score"] for r in rec["detections"]), reverse=True)
+    refused(invoke(["detect", png, "--db", bracket_db.path, "--rank", "best"]), "--rank")
 
 
 def refused(res, *words):
@@ -217,3 +224,31 @@ def test_box_iou():
     assert box_iou([0, 0, 10, 10], [0, 0, 10, 10]) == pytest.approx(1.0)
     assert box_iou([0, 0, 10, 10], [5, 0, 10, 10]) == pytest.approx(50 / 150)
     assert box_iou([0, 0, 10, 10], [20, 20, 5, 5]) == 0.0
+
+
+def test_significance_is_calibrated_on_clutter(bracket_db, renderer):
+    """The null model of `significance`: templates laid at random places of a cluttered image score
+    about their predicted chance mean (z near 0, spread of order 1); the true pose scores far above."""
+    from tmpl.detect import significance
+
+    det = Detector([bracket_db])
+    part = det.parts[0]
+    rng = np.random.default_rng(5)
+    img = clutter(rng)
+    pyr = ImagePyramid(img, len(part.levels), part.feature_params, det.params.match)
+    maps = pyr.maps[0]
+    t = rng.integers(len(bracket_db), size=2000)
+    score = np.empty(len(t))
+    for i, ti in enumerate(t):
+        f = bracket_db.features[0][ti]
+        x0 = rng.integers(0, img.shape[1] - f[:, 0].max())
+        y0 = rng.integers(0, img.shape[0] - f[:, 1].max())
+        score[i] = 100 * maps[f[:, 2], y0 + f[:, 1], x0 + f[:, 0]].sum() / (4 * len(f))
+    z = significance(score, part.hist[t], part.n_eff[t], pyr.background)
+    assert abs(z.mean()) < 0.5 and 0.7 < z.std() < 3.0, (z.mean(), z.std())
+    # The planted part is found far above chance, and above the best the clutter alone offers.
+    T = make_T(bracket_db.R_cam_obj[300], bracket_db.t_cam_obj[300])
+    scene, _ = plant(renderer, T, DEFAULT_CAMERA, img, rng, noise=2.0)
+    best = det.detect(scene)[0]
+    assert best.template_id == 300 and best.significance > 10
+    assert all(d.significance < best.significance for d in det.detect(img))

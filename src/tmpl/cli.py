@@ -87,6 +87,8 @@ def detect(
     camera: Optional[Path] = typer.Option(None, help="Test camera (BOP camera.json); default the training camera."),
     threshold: float = typer.Option(70.0, help="Minimum score, 0-100."),
     top: int = typer.Option(10, "--top", help="Detections kept at most, best first."),
+    rank: str = typer.Option("significance", help="Order detections by 'significance' (above chance; "
+                             "detection JSON format 2) or by 'score' (plain LINE-2D; format 1)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the detection JSON here instead of stdout."),
     overlay: Optional[Path] = typer.Option(None, help="Draw the detections into this PNG."),
 ):
@@ -102,12 +104,14 @@ def detect(
             raise InputError(f"--threshold: expected 0..100, got {threshold:g}")
         if top < 1:
             raise InputError(f"--top: expected at least 1, got {top}")
+        if rank not in ("significance", "score"):
+            raise InputError(f"--rank: expected 'significance' or 'score', got {rank!r}")
         img = read_image(image)
         cam = load_camera(camera) if camera else None
-        detector = Detector(db, DetectParams(threshold=threshold, top_k=top)).warm_up()
+        detector = Detector(db, DetectParams(threshold=threshold, top_k=top, rank=rank)).warm_up()
         dets, ms = run_detect(img, detector, cam)
         cam_used = cam or detector.parts[0].db.camera
-        record = detections_record(image.name, img.shape, cam_used, dets, ms)
+        record = detections_record(image.name, img.shape, cam_used, dets, ms, rank)
         if json_out:
             write_json_atomic(record, json_out)
         else:

@@ -2,6 +2,15 @@
 
 ``Detector(databases)`` prepares every database once; ``Detector.detect(image, camera)`` runs per
 frame (the multi-camera pipeline calls it for every camera at every step).
+
+Ranking.  A LINE-2D score is the mean similarity of a template's features; how much a score proves
+depends on the template.  A small template (a far, edge-on view: a few short straight edges)
+reaches 90 on clutter that a large one, off by a few degrees from the true pose, cannot reach on the
+part itself.  Detections are therefore ranked by their *significance* (:func:`significance`): how
+many standard deviations the score lies above what the same template scores at a random place of
+the same image, counting features closer than ``evidence_cell_px`` as one piece of evidence.  The
+threshold still applies to the score.  ``DetectParams(rank="score")`` ranks by score as plain
+LINE-2D does.
 """
 
 from __future__ import annotations
@@ -18,7 +27,7 @@ from .match import (MAX_SIMILARITY, ImagePyramid, MatchParams, best_per_position
 from .pose import coarse_pose
 from .templates import TemplateDB, load_db
 
-__all__ = ["DetectParams", "Detection", "Detector", "detect", "as_rgb", "nms", "box_iou"]
+__all__ = ["DetectParams", "Detection", "Detector", "detect", "significance", "as_rgb", "nms", "box_iou"]
 
 
 @dataclass(frozen=True)
@@ -36,6 +45,11 @@ class DetectParams:
     nms_iou : float
         A detection overlapping a better one by more than this IoU is dropped (across positions,
         templates and parts).
+    rank : {'significance', 'score'}
+        What "better" means, for NMS and for the order of the detections (see the module notes).
+    evidence_cell_px : int or None
+        Features of a template within one cell of this size (level-0 pixels) count as one
+        independent piece of evidence; None: twice the level-0 spreading size.
     match : MatchParams
     """
 
@@ -43,7 +57,17 @@ class DetectParams:
     coarse_margin: float = 5.0
     top_k: int = 10
     nms_iou: float = 0.5
+    rank: str = "significance"
+    evidence_cell_px: int | None = None
     match: MatchParams = field(default_factory=MatchParams)
+
+    def __post_init__(self):
+        if self.rank not in ("significance", "score"):
+            raise ValueError(f"rank: expected 'significance' or 'score', got {self.rank!r}")
+
+    @property
+    def cell_px(self):
+        return self.evidence_cell_px or 2 * self.match.T_at(0)
 
 
 @dataclass
@@ -64,6 +88,8 @@ class Detection:
         Metres, camera frame.
     centre_px : ndarray, shape (2,)
         Where the part's centre (the point its templates look at) was found.
+    significance : float
+        Standard deviations above chance (:func:`significance`); NaN where not computed.
     """
 
     object: str
@@ -73,10 +99,13 @@ class Detection:
     R_cam_obj: np.ndarray
     t_cam_obj: np.ndarray
     centre_px: np.ndarray
+    significance: float = float("nan")
 
     def to_dict(self):
-        """The detection record of CONVENTIONS.md."""
+        """The detection record of the detection JSON (format 2: format 1 plus ``significance``)."""
+        z = float(self.significance)
         return {"object": self.object, "template_id": int(self.template_id), "score": round(float(self.score), 2),
+                "significance": round(z, 2) if np.isfinite(z) else None,
                 "bbox": [round(float(v), 1) for v in self.bbox],
                 "R_cam_obj": np.asarray(self.R_cam_obj).tolist(), "t_cam_obj": np.asarray(self.t_cam_obj).tolist()}
 
@@ -103,13 +132,71 @@ def as_rgb(image):
     return np.ascontiguousarray(img)
 
 
+def significance(score, hist, n_eff, background):
+    """How many standard deviations scores lie above what their templates score by chance.
+
+    The null model: each feature of orientation o lands on a random place of this image and scores
+    what the response map of o holds there (mean m_o, variance v_o over the image).  A template
+    with ``hist[o]`` features of orientation o then scores, in the mean, ``mu = 100 / 4 * sum_o
+    hist[o] m_o / n``; features that lie close together see the same image structure (spreading
+    and blur correlate neighbours), so the mean varies like that of `n_eff` independent ones:
+    ``sigma = 100 / 4 * sqrt(sum_o hist[o] v_o / n / n_eff)``.  The significance is
+    ``(score - mu) / sigma``.
+
+    Parameters
+    ----------
+    score : ndarray, shape (N,)
+        0-100.
+    hist : ndarray, shape (N, 8)
+        Features per orientation bin of each template (level 0).
+    n_eff : ndarray, shape (N,)
+        Independent pieces of evidence of each template (occupied cells).
+    background : (ndarray, ndarray)
+        Per-orientation mean and variance of the image's response maps
+        (:func:`tmpl.match.background_stats`).
+
+    Returns
+    -------
+    z : ndarray, shape (N,)
+    """
+    mean, var = background
+    n = hist.sum(1)
+    k = 100.0 / MAX_SIMILARITY
+    mu = k * (hist @ mean) / n
+    sigma = k * np.sqrt((hist @ var) / n / n_eff)
+    return (score - mu) / np.maximum(sigma, 1e-9)
+
+
+def evidence_cells(features, cell):
+    """Cells of ``cell x cell`` pixels holding at least one feature, per template.
+
+    Parameters
+    ----------
+    features : list of ndarray, shape (n, 3)
+        (x, y, bin) of each template.
+    cell : int
+
+    Returns
+    -------
+    n_eff : ndarray of float, shape (N,)
+    """
+    out = np.ones(len(features))
+    for i, f in enumerate(features):
+        if len(f):
+            c = f[:, :2].astype(np.int64) // cell
+            out[i] = len(np.unique(c[:, 0] * (1 << 32) + c[:, 1]))
+    return out
+
+
 class _Prepared:
     """One database, flattened for the matcher."""
 
-    def __init__(self, db):
+    def __init__(self, db, cell):
         self.db = db
         self.levels = [prepare_level(f) for f in db.features]
         self.n = [lvl.n_features for lvl in self.levels]
+        self.hist = np.array([np.bincount(f[:, 2], minlength=8) for f in db.features[0]], float).reshape(-1, 8)
+        self.n_eff = evidence_cells(db.features[0], cell)
         fp = db.meta.get("features", {})
         self.feature_params = FeatureParams(**{k: fp[k] for k in FeatureParams.__dataclass_fields__ if k in fp})
         self.offset_px = db.centre_px - db.bbox[:, :2]  # centre relative to the bbox corner, level 0
@@ -127,7 +214,7 @@ class Detector:
 
     def __init__(self, databases, params=DetectParams()):
         self.params = params
-        self.parts = [_Prepared(db if isinstance(db, TemplateDB) else load_db(db)) for db in databases]
+        self.parts = [_Prepared(db if isinstance(db, TemplateDB) else load_db(db), params.cell_px) for db in databases]
         if not self.parts:
             raise InputError("detect: no database given")
 
@@ -164,21 +251,22 @@ class Detector:
         thr = self.params.threshold if threshold is None else float(threshold)
         k = self.params.top_k if top_k is None else int(top_k)
         pyramids = {}
-        found = []  # per part: (template, score, corner x, corner y) arrays
+        found = []  # per part: (part, template, score, significance, corner x, corner y) arrays
         for i, part in enumerate(self.parts):
             key = (part.feature_params, len(part.levels))
             if key not in pyramids:
                 pyramids[key] = ImagePyramid(img, len(part.levels), part.feature_params, self.params.match)
             t, score, x, y = self._match_part(part, pyramids[key], thr)
-            found.append((np.full(len(t), i), t, score, x, y))
-        part_i, t, score, x, y = (np.concatenate(a) for a in zip(*found))
+            z = significance(score, part.hist[t], part.n_eff[t], pyramids[key].background)
+            found.append((np.full(len(t), i), t, score, z, x, y))
+        part_i, t, score, z, x, y = (np.concatenate(a) for a in zip(*found))
         size = np.zeros((len(t), 2))
         for i, part in enumerate(self.parts):
             size[part_i == i] = part.db.bbox[t[part_i == i], 2:]
         boxes = np.column_stack([x, y, size])
-        keep = nms(boxes, score, self.params.nms_iou, k)
-        return [self._detection(self.parts[part_i[j]], int(t[j]), float(score[j]), float(x[j]), float(y[j]),
-                                camera or self.parts[part_i[j]].db.camera) for j in keep]
+        keep = nms(boxes, z if self.params.rank == "significance" else score, self.params.nms_iou, k)
+        return [self._detection(self.parts[part_i[j]], int(t[j]), float(score[j]), float(z[j]), float(x[j]),
+                                float(y[j]), camera or self.parts[part_i[j]].db.camera) for j in keep]
 
     def _match_part(self, part, pyr, thr):
         """Candidates of one part scoring >= `thr`: (template, score, bbox corner x, corner y)."""
@@ -227,13 +315,13 @@ class Detector:
         return t, gx * T, gy * T, sums[t, gy, gx].astype(np.int32)
 
     @staticmethod
-    def _detection(part, ti, score, corner_x, corner_y, camera):
+    def _detection(part, ti, score, z, corner_x, corner_y, camera):
         db = part.db
         u = corner_x + part.offset_px[ti, 0]
         v = corner_y + part.offset_px[ti, 1]
         R, tvec = coarse_pose(db.R_cam_obj[ti], db.model_centre, db.distance_m[ti], u, v, camera, db.camera)
         bbox = np.array([corner_x, corner_y, db.bbox[ti, 2], db.bbox[ti, 3]], float)
-        return Detection(db.name, ti, score, bbox, R, tvec, np.array([u, v]))
+        return Detection(db.name, ti, score, bbox, R, tvec, np.array([u, v]), z)
 
 
 def box_iou(a, b):

@@ -1,6 +1,12 @@
 """Readers and writers of the files other tools rely on (../shared/CONVENTIONS.md).
 
-Detection JSON (format 1) here; the measurement and estimate JSONL of the estimation stage beside it.
+Detection JSON here; the measurement and estimate JSONL of the estimation stage beside it.
+
+Detection JSON format 2 is CONVENTIONS.md's format 1 with one change: every detection also carries
+``"significance"`` (standard deviations above chance, :func:`tmpl.detect.significance`; null where
+not computed), and detections are sorted by it, best first, unless the detector was asked to rank
+by score (``DetectParams(rank="score")``, ``tmpl detect --rank score``), which writes format 1
+exactly: sorted by score, no ``significance``.
 """
 
 from __future__ import annotations
@@ -14,10 +20,10 @@ from .atomic import atomic_output
 
 __all__ = ["DETECTION_FORMAT", "detections_record", "write_json_atomic"]
 
-DETECTION_FORMAT = 1
+DETECTION_FORMAT = 2
 
 
-def detections_record(image_name, image_shape, camera, detections, time_ms):
+def detections_record(image_name, image_shape, camera, detections, time_ms, rank="significance"):
     """The detection JSON object for one image.
 
     Parameters
@@ -28,11 +34,18 @@ def detections_record(image_name, image_shape, camera, detections, time_ms):
     camera : tmpl.camera.Camera
         The camera the poses are expressed in.
     detections : list of tmpl.detect.Detection
+        In the detector's order.
     time_ms : float
+    rank : {'significance', 'score'}
+        How the detector ranked them: format 2, or format 1 (without ``significance``).
     """
-    return {"format": DETECTION_FORMAT, "image": str(image_name), "width": int(image_shape[1]),
-            "height": int(image_shape[0]), "K": np.asarray(camera.K).tolist(), "time_ms": round(float(time_ms), 2),
-            "detections": [d.to_dict() for d in detections]}
+    dets = [d.to_dict() for d in detections]
+    if rank == "score":
+        for d in dets:
+            d.pop("significance", None)
+    return {"format": DETECTION_FORMAT if rank == "significance" else 1, "image": str(image_name),
+            "width": int(image_shape[1]), "height": int(image_shape[0]), "K": np.asarray(camera.K).tolist(),
+            "time_ms": round(float(time_ms), 2), "detections": dets}
 
 
 def write_json_atomic(obj, path):

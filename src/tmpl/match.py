@@ -28,7 +28,7 @@ from numba import njit, prange
 from .features import FeatureParams, quantized_orientations, spread
 
 __all__ = ["MatchParams", "LUT", "MAX_SIMILARITY", "ImagePyramid", "PreparedLevel", "prepare_level",
-           "response_maps", "linearize", "coarse_scores", "best_per_position", "refine", "similarity_bruteforce"]
+           "response_maps", "background_stats", "linearize", "coarse_scores", "best_per_position", "refine", "similarity_bruteforce"]
 
 MAX_SIMILARITY = 4
 # Similarity of a template orientation with an image orientation, by circular bin distance 0..4:
@@ -95,6 +95,46 @@ def response_maps(spread_bits):
     return out
 
 
+@njit(cache=True, boundscheck=False)
+def _map_moments(maps, h, w, step):
+    s1 = np.zeros(8)
+    s2 = np.zeros(8)
+    n = 0
+    for y in range(0, h, step):
+        for x in range(0, w, step):
+            n += 1
+            for o in range(8):
+                v = maps[o, y, x]
+                s1[o] += v
+                s2[o] += v * v
+    return s1, s2, n
+
+
+def background_stats(maps, h, w, step=2):
+    """Per orientation, the mean and variance of the response over the image.
+
+    What one template feature of orientation o scores at a random place of this image: the null
+    model against which a match's significance is measured (:func:`tmpl.detect.significance`).
+
+    Parameters
+    ----------
+    maps : ndarray, shape (8, H, W), uint8
+        Response maps (0..MAX_SIMILARITY).
+    h, w : int
+        The image part of the (padded) maps.
+    step : int
+        Sample every `step`-th row and column.
+
+    Returns
+    -------
+    mean, var : ndarray, shape (8,)
+        In similarity units (0..MAX_SIMILARITY).
+    """
+    s1, s2, n = _map_moments(maps, h, w, step)
+    mean = s1 / max(n, 1)
+    return mean, np.maximum(s2 / max(n, 1) - mean * mean, 0.0)
+
+
 def linearize(maps, T):
     """Linearized memories of response maps (Hinterstoisser Sec. 4.2).
 
@@ -117,6 +157,15 @@ def linearize(maps, T):
 
 class ImagePyramid:
     """Spread response maps of one image at every level, computed once and shared by all parts.
+
+    Attributes
+    ----------
+    maps : list of ndarray, shape (8, H_l, W_l), uint8
+    lin : list
+        Linearized memories of the coarsest level (None at the others).
+    shape : list of (h, w)
+    background : (ndarray, ndarray), shape (8,) each
+        Mean and variance of each response map at level 0 over the image (see `background_stats`).
 
     Parameters
     ----------
@@ -146,6 +195,8 @@ class ImagePyramid:
             maps = response_maps(spread(padded, T))
             self.maps.append(maps)
             self.shape.append((h, w))
+            if level == 0:
+                self.background = background_stats(maps, h, w)
             self.lin.append(linearize(maps, T) if level == levels - 1 else None)
 
 
