@@ -79,3 +79,4 @@ def test_check_rigid_messages():
     nan[1, 3] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         F.check_rigid(nan)
+

@@ -7,14 +7,13 @@ here imports the rest of tmpl except the error type.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, read_json
 
 __all__ = ["Camera", "DEFAULT_CAMERA", "load_camera", "T_cv_gl", "gl_pose_from_cv"]
 
@@ -106,16 +105,14 @@ def load_camera(path):
         If the file is missing, not JSON, or lacks a field.
     """
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: camera file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(f"{path}: not a readable JSON camera file ({e})") from None
+    data = read_json(path, "camera file")
     if not isinstance(data, dict):
         raise InputError(f"{path}: expected a JSON object with fields {', '.join(_FIELDS)}")
     if "cam_K" in data and "fx" not in data:
-        K = np.asarray(data["cam_K"], dtype=float).reshape(3, 3)
+        try:
+            K = np.asarray(data["cam_K"], dtype=float).reshape(3, 3)
+        except (TypeError, ValueError) as e:
+            raise InputError(f"{path}: cam_K must be 9 numbers ({e})") from None
         data = dict(data, fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2])
     missing = [f for f in _FIELDS if f not in data]
     if missing:

@@ -202,18 +202,15 @@ def fuse(
 
 
 def _read_truth(path):
-    import json
-
     import numpy as np
 
+    from .errors import read_json
     from .frames import check_rigid
 
+    data = read_json(path, "truth file")
     try:
-        T = np.asarray(json.loads(Path(path).read_text()), dtype=float)
-        return check_rigid(T, f"{path}", 1e-4)
-    except FileNotFoundError:
-        raise InputError(f"{path}: truth file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, TypeError, ValueError) as e:
+        return check_rigid(np.asarray(data, dtype=float), f"{path}", 1e-4)
+    except (TypeError, ValueError) as e:
         raise InputError(f"{path}: expected a JSON 4x4 rigid transform T_base_obj ({e})") from None
 
 

@@ -6,14 +6,12 @@ the file and the field.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, read_json
 from .frames import check_rigid
 
 __all__ = ["CameraSpec", "Workspace", "load_workspace", "workspace_from_dict", "WORKSPACE_FORMAT"]
@@ -168,11 +166,4 @@ def workspace_from_dict(data, source="workspace"):
 
 def load_workspace(path):
     """Read and validate a workspace JSON file."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: workspace file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(f"{path}: not a readable JSON workspace ({e})") from None
-    return workspace_from_dict(data, str(path))
+    return workspace_from_dict(read_json(path, "workspace file"), str(path))
