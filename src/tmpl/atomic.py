@@ -1,7 +1,9 @@
 """Atomic file output: write to a temporary file beside the target, rename into place when done.
 
 An interrupted or failed write never leaves a half-written file, and never clobbers the previous
-one.  Every file tmpl writes goes through :func:`atomic_output`.
+one.  Every file tmpl writes goes through :func:`atomic_output`.  The file gets the permissions a
+plainly created one would (0666 less the umask), not the owner-only 0600 of a temporary file: a
+database trained by one user is read by the cell's detection service running as another.
 """
 
 from __future__ import annotations
@@ -40,6 +42,14 @@ def atomic_output(path, suffix=""):
         raise InputError(f"{path}: cannot write output ({e.strerror or e})") from None
     try:
         yield Path(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
+
+
+def _umask():
+    """The process umask (read by setting and restoring it: there is no getter)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
