@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..frames import invert_T, q_from_R_s, qmul_s, quat_to_matrix
+from ..frames import q_from_R_s, qmul_s, quat_to_matrix
 from .kalman import KalmanFilter, block_diag3, mahalanobis3_s, symmetrize
 from .quat_ukf import QuatUKF
 
@@ -278,8 +278,11 @@ class HandEstimator:
         if step.T_base_hand is None:
             raise ValueError(f"step {step.k}: T_base_hand is required with an eye-in-hand camera")
         if self.T_base_hand_prev is not None:
-            u = invert_T(step.T_base_hand) @ self.T_base_hand_prev
-            self.filter.predict(u[:3, :3], u[:3, 3], self.Q_t, self.Q_v)
+            # u = inv(T_k) @ T_{k-1}: R_u = R_k^T R_{k-1}, t_u = R_k^T (t_{k-1} - t_k)
+            Rk_T = step.T_base_hand[:3, :3].T
+            R_u = Rk_T @ self.T_base_hand_prev[:3, :3]
+            t_u = Rk_T @ (self.T_base_hand_prev[:3, 3] - step.T_base_hand[:3, 3])
+            self.filter.predict(R_u, t_u, self.Q_t, self.Q_v)
         self.T_base_hand_prev = step.T_base_hand
         self.filter.update([_measurement(d, self.frame, self.ws, self.params)
                             for d in _best_per_camera(step.detections, self.names, self.obj)])
