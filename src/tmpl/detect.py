@@ -245,7 +245,8 @@ class Detector:
         Returns
         -------
         detections : list of Detection
-            Best first, after non-maximum suppression across positions, templates and parts.
+            Best first (by significance, or by score with ``params.rank == "score"``), after
+            non-maximum suppression across positions, templates and parts.
         """
         img = as_rgb(image)
         thr = self.params.threshold if threshold is None else float(threshold)
