@@ -1,4 +1,5 @@
-"""Draw detections on an image: box, the model's projected outline at its pose, axes, score."""
+"""Draw detections on an image: box, the model's projected outline at its pose, axes, score and
+significance ("z")."""
 
 from __future__ import annotations
 
@@ -61,6 +62,6 @@ def draw_detections(image, detections, camera, models):
             a = camera.project(axes).round().astype(int)
             for k, c in enumerate([(255, 0, 0), (0, 255, 0), (0, 0, 255)]):
                 cv2.line(out, tuple(map(int, a[0])), tuple(map(int, a[k + 1])), c, 2)
-        cv2.putText(out, f"{d.object} {d.score:.0f}", (x, max(12, y - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                    col, 1, cv2.LINE_AA)
+        label = f"{d.object} {d.score:.0f}" + (f" z{d.significance:.0f}" if np.isfinite(d.significance) else "")
+        cv2.putText(out, label, (x, max(12, y - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, col, 1, cv2.LINE_AA)
     return out
