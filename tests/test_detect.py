@@ -252,3 +252,30 @@ def test_significance_is_calibrated_on_clutter(bracket_db, renderer):
     best = det.detect(scene)[0]
     assert best.template_id == 300 and best.significance > 10
     assert all(d.significance < best.significance for d in det.detect(img))
+
+
+def test_warm_up_leaves_nothing_to_compile_for_the_first_frame(bracket_db, renderer, tmp_path):
+    """`Detector.warm_up` runs every numba kernel of detection, so the first real frame's time_ms
+    is detection only (in a fresh process: a blank warm-up image once left the refinement kernel
+    to compile inside the first timed frame, 1.3 s)."""
+    import subprocess
+    import sys
+
+    T = make_T(bracket_db.R_cam_obj[300], bracket_db.t_cam_obj[300])
+    png = tmp_path / "scene.png"
+    cv2.imwrite(str(png), renderer.render(T, DEFAULT_CAMERA).colour[..., ::-1])
+    code = f"""
+import cv2, numba, tmpl.match, tmpl.features
+from tmpl.detect import Detector
+def compiled():
+    return sum(len(f.signatures) for m in (tmpl.match, tmpl.features) for f in vars(m).values()
+               if isinstance(f, numba.core.registry.CPUDispatcher))
+det = Detector([{str(bracket_db.path)!r}]).warm_up()
+before = compiled()
+found = det.detect(cv2.imread({str(png)!r})[..., ::-1].copy())
+print(before, compiled(), found[0].template_id)
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    before, after, tid = map(int, res.stdout.split())
+    assert before > 0 and after == before and tid == 300

@@ -219,9 +219,11 @@ class Detector:
             raise InputError("detect: no database given")
 
     def warm_up(self):
-        """Load (or compile) the numba kernels now, on a small blank image, so that the first real
-        frame is timed and served like every later one."""
-        self.detect(np.zeros((64, 64, 3), np.uint8))
+        """Load (or compile) the numba kernels now, so that the first real frame is timed and served
+        like every later one: a small noise image at threshold 0, where every template is a
+        candidate, runs every stage (a blank image would stop before the refinement)."""
+        noise = np.random.default_rng(0).integers(0, 256, (96, 96, 3), dtype=np.uint8)
+        self.detect(noise, threshold=0.0, top_k=1)
         return self
 
     @property
