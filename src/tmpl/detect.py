@@ -67,6 +67,7 @@ class DetectParams:
 
     @property
     def cell_px(self):
+        """The evidence cell size in use (level-0 pixels)."""
         return self.evidence_cell_px or 2 * self.match.T_at(0)
 
 
