@@ -310,10 +310,13 @@ def test_gate_distance_equals_hand_computed_mahalanobis(rng):
 
 
 def test_closed_form_cholesky_matches_numpy(rng):
-    from tmpl.estimation.quat_ukf import _chol3
+    from tmpl.estimation.kalman import chol3_s
+
+    def chol3(A):
+        return np.array(chol3_s(A.ravel().tolist())).reshape(3, 3)
 
     for _ in range(50):
         A = random_spd(rng, 3, rng.uniform(1e-4, 1.0))
-        np.testing.assert_allclose(_chol3(A), np.linalg.cholesky(A), rtol=1e-10, atol=1e-15)
+        np.testing.assert_allclose(chol3(A), np.linalg.cholesky(A), rtol=1e-10, atol=1e-15)
     with pytest.raises(np.linalg.LinAlgError):
-        _chol3(-np.eye(3))
+        chol3(-np.eye(3))

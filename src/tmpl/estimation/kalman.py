@@ -104,11 +104,6 @@ class KalmanFilter:
         """Innovation ``y = z - H x`` and its covariance ``S = H P H^T + R``."""
         return z - H @ self.x, H @ self.P @ H.T + R
 
-    def mahalanobis2(self, z, H, R):
-        """Squared Mahalanobis distance ``y^T S^-1 y`` of a measurement (for gating)."""
-        y, S = self.innovation(z, H, R)
-        return float(y @ np.linalg.solve(S, y))
-
     def update(self, z, H, R):
         """Measurement update (eq. 13-15).
 

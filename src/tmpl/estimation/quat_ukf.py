@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..frames import qcanon_s, qconj_s, qexp_s, qlog_s, qmul_s, quat_canonical, quat_conj, quat_mul, quat_to_rotvec, R_from_q_s
+from ..frames import qcanon_s, qconj_s, qexp_s, qlog_s, qmul_s, quat_canonical, R_from_q_s
 from .kalman import block_diag3, chol3_s, symmetrize, tile3
 
 __all__ = ["QuatUKF", "sigma_points", "intrinsic_mean", "left_error", "MAX_STD_RAD"]
@@ -35,7 +35,7 @@ rotation-vector chart (|s| = sqrt(n + kappa) * std < pi)."""
 
 def left_error(qs, q_ref):
     """Rotation vectors ``log(q_i * q_ref^-1)``, shape (N, 4) -> (N, 3)."""
-    return quat_to_rotvec(quat_mul(qs, quat_conj(q_ref)))
+    return np.array(_errors(np.asarray(qs, float).tolist(), np.asarray(q_ref, float).tolist())).reshape(-1, 3)
 
 
 def _weights(kappa, n=3):
@@ -122,11 +122,6 @@ def intrinsic_mean(qs, W, q0=None, tol=1e-12, max_iter=30):
     q, E = _mean(qs, np.asarray(W, float).tolist(), qs[0] if q0 is None else np.asarray(q0, float).tolist(),
                  tol, max_iter)
     return np.array(q), np.array(E).reshape(-1, 3)
-
-
-def _chol3(A):
-    """Lower Cholesky factor of a symmetric positive definite 3x3 matrix (closed form)."""
-    return np.array(chol3_s(np.asarray(A, float).ravel().tolist())).reshape(3, 3)
 
 
 def _spd3(P):
@@ -232,11 +227,6 @@ class QuatUKF:
         zs = zs.tolist() if isinstance(zs, np.ndarray) else zs
         nu = np.array(_errors(zs, zhat)).ravel()
         return nu, symmetrize(S), (Pxz if m == 1 else tile3(Pxz, 1, m))  # eq. 29
-
-    def mahalanobis2(self, z, R):
-        """Squared Mahalanobis distance of one measured quaternion (3 dof), for gating."""
-        nu, S, _ = self.innovation(np.asarray(z)[None], np.asarray(R)[None])
-        return float(nu @ np.linalg.solve(S, nu))
 
     def update(self, zs, Rs):
         """Measurement update with m stacked quaternion measurements (eq. 30-31)."""
