@@ -4,18 +4,26 @@ An interrupted or failed write never leaves a half-written file, and never clobb
 one.  Every file tmpl writes goes through :func:`atomic_output`.  The file gets the permissions a
 plainly created one would (0666 less the umask), not the owner-only 0600 of a temporary file: a
 database trained by one user is read by the cell's detection service running as another.
+
+A temporary file is named ``<name>.tmp-<host>-<pid>-<random>``: the writer's host and process id.
+SIGINT and SIGTERM delete it on the way out (:mod:`tmpl.interrupt`); a writer killed with SIGKILL
+cannot, so the next write to the same target deletes the temporary files of this host whose process
+no longer exists (live writers' files, and other hosts', are left alone).
 """
 
 from __future__ import annotations
 
 import os
+import re
+import socket
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
+from . import interrupt
 from .errors import InputError
 
-__all__ = ["atomic_output"]
+__all__ = ["atomic_output", "replace_all", "temp_prefix", "remove_stale_temporaries"]
 
 
 @contextmanager
@@ -34,18 +42,96 @@ def atomic_output(path, suffix=""):
         When the folder cannot be created or written.
     """
     path = Path(path)
+    tmp = None
+    try:
+        with interrupt.deferred():  # the temporary file exists only once `finally` will delete it
+            tmp = _create_temporary(path, suffix)
+        yield tmp
+        replace_all([(tmp, path)])
+    finally:
+        if tmp is not None:
+            with interrupt.deferred():
+                tmp.unlink(missing_ok=True)
+
+
+def replace_all(pairs):
+    """Rename each finished temporary file onto its target: the commit of a run's outputs.
+
+    A SIGINT/SIGTERM that came before renames nothing (it is raised here); one that comes during
+    the renames waits for them, and after them the run has succeeded
+    (:func:`tmpl.interrupt.mark_committed`).
+
+    Parameters
+    ----------
+    pairs : list of (path-like, path-like)
+        ``(temporary, target)``; each temporary file gets the permissions of a plainly created one.
+    """
+    mode = 0o666 & ~_umask()
+    with interrupt.deferred(check_first=True):
+        for tmp, path in pairs:
+            os.chmod(tmp, mode)
+            os.replace(tmp, path)
+        interrupt.mark_committed()
+
+
+def temp_prefix(path):
+    """``<name>.tmp-<host>-<pid>-``: the prefix of this process's temporary files for `path`."""
+    return f"{Path(path).name}.tmp-{_host()}-{os.getpid()}-"
+
+
+def remove_stale_temporaries(path):
+    """Delete the temporary files for `path` left by writers of this host that no longer run.
+
+    Returns
+    -------
+    list of Path
+        The files deleted.
+    """
+    path = Path(path)
+    stem = f"{path.name}.tmp-{_host()}-"
+    pid_re = re.compile(r"(\d+)-")
+    removed = []
+    try:
+        names = [n for n in os.listdir(path.parent) if n.startswith(stem)]
+    except OSError:
+        return removed
+    for name in names:
+        m = pid_re.match(name, len(stem))
+        if m and not _running(int(m.group(1))):
+            try:
+                (path.parent / name).unlink()
+                removed.append(path.parent / name)
+            except OSError:
+                pass
+    return removed
+
+
+def _create_temporary(path, suffix):
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".tmp-", suffix=suffix, dir=path.parent)
+        remove_stale_temporaries(path)
+        fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path), suffix=suffix, dir=path.parent)
         os.close(fd)
     except OSError as e:
         raise InputError(f"{path}: cannot write output ({e.strerror or e})") from None
+    return Path(tmp)
+
+
+def _running(pid):
+    if pid == os.getpid():
+        return True
     try:
-        yield Path(tmp)
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def _host():
+    """This host's name, reduced to letters, digits and dots (no '-': it separates the fields)."""
+    return re.sub(r"[^A-Za-z0-9.]", "_", socket.gethostname()) or "host"
 
 
 def _umask():

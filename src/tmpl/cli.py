@@ -262,13 +262,28 @@ def _parse_floats(text, name):
 
 
 def main():
-    """Console-script entry point."""
+    """Console-script entry point.
+
+    SIGINT and SIGTERM end a run with one line (``tmpl: interrupted``) and status 130 or 143, its
+    temporary files deleted and its workers stopped -- unless they come after the run's outputs
+    were put in place: the run has then succeeded (see `tmpl.interrupt`).
+    """
+    from . import interrupt
+
+    interrupt.install()
     warnings.showwarning = _warn_line
     try:
-        app()
-    except KeyboardInterrupt:
-        typer.echo("tmpl: interrupted", err=True)
-        sys.exit(130)
+        try:
+            app()
+        except SystemExit as e:
+            if e.code in (0, None):
+                interrupt.check()  # an interrupt swallowed by a dependency: the run did not finish as asked
+            raise
+    except interrupt.Interrupted as e:
+        typer.echo(e.message, err=True)
+        sys.exit(e.exit_status)
+    finally:
+        interrupt.settle()
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np
-from numba import njit, prange
+from ._numba import njit, prange
 
 __all__ = ["FeatureParams", "quantized_orientations", "extract_features", "spread", "N_BINS"]
 

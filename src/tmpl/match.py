@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from numba import njit, prange
+from ._numba import njit, prange
 
 from .features import FeatureParams, quantized_orientations, spread
 

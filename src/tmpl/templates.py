@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
+from . import __version__, interrupt
 from .atomic import atomic_output
 from .camera import Camera
 from .errors import InputError
@@ -108,7 +108,7 @@ def save_db(db, path):
     import h5py
 
     path = Path(path)
-    with atomic_output(path) as tmp:
+    with atomic_output(path) as tmp, interrupt.deferred():  # h5py's clean-up is not to be cut short
         with h5py.File(tmp, "w") as f:
             _write(f, db)
     return path

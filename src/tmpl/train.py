@@ -12,12 +12,14 @@ import math
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 
+from . import interrupt
 from .cad import load_part
 from .camera import DEFAULT_CAMERA, Camera
 from .errors import InputError
@@ -184,12 +186,13 @@ def render_and_extract(renderer, T_cam_obj, camera, window, params):
 _W = {}
 
 
-def _init_worker(mesh, camera, params):
+def _init_worker(mesh, camera, params, parent_pid=None):
+    if parent_pid is not None:
+        interrupt.tie_to_parent(parent_pid)
     import cv2
 
+    from ._numba import numba
     from .render import Renderer
-
-    import numba
 
     cv2.setNumThreads(1)  # parallelism comes from the worker processes, not threads within them
     numba.set_num_threads(1)
@@ -221,10 +224,28 @@ def _run_pool(fn, part, config, chunks, workers, on_result):
         finally:
             _W.pop("renderer").close()
         return
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker,
-                             initargs=(part.mesh, config.camera, config.features)) as ex:
-        for out in ex.map(fn, chunks):
+    ex = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker,
+                             initargs=(part.mesh, config.camera, config.features, os.getpid()))
+    try:
+        with interrupt.blocked():  # the workers start with SIGINT/SIGTERM blocked, until tied to us
+            results = ex.map(fn, chunks)
+        for out in results:
             on_result(out)
+    except BrokenProcessPool:
+        interrupt.check()  # a SIGTERM sent to the whole group killed the workers too
+        raise
+    except BaseException:
+        with interrupt.deferred():
+            _kill_workers(ex)  # stateless: no reason to wait for the views they are rendering
+        raise
+    finally:
+        with interrupt.deferred():  # a second Ctrl-C must not cut the shutdown short
+            ex.shutdown(wait=True, cancel_futures=True)
+
+
+def _kill_workers(ex):
+    for p in list((getattr(ex, "_processes", None) or {}).values()):  # CPython's pool keeps them there
+        p.kill()
 
 
 def _prepare(model_path, config):
@@ -291,6 +312,7 @@ def train(model_path, config=TrainConfig(), output=None, workers=None, progress=
     if output is not None:
         _check_writable(Path(output))
     part, views, centre, distances, chunks = _prepare(model_path, config)
+    interrupt.check()  # a Ctrl-C swallowed by a dependency's import-time `except BaseException`
     spacing = float(np.degrees(np.median(angular_spacing(views.viewpoints))))
     log(f"{part.name}: {len(part.mesh.faces)} faces, diameter {part.diameter * 1000:.1f} mm; "
         f"{len(views.viewpoints)} viewpoints ({spacing:.1f} deg apart) x {len(distances)} distances "
@@ -302,6 +324,7 @@ def train(model_path, config=TrainConfig(), output=None, workers=None, progress=
     bar = tqdm(total=len(views), unit="view", disable=not progress, leave=False)
 
     def collect(out):
+        interrupt.check()
         results.extend(out)
         bar.update(len(out))
 
@@ -321,11 +344,13 @@ def _check_writable(path):
     """Fail before any rendering when `path` cannot be written (probes with a temporary file)."""
     import tempfile
 
+    from .atomic import temp_prefix
+
     if path.is_dir():
         raise InputError(f"{path}: output is a directory")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(prefix=path.name + ".tmp-", dir=path.parent):
+        with tempfile.NamedTemporaryFile(prefix=temp_prefix(path), dir=path.parent):
             pass
     except OSError as e:
         raise InputError(f"{path}: cannot write output ({e.strerror or e})") from None
