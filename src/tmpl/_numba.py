@@ -28,13 +28,17 @@ def _writable_dir(path):
         return False
 
 
-def _user_cache():
-    base = os.environ.get("XDG_CACHE_HOME")
+def _user_cache(environ):
+    """numba's user-wide cache folder (``$XDG_CACHE_HOME/numba`` or ``~/.cache/numba``)."""
+    base = environ.get("XDG_CACHE_HOME")
     if not base:
-        try:
-            base = Path.home() / ".cache"
-        except RuntimeError:  # no HOME and no passwd entry
-            return None
+        home = environ.get("HOME")
+        if not home:
+            try:
+                home = Path.home()
+            except RuntimeError:  # no HOME and no passwd entry
+                return None
+        base = Path(home) / ".cache"
     return Path(base) / "numba"
 
 
@@ -60,7 +64,7 @@ def choose_cache_dir(source_dir=Path(__file__).parent, environ=os.environ):
     source_dir : Path
         The folder of the modules with cached kernels (numba tries its ``__pycache__`` first).
     environ : mapping
-        Read for ``NUMBA_CACHE_DIR``.
+        Read for ``NUMBA_CACHE_DIR``, ``XDG_CACHE_HOME`` and ``HOME``.
 
     Returns
     -------
@@ -71,7 +75,7 @@ def choose_cache_dir(source_dir=Path(__file__).parent, environ=os.environ):
         return None
     if _writable_dir(source_dir / "__pycache__"):
         return None
-    user = _user_cache()
+    user = _user_cache(environ)
     if user is not None and _writable_dir(user):
         return None
     private = _private_temp_dir()

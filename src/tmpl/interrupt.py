@@ -28,7 +28,7 @@ import sys
 import threading
 from contextlib import contextmanager
 
-__all__ = ["Interrupted", "install", "check", "deferred", "mark_committed", "settle", "blocked", "tie_to_parent"]
+__all__ = ["Interrupted", "install", "uninstall", "check", "deferred", "mark_committed", "settle", "blocked", "tie_to_parent"]
 
 _SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -80,6 +80,13 @@ def install():
         _S.installed, _S.pending, _S.raised, _S.depth, _S.committed = True, None, False, 0, False
     for s in _SIGNALS:
         signal.signal(s, _handler)
+
+
+def uninstall():
+    """Give SIGINT and SIGTERM back their defaults and forget what was recorded."""
+    _S.installed, _S.pending, _S.raised, _S.depth, _S.committed = False, None, False, 0, False
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _handler(signum, frame):

@@ -186,9 +186,7 @@ def render_and_extract(renderer, T_cam_obj, camera, window, params):
 _W = {}
 
 
-def _init_worker(mesh, camera, params, parent_pid=None):
-    if parent_pid is not None:
-        interrupt.tie_to_parent(parent_pid)
+def _init_worker(mesh, camera, params):
     import cv2
 
     from ._numba import numba
@@ -200,6 +198,15 @@ def _init_worker(mesh, camera, params, parent_pid=None):
     _W["renderer"] = Renderer(mesh)
     _W["camera"] = camera
     _W["params"] = params
+
+
+def _init_spawned_worker(parent_pid, payload):
+    """A pool worker's start: tie it to its parent before the slow imports that unpickling the part
+    and its parameters brings (trimesh, OpenCV, numba), then set up as `_init_worker`."""
+    interrupt.tie_to_parent(parent_pid)
+    import pickle
+
+    _init_worker(*pickle.loads(payload))
 
 
 def _work(chunk):
@@ -224,8 +231,11 @@ def _run_pool(fn, part, config, chunks, workers, on_result):
         finally:
             _W.pop("renderer").close()
         return
-    ex = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker,
-                             initargs=(part.mesh, config.camera, config.features, os.getpid()))
+    import pickle
+
+    payload = pickle.dumps((part.mesh, config.camera, config.features))
+    ex = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_spawned_worker,
+                             initargs=(os.getpid(), payload))
     try:
         with interrupt.blocked():  # the workers start with SIGINT/SIGTERM blocked, until tied to us
             results = ex.map(fn, chunks)
