@@ -17,7 +17,8 @@ from ..frames import exp_so3, invert_T, make_T
 from ..viewsphere import look_at_pose
 from ..workspace import workspace_from_dict
 
-__all__ = ["default_workspace", "simulate_approach", "Simulation", "camera_looking_at", "steps_to_records"]
+__all__ = ["default_workspace", "simulate_approach", "Simulation", "camera_looking_at", "steps_to_records",
+           "noisy_measurement"]
 
 
 def camera_looking_at(position, target, up=(0.0, 0.0, 1.0)):
@@ -53,6 +54,16 @@ class Simulation:
 
     steps: list
     truth: np.ndarray  # (K, 4, 4) T_base_obj per step
+
+
+def noisy_measurement(workspace, spec, T_base_hand, T_base_obj, rng):
+    """What camera `spec` measures of the part at `T_base_obj`: ``(R_cam_obj (3, 3), t_cam_obj (3,))``
+    with the workspace's noise model (per camera axis, scaled with depth, left rotation noise)."""
+    T_base_cam = T_base_hand if spec.mount == "eye_in_hand" else spec.T_base_cam
+    T_cam_obj = invert_T(T_base_cam) @ T_base_obj
+    scale = workspace.noise_scale(T_cam_obj[2, 3])
+    R = exp_so3(rng.normal(0, 1, 3) * spec.sigma_v * scale) @ T_cam_obj[:3, :3]
+    return R, T_cam_obj[:3, 3] + rng.normal(0, 1, 3) * spec.sigma_t * scale
 
 
 def simulate_approach(workspace, n_steps=200, rng=None, start_m=1.0, end_m=0.3, T_base_obj=None,
@@ -96,11 +107,7 @@ def simulate_approach(workspace, n_steps=200, rng=None, start_m=1.0, end_m=0.3, 
         for name, spec in workspace.cameras.items():
             if rng.random() < dropout_rate:
                 continue
-            T_base_cam = T_base_hand if spec.mount == "eye_in_hand" else spec.T_base_cam
-            T_cam_obj = invert_T(T_base_cam) @ T_obj
-            scale = workspace.noise_scale(T_cam_obj[2, 3])
-            R = exp_so3(rng.normal(0, 1, 3) * spec.sigma_v * scale) @ T_cam_obj[:3, :3]
-            t = T_cam_obj[:3, 3] + rng.normal(0, 1, 3) * spec.sigma_t * scale
+            R, t = noisy_measurement(workspace, spec, T_base_hand, T_obj, rng)
             if rng.random() < outlier_rate:
                 axis = rng.normal(size=3)
                 R = exp_so3(axis / np.linalg.norm(axis) * rng.uniform(0.5, np.pi)) @ R
