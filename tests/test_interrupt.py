@@ -264,3 +264,31 @@ def test_ctrl_c_swallowed_by_a_dependency_still_stops_training(handlers, part_st
         train_module.train(part_stl, small_config, tmp_path / "db.h5", workers=1)
     assert rendered == []  # stopped before rendering
     assert not (tmp_path / "db.h5").exists() and _temporaries(tmp_path) == []
+
+
+_SWALLOWING_LOAD = """
+import os, signal, sys, time
+import tmpl.train
+from tmpl.errors import InputError
+
+def load_part(path, units):  # as trimesh: the Ctrl-C lands in an import that catches BaseException ...
+    try:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+    except BaseException:
+        pass
+    raise {exc}  # ... and the half-imported module fails later
+
+tmpl.train.load_part = load_part
+from tmpl.cli import main
+sys.argv = ["tmpl", "train", sys.argv[1], "-o", sys.argv[2], "--workers", "1", "--no-progress"]
+main()
+"""
+
+
+@pytest.mark.parametrize("exc", ["TypeError('unsupported operand type(s) for |: ExceptionWrapper and NoneType')",
+                                 "InputError(f'{path}: cannot parse mesh (TypeError)')"], ids=["traceback", "input error"])
+def test_an_error_caused_by_a_swallowed_ctrl_c_is_reported_as_the_interrupt(part_stl, tmp_path, exc):
+    res = subprocess.run([sys.executable, "-c", _SWALLOWING_LOAD.format(exc=exc), str(part_stl), str(tmp_path / "db.h5")],
+                         env=ENV, capture_output=True, text=True)
+    assert (res.returncode, res.stderr) == (130, "tmpl: interrupted\n")

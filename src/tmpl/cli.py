@@ -14,6 +14,7 @@ from typing import List, Optional
 
 import typer
 
+from . import interrupt
 from .errors import InputError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -32,6 +33,7 @@ class Sphere(str, Enum):
 
 
 def _fail(msg):
+    interrupt.check()  # an error that an interrupt, swallowed by a dependency, caused: report the interrupt
     typer.echo(f"tmpl: error: {msg}", err=True)
     raise typer.Exit(2)
 
@@ -268,8 +270,6 @@ def main():
     temporary files deleted and its workers stopped -- unless they come after the run's outputs
     were put in place: the run has then succeeded (see `tmpl.interrupt`).
     """
-    from . import interrupt
-
     interrupt.install()
     warnings.showwarning = _warn_line
     try:
@@ -278,6 +278,9 @@ def main():
         except SystemExit as e:
             if e.code in (0, None):
                 interrupt.check()  # an interrupt swallowed by a dependency: the run did not finish as asked
+            raise
+        except Exception:
+            interrupt.check()  # e.g. trimesh half-imported after it swallowed a Ctrl-C: that Ctrl-C is the cause
             raise
     except interrupt.Interrupted as e:
         typer.echo(e.message, err=True)
