@@ -28,7 +28,8 @@ import sys
 import threading
 from contextlib import contextmanager
 
-__all__ = ["Interrupted", "install", "uninstall", "check", "deferred", "mark_committed", "settle", "blocked", "tie_to_parent"]
+__all__ = ["Interrupted", "install", "uninstall", "check", "deferred", "mark_committed", "settle", "blocked",
+           "tie_to_parent"]
 
 _SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -57,7 +58,8 @@ class Interrupted(BaseException):
     @property
     def message(self):
         """The CLI's one line."""
-        return "tmpl: interrupted" + ("" if self.signum == signal.SIGINT else f" by {signal.Signals(self.signum).name}")
+        by = "" if self.signum == signal.SIGINT else f" by {signal.Signals(self.signum).name}"
+        return "tmpl: interrupted" + by
 
 
 class _State:

@@ -301,7 +301,9 @@ def train(model_path, config=TrainConfig(), output=None, workers=None, progress=
         Processes rendering and extracting in parallel (default: the machine's cores).  The result
         is the same for any number of workers.  Workers are spawned (a fresh interpreter each, so
         no OpenGL state is shared): a script calling `train` with several workers needs the usual
-        ``if __name__ == "__main__":`` guard.
+        ``if __name__ == "__main__":`` guard.  They die with this process, even when it is killed
+        with SIGKILL (Linux), leave Ctrl-C to it, and are killed when an exception (an interrupt)
+        ends the run.
     progress : bool
         Show a tqdm progress bar over views (on stderr).
     log : callable, optional
