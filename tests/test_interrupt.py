@@ -25,28 +25,35 @@ TRAIN = ["--level", "0", "--distances", "0.3", "--inplane-range", "0", "--no-pro
 ENV = dict(os.environ, PYTHONPATH=str(__import__("pathlib").Path(__file__).resolve().parents[1] / "src"))
 
 
-def _alive(pid):
+def _stat(pid):
+    """(state, ppid, start time) of a process from /proc, or None when it is gone."""
     try:
         with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+            fields = f.read().rsplit(")", 1)[1].split()
     except OSError:
-        return False
+        return None
+    return fields[0], int(fields[1]), int(fields[19])
+
+
+def _alive(proc):
+    """Whether `proc` = (pid, start time) still runs (the start time tells a reused pid apart)."""
+    st = _stat(proc[0])
+    return st is not None and st[0] != "Z" and st[2] == proc[1]
 
 
 def _descendants(pid):
+    """Every descendant of `pid`, as (pid, start time)."""
     kids = {}
     for d in os.listdir("/proc"):
         if d.isdigit():
-            try:
-                with open(f"/proc/{d}/stat") as f:
-                    kids.setdefault(int(f.read().rsplit(")", 1)[1].split()[1]), []).append(int(d))
-            except OSError:
-                pass
+            st = _stat(d)
+            if st is not None:
+                kids.setdefault(st[1], []).append((int(d), st[2]))
     out, todo = [], [pid]
     while todo:
         for c in kids.get(todo.pop(), []):
             out.append(c)
-            todo.append(c)
+            todo.append(c[0])
     return out
 
 
@@ -83,9 +90,10 @@ def _signalled_run(part_stl, target, sig, delay_s, group, after_workers=False):
     try:
         out, err = p.communicate(timeout=60)  # hangs if a survivor holds the pipes
     except subprocess.TimeoutExpired:
-        for pid in [p.pid, *seen]:
-            if _alive(pid):
-                os.kill(pid, signal.SIGKILL)
+        p.kill()
+        for proc in seen:
+            if _alive(proc):
+                os.kill(proc[0], signal.SIGKILL)
         raise AssertionError(f"{signal.Signals(sig).name}: a process kept the pipes open for 60 s")
     return p.returncode, out, err, seen
 
@@ -96,7 +104,7 @@ def _no_survivors(pids, wait_s=3.0):
         time.sleep(0.05)
     left = [p for p in pids if _alive(p)]
     for p in left:
-        os.kill(p, signal.SIGKILL)
+        os.kill(p[0], signal.SIGKILL)
     return left
 
 
