@@ -20,7 +20,9 @@ __all__ = ["Part", "load_part", "UNITS", "SUPPORTED_SUFFIXES"]
 
 UNITS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 SUPPORTED_SUFFIXES = (".stl", ".ply", ".obj")
-_MIN_SIZE_M, _MAX_SIZE_M = 5e-3, 5.0
+_MIN_SIZE_M, _MAX_SIZE_M = 5e-3, 5.0  # outside: a warning
+_HARD_MIN_M, _HARD_MAX_M = 1e-4, 100.0  # outside: an error
+_MAX_COORD_M = 1e3
 
 
 @dataclass
@@ -117,6 +119,20 @@ def _looks_like_text(data):
     return True
 
 
+def _check_extent(path, verts, units):
+    """Refuse coordinates no part has: beyond 1 km from the origin, or a part larger than 100 m or
+    smaller than 0.1 mm (computed without squaring, so 1e200 does not overflow)."""
+    scale = UNITS[units]
+    far = float(np.abs(verts).max()) * scale
+    size = float((verts.max(0) - verts.min(0)).max()) * scale
+    if far > _MAX_COORD_M:
+        raise InputError(f"{path}: vertex coordinates reach {far:.3g} m in {units}, beyond the "
+                         f"{_MAX_COORD_M:g} m a part can be from its origin")
+    if not _HARD_MIN_M <= size <= _HARD_MAX_M:
+        raise InputError(f"{path}: part is {size:.3g} m across in {units}; tmpl trains parts of "
+                         f"{_HARD_MIN_M * 1000:g} mm to {_HARD_MAX_M:g} m (is --units right?)")
+
+
 def load_part(path, units="mm"):
     """Load a CAD part and convert it to metres.
 
@@ -135,7 +151,8 @@ def load_part(path, units="mm"):
     ------
     InputError
         Missing or unreadable file, unsupported suffix, empty or truncated STL, text that is not a
-        mesh, NaN/infinite vertices, no faces, or unknown units.
+        mesh, NaN/infinite vertices, no faces, unknown units, coordinates beyond 1 km, or a part
+        smaller than 0.1 mm or larger than 100 m.
 
     Warns
     -----
@@ -173,6 +190,7 @@ def load_part(path, units="mm"):
         raise InputError(f"{path}: {bad} vertex/vertices are NaN or infinite")
     if np.any(mesh.faces >= len(verts)) or np.any(mesh.faces < 0):
         raise InputError(f"{path}: faces index vertices that do not exist")
+    _check_extent(path, verts, units)
     mesh.apply_scale(UNITS[units])
     if mesh.area <= 0:
         raise InputError(f"{path}: mesh has zero surface area (degenerate faces only)")

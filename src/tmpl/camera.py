@@ -8,6 +8,7 @@ here imports the rest of tmpl except the error type.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -15,9 +16,12 @@ import numpy as np
 
 from .errors import InputError, read_json
 
-__all__ = ["Camera", "DEFAULT_CAMERA", "load_camera", "T_cv_gl", "gl_pose_from_cv"]
+__all__ = ["Camera", "DEFAULT_CAMERA", "load_camera", "camera_from_dict", "T_cv_gl", "gl_pose_from_cv"]
 
 _FIELDS = ("fx", "fy", "cx", "cy", "width", "height")
+MAX_SIDE_PX = 65535
+"""Largest image side a camera may have (pixels)."""
+MAX_FOCAL_PX = 1e6
 
 
 @dataclass(frozen=True)
@@ -43,10 +47,26 @@ class Camera:
 
     def __post_init__(self):
         vals = [self.fx, self.fy, self.cx, self.cy, self.width, self.height]
-        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals):
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in vals):
             raise InputError(f"camera: every field must be a finite number, got {vals}")
+        if not all(isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in (self.width, self.height)):
+            raise InputError(f"camera: width and height must be integers, got {self.width!r}, {self.height!r}")
         if self.fx <= 0 or self.fy <= 0 or self.width <= 0 or self.height <= 0:
             raise InputError(f"camera: fx, fy, width and height must be positive, got {vals}")
+
+    def check_image(self, shape, where="image"):
+        """Refuse an image whose size is not this camera's.
+
+        Parameters
+        ----------
+        shape : tuple
+            ``(H, W[, C])`` of the image.
+        where : str
+            Names the image and the camera in the message.
+        """
+        h, w = int(shape[0]), int(shape[1])
+        if (w, h) != (self.width, self.height):
+            raise InputError(f"{where}: image is {w}x{h} pixels but the camera is {self.width}x{self.height}")
 
     @property
     def K(self):
@@ -105,22 +125,45 @@ def load_camera(path):
         If the file is missing, not JSON, or lacks a field.
     """
     path = Path(path)
-    data = read_json(path, "camera file")
-    if not isinstance(data, dict):
-        raise InputError(f"{path}: expected a JSON object with fields {', '.join(_FIELDS)}")
+    return camera_from_dict(read_json(path, "camera file"), str(path))
+
+
+def camera_from_dict(data, where):
+    """Validate camera.json fields (or a ``cam_K`` record) and build the Camera.
+
+    Every field must be a JSON number (not a string, not ``true``), finite; fx, fy in
+    (0, 1e6] pixels; width and height integers in [1, 65535]; the principal point inside the image
+    (``-0.5 <= cx <= width - 0.5``, likewise cy); ``depth_scale``, where given, positive.
+
+    Parameters
+    ----------
+    data : object
+        The parsed JSON.
+    where : str
+        Names the source (a file, a field of another file) in messages.
+
+    Raises
+    ------
+    InputError
+    """
+    from .checks import finite_array, integer, mapping, number
+
+    data = mapping(data, where, f"a JSON object with fields {', '.join(_FIELDS)}")
     if "cam_K" in data and "fx" not in data:
-        try:
-            K = np.asarray(data["cam_K"], dtype=float).reshape(3, 3)
-        except (TypeError, ValueError) as e:
-            raise InputError(f"{path}: cam_K must be 9 numbers ({e})") from None
+        K = finite_array(data["cam_K"], (9,), f"{where}: cam_K (9 numbers)").reshape(3, 3)
+        if K[0, 1] != 0 or K[1, 0] != 0 or K[2].tolist() != [0.0, 0.0, 1.0]:
+            raise InputError(f"{where}: cam_K must be [fx, 0, cx, 0, fy, cy, 0, 0, 1], got {K.ravel().tolist()}")
         data = dict(data, fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2])
     missing = [f for f in _FIELDS if f not in data]
     if missing:
-        raise InputError(f"{path}: camera file lacks field(s) {', '.join(missing)}")
-    try:
-        return Camera(*(float(data[f]) for f in _FIELDS[:4]), int(data["width"]), int(data["height"]))
-    except (TypeError, ValueError) as e:
-        raise InputError(f"{path}: bad camera field ({e})") from None
+        raise InputError(f"{where}: camera lacks field(s) {', '.join(missing)}")
+    fx, fy = (number(data[f], f"{where}: {f}", 0.0, MAX_FOCAL_PX, lo_open=True) for f in ("fx", "fy"))
+    w, h = (integer(data[f], f"{where}: {f}", 1, MAX_SIDE_PX) for f in ("width", "height"))
+    cx = number(data["cx"], f"{where}: cx (principal point inside the {w}-pixel-wide image)", -0.5, w - 0.5)
+    cy = number(data["cy"], f"{where}: cy (principal point inside the {h}-pixel-high image)", -0.5, h - 0.5)
+    if "depth_scale" in data:
+        number(data["depth_scale"], f"{where}: depth_scale", 0.0, lo_open=True)
+    return Camera(fx, fy, cx, cy, w, h)
 
 
 def T_cv_gl():

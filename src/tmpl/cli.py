@@ -13,10 +13,52 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
+from typer.core import TyperGroup
 
 from .errors import InputError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+
+class OneLineErrors(TyperGroup):
+    """The command group, printing a bad option or argument as one line, as InputError is printed.
+
+    Click would print a usage box of five or six lines for ``--level abc`` or a missing argument;
+    here every :class:`click.UsageError` becomes ``tmpl: error: <command>: <message>`` on stderr and
+    exit status 2.  This class is the app's ``cls``, so it holds for the console script, ``python -m
+    tmpl.cli`` and ``typer.testing.CliRunner`` alike.
+    """
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        from typer._click import exceptions as cx
+
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except cx.NoArgsIsHelpError as e:
+            if not standalone_mode:
+                raise
+            e.show()  # `tmpl` alone: the help text, as before
+            sys.exit(e.exit_code)
+        except cx.UsageError as e:
+            if not standalone_mode:
+                raise
+            cmd = e.ctx.command_path.split(" ", 1)[1] + ": " if e.ctx and " " in e.ctx.command_path else ""
+            typer.echo(f"tmpl: error: {cmd}{' '.join(e.format_message().split())}", err=True)
+            sys.exit(2)
+        except cx.ClickException as e:
+            if not standalone_mode:
+                raise
+            typer.echo(f"tmpl: error: {' '.join(e.format_message().split())}", err=True)
+            sys.exit(e.exit_code)
+        except cx.Abort:
+            if not standalone_mode:
+                raise
+            typer.echo("Aborted!", err=True)
+            sys.exit(1)
+        if not standalone_mode:
+            return rv
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
+app = typer.Typer(cls=OneLineErrors, add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Find untextured parts from their CAD models and estimate their pose with several cameras.")
 
 
@@ -57,22 +99,26 @@ def train(
 ):
     """Render MODEL over a viewing sphere and store its LINE-2D templates in an HDF5 database."""
     from .camera import DEFAULT_CAMERA, load_camera
+    from .checks import integer, number
     from .features import FeatureParams
     from .train import TrainConfig, train as run_train
 
     try:
-        dist = _parse_floats(distances, "--distances") if distances else None
-        if features < 8:
-            raise InputError(f"--features: need at least 8 features per template, got {features}")
-        if level < 0 or level > 5:
-            raise InputError(f"--level: expected 0..5, got {level}")
+        dist = _parse_floats(distances, "--distances", 0.0, 1e3, lo_open=True) if distances else None
+        integer(features, "--features (features per template)", 8, 4096)
+        integer(level, "--level", 0, 5)
+        number(inplane_step, "--inplane-step (degrees)", 0.0, 360.0, lo_open=True)
+        number(inplane_range, "--inplane-range (degrees)", 0.0, 180.0)
+        if workers is not None:
+            integer(workers, "--workers", 1, 1024)
         cam = load_camera(camera) if camera else DEFAULT_CAMERA
         cfg = TrainConfig(level=level, sphere=sphere.value, distances=dist, inplane_step_deg=inplane_step,
                           inplane_range_deg=inplane_range, units=units.value, camera=cam,
                           features=FeatureParams(num_features=features),
                           min_features=min(16, features))
         out = output or Path("templates") / f"{model.stem}.h5"
-        res = run_train(model, cfg, out, workers=workers, progress=progress, log=typer.echo)
+        res = run_train(model, cfg, out, workers=workers, progress=progress, log=typer.echo,
+                        inputs={"camera file": camera})
     except InputError as e:
         _fail(str(e))
     dropped = f" ({res.n_dropped} views with too few features left out)" if res.n_dropped else ""
@@ -96,28 +142,32 @@ def detect(
     import json
 
     from .camera import load_camera
+    from .checks import integer, number
     from .detect import DetectParams, Detector, detect as run_detect
-    from .formats import detections_record, write_json_atomic
+    from .formats import detections_record, write_json
+    from .outputs import OutputPlan
 
     try:
-        if not 0.0 <= threshold <= 100.0:
-            raise InputError(f"--threshold: expected 0..100, got {threshold:g}")
-        if top < 1:
-            raise InputError(f"--top: expected at least 1, got {top}")
+        number(threshold, "--threshold", 0.0, 100.0)
+        integer(top, "--top", 1, 10000)
         if rank not in ("significance", "score"):
             raise InputError(f"--rank: expected 'significance' or 'score', got {rank!r}")
+        plan = OutputPlan({"image": image, "camera file": camera, "database": list(db)})
+        plan.add("--json", json_out).add("--overlay", overlay, kind="cv2-image").check()
         img = read_image(image)
         cam = load_camera(camera) if camera else None
-        detector = Detector(db, DetectParams(threshold=threshold, top_k=top, rank=rank)).warm_up()
-        dets, ms = run_detect(img, detector, cam)
+        if cam is not None:
+            cam.check_image(img.shape, f"{image} with --camera {camera}")
+        detector = Detector(db, DetectParams(threshold=threshold, top_k=top, rank=rank))
+        if cam is None:
+            _check_training_cameras(image, img.shape, detector)
+        dets, ms = run_detect(img, detector.warm_up(), cam)
         cam_used = cam or detector.parts[0].db.camera
         record = detections_record(image.name, img.shape, cam_used, dets, ms, rank)
-        if json_out:
-            write_json_atomic(record, json_out)
-        else:
+        plan.write({json_out: json_out and (lambda tmp: write_json(record, tmp)),
+                    overlay: overlay and (lambda tmp: write_overlay(tmp, img, dets, cam_used, detector))})
+        if not json_out:
             typer.echo(json.dumps(record, indent=1))
-        if overlay:
-            write_overlay(overlay, img, dets, cam_used, detector)
     except InputError as e:
         _fail(str(e))
     if json_out or overlay:
@@ -125,37 +175,32 @@ def detect(
 
 
 def read_image(path):
-    """Read a PNG/JPEG as RGB (or grey) uint8; InputError when it cannot be read."""
-    import cv2
+    """Read a PNG/JPEG as RGB (or grey) uint8; InputError when it cannot be read (see tmpl.images)."""
+    from .images import read_image as _read
 
-    from .detect import as_rgb
+    return _read(path)
 
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: image not found")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None or img.size == 0:
-        raise InputError(f"{path}: not a readable image (expected PNG or JPEG)")
-    if img.ndim == 3 and img.shape[2] >= 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
-    try:
-        return as_rgb(img)
-    except InputError as e:
-        raise InputError(f"{path}: {e}") from None
+
+def _check_training_cameras(image, shape, detector):
+    """Without --camera the poses use each database's training camera: it must fit the image."""
+    h, w = shape[:2]
+    for p in detector.parts:
+        c = p.db.camera
+        if (c.width, c.height) != (w, h):
+            raise InputError(f"{image}: image is {w}x{h} pixels but {p.db.path} was trained with a "
+                             f"{c.width}x{c.height} camera; give the test camera with --camera")
 
 
 def write_overlay(path, img, dets, camera, detector):
-    """Draw detections into a PNG (written atomically)."""
+    """Draw detections into an image file (the format from its suffix), directly: the caller stages it."""
     import cv2
 
-    from .atomic import atomic_output
     from .overlay import draw_detections
 
     models = {p.db.name: (p.db.model_surface, p.db.diameter) for p in detector.parts}
     out = draw_detections(img, dets, camera, models)
-    with atomic_output(path, suffix=".png") as tmp:
-        if not cv2.imwrite(str(tmp), cv2.cvtColor(out, cv2.COLOR_RGB2BGR)):
-            raise InputError(f"{path}: cannot write overlay image")
+    if not cv2.imwrite(str(path), cv2.cvtColor(out, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"cannot write an image to {path}")
 
 
 @app.command()
@@ -175,10 +220,16 @@ def fuse(
     from .estimation.estimators import EstimatorParams
     from .estimation.report import format_table_ii, plot_run, table_ii
     from .estimation.run import run_estimation
-    from .formats import estimate_record, read_measurements, write_jsonl_atomic
+    from .checks import number
+    from .formats import estimate_record, read_measurements, write_jsonl
+    from .outputs import OutputPlan
     from .workspace import load_workspace
 
     try:
+        number(gate, "--gate (chi-square, 0 disables gating)", 0.0, 1e6)
+        number(score_exponent, "--score-exponent", 0.0, 4.0)
+        plan = OutputPlan({"measurements file": measurements, "workspace file": workspace, "truth file": truth})
+        plan.add("-o", output).add("--plot", plot, kind="matplotlib").check()
         ws = load_workspace(workspace)
         steps = read_measurements(measurements, cameras=set(ws.cameras))
         if ws.hand:
@@ -189,7 +240,10 @@ def fuse(
         T_true = _read_truth(truth) if truth else None
         params = EstimatorParams(gate_chi2=gate if gate > 0 else float("inf"), score_exponent=score_exponent)
         est, base, hand = run_estimation(steps, ws, params, object_name)
-        write_jsonl_atomic([estimate_record(e.k, e.stamp, e.as_dict()) for e in est], output)
+        records = [estimate_record(e.k, e.stamp, e.as_dict()) for e in est]
+        T_plot = T_true if T_true is not None else np.full((4, 4), np.nan)
+        plan.write({output: lambda tmp: write_jsonl(records, tmp),
+                    plot: plot and (lambda tmp: plot_run(est, T_plot, tmp))})
     except InputError as e:
         _fail(str(e))
     n_rej = sum(f.filter.n_rejected for f in (base, hand) if f is not None)
@@ -197,21 +251,18 @@ def fuse(
     if T_true is not None:
         typer.echo(format_table_ii(table_ii(est, T_true)))
     if plot:
-        plot_run(est, T_true if T_true is not None else np.full((4, 4), np.nan), plot)
         typer.echo(f"wrote {plot}")
 
 
 def _read_truth(path):
-    import numpy as np
-
+    from .checks import rigid
     from .errors import read_json
-    from .frames import check_rigid
 
     data = read_json(path, "truth file")
     try:
-        return check_rigid(np.asarray(data, dtype=float), f"{path}", 1e-4)
-    except (TypeError, ValueError) as e:
-        raise InputError(f"{path}: expected a JSON 4x4 rigid transform T_base_obj ({e})") from None
+        return rigid(data, f"{path}", 1e-4)
+    except InputError as e:
+        raise InputError(f"{e} (expected a JSON 4x4 rigid transform T_base_obj)") from None
 
 
 @app.command()
@@ -251,14 +302,17 @@ def describe_db(d):
     return "\n".join(lines)
 
 
-def _parse_floats(text, name):
+def _parse_floats(text, name, lo, hi, lo_open=False):
+    """Comma-separated finite numbers in [lo, hi] (open at lo where asked)."""
+    from .checks import number
+
     try:
         vals = [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
         raise InputError(f"{name}: expected comma-separated numbers, got {text!r}") from None
     if not vals:
         raise InputError(f"{name}: no values given")
-    return tuple(vals)
+    return tuple(number(v, name, lo, hi, lo_open=lo_open) for v in vals)
 
 
 def main():

@@ -91,6 +91,8 @@ class Detection:
         Where the part's centre (the point its templates look at) was found.
     significance : float
         Standard deviations above chance (:func:`significance`); NaN where not computed.
+    camera : tmpl.camera.Camera or None
+        The camera the pose was computed with (the test camera, or this part's training camera).
     """
 
     object: str
@@ -101,14 +103,19 @@ class Detection:
     t_cam_obj: np.ndarray
     centre_px: np.ndarray
     significance: float = float("nan")
+    camera: object = None
 
     def to_dict(self):
-        """The detection record of the detection JSON (format 2: format 1 plus ``significance``)."""
+        """The detection record of the detection JSON (format 3: format 1 plus ``significance`` and
+        ``camera``, see :mod:`tmpl.formats`)."""
         z = float(self.significance)
-        return {"object": self.object, "template_id": int(self.template_id), "score": round(float(self.score), 2),
-                "significance": round(z, 2) if np.isfinite(z) else None,
-                "bbox": [round(float(v), 1) for v in self.bbox],
-                "R_cam_obj": np.asarray(self.R_cam_obj).tolist(), "t_cam_obj": np.asarray(self.t_cam_obj).tolist()}
+        d = {"object": self.object, "template_id": int(self.template_id), "score": round(float(self.score), 2),
+             "significance": round(z, 2) if np.isfinite(z) else None,
+             "bbox": [round(float(v), 1) for v in self.bbox],
+             "R_cam_obj": np.asarray(self.R_cam_obj).tolist(), "t_cam_obj": np.asarray(self.t_cam_obj).tolist()}
+        if self.camera is not None:
+            d["camera"] = self.camera.to_dict()
+        return d
 
 
 def as_rgb(image):
@@ -239,7 +246,8 @@ class Detector:
         image : ndarray, shape (H, W[, 3]), uint8
             RGB (or grey), any size.
         camera : tmpl.camera.Camera, optional
-            The test camera; default each database's training camera.
+            The test camera; its size must be the image's.  Default each database's training
+            camera (each detection records the camera its pose was computed with).
         threshold : float, optional
             Overrides ``params.threshold``.
         top_k : int, optional
@@ -252,6 +260,8 @@ class Detector:
             non-maximum suppression across positions, templates and parts.
         """
         img = as_rgb(image)
+        if camera is not None:
+            camera.check_image(img.shape)
         thr = self.params.threshold if threshold is None else float(threshold)
         k = self.params.top_k if top_k is None else int(top_k)
         pyramids = {}
@@ -325,7 +335,7 @@ class Detector:
         v = corner_y + part.offset_px[ti, 1]
         R, tvec = coarse_pose(db.R_cam_obj[ti], db.model_centre, db.distance_m[ti], u, v, camera, db.camera)
         bbox = np.array([corner_x, corner_y, db.bbox[ti, 2], db.bbox[ti, 3]], float)
-        return Detection(db.name, ti, score, bbox, R, tvec, np.array([u, v]), z)
+        return Detection(db.name, ti, score, bbox, R, tvec, np.array([u, v]), z, camera)
 
 
 def box_iou(a, b):

@@ -5,7 +5,7 @@ user gave is wrong.  Its message is one line that says what was wrong and where;
 and exits with status 2.  Internal bugs stay ordinary exceptions with tracebacks.
 """
 
-__all__ = ["InputError", "read_json"]
+__all__ = ["InputError", "read_json", "parse_json", "one_line"]
 
 
 class InputError(ValueError):
@@ -31,8 +31,33 @@ def read_json(path, what):
 
     path = Path(path)
     try:
-        return json.loads(path.read_text())
+        text = path.read_text()
     except FileNotFoundError:
         raise InputError(f"{path}: {what} not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(f"{path}: not a readable JSON {what} ({e})") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: not a readable JSON {what} ({one_line(e)})") from None
+    return parse_json(text, f"{path}", f"a readable JSON {what}")
+
+
+def parse_json(text, where, what="a readable JSON file"):
+    """``json.loads(text)``, with every way text can fail to be JSON as one InputError.
+
+    Beyond syntax errors: nesting too deep for the parser (RecursionError), integers too long to
+    convert (ValueError), text too large for memory.
+    """
+    import json
+
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(f"{where}: not {what} ({e.msg} at line {e.lineno} column {e.colno})") from None
+    except RecursionError:
+        raise InputError(f"{where}: not {what} (nested too deeply)") from None
+    except (ValueError, MemoryError) as e:
+        raise InputError(f"{where}: not {what} ({one_line(e) or type(e).__name__})") from None
+
+
+def one_line(e, limit=200):
+    """An exception's message on one line, at most `limit` characters."""
+    text = " ".join(str(e).split())
+    return text if len(text) <= limit else text[:limit] + "..."

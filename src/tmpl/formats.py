@@ -7,6 +7,14 @@ Detection JSON format 2 is CONVENTIONS.md's format 1 with one change: every dete
 not computed), and detections are sorted by it, best first, unless the detector was asked to rank
 by score (``DetectParams(rank="score")``, ``tmpl detect --rank score``), which writes format 1
 exactly: sorted by score, no ``significance``.
+
+Detection JSON format 3 (written today) is format 2 plus, per detection, the camera its pose was
+computed with: ``"camera": {"fx", "fy", "cx", "cy", "width", "height"}`` (camera.json fields).
+Detections from several databases trained with different cameras, run without a test camera, each
+carry their own training camera; the top-level ``"K"`` stays the test camera, or the first
+database's camera when none was given.  ``--rank score`` still writes format 1 (one camera for
+all: the top-level ``K``), and refuses detections whose cameras differ, which format 1 cannot say.
+Readers of format 1 and 2 read format 3: it only adds a field.
 """
 
 from __future__ import annotations
@@ -16,11 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_output
+from .outputs import atomic_write
 
 __all__ = ["DETECTION_FORMAT", "detections_record", "write_json_atomic"]
 
-DETECTION_FORMAT = 2
+DETECTION_FORMAT = 3
 
 
 def detections_record(image_name, image_shape, camera, detections, time_ms, rank="significance"):
@@ -37,30 +45,44 @@ def detections_record(image_name, image_shape, camera, detections, time_ms, rank
         In the detector's order.
     time_ms : float
     rank : {'significance', 'score'}
-        How the detector ranked them: format 2, or format 1 (without ``significance``).
+        How the detector ranked them: format 3, or format 1 (without ``significance`` and ``camera``).
+
+    Raises
+    ------
+    InputError
+        Format 1 (rank 'score') for detections whose cameras differ.
     """
     dets = [d.to_dict() for d in detections]
+    for d in dets:
+        d.setdefault("camera", camera.to_dict())
     if rank == "score":
+        if any(d["camera"] != dets[0]["camera"] for d in dets):
+            raise InputError("--rank score writes detection JSON format 1, which holds one camera, but the "
+                             "databases were trained with different cameras: give the test camera with --camera")
         for d in dets:
             d.pop("significance", None)
+            d.pop("camera")
     return {"format": DETECTION_FORMAT if rank == "significance" else 1, "image": str(image_name),
             "width": int(image_shape[1]), "height": int(image_shape[0]), "K": np.asarray(camera.K).tolist(),
             "time_ms": round(float(time_ms), 2), "detections": dets}
 
 
 def write_json_atomic(obj, path):
-    """Write JSON to `path` atomically (see :mod:`tmpl.atomic`)."""
-    with atomic_output(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=1) + "\n")
-    return Path(path)
+    """Write JSON to `path` atomically (see :func:`tmpl.outputs.atomic_write`)."""
+    return atomic_write(path, lambda tmp: write_json(obj, tmp))
+
+
+def write_json(obj, path):
+    """Write JSON to `path` directly (a staged temporary file of an output plan)."""
+    Path(path).write_text(json.dumps(obj, indent=1) + "\n")
 
 
 # --- measurements and estimates (tmpl fuse) --------------------------------------------------------
 
 from dataclasses import dataclass, field  # noqa: E402
 
-from .errors import InputError  # noqa: E402
-from .frames import check_rigid, check_rotation  # noqa: E402
+from .errors import InputError, one_line, parse_json  # noqa: E402
+from .frames import check_rotation  # noqa: E402
 
 __all__ += ["Measurement", "Step", "read_measurements", "estimate_record", "write_jsonl_atomic"]
 
@@ -109,63 +131,44 @@ class Step:
     detections: list = field(default_factory=list)
 
 
-def _finite_array(value, shape, where):
-    try:
-        a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: expected numbers of shape {shape}, got {value!r}") from None
-    if a.shape != shape:
-        raise InputError(f"{where}: expected shape {shape}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise InputError(f"{where}: contains NaN or infinite values")
-    return a
-
-
 def _parse_step(rec, where, cameras):
-    if not isinstance(rec, dict):
-        raise InputError(f"{where}: expected a JSON object")
+    from .checks import finite_array, integer, mapping, number, rigid, translation
+
+    mapping(rec, where)
     for key in ("k", "detections"):
         if key not in rec:
             raise InputError(f"{where}: missing '{key}'")
-    k = rec["k"]
-    if not isinstance(k, int) or isinstance(k, bool):
-        raise InputError(f"{where}: 'k' must be an integer, got {k!r}")
-    stamp = rec.get("stamp", float(k))
-    if not isinstance(stamp, (int, float)) or not np.isfinite(stamp):
-        raise InputError(f"{where}: 'stamp' must be a finite number, got {stamp!r}")
+    k = integer(rec["k"], f"{where}: 'k'", 0, 2 ** 62)
+    stamp = number(rec.get("stamp", float(k)), f"{where}: 'stamp'")
     T = None
     if rec.get("T_base_hand") is not None:
-        try:
-            T = check_rigid(_finite_array(rec["T_base_hand"], (4, 4), f"{where}: T_base_hand"),
-                            f"{where}: T_base_hand", _ROT_TOL)
-        except ValueError as e:
-            raise InputError(str(e)) from None
+        T = rigid(rec["T_base_hand"], f"{where}: T_base_hand", _ROT_TOL)
     if not isinstance(rec["detections"], list):
         raise InputError(f"{where}: 'detections' must be a list")
     dets = []
     for j, d in enumerate(rec["detections"]):
         w = f"{where}: detections[{j}]"
-        if not isinstance(d, dict):
-            raise InputError(f"{w}: expected a JSON object")
+        mapping(d, w)
         cam = d.get("camera")
-        if cameras is not None and cam not in cameras:
-            raise InputError(f"{w}: unknown camera {cam!r} (the workspace has {', '.join(cameras)})")
-        score = d.get("score", 100.0)
-        if not isinstance(score, (int, float)) or not np.isfinite(score) or not 0 <= score <= 100:
-            raise InputError(f"{w}: 'score' must be a number in 0..100, got {score!r}")
+        if not isinstance(cam, str) or (cameras is not None and cam not in cameras):
+            raise InputError(f"{w}: unknown camera {cam!r} (the workspace has {', '.join(cameras or ())})")
+        obj = d.get("object", "")
+        if not isinstance(obj, str):
+            raise InputError(f"{w}: 'object' must be a string, got {obj!r}")
+        score = number(d.get("score", 100.0), f"{w}: 'score'", 0.0, 100.0)
         for key in ("R_cam_obj", "t_cam_obj"):
             if key not in d:
                 raise InputError(f"{w}: missing '{key}'")
-        R = _finite_array(d["R_cam_obj"], (3, 3), f"{w}.R_cam_obj")
+        R = finite_array(d["R_cam_obj"], (3, 3), f"{w}.R_cam_obj")
         try:
             check_rotation(R, f"{w}.R_cam_obj", _ROT_TOL)
         except ValueError as e:
             raise InputError(str(e)) from None
-        t = _finite_array(d["t_cam_obj"], (3,), f"{w}.t_cam_obj")
+        t = translation(finite_array(d["t_cam_obj"], (3,), f"{w}.t_cam_obj"), f"{w}.t_cam_obj")
         if t[2] <= 0:
             raise InputError(f"{w}.t_cam_obj: the object must be in front of the camera (z > 0), got z = {t[2]:g}")
-        dets.append(Measurement(str(cam), str(d.get("object", "")), float(score), R, t))
-    return Step(k, float(stamp), T, dets)
+        dets.append(Measurement(cam, obj, score, R, t))
+    return Step(k, stamp, T, dets)
 
 
 def read_measurements(path, cameras=None):
@@ -193,17 +196,13 @@ def read_measurements(path, cameras=None):
     except FileNotFoundError:
         raise InputError(f"{path}: measurements file not found") from None
     except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: cannot read measurements ({e})") from None
+        raise InputError(f"{path}: cannot read measurements ({one_line(e)})") from None
     steps = []
     for n, line in enumerate(lines, 1):
         if not line.strip():
             continue
         where = f"{path}:{n}"
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError as e:
-            raise InputError(f"{where}: not a JSON object ({e.msg})") from None
-        step = _parse_step(rec, where, cameras)
+        step = _parse_step(parse_json(line, where, "a JSON object"), where, cameras)
         if steps and (step.k <= steps[-1].k or step.stamp < steps[-1].stamp):
             raise InputError(f"{where}: steps out of order (k {step.k}, stamp {step.stamp:g} after "
                              f"k {steps[-1].k}, stamp {steps[-1].stamp:g})")
@@ -231,9 +230,12 @@ def estimate_record(k, stamp, estimates):
 
 
 def write_jsonl_atomic(records, path):
-    """Write one JSON object per line, atomically (see :mod:`tmpl.atomic`)."""
-    with atomic_output(path) as tmp:
-        with open(tmp, "w") as f:
-            for r in records:
-                f.write(json.dumps(r) + "\n")
-    return Path(path)
+    """Write one JSON object per line, atomically (see :func:`tmpl.outputs.atomic_write`)."""
+    return atomic_write(path, lambda tmp: write_jsonl(records, tmp))
+
+
+def write_jsonl(records, path):
+    """Write one JSON object per line to `path` directly (a staged temporary file)."""
+    with open(path, "w") as f:
+        for r in records:
+            f.write(json.dumps(r) + "\n")

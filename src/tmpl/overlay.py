@@ -34,7 +34,8 @@ def draw_detections(image, detections, camera, models):
     image : ndarray, shape (H, W[, 3]), uint8
     detections : list of tmpl.detect.Detection
     camera : tmpl.camera.Camera
-        The camera the poses are expressed in.
+        The camera the poses are expressed in, where a detection does not carry its own
+        (``Detection.camera``).
     models : dict
         ``name -> (surface points (S, 3) m in the object frame, diameter m)``.
 
@@ -51,15 +52,16 @@ def draw_detections(image, detections, camera, models):
         T[:3, :3], T[:3, 3] = d.R_cam_obj, d.t_cam_obj
         p = transform_points(T, verts)
         front = p[:, 2] > 1e-3
+        cam = d.camera if getattr(d, "camera", None) is not None else camera
         if front.any():
-            uv = camera.project(p[front])
+            uv = cam.project(p[front])
             radius = max(2, int(0.02 * d.bbox[2:].mean()))
             cv2.drawContours(out, _outline(uv, (h, w), radius), -1, col, 2)
         x, y, bw, bh = [int(round(v)) for v in d.bbox]
         cv2.rectangle(out, (x, y), (x + bw, y + bh), col, 1)
         axes = transform_points(T, np.vstack([np.zeros(3), 0.5 * diameter * np.eye(3)]))
         if np.all(axes[:, 2] > 1e-3):
-            a = camera.project(axes).round().astype(int)
+            a = cam.project(axes).round().astype(int)
             for k, c in enumerate([(255, 0, 0), (0, 255, 0), (0, 0, 255)]):
                 cv2.line(out, tuple(map(int, a[0])), tuple(map(int, a[k + 1])), c, 2)
         label = f"{d.object} {d.score:.0f}" + (f" z{d.significance:.0f}" if np.isfinite(d.significance) else "")

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .atomic import atomic_output
+from .outputs import atomic_write
 from .camera import Camera
 from .errors import InputError
 
@@ -103,15 +103,17 @@ def save_db(db, path):
     Raises
     ------
     InputError
-        If the folder cannot be created or written.
+        If the folder cannot be created or written, or the disk is full.
     """
+    return atomic_write(path, lambda tmp: write_db_file(db, tmp))
+
+
+def write_db_file(db, path):
+    """Write `db` to `path` directly (a staged temporary file; :func:`save_db` is the atomic one)."""
     import h5py
 
-    path = Path(path)
-    with atomic_output(path) as tmp:
-        with h5py.File(tmp, "w") as f:
-            _write(f, db)
-    return path
+    with h5py.File(path, "w") as f:
+        _write(f, db)
 
 
 def _write(f, db):
@@ -155,14 +157,22 @@ def _write(f, db):
 
 
 def load_db(path):
-    """Read a template database.
+    """Read and validate a template database.
+
+    Everything is checked before it is used: attribute types, every dataset's shape and dtype,
+    feature offsets (start at 0, never decrease, end at the feature count), orientation bins 0..7,
+    feature coordinates within the training image, finite rotations and translations in front of
+    the camera, the training camera, the feature parameters.  A damaged file (corrupted compressed
+    chunk, truncated file) is an InputError too.
 
     Raises
     ------
     InputError
-        Missing file, not an HDF5 template database, or an unknown format version.
+        Missing file, not an HDF5 template database, an unknown format version, or damaged.
     """
     import h5py
+
+    from .errors import one_line
 
     path = Path(path)
     if not path.is_file():
@@ -171,44 +181,146 @@ def load_db(path):
         f = h5py.File(path, "r")
     except OSError:
         raise InputError(f"{path}: not an HDF5 file (expected a database written by 'tmpl train')") from None
-    with f:
-        version = f.attrs.get("format")
-        if version is None or "templates" not in f:
-            raise InputError(f"{path}: HDF5 file is not a tmpl template database")
-        if int(version) != FORMAT_VERSION:
-            raise InputError(f"{path}: unknown database format version {int(version)} "
-                             f"(this tmpl {__version__} reads version {FORMAT_VERSION})")
-        try:
+    try:
+        with f:
+            if "format" not in f.attrs or "templates" not in f:
+                raise InputError(f"{path}: HDF5 file is not a tmpl template database")
+            version = _attr_int(f, "format", path)
+            if version != FORMAT_VERSION:
+                raise InputError(f"{path}: unknown database format version {version} "
+                                 f"(this tmpl {__version__} reads version {FORMAT_VERSION})")
             return _read(f, path)
-        except (KeyError, ValueError, TypeError) as e:
-            raise InputError(f"{path}: damaged template database ({e})") from None
+    except InputError:
+        raise
+    except (KeyError, ValueError, TypeError, IndexError, AttributeError, OSError, RuntimeError,
+            MemoryError) as e:  # h5py reports damage as any of these
+        raise InputError(f"{path}: damaged template database ({type(e).__name__}: {one_line(e)})") from None
+
+
+def _damaged(path, what):
+    return InputError(f"{path}: damaged template database ({what})")
+
+
+def _attr_int(f, key, path, lo=0, hi=2 ** 31):
+    from .checks import integer
+
+    v = f.attrs[key]
+    if isinstance(v, np.ndarray) and v.shape == ():
+        v = v[()]
+    if not isinstance(v, (int, np.integer)) or isinstance(v, (bool, np.bool_)):
+        raise _damaged(path, f"attribute '{key}' must be an integer, got {type(v).__name__}")
+    return integer(int(v), f"{path}: attribute '{key}'", lo, hi)
+
+
+def _attr_str(f, key, path):
+    v = f.attrs[key]
+    if isinstance(v, bytes):
+        v = v.decode("utf-8", errors="replace")
+    if not isinstance(v, str):
+        raise _damaged(path, f"attribute '{key}' must be a string, got {type(v).__name__}")
+    return v
+
+
+def _attr_json(f, key, path):
+    from .checks import mapping
+    from .errors import parse_json
+
+    return mapping(parse_json(_attr_str(f, key, path), f"{path}: attribute '{key}'", "JSON"),
+                   f"{path}: attribute '{key}'")
+
+
+def _dataset(group, key, shape, kind, path):
+    """Read ``group[key]`` after checking its shape (None = any length) and dtype kind ('f' or 'i')."""
+    import h5py
+
+    ds = group[key]
+    name = f"{group.name.strip('/')}/{key}".strip("/")
+    if not isinstance(ds, h5py.Dataset):
+        raise _damaged(path, f"{name} is not a dataset")
+    if len(ds.shape) != len(shape) or any(s is not None and s != d for s, d in zip(shape, ds.shape)):
+        raise _damaged(path, f"{name} has shape {ds.shape}, expected {tuple('N' if s is None else s for s in shape)}")
+    if ds.dtype.kind not in (("i", "u") if kind == "i" else ("f",)):
+        raise _damaged(path, f"{name} has dtype {ds.dtype}, expected {'integers' if kind == 'i' else 'floats'}")
+    a = ds[()]
+    if kind == "f" and not np.all(np.isfinite(a)):
+        raise _damaged(path, f"{name} contains NaN or infinite values")
+    return a
 
 
 def _read(f, path):
-    cam = json.loads(f.attrs["camera"])
-    camera = Camera(float(cam["fx"]), float(cam["fy"]), float(cam["cx"]), float(cam["cy"]),
-                    int(cam["width"]), int(cam["height"]))
+    from .camera import camera_from_dict
+    from .checks import MAX_TRANSLATION_M, number
+
+    camera = camera_from_dict(_attr_json(f, "camera", path), f"{path}: attribute 'camera'")
     t = f["templates"]
-    levels = int(f.attrs["pyramid_levels"])
-    features = []
-    for level in range(levels):
-        lg = f["features"][f"level_{level}"]
-        off = lg["offsets"][()]
-        xyo = lg["xyo"][()]
-        features.append([xyo[off[i]:off[i + 1]] for i in range(len(off) - 1)])
-    meta = {k: f.attrs[k] for k in ("model_file", "model_sha256", "model_units", "tmpl_version", "created")}
-    meta = {k: (v.decode() if isinstance(v, bytes) else str(v)) for k, v in meta.items()}
-    meta["diameter_m"] = float(f.attrs["diameter_m"])
-    meta["sampling"] = json.loads(f.attrs["sampling"])
-    meta["features"] = json.loads(f.attrs["features"])
-    meta["format"] = int(f.attrs["format"])
-    name = f.attrs["model_name"]
+    R = _dataset(t, "R_cam_obj", (None, 3, 3), "f", path)
+    n = len(R)
+    if n == 0 or _attr_int(f, "n_templates", path) != n:
+        raise _damaged(path, f"{n} templates stored, attribute n_templates says {f.attrs['n_templates']}")
+    tvec = _dataset(t, "t_cam_obj", (n, 3), "f", path)
+    if np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max() > 1e-6 or np.abs(np.linalg.det(R) - 1).max() > 1e-6:
+        raise _damaged(path, "templates/R_cam_obj holds matrices that are not rotations")
+    if np.any(tvec[:, 2] <= 0) or np.linalg.norm(tvec, axis=1).max() > MAX_TRANSLATION_M:
+        raise _damaged(path, "templates/t_cam_obj puts a template behind the camera or beyond 1 km")
+    bbox = _dataset(t, "bbox", (n, 4), "i", path)
+    if np.any(bbox[:, 2:] <= 0):
+        raise _damaged(path, "templates/bbox has a box of zero size")
+    arrays = {key: _dataset(t, key, (n,), "i", path) for key in ("viewpoint_index", "distance_index", "inplane_index")}
+    distance_m = _dataset(t, "distance_m", (n,), "f", path)
+    if np.any(distance_m <= 0):
+        raise _damaged(path, "templates/distance_m is not positive")
+    levels = _attr_int(f, "pyramid_levels", path, 1, 8)
+    fp = _feature_params(_attr_json(f, "features", path), levels, path)
+    features = [_level_features(f["features"][f"level_{level}"], n, level, camera, path) for level in range(levels)]
+    meta = {k: _attr_str(f, k, path) for k in ("model_file", "model_sha256", "model_units", "tmpl_version", "created")}
+    meta["diameter_m"] = number(f.attrs["diameter_m"].item() if hasattr(f.attrs["diameter_m"], "item")
+                                else f.attrs["diameter_m"], f"{path}: attribute 'diameter_m'", 0.0, 1e3, lo_open=True)
+    meta["sampling"] = _attr_json(f, "sampling", path)
+    meta["features"] = fp
+    meta["format"] = FORMAT_VERSION
+    m = f["model"]
     return TemplateDB(
-        name=name.decode() if isinstance(name, bytes) else str(name), camera=camera,
-        R_cam_obj=t["R_cam_obj"][()], t_cam_obj=t["t_cam_obj"][()], bbox=t["bbox"][()],
-        centre_px=t["centre_px"][()], viewpoint_index=t["viewpoint_index"][()],
-        distance_index=t["distance_index"][()], inplane_index=t["inplane_index"][()],
-        distance_m=t["distance_m"][()], features=features,
-        model_vertices=f["model"]["vertices"][()], model_centre=f["model"]["centre"][()],
-        model_surface=f["model"]["surface"][()],
+        name=_attr_str(f, "model_name", path), camera=camera,
+        R_cam_obj=R, t_cam_obj=tvec, bbox=bbox,
+        centre_px=_dataset(t, "centre_px", (n, 2), "f", path), **arrays,
+        distance_m=distance_m, features=features,
+        model_vertices=_dataset(m, "vertices", (None, 3), "f", path),
+        model_centre=_dataset(m, "centre", (3,), "f", path),
+        model_surface=_dataset(m, "surface", (None, 3), "f", path),
         meta=meta, path=path)
+
+
+def _feature_params(d, levels, path):
+    """The stored feature parameters, type-checked (they configure the detector's image filters)."""
+    from .checks import integer, number
+
+    where = f"{path}: attribute 'features'"
+    out = dict(d)
+    for key, lo, hi in (("blur_ksize", 1, 31), ("vote", 1, 9), ("num_features", 1, 1 << 15)):
+        if key in d:
+            out[key] = integer(d[key], f"{where}.{key}", lo, hi)
+    for key in ("weak_threshold", "strong_threshold"):
+        if key in d:
+            out[key] = number(d[key], f"{where}.{key}", 0.0, 1e4)
+    if out.get("blur_ksize", 1) % 2 == 0:
+        raise InputError(f"{where}.blur_ksize: must be odd, got {out['blur_ksize']}")
+    if "pyramid_levels" in d and integer(d["pyramid_levels"], f"{where}.pyramid_levels", 1, 8) != levels:
+        raise _damaged(path, f"features.pyramid_levels {d['pyramid_levels']} but {levels} levels stored")
+    return out
+
+
+def _level_features(g, n, level, camera, path):
+    """Template i's (x, y, bin) features at one level, with offsets and values checked."""
+    off = _dataset(g, "offsets", (n + 1,), "i", path).astype(np.int64)
+    xyo = _dataset(g, "xyo", (None, 3), "i", path)
+    name = f"features/level_{level}"
+    if off[0] != 0 or np.any(np.diff(off) < 1) or off[-1] != len(xyo):
+        raise _damaged(path, f"{name}/offsets do not partition the {len(xyo)} features "
+                             f"(must start at 0, rise for every template, end at {len(xyo)})")
+    if len(xyo) and (xyo[:, 2].min() < 0 or xyo[:, 2].max() > 7):
+        raise _damaged(path, f"{name}/xyo holds orientation bins outside 0..7")
+    side = max(camera.width, camera.height) >> level
+    if len(xyo) and (np.abs(xyo[:, :2]).max() > side):
+        raise _damaged(path, f"{name}/xyo holds feature positions outside the training image")
+    xyo = xyo.astype(np.int16)
+    return [xyo[off[i]:off[i + 1]] for i in range(n)]

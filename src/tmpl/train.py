@@ -23,13 +23,17 @@ from .camera import DEFAULT_CAMERA, Camera
 from .errors import InputError
 from .features import FeatureParams
 from .frames import make_T
+from .outputs import OutputPlan
 from .templates import TemplateDB, save_db
-from .viewsphere import angular_spacing, default_distances, sample_views
+from .viewsphere import angular_spacing, default_distances, icosphere_viewpoints, inplane_angles, sample_views
 
 __all__ = ["TrainConfig", "TrainResult", "train", "plan_views", "view_windows", "render_and_extract",
            "default_workers"]
 
 _MARGIN_PX = 10
+_MIN_SPAN_PX = 16  # a part spanning fewer pixels than this at a distance yields no template
+_MAX_DISTANCE_M = 50.0  # the renderer's far plane is at 100 m
+_MAX_VIEWS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -113,7 +117,16 @@ def plan_views(part, config):
     if close:
         raise InputError(f"--distances: {close[0]:g} m puts the camera inside the part "
                          f"(its bounding sphere has radius {radius:.3f} m)")
+    f = 0.5 * (config.camera.fx + config.camera.fy)
+    far = [d for d in distances if f * 2 * radius / d < _MIN_SPAN_PX or d > _MAX_DISTANCE_M]
+    if far:
+        raise InputError(f"--distances: at {far[0]:g} m the part spans {f * 2 * radius / far[0]:.1f} pixels "
+                         f"(at most {_MAX_DISTANCE_M:g} m, and at least {_MIN_SPAN_PX} pixels across)")
     try:
+        n = (len(icosphere_viewpoints(config.level, config.sphere)) * len(distances)
+             * len(inplane_angles(config.inplane_step_deg, config.inplane_range_deg)))
+        if n > _MAX_VIEWS:
+            raise InputError(f"--inplane-step/--level: {n} views to render, more than {_MAX_VIEWS}")
         views = sample_views(config.level, distances, config.inplane_step_deg, config.inplane_range_deg,
                              config.sphere, centre)
     except ValueError as e:
@@ -256,7 +269,7 @@ def _chunks(views, windows, size):
     return [items[i:i + size] for i in range(0, len(items), size)]
 
 
-def train(model_path, config=TrainConfig(), output=None, workers=None, progress=False, log=None):
+def train(model_path, config=TrainConfig(), output=None, workers=None, progress=False, log=None, inputs=None):
     """Train the template database of one part.
 
     Parameters
@@ -275,6 +288,8 @@ def train(model_path, config=TrainConfig(), output=None, workers=None, progress=
         Show a tqdm progress bar over views (on stderr).
     log : callable, optional
         Called with one-line messages about the plan (views, spacing).
+    inputs : dict of str -> path-like, optional
+        Other input files by label (a camera file): `output` must not be one of them, nor the model.
 
     Returns
     -------
@@ -289,7 +304,7 @@ def train(model_path, config=TrainConfig(), output=None, workers=None, progress=
 
     log = log or (lambda msg: None)
     if output is not None:
-        _check_writable(Path(output))
+        OutputPlan({"model": model_path, **(inputs or {})}).add("-o", output).check()
     part, views, centre, distances, chunks = _prepare(model_path, config)
     spacing = float(np.degrees(np.median(angular_spacing(views.viewpoints))))
     log(f"{part.name}: {len(part.mesh.faces)} faces, diameter {part.diameter * 1000:.1f} mm; "
@@ -315,20 +330,6 @@ def train(model_path, config=TrainConfig(), output=None, workers=None, progress=
     seconds = time.perf_counter() - t0
     return TrainResult(db=db, path=path, n_views=len(views), n_dropped=dropped, spacing_deg=spacing,
                        seconds=seconds)
-
-
-def _check_writable(path):
-    """Fail before any rendering when `path` cannot be written (probes with a temporary file)."""
-    import tempfile
-
-    if path.is_dir():
-        raise InputError(f"{path}: output is a directory")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(prefix=path.name + ".tmp-", dir=path.parent):
-            pass
-    except OSError as e:
-        raise InputError(f"{path}: cannot write output ({e.strerror or e})") from None
 
 
 def _assemble(part, config, views, distances, centre, results):

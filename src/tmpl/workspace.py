@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError, read_json
-from .frames import check_rigid
 
 __all__ = ["CameraSpec", "Workspace", "load_workspace", "workspace_from_dict", "WORKSPACE_FORMAT"]
 
@@ -99,69 +98,84 @@ class Workspace:
                 "noise_distance": {"reference_m": self.reference_m, "exponent": self.exponent}}
 
 
-def _sigmas(obj, key, where):
+MAX_SIGMA_T_M = 100.0
+MAX_SIGMA_V_RAD = math.pi
+MIN_MEASUREMENT_SIGMA = 1e-6
+"""A measurement sigma below 1 micrometre / microradian would make its covariance numerically singular."""
+
+
+def _sigmas(obj, key, where, lo):
+    """3 sigmas in [lo, max] (m for sigma_t, rad for sigma_v)."""
+    from .checks import finite_array
+
     if key not in obj:
         raise InputError(f"{where}: missing '{key}'")
-    try:
-        a = np.asarray(obj[key], dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(f"{where}.{key}: expected 3 numbers, got {obj[key]!r}") from None
-    if a.shape != (3,) or not np.all(np.isfinite(a)) or np.any(a < 0):
-        raise InputError(f"{where}.{key}: expected 3 finite non-negative numbers, got {obj[key]!r}")
+    a = finite_array(obj[key], (3,), f"{where}.{key}")
+    hi = MAX_SIGMA_T_M if key == "sigma_t" else MAX_SIGMA_V_RAD
+    if np.any(a < lo) or np.any(a > hi):
+        raise InputError(f"{where}.{key}: expected 3 numbers in [{lo:g}, {hi:g}] "
+                         f"({'m' if key == 'sigma_t' else 'rad'}), got {a.tolist()}")
     return a
+
+
+def _camera_spec(name, c, where):
+    from .camera import camera_from_dict
+    from .checks import mapping, rigid
+
+    mapping(c, where)
+    mount = c.get("mount")
+    if mount not in ("eye_in_hand", "fixed"):
+        raise InputError(f"{where}.mount: expected 'eye_in_hand' or 'fixed', got {mount!r}")
+    T = None
+    if mount == "fixed":
+        if "T_base_cam" not in c:
+            raise InputError(f"{where}: a fixed camera needs T_base_cam")
+        T = rigid(c["T_base_cam"], f"{where}.T_base_cam", 1e-6)
+    cam = c.get("camera")
+    if cam is not None:
+        camera_from_dict(cam, f"{where}.camera")
+    lo = MIN_MEASUREMENT_SIGMA
+    return CameraSpec(name, mount, T, _sigmas(c, "sigma_t", where, lo), _sigmas(c, "sigma_v", where, lo), cam)
 
 
 def workspace_from_dict(data, source="workspace"):
     """Validate a workspace JSON object.
+
+    Types are checked field by field (an object where an object belongs, numbers where numbers
+    belong); measurement sigmas lie in [1e-6, 100] m and [1e-6, pi] rad, process sigmas in
+    [0, 100] m and [0, pi] rad; ``reference_m`` in [0.001, 1000]; ``exponent`` in [0, 4].
 
     Raises
     ------
     InputError
         Naming `source` and the offending field.
     """
-    if not isinstance(data, dict):
-        raise InputError(f"{source}: expected a JSON object")
+    from .checks import mapping, number
+
+    mapping(data, source)
     fmt = data.get("format")
-    if fmt != WORKSPACE_FORMAT:
+    if fmt != WORKSPACE_FORMAT or isinstance(fmt, bool):
         raise InputError(f"{source}: unknown workspace format {fmt!r} (expected {WORKSPACE_FORMAT})")
     cams = data.get("cameras")
     if not isinstance(cams, dict) or not cams:
         raise InputError(f"{source}: 'cameras' must be a non-empty object")
-    out = {}
-    for name, c in cams.items():
-        where = f"{source}: cameras.{name}"
-        if not isinstance(c, dict):
-            raise InputError(f"{where}: expected an object")
-        mount = c.get("mount")
-        if mount not in ("eye_in_hand", "fixed"):
-            raise InputError(f"{where}.mount: expected 'eye_in_hand' or 'fixed', got {mount!r}")
-        T = None
-        if mount == "fixed":
-            if "T_base_cam" not in c:
-                raise InputError(f"{where}: a fixed camera needs T_base_cam")
-            try:
-                T = check_rigid(np.asarray(c["T_base_cam"], dtype=float), f"{where}.T_base_cam")
-            except (TypeError, ValueError) as e:
-                raise InputError(str(e)) from None
-        out[name] = CameraSpec(name, mount, T, _sigmas(c, "sigma_t", where), _sigmas(c, "sigma_v", where),
-                               c.get("camera"))
+    out = {name: _camera_spec(name, c, f"{source}: cameras.{name}") for name, c in cams.items()}
     if sum(c.mount == "eye_in_hand" for c in out.values()) > 1:
         raise InputError(f"{source}: at most one eye_in_hand camera, got "
                          f"{[n for n, c in out.items() if c.mount == 'eye_in_hand']}")
     proc = data.get("process", {})
     if not isinstance(proc, dict) or "hand" not in proc or "base" not in proc:
         raise InputError(f"{source}: 'process' needs 'hand' and 'base' entries")
-    nd = data.get("noise_distance", {"reference_m": 1.0, "exponent": 1.0})
-    ref, exp = nd.get("reference_m", 1.0), nd.get("exponent", 1.0)
-    if not (isinstance(ref, (int, float)) and math.isfinite(ref) and ref > 0):
-        raise InputError(f"{source}: noise_distance.reference_m must be a positive number, got {ref!r}")
-    if not (isinstance(exp, (int, float)) and math.isfinite(exp)):
-        raise InputError(f"{source}: noise_distance.exponent must be a number, got {exp!r}")
-    return Workspace(out, _sigmas(proc["hand"], "sigma_t", f"{source}: process.hand"),
-                     _sigmas(proc["hand"], "sigma_v", f"{source}: process.hand"),
-                     _sigmas(proc["base"], "sigma_t", f"{source}: process.base"),
-                     _sigmas(proc["base"], "sigma_v", f"{source}: process.base"),
-                     float(ref), float(exp), source)
+    ph = mapping(proc["hand"], f"{source}: process.hand")
+    pb = mapping(proc["base"], f"{source}: process.base")
+    nd = mapping(data.get("noise_distance", {"reference_m": 1.0, "exponent": 1.0}), f"{source}: noise_distance")
+    ref = number(nd.get("reference_m", 1.0), f"{source}: noise_distance.reference_m", 1e-3, 1e3)
+    exp = number(nd.get("exponent", 1.0), f"{source}: noise_distance.exponent", 0.0, 4.0)
+    return Workspace(out, _sigmas(ph, "sigma_t", f"{source}: process.hand", 0.0),
+                     _sigmas(ph, "sigma_v", f"{source}: process.hand", 0.0),
+                     _sigmas(pb, "sigma_t", f"{source}: process.base", 0.0),
+                     _sigmas(pb, "sigma_v", f"{source}: process.base", 0.0),
+                     ref, exp, source)
 
 
 def load_workspace(path):

@@ -1,0 +1,84 @@
+"""Reading images from files: PNG and JPEG (also BMP, TIFF, PPM) as RGB or grey uint8.
+
+Decoded with Pillow rather than OpenCV: Pillow reads the header first, so an image's size is known
+(and capped, :data:`MAX_PIXELS`) before a byte of pixels is allocated, and it reports every damage
+(truncated data, bad chunks) as an exception instead of printing libpng's or libjpeg's own lines
+on stderr, as ``cv2.imread`` does.  Every failure is one :class:`~tmpl.errors.InputError` line.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError, one_line
+
+__all__ = ["read_image", "MAX_PIXELS", "FORMATS"]
+
+MAX_PIXELS = 1 << 26
+"""Largest image read (67 megapixels: 8192 x 8192): a detection needs several bytes per pixel and
+orientation, so a header claiming 10^10 pixels is refused before decoding."""
+
+FORMATS = ("PNG", "JPEG", "MPO", "BMP", "TIFF", "PPM")
+
+
+def read_image(path):
+    """Read an image file as validated uint8 RGB ``(H, W, 3)`` or grey ``(H, W)``.
+
+    16-bit images keep their upper 8 bits; palette, grey+alpha, CMYK and other modes are converted
+    to RGB; an alpha channel is dropped.  EXIF orientation is not applied (pixels as stored).
+
+    Raises
+    ------
+    InputError
+        Missing, not an image, damaged or truncated, larger than MAX_PIXELS, or an unsupported pixel
+        type; the message names the file.
+    """
+    from PIL import Image
+
+    from .detect import as_rgb
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: image not found")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as im:
+                _check_header(path, im)
+                arr = _pixels(path, im)
+    except InputError:
+        raise
+    except Image.DecompressionBombError:
+        raise InputError(f"{path}: image is larger than {MAX_PIXELS} pixels") from None
+    except Exception as e:  # the decoder's damage reports: OSError, SyntaxError, ValueError, EOFError...
+        raise InputError(f"{path}: not a readable image (expected PNG or JPEG; {one_line(e) or type(e).__name__})") from None
+    try:
+        return as_rgb(arr)
+    except InputError as e:
+        raise InputError(f"{path}: {e}") from None
+
+
+def _check_header(path, im):
+    if im.format not in FORMATS:
+        raise InputError(f"{path}: unsupported image format {im.format} (expected PNG or JPEG)")
+    w, h = im.size
+    if w * h > MAX_PIXELS:
+        raise InputError(f"{path}: image header says {w}x{h} pixels, more than the {MAX_PIXELS} tmpl reads")
+
+
+def _pixels(path, im):
+    """The decoded pixels: uint8 L/RGB/RGBA, or uint16 grey."""
+    im.load()
+    if im.mode in ("L", "RGB", "RGBA"):
+        return np.asarray(im)
+    if im.mode.startswith("I;16") or im.mode == "I":
+        a = np.asarray(im)
+        return np.clip(a, 0, 65535).astype(np.uint16)
+    if im.mode in ("1", "LA"):
+        return np.asarray(im.convert("L"))
+    if im.mode == "F":
+        raise InputError(f"{path}: floating-point pixels are not supported (expected 8 or 16 bits)")
+    return np.asarray(im.convert("RGB"))
