@@ -71,19 +71,21 @@ def finite_array(value, shape, where):
         raise InputError(f"{where}: expected numbers of shape {shape}, got {_describe(value)}") from None
     if a.shape != tuple(shape):
         raise InputError(f"{where}: expected shape {tuple(shape)}, got {a.shape}")
-    if _has_bool(value):
-        raise InputError(f"{where}: expected numbers, got true/false")
+    if not _all_numbers(value):
+        raise InputError(f"{where}: expected numbers, got {_describe(value)}")
     if not np.all(np.isfinite(a)):
         raise InputError(f"{where}: contains NaN or infinite values")
     return a
 
 
-def _has_bool(value):
-    if isinstance(value, bool):
-        return True
+def _all_numbers(value):
+    """Every leaf of nested lists is a real number (not a bool, not a string such as "0.5", which
+    NumPy would convert)."""
     if isinstance(value, (list, tuple)):
-        return any(_has_bool(v) for v in value)
-    return False
+        return all(_all_numbers(v) for v in value)
+    if isinstance(value, np.ndarray):
+        return value.dtype.kind in "iuf"
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
 
 
 def rigid(value, where, tol=1e-4):
@@ -101,8 +103,10 @@ def rigid(value, where, tol=1e-4):
 
 
 def translation(t, where):
-    """Refuse a translation (3,) farther than ``MAX_TRANSLATION_M`` from the origin."""
-    n = float(np.linalg.norm(np.asarray(t, dtype=float)))
+    """Refuse a translation (3,) farther than ``MAX_TRANSLATION_M`` from the origin; returns it."""
+    t = np.asarray(t, dtype=float)
+    big = float(np.abs(t).max(initial=0.0))  # first, so that the norm cannot overflow
+    n = big if big > MAX_TRANSLATION_M else float(np.linalg.norm(t))
     if n > MAX_TRANSLATION_M:
         raise InputError(f"{where}: translation of {n:.3g} m is beyond the {MAX_TRANSLATION_M:g} m "
                          f"a cell spans (units?)")

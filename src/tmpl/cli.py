@@ -28,11 +28,14 @@ class OneLineErrors(TyperGroup):
     """
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
-        from typer._click import exceptions as cx
+        try:
+            from typer._click import exceptions as cx  # typer >= 0.20 vendors click
+        except ImportError:  # pragma: no cover - older typer on click
+            from click import exceptions as cx
 
         try:
             rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
-        except cx.NoArgsIsHelpError as e:
+        except getattr(cx, "NoArgsIsHelpError", ()) as e:
             if not standalone_mode:
                 raise
             e.show()  # `tmpl` alone: the help text, as before
@@ -40,7 +43,7 @@ class OneLineErrors(TyperGroup):
         except cx.UsageError as e:
             if not standalone_mode:
                 raise
-            cmd = e.ctx.command_path.split(" ", 1)[1] + ": " if e.ctx and " " in e.ctx.command_path else ""
+            cmd = f"{e.ctx.info_name}: " if e.ctx is not None and e.ctx.parent is not None else ""
             typer.echo(f"tmpl: error: {cmd}{' '.join(e.format_message().split())}", err=True)
             sys.exit(2)
         except cx.ClickException as e:
@@ -231,12 +234,7 @@ def fuse(
         plan = OutputPlan({"measurements file": measurements, "workspace file": workspace, "truth file": truth})
         plan.add("-o", output).add("--plot", plot, kind="matplotlib").check()
         ws = load_workspace(workspace)
-        steps = read_measurements(measurements, cameras=set(ws.cameras))
-        if ws.hand:
-            missing = next((s for s in steps if s.T_base_hand is None), None)
-            if missing is not None:
-                raise InputError(f"{measurements}: step k={missing.k} has no T_base_hand "
-                                 f"(the workspace has an eye-in-hand camera)")
+        steps = read_measurements(measurements, cameras=set(ws.cameras), require_hand=ws.hand is not None)
         T_true = _read_truth(truth) if truth else None
         params = EstimatorParams(gate_chi2=gate if gate > 0 else float("inf"), score_exponent=score_exponent)
         est, base, hand = run_estimation(steps, ws, params, object_name)

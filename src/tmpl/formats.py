@@ -131,7 +131,7 @@ class Step:
     detections: list = field(default_factory=list)
 
 
-def _parse_step(rec, where, cameras):
+def _parse_step(rec, where, cameras, require_hand=False):
     from .checks import finite_array, integer, mapping, number, rigid, translation
 
     mapping(rec, where)
@@ -143,6 +143,8 @@ def _parse_step(rec, where, cameras):
     T = None
     if rec.get("T_base_hand") is not None:
         T = rigid(rec["T_base_hand"], f"{where}: T_base_hand", _ROT_TOL)
+    elif require_hand:
+        raise InputError(f"{where}: step k={k} has no T_base_hand (the workspace has an eye-in-hand camera)")
     if not isinstance(rec["detections"], list):
         raise InputError(f"{where}: 'detections' must be a list")
     dets = []
@@ -171,7 +173,7 @@ def _parse_step(rec, where, cameras):
     return Step(k, stamp, T, dets)
 
 
-def read_measurements(path, cameras=None):
+def read_measurements(path, cameras=None, require_hand=False):
     """Read a measurements JSONL file (CONVENTIONS.md).
 
     Parameters
@@ -179,6 +181,8 @@ def read_measurements(path, cameras=None):
     path : path-like
     cameras : collection of str, optional
         The workspace's camera names; detections naming another camera are refused.
+    require_hand : bool
+        Every step must carry ``T_base_hand`` (the workspace has an eye-in-hand camera).
 
     Returns
     -------
@@ -202,7 +206,7 @@ def read_measurements(path, cameras=None):
         if not line.strip():
             continue
         where = f"{path}:{n}"
-        step = _parse_step(parse_json(line, where, "a JSON object"), where, cameras)
+        step = _parse_step(parse_json(line, where, "a JSON object"), where, cameras, require_hand)
         if steps and (step.k <= steps[-1].k or step.stamp < steps[-1].stamp):
             raise InputError(f"{where}: steps out of order (k {step.k}, stamp {step.stamp:g} after "
                              f"k {steps[-1].k}, stamp {steps[-1].stamp:g})")

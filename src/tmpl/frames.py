@@ -139,6 +139,8 @@ def check_rotation(R, name="rotation", tol=1e-6):
         raise ValueError(f"{name}: expected shape (3, 3), got {R.shape}")
     if not np.all(np.isfinite(R)):
         raise ValueError(f"{name}: contains NaN or infinite values")
+    if np.abs(R).max() > 1.0 + tol:  # before R @ R.T, which would overflow for entries near 1e200
+        raise ValueError(f"{name}: not a rotation (an entry of {np.abs(R).max():.3g} is beyond +-1)")
     err = np.abs(R @ R.T - np.eye(3)).max()
     if err > tol or abs(np.linalg.det(R) - 1.0) > tol:
         raise ValueError(f"{name}: not a rotation (|R R^T - I| = {err:.2e}, det = {np.linalg.det(R):.6f})")

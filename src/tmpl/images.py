@@ -3,7 +3,10 @@
 Decoded with Pillow rather than OpenCV: Pillow reads the header first, so an image's size is known
 (and capped, :data:`MAX_PIXELS`) before a byte of pixels is allocated, and it reports every damage
 (truncated data, bad chunks) as an exception instead of printing libpng's or libjpeg's own lines
-on stderr, as ``cv2.imread`` does.  Every failure is one :class:`~tmpl.errors.InputError` line.
+on stderr, as ``cv2.imread`` does.  Pillow decodes a PNG cut short after its last pixel row
+without complaint, so PNGs are also verified (chunk checksums up to a whole IEND chunk).  Every
+failure is one :class:`~tmpl.errors.InputError` line.  Pixels are the same as OpenCV's (checked
+for PNG and JPEG: both use libpng and libjpeg-turbo).
 """
 
 from __future__ import annotations
@@ -49,6 +52,8 @@ def read_image(path):
             with Image.open(path) as im:
                 _check_header(path, im)
                 arr = _pixels(path, im)
+            if im.format == "PNG":
+                _check_png_complete(path)
     except InputError:
         raise
     except Image.DecompressionBombError:
@@ -67,6 +72,23 @@ def _check_header(path, im):
     w, h = im.size
     if w * h > MAX_PIXELS:
         raise InputError(f"{path}: image header says {w}x{h} pixels, more than the {MAX_PIXELS} tmpl reads")
+
+
+_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+
+
+def _check_png_complete(path):
+    """A PNG whose pixels decoded may still be cut short (its last checksums, its end chunk):
+    check every chunk's CRC up to IEND, and that IEND is whole."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        im.verify()
+    with open(path, "rb") as f:
+        f.seek(0, 2)
+        f.seek(max(0, f.tell() - 64))
+        if _IEND not in f.read():
+            raise InputError(f"{path}: not a readable image (PNG is truncated: no end chunk)")
 
 
 def _pixels(path, im):

@@ -258,10 +258,11 @@ def _read(f, path):
     if n == 0 or _attr_int(f, "n_templates", path) != n:
         raise _damaged(path, f"{n} templates stored, attribute n_templates says {f.attrs['n_templates']}")
     tvec = _dataset(t, "t_cam_obj", (n, 3), "f", path)
-    if np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max() > 1e-6 or np.abs(np.linalg.det(R) - 1).max() > 1e-6:
+    if (np.abs(R).max() > 1 + 1e-6 or np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max() > 1e-6
+            or np.abs(np.linalg.det(R) - 1).max() > 1e-6):
         raise _damaged(path, "templates/R_cam_obj holds matrices that are not rotations")
-    if np.any(tvec[:, 2] <= 0) or np.linalg.norm(tvec, axis=1).max() > MAX_TRANSLATION_M:
-        raise _damaged(path, "templates/t_cam_obj puts a template behind the camera or beyond 1 km")
+    if np.any(tvec[:, 2] <= 0) or np.abs(tvec).max() > MAX_TRANSLATION_M / 2:
+        raise _damaged(path, "templates/t_cam_obj puts a template behind the camera or beyond 500 m")
     bbox = _dataset(t, "bbox", (n, 4), "i", path)
     if np.any(bbox[:, 2:] <= 0):
         raise _damaged(path, "templates/bbox has a box of zero size")
@@ -275,7 +276,7 @@ def _read(f, path):
     meta = {k: _attr_str(f, k, path) for k in ("model_file", "model_sha256", "model_units", "tmpl_version", "created")}
     meta["diameter_m"] = number(f.attrs["diameter_m"].item() if hasattr(f.attrs["diameter_m"], "item")
                                 else f.attrs["diameter_m"], f"{path}: attribute 'diameter_m'", 0.0, 1e3, lo_open=True)
-    meta["sampling"] = _attr_json(f, "sampling", path)
+    meta["sampling"] = _sampling(_attr_json(f, "sampling", path), path)
     meta["features"] = fp
     meta["format"] = FORMAT_VERSION
     m = f["model"]
@@ -295,18 +296,40 @@ def _feature_params(d, levels, path):
     from .checks import integer, number
 
     where = f"{path}: attribute 'features'"
+    _require(d, ("blur_ksize", "weak_threshold", "strong_threshold", "vote", "num_features", "pyramid_levels"), where)
     out = dict(d)
     for key, lo, hi in (("blur_ksize", 1, 31), ("vote", 1, 9), ("num_features", 1, 1 << 15)):
-        if key in d:
-            out[key] = integer(d[key], f"{where}.{key}", lo, hi)
+        out[key] = integer(d[key], f"{where}.{key}", lo, hi)
     for key in ("weak_threshold", "strong_threshold"):
-        if key in d:
-            out[key] = number(d[key], f"{where}.{key}", 0.0, 1e4)
-    if out.get("blur_ksize", 1) % 2 == 0:
+        out[key] = number(d[key], f"{where}.{key}", 0.0, 1e4)
+    if out["blur_ksize"] % 2 == 0:
         raise InputError(f"{where}.blur_ksize: must be odd, got {out['blur_ksize']}")
-    if "pyramid_levels" in d and integer(d["pyramid_levels"], f"{where}.pyramid_levels", 1, 8) != levels:
+    if integer(d["pyramid_levels"], f"{where}.pyramid_levels", 1, 8) != levels:
         raise _damaged(path, f"features.pyramid_levels {d['pyramid_levels']} but {levels} levels stored")
     return out
+
+
+def _require(d, keys, where):
+    missing = [k for k in keys if k not in d]
+    if missing:
+        raise InputError(f"{where}: lacks {', '.join(missing)}")
+
+
+def _sampling(d, path):
+    """The stored sampling parameters, type-checked (``tmpl info`` prints them)."""
+    from .checks import finite_array, integer, number
+
+    where = f"{path}: attribute 'sampling'"
+    _require(d, ("level", "sphere", "distances_m", "inplane_step_deg", "inplane_range_deg"), where)
+    integer(d["level"], f"{where}.level", 0, 10)
+    if d["sphere"] not in ("upper", "full"):
+        raise InputError(f"{where}.sphere: expected 'upper' or 'full', got {d['sphere']!r}")
+    if not isinstance(d["distances_m"], list) or not d["distances_m"]:
+        raise InputError(f"{where}.distances_m: expected a list of distances")
+    finite_array(d["distances_m"], (len(d["distances_m"]),), f"{where}.distances_m")
+    for key in ("inplane_step_deg", "inplane_range_deg"):
+        number(d[key], f"{where}.{key}", 0.0, 360.0)
+    return d
 
 
 def _level_features(g, n, level, camera, path):
