@@ -259,7 +259,8 @@ def bad_camera_field(width=640, height=480):
     """(field, value) pairs wrong for that field of a camera.json in isolation."""
     wrong = st.sampled_from(WRONG_TYPES + [NAN, INF, -INF])
     return st.one_of(
-        st.tuples(st.sampled_from(["fx", "fy"]), st.one_of(wrong, st.floats(max_value=0.0), st.floats(1e6 + 1, 1e300))),
+        st.tuples(st.sampled_from(["fx", "fy"]), st.one_of(wrong, st.floats(max_value=1.0, exclude_max=True),
+                                                          st.floats(1e6 + 1, 1e300))),
         st.tuples(st.just("cx"), st.one_of(wrong, st.floats(width - 0.49, 1e300), st.floats(-1e300, -0.51))),
         st.tuples(st.just("cy"), st.one_of(wrong, st.floats(height - 0.49, 1e300), st.floats(-1e300, -0.51))),
         st.tuples(st.sampled_from(["width", "height"]),
@@ -906,3 +907,77 @@ def test_disk_full_while_saving_a_database(world, monkeypatch):
     monkeypatch.setattr(templates, "write_db_file", full)
     d = world.case_dir()
     refused(world, d, train_args(world, d, world.stl), "old.h5", "No space left on device")
+
+
+# --- the edges of what is accepted run clean ------------------------------------------------------
+
+@pytest.mark.parametrize("edge", ["process_zero", "noise_steep_near", "noise_steep_far", "sigma_min", "sigma_max",
+                                  "sigma_min_process_max"])
+def test_accepted_extremes_run_without_warnings_or_nan(world, edge):
+    """The ranges the workspace and options accept hold in the filters: at their ends (and with
+    scores of 0, gating off or the steepest score exponent) no NumPy warning, no exception, no NaN."""
+    from tmpl.estimation.estimators import EstimatorParams
+    from tmpl.estimation.run import run_estimation
+    from tmpl.formats import read_measurements
+    from tmpl.workspace import workspace_from_dict
+
+    w = json.loads(json.dumps(world.ws_dict))
+    cams, procs = w["cameras"].values(), [w["process"]["hand"], w["process"]["base"]]
+    for c in {"process_zero": [], "sigma_min": cams, "sigma_max": cams, "sigma_min_process_max": cams}.get(edge, []):
+        c.update(sigma_t=[1e-6] * 3, sigma_v=[1e-6] * 3) if edge != "sigma_max" else c.update(sigma_t=[100.0] * 3, sigma_v=[math.pi] * 3)
+    for p in procs:
+        if edge == "process_zero":
+            p.update(sigma_t=[0.0] * 3, sigma_v=[0.0] * 3)
+        if edge == "sigma_min_process_max":
+            p.update(sigma_t=[100.0] * 3, sigma_v=[math.pi] * 3)
+    if edge.startswith("noise_steep"):
+        w["noise_distance"] = {"reference_m": 1e-3 if edge.endswith("near") else 1e3, "exponent": 4.0}
+    ws = workspace_from_dict(w)
+    recs = json.loads(json.dumps(world.records))
+    for r in recs[::2]:
+        for det in r["detections"]:
+            det["score"] = 0.0
+    d = world.case_dir()
+    (d / "m.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    steps = read_measurements(d / "m.jsonl", set(ws.cameras), require_hand=True)
+    for params in (EstimatorParams(), EstimatorParams(gate_chi2=math.inf, score_exponent=4.0)):
+        with warnings.catch_warnings(), np.errstate(all="raise"):
+            warnings.simplefilter("error")
+            est, _, _ = run_estimation(steps, ws, params)
+        for e in est:
+            for x in (e.base, e.hand, e.fused):
+                if x is not None:
+                    assert all(np.all(np.isfinite(a)) for a in x.as_tuple()), edge
+
+
+def test_each_detection_carries_the_camera_of_its_pose(world, tmp_path):
+    """Databases trained with different cameras, no test camera: every detection records its own
+    database's camera (detection JSON format 3); format 1 (--rank score), which holds one camera for
+    all, refuses such a mix instead of writing the first database's K for every pose."""
+    import h5py
+
+    from tmpl.detect import DetectParams, Detector
+    from tmpl.errors import InputError
+    from tmpl.formats import detections_record
+    from tmpl.templates import load_db
+
+    other = Path(shutil.copy(world.db, tmp_path / "other.h5"))
+    with h5py.File(other, "r+") as f:
+        f.attrs["camera"] = json.dumps({"fx": 700.0, "fy": 700.0, "cx": 330.0, "cy": 250.0, "width": 640, "height": 480})
+        f.attrs["model_name"] = "other"
+    dbs = [load_db(world.db), load_db(other)]
+    img = np.random.default_rng(2).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    found = Detector(dbs, DetectParams(threshold=0.0, top_k=40, nms_iou=1.0)).detect(img)
+    assert {d.object for d in found} == {"block", "other"}
+    for d in found:
+        assert d.camera == (dbs[0] if d.object == "block" else dbs[1]).camera
+    rec = detections_record("x.png", img.shape, dbs[0].camera, found, 1.0)
+    assert rec["format"] == 3
+    assert all(r["camera"] == (dbs[0] if r["object"] == "block" else dbs[1]).camera.to_dict() for r in rec["detections"])
+    # the same template found at the same place: the pose differs only through the camera
+    a = next(d for d in found if d.object == "block")
+    b = next(d for d in found if d.object == "other" and d.template_id == a.template_id
+             and np.allclose(d.bbox, a.bbox))
+    assert not np.allclose(a.t_cam_obj, b.t_cam_obj)
+    with pytest.raises(InputError, match="different cameras"):
+        detections_record("x.png", img.shape, dbs[0].camera, found, 1.0, rank="score")

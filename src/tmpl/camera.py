@@ -132,7 +132,7 @@ def camera_from_dict(data, where):
     """Validate camera.json fields (or a ``cam_K`` record) and build the Camera.
 
     Every field must be a JSON number (not a string, not ``true``), finite; fx, fy in
-    (0, 1e6] pixels; width and height integers in [1, 65535]; the principal point inside the image
+    [1, 1e6] pixels; width and height integers in [1, 65535]; the principal point inside the image
     (``-0.5 <= cx <= width - 0.5``, likewise cy); ``depth_scale``, where given, positive.
 
     Parameters
@@ -157,7 +157,7 @@ def camera_from_dict(data, where):
     missing = [f for f in _FIELDS if f not in data]
     if missing:
         raise InputError(f"{where}: camera lacks field(s) {', '.join(missing)}")
-    fx, fy = (number(data[f], f"{where}: {f}", 0.0, MAX_FOCAL_PX, lo_open=True) for f in ("fx", "fy"))
+    fx, fy = (number(data[f], f"{where}: {f}", 1.0, MAX_FOCAL_PX) for f in ("fx", "fy"))
     w, h = (integer(data[f], f"{where}: {f}", 1, MAX_SIDE_PX) for f in ("width", "height"))
     cx = number(data["cx"], f"{where}: cx (principal point inside the {w}-pixel-wide image)", -0.5, w - 0.5)
     cy = number(data["cy"], f"{where}: cy (principal point inside the {h}-pixel-high image)", -0.5, h - 0.5)

@@ -146,7 +146,15 @@ def _run_writer(writer, tmp, where):
     try:
         writer(tmp)
     except OSError as e:
-        raise InputError(f"{where}: cannot write output ({one_line(e.strerror or e)})") from None
+        raise InputError(f"{where}: cannot write output ({_reason(e)})") from None
+
+
+def _reason(e):
+    """The OS's reason for a failed write, short: h5py buries it in a long HDF5 message."""
+    import re
+
+    m = re.search(r"error message = '([^']+)'", str(e))
+    return m.group(1) if m else one_line(e.strerror or e)
 
 
 def _check_folder(where, path):

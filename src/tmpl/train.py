@@ -113,14 +113,15 @@ def plan_views(part, config):
     centre, radius = _bounding_sphere(part.mesh)
     distances = config.distances or default_distances(radius, config.camera)
     distances = [float(d) for d in distances]
+    which = "--distances" if config.distances else "default distances (from the part and the camera; set --distances)"
     close = [d for d in distances if d <= radius * 1.05]
     if close:
-        raise InputError(f"--distances: {close[0]:g} m puts the camera inside the part "
+        raise InputError(f"{which}: {close[0]:g} m puts the camera inside the part "
                          f"(its bounding sphere has radius {radius:.3f} m)")
     f = 0.5 * (config.camera.fx + config.camera.fy)
     far = [d for d in distances if f * 2 * radius / d < _MIN_SPAN_PX or d > _MAX_DISTANCE_M]
     if far:
-        raise InputError(f"--distances: at {far[0]:g} m the part spans {f * 2 * radius / far[0]:.1f} pixels "
+        raise InputError(f"{which}: at {far[0]:g} m the part spans {f * 2 * radius / far[0]:.1f} pixels "
                          f"(at most {_MAX_DISTANCE_M:g} m, and at least {_MIN_SPAN_PX} pixels across)")
     try:
         n = (len(icosphere_viewpoints(config.level, config.sphere)) * len(distances)

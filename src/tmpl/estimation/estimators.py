@@ -6,7 +6,8 @@ Each estimator tracks one pose with a position :class:`~.kalman.KalmanFilter` an
 - Measurement noise grows with distance (eq. 9): a camera's sigmas at ``reference_m`` are scaled by
   ``(z / reference_m) ** exponent`` with z the measured depth, and further by
   ``(100 / score) ** score_exponent`` (a detection scoring 50 counts as twice as noisy with the
-  default exponent 1; 0 switches the score off).  Sigmas are per camera axis; the covariance is
+  default exponent 1; 0 switches the score off); scaling never takes a sigma below ``MIN_SIGMA``
+  (1 um, 1 urad).  Sigmas are per camera axis; the covariance is
   rotated into the estimator's frame.
 - Gating: a detection whose squared Mahalanobis distance (position and orientation innovations
   together, 6 dof) exceeds ``gate_chi2`` (chi-square 6 dof at 0.999 by default) is rejected: a wrong
@@ -25,12 +26,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..frames import q_from_R_s, qmul_s, quat_to_matrix
+from ..workspace import MIN_MEASUREMENT_SIGMA
 from .kalman import KalmanFilter, block_diag3, mahalanobis3_s, symmetrize
 from .quat_ukf import QuatUKF
 
 __all__ = ["EstimatorParams", "PoseEstimate", "BaseEstimator", "HandEstimator", "CHI2_6_999"]
 
 CHI2_6_999 = 22.4577  # chi-square, 6 degrees of freedom, 0.999 quantile
+MIN_SIGMA = MIN_MEASUREMENT_SIGMA  # m and rad: also the smallest sigma after distance and score scaling
 
 
 @dataclass(frozen=True)
@@ -201,6 +204,9 @@ class _Frame:
     def __init__(self, spec, T_frame_cam=None):
         self.R = self.t = self.q = None
         self.C_t, self.C_v = np.diag(spec.sigma_t ** 2), np.diag(spec.sigma_v ** 2)
+        # The noise scale may shrink a sigma at most to MIN_SIGMA: a covariance of 1e-30 m^2 would
+        # make the filters' matrices numerically singular, and no camera measures beyond 1 um/1 urad.
+        self.s2_min = (MIN_SIGMA / min(spec.sigma_t.min(), spec.sigma_v.min())) ** 2
         if T_frame_cam is not None:
             self.R, self.t = T_frame_cam[:3, :3], T_frame_cam[:3, 3]
             self.q = q_from_R_s(self.R.ravel().tolist())
@@ -213,7 +219,7 @@ def _measurement(det, frame, workspace, params):
     scale = workspace.noise_scale(det.t_cam_obj[2])
     if params.score_exponent:
         scale *= (100.0 / max(det.score, 1.0)) ** params.score_exponent
-    s2 = scale * scale
+    s2 = max(scale * scale, frame.s2_min)
     q = q_from_R_s(det.R_cam_obj.ravel().tolist())
     if frame.R is None:
         return det.t_cam_obj, q, frame.C_t * s2, frame.C_v * s2
