@@ -627,7 +627,31 @@ def test_missing_model_and_folder_as_model(world):
     d = world.case_dir()
     refused(world, d, train_args(world, d, d / "none.stl"), "none.stl", "not found")
     (d / "dir.stl").mkdir()
-    refused(world, d, train_args(world, d, d / "dir.stl"), "dir.stl")
+    refused(world, d, train_args(world, d, d / "dir.stl"), "dir.stl", "directory")
+
+
+@pytest.mark.parametrize("kind", ["directory", "device"])
+@pytest.mark.parametrize("role", ["model", "camera", "image", "database", "info", "measurements", "workspace", "truth"])
+def test_a_folder_or_a_device_as_an_input_file(world, role, kind):
+    """A folder, or /dev/zero (which would be read forever), in place of any input file."""
+    d = world.case_dir()
+    if kind == "directory":
+        bad = d / ("thing.stl" if role == "model" else "thing.json")
+        bad.mkdir()
+    else:
+        bad = Path("/dev/zero")
+        if not bad.exists():
+            pytest.skip("no /dev/zero here")
+    args = {"model": lambda: train_args(world, d, bad),
+            "camera": lambda: train_args(world, d, world.stl, "--camera", bad),
+            "image": lambda: detect_args(world, d, bad),
+            "database": lambda: detect_args(world, d, None, bad),
+            "info": lambda: ["info", bad],
+            "measurements": lambda: fuse_args(world, d, bad),
+            "workspace": lambda: fuse_args(world, d, None, bad),
+            "truth": lambda: fuse_args(world, d, None, None, "--truth", bad)}[role]()
+    why = "directory" if kind == "directory" else "not a regular file" if role != "model" else "unsupported model format"
+    refused(world, d, args, bad.name, why)
 
 
 # --- template databases ---------------------------------------------------------------------------
@@ -981,3 +1005,13 @@ def test_each_detection_carries_the_camera_of_its_pose(world, tmp_path):
     assert not np.allclose(a.t_cam_obj, b.t_cam_obj)
     with pytest.raises(InputError, match="different cameras"):
         detections_record("x.png", img.shape, dbs[0].camera, found, 1.0, rank="score")
+
+
+def test_an_estimator_that_never_starts_reports_nan_without_warnings(world, tmp_path):
+    """`--object` matching no detection: the run succeeds, Table II says nan, and no NumPy warning
+    ("Mean of empty slice") leaks."""
+    res, warns, c_err = invoke(["fuse", world.meas, "--workspace", world.ws, "-o", tmp_path / "e.jsonl",
+                                "--object", "nothing", "--truth", world.truth, "--plot", tmp_path / "p.png"])
+    assert res.exit_code == 0, res.output
+    assert not warns and not res.stderr.strip() and not c_err.strip(), (warns, res.stderr)
+    assert "nan" in res.stdout and (tmp_path / "p.png").stat().st_size > 0

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, input_file
 
 __all__ = ["Part", "load_part", "UNITS", "SUPPORTED_SUFFIXES"]
 
@@ -166,8 +166,7 @@ def load_part(path, units="mm"):
         raise InputError(f"--units: expected one of {', '.join(UNITS)}, got {units!r}")
     if path.suffix.lower() not in SUPPORTED_SUFFIXES:
         raise InputError(f"{path}: unsupported model format {path.suffix!r} (expected STL, PLY or OBJ)")
-    if not path.is_file():
-        raise InputError(f"{path}: model file not found")
+    input_file(path, "model file")
     try:
         data = path.read_bytes()
     except OSError as e:

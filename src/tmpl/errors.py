@@ -5,11 +5,31 @@ user gave is wrong.  Its message is one line that says what was wrong and where;
 and exits with status 2.  Internal bugs stay ordinary exceptions with tracebacks.
 """
 
-__all__ = ["InputError", "read_json", "parse_json", "one_line"]
+__all__ = ["InputError", "input_file", "read_json", "parse_json", "one_line"]
 
 
 class InputError(ValueError):
     """Bad user input: the message names what was wrong and where (one line)."""
+
+
+def input_file(path, what):
+    """`path` as a Path when it names a file to read (a regular file or a pipe), else InputError:
+    missing, a directory, or a device (``/dev/zero`` would be read forever)."""
+    import stat
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        raise InputError(f"{path}: {what} not found") from None
+    except OSError as e:
+        raise InputError(f"{path}: cannot read {what} ({one_line(e.strerror or e)})") from None
+    if stat.S_ISDIR(mode):
+        raise InputError(f"{path}: is a directory, not a {what}")
+    if not (stat.S_ISREG(mode) or stat.S_ISFIFO(mode)):
+        raise InputError(f"{path}: is not a regular file (expected a {what})")
+    return path
 
 
 def read_json(path, what):
@@ -26,10 +46,7 @@ def read_json(path, what):
     InputError
         One line naming the file: missing, unreadable, or not JSON.
     """
-    import json
-    from pathlib import Path
-
-    path = Path(path)
+    path = input_file(path, what)
     try:
         text = path.read_text()
     except FileNotFoundError:

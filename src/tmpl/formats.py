@@ -81,7 +81,7 @@ def write_json(obj, path):
 
 from dataclasses import dataclass, field  # noqa: E402
 
-from .errors import InputError, one_line, parse_json  # noqa: E402
+from .errors import InputError, input_file, one_line, parse_json  # noqa: E402
 from .frames import check_rotation  # noqa: E402
 
 __all__ += ["Measurement", "Step", "read_measurements", "estimate_record", "write_jsonl_atomic"]
@@ -194,7 +194,7 @@ def read_measurements(path, cameras=None, require_hand=False):
     InputError
         ``FILE:LINE: what was wrong`` for the first bad line.
     """
-    path = Path(path)
+    path = input_file(path, "measurements file")
     try:
         lines = path.read_text().splitlines()
     except FileNotFoundError:

@@ -12,11 +12,10 @@ for PNG and JPEG: both use libpng and libjpeg-turbo).
 from __future__ import annotations
 
 import warnings
-from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError, one_line
+from .errors import InputError, input_file, one_line
 
 __all__ = ["read_image", "MAX_PIXELS", "FORMATS"]
 
@@ -43,9 +42,7 @@ def read_image(path):
 
     from .detect import as_rgb
 
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: image not found")
+    path = input_file(path, "image")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)

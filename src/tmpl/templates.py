@@ -172,11 +172,9 @@ def load_db(path):
     """
     import h5py
 
-    from .errors import one_line
+    from .errors import input_file, one_line
 
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: database not found")
+    path = input_file(path, "database")
     try:
         f = h5py.File(path, "r")
     except OSError:

@@ -49,9 +49,19 @@ def table_ii(estimates, T_true):
     out = {}
     for key in ("base", "hand", "fused"):
         e = errors(estimates, key, T_true)[half:]
-        out[f"std_{key}"] = np.nanstd(e, axis=0)
+        out[f"std_{key}"] = _nan_stat(np.nanstd, e)
         if key == "fused":
-            out["mean_err_fused"] = np.nanmean(np.abs(e), axis=0)
+            out["mean_err_fused"] = _nan_stat(np.nanmean, np.abs(e))
+    return out
+
+
+def _nan_stat(fn, e):
+    """``fn(e, axis=0)`` over the finite entries; NaN (and no warning) for a column without any,
+    as when an estimator never initialised."""
+    out = np.full(e.shape[1], np.nan)
+    ok = np.isfinite(e).any(axis=0)
+    if ok.any():
+        out[ok] = fn(e[:, ok], axis=0)
     return out
 
 
