@@ -203,13 +203,14 @@ def floats_text(lo=None, hi=None):
 
 NONFINITE = st.sampled_from(["nan", "inf", "-inf", "NaN", "1e400", "-1e999"])
 TRAIN_OPTIONS = {
-    "--distances": st.one_of(NONFINITE, floats_text(hi=0.0), floats_text(51.0, 1e300),
+    "--distances": st.one_of(NONFINITE, floats_text(hi=0.0), floats_text(51.0, 1e300), floats_text(0.0, 0.045),
                              st.sampled_from(["abc", ",", "0.3,nan", "0.3;0.5", "0.01", "0.3,-1"])),
     "--inplane-step": st.one_of(NONFINITE, floats_text(hi=0.0), floats_text(360.001, 1e300), st.just("abc")),
     "--inplane-range": st.one_of(NONFINITE, floats_text(hi=-1e-9), floats_text(180.001, 1e300)),
     "--level": st.one_of(st.integers(max_value=-1).map(str), st.integers(6, 10 ** 30).map(str), st.sampled_from(["1.5", "x"])),
     "--features": st.one_of(st.integers(max_value=7).map(str), st.integers(4097, 10 ** 12).map(str), st.just("many")),
-    "--workers": st.one_of(st.integers(max_value=0).map(str), st.integers(1025, 10 ** 9).map(str), st.just("all")),
+    "--workers": st.one_of(st.integers(max_value=0).map(str), st.integers(4 * os.cpu_count() + 1, 10 ** 9).map(str),
+                           st.just("all")),
     "--units": st.sampled_from(["inch", "MM", "", "furlong"]),
     "--sphere": st.sampled_from(["lower", "half", ""]),
 }
@@ -242,6 +243,7 @@ def test_bad_option_values(world, data):
 
 
 @pytest.mark.parametrize("args, words", [
+    (["train", "a\nb.stl"], ["a\\nb.stl", "not found"]),
     (["train"], ["train", "Missing argument"]),
     (["train", "x.stl", "--bogus"], ["No such option"]),
     (["detect", "x.png"], ["Missing option '--db'"]),
@@ -827,11 +829,14 @@ def test_missing_image(world):
 
 # --- outputs: never onto an input, all or nothing -------------------------------------------------
 
-def alias(d, target, how):
-    """A name in `d` for the file `target`: the path itself, a symlink, or a hard link."""
-    if how == "same":
+def alias(d, target, how, suffix=None):
+    """A name in `d` for the file `target`: the path itself, a symlink or a hard link; with a
+    `suffix` other than the target's, "same" becomes a hard link of that suffix (an image writer
+    checks the suffix after the same-file check, which must come first)."""
+    suffix = suffix or target.suffix
+    if how == "same" and suffix == target.suffix:
         return target
-    p = d / f"alias-{how}{target.suffix}"
+    p = d / f"alias-{how}{suffix}"
     if how == "symlink":
         p.symlink_to(target)
     else:
@@ -856,19 +861,13 @@ def test_output_onto_an_input(world, data):
     elif cmd == "detect":
         victim = data.draw(st.sampled_from(["png", "db", "camera"]))
         option = data.draw(st.sampled_from(["--json", "--overlay"]))
-        target = alias(d, inputs[victim], how)
-        if option == "--overlay" and target.suffix not in (".png",):
-            target = d / "x.png"
-            target.symlink_to(inputs[victim]) if how == "symlink" else os.link(inputs[victim], target)
+        target = alias(d, inputs[victim], how, ".png" if option == "--overlay" else None)
         args = ["detect", inputs["png"], "--db", inputs["db"], "--camera", inputs["camera"], option, target]
     else:
         victim = data.draw(st.sampled_from(["meas", "ws", "truth"]))
         option = data.draw(st.sampled_from(["-o", "--plot"]))
-        target = alias(d, inputs[victim], how)
+        target = alias(d, inputs[victim], how, ".png" if option == "--plot" else None)
         other = ["-o", d / "old.jsonl"] if option == "--plot" else []
-        if option == "--plot" and target.suffix != ".png":
-            target = d / "x.png"
-            target.symlink_to(inputs[victim]) if how == "symlink" else os.link(inputs[victim], target)
         args = ["fuse", inputs["meas"], "--workspace", inputs["ws"], "--truth", inputs["truth"], *other, option, target]
     refused(world, d, args, option, "same file")
 
@@ -1015,3 +1014,18 @@ def test_an_estimator_that_never_starts_reports_nan_without_warnings(world, tmp_
     assert res.exit_code == 0, res.output
     assert not warns and not res.stderr.strip() and not c_err.strip(), (warns, res.stderr)
     assert "nan" in res.stdout and (tmp_path / "p.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("camera, distances, words", [
+    ({"fx": 1e5, "fy": 1e5, "cx": 3000, "cy": 2000, "width": 6000, "height": 4000}, "0.3", ["render", "4096"]),
+    ({"fx": 1.0, "fy": 1.0, "cx": 3.5, "cy": 3.5, "width": 8, "height": 8}, None, ["default distances", "inside"]),
+    ({"fx": 572.0, "fy": 572.0, "cx": 319.5, "cy": 239.5, "width": 640, "height": 480}, "49", ["--distances", "pixels"]),
+])
+def test_valid_cameras_that_cannot_train_this_part_are_refused_before_rendering(world, camera, distances, words):
+    """A camera that would need a render larger than the renderer's framebuffers, or whose default
+    distances fall inside the part, or a part too small to see: one line before any rendering."""
+    d = world.case_dir()
+    (d / "cam.json").write_text(json.dumps(camera))
+    args = ["train", world.stl, "-o", d / "old.h5", "--level", "0", "--inplane-range", "0", "--workers", "1",
+            "--no-progress", "--camera", d / "cam.json", *(["--distances", distances] if distances else [])]
+    refused(world, d, args, *words)

@@ -76,8 +76,11 @@ class Sphere(str, Enum):
     full = "full"
 
 
-def _fail(msg):
-    typer.echo(f"tmpl: error: {msg}", err=True)
+def _fail(msg, limit=1000):
+    """Print ``tmpl: error: msg`` as one line (control characters of file names escaped, at most
+    `limit` characters) and exit with status 2."""
+    text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(msg))
+    typer.echo(f"tmpl: error: {text if len(text) <= limit else text[:limit] + '...'}", err=True)
     raise typer.Exit(2)
 
 
@@ -113,7 +116,9 @@ def train(
         number(inplane_step, "--inplane-step (degrees)", 0.0, 360.0, lo_open=True)
         number(inplane_range, "--inplane-range (degrees)", 0.0, 180.0)
         if workers is not None:
-            integer(workers, "--workers", 1, 1024)
+            from .train import default_workers
+
+            integer(workers, f"--workers (this machine has {default_workers()} cores)", 1, 4 * default_workers())
         cam = load_camera(camera) if camera else DEFAULT_CAMERA
         cfg = TrainConfig(level=level, sphere=sphere.value, distances=dist, inplane_step_deg=inplane_step,
                           inplane_range_deg=inplane_range, units=units.value, camera=cam,
@@ -220,10 +225,10 @@ def fuse(
     """Estimate the object's pose over time from several cameras: estimators I, II and their fusion."""
     import numpy as np
 
+    from .checks import number
     from .estimation.estimators import EstimatorParams
     from .estimation.report import format_table_ii, plot_run, table_ii
     from .estimation.run import run_estimation
-    from .checks import number
     from .formats import estimate_record, read_measurements, write_jsonl
     from .outputs import OutputPlan
     from .workspace import load_workspace

@@ -33,6 +33,8 @@ __all__ = ["TrainConfig", "TrainResult", "train", "plan_views", "view_windows", 
 _MARGIN_PX = 10
 _MIN_SPAN_PX = 16  # a part spanning fewer pixels than this at a distance yields no template
 _MAX_DISTANCE_M = 50.0  # the renderer's far plane is at 100 m
+_MIN_CLEARANCE_M = 0.01  # the renderer's near plane: the camera keeps this far from the part
+_MAX_WINDOW_PX = 4096  # largest render window (offscreen framebuffers are limited)
 _MAX_VIEWS = 1_000_000
 
 
@@ -114,10 +116,10 @@ def plan_views(part, config):
     distances = config.distances or default_distances(radius, config.camera)
     distances = [float(d) for d in distances]
     which = "--distances" if config.distances else "default distances (from the part and the camera; set --distances)"
-    close = [d for d in distances if d <= radius * 1.05]
+    close = [d for d in distances if d <= radius * 1.05 or d - radius < _MIN_CLEARANCE_M]
     if close:
-        raise InputError(f"{which}: {close[0]:g} m puts the camera inside the part "
-                         f"(its bounding sphere has radius {radius:.3f} m)")
+        raise InputError(f"{which}: {close[0]:g} m puts the camera inside the part or closer than "
+                         f"{_MIN_CLEARANCE_M * 100:g} cm to it (its bounding sphere has radius {radius:.3g} m)")
     f = 0.5 * (config.camera.fx + config.camera.fy)
     far = [d for d in distances if f * 2 * radius / d < _MIN_SPAN_PX or d > _MAX_DISTANCE_M]
     if far:
@@ -245,6 +247,10 @@ def _prepare(model_path, config):
     part = load_part(model_path, config.units)
     views, centre, radius, distances = plan_views(part, config)
     windows = view_windows(config.camera, radius, distances, align=2 ** (config.features.pyramid_levels + 1))
+    big = [(d, w) for d, w in zip(distances, windows) if max(w[2], w[3]) > _MAX_WINDOW_PX]
+    if big:
+        raise InputError(f"--distances/--camera: at {big[0][0]:g} m the part needs a {big[0][1][2]}x{big[0][1][3]} "
+                         f"pixel render, more than {_MAX_WINDOW_PX} (train farther away or with a smaller camera)")
     return part, views, centre, distances, _chunks(views, windows, size=8)
 
 
