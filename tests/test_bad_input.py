@@ -1029,3 +1029,17 @@ def test_valid_cameras_that_cannot_train_this_part_are_refused_before_rendering(
     args = ["train", world.stl, "-o", d / "old.h5", "--level", "0", "--inplane-range", "0", "--workers", "1",
             "--no-progress", "--camera", d / "cam.json", *(["--distances", distances] if distances else [])]
     refused(world, d, args, *words)
+
+
+def test_a_flat_part_has_a_diameter(tmp_path):
+    """A flat part (one triangle, a zero-thickness sheet) has no 3-D convex hull: its diameter comes
+    from its vertices instead of a qhull traceback."""
+    from tmpl.cad import load_part
+
+    p = tmp_path / "tri.stl"
+    p.write_bytes(stl_bytes([[[0, 0, 0], [30, 0, 0], [0, 30, 0]]]))
+    assert load_part(p).diameter == pytest.approx(0.030 * math.sqrt(2), rel=1e-6)
+    grid = np.stack(np.meshgrid(np.arange(60.0), np.arange(60.0), [0.0]), -1).reshape(-1, 3)  # 3600 > 3000
+    tris = [[grid[i], grid[i + 1], grid[i + 60]] for i in range(0, 3500, 2)]
+    p.write_bytes(stl_bytes(tris))
+    assert load_part(p).diameter == pytest.approx(math.hypot(59, 59) * 1e-3, rel=0.02)

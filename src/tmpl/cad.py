@@ -50,12 +50,23 @@ class Part:
 
     @property
     def diameter(self):
-        """Largest distance between two vertices (m), as BOP defines a model's diameter."""
-        hull = self.mesh.convex_hull.vertices
-        if len(hull) > 3000:
-            hull = hull[np.linspace(0, len(hull) - 1, 3000).astype(int)]
-        d = np.sqrt(((hull[:, None, :] - hull[None, :, :]) ** 2).sum(-1))
-        return float(d.max())
+        """Largest distance between two vertices (m), as BOP defines a model's diameter.
+
+        Over the convex hull's vertices when the mesh has many (more than 3000 of them are
+        subsampled); a flat part (a sheet, a single triangle) has no 3-D hull, and then the
+        vertices themselves are used.
+        """
+        from scipy.spatial.distance import pdist
+
+        pts = np.unique(np.asarray(self.mesh.vertices, dtype=float), axis=0)
+        if len(pts) > 3000:
+            try:
+                pts = np.asarray(self.mesh.convex_hull.vertices, dtype=float)
+            except Exception:  # qhull: flat or degenerate point sets have no 3-D hull
+                pass
+        if len(pts) > 3000:
+            pts = pts[np.linspace(0, len(pts) - 1, 3000).astype(int)]
+        return float(pdist(pts).max()) if len(pts) > 1 else 0.0
 
     @property
     def has_colour(self):

@@ -51,7 +51,7 @@ class OneLineErrors(TyperGroup):
                 raise
             typer.echo(f"tmpl: error: {' '.join(e.format_message().split())}", err=True)
             sys.exit(e.exit_code)
-        except cx.Abort:
+        except typer.Abort:
             if not standalone_mode:
                 raise
             typer.echo("Aborted!", err=True)

@@ -51,7 +51,7 @@ def read_json(path, what):
         text = path.read_text()
     except FileNotFoundError:
         raise InputError(f"{path}: {what} not found") from None
-    except (OSError, UnicodeDecodeError) as e:
+    except (OSError, UnicodeDecodeError, MemoryError) as e:
         raise InputError(f"{path}: not a readable JSON {what} ({one_line(e)})") from None
     return parse_json(text, f"{path}", f"a readable JSON {what}")
 
@@ -71,10 +71,11 @@ def parse_json(text, where, what="a readable JSON file"):
     except RecursionError:
         raise InputError(f"{where}: not {what} (nested too deeply)") from None
     except (ValueError, MemoryError) as e:
-        raise InputError(f"{where}: not {what} ({one_line(e) or type(e).__name__})") from None
+        raise InputError(f"{where}: not {what} ({one_line(e)})") from None
 
 
 def one_line(e, limit=200):
-    """An exception's message on one line, at most `limit` characters."""
-    text = " ".join(str(e).split())
+    """An exception's message (or a string) on one line, at most `limit` characters; an exception
+    without a message gives its type's name."""
+    text = " ".join(str(e).split()) or (type(e).__name__ if isinstance(e, BaseException) else "")
     return text if len(text) <= limit else text[:limit] + "..."

@@ -199,7 +199,7 @@ def read_measurements(path, cameras=None, require_hand=False):
         lines = path.read_text().splitlines()
     except FileNotFoundError:
         raise InputError(f"{path}: measurements file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
+    except (OSError, UnicodeDecodeError, MemoryError) as e:
         raise InputError(f"{path}: cannot read measurements ({one_line(e)})") from None
     steps = []
     for n, line in enumerate(lines, 1):

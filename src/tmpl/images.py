@@ -56,7 +56,7 @@ def read_image(path):
     except Image.DecompressionBombError:
         raise InputError(f"{path}: image is larger than {MAX_PIXELS} pixels") from None
     except Exception as e:  # the decoder's damage reports: OSError, SyntaxError, ValueError, EOFError...
-        raise InputError(f"{path}: not a readable image (expected PNG or JPEG; {one_line(e) or type(e).__name__})") from None
+        raise InputError(f"{path}: not a readable image (expected PNG or JPEG; {one_line(e)})") from None
     try:
         return as_rgb(arr)
     except InputError as e:

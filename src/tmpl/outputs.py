@@ -39,10 +39,11 @@ def same_file(a, b):
 
 
 def check_distinct_from(output, inputs, what="output"):
-    """Refuse `output` when it is the same file as one of `inputs` (an iterable of (label, path))."""
+    """Refuse `output` when it is the same file as one of `inputs` (an iterable of (label, path));
+    `what` names the output in the message (its option)."""
     for label, p in inputs:
         if p is not None and same_file(output, p):
-            raise InputError(f"{output}: {what} is the same file as the {label} {p}; "
+            raise InputError(f"{what} {output}: the same file as the {label} {p}; "
                              f"refusing to overwrite an input")
 
 
