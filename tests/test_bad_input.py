@@ -1043,3 +1043,23 @@ def test_a_flat_part_has_a_diameter(tmp_path):
     tris = [[grid[i], grid[i + 1], grid[i + 60]] for i in range(0, 3500, 2)]
     p.write_bytes(stl_bytes(tris))
     assert load_part(p).diameter == pytest.approx(math.hypot(59, 59) * 1e-3, rel=0.02)
+
+
+def test_one_line_group_leaves_help_and_internal_errors_alone(world, monkeypatch):
+    """The group that makes usage errors one line keeps `--help` (exit 0) and bare `tmpl` (help,
+    exit 2) as they were, and lets an internal bug through as itself, with its traceback."""
+    import tmpl.cli as cli
+
+    res = CliRunner().invoke(app, ["--help"])
+    assert res.exit_code == 0 and "train" in res.stdout
+    res = CliRunner().invoke(app, [])
+    assert res.exit_code == 2 and "Usage" in res.output
+    res = CliRunner().invoke(app, ["fuse", "--help"])
+    assert res.exit_code == 0 and "--workspace" in res.stdout
+
+    def bug(d):
+        raise RuntimeError("an internal bug")
+
+    monkeypatch.setattr(cli, "describe_db", bug)
+    res = CliRunner().invoke(app, ["info", str(world.db)])
+    assert isinstance(res.exception, RuntimeError) and str(res.exception) == "an internal bug"
