@@ -1063,3 +1063,35 @@ def test_one_line_group_leaves_help_and_internal_errors_alone(world, monkeypatch
     monkeypatch.setattr(cli, "describe_db", bug)
     res = CliRunner().invoke(app, ["info", str(world.db)])
     assert isinstance(res.exception, RuntimeError) and str(res.exception) == "an internal bug"
+
+
+def test_the_console_script_prints_one_line(world, tmp_path):
+    """End to end through `main()` in a fresh process: a usage error, a bad option value and a
+    truncated PNG (libpng would add its own line) each give one stderr line and exit 2."""
+    import subprocess
+
+    cut = tmp_path / "cut.png"
+    cut.write_bytes(world.png.read_bytes()[:5000])
+    exe = [sys.executable, "-m", "tmpl.cli"]
+    for args, word in ((["train", "--level", "x", "m.stl"], "--level"),
+                       (["fuse", str(world.meas), "--workspace", str(world.ws), "-o", str(tmp_path / "e.jsonl"),
+                         "--gate", "-5"], "--gate"),
+                       (["detect", str(cut), "--db", str(world.db)], "cut.png")):
+        res = subprocess.run(exe + args, capture_output=True, text=True)
+        lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+        assert res.returncode == 2 and len(lines) == 1 and lines[0].startswith("tmpl: error: "), res.stderr
+        assert word in lines[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.png"]
+
+
+def test_files_from_windows_editors_are_read(world, tmp_path):
+    """A UTF-8 byte-order mark and CRLF line ends (what Windows editors write) are valid input."""
+    from tmpl.camera import load_camera
+
+    for src in (world.ws, world.meas, world.truth, world.camera):
+        (tmp_path / src.name).write_bytes(b"\xef\xbb\xbf" + src.read_bytes().replace(b"\n", b"\r\n"))
+    assert load_camera(tmp_path / world.camera.name) == load_camera(world.camera)
+    res, warns, _ = invoke(["fuse", tmp_path / world.meas.name, "--workspace", tmp_path / world.ws.name,
+                            "-o", tmp_path / "e.jsonl", "--truth", tmp_path / world.truth.name])
+    assert res.exit_code == 0 and not warns, res.output
+    assert len((tmp_path / "e.jsonl").read_text().splitlines()) == len(world.records)

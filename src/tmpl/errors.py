@@ -48,7 +48,7 @@ def read_json(path, what):
     """
     path = input_file(path, what)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")  # a BOM (Windows editors) is not an error
     except FileNotFoundError:
         raise InputError(f"{path}: {what} not found") from None
     except (OSError, UnicodeDecodeError, MemoryError) as e:

@@ -196,7 +196,7 @@ def read_measurements(path, cameras=None, require_hand=False):
     """
     path = input_file(path, "measurements file")
     try:
-        lines = path.read_text().splitlines()
+        lines = path.read_text(encoding="utf-8-sig").splitlines()
     except FileNotFoundError:
         raise InputError(f"{path}: measurements file not found") from None
     except (OSError, UnicodeDecodeError, MemoryError) as e:
