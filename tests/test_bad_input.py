@@ -1095,3 +1095,21 @@ def test_files_from_windows_editors_are_read(world, tmp_path):
                             "-o", tmp_path / "e.jsonl", "--truth", tmp_path / world.truth.name])
     assert res.exit_code == 0 and not warns, res.output
     assert len((tmp_path / "e.jsonl").read_text().splitlines()) == len(world.records)
+
+
+@pytest.mark.parametrize("cls, kwargs", [
+    ("tmpl.detect:DetectParams", {"threshold": NAN}),
+    ("tmpl.detect:DetectParams", {"threshold": 120}),
+    ("tmpl.detect:DetectParams", {"top_k": 0}),
+    ("tmpl.estimation.estimators:EstimatorParams", {"gate_chi2": -5.0}),
+    ("tmpl.estimation.estimators:EstimatorParams", {"gate_chi2": NAN}),
+    ("tmpl.estimation.estimators:EstimatorParams", {"score_exponent": NAN}),
+    ("tmpl.estimation.estimators:EstimatorParams", {"init_scale": INF}),
+])
+def test_library_parameters_refuse_nan_and_out_of_range(cls, kwargs):
+    """The library's parameter dataclasses validate too (a negative gate is not "off")."""
+    import importlib
+
+    module, name = cls.split(":")
+    with pytest.raises(ValueError, match=next(iter(kwargs))):
+        getattr(importlib.import_module(module), name)(**kwargs)

@@ -64,6 +64,10 @@ class DetectParams:
     def __post_init__(self):
         if self.rank not in ("significance", "score"):
             raise ValueError(f"rank: expected 'significance' or 'score', got {self.rank!r}")
+        if not 0.0 <= self.threshold <= 100.0:  # also refuses NaN
+            raise ValueError(f"threshold: expected 0..100, got {self.threshold!r}")
+        if not (isinstance(self.top_k, int) and self.top_k >= 1):
+            raise ValueError(f"top_k: expected an integer >= 1, got {self.top_k!r}")
 
     @property
     def cell_px(self):

@@ -64,6 +64,15 @@ class EstimatorParams:
     mean_tol: float = 1e-12
     mean_max_iter: int = 30
 
+    def __post_init__(self):
+        # NaN fails every comparison, so each check is written to fail for it.
+        if not self.gate_chi2 > 0:
+            raise ValueError(f"gate_chi2: expected > 0 (inf disables gating), got {self.gate_chi2!r}")
+        if not 0.0 <= self.score_exponent <= 4.0:
+            raise ValueError(f"score_exponent: expected 0..4, got {self.score_exponent!r}")
+        if not (self.init_scale >= 1.0 and self.init_scale < float("inf")):
+            raise ValueError(f"init_scale: expected a finite number >= 1, got {self.init_scale!r}")
+
 
 @dataclass
 class PoseEstimate:
