@@ -662,7 +662,7 @@ def mutate_db(path, data):
     """Damage the HDF5 database at `path` in one of many ways; returns the words its error must name."""
     import h5py
 
-    kind = data.draw(st.sampled_from(["attr", "camera", "offsets", "bins", "coords", "R", "t", "bbox", "dtype",
+    kind = data.draw(st.sampled_from(["attr", "camera", "offsets", "bins", "coords", "R", "t", "bbox", "far", "dtype",
                                       "shape", "delete", "chunk", "cut", "garbage"]))
     if kind == "cut":
         b = path.read_bytes()
@@ -745,9 +745,18 @@ def mutate_db(path, data):
             return ["t_cam_obj"]
         if kind == "bbox":
             b = f["templates/bbox"][()]
-            b[data.draw(st.integers(0, n - 1)), data.draw(st.integers(2, 3))] = data.draw(st.integers(-100, 0))
+            col = data.draw(st.integers(0, 3))
+            far = st.integers(1281, 2 ** 31 - 1).flatmap(lambda v: st.sampled_from([v, -v]))  # twice the image side
+            b[data.draw(st.integers(0, n - 1)), col] = data.draw(st.one_of(st.integers(-100, 0), far) if col >= 2 else far)
             f["templates/bbox"][...] = b
             return ["bbox"]
+        if kind == "far":
+            key = data.draw(st.sampled_from(["templates/distance_m", "templates/centre_px", "model/vertices",
+                                             "model/surface", "model/centre"]))
+            a = f[key][()]
+            a.flat[data.draw(st.integers(0, a.size - 1))] = data.draw(st.floats(2e3, 1e300).flatmap(lambda v: st.sampled_from([v, -v])))
+            f[key][...] = a
+            return [key.split("/")[0]]
         key = data.draw(st.sampled_from(["templates/distance_m", "templates/bbox", "templates/t_cam_obj",
                                          "model/vertices", f"features/level_{level}/xyo", f"features/level_{level}/offsets",
                                          "templates/R_cam_obj", "model/centre"]))

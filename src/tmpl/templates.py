@@ -262,12 +262,20 @@ def _read(f, path):
     if np.any(tvec[:, 2] <= 0) or np.abs(tvec).max() > MAX_TRANSLATION_M / 2:
         raise _damaged(path, "templates/t_cam_obj puts a template behind the camera or beyond 500 m")
     bbox = _dataset(t, "bbox", (n, 4), "i", path)
-    if np.any(bbox[:, 2:] <= 0):
-        raise _damaged(path, "templates/bbox has a box of zero size")
+    side = max(camera.width, camera.height)
+    if np.any(bbox[:, 2:] <= 0) or np.any(bbox[:, 2:] > 2 * side) or np.abs(bbox[:, :2]).max() > 2 * side:
+        raise _damaged(path, "templates/bbox has a box of zero size or one far outside the training image")
     arrays = {key: _dataset(t, key, (n,), "i", path) for key in ("viewpoint_index", "distance_index", "inplane_index")}
     distance_m = _dataset(t, "distance_m", (n,), "f", path)
-    if np.any(distance_m <= 0):
-        raise _damaged(path, "templates/distance_m is not positive")
+    if np.any(distance_m <= 0) or distance_m.max() > MAX_TRANSLATION_M:
+        raise _damaged(path, "templates/distance_m is not a distance in (0, 1000] m")
+    centre_px = _dataset(t, "centre_px", (n, 2), "f", path)
+    if np.abs(centre_px).max() > 2 * side:
+        raise _damaged(path, "templates/centre_px lies far outside the training image")
+    model = {key: _dataset(f["model"], key, shape, "f", path)
+             for key, shape in (("vertices", (None, 3)), ("centre", (3,)), ("surface", (None, 3)))}
+    if max(np.abs(a).max(initial=0.0) for a in model.values()) > MAX_TRANSLATION_M:
+        raise _damaged(path, "model/ holds points beyond 1 km of the part's origin")
     levels = _attr_int(f, "pyramid_levels", path, 1, 8)
     fp = _feature_params(_attr_json(f, "features", path), levels, path)
     features = [_level_features(f["features"][f"level_{level}"], n, level, camera, path) for level in range(levels)]
@@ -277,15 +285,11 @@ def _read(f, path):
     meta["sampling"] = _sampling(_attr_json(f, "sampling", path), path)
     meta["features"] = fp
     meta["format"] = FORMAT_VERSION
-    m = f["model"]
     return TemplateDB(
         name=_attr_str(f, "model_name", path), camera=camera,
-        R_cam_obj=R, t_cam_obj=tvec, bbox=bbox,
-        centre_px=_dataset(t, "centre_px", (n, 2), "f", path), **arrays,
+        R_cam_obj=R, t_cam_obj=tvec, bbox=bbox, centre_px=centre_px, **arrays,
         distance_m=distance_m, features=features,
-        model_vertices=_dataset(m, "vertices", (None, 3), "f", path),
-        model_centre=_dataset(m, "centre", (3,), "f", path),
-        model_surface=_dataset(m, "surface", (None, 3), "f", path),
+        model_vertices=model["vertices"], model_centre=model["centre"], model_surface=model["surface"],
         meta=meta, path=path)
 
 
