@@ -29,6 +29,11 @@ def input_file(path, what):
         raise InputError(f"{path}: is a directory, not a {what}")
     if not (stat.S_ISREG(mode) or stat.S_ISFIFO(mode)):
         raise InputError(f"{path}: is not a regular file (expected a {what})")
+    if stat.S_ISREG(mode):  # say "permission denied" here, not "not an HDF5 file" from a parser
+        try:
+            open(path, "rb").close()
+        except OSError as e:
+            raise InputError(f"{path}: cannot read {what} ({one_line(e.strerror or e)})") from None
     return path
 
 
