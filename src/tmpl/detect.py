@@ -22,6 +22,7 @@ import numpy as np
 
 from .errors import InputError
 from .features import FeatureParams
+from .images import as_rgb
 from .match import (MAX_SIMILARITY, ImagePyramid, MatchParams, best_per_position, coarse_scores,
                     prepare_level, refine)
 from .pose import coarse_pose
@@ -120,28 +121,6 @@ class Detection:
         if self.camera is not None:
             d["camera"] = self.camera.to_dict()
         return d
-
-
-def as_rgb(image):
-    """Validate an image and return it as contiguous uint8 (H, W, 3) RGB or (H, W) grey.
-
-    Accepts (H, W), (H, W, 1), (H, W, 3) RGB and (H, W, 4) RGBA; uint16 is scaled to 8 bits.
-    """
-    img = np.asarray(image)
-    if img.size == 0 or img.ndim not in (2, 3) or min(img.shape[:2]) < 8:
-        raise InputError(f"image: expected (H, W[, 3]) with H, W >= 8, got shape {img.shape}")
-    if img.dtype == np.uint16:
-        img = (img >> 8).astype(np.uint8)
-    elif img.dtype != np.uint8:
-        raise InputError(f"image: expected uint8 or uint16 pixels, got {img.dtype}")
-    if img.ndim == 3:
-        if img.shape[2] == 1:
-            img = img[..., 0]
-        elif img.shape[2] == 4:
-            img = img[..., :3]
-        elif img.shape[2] != 3:
-            raise InputError(f"image: expected 1, 3 or 4 channels, got {img.shape[2]}")
-    return np.ascontiguousarray(img)
 
 
 def significance(score, hist, n_eff, background):

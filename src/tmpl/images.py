@@ -1,4 +1,5 @@
-"""Reading images from files: PNG and JPEG (also BMP, TIFF, PPM) as RGB or grey uint8.
+"""Images: reading PNG and JPEG files (also BMP, TIFF, PPM) as RGB or grey uint8, and validating
+image arrays (:func:`as_rgb`, used by the detector on every frame).
 
 Decoded with Pillow rather than OpenCV: Pillow reads the header first, so an image's size is known
 (and capped, :data:`MAX_PIXELS`) before a byte of pixels is allocated, and it reports every damage
@@ -17,7 +18,7 @@ import numpy as np
 
 from .errors import InputError, input_file, one_line
 
-__all__ = ["read_image", "MAX_PIXELS", "FORMATS"]
+__all__ = ["read_image", "as_rgb", "MAX_PIXELS", "FORMATS"]
 
 MAX_PIXELS = 1 << 26
 """Largest image read (67 megapixels: 8192 x 8192): a detection needs several bytes per pixel and
@@ -40,8 +41,6 @@ def read_image(path):
     """
     from PIL import Image
 
-    from .detect import as_rgb
-
     path = input_file(path, "image")
     try:
         with warnings.catch_warnings():
@@ -61,6 +60,28 @@ def read_image(path):
         return as_rgb(arr)
     except InputError as e:
         raise InputError(f"{path}: {e}") from None
+
+
+def as_rgb(image):
+    """Validate an image and return it as contiguous uint8 (H, W, 3) RGB or (H, W) grey.
+
+    Accepts (H, W), (H, W, 1), (H, W, 3) RGB and (H, W, 4) RGBA; uint16 is scaled to 8 bits.
+    """
+    img = np.asarray(image)
+    if img.size == 0 or img.ndim not in (2, 3) or min(img.shape[:2]) < 8:
+        raise InputError(f"image: expected (H, W[, 3]) with H, W >= 8, got shape {img.shape}")
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise InputError(f"image: expected uint8 or uint16 pixels, got {img.dtype}")
+    if img.ndim == 3:
+        if img.shape[2] == 1:
+            img = img[..., 0]
+        elif img.shape[2] == 4:
+            img = img[..., :3]
+        elif img.shape[2] != 3:
+            raise InputError(f"image: expected 1, 3 or 4 channels, got {img.shape[2]}")
+    return np.ascontiguousarray(img)
 
 
 def _check_header(path, im):
