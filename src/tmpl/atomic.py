@@ -23,7 +23,7 @@ from pathlib import Path
 from . import interrupt
 from .errors import InputError
 
-__all__ = ["atomic_output", "replace_all", "temp_prefix", "remove_stale_temporaries"]
+__all__ = ["atomic_output", "atomic_outputs", "replace_all", "temp_prefix", "remove_stale_temporaries"]
 
 
 @contextmanager
@@ -51,6 +51,37 @@ def atomic_output(path, suffix=""):
     finally:
         if tmp is not None:
             with interrupt.deferred():
+                tmp.unlink(missing_ok=True)
+
+
+@contextmanager
+def atomic_outputs(paths):
+    """Yield temporary paths beside each of `paths`; on success rename them all in one commit.
+
+    The several-file form of :func:`atomic_output`: a failure or an interrupt before the commit
+    leaves every target as it was and deletes every temporary file.
+
+    Parameters
+    ----------
+    paths : list of path-like
+        The targets; each temporary file keeps the target's suffix (writers choose formats by it).
+
+    Yields
+    ------
+    list of Path
+        The temporary files, in the order of `paths`.
+    """
+    targets = [Path(p) for p in paths]
+    tmps = []
+    try:
+        for path in targets:
+            with interrupt.deferred():
+                tmps.append(_create_temporary(path, path.suffix))
+        yield list(tmps)
+        replace_all(list(zip(tmps, targets)))
+    finally:
+        with interrupt.deferred():
+            for tmp in tmps:
                 tmp.unlink(missing_ok=True)
 
 

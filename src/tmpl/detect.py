@@ -22,6 +22,7 @@ import numpy as np
 
 from .errors import InputError
 from .features import FeatureParams
+from .images import as_rgb
 from .match import (MAX_SIMILARITY, ImagePyramid, MatchParams, best_per_position, coarse_scores,
                     prepare_level, refine)
 from .pose import coarse_pose
@@ -64,6 +65,10 @@ class DetectParams:
     def __post_init__(self):
         if self.rank not in ("significance", "score"):
             raise ValueError(f"rank: expected 'significance' or 'score', got {self.rank!r}")
+        if not 0.0 <= self.threshold <= 100.0:  # also refuses NaN
+            raise ValueError(f"threshold: expected 0..100, got {self.threshold!r}")
+        if not (isinstance(self.top_k, int) and self.top_k >= 1):
+            raise ValueError(f"top_k: expected an integer >= 1, got {self.top_k!r}")
 
     @property
     def cell_px(self):
@@ -91,6 +96,8 @@ class Detection:
         Where the part's centre (the point its templates look at) was found.
     significance : float
         Standard deviations above chance (:func:`significance`); NaN where not computed.
+    camera : tmpl.camera.Camera or None
+        The camera the pose was computed with (the test camera, or this part's training camera).
     """
 
     object: str
@@ -101,36 +108,19 @@ class Detection:
     t_cam_obj: np.ndarray
     centre_px: np.ndarray
     significance: float = float("nan")
+    camera: object = None
 
     def to_dict(self):
-        """The detection record of the detection JSON (format 2: format 1 plus ``significance``)."""
+        """The detection record of the detection JSON (format 3: format 1 plus ``significance`` and
+        ``camera``, see :mod:`tmpl.formats`)."""
         z = float(self.significance)
-        return {"object": self.object, "template_id": int(self.template_id), "score": round(float(self.score), 2),
-                "significance": round(z, 2) if np.isfinite(z) else None,
-                "bbox": [round(float(v), 1) for v in self.bbox],
-                "R_cam_obj": np.asarray(self.R_cam_obj).tolist(), "t_cam_obj": np.asarray(self.t_cam_obj).tolist()}
-
-
-def as_rgb(image):
-    """Validate an image and return it as contiguous uint8 (H, W, 3) RGB or (H, W) grey.
-
-    Accepts (H, W), (H, W, 1), (H, W, 3) RGB and (H, W, 4) RGBA; uint16 is scaled to 8 bits.
-    """
-    img = np.asarray(image)
-    if img.size == 0 or img.ndim not in (2, 3) or min(img.shape[:2]) < 8:
-        raise InputError(f"image: expected (H, W[, 3]) with H, W >= 8, got shape {img.shape}")
-    if img.dtype == np.uint16:
-        img = (img >> 8).astype(np.uint8)
-    elif img.dtype != np.uint8:
-        raise InputError(f"image: expected uint8 or uint16 pixels, got {img.dtype}")
-    if img.ndim == 3:
-        if img.shape[2] == 1:
-            img = img[..., 0]
-        elif img.shape[2] == 4:
-            img = img[..., :3]
-        elif img.shape[2] != 3:
-            raise InputError(f"image: expected 1, 3 or 4 channels, got {img.shape[2]}")
-    return np.ascontiguousarray(img)
+        d = {"object": self.object, "template_id": int(self.template_id), "score": round(float(self.score), 2),
+             "significance": round(z, 2) if np.isfinite(z) else None,
+             "bbox": [round(float(v), 1) for v in self.bbox],
+             "R_cam_obj": np.asarray(self.R_cam_obj).tolist(), "t_cam_obj": np.asarray(self.t_cam_obj).tolist()}
+        if self.camera is not None:
+            d["camera"] = self.camera.to_dict()
+        return d
 
 
 def significance(score, hist, n_eff, background):
@@ -239,7 +229,8 @@ class Detector:
         image : ndarray, shape (H, W[, 3]), uint8
             RGB (or grey), any size.
         camera : tmpl.camera.Camera, optional
-            The test camera; default each database's training camera.
+            The test camera; its size must be the image's.  Default each database's training
+            camera (each detection records the camera its pose was computed with).
         threshold : float, optional
             Overrides ``params.threshold``.
         top_k : int, optional
@@ -252,6 +243,8 @@ class Detector:
             non-maximum suppression across positions, templates and parts.
         """
         img = as_rgb(image)
+        if camera is not None:
+            camera.check_image(img.shape)
         thr = self.params.threshold if threshold is None else float(threshold)
         k = self.params.top_k if top_k is None else int(top_k)
         pyramids = {}
@@ -325,7 +318,7 @@ class Detector:
         v = corner_y + part.offset_px[ti, 1]
         R, tvec = coarse_pose(db.R_cam_obj[ti], db.model_centre, db.distance_m[ti], u, v, camera, db.camera)
         bbox = np.array([corner_x, corner_y, db.bbox[ti, 2], db.bbox[ti, 3]], float)
-        return Detection(db.name, ti, score, bbox, R, tvec, np.array([u, v]), z)
+        return Detection(db.name, ti, score, bbox, R, tvec, np.array([u, v]), z, camera)
 
 
 def box_iou(a, b):

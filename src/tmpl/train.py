@@ -25,13 +25,19 @@ from .camera import DEFAULT_CAMERA, Camera
 from .errors import InputError
 from .features import FeatureParams
 from .frames import make_T
+from .outputs import OutputPlan
 from .templates import TemplateDB, save_db
-from .viewsphere import angular_spacing, default_distances, sample_views
+from .viewsphere import angular_spacing, default_distances, icosphere_viewpoints, inplane_angles, sample_views
 
 __all__ = ["TrainConfig", "TrainResult", "train", "plan_views", "view_windows", "render_and_extract",
            "default_workers"]
 
 _MARGIN_PX = 10
+_MIN_SPAN_PX = 16  # a part spanning fewer pixels than this at a distance yields no template
+_MAX_DISTANCE_M = 50.0  # the renderer's far plane is at 100 m
+_MIN_CLEARANCE_M = 0.01  # the renderer's near plane: the camera keeps this far from the part
+_MAX_WINDOW_PX = 4096  # largest render window (offscreen framebuffers are limited)
+_MAX_VIEWS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -111,11 +117,21 @@ def plan_views(part, config):
     centre, radius = _bounding_sphere(part.mesh)
     distances = config.distances or default_distances(radius, config.camera)
     distances = [float(d) for d in distances]
-    close = [d for d in distances if d <= radius * 1.05]
+    which = "--distances" if config.distances else "default distances (from the part and the camera; set --distances)"
+    close = [d for d in distances if d <= radius * 1.05 or d - radius < _MIN_CLEARANCE_M]
     if close:
-        raise InputError(f"--distances: {close[0]:g} m puts the camera inside the part "
-                         f"(its bounding sphere has radius {radius:.3f} m)")
+        raise InputError(f"{which}: {close[0]:g} m puts the camera inside the part or closer than "
+                         f"{_MIN_CLEARANCE_M * 100:g} cm to it (its bounding sphere has radius {radius:.3g} m)")
+    f = 0.5 * (config.camera.fx + config.camera.fy)
+    far = [d for d in distances if f * 2 * radius / d < _MIN_SPAN_PX or d > _MAX_DISTANCE_M]
+    if far:
+        raise InputError(f"{which}: at {far[0]:g} m the part spans {f * 2 * radius / far[0]:.1f} pixels "
+                         f"(at most {_MAX_DISTANCE_M:g} m, and at least {_MIN_SPAN_PX} pixels across)")
     try:
+        n = (len(icosphere_viewpoints(config.level, config.sphere)) * len(distances)
+             * len(inplane_angles(config.inplane_step_deg, config.inplane_range_deg)))
+        if n > _MAX_VIEWS:
+            raise InputError(f"--inplane-step/--level: {n} views to render, more than {_MAX_VIEWS}")
         views = sample_views(config.level, distances, config.inplane_step_deg, config.inplane_range_deg,
                              config.sphere, centre)
     except ValueError as e:
@@ -262,6 +278,10 @@ def _prepare(model_path, config):
     part = load_part(model_path, config.units)
     views, centre, radius, distances = plan_views(part, config)
     windows = view_windows(config.camera, radius, distances, align=2 ** (config.features.pyramid_levels + 1))
+    big = [(d, w) for d, w in zip(distances, windows) if max(w[2], w[3]) > _MAX_WINDOW_PX]
+    if big:
+        raise InputError(f"--distances/--camera: at {big[0][0]:g} m the part needs a {big[0][1][2]}x{big[0][1][3]} "
+                         f"pixel render, more than {_MAX_WINDOW_PX} (train farther away or with a smaller camera)")
     return part, views, centre, distances, _chunks(views, windows, size=8)
 
 
@@ -287,7 +307,7 @@ def _chunks(views, windows, size):
     return [items[i:i + size] for i in range(0, len(items), size)]
 
 
-def train(model_path, config=TrainConfig(), output=None, workers=None, progress=False, log=None):
+def train(model_path, config=TrainConfig(), output=None, workers=None, progress=False, log=None, inputs=None):
     """Train the template database of one part.
 
     Parameters
@@ -308,6 +328,8 @@ def train(model_path, config=TrainConfig(), output=None, workers=None, progress=
         Show a tqdm progress bar over views (on stderr).
     log : callable, optional
         Called with one-line messages about the plan (views, spacing).
+    inputs : dict of str -> path-like, optional
+        Other input files by label (a camera file): `output` must not be one of them, nor the model.
 
     Returns
     -------
@@ -322,7 +344,7 @@ def train(model_path, config=TrainConfig(), output=None, workers=None, progress=
 
     log = log or (lambda msg: None)
     if output is not None:
-        _check_writable(Path(output))
+        OutputPlan({"model": model_path, **(inputs or {})}).add("-o", output).check()
     part, views, centre, distances, chunks = _prepare(model_path, config)
     interrupt.check()  # a Ctrl-C swallowed by a dependency's import-time `except BaseException`
     spacing = float(np.degrees(np.median(angular_spacing(views.viewpoints))))
@@ -350,22 +372,6 @@ def train(model_path, config=TrainConfig(), output=None, workers=None, progress=
     seconds = time.perf_counter() - t0
     return TrainResult(db=db, path=path, n_views=len(views), n_dropped=dropped, spacing_deg=spacing,
                        seconds=seconds)
-
-
-def _check_writable(path):
-    """Fail before any rendering when `path` cannot be written (probes with a temporary file)."""
-    import tempfile
-
-    from .atomic import temp_prefix
-
-    if path.is_dir():
-        raise InputError(f"{path}: output is a directory")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(prefix=temp_prefix(path), dir=path.parent):
-            pass
-    except OSError as e:
-        raise InputError(f"{path}: cannot write output ({e.strerror or e})") from None
 
 
 def _assemble(part, config, views, distances, centre, results):
