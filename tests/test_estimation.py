@@ -8,9 +8,9 @@ from tmpl.estimation.estimators import BaseEstimator, EstimatorParams, HandEstim
 from tmpl.estimation.fusion import fuse, to_base
 from tmpl.estimation.kalman import KalmanFilter
 from tmpl.estimation.quat_ukf import QuatUKF, intrinsic_mean, left_error, sigma_points
-from tmpl.estimation.estimators import PoseEstimate
+from tmpl.estimation.types import PoseEstimate
 from tmpl.estimation.run import run_estimation
-from tmpl.formats import Measurement, Step
+from tmpl.estimation.types import Measurement, Step
 from tmpl.frames import (exp_so3, invert_T, log_so3, make_T, quat_from_matrix, quat_from_rotvec, quat_mul,
                          quat_to_matrix, quat_to_rotvec)
 from tmpl.sim.cell import default_workspace, simulate_approach

@@ -15,6 +15,7 @@ from typing import List, Optional
 import typer
 
 from .errors import InputError
+from .estimation.estimators import EstimatorParams
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Find untextured parts from their CAD models and estimate their pose with several cameras.")
@@ -158,6 +159,9 @@ def write_overlay(path, img, dets, camera, detector):
             raise InputError(f"{path}: cannot write overlay image")
 
 
+_ESTIMATOR = EstimatorParams()  # option defaults come from the dataclass
+
+
 @app.command()
 def fuse(
     measurements: Path = typer.Argument(..., help="Measurements JSONL (one step per line)."),
@@ -166,8 +170,10 @@ def fuse(
     truth: Optional[Path] = typer.Option(None, help="True T_base_obj (JSON 4x4): print Table II."),
     plot: Optional[Path] = typer.Option(None, help="Draw Figures 6-7 (position, quaternion over time) here."),
     object_name: Optional[str] = typer.Option(None, "--object", help="Track only this object's detections."),
-    gate: float = typer.Option(22.46, help="Mahalanobis gate (chi-square, 6 dof); 0 disables gating."),
-    score_exponent: float = typer.Option(1.0, help="Sigmas scale by (100 / score) ** this; 0 ignores scores."),
+    gate: float = typer.Option(_ESTIMATOR.gate_chi2, help="Mahalanobis gate (chi-square, 6 dof); 0 disables gating."),
+    score_exponent: float = typer.Option(_ESTIMATOR.score_exponent,
+                                         help="Sigmas scale by (100 / score) ** this (detections without a "
+                                              "significance); 0 ignores scores."),
 ):
     """Estimate the object's pose over time from several cameras: estimators I, II and their fusion."""
     import numpy as np

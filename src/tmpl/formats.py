@@ -1,6 +1,12 @@
 """Readers and writers of the files other tools rely on (../shared/CONVENTIONS.md).
 
-Detection JSON here; the measurement and estimate JSONL of the estimation stage beside it.
+Detection JSON here; the measurement and estimate JSONL of the estimation stage beside it (their
+data types, :class:`~tmpl.estimation.types.Measurement` and :class:`~tmpl.estimation.types.Step`,
+belong to estimation).
+
+Measurements JSONL: CONVENTIONS.md's format, plus one optional field per detection,
+``"significance"`` (the detector's, :func:`tmpl.detect.significance`; absent or null: unknown).  Old
+files read as before.
 
 Detection JSON format 2 is CONVENTIONS.md's format 1 with one change: every detection also carries
 ``"significance"`` (standard deviations above chance, :func:`tmpl.detect.significance`; null where
@@ -57,56 +63,13 @@ def write_json_atomic(obj, path):
 
 # --- measurements and estimates (tmpl fuse) --------------------------------------------------------
 
-from dataclasses import dataclass, field  # noqa: E402
-
 from .errors import InputError  # noqa: E402
+from .estimation.types import Measurement, Step  # noqa: E402
 from .frames import check_rigid, check_rotation  # noqa: E402
 
-__all__ += ["Measurement", "Step", "read_measurements", "estimate_record", "write_jsonl_atomic"]
+__all__ += ["read_measurements", "measurement_records", "estimate_record", "write_jsonl_atomic"]
 
 _ROT_TOL = 1e-4  # JSON files carry rounded matrices
-
-
-@dataclass
-class Measurement:
-    """One detection of the tracked object by one camera at one step.
-
-    Attributes
-    ----------
-    camera : str
-    object : str
-    score : float
-        0-100.
-    R_cam_obj : ndarray, shape (3, 3)
-    t_cam_obj : ndarray, shape (3,)
-        ``T_<camera>_obj``; metres.
-    """
-
-    camera: str
-    object: str
-    score: float
-    R_cam_obj: np.ndarray
-    t_cam_obj: np.ndarray
-
-
-@dataclass
-class Step:
-    """One time step of a measurements file.
-
-    Attributes
-    ----------
-    k : int
-    stamp : float
-        Seconds.
-    T_base_hand : ndarray, shape (4, 4) or None
-        The eye-in-hand camera's pose from forward kinematics.
-    detections : list of Measurement
-    """
-
-    k: int
-    stamp: float
-    T_base_hand: np.ndarray | None
-    detections: list = field(default_factory=list)
 
 
 def _finite_array(value, shape, where):
@@ -164,7 +127,11 @@ def _parse_step(rec, where, cameras):
         t = _finite_array(d["t_cam_obj"], (3,), f"{w}.t_cam_obj")
         if t[2] <= 0:
             raise InputError(f"{w}.t_cam_obj: the object must be in front of the camera (z > 0), got z = {t[2]:g}")
-        dets.append(Measurement(str(cam), str(d.get("object", "")), float(score), R, t))
+        sig = d.get("significance")
+        if sig is not None and not (isinstance(sig, (int, float)) and np.isfinite(sig)):
+            raise InputError(f"{w}: 'significance' must be a finite number or null, got {sig!r}")
+        dets.append(Measurement(str(cam), str(d.get("object", "")), float(score), R, t,
+                                float("nan") if sig is None else float(sig)))
     return Step(k, float(stamp), T, dets)
 
 
@@ -211,6 +178,32 @@ def read_measurements(path, cameras=None):
     if not steps:
         raise InputError(f"{path}: no measurement steps")
     return steps
+
+
+def measurement_records(steps):
+    """Measurements JSONL records (CONVENTIONS.md) of `steps`, which :func:`read_measurements`
+    reads back to the same numbers exactly (floats are written in full precision).
+
+    A detection with a known significance carries it as ``"significance"`` (an optional field:
+    files without it read as before, and the estimators then weigh by score).
+
+    Parameters
+    ----------
+    steps : list of tmpl.estimation.types.Step
+    """
+    out = []
+    for s in steps:
+        dets = []
+        for d in s.detections:
+            rec = {"camera": d.camera, "object": d.object, "score": float(d.score),
+                   "R_cam_obj": np.asarray(d.R_cam_obj).tolist(), "t_cam_obj": np.asarray(d.t_cam_obj).tolist()}
+            if np.isfinite(d.significance):
+                rec["significance"] = float(d.significance)
+            dets.append(rec)
+        out.append({"k": int(s.k), "stamp": float(s.stamp),
+                    "T_base_hand": None if s.T_base_hand is None else np.asarray(s.T_base_hand).tolist(),
+                    "detections": dets})
+    return out
 
 
 def estimate_record(k, stamp, estimates):

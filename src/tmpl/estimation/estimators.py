@@ -3,11 +3,15 @@
 Each estimator tracks one pose with a position :class:`~.kalman.KalmanFilter` and an orientation
 :class:`~.quat_ukf.QuatUKF`.  Beyond the paper, as a factory cell needs:
 
-- Measurement noise grows with distance (eq. 9): a camera's sigmas at ``reference_m`` are scaled by
-  ``(z / reference_m) ** exponent`` with z the measured depth, and further by
-  ``(100 / score) ** score_exponent`` (a detection scoring 50 counts as twice as noisy with the
-  default exponent 1; 0 switches the score off).  Sigmas are per camera axis; the covariance is
-  rotated into the estimator's frame.
+- Measurement noise grows with distance (eq. 9) and falls with the detector's confidence
+  (:func:`noise_factor`): a camera's sigmas at ``reference_m`` are scaled by
+  ``(z / reference_m) ** exponent`` with z the measured depth, and further by the detection's
+  quality factor: ``(significance_ref / max(significance, significance_floor)) **
+  significance_exponent`` where the detection carries a significance (the detector's ranking: how
+  many standard deviations its score lies above chance), else ``(100 / score) ** score_exponent``
+  (a detection scoring 50 counts as twice as noisy with the default exponent 1).  An exponent of 0
+  switches its factor off.  Sigmas are per camera axis; the covariance is rotated into the
+  estimator's frame.
 - Gating: a detection whose squared Mahalanobis distance (position and orientation innovations
   together, 6 dof) exceeds ``gate_chi2`` (chi-square 6 dof at 0.999 by default) is rejected: a wrong
   template is a gross outlier, not Gaussian noise.
@@ -24,11 +28,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..frames import q_from_R_s, qmul_s, quat_to_matrix
+from ..frames import q_from_R_s, qmul_s
 from .kalman import KalmanFilter, block_diag3, mahalanobis3_s, symmetrize
 from .quat_ukf import QuatUKF
+from .types import PoseEstimate
 
-__all__ = ["EstimatorParams", "PoseEstimate", "BaseEstimator", "HandEstimator", "CHI2_6_999"]
+__all__ = ["EstimatorParams", "PoseEstimate", "BaseEstimator", "HandEstimator", "CHI2_6_999", "noise_factor"]
 
 CHI2_6_999 = 22.4577  # chi-square, 6 degrees of freedom, 0.999 quantile
 
@@ -42,7 +47,12 @@ class EstimatorParams:
     gate_chi2 : float
         Reject a detection above this squared Mahalanobis distance (6 dof); ``inf`` disables gating.
     score_exponent : float
-        Measurement sigmas scale by ``(100 / score) ** score_exponent``.
+        Measurement sigmas scale by ``(100 / score) ** score_exponent`` (detections without a
+        significance).
+    significance_ref, significance_floor, significance_exponent : float
+        Detections with a significance: sigmas scale by ``(significance_ref / max(significance,
+        significance_floor)) ** significance_exponent``; a find ``significance_ref`` standard
+        deviations above chance counts with the workspace's sigmas.
     init_scale : float
         The first estimate's sigmas are this many times the detection's.
     reinit_after : int
@@ -55,44 +65,14 @@ class EstimatorParams:
 
     gate_chi2: float = CHI2_6_999
     score_exponent: float = 1.0
+    significance_ref: float = 20.0
+    significance_floor: float = 2.0
+    significance_exponent: float = 1.0
     init_scale: float = 10.0
     reinit_after: int = 5
     kappa: float = 1.0
     mean_tol: float = 1e-12
     mean_max_iter: int = 30
-
-
-@dataclass
-class PoseEstimate:
-    """A pose with its uncertainty, in one frame.
-
-    Attributes
-    ----------
-    t : ndarray, shape (3,)
-        Position (m).
-    q : ndarray, shape (4,)
-        Orientation (w, x, y, z), w >= 0.
-    P_t : ndarray, shape (3, 3)
-        m^2.
-    P_v : ndarray, shape (3, 3)
-        rad^2, left-perturbation rotation vector.
-    """
-
-    t: np.ndarray
-    q: np.ndarray
-    P_t: np.ndarray
-    P_v: np.ndarray
-
-    @property
-    def T(self):
-        """The pose as a 4x4 transform."""
-        T = np.eye(4)
-        T[:3, :3] = quat_to_matrix(self.q)
-        T[:3, 3] = self.t
-        return T
-
-    def as_tuple(self):
-        return self.t, self.q, self.P_t, self.P_v
 
 
 class _PoseFilter:
@@ -170,17 +150,36 @@ class _PoseFilter:
         nu_v, S_v, Pxz = self.ukf.innovation([z[1] for z in zs], [z[3] for z in zs])
         return nu_t, S_t, nu_v, S_v, Pxz
 
-    def _gate(self, nu_t, S_t, nu_v, S_v, Pxz):
+    def distances(self, zs):
+        """Squared Mahalanobis distances (6 dof) of measurements ``(t, q, R_t, R_v)`` from the current
+        state, each on its own (the filter is not changed); ``inf`` before initialisation.
+
+        Returns
+        -------
+        d2 : ndarray, shape (m,)
+        """
+        if not self.ready:
+            return np.full(len(zs), np.inf)
+        if not zs:
+            return np.zeros(0)
+        z_t = np.array([z[0] for z in zs]).ravel()
+        return self._d2(*self._innovations(zs, z_t, _stacked_identity(len(zs)), block_diag3([z[2] for z in zs])))
+
+    def _gate(self, *inno):
+        self.last_d2 = d2 = self._d2(*inno)
+        return d2 <= self.params.gate_chi2
+
+    @staticmethod
+    def _d2(nu_t, S_t, nu_v, S_v, Pxz):
         """Per detection: position and orientation squared Mahalanobis distances (3 + 3 dof) from
-        the diagonal blocks of the stacked innovation covariances, against ``gate_chi2``."""
+        the diagonal blocks of the stacked innovation covariances."""
         y_t, y_v = nu_t.tolist(), nu_v.tolist()
         d2 = []
         for j in range(0, len(y_t), 3):
             b = slice(j, j + 3)
             d2.append(mahalanobis3_s(y_t[b], S_t[b, b].ravel().tolist())
                       + mahalanobis3_s(y_v[b], S_v[b, b].ravel().tolist()))
-        self.last_d2 = d2 = np.array(d2)
-        return d2 <= self.params.gate_chi2
+        return np.array(d2)
 
 
 _H = {}
@@ -208,11 +207,34 @@ class _Frame:
             self.C_v = symmetrize(self.R @ self.C_v @ self.R.T)
 
 
+def noise_factor(det, workspace, params):
+    """The factor on a camera's reference sigmas for one detection (the noise law; module notes).
+
+    Parameters
+    ----------
+    det : Measurement
+    workspace : tmpl.workspace.Workspace
+    params : EstimatorParams
+
+    Returns
+    -------
+    float
+        ``(z / reference_m) ** exponent * quality``; quality from the significance where known,
+        else from the score.
+    """
+    scale = workspace.noise_scale(det.t_cam_obj[2])
+    sig = det.significance
+    if sig == sig:  # known (not NaN)
+        if params.significance_exponent:
+            scale *= (params.significance_ref / max(sig, params.significance_floor)) ** params.significance_exponent
+    elif params.score_exponent:
+        scale *= (100.0 / max(det.score, 1.0)) ** params.score_exponent
+    return scale
+
+
 def _measurement(det, frame, workspace, params):
     """A detection mapped into the estimator's frame with its covariances ``(t, q, R_t, R_v)``."""
-    scale = workspace.noise_scale(det.t_cam_obj[2])
-    if params.score_exponent:
-        scale *= (100.0 / max(det.score, 1.0)) ** params.score_exponent
+    scale = noise_factor(det, workspace, params)
     s2 = scale * scale
     q = q_from_R_s(det.R_cam_obj.ravel().tolist())
     if frame.R is None:
@@ -220,11 +242,16 @@ def _measurement(det, frame, workspace, params):
     return frame.R @ det.t_cam_obj + frame.t, qmul_s(frame.q, q), frame.C_t * s2, frame.C_v * s2
 
 
+def _rank(d):
+    """Detections with a significance rank by it (the detector's order), before any without; then by score."""
+    return (d.significance == d.significance, d.significance if d.significance == d.significance else 0.0, d.score)
+
+
 def _best_per_camera(detections, names, obj):
     best = {}
     for d in detections:
         if d.camera in names and (obj is None or d.object == obj):
-            if d.camera not in best or d.score > best[d.camera].score:
+            if d.camera not in best or _rank(d) > _rank(best[d.camera]):
                 best[d.camera] = d
     return [best[n] for n in names if n in best]
 
@@ -250,10 +277,28 @@ class BaseEstimator:
 
     def step(self, step):
         """Predict, then update with this step's fixed-camera detections; returns PoseEstimate or None."""
-        self.filter.predict(None, None, self.Q_t, self.Q_v)
-        self.filter.update([_measurement(d, self.frames[d.camera], self.ws, self.params)
-                            for d in _best_per_camera(step.detections, self.names, self.obj)])
+        self.predict(step)
+        self.update(step.detections)
         return self.filter.estimate()
+
+    def predict(self, step=None):
+        """The random walk's prediction (eq. 8, 12)."""
+        self.filter.predict(None, None, self.Q_t, self.Q_v)
+
+    def update(self, detections):
+        """Update with the best detection per fixed camera (list of Measurement); returns the
+        cameras whose detection the gate accepted."""
+        dets = _best_per_camera(detections, self.names, self.obj)
+        accepted = self.filter.update([self.measurement(d) for d in dets])
+        return {d.camera for d, a in zip(dets, accepted) if a}
+
+    def measurement(self, det):
+        """A fixed camera's Measurement in the base frame with its covariances ``(t, q, R_t, R_v)``."""
+        return _measurement(det, self.frames[det.camera], self.ws, self.params)
+
+    def distances(self, detections):
+        """Squared Mahalanobis distance of each detection (of a fixed camera) from the prediction."""
+        return self.filter.distances([self.measurement(d) for d in detections])
 
 
 class HandEstimator:
@@ -275,6 +320,12 @@ class HandEstimator:
 
     def step(self, step):
         """Returns the estimate of ``T_hand_obj`` at this step (PoseEstimate) or None."""
+        self.predict(step)
+        self.update(step.detections)
+        return self.filter.estimate()
+
+    def predict(self, step):
+        """Predict with the displacement from the previous step's ``T_base_hand`` to `step`'s."""
         if step.T_base_hand is None:
             raise ValueError(f"step {step.k}: T_base_hand is required with an eye-in-hand camera")
         if self.T_base_hand_prev is not None:
@@ -284,7 +335,18 @@ class HandEstimator:
             t_u = Rk_T @ (self.T_base_hand_prev[:3, 3] - step.T_base_hand[:3, 3])
             self.filter.predict(R_u, t_u, self.Q_t, self.Q_v)
         self.T_base_hand_prev = step.T_base_hand
-        self.filter.update([_measurement(d, self.frame, self.ws, self.params)
-                            for d in _best_per_camera(step.detections, self.names, self.obj)])
-        return self.filter.estimate()
+
+    def update(self, detections):
+        """Update with the eye-in-hand camera's best detection; returns the cameras accepted."""
+        dets = _best_per_camera(detections, self.names, self.obj)
+        accepted = self.filter.update([self.measurement(d) for d in dets])
+        return {d.camera for d, a in zip(dets, accepted) if a}
+
+    def measurement(self, det):
+        """The eye-in-hand camera's Measurement with its covariances ``(t, q, R_t, R_v)``."""
+        return _measurement(det, self.frame, self.ws, self.params)
+
+    def distances(self, detections):
+        """Squared Mahalanobis distance of each detection from the prediction (hand frame)."""
+        return self.filter.distances([self.measurement(d) for d in detections])
 

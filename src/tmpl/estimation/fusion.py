@@ -12,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..frames import q_from_R_s, qcanon_s, qconj_s, qexp_s, qlog_s, qmul_s
-from .estimators import PoseEstimate
 from .kalman import symmetrize
+from .types import PoseEstimate
 
 __all__ = ["to_base", "fuse"]
 

@@ -2,27 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 from .estimators import BaseEstimator, EstimatorParams, HandEstimator
 from .fusion import fuse, to_base
+from .types import StepEstimate
 
 __all__ = ["StepEstimate", "run_estimation"]
-
-
-@dataclass
-class StepEstimate:
-    """The three estimates of ``T_base_obj`` at one step (each a PoseEstimate or None)."""
-
-    k: int
-    stamp: float
-    base: object
-    hand: object
-    fused: object
-
-    def as_dict(self):
-        return {key: (None if e is None else e.as_tuple())
-                for key, e in (("base", self.base), ("hand", self.hand), ("fused", self.fused))}
 
 
 def run_estimation(steps, workspace, params=EstimatorParams(), obj=None):
@@ -30,7 +14,7 @@ def run_estimation(steps, workspace, params=EstimatorParams(), obj=None):
 
     Parameters
     ----------
-    steps : list of tmpl.formats.Step
+    steps : list of tmpl.estimation.types.Step
     workspace : tmpl.workspace.Workspace
     params : EstimatorParams
     obj : str, optional

@@ -12,7 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..formats import Measurement, Step
+from ..estimation.types import Measurement, Step
+from ..formats import measurement_records
 from ..frames import exp_so3, invert_T, make_T
 from ..viewsphere import look_at_pose
 from ..workspace import workspace_from_dict
@@ -113,12 +114,5 @@ def simulate_approach(workspace, n_steps=200, rng=None, start_m=1.0, end_m=0.3, 
 
 
 def steps_to_records(steps):
-    """Measurements JSONL records of CONVENTIONS.md for `steps`."""
-    out = []
-    for s in steps:
-        out.append({"k": s.k, "stamp": s.stamp,
-                    "T_base_hand": None if s.T_base_hand is None else s.T_base_hand.tolist(),
-                    "detections": [{"camera": d.camera, "object": d.object, "score": d.score,
-                                    "R_cam_obj": d.R_cam_obj.tolist(), "t_cam_obj": d.t_cam_obj.tolist()}
-                                   for d in s.detections]})
-    return out
+    """Measurements JSONL records of CONVENTIONS.md for `steps` (:func:`tmpl.formats.measurement_records`)."""
+    return measurement_records(steps)

@@ -1,0 +1,115 @@
+"""The seam between detection and estimation, typed: what goes into the estimators and what comes out.
+
+- :class:`Measurement`   one detection of the tracked object by one camera (``T_<camera>_obj``, its
+                         score and significance)
+- :class:`Step`          one time step: the arm's ``T_base_hand`` and every camera's measurements
+- :class:`PoseEstimate`  a pose with its covariances, in one frame
+- :class:`StepEstimate`  the three estimates of ``T_base_obj`` at one step (I, II, fused)
+
+The file formats that carry them (measurements and estimates JSONL) are read and written by
+:mod:`tmpl.formats`; nothing here does I/O or imports detection.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..frames import quat_to_matrix
+
+__all__ = ["Measurement", "Step", "PoseEstimate", "StepEstimate"]
+
+
+@dataclass
+class Measurement:
+    """One detection of the tracked object by one camera at one step.
+
+    Attributes
+    ----------
+    camera : str
+    object : str
+    score : float
+        0-100.
+    R_cam_obj : ndarray, shape (3, 3)
+    t_cam_obj : ndarray, shape (3,)
+        ``T_<camera>_obj``; metres.
+    significance : float
+        Standard deviations above chance (:func:`tmpl.detect.significance`); NaN where unknown
+        (the estimators then weigh the detection by its score).
+    """
+
+    camera: str
+    object: str
+    score: float
+    R_cam_obj: np.ndarray
+    t_cam_obj: np.ndarray
+    significance: float = float("nan")
+
+
+@dataclass
+class Step:
+    """One time step of a measurements file.
+
+    Attributes
+    ----------
+    k : int
+    stamp : float
+        Seconds.
+    T_base_hand : ndarray, shape (4, 4) or None
+        The eye-in-hand camera's pose from forward kinematics.
+    detections : list of Measurement
+    """
+
+    k: int
+    stamp: float
+    T_base_hand: np.ndarray | None
+    detections: list = field(default_factory=list)
+
+
+@dataclass
+class PoseEstimate:
+    """A pose with its uncertainty, in one frame.
+
+    Attributes
+    ----------
+    t : ndarray, shape (3,)
+        Position (m).
+    q : ndarray, shape (4,)
+        Orientation (w, x, y, z), w >= 0.
+    P_t : ndarray, shape (3, 3)
+        m^2.
+    P_v : ndarray, shape (3, 3)
+        rad^2, left-perturbation rotation vector.
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    P_t: np.ndarray
+    P_v: np.ndarray
+
+    @property
+    def T(self):
+        """The pose as a 4x4 transform."""
+        T = np.eye(4)
+        T[:3, :3] = quat_to_matrix(self.q)
+        T[:3, 3] = self.t
+        return T
+
+    def as_tuple(self):
+        return self.t, self.q, self.P_t, self.P_v
+
+
+@dataclass
+class StepEstimate:
+    """The three estimates of ``T_base_obj`` at one step (each a PoseEstimate or None)."""
+
+    k: int
+    stamp: float
+    base: PoseEstimate | None
+    hand: PoseEstimate | None
+    fused: PoseEstimate | None
+
+    def as_dict(self):
+        return {key: (None if e is None else e.as_tuple())
+                for key, e in (("base", self.base), ("hand", self.hand), ("fused", self.fused))}
