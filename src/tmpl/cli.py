@@ -15,7 +15,9 @@ from typing import List, Optional
 import typer
 
 from .errors import InputError
+from .images import read_image
 from .estimation.estimators import EstimatorParams
+from .sim.cell3d import CellConfig
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Find untextured parts from their CAD models and estimate their pose with several cameras.")
@@ -125,26 +127,6 @@ def detect(
         typer.echo(f"{len(dets)} detection(s) in {ms:.1f} ms" + (f" -> {json_out}" if json_out else ""), err=True)
 
 
-def read_image(path):
-    """Read a PNG/JPEG as RGB (or grey) uint8; InputError when it cannot be read."""
-    import cv2
-
-    from .detect import as_rgb
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: image not found")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None or img.size == 0:
-        raise InputError(f"{path}: not a readable image (expected PNG or JPEG)")
-    if img.ndim == 3 and img.shape[2] >= 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
-    try:
-        return as_rgb(img)
-    except InputError as e:
-        raise InputError(f"{path}: {e}") from None
-
-
 def write_overlay(path, img, dets, camera, detector):
     """Draw detections into a PNG (written atomically)."""
     import cv2
@@ -159,7 +141,8 @@ def write_overlay(path, img, dets, camera, detector):
             raise InputError(f"{path}: cannot write overlay image")
 
 
-_ESTIMATOR = EstimatorParams()  # option defaults come from the dataclass
+_ESTIMATOR = EstimatorParams()  # option defaults come from the dataclasses
+_CELL = CellConfig()
 
 
 @app.command()
@@ -204,6 +187,70 @@ def fuse(
         typer.echo(format_table_ii(table_ii(est, T_true)))
     if plot:
         plot_run(est, T_true if T_true is not None else np.full((4, 4), np.nan), plot)
+        typer.echo(f"wrote {plot}")
+
+
+@app.command()
+def simulate(
+    part: Path = typer.Argument(..., help="The part's CAD file (STL, PLY or OBJ)."),
+    output: Path = typer.Option(..., "-o", "--output", help="Recording folder to write (BOP layout)."),
+    workspace: Optional[Path] = typer.Option(None, "--workspace", help="Cameras and noise model (default: the paper's three cameras)."),
+    steps: int = typer.Option(_CELL.steps, help="Time steps (one image per camera each)."),
+    rate: float = typer.Option(_CELL.rate_hz, help="Camera rate (Hz)."),
+    distractors: Optional[str] = typer.Option(None, help="Comma-separated CAD files of distractor parts."),
+    table_image: Optional[Path] = typer.Option(None, help="A photograph for the table top (PNG or JPEG)."),
+    units: Units = typer.Option(Units.mm, help="Units of the CAD files."),
+    image_format: str = typer.Option(_CELL.image_format, help="Image files: 'jpg' or 'png'."),
+    seed: int = typer.Option(_CELL.seed, help="Random seed (pose on the table, wobble, noise, arm error)."),
+    progress: bool = typer.Option(True, help="Show a progress bar."),
+):
+    """Render a cell (table, the part in a stable pose, distractors) seen by an approaching eye-in-hand
+    camera and fixed cameras, and write it as a recording with truth."""
+    from dataclasses import replace
+
+    from .sim.cell3d import simulate_cell
+    from .workspace import load_workspace
+
+    try:
+        ws = load_workspace(workspace) if workspace else None
+        photo = read_image(table_image) if table_image else None
+        others = [Path(p.strip()) for p in distractors.split(",") if p.strip()] if distractors else []
+        cfg = replace(_CELL, steps=steps, rate_hz=rate, seed=seed, image_format=image_format)
+        res = simulate_cell(part, output, cfg, ws, others, photo, units.value, progress)
+    except InputError as e:
+        _fail(str(e))
+    typer.echo(f"wrote {res.path}: {res.steps} steps x {len(res.cameras)} cameras ({', '.join(res.cameras)}) "
+               f"in {res.seconds:.1f} s")
+
+
+@app.command()
+def track(
+    recording: Path = typer.Argument(..., help="Recording folder (BOP layout, CONVENTIONS.md)."),
+    db: List[Path] = typer.Option(..., "--db", help="Template database (repeat for several parts; the first is tracked)."),
+    workspace: Optional[Path] = typer.Option(None, "--workspace", help="Workspace JSON (default RECORDING/workspace.json)."),
+    output: Path = typer.Option(..., "-o", "--output", help="Estimates JSONL to write."),
+    measurements: Optional[Path] = typer.Option(None, "--measurements", help="Write the measurements fed to the filters here (JSONL for tmpl fuse)."),
+    truth: bool = typer.Option(False, "--truth", help="Print Table II and each camera's measurement error from the recording's truth."),
+    plot: Optional[Path] = typer.Option(None, help="Draw Figures 6-7 here (with --truth: beside the truth)."),
+    object_name: Optional[str] = typer.Option(None, "--object", help="The part to track (default: the first database's)."),
+    progress: bool = typer.Option(True, help="Show a progress bar."),
+):
+    """Track a part through a multi-camera recording: detection per camera, estimators I and II, fusion."""
+    import numpy as np
+
+    from .pipeline import track_command
+
+    try:
+        res = track_command(recording, db, workspace, output, measurements, truth, object_name, progress,
+                            lambda msg: typer.echo(f"tmpl: warning: {msg}", err=True))
+        if plot:
+            from .estimation.report import plot_run
+
+            plot_run(res.run.estimates, res.T_true if res.T_true is not None else np.full((4, 4), np.nan), plot)
+    except InputError as e:
+        _fail(str(e))
+    typer.echo(res.summary)
+    if plot:
         typer.echo(f"wrote {plot}")
 
 

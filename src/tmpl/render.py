@@ -1,6 +1,8 @@
 """Headless rendering of a part with pyrender (EGL; Mesa llvmpipe on the CPU).
 
-Colour, depth and mask of the part at a pose ``T_cam_obj`` seen by an OpenCV camera.  A part that
+Colour, depth and mask of the part at a pose ``T_cam_obj`` seen by an OpenCV camera
+(:class:`Renderer`), or of a cell of several meshes under lights fixed in the world
+(:class:`SceneRenderer`, for ``tmpl simulate``).  A part that
 carries vertex colours or a texture renders in its own colours; a bare CAD part renders in one
 matte grey, flat-shaded, so that faces meeting at an edge differ in brightness.  Two directional
 lights move with the camera (a head light and a key light from the upper left) so that edges show
@@ -16,7 +18,7 @@ import numpy as np
 from .camera import gl_pose_from_cv
 from .frames import exp_so3, make_T
 
-__all__ = ["Renderer", "Render", "import_pyrender"]
+__all__ = ["Renderer", "SceneRenderer", "Render", "import_pyrender"]
 
 _GREY = (0.72, 0.72, 0.72, 1.0)
 
@@ -68,16 +70,8 @@ class Renderer:
     def __init__(self, mesh, uniform_colour=None):
         pyrender = import_pyrender()
         self._pr = pyrender
-        kind = getattr(mesh.visual, "kind", None)
-        own_colours = kind in ("vertex", "texture", "face") if uniform_colour is None else not uniform_colour
-        if own_colours:
-            pm = pyrender.Mesh.from_trimesh(mesh, smooth=True)
-        else:
-            material = pyrender.MetallicRoughnessMaterial(baseColorFactor=_GREY, metallicFactor=0.0,
-                                                          roughnessFactor=1.0)
-            pm = pyrender.Mesh.from_trimesh(mesh, material=material, smooth=False)
         self.scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.12, 0.12, 0.12])
-        self.scene.add(pm)
+        self.scene.add(_pyrender_mesh(pyrender, mesh, uniform_colour))
         self._cam_node = None
         self._head = self.scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=1.2))
         self._key = self.scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=1.8))
@@ -109,6 +103,97 @@ class Renderer:
         """Release this part's scene; its GPU buffers go with the next render of another scene."""
         self.scene = None
         self._renderer = None
+
+
+def _pyrender_mesh(pyrender, mesh, uniform_colour=None, colour=_GREY):
+    """A pyrender mesh: the part's own colours or texture, else `colour` (RGBA 0-1), matte and
+    flat-shaded so that faces meeting at an edge differ in brightness."""
+    kind = getattr(mesh.visual, "kind", None)
+    own_colours = kind in ("vertex", "texture", "face") if uniform_colour is None else not uniform_colour
+    if own_colours:
+        return pyrender.Mesh.from_trimesh(mesh, smooth=True)
+    material = pyrender.MetallicRoughnessMaterial(baseColorFactor=colour, metallicFactor=0.0, roughnessFactor=1.0)
+    return pyrender.Mesh.from_trimesh(mesh, material=material, smooth=False)
+
+
+class SceneRenderer:
+    """Renders a static scene of several meshes under lights fixed in the world (a cell).
+
+    Uses the process's one offscreen renderer (as :class:`Renderer` does), so both may live in one
+    process.
+
+    Parameters
+    ----------
+    ambient : float
+        Ambient light level (0-1).
+    """
+
+    def __init__(self, ambient=0.15):
+        pyrender = import_pyrender()
+        self._pr = pyrender
+        self.scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[ambient] * 3)
+        self._nodes = {}
+        self._cam_node = None
+        self._renderer = _offscreen(pyrender)
+
+    def add_mesh(self, mesh, T_world_obj, label=None, colour=_GREY):
+        """Place a mesh (metres, its own frame) at ``T_world_obj`` (4, 4).
+
+        Parameters
+        ----------
+        label : hashable, optional
+            A name to ask for its masks by (:meth:`render_masks`).
+        colour : tuple of 4 float
+            RGBA 0-1 for a mesh without colours or texture of its own.
+        """
+        node = self.scene.add(_pyrender_mesh(self._pr, mesh, colour=colour), pose=np.asarray(T_world_obj, float))
+        if label is not None:
+            self._nodes[label] = node
+        return node
+
+    def add_light(self, T_world_light, intensity=3.0, kind="directional", colour=(1.0, 1.0, 1.0)):
+        """A light at ``T_world_light`` (OpenGL convention: directional lights shine along -z)."""
+        cls = {"directional": self._pr.DirectionalLight, "point": self._pr.PointLight}[kind]
+        return self.scene.add(cls(color=np.asarray(colour), intensity=intensity), pose=np.asarray(T_world_light, float))
+
+    def _set_camera(self, T_cam_world, camera):
+        if self._cam_node is not None:
+            self.scene.remove_node(self._cam_node)
+        cam = self._pr.IntrinsicsCamera(camera.fx, camera.fy, camera.cx, camera.cy, znear=0.01, zfar=100.0)
+        self._cam_node = self.scene.add(cam, pose=gl_pose_from_cv(T_cam_world))
+        self._renderer.viewport_width = camera.width
+        self._renderer.viewport_height = camera.height
+
+    def render(self, T_cam_world, camera):
+        """Colour and depth of the whole scene seen from ``T_cam_world`` (4, 4) by `camera`.
+
+        Returns
+        -------
+        Render
+            Depth is 0 where nothing was hit.
+        """
+        self._set_camera(T_cam_world, camera)
+        colour, depth = self._renderer.render(self.scene)
+        return Render(np.ascontiguousarray(colour[..., :3]), depth)
+
+    def render_masks(self, T_cam_world, camera, label, scene_depth):
+        """The full (unoccluded) and the visible mask of the mesh named `label`.
+
+        Parameters
+        ----------
+        scene_depth : ndarray, shape (H, W)
+            The depth of :meth:`render` from the same camera.
+
+        Returns
+        -------
+        full, visible : ndarray of bool, shape (H, W)
+        """
+        self._set_camera(T_cam_world, camera)
+        _, depth = self._renderer.render(self.scene, self._pr.RenderFlags.SEG,
+                                         seg_node_map={self._nodes[label]: (255, 255, 255)})
+        full = depth > 0
+        visible = full & (scene_depth >= depth - 1e-4 * np.maximum(depth, 1.0))
+        return full, visible
 
 
 _OFFSCREEN = []

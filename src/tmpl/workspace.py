@@ -79,6 +79,19 @@ class Workspace:
         """Names of the fixed cameras, in file order."""
         return [n for n, c in self.cameras.items() if c.mount == "fixed"]
 
+    def camera(self, name, default=None):
+        """Camera `name`'s intrinsics (:class:`tmpl.camera.Camera`) from its ``camera`` fields, else `default`."""
+        c = self.cameras[name].camera
+        if c is None:
+            return default
+        from .camera import Camera
+
+        try:
+            return Camera(float(c["fx"]), float(c["fy"]), float(c["cx"]), float(c["cy"]), int(c["width"]),
+                          int(c["height"]))
+        except (KeyError, TypeError, ValueError) as e:
+            raise InputError(f"{self.source}: cameras.{name}.camera: expected fx, fy, cx, cy, width, height ({e})") from None
+
     def noise_scale(self, z):
         """The factor ``(z / reference_m) ** exponent`` for a measured depth z (m)."""
         return (max(float(z), 1e-6) / self.reference_m) ** self.exponent

@@ -18,7 +18,7 @@ from ..frames import exp_so3, invert_T, make_T
 from ..viewsphere import look_at_pose
 from ..workspace import workspace_from_dict
 
-__all__ = ["default_workspace", "simulate_approach", "Simulation", "camera_looking_at", "steps_to_records"]
+__all__ = ["default_workspace", "isotropic_workspace", "simulate_approach", "Simulation", "camera_looking_at", "steps_to_records"]
 
 
 def camera_looking_at(position, target, up=(0.0, 0.0, 1.0)):
@@ -37,15 +37,30 @@ def default_workspace(sigma_t=0.01, sigma_v=0.01, process_t=0.001, process_v=0.0
     target = np.asarray(target, float)
     torso = camera_looking_at(target + [-0.9, 0.0, 0.8], target)
     side = camera_looking_at(target + [0.1, 1.0, 0.65], target)
+    return isotropic_workspace({"hand": None, "torso": torso, "side": side}, sigma_t, sigma_v, process_t, process_v,
+                               source="simulated workspace")
+
+
+def isotropic_workspace(cameras, sigma_t, sigma_v, process_t, process_v, camera=None, source="workspace"):
+    """A Workspace whose cameras share isotropic sigmas (at 1 m, growing linearly with distance).
+
+    Parameters
+    ----------
+    cameras : dict of str -> ndarray (4, 4) or None
+        ``T_base_cam`` of each fixed camera; None for the eye-in-hand one.
+    camera : dict, optional
+        camera.json fields given to every camera.
+    """
     sig = {"sigma_t": [sigma_t] * 3, "sigma_v": [sigma_v] * 3}
+    if camera is not None:
+        sig["camera"] = camera
+    cams = {n: ({"mount": "eye_in_hand", **sig} if T is None else {"mount": "fixed", "T_base_cam": np.asarray(T).tolist(), **sig})
+            for n, T in cameras.items()}
     return workspace_from_dict({
-        "format": 1,
-        "cameras": {"hand": {"mount": "eye_in_hand", **sig},
-                    "torso": {"mount": "fixed", "T_base_cam": torso.tolist(), **sig},
-                    "side": {"mount": "fixed", "T_base_cam": side.tolist(), **sig}},
+        "format": 1, "cameras": cams,
         "process": {"hand": {"sigma_t": [process_t] * 3, "sigma_v": [process_v] * 3},
                     "base": {"sigma_t": [process_t] * 3, "sigma_v": [process_v] * 3}},
-        "noise_distance": {"reference_m": 1.0, "exponent": 1.0}}, "simulated workspace")
+        "noise_distance": {"reference_m": 1.0, "exponent": 1.0}}, source)
 
 
 @dataclass

@@ -1,0 +1,468 @@
+"""Where detection and estimation meet: the paper's system (its Fig. 3) for a live cell or a recording.
+
+A :class:`Tracker` holds the detector (databases loaded once) and the two estimators of
+:mod:`tmpl.estimation`.  Per step it takes every camera's image (or None) and the arm's
+``T_base_hand``, and returns the step's estimates with the measurements it fed the filters:
+
+1. Prediction: estimator I's random walk, estimator II's arm displacement (eq. 7-8, 12).
+2. Detection per camera.  Once a camera's estimator has a pose and the camera saw the part at one
+   of the last ``lost_after`` steps, only a region around the predicted projection of the part is
+   searched (a crop of side ``region_scale`` times the part's projected diameter plus a margin,
+   detected with the camera shifted to the crop, the boxes shifted back); otherwise the whole image.
+3. Choosing the measurement, one per camera: before the estimator has a pose, the most significant
+   detection of the tracked part; after, among the ``candidates`` most significant, the one the
+   estimator's gate accepts best (least squared Mahalanobis distance from the prediction), so that
+   a wrong template loses to the right one; when the gate accepts none, the most significant goes
+   in (the gate rejects it, and a track lost for ``reinit_after`` steps restarts from it).
+4. Update and fusion with the same code as ``tmpl fuse``: the measurements returned, written as
+   measurements JSONL, make ``tmpl fuse`` reproduce the estimates exactly.
+
+Every detection's pose goes to the estimators through one function, :func:`detection_pose`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .errors import InputError
+from .estimation.estimators import BaseEstimator, EstimatorParams, HandEstimator
+from .estimation.fusion import fuse, to_base
+from .estimation.types import Measurement, Step, StepEstimate
+from .frames import invert_T, rotation_angle
+
+__all__ = ["TrackParams", "Tracker", "TrackStep", "TrackRun", "TrackResult", "detection_pose", "to_measurement", "track_command",
+           "track_recording", "measurement_errors", "truth_poses"]
+
+
+@dataclass(frozen=True)
+class TrackParams:
+    """Tracking settings (the defaults of ``tmpl track``).
+
+    Attributes
+    ----------
+    candidates : int
+        Detections per camera and step considered (the most significant first).
+    threshold : float or None
+        Detection score threshold; None: the detector's.
+    region_scale : float
+        The searched region's side in projected part diameters.
+    region_margin_px : int
+        Added to each side of the region (pixels).
+    region_max_fraction : float
+        A region covering more than this share of the image is not worth cropping.
+    lost_after : int
+        Steps without an accepted measurement after which a camera searches its whole image again.
+    estimator : EstimatorParams
+    """
+
+    candidates: int = 5
+    threshold: float | None = None
+    region_scale: float = 1.5
+    region_margin_px: int = 24
+    region_max_fraction: float = 0.5
+    lost_after: int = 3
+    estimator: EstimatorParams = field(default_factory=EstimatorParams)
+
+
+def detection_pose(det):
+    """The pose a detection contributes to the estimators: ``(R_cam_obj (3, 3), t_cam_obj (3,))``.
+
+    Today the detector's coarse pose (the template's, corrected for the ray); the one place to
+    switch to a refined pose.
+    """
+    return det.R_cam_obj, det.t_cam_obj
+
+
+def to_measurement(camera, det):
+    """A :class:`tmpl.detect.Detection` of `camera` as the estimators' Measurement."""
+    R, t = detection_pose(det)
+    return Measurement(camera, det.object, float(det.score), np.asarray(R, float), np.asarray(t, float),
+                       float(det.significance))
+
+
+@dataclass
+class TrackStep:
+    """What one step of the tracker gave.
+
+    Attributes
+    ----------
+    estimate : StepEstimate
+        ``T_base_obj`` estimates I, II and fused.
+    step : Step
+        The measurements fed to the filters (one per camera at most).
+    detections : dict of str -> list of Detection
+        Each camera's detections of the tracked part (full-image coordinates), best first.
+    regions : dict of str -> (x0, y0, w, h) or None
+        The region searched per camera (None: the whole image).
+    accepted : set of str
+        Cameras whose measurement the gate accepted.
+    seconds : dict of str -> float
+        Time per stage: 'detect' (all cameras), 'estimate'.
+    """
+
+    estimate: StepEstimate
+    step: Step
+    detections: dict
+    regions: dict
+    accepted: set
+    seconds: dict
+
+
+class Tracker:
+    """One part tracked with every camera of a workspace (the paper's Fig. 3).
+
+    Parameters
+    ----------
+    detector : tmpl.detect.Detector
+        Its databases; detections of other parts are ignored.
+    workspace : tmpl.workspace.Workspace
+    params : TrackParams
+    obj : str, optional
+        The tracked part's name (default: the detector's first database's part).
+    """
+
+    def __init__(self, detector, workspace, params=TrackParams(), obj=None):
+        self.detector, self.ws, self.params = detector, workspace, params
+        names = [p.db.name for p in detector.parts]
+        self.obj = obj or names[0]
+        if self.obj not in names:
+            raise InputError(f"track: no database for part {self.obj!r} (given: {', '.join(names)})")
+        db = next(p.db for p in detector.parts if p.db.name == self.obj)
+        self._centre, self._radius = np.asarray(db.model_centre, float), 0.5 * db.diameter
+        self.base = BaseEstimator(workspace, params.estimator, self.obj) if workspace.fixed else None
+        self.hand = HandEstimator(workspace, params.estimator, self.obj) if workspace.hand else None
+        self.k = 0
+        self.misses = {n: params.lost_after for n in workspace.cameras}
+
+    def step(self, frames, T_base_hand=None, stamp=None, cameras=None):
+        """Process one time step.
+
+        Parameters
+        ----------
+        frames : dict of str -> ndarray (H, W[, 3]) uint8 or None
+            Each camera's image; None or absent: no image (that camera skips the step).
+        T_base_hand : ndarray, shape (4, 4), optional
+            The eye-in-hand camera's pose from the arm's kinematics (required with one).
+        stamp : float, optional
+            Seconds (default: the step index).
+        cameras : dict of str -> Camera, optional
+            Intrinsics per camera; default the workspace's ``camera`` fields, else the training
+            camera.
+
+        Returns
+        -------
+        TrackStep
+        """
+        k = self.k
+        self.k += 1
+        if self.hand is not None and T_base_hand is None:
+            raise InputError(f"track: step {k} has no T_base_hand (the workspace has an eye-in-hand camera)")
+        step = Step(k, float(k if stamp is None else stamp), None if T_base_hand is None else np.asarray(T_base_hand, float))
+        t0 = time.perf_counter()
+        for est in (self.base, self.hand):
+            if est is not None:
+                est.predict(step)
+        t1 = time.perf_counter()
+        found, regions = {}, {}
+        for name in self.ws.cameras:
+            img = frames.get(name)
+            if img is None:
+                continue
+            cam = (cameras or {}).get(name) or self._camera(name, img.shape)
+            region = self._region(name, cam, step.T_base_hand)
+            found[name], regions[name] = self._detect(img, cam, region), region
+        t2 = time.perf_counter()
+        for name, dets in found.items():
+            pick = self._choose(name, [to_measurement(name, d) for d in dets])
+            if pick is not None:
+                step.detections.append(pick)
+        accepted = set()
+        for est in (self.base, self.hand):
+            if est is not None:
+                accepted |= est.update(step.detections)
+        for name in found:
+            self.misses[name] = 0 if name in accepted else self.misses[name] + 1
+        estimate = self._estimate(step)
+        t3 = time.perf_counter()
+        return TrackStep(estimate, step, found, regions, accepted,
+                         {"detect": t2 - t1, "estimate": (t1 - t0) + (t3 - t2)})
+
+    def _estimate(self, step):
+        e1 = self.base.filter.estimate() if self.base else None
+        e2 = self.hand.filter.estimate() if self.hand else None
+        e2b = to_base(e2, step.T_base_hand) if e2 is not None else None
+        return StepEstimate(step.k, step.stamp, e1, e2b, fuse(e1, e2b))
+
+    def _camera(self, name, shape):
+        return self.ws.camera(name, self.detector.parts[0].db.camera)
+
+    def _estimator(self, name):
+        return self.hand if name == self.ws.hand else self.base
+
+    def predicted_T_cam_obj(self, name, T_base_hand):
+        """The predicted pose of the part in camera `name` (4, 4), or None before any estimate."""
+        est = self._estimator(name).filter.estimate()
+        if est is None:
+            return None
+        if name == self.ws.hand:
+            return est.T
+        return invert_T(self.ws.cameras[name].T_base_cam) @ est.T
+
+    def _region(self, name, cam, T_base_hand):
+        """The crop ``(x0, y0, w, h)`` to search, or None for the whole image."""
+        if self.misses[name] >= self.params.lost_after:
+            return None
+        T = self.predicted_T_cam_obj(name, T_base_hand)
+        if T is None:
+            return None
+        c = T[:3, :3] @ self._centre + T[:3, 3]
+        if c[2] <= self._radius:
+            return None
+        u, v = cam.project(c[None])[0]
+        half = self.params.region_scale * 0.5 * (cam.fx + cam.fy) * self._radius / c[2] * 2 + self.params.region_margin_px
+        align = 16  # the coarsest pyramid grid (2 levels x T 8): crops keep the full image's grid
+        x0 = max(0, int(np.floor((u - half) / align)) * align)
+        y0 = max(0, int(np.floor((v - half) / align)) * align)
+        x1, y1 = min(cam.width, int(np.ceil(u + half))), min(cam.height, int(np.ceil(v + half)))
+        w, h = x1 - x0, y1 - y0
+        if w < 32 or h < 32:
+            return None  # the prediction left the image: search it all
+        if w * h > self.params.region_max_fraction * cam.width * cam.height:
+            return None
+        return (x0, y0, w, h)
+
+    def _detect(self, img, cam, region):
+        """The tracked part's detections (best first, at most ``candidates``), in full-image pixels."""
+        kw = {"top_k": self.params.candidates}
+        if self.params.threshold is not None:
+            kw["threshold"] = self.params.threshold
+        if region is None:
+            dets = self.detector.detect(img, cam, **kw)
+        else:
+            x0, y0, w, h = region
+            crop = np.ascontiguousarray(img[y0:y0 + h, x0:x0 + w])
+            dets = [replace(d, bbox=d.bbox + np.array([x0, y0, 0, 0], float), centre_px=d.centre_px + [x0, y0])
+                    for d in self.detector.detect(crop, cam.shifted(x0, y0, w, h), **kw)]
+        return [d for d in dets if d.object == self.obj]
+
+    def _choose(self, name, ms):
+        """The measurement of one camera (module notes, 3)."""
+        if not ms:
+            return None
+        d2 = self._estimator(name).distances(ms)
+        i = int(np.argmin(d2))
+        if np.isfinite(d2[i]) and d2[i] <= self.params.estimator.gate_chi2:
+            return ms[i]
+        return ms[0]
+
+
+@dataclass
+class TrackRun:
+    """A recording tracked: per step the estimates and the measurements fed, and timings.
+
+    Attributes
+    ----------
+    estimates : list of StepEstimate
+    steps : list of Step
+    skipped : list of str
+        One line per camera image that was missing or unreadable.
+    seconds : dict of str -> float
+        Total time per stage: 'read', 'detect', 'estimate'.
+    """
+
+    estimates: list
+    steps: list
+    skipped: list
+    seconds: dict
+    regions: list = field(default_factory=list)
+
+
+def track_recording(recording, tracker, progress=False, on_warning=None):
+    """Run a Tracker over every step of a recording.
+
+    Parameters
+    ----------
+    recording : tmpl.recording.Recording
+    tracker : Tracker
+    progress : bool
+        A progress bar with the current rate (steps/s).
+    on_warning : callable, optional
+        Called with one line per camera image missing or unreadable (that camera skips the step).
+
+    Returns
+    -------
+    TrackRun
+    """
+    from .recording import ImageUnavailable
+
+    hand = tracker.ws.hand
+    run = TrackRun([], [], [], {"read": 0.0, "detect": 0.0, "estimate": 0.0})
+    for k in _progress(range(len(recording)), progress):
+        t0 = time.perf_counter()
+        frames, cams = {}, {}
+        for name in tracker.ws.cameras:
+            try:
+                img = recording.image(name, k)
+            except ImageUnavailable as e:
+                msg = f"{e}; camera {name!r} skips step {k}"
+                run.skipped.append(msg)
+                if on_warning:
+                    on_warning(msg)
+                continue
+            frames[name], cams[name] = img, recording.camera(name, k, img.shape)
+        run.seconds["read"] += time.perf_counter() - t0
+        T_base_hand = recording.T_base_hand(hand, k) if hand else None
+        res = tracker.step(frames, T_base_hand, float(recording.stamps[k]), cams)
+        for key, v in res.seconds.items():
+            run.seconds[key] += v
+        run.estimates.append(res.estimate)
+        run.steps.append(res.step)
+        run.regions.append(res.regions)
+    return run
+
+
+def _progress(it, show):
+    if not show:
+        return it
+    from tqdm import tqdm
+
+    return tqdm(it, desc="track", unit="step")
+
+
+def truth_poses(recording, obj):
+    """The true ``T_base_obj`` per step (K, 4, 4) of part `obj` of a recording with truth.
+
+    Raises
+    ------
+    InputError
+        When the recording carries no truth for it.
+    """
+    if obj not in recording.objects:
+        raise InputError(f"{recording.path}: --truth: part {obj!r} is not among the recording's objects "
+                         f"({', '.join(recording.objects) or 'none'})")
+    oid = recording.objects[obj]
+    out = []
+    for k in range(len(recording)):
+        T = recording.truth(k, oid)
+        if T is None:
+            raise InputError(f"{recording.path}: --truth: no truth for {obj!r} at step {k} (scene_gt.json)")
+        out.append(T)
+    return np.array(out)
+
+
+def measurement_errors(steps, recording, obj, steps_range=None):
+    """Each camera's measurement errors against the recording's truth.
+
+    Returns
+    -------
+    errors : dict of str -> ndarray, shape (n, 2)
+        Per camera, per measurement fed: position error (m) and rotation error (rad).
+    """
+    oid = recording.objects[obj]
+    out = {}
+    for s in steps if steps_range is None else steps[steps_range]:
+        for m in s.detections:
+            T = recording.truth_cam(m.camera, s.k, oid)
+            if T is None:
+                continue
+            out.setdefault(m.camera, []).append((float(np.linalg.norm(m.t_cam_obj - T[:3, 3])),
+                                                 rotation_angle(m.R_cam_obj, T[:3, :3])))
+    return {n: np.array(v) for n, v in out.items()}
+
+
+# Table II of Di Stefano et al. (their real Baxter system), rows as in tmpl.estimation.report.table_ii
+PAPER_TABLE_II = {"std_base": np.array([0.008, 0.008, 0.01, 0.004, 0.006, 0.004]),
+                  "std_hand": np.array([0.01, 0.009, 0.01, 0.004, 0.005, 0.004]),
+                  "std_fused": np.array([0.007, 0.007, 0.008, 0.002, 0.004, 0.003]),
+                  "mean_err_fused": np.array([0.006, 0.006, 0.007, 0.006, 0.005, 0.006])}
+
+
+@dataclass
+class TrackResult:
+    """What ``tmpl track`` did: the run, the truth (or None) and the lines to print."""
+
+    run: TrackRun
+    T_true: np.ndarray | None
+    summary: str
+
+
+def track_command(recording, databases, workspace=None, output=None, measurements=None, truth=False, obj=None,
+                  progress=False, on_warning=None, params=TrackParams()):
+    """``tmpl track``: open and check everything, track, write the estimates (and measurements).
+
+    Parameters
+    ----------
+    recording : path-like
+    databases : list of path-like
+    workspace : path-like, optional
+        Default ``RECORDING/workspace.json``.
+    output, measurements : path-like, optional
+        Estimates JSONL; measurements JSONL (for ``tmpl fuse``).  Written only when the run completes.
+    truth : bool
+        Report Table II and the measurement errors against the recording's truth.
+
+    Returns
+    -------
+    TrackResult
+    """
+    from pathlib import Path
+
+    from .detect import Detector
+    from .estimation.report import format_table_ii, table_ii
+    from .formats import estimate_record, measurement_records, write_jsonl_atomic
+    from .recording import open_recording
+    from .workspace import load_workspace
+
+    recording = Path(recording)
+    if workspace is None:
+        workspace = recording / "workspace.json"
+        if not workspace.is_file():
+            raise InputError(f"{recording}: no workspace.json in the recording; give --workspace")
+    ws = load_workspace(workspace)
+    rec = open_recording(recording, ws)
+    tracker = Tracker(Detector(databases).warm_up(), ws, params, obj)
+    T_true = truth_poses(rec, tracker.obj) if truth else None
+    run = track_recording(rec, tracker, progress, on_warning)
+    if output is not None:
+        write_jsonl_atomic([estimate_record(e.k, e.stamp, e.as_dict()) for e in run.estimates], output)
+    if measurements is not None:
+        write_jsonl_atomic(measurement_records(run.steps), measurements)
+    n = len(run.steps)
+    per_cam = {c: sum(1 for s in run.steps for m in s.detections if m.camera == c) for c in ws.cameras}
+    total = sum(run.seconds.values())
+    lines = [f"tracked {tracker.obj!r} over {n} steps: measurements per camera "
+             + ", ".join(f"{c} {v}" for c, v in per_cam.items())
+             + f"; {sum(e.filter.n_rejected for e in (tracker.base, tracker.hand) if e)} rejected by the gate; "
+             f"{n / total:.1f} steps/s (read {1000 * run.seconds['read'] / n:.1f}, detect "
+             f"{1000 * run.seconds['detect'] / n:.1f}, estimate {1000 * run.seconds['estimate'] / n:.1f} ms per step)"]
+    if output is not None:
+        lines.append(f"wrote {output}" + (f" and {measurements}" if measurements is not None else ""))
+    if T_true is not None:
+        lines += ["", "Table II, this run:", format_table_ii(table_ii(run.estimates, T_true)),
+                  "Table II, the paper (real Baxter cell):", format_table_ii(PAPER_TABLE_II).split("\n", 1)[1],
+                  "", _error_summary(run, rec, tracker.obj, T_true)]
+    return TrackResult(run, T_true, "\n".join(lines))
+
+
+def _error_summary(run, rec, obj, T_true):
+    """Median measurement error per camera beside the fused estimate's, over the last half."""
+    half = len(run.steps) // 2
+    errs = measurement_errors(run.steps, rec, obj, slice(half, None))
+    lines = [f"last half (steps {half}-{len(run.steps) - 1}): median error position (mm), rotation (deg)"]
+    for name, e in errs.items():
+        lines.append(f"  {name + ' measurements':<24}{1000 * np.median(e[:, 0]):8.1f} {np.rad2deg(np.median(e[:, 1])):8.2f}"
+                     f"   ({len(e)} fed)")
+    for key, label in (("base", "estimate I (base)"), ("hand", "estimate II (hand)"), ("fused", "fused")):
+        ts, rs = [], []
+        for est, T in zip(run.estimates[half:], T_true[half:]):
+            e = getattr(est, key)
+            if e is not None:
+                ts.append(np.linalg.norm(e.t - T[:3, 3]))
+                rs.append(rotation_angle(e.T[:3, :3], T[:3, :3]))
+        if ts:
+            lines.append(f"  {label:<24}{1000 * np.median(ts):8.1f} {np.rad2deg(np.median(rs)):8.2f}"
+                         f"   (max {1000 * np.max(ts):.1f} mm, {np.rad2deg(np.max(rs)):.2f} deg)")
+    return "\n".join(lines)

@@ -1,0 +1,410 @@
+"""A multi-camera recording in the BOP layout (CONVENTIONS.md "Recording"): a lazy reader and a writer.
+
+One BOP scene per camera, one image per time step ``k`` (= BOP ``im_id``); ``cam_R_w2c``,
+``cam_t_w2c`` of step k are ``T_cam_base(k)`` in millimetres (for the eye-in-hand camera the arm's
+forward kinematics, for a fixed camera its calibration), optional truth ``cam_R_m2c``, ``cam_t_m2c``
+= ``T_cam_obj`` in ``scene_gt.json``.  Inside the library everything is metres.
+
+:func:`open_recording` validates the layout (and, given a workspace, that both name the same
+cameras and agree on the fixed cameras' extrinsics) and returns a :class:`Recording` whose images
+are read from disk only when asked for: a long run never sits in memory.  :class:`RecordingWriter`
+writes one into a temporary folder and moves it into place when complete (nothing is left behind
+by a run that fails).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .camera import Camera
+from .atomic import _umask
+from .errors import InputError, read_json
+from .frames import check_rigid, invert_T, make_T
+from .images import read_image
+
+__all__ = ["RECORDING_FORMAT", "Recording", "RecordingCamera", "open_recording", "RecordingWriter",
+           "ImageUnavailable", "EXTRINSICS_TOL_M", "EXTRINSICS_TOL_RAD"]
+
+RECORDING_FORMAT = 1
+IMAGE_DIRS = ("rgb", "gray")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif")
+EXTRINSICS_TOL_M = 1e-3      # a fixed camera's extrinsics: recording vs workspace
+EXTRINSICS_TOL_RAD = 1e-3
+_ROT_TOL = 1e-4              # JSON files carry rounded matrices
+
+
+class ImageUnavailable(Exception):
+    """A camera has no usable image at a step; ``str()`` names the file and why (one line)."""
+
+
+@dataclass
+class RecordingCamera:
+    """One camera's scene of a recording.
+
+    Attributes
+    ----------
+    name : str
+    scene_id : int
+    folder : pathlib.Path
+    K : dict of int -> ndarray, shape (3, 3)
+        Intrinsics per step (pixels).
+    T_cam_base : dict of int -> ndarray, shape (4, 4)
+        Per step, metres.
+    gt : dict of int -> list of (obj_id, ndarray (4, 4))
+        Truth ``T_cam_obj`` per step (metres); empty without ``scene_gt.json``.
+    """
+
+    name: str
+    scene_id: int
+    folder: Path
+    K: dict
+    T_cam_base: dict
+    gt: dict
+
+    def image_path(self, k):
+        """The image file of step k, or None when there is none."""
+        for sub in IMAGE_DIRS:
+            for suf in IMAGE_SUFFIXES:
+                p = self.folder / sub / f"{k:06d}{suf}"
+                if p.is_file():
+                    return p
+        return None
+
+    def expected_image_path(self, k):
+        """Where step k's image would be (for messages)."""
+        return self.folder / "rgb" / f"{k:06d}.png"
+
+
+class Recording:
+    """A validated recording; images are read on demand.
+
+    Attributes
+    ----------
+    path : pathlib.Path
+    cameras : dict of str -> RecordingCamera
+        In recording.json's order.
+    objects : dict of str -> int
+        Object name -> BOP obj_id.
+    stamps : ndarray, shape (K,)
+        Seconds, one per step.
+    """
+
+    def __init__(self, path, cameras, objects, stamps):
+        self.path, self.cameras, self.objects, self.stamps = Path(path), cameras, objects, np.asarray(stamps, float)
+
+    def __len__(self):
+        return len(self.stamps)
+
+    def camera(self, name, k, image_shape):
+        """The intrinsics of camera `name` at step k for an image of `image_shape` ``(H, W[, C])``."""
+        return Camera.from_K(self.cameras[name].K[k], image_shape[1], image_shape[0])
+
+    def T_cam_base(self, name, k):
+        """``T_cam_base`` (4, 4) of camera `name` at step k (metres)."""
+        return self.cameras[name].T_cam_base[k]
+
+    def image(self, name, k):
+        """Camera `name`'s image at step k as RGB (H, W, 3) or grey (H, W) uint8.
+
+        Raises
+        ------
+        ImageUnavailable
+            No image file for this step, or one that cannot be read (the message names the file).
+        """
+        cam = self.cameras[name]
+        p = cam.image_path(k)
+        if p is None:
+            raise ImageUnavailable(f"{cam.expected_image_path(k)}: no image")
+        try:
+            return read_image(p)
+        except InputError as e:
+            raise ImageUnavailable(str(e)) from None
+
+    @property
+    def has_truth(self):
+        return any(c.gt for c in self.cameras.values())
+
+    def truth(self, k, obj_id):
+        """The true ``T_base_obj`` (4, 4) of object `obj_id` at step k, or None.
+
+        Taken from a fixed camera's truth where there is one (its extrinsics are a calibration),
+        else from the eye-in-hand camera's (whose ``T_cam_base`` is the arm's kinematics and may
+        carry the arm's error).
+        """
+        order = sorted(self.cameras.values(), key=lambda c: _varies(c.T_cam_base))
+        for cam in order:
+            for oid, T_cam_obj in cam.gt.get(k, []):
+                if oid == obj_id:
+                    return invert_T(cam.T_cam_base[k]) @ T_cam_obj
+        return None
+
+    def truth_cam(self, name, k, obj_id):
+        """The true ``T_cam_obj`` of object `obj_id` in camera `name` at step k, or None."""
+        return next((T for oid, T in self.cameras[name].gt.get(k, []) if oid == obj_id), None)
+
+    def T_base_hand(self, name, k):
+        """``T_base_cam`` of camera `name` at step k: for the eye-in-hand camera, ``T_base_hand``."""
+        return invert_T(self.cameras[name].T_cam_base[k])
+
+
+def _varies(T_by_k):
+    """True when a camera's extrinsics change over the steps (an eye-in-hand camera)."""
+    Ts = list(T_by_k.values())
+    return any(not np.allclose(T, Ts[0], atol=1e-9) for T in Ts[1:])
+
+
+def _rigid_mm(R, t, where):
+    try:
+        R = np.asarray(R, dtype=float).reshape(3, 3)
+        t = np.asarray(t, dtype=float).reshape(3) * 1e-3
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: expected 9 + 3 numbers") from None
+    try:
+        return check_rigid(make_T(R, t), where, _ROT_TOL)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+
+
+def _read_scene(rec_path, name, scene_id, n_steps):
+    folder = rec_path / f"{scene_id:06d}"
+    sc_path = folder / "scene_camera.json"
+    if not sc_path.is_file():
+        raise InputError(f"{sc_path}: missing (camera {name!r} has no scene_camera.json)")
+    sc = read_json(sc_path, "scene_camera file")
+    if not isinstance(sc, dict):
+        raise InputError(f"{sc_path}: expected a JSON object keyed by image id")
+    K, T = {}, {}
+    for k in range(n_steps):
+        rec = sc.get(str(k))
+        where = f"{sc_path}: \"{k}\""
+        if not isinstance(rec, dict):
+            raise InputError(f"{where}: missing (recording.json has {n_steps} steps)")
+        for key in ("cam_K", "cam_R_w2c", "cam_t_w2c"):
+            if key not in rec:
+                raise InputError(f"{where}: missing '{key}'")
+        try:
+            K[k] = np.asarray(rec["cam_K"], dtype=float).reshape(3, 3)
+        except (TypeError, ValueError):
+            raise InputError(f"{where}.cam_K: expected 9 numbers") from None
+        if not np.all(np.isfinite(K[k])) or K[k][0, 0] <= 0 or K[k][1, 1] <= 0:
+            raise InputError(f"{where}.cam_K: expected finite numbers with positive focal lengths")
+        T[k] = _rigid_mm(rec["cam_R_w2c"], rec["cam_t_w2c"], f"{where}: cam_R_w2c/cam_t_w2c")
+    gt = {}
+    gt_path = folder / "scene_gt.json"
+    if gt_path.is_file():
+        data = read_json(gt_path, "scene_gt file")
+        if not isinstance(data, dict):
+            raise InputError(f"{gt_path}: expected a JSON object keyed by image id")
+        for key, items in data.items():
+            where = f"{gt_path}: \"{key}\""
+            if not key.isdigit() or not isinstance(items, list):
+                raise InputError(f"{where}: expected an image id and a list of objects")
+            gt[int(key)] = [(int(it.get("obj_id", -1)),
+                             _rigid_mm(it.get("cam_R_m2c"), it.get("cam_t_m2c"), f"{where}: cam_R_m2c/cam_t_m2c"))
+                            for it in items]
+    return RecordingCamera(name, scene_id, folder, K, T, gt)
+
+
+def _check_against_workspace(rec, workspace):
+    names, ws_names = set(rec.cameras), set(workspace.cameras)
+    if names - ws_names:
+        raise InputError(f"{rec.path}: camera(s) {', '.join(sorted(names - ws_names))} of the recording are "
+                         f"not in the workspace {workspace.source} (it has {', '.join(workspace.cameras)})")
+    if ws_names - names:
+        raise InputError(f"{workspace.source}: camera(s) {', '.join(sorted(ws_names - names))} of the workspace "
+                         f"are not in the recording {rec.path} (it has {', '.join(rec.cameras)})")
+    for name in workspace.fixed:
+        T_ws = workspace.cameras[name].T_base_cam
+        for k, T_cam_base in rec.cameras[name].T_cam_base.items():
+            D = T_cam_base @ T_ws
+            dt = float(np.linalg.norm(D[:3, 3]))
+            da = float(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
+            if dt > EXTRINSICS_TOL_M or da > EXTRINSICS_TOL_RAD:
+                raise InputError(f"{rec.cameras[name].folder / 'scene_camera.json'}: fixed camera {name!r} at "
+                                 f"step {k} is {dt * 1000:.1f} mm, {np.rad2deg(da):.2f} deg away from the "
+                                 f"workspace's T_base_cam ({workspace.source})")
+
+
+def open_recording(path, workspace=None):
+    """Open and validate a recording folder.
+
+    Parameters
+    ----------
+    path : path-like
+    workspace : tmpl.workspace.Workspace, optional
+        When given: the recording's camera names must be the workspace's, and each fixed camera's
+        ``T_cam_base`` at every step must agree with the workspace's ``T_base_cam`` (within 1 mm
+        and 1 mrad).
+
+    Returns
+    -------
+    Recording
+
+    Raises
+    ------
+    InputError
+        One line naming the file and what was wrong.
+    """
+    path = Path(path)
+    meta_path = path / "recording.json"
+    if not path.is_dir():
+        raise InputError(f"{path}: recording folder not found")
+    if not meta_path.is_file():
+        raise InputError(f"{path}: not a recording (no recording.json)")
+    meta = read_json(meta_path, "recording file")
+    if not isinstance(meta, dict):
+        raise InputError(f"{meta_path}: expected a JSON object")
+    if meta.get("format") != RECORDING_FORMAT:
+        raise InputError(f"{meta_path}: unknown recording format {meta.get('format')!r} (expected {RECORDING_FORMAT})")
+    cams, objs, stamps = meta.get("cameras"), meta.get("objects", {}), meta.get("stamps")
+    if not isinstance(cams, dict) or not cams or not all(isinstance(v, int) and v >= 0 for v in cams.values()):
+        raise InputError(f"{meta_path}: 'cameras' must map camera names to BOP scene ids")
+    if not isinstance(objs, dict) or not all(isinstance(v, int) and v > 0 for v in objs.values()):
+        raise InputError(f"{meta_path}: 'objects' must map object names to BOP obj_ids")
+    if not isinstance(stamps, list) or not stamps or not all(isinstance(s, (int, float)) for s in stamps):
+        raise InputError(f"{meta_path}: 'stamps' must be a non-empty list of seconds")
+    if np.any(np.diff(stamps) < 0) or not np.all(np.isfinite(stamps)):
+        raise InputError(f"{meta_path}: 'stamps' must be finite and non-decreasing")
+    cameras = {name: _read_scene(path, name, sid, len(stamps)) for name, sid in cams.items()}
+    rec = Recording(path, cameras, dict(objs), stamps)
+    if workspace is not None:
+        _check_against_workspace(rec, workspace)
+    return rec
+
+
+def _bop_pose(T):
+    """``cam_R``/``cam_t`` fields (row-major, millimetres) of a 4x4 transform in metres."""
+    return np.asarray(T[:3, :3]).ravel().tolist(), (np.asarray(T[:3, 3]) * 1000.0).tolist()
+
+
+class RecordingWriter:
+    """Write a recording step by step; :meth:`close` moves it into place.
+
+    Parameters
+    ----------
+    path : path-like
+        The recording folder; an existing one is replaced only when the new one is complete.
+    cameras : dict of str -> int
+        Camera name -> BOP scene id.
+    objects : dict of str -> int
+        Object name -> BOP obj_id.
+    image_suffix : {'.png', '.jpg'}
+
+    Use as a context manager: on an exception the partial folder is removed.
+    """
+
+    def __init__(self, path, cameras, objects, image_suffix=".png"):
+        self.path = Path(path)
+        self.cameras, self.objects, self.suffix = dict(cameras), dict(objects), image_suffix
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.tmp = Path(tempfile.mkdtemp(prefix=self.path.name + ".tmp-", dir=self.path.parent))
+        except OSError as e:
+            raise InputError(f"{self.path}: cannot write output ({e.strerror or e})") from None
+        self.stamps = []
+        self._camera = {n: {} for n in cameras}
+        self._gt = {n: {} for n in cameras}
+        self._gt_info = {n: {} for n in cameras}
+
+    def folder(self, name):
+        return self.tmp / f"{self.cameras[name]:06d}"
+
+    def add_step(self, stamp):
+        """Start step ``k = len(stamps)``; returns k."""
+        self.stamps.append(float(stamp))
+        return len(self.stamps) - 1
+
+    def add_image(self, name, k, rgb, K, T_cam_base, truth=(), depth_m=None, masks_visib=(), gt_info=()):
+        """One camera's frame of step k.
+
+        Parameters
+        ----------
+        rgb : ndarray, shape (H, W, 3), uint8, or None
+            None: no image at this step (the file is left out).
+        K : ndarray, shape (3, 3)
+        T_cam_base : ndarray, shape (4, 4)
+            Metres.
+        truth : sequence of (obj_id, T_cam_obj (4, 4) metres)
+        depth_m : ndarray, shape (H, W), optional
+            Metres; written as BOP depth (uint16 millimetres, depth_scale 1).
+        masks_visib : sequence of ndarray (H, W) bool
+            One per truth entry, BOP ``mask_visib/<k>_<i>.png``.
+        gt_info : sequence of dict
+            BOP ``scene_gt_info`` records, one per truth entry.
+        """
+        import cv2
+
+        folder = self.folder(name)
+        R, t = _bop_pose(T_cam_base)
+        self._camera[name][str(k)] = {"cam_K": np.asarray(K, float).ravel().tolist(), "cam_R_w2c": R,
+                                      "cam_t_w2c": t, "depth_scale": 1.0}
+        if truth:
+            self._gt[name][str(k)] = [{"obj_id": int(o), "cam_R_m2c": _bop_pose(T)[0], "cam_t_m2c": _bop_pose(T)[1]}
+                                      for o, T in truth]
+        if gt_info:
+            self._gt_info[name][str(k)] = list(gt_info)
+        if rgb is not None:
+            _imwrite(folder / "rgb" / f"{k:06d}{self.suffix}", cv2.cvtColor(np.asarray(rgb), cv2.COLOR_RGB2BGR))
+        if depth_m is not None:
+            d = np.clip(np.round(np.asarray(depth_m) * 1000.0), 0, 65535).astype(np.uint16)
+            _imwrite(folder / "depth" / f"{k:06d}.png", d)
+        for i, m in enumerate(masks_visib):
+            _imwrite(folder / "mask_visib" / f"{k:06d}_{i:06d}.png", np.asarray(m, np.uint8) * 255)
+
+    def write_file(self, relpath, text):
+        """An extra file inside the recording (e.g. the workspace it used)."""
+        p = self.tmp / relpath
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(text)
+
+    def close(self):
+        """Write the JSON files and move the folder into place."""
+        for name in self.cameras:
+            folder = self.folder(name)
+            folder.mkdir(parents=True, exist_ok=True)
+            _dump(folder / "scene_camera.json", self._camera[name])
+            if self._gt[name]:
+                _dump(folder / "scene_gt.json", self._gt[name])
+            if self._gt_info[name]:
+                _dump(folder / "scene_gt_info.json", self._gt_info[name])
+        _dump(self.tmp / "recording.json", {"format": RECORDING_FORMAT, "cameras": self.cameras,
+                                            "objects": self.objects, "stamps": self.stamps})
+        os.chmod(self.tmp, 0o777 & ~_umask())
+        old = None
+        if self.path.exists():
+            old = self.path.with_name(self.path.name + f".old-{os.getpid()}")
+            os.replace(self.path, old)
+        os.replace(self.tmp, self.path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+        return self.path
+
+    def abort(self):
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is not None:
+            self.abort()
+        return False
+
+
+def _imwrite(path, img):
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), img):
+        raise InputError(f"{path}: cannot write image")
+
+
+def _dump(path, obj):
+    path.write_text(json.dumps(obj) + "\n")
