@@ -197,6 +197,8 @@ def simulate(
     workspace: Optional[Path] = typer.Option(None, "--workspace", help="Cameras and noise model (default: the paper's three cameras)."),
     steps: int = typer.Option(_CELL.steps, help="Time steps (one image per camera each)."),
     rate: float = typer.Option(_CELL.rate_hz, help="Camera rate (Hz)."),
+    start: float = typer.Option(_CELL.start_m, help="The eye-in-hand camera's distance to the part at the first step (m)."),
+    end: float = typer.Option(_CELL.end_m, help="... and at the last step (m)."),
     distractors: Optional[str] = typer.Option(None, help="Comma-separated CAD files of distractor parts."),
     table_image: Optional[Path] = typer.Option(None, help="A photograph for the table top (PNG or JPEG)."),
     units: Units = typer.Option(Units.mm, help="Units of the CAD files."),
@@ -215,7 +217,7 @@ def simulate(
         ws = load_workspace(workspace) if workspace else None
         photo = read_image(table_image) if table_image else None
         others = [Path(p.strip()) for p in distractors.split(",") if p.strip()] if distractors else []
-        cfg = replace(_CELL, steps=steps, rate_hz=rate, seed=seed, image_format=image_format)
+        cfg = replace(_CELL, steps=steps, rate_hz=rate, start_m=start, end_m=end, seed=seed, image_format=image_format)
         res = simulate_cell(part, output, cfg, ws, others, photo, units.value, progress)
     except InputError as e:
         _fail(str(e))

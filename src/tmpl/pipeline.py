@@ -417,6 +417,8 @@ def track_command(recording, databases, workspace=None, output=None, measurement
     from .workspace import load_workspace
 
     recording = Path(recording)
+    if not recording.is_dir():
+        raise InputError(f"{recording}: recording folder not found")
     if workspace is None:
         workspace = recording / "workspace.json"
         if not workspace.is_file():

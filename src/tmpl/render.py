@@ -187,12 +187,15 @@ class SceneRenderer:
         Returns
         -------
         full, visible : ndarray of bool, shape (H, W)
+            Visible: not occluded by another mesh more than 2 mm (+0.5 % of the depth) in front.
         """
         self._set_camera(T_cam_world, camera)
         _, depth = self._renderer.render(self.scene, self._pr.RenderFlags.SEG,
                                          seg_node_map={self._nodes[label]: (255, 255, 255)})
         full = depth > 0
-        visible = full & (scene_depth >= depth - 1e-4 * np.maximum(depth, 1.0))
+        # The segmentation pass's depth differs from the shaded pass's by up to ~0.5 mm (another
+        # shader): a pixel is occluded when something lies more than 2 mm (+0.5 %) in front.
+        visible = full & (scene_depth >= depth - (0.002 + 0.005 * depth))
         return full, visible
 
 

@@ -1,0 +1,324 @@
+"""`tmpl simulate` + `tmpl track` end to end on a short, small recording; the recording layout; the
+tracker's choice among candidates; bad recordings refused in one line."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from tmpl.camera import Camera
+from tmpl.cli import app
+from test_cli_fuse import refused
+from tmpl.formats import write_json_atomic
+from tmpl.frames import exp_so3, invert_T, make_T
+from tmpl.sim.cell import camera_looking_at, isotropic_workspace
+
+SMALL = Camera(fx=572.4114 / 4, fy=573.57043 / 4, cx=79.5, cy=59.5, width=160, height=120)
+TARGET = np.array([0.6, 0.0, 0.0125])
+
+
+def invoke(*args):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def small_workspace():
+    """The paper's three cameras at 160x120, the fixed ones 0.3 m from the part."""
+    left = camera_looking_at(TARGET + 0.3 * np.array([0.16, 0.61, 0.77]), TARGET)
+    torso = camera_looking_at(TARGET + 0.3 * np.array([-0.7, -0.1, 0.7]), TARGET)
+    return isotropic_workspace({"hand": None, "left": left, "torso": torso}, 0.03, 0.1, 0.001, 0.001,
+                               SMALL.to_dict(), "small workspace")
+
+
+@pytest.fixture(scope="module")
+def small_db(part_stl, tmp_path_factory):
+    """The fixture part trained for the 160x120 camera at the distances of the run."""
+    from tmpl.train import TrainConfig, train
+
+    cfg = TrainConfig(level=1, distances=(0.28, 0.33), inplane_step_deg=15.0, inplane_range_deg=15.0, camera=SMALL)
+    return train(part_stl, cfg, tmp_path_factory.mktemp("db") / "block.h5", workers=1).path
+
+
+@pytest.fixture(scope="module")
+def recording(part_stl, tmp_path_factory):
+    """Six steps of the rendered cell, the hand camera approaching from 0.36 to 0.28 m."""
+    d = tmp_path_factory.mktemp("rec")
+    write_json_atomic(small_workspace().to_dict(), d / "ws.json")
+    res = invoke("simulate", part_stl, "-o", d / "rec", "--workspace", d / "ws.json", "--steps", 6,
+                 "--start", 0.36, "--end", 0.28, "--image-format", "png", "--no-progress")
+    assert res.exit_code == 0, res.output
+    assert "6 steps x 3 cameras" in res.stdout
+    return d / "rec"
+
+
+def test_simulate_writes_the_recording_layout(recording):
+    meta = json.loads((recording / "recording.json").read_text())
+    assert meta["format"] == 1 and meta["cameras"] == {"hand": 1, "left": 2, "torso": 3}
+    assert meta["objects"] == {"block": 1} and len(meta["stamps"]) == 6
+    assert np.allclose(np.diff(meta["stamps"]), 1 / 30)
+    for sid in ("000001", "000002", "000003"):
+        for f in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json", "rgb/000005.png", "depth/000005.png",
+                  "mask_visib/000005_000000.png"):
+            assert (recording / sid / f).is_file(), f
+    assert (recording / "workspace.json").is_file() and (recording / "models" / "obj_000001.ply").is_file()
+    info = json.loads((recording / "000001" / "scene_gt_info.json").read_text())["5"][0]
+    assert 0.5 < info["visib_fract"] <= 1.0 and info["px_count_visib"] > 100
+
+
+def test_recording_reader_gives_truth_and_kinematics(recording):
+    from tmpl.recording import open_recording
+    from tmpl.workspace import load_workspace
+
+    ws = load_workspace(recording / "workspace.json")
+    rec = open_recording(recording, ws)
+    assert len(rec) == 6 and list(rec.cameras) == ["hand", "left", "torso"]
+    img = rec.image("hand", 3)
+    assert img.shape == (120, 160, 3) and img.dtype == np.uint8
+    assert rec.camera("hand", 3, img.shape) == SMALL
+    # Fixed cameras: the workspace's calibration at every step; truth is the same T_base_obj from each.
+    assert np.allclose(invert_T(rec.T_cam_base("left", 4)), ws.cameras["left"].T_base_cam, atol=1e-6)
+    T_left = invert_T(rec.T_cam_base("left", 2)) @ rec.truth_cam("left", 2, 1)
+    T_torso = invert_T(rec.T_cam_base("torso", 2)) @ rec.truth_cam("torso", 2, 1)
+    assert np.allclose(T_left, T_torso, atol=1e-5) and np.allclose(rec.truth(2, 1), T_left, atol=1e-5)
+    # The hand's kinematics carry the arm's error: a few mm, not zero.
+    T_hand = invert_T(rec.T_cam_base("hand", 2)) @ rec.truth_cam("hand", 2, 1)
+    assert 1e-5 < np.linalg.norm(T_hand[:3, 3] - T_left[:3, 3]) < 0.02
+    # The part rests on the table (z = 0 is the table top) and the hand approaches it.
+    assert abs(T_left[2, 3]) < 0.05
+    z = [rec.truth_cam("hand", k, 1)[2, 3] for k in range(6)]
+    assert z[0] > z[-1]
+
+
+def test_recording_round_trip_png_jpeg_and_missing_images(tmp_path, rng):
+    from tmpl.recording import ImageUnavailable, RecordingWriter, open_recording
+
+    yy, xx = np.mgrid[:40, :50]
+    img = np.stack([4 * xx, 5 * yy, 120 + 0 * xx], -1).astype(np.uint8)
+    T0 = make_T(exp_so3([0.1, -0.2, 0.3]), [0.1, 0.2, 0.9])
+    Tobj = make_T(exp_so3([0.5, 0.1, -0.3]), [0.01, -0.02, 0.5])
+    for suffix in (".png", ".jpg"):
+        with RecordingWriter(tmp_path / f"r{suffix}", {"a": 1, "b": 7}, {"p": 3}, suffix) as w:
+            for k in range(3):
+                w.add_step(0.5 * k)
+                w.add_image("a", k, img if k != 1 else None, SMALL.K, T0, truth=[(3, Tobj)])
+                w.add_image("b", k, img, SMALL.K, T0)
+            w.close()
+        rec = open_recording(tmp_path / f"r{suffix}")
+        assert np.allclose(rec.stamps, [0, 0.5, 1.0]) and rec.objects == {"p": 3}
+        assert np.allclose(rec.T_cam_base("a", 2), T0, atol=1e-9)
+        assert np.allclose(rec.truth_cam("a", 0, 3), Tobj, atol=1e-9)
+        assert np.allclose(rec.truth(0, 3), invert_T(T0) @ Tobj, atol=1e-9)
+        got = rec.image("b", 2)
+        assert got.shape == img.shape
+        assert (np.array_equal(got, img) if suffix == ".png" else np.abs(got.astype(int) - img).mean() < 4)
+        with pytest.raises(ImageUnavailable, match="000001.png: no image"):
+            rec.image("a", 1)
+        assert not list(tmp_path.glob("*.tmp-*"))
+
+
+def test_track_end_to_end_and_fuse_reproduces_it(recording, small_db, tmp_path):
+    est, meas = tmp_path / "est.jsonl", tmp_path / "meas.jsonl"
+    res = invoke("track", recording, "--db", small_db, "-o", est, "--measurements", meas, "--truth",
+                 "--plot", tmp_path / "fig.png", "--no-progress")
+    assert res.exit_code == 0, res.output
+    lines = est.read_text().splitlines()
+    assert len(lines) == 6 and json.loads(lines[-1])["fused"] is not None
+    assert "std fused" in res.stdout and "hand measurements" in res.stdout and "steps/s" in res.stdout
+    assert (tmp_path / "fig.png").stat().st_size > 10_000
+    recs = [json.loads(x) for x in meas.read_text().splitlines()]
+    assert len(recs) == 6 and all("significance" in d for r in recs for d in r["detections"])
+    assert max(len({d["camera"] for d in r["detections"]}) for r in recs) >= 2
+    # The fused estimate lies near the truth (a coarse template pose: centimetres, degrees).
+    truth = _truth(recording)
+    last = json.loads(lines[-1])["fused"]
+    assert np.linalg.norm(np.array(last["t"]) - truth[:3, 3]) < 0.05
+    # `tmpl fuse` on the measurements fed reproduces the estimates exactly.
+    res = invoke("fuse", meas, "--workspace", recording / "workspace.json", "-o", tmp_path / "est2.jsonl")
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "est2.jsonl").read_text() == est.read_text()
+
+
+def _truth(recording):
+    from tmpl.recording import open_recording
+
+    return open_recording(recording).truth(0, 1)
+
+
+@pytest.fixture(scope="module")
+def wrong_part_images(tmp_path_factory):
+    """The same cell with a cylinder in place of the part: what a camera seeing a wrong part films."""
+    import trimesh
+
+    from tmpl.sim.cell3d import CellConfig, simulate_cell
+
+    d = tmp_path_factory.mktemp("wrong")
+    trimesh.creation.cylinder(radius=22, height=30, sections=32).export(d / "cyl.stl")
+    res = simulate_cell(d / "cyl.stl", d / "rec", CellConfig(steps=6, start_m=0.36, end_m=0.28, image_format="png"), small_workspace())
+    return res.path
+
+
+def test_a_camera_dropping_frames_and_another_seeing_a_wrong_part(recording, small_db, wrong_part_images, tmp_path):
+    rec = tmp_path / "rec"
+    shutil.copytree(recording, rec)
+    (rec / "000002" / "rgb" / "000002.png").unlink()                  # left: no image at step 2
+    (rec / "000002" / "rgb" / "000004.png").write_bytes(b"not a png")  # left: unreadable at step 4
+    shutil.rmtree(rec / "000003" / "rgb")                               # torso films the wrong part
+    shutil.copytree(wrong_part_images / "000003" / "rgb", rec / "000003" / "rgb")
+    meas = tmp_path / "meas.jsonl"
+    res = invoke("track", rec, "--db", small_db, "-o", tmp_path / "est.jsonl", "--measurements", meas,
+                 "--truth", "--no-progress")
+    assert res.exit_code == 0, res.output
+    warnings = [ln for ln in res.stderr.splitlines() if ln.startswith("tmpl: warning:")]
+    assert len(warnings) == 2, res.stderr
+    assert "000002/rgb/000002.png: no image; camera 'left' skips step 2" in warnings[0]
+    assert "000002/rgb/000004.png" in warnings[1] and "skips step 4" in warnings[1]
+    recs = [json.loads(x) for x in meas.read_text().splitlines()]
+    assert not any(d["camera"] == "left" for k in (2, 4) for d in recs[k]["detections"])
+    # Whatever the torso camera reports of a part it does not see, the gate keeps the estimates near
+    # the truth (this tiny 160x120 setup gives centimetre-level coarse poses).
+    assert "rejected by the gate" in res.stdout
+    truth = _truth(recording)
+    last = json.loads((tmp_path / "est.jsonl").read_text().splitlines()[-1])
+    assert np.linalg.norm(np.array(last["base"]["t"]) - truth[:3, 3]) < 0.05
+    assert np.linalg.norm(np.array(last["fused"]["t"]) - truth[:3, 3]) < 0.08
+
+
+def test_bad_recordings_are_refused_in_one_line_and_nothing_is_written(recording, small_db, tmp_path):
+    out = tmp_path / "never.jsonl"
+
+    def track(rec, *extra):
+        return invoke("track", rec, "--db", small_db, "-o", out, "--no-progress", *extra)
+
+    def copy(name):
+        shutil.copytree(recording, tmp_path / name)
+        return tmp_path / name
+
+    r = copy("no_meta")
+    (r / "recording.json").unlink()
+    refused(track(r), "no_meta", "not a recording (no recording.json)")
+    r = copy("no_scene_camera")
+    (r / "000002" / "scene_camera.json").unlink()
+    refused(track(r), "000002/scene_camera.json", "camera 'left'")
+    r = copy("unknown_camera")
+    meta = json.loads((r / "recording.json").read_text())
+    meta["cameras"] = {"hand": 1, "right": 2, "torso": 3}
+    (r / "recording.json").write_text(json.dumps(meta))
+    refused(track(r), "right", "not in the workspace")
+    r = copy("moved_camera")
+    ws = json.loads((r / "workspace.json").read_text())
+    ws["cameras"]["torso"]["T_base_cam"][0][3] += 0.01
+    (r / "workspace.json").write_text(json.dumps(ws))
+    refused(track(r), "torso", "10.0 mm", "workspace")
+    refused(track(tmp_path / "absent"), "recording folder not found")
+    refused(invoke("track", recording, "--db", small_db, "-o", out, "--workspace", tmp_path / "nows.json"),
+            "nows.json")
+    assert not out.exists() and not list(tmp_path.glob("*.tmp-*"))
+
+
+class _StubPart:
+    def __init__(self, db):
+        self.db = db
+
+
+class _StubDB:
+    name = "p"
+    model_centre = np.zeros(3)
+    diameter = 0.05
+    camera = SMALL
+
+
+class _PlantedDetector:
+    """Detections planted per call: a list of (R, t, significance) per step, best first."""
+
+    def __init__(self, plan):
+        self.parts = [_StubPart(_StubDB())]
+        self.plan, self.calls = plan, []
+
+    def detect(self, image, camera, top_k=10, threshold=None):
+        from tmpl.detect import Detection
+
+        self.calls.append(camera.width)
+        out = [Detection("p", 0, 90.0, np.array([0, 0, 10, 10.0]), R, t, np.zeros(2), z)
+               for R, t, z in self.plan.pop(0)]
+        return out[:top_k]
+
+
+def test_tracker_chooses_the_candidate_the_gate_accepts_best():
+    """Step 0: the most significant detection initialises; later a wrong template ranked first
+    loses to the right one ranked second; a region is searched once tracking."""
+    from tmpl.pipeline import TrackParams, Tracker
+
+    ws = isotropic_workspace({"hand": None}, 0.01, 0.02, 0.001, 0.001, SMALL.to_dict())
+    R, t = exp_so3([0.3, 0.2, 0.1]), np.array([0.0, 0.0, 0.3])
+    wrong = (exp_so3([2.0, 0.0, 0.0]) @ R, t + [0.05, 0.0, 0.0], 30.0)
+    plan = [[(R, t, 20.0)]] + [[wrong, (R, t + 0.001 * k, 18.0)] for k in range(1, 5)]
+    det = _PlantedDetector(plan)
+    tracker = Tracker(det, ws, TrackParams(region_max_fraction=1.0))
+    img = np.zeros((120, 160, 3), np.uint8)
+    for k in range(5):
+        out = tracker.step({"hand": img}, np.eye(4), 0.1 * k)
+        (m,) = out.step.detections
+        assert np.allclose(m.R_cam_obj, R) and m.significance in (20.0, 18.0), k
+        assert out.accepted == {"hand"}
+    assert det.calls[0] == 160 and all(w < 160 for w in det.calls[1:])  # whole image, then a region
+
+
+def test_noise_law_against_the_conventions_text():
+    """CONVENTIONS.md: a camera's sigmas hold at reference_m and scale as (z / reference_m) **
+    exponent (z the measured depth); the estimators' notes: times (significance_ref / significance)
+    ** significance_exponent where the detector gives a significance, else (100 / score) **
+    score_exponent.  Written out here, not taken from the library."""
+    from tmpl.estimation.estimators import BaseEstimator, EstimatorParams
+    from tmpl.estimation.types import Measurement
+    from tmpl.workspace import workspace_from_dict
+
+    R_bc = exp_so3([0.4, -0.3, 1.0])
+    ws = workspace_from_dict({"format": 1, "cameras": {"c": {
+        "mount": "fixed", "T_base_cam": make_T(R_bc, [1, 2, 3]).tolist(), "sigma_t": [0.01, 0.02, 0.03],
+        "sigma_v": [0.004, 0.005, 0.006]}}, "process": {"hand": {"sigma_t": [0] * 3, "sigma_v": [0] * 3},
+        "base": {"sigma_t": [0] * 3, "sigma_v": [0] * 3}}, "noise_distance": {"reference_m": 0.8, "exponent": 2.0}})
+    params = EstimatorParams(significance_ref=20.0, significance_exponent=1.0, score_exponent=1.0)
+    est = BaseEstimator(ws, params)
+    for z, score, sig in [(0.4, 80.0, 10.0), (1.6, 50.0, 40.0), (0.8, 100.0, float("nan")), (1.2, 64.0, float("nan"))]:
+        m = Measurement("c", "p", score, np.eye(3), np.array([0.01, 0.02, z]), sig)
+        quality = 20.0 / sig if sig == sig else 100.0 / score
+        factor = (z / 0.8) ** 2 * quality
+        want_t = R_bc @ np.diag((np.array([0.01, 0.02, 0.03]) * factor) ** 2) @ R_bc.T
+        want_v = R_bc @ np.diag((np.array([0.004, 0.005, 0.006]) * factor) ** 2) @ R_bc.T
+        _, _, got_t, got_v = est.measurement(m)
+        assert np.allclose(got_t, want_t, rtol=1e-10, atol=0) and np.allclose(got_v, want_v, rtol=1e-10, atol=0)
+
+
+def test_hand_filter_is_consistent_with_noise_drawn_by_the_conventions_law():
+    """Measurements drawn here with sigma = sigma_ref * (z / reference_m) ** exponent (exponent 2, depths
+    0.3-1.5 m, the camera moving along its optical axis): the hand estimator's position NEES averages
+    3 (chi-square, 3 dof) within its 99 % band; a wrong distance law in the filter leaves it."""
+    from tmpl.estimation.estimators import EstimatorParams, HandEstimator
+    from tmpl.estimation.types import Measurement, Step
+    from tmpl.workspace import workspace_from_dict
+
+    rng = np.random.default_rng(7)
+    sig_t, sig_v, ref, expo = np.array([0.01, 0.01, 0.02]), np.array([0.01, 0.01, 0.01]), 1.0, 2.0
+    ws = workspace_from_dict({"format": 1, "cameras": {"hand": {"mount": "eye_in_hand", "sigma_t": sig_t.tolist(),
+                                                                 "sigma_v": sig_v.tolist()}},
+                              "process": {"hand": {"sigma_t": [1e-9] * 3, "sigma_v": [1e-9] * 3},
+                                          "base": {"sigma_t": [1e-9] * 3, "sigma_v": [1e-9] * 3}},
+                              "noise_distance": {"reference_m": ref, "exponent": expo}})
+    p_base = np.array([0.02, -0.01, 0.0])
+    nees = []
+    for run in range(40):
+        est = HandEstimator(ws, EstimatorParams(gate_chi2=np.inf, score_exponent=0.0))
+        R_true = exp_so3(rng.normal(size=3))
+        for k in range(30):
+            z = 0.3 + 1.2 * ((k * 7 + run) % 30) / 29
+            T_base_hand = make_T(np.eye(3), [0.0, 0.0, -z])   # looking along +z at the part, z away
+            t_true = p_base + [0.0, 0.0, z]
+            s = (z / ref) ** expo                              # the law, from the CONVENTIONS text
+            m = Measurement("hand", "p", 100.0, exp_so3(rng.normal(size=3) * sig_v * s) @ R_true,
+                            t_true + rng.normal(size=3) * sig_t * s)
+            e = est.step(Step(k, float(k), T_base_hand, [m]))
+        err = e.t - t_true
+        nees.append(err @ np.linalg.solve(e.P_t, err))
+    # the mean of 40 chi-square(3) draws lies within [2.2, 4.0] with about 99 % probability
+    assert 2.2 < np.mean(nees) < 4.0, np.mean(nees)
