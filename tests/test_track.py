@@ -15,7 +15,7 @@ from tmpl.formats import write_json_atomic
 from tmpl.frames import exp_so3, invert_T, make_T
 from tmpl.sim.cell import camera_looking_at, isotropic_workspace
 
-SMALL = Camera(fx=572.4114 / 4, fy=573.57043 / 4, cx=79.5, cy=59.5, width=160, height=120)
+SMALL = Camera(fx=572.4114 / 2, fy=573.57043 / 2, cx=159.5, cy=119.5, width=320, height=240)
 TARGET = np.array([0.6, 0.0, 0.0125])
 
 
@@ -24,16 +24,16 @@ def invoke(*args):
 
 
 def small_workspace():
-    """The paper's three cameras at 160x120, the fixed ones 0.3 m from the part."""
+    """The paper's three cameras at 320x240, the fixed ones 0.3 m from the part; sigmas as paper_workspace's."""
     left = camera_looking_at(TARGET + 0.3 * np.array([0.16, 0.61, 0.77]), TARGET)
     torso = camera_looking_at(TARGET + 0.3 * np.array([-0.7, -0.1, 0.7]), TARGET)
-    return isotropic_workspace({"hand": None, "left": left, "torso": torso}, 0.03, 0.1, 0.001, 0.001,
+    return isotropic_workspace({"hand": None, "left": left, "torso": torso}, (0.02, 0.02, 0.1), 0.25, 0.001, 0.001,
                                SMALL.to_dict(), "small workspace")
 
 
 @pytest.fixture(scope="module")
 def small_db(part_stl, tmp_path_factory):
-    """The fixture part trained for the 160x120 camera at the distances of the run."""
+    """The fixture part trained for the 320x240 camera at the distances of the run."""
     from tmpl.train import TrainConfig, train
 
     cfg = TrainConfig(level=1, distances=(0.28, 0.33), inplane_step_deg=15.0, inplane_range_deg=15.0, camera=SMALL)
@@ -74,7 +74,7 @@ def test_recording_reader_gives_truth_and_kinematics(recording):
     rec = open_recording(recording, ws)
     assert len(rec) == 6 and list(rec.cameras) == ["hand", "left", "torso"]
     img = rec.image("hand", 3)
-    assert img.shape == (120, 160, 3) and img.dtype == np.uint8
+    assert img.shape == (240, 320, 3) and img.dtype == np.uint8
     assert rec.camera("hand", 3, img.shape) == SMALL
     # Fixed cameras: the workspace's calibration at every step; truth is the same T_base_obj from each.
     assert np.allclose(invert_T(rec.T_cam_base("left", 4)), ws.cameras["left"].T_base_cam, atol=1e-6)
@@ -176,7 +176,7 @@ def test_a_camera_dropping_frames_and_another_seeing_a_wrong_part(recording, sma
     recs = [json.loads(x) for x in meas.read_text().splitlines()]
     assert not any(d["camera"] == "left" for k in (2, 4) for d in recs[k]["detections"])
     # Whatever the torso camera reports of a part it does not see, the gate keeps the estimates near
-    # the truth (this tiny 160x120 setup gives centimetre-level coarse poses).
+    # the truth (this small setup gives centimetre-level coarse poses).
     assert "rejected by the gate" in res.stdout
     truth = _truth(recording)
     last = json.loads((tmp_path / "est.jsonl").read_text().splitlines()[-1])
@@ -255,13 +255,13 @@ def test_tracker_chooses_the_candidate_the_gate_accepts_best():
     plan = [[(R, t, 20.0)]] + [[wrong, (R, t + 0.001 * k, 18.0)] for k in range(1, 5)]
     det = _PlantedDetector(plan)
     tracker = Tracker(det, ws, TrackParams(region_max_fraction=1.0))
-    img = np.zeros((120, 160, 3), np.uint8)
+    img = np.zeros((240, 320, 3), np.uint8)
     for k in range(5):
         out = tracker.step({"hand": img}, np.eye(4), 0.1 * k)
         (m,) = out.step.detections
         assert np.allclose(m.R_cam_obj, R) and m.significance in (20.0, 18.0), k
         assert out.accepted == {"hand"}
-    assert det.calls[0] == 160 and all(w < 160 for w in det.calls[1:])  # whole image, then a region
+    assert det.calls[0] == 320 and all(w < 320 for w in det.calls[1:])  # whole image, then a region
 
 
 def test_noise_law_against_the_conventions_text():

@@ -9,11 +9,15 @@ A :class:`Tracker` holds the detector (databases loaded once) and the two estima
    of the last ``lost_after`` steps, only a region around the predicted projection of the part is
    searched (a crop of side ``region_scale`` times the part's projected diameter plus a margin,
    detected with the camera shifted to the crop, the boxes shifted back); otherwise the whole image.
-3. Choosing the measurement, one per camera: before the estimator has a pose, the most significant
-   detection of the tracked part; after, among the ``candidates`` most significant, the one the
-   estimator's gate accepts best (least squared Mahalanobis distance from the prediction), so that
-   a wrong template loses to the right one; when the gate accepts none, the most significant goes
-   in (the gate rejects it, and a track lost for ``reinit_after`` steps restarts from it).
+3. Choosing the measurement, one per camera: among the ``candidates`` most significant detections
+   of the tracked part, the one the camera's estimator's gate accepts best (least squared
+   Mahalanobis distance from its prediction), so that a wrong template loses to the right one.
+   Before that estimator has a pose, the other estimator's (mapped into its frame, with its
+   covariance) judges the candidates the same way: the fixed cameras pick the eye-in-hand
+   camera's first measurement and vice versa, and a camera whose candidates all contradict the
+   other estimate feeds nothing (for at most ``prior_patience`` steps).  With no pose at all, the
+   most significant detection goes in; when the camera's own gate accepts none, too (the gate
+   rejects it, and a track lost for ``reinit_after`` steps restarts from it).
 4. Update and fusion with the same code as ``tmpl fuse``: the measurements returned, written as
    measurements JSONL, make ``tmpl fuse`` reproduce the estimates exactly.
 
@@ -34,7 +38,7 @@ from .estimation.types import Measurement, Step, StepEstimate
 from .frames import invert_T, rotation_angle
 
 __all__ = ["TrackParams", "Tracker", "TrackStep", "TrackRun", "TrackResult", "detection_pose", "to_measurement", "track_command",
-           "track_recording", "measurement_errors", "truth_poses"]
+           "track_recording", "set_threads", "measurement_errors", "truth_poses"]
 
 
 @dataclass(frozen=True)
@@ -48,22 +52,33 @@ class TrackParams:
     threshold : float or None
         Detection score threshold; None: the detector's.
     region_scale : float
-        The searched region's side in projected part diameters.
+        The searched region's side in projected part diameters (the part's bounding sphere about
+        the predicted centre).
     region_margin_px : int
-        Added to each side of the region (pixels).
+        Added on each side of the region (pixels).
     region_max_fraction : float
         A region covering more than this share of the image is not worth cropping.
     lost_after : int
         Steps without an accepted measurement after which a camera searches its whole image again.
+    prior_patience : int
+        Steps a camera without a pose of its own waits for a candidate that agrees with the other
+        estimator's pose, before its most significant detection starts its estimator anyway.
+    threads : int or None
+        Threads of the detection kernels (numba) while tracking; None leaves numba's default (all
+        cores).  One by default: the crops are small, and on a loaded 2-core machine the parallel
+        kernels cost more than they give (a 200x200 crop: 17 ms on one thread, 127 ms on two
+        threads beside other work).
     estimator : EstimatorParams
     """
 
     candidates: int = 5
     threshold: float | None = None
-    region_scale: float = 1.5
+    region_scale: float = 2.0
     region_margin_px: int = 24
     region_max_fraction: float = 0.5
     lost_after: int = 3
+    prior_patience: int = 30
+    threads: int | None = 1
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
 
 
@@ -175,14 +190,17 @@ class Tracker:
             region = self._region(name, cam, step.T_base_hand)
             found[name], regions[name] = self._detect(img, cam, region), region
         t2 = time.perf_counter()
-        for name, dets in found.items():
-            pick = self._choose(name, [to_measurement(name, d) for d in dets])
-            if pick is not None:
-                step.detections.append(pick)
         accepted = set()
-        for est in (self.base, self.hand):
-            if est is not None:
-                accepted |= est.update(step.detections)
+        # Fixed cameras first: their estimate (this step's) judges the eye-in-hand camera's
+        # candidates until estimator II has a pose of its own.
+        for est, names in ((self.base, self.ws.fixed), (self.hand, [self.ws.hand])):
+            if est is None:
+                continue
+            picks = [self._choose(n, [to_measurement(n, d) for d in found[n]], step.T_base_hand)
+                     for n in names if n in found]
+            picks = [m for m in picks if m is not None]
+            step.detections += picks
+            accepted |= est.update(picks)
         for name in found:
             self.misses[name] = 0 if name in accepted else self.misses[name] + 1
         estimate = self._estimate(step)
@@ -222,7 +240,7 @@ class Tracker:
         if c[2] <= self._radius:
             return None
         u, v = cam.project(c[None])[0]
-        half = self.params.region_scale * 0.5 * (cam.fx + cam.fy) * self._radius / c[2] * 2 + self.params.region_margin_px
+        half = self.params.region_scale * 0.5 * (cam.fx + cam.fy) * self._radius / c[2] + self.params.region_margin_px
         align = 16  # the coarsest pyramid grid (2 levels x T 8): crops keep the full image's grid
         x0 = max(0, int(np.floor((u - half) / align)) * align)
         y0 = max(0, int(np.floor((v - half) / align)) * align)
@@ -248,15 +266,30 @@ class Tracker:
                     for d in self.detector.detect(crop, cam.shifted(x0, y0, w, h), **kw)]
         return [d for d in dets if d.object == self.obj]
 
-    def _choose(self, name, ms):
-        """The measurement of one camera (module notes, 3)."""
+    def _choose(self, name, ms, T_base_hand):
+        """The measurement of one camera (module notes, 3), or None."""
         if not ms:
             return None
-        d2 = self._estimator(name).distances(ms)
+        est = self._estimator(name)
+        if est.filter.ready:
+            d2 = est.distances(ms)
+        else:
+            prior = self._prior(name, T_base_hand)
+            if prior is None or self.misses[name] >= self.params.prior_patience:
+                return ms[0]
+            d2 = est.distances(ms, prior)
         i = int(np.argmin(d2))
-        if np.isfinite(d2[i]) and d2[i] <= self.params.estimator.gate_chi2:
+        if d2[i] <= self.params.estimator.gate_chi2:
             return ms[i]
-        return ms[0]
+        return None if not est.filter.ready else ms[0]
+
+    def _prior(self, name, T_base_hand):
+        """The other estimator's pose in the frame of camera `name`'s estimator, or None."""
+        if name == self.ws.hand:
+            e = self.base.filter.estimate() if self.base else None
+            return None if e is None else to_base(e, invert_T(T_base_hand))
+        e = self.hand.filter.estimate() if self.hand else None
+        return None if e is None else to_base(e, T_base_hand)
 
 
 @dataclass
@@ -278,6 +311,14 @@ class TrackRun:
     skipped: list
     seconds: dict
     regions: list = field(default_factory=list)
+
+
+def set_threads(n):
+    """Run the detection kernels on `n` threads (None: leave numba's setting)."""
+    if n:
+        import numba
+
+        numba.set_num_threads(min(int(n), numba.config.NUMBA_NUM_THREADS))
 
 
 def track_recording(recording, tracker, progress=False, on_warning=None):
@@ -425,6 +466,7 @@ def track_command(recording, databases, workspace=None, output=None, measurement
             raise InputError(f"{recording}: no workspace.json in the recording; give --workspace")
     ws = load_workspace(workspace)
     rec = open_recording(recording, ws)
+    set_threads(params.threads)
     tracker = Tracker(Detector(databases).warm_up(), ws, params, obj)
     T_true = truth_poses(rec, tracker.obj) if truth else None
     run = track_recording(rec, tracker, progress, on_warning)

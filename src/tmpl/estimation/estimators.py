@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..frames import q_from_R_s, qmul_s
+from ..frames import q_from_R_s, qconj_s, qlog_s, qmul_s
 from .kalman import KalmanFilter, block_diag3, mahalanobis3_s, symmetrize
 from .quat_ukf import QuatUKF
 from .types import PoseEstimate
@@ -165,6 +165,24 @@ class _PoseFilter:
         z_t = np.array([z[0] for z in zs]).ravel()
         return self._d2(*self._innovations(zs, z_t, _stacked_identity(len(zs)), block_diag3([z[2] for z in zs])))
 
+    @staticmethod
+    def distances_to(est, zs):
+        """Squared Mahalanobis distances (6 dof) of measurements ``(t, q, R_t, R_v)`` from a pose
+        estimate `est` (PoseEstimate in the same frame): ``dt^T (P_t + R_t)^-1 dt + dv^T (P_v +
+        R_v)^-1 dv`` with ``dv = log(q_z q_est^-1)`` (the left perturbation).
+
+        Returns
+        -------
+        d2 : ndarray, shape (m,)
+        """
+        q_inv = qconj_s(est.q.tolist())
+        out = []
+        for t, q, R_t, R_v in zs:
+            dv = qlog_s(qmul_s(q, q_inv))
+            out.append(mahalanobis3_s((t - est.t).tolist(), (est.P_t + R_t).ravel().tolist())
+                       + mahalanobis3_s(dv, (est.P_v + R_v).ravel().tolist()))
+        return np.array(out)
+
     def _gate(self, *inno):
         self.last_d2 = d2 = self._d2(*inno)
         return d2 <= self.params.gate_chi2
@@ -296,9 +314,11 @@ class BaseEstimator:
         """A fixed camera's Measurement in the base frame with its covariances ``(t, q, R_t, R_v)``."""
         return _measurement(det, self.frames[det.camera], self.ws, self.params)
 
-    def distances(self, detections):
-        """Squared Mahalanobis distance of each detection (of a fixed camera) from the prediction."""
-        return self.filter.distances([self.measurement(d) for d in detections])
+    def distances(self, detections, prior=None):
+        """Squared Mahalanobis distance of each detection (of a fixed camera) from the prediction,
+        or from `prior` (a PoseEstimate of ``T_base_obj``) where given."""
+        zs = [self.measurement(d) for d in detections]
+        return self.filter.distances(zs) if prior is None else _PoseFilter.distances_to(prior, zs)
 
 
 class HandEstimator:
@@ -346,7 +366,9 @@ class HandEstimator:
         """The eye-in-hand camera's Measurement with its covariances ``(t, q, R_t, R_v)``."""
         return _measurement(det, self.frame, self.ws, self.params)
 
-    def distances(self, detections):
-        """Squared Mahalanobis distance of each detection from the prediction (hand frame)."""
-        return self.filter.distances([self.measurement(d) for d in detections])
+    def distances(self, detections, prior=None):
+        """Squared Mahalanobis distance of each detection from the prediction (hand frame), or from
+        `prior` (a PoseEstimate of ``T_hand_obj``) where given."""
+        zs = [self.measurement(d) for d in detections]
+        return self.filter.distances(zs) if prior is None else _PoseFilter.distances_to(prior, zs)
 

@@ -43,15 +43,17 @@ def table_ii(estimates, T_true):
     -------
     table : dict
         ``'std_base' | 'std_hand' | 'std_fused' | 'mean_err_fused' -> (6,)`` over x, y, z (m) and
-        v0, v1, v2 (rad), computed over the last half of the steps.
+        v0, v1, v2 (rad), computed over the last half of the steps (NaN for an estimate that
+        never existed there).
     """
     half = len(estimates) // 2
     out = {}
     for key in ("base", "hand", "fused"):
         e = errors(estimates, key, T_true)[half:]
-        out[f"std_{key}"] = np.nanstd(e, axis=0)
+        seen = ~np.isnan(e[:, 0])
+        out[f"std_{key}"] = np.std(e[seen], axis=0) if seen.any() else np.full(6, np.nan)
         if key == "fused":
-            out["mean_err_fused"] = np.nanmean(np.abs(e), axis=0)
+            out["mean_err_fused"] = np.mean(np.abs(e[seen]), axis=0) if seen.any() else np.full(6, np.nan)
     return out
 
 

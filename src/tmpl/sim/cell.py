@@ -42,7 +42,8 @@ def default_workspace(sigma_t=0.01, sigma_v=0.01, process_t=0.001, process_v=0.0
 
 
 def isotropic_workspace(cameras, sigma_t, sigma_v, process_t, process_v, camera=None, source="workspace"):
-    """A Workspace whose cameras share isotropic sigmas (at 1 m, growing linearly with distance).
+    """A Workspace whose cameras share their sigmas (at 1 m, growing linearly with distance; one
+    number for all three axes, or three per camera axis); isotropic process noise.
 
     Parameters
     ----------
@@ -51,7 +52,8 @@ def isotropic_workspace(cameras, sigma_t, sigma_v, process_t, process_v, camera=
     camera : dict, optional
         camera.json fields given to every camera.
     """
-    sig = {"sigma_t": [sigma_t] * 3, "sigma_v": [sigma_v] * 3}
+    sig = {"sigma_t": np.broadcast_to(np.asarray(sigma_t, float), (3,)).tolist(),
+           "sigma_v": np.broadcast_to(np.asarray(sigma_v, float), (3,)).tolist()}
     if camera is not None:
         sig["camera"] = camera
     cams = {n: ({"mount": "eye_in_hand", **sig} if T is None else {"mount": "fixed", "T_base_cam": np.asarray(T).tolist(), **sig})

@@ -104,7 +104,7 @@ class SimulateResult:
     T_base_obj: np.ndarray = field(repr=False, default=None)
 
 
-def paper_workspace(camera=DEFAULT_CAMERA, target=(0.6, 0.0, 0.02), sigma_t=0.01, sigma_v=0.01,
+def paper_workspace(camera=DEFAULT_CAMERA, target=(0.6, 0.0, 0.02), sigma_t=(0.02, 0.02, 0.1), sigma_v=0.25,
                     process_t=0.001, process_v=0.001):
     """The paper's cell (Sec. III, Table I): three cameras on a Baxter-like robot.
 
@@ -112,8 +112,13 @@ def paper_workspace(camera=DEFAULT_CAMERA, target=(0.6, 0.0, 0.02), sigma_t=0.01
     - ``left``: the other arm's hand camera, held still about 0.6 m from the work area, from the side;
     - ``torso``: the camera on the robot's torso, above and behind, about 0.8 m from the work area.
 
-    Every camera measures with ``sigma_t`` (m) and ``sigma_v`` (rad) at 1 m (Table I), growing
-    linearly with distance; process noise ``process_t``/``process_v`` per step (Table I's Q).
+    Every camera measures with ``sigma_t`` (m, per camera axis x, y, z) and ``sigma_v`` (rad) at 1 m,
+    growing linearly with distance; process noise ``process_t``/``process_v`` per step (Table I's Q).
+    The paper calibrated its Table I (0.01 m, 0.01 rad at 1 m) on its detector; the defaults here
+    are calibrated the same way on tmpl's coarse template poses in this cell (median errors of the
+    three cameras over a run, scaled to 1 m: the depth, quantised by the templates' distances, errs
+    about 5x more than the image-plane position; orientations by about 0.25 rad).  With Table I's
+    values the gate would reject nearly every coarse pose.
 
     Parameters
     ----------

@@ -1,0 +1,88 @@
+#!/usr/bin/env python
+"""End-to-end tracking speed: steps/s of `tmpl track` over a recording, time per stage, beside the
+bare detection time of the same frames (every camera's whole image, no region search).
+
+The two run interleaved in one process (track, then bare detection of the same frames, per round),
+so that their ratio holds on a loaded machine; absolute numbers depend on the load.
+
+Usage: python scripts/bench_track.py REC --db DB [--steps 60] [--rounds 2]
+  e.g. tmpl simulate cad/bracket.stl -o out/rec --steps 60 && tmpl train cad/bracket.stl
+       python scripts/bench_track.py out/rec --db templates/bracket.h5
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numba
+import numpy as np
+
+from tmpl.detect import Detector
+from tmpl.pipeline import TrackParams, Tracker, set_threads, track_recording
+from tmpl.recording import open_recording
+from tmpl.workspace import load_workspace
+
+
+def bare_detection(rec, detector, names, steps, top_k):
+    """Seconds spent detecting every camera's whole image of `steps` (images read beforehand)."""
+    total = 0.0
+    for k in range(steps):
+        for n in names:
+            img = rec.image(n, k)
+            cam = rec.camera(n, k, img.shape)
+            t0 = time.perf_counter()
+            detector.detect(img, cam, top_k=top_k)
+            total += time.perf_counter() - t0
+    return total
+
+
+class _Head:
+    """The first `n` steps of a recording."""
+
+    def __init__(self, rec, n):
+        self.rec, self.n = rec, n
+
+    def __len__(self):
+        return self.n
+
+    def __getattr__(self, name):
+        return getattr(self.rec, name)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("recording", type=Path)
+    ap.add_argument("--db", type=Path, action="append", required=True)
+    ap.add_argument("--workspace", type=Path)
+    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=TrackParams().threads,
+                    help="numba threads for detection (both runs); 0: numba's default")
+    a = ap.parse_args()
+    set_threads(a.threads or None)
+    ws = load_workspace(a.workspace or a.recording / "workspace.json")
+    rec = open_recording(a.recording, ws)
+    steps = min(a.steps, len(rec))
+    detector = Detector(a.db).warm_up()
+    params = TrackParams()
+    img = rec.image(ws.hand or ws.fixed[0], 0)
+    print(f"{a.recording}: {len(ws.cameras)} cameras at {img.shape[1]}x{img.shape[0]}, {steps} steps, "
+          f"{detector.n_templates} templates, detection on {numba.get_num_threads()} thread(s)")
+    for r in range(a.rounds):
+        run = track_recording(_Head(rec, steps), Tracker(detector, ws, params))
+        total = sum(run.seconds.values())
+        cropped = sum(1 for reg in run.regions for v in reg.values() if v is not None)
+        bare = bare_detection(rec, detector, list(ws.cameras), steps, params.candidates)
+        print(f"round {r}: track {steps / total:6.1f} steps/s  (per step: read {1000 * run.seconds['read'] / steps:5.1f} ms, "
+              f"detect {1000 * run.seconds['detect'] / steps:6.1f} ms, estimate {1000 * run.seconds['estimate'] / steps:4.1f} ms; "
+              f"{cropped}/{steps * len(ws.cameras)} frames searched in a region)")
+        print(f"         bare whole-image detection of the same frames: {1000 * bare / steps:6.1f} ms per step "
+              f"= {steps / bare:6.1f} steps/s (detection only, images preloaded)")
+    print(f"fused error at the last step: {np.linalg.norm(run.estimates[-1].fused.t - rec.truth(steps - 1, 1)[:3, 3]) * 1000:.1f} mm"
+          if rec.has_truth and run.estimates[-1].fused is not None else "")
+
+
+if __name__ == "__main__":
+    main()
