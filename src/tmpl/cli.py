@@ -201,6 +201,7 @@ def simulate(
     end: float = typer.Option(_CELL.end_m, help="... and at the last step (m)."),
     distractors: Optional[str] = typer.Option(None, help="Comma-separated CAD files of distractor parts."),
     table_image: Optional[Path] = typer.Option(None, help="A photograph for the table top (PNG or JPEG)."),
+    table: str = typer.Option(_CELL.table, help="The table top without a photograph: 'wood' or 'plain'."),
     units: Units = typer.Option(Units.mm, help="Units of the CAD files."),
     image_format: str = typer.Option(_CELL.image_format, help="Image files: 'jpg' or 'png'."),
     seed: int = typer.Option(_CELL.seed, help="Random seed (pose on the table, wobble, noise, arm error)."),
@@ -217,7 +218,8 @@ def simulate(
         ws = load_workspace(workspace) if workspace else None
         photo = read_image(table_image) if table_image else None
         others = [Path(p.strip()) for p in distractors.split(",") if p.strip()] if distractors else []
-        cfg = replace(_CELL, steps=steps, rate_hz=rate, start_m=start, end_m=end, seed=seed, image_format=image_format)
+        cfg = replace(_CELL, steps=steps, rate_hz=rate, start_m=start, end_m=end, seed=seed, image_format=image_format,
+                      table=table)
         res = simulate_cell(part, output, cfg, ws, others, photo, units.value, progress)
     except InputError as e:
         _fail(str(e))

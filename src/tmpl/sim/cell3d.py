@@ -1,6 +1,6 @@
 """The rendered cell behind ``tmpl simulate``: the paper's simulated experiment as images.
 
-A table (plain, or textured with a photograph) in the robot's base frame, its top at z = 0; the
+A table (wood-textured, plain, or textured with a photograph) in the robot's base frame, its top at z = 0; the
 part resting on it in one of its stable poses (trimesh's ``compute_stable_poses``: the one whose
 CAD +z points most nearly up among those with a probability of at least 5 %, so that cameras above
 the table see it from the hemisphere ``tmpl train`` samples by default), turned about the vertical
@@ -40,7 +40,7 @@ from ..errors import InputError
 from ..frames import exp_so3, invert_T, make_T
 from .cell import camera_looking_at, isotropic_workspace
 
-__all__ = ["CellConfig", "SimulateResult", "paper_workspace", "simulate_cell", "stable_pose", "approach_poses"]
+__all__ = ["CellConfig", "SimulateResult", "paper_workspace", "simulate_cell", "stable_pose", "approach_poses", "wood_texture"]
 
 _TABLE_COLOUR = (0.55, 0.47, 0.38, 1.0)
 _DISTRACTOR_COLOURS = [(0.35, 0.45, 0.65, 1.0), (0.65, 0.35, 0.30, 1.0), (0.40, 0.60, 0.40, 1.0),
@@ -69,6 +69,9 @@ class CellConfig:
         Std of the per-pixel sensor noise (grey levels).
     arm_error_corr : float
         Correlation per step of the arm's kinematic error (0: white).
+    table : {'wood', 'plain'}
+        The table top without a photograph: a seeded wood texture (:func:`wood_texture`) or one
+        plain colour.
     part_xy : (float, float)
         Where the part rests on the table (base frame, m).
     table_size_m : (float, float)
@@ -88,8 +91,9 @@ class CellConfig:
     wobble_roll_deg: float = 4.0
     noise_grey: float = 2.5
     arm_error_corr: float = 0.9
+    table: str = "wood"
     part_xy: tuple = (0.6, 0.0)
-    table_size_m: tuple = (2.4, 2.0)
+    table_size_m: tuple = (3.0, 3.0)
     distractor_ring_m: tuple = (0.09, 0.2)
     image_format: str = "jpg"
     seed: int = 0
@@ -213,6 +217,23 @@ def _quad(size_x, size_y, centre_xy, image=None, colour=_TABLE_COLOUR):
     return trimesh.Trimesh(v, f, visual=vis, process=False)
 
 
+def wood_texture(rng, size=1024):
+    """A seeded workbench texture (RGB uint8, (size, size, 3)): wood-like grain, knots of colour,
+    fine noise; low contrast, as a real table top gives the detector some clutter."""
+    import cv2
+
+    def smooth(n, scale):
+        small = rng.normal(size=(max(2, size // scale), max(2, size // scale))).astype(np.float32)
+        return cv2.resize(small, (n, n), interpolation=cv2.INTER_CUBIC)
+
+    y = np.linspace(0, 1, size, dtype=np.float32)[:, None]
+    warp = 0.06 * smooth(size, 128) + 0.01 * smooth(size, 16)
+    grain = 0.5 + 0.5 * np.sin(2 * np.pi * (38 * (y + warp)))
+    shade = 0.85 + 0.10 * grain + 0.05 * smooth(size, 64) + 0.015 * rng.normal(size=(size, size)).astype(np.float32)
+    base = np.array([190, 145, 100], np.float32)
+    return np.clip(shade[..., None] * base, 0, 255).astype(np.uint8)
+
+
 def _light_pose(direction):
     """An OpenGL light pose shining along `direction` (its -z)."""
     z = -np.asarray(direction, float)
@@ -277,7 +298,7 @@ def simulate_cell(part_path, out, config=CellConfig(), workspace=None, distracto
     distractors : sequence of path-like
         CAD files of distractor parts (same `units`).
     table_image : ndarray (H, W, 3) uint8, optional
-        A photograph for the table top.
+        A photograph for the table top (default: ``config.table``).
     units : {'mm', 'cm', 'm'}
     progress : bool
 
@@ -302,6 +323,10 @@ def simulate_cell(part_path, out, config=CellConfig(), workspace=None, distracto
     others = [load_part(p, units).mesh for p in distractors]
     T_base_obj = _yawed(stable_pose(part.mesh), rng.uniform(0, 2 * np.pi), config.part_xy)
     centre = T_base_obj[:3, :3] @ np.asarray(part.mesh.bounding_box.centroid) + T_base_obj[:3, 3]
+    if table_image is None and config.table == "wood":
+        table_image = wood_texture(np.random.default_rng(config.seed))
+    elif table_image is None and config.table != "plain":
+        raise InputError(f"table: expected 'wood' or 'plain', got {config.table!r}")
     scene = SceneRenderer(ambient=0.18)
     scene.add_mesh(_quad(*config.table_size_m, config.part_xy, table_image), np.eye(4), colour=_TABLE_COLOUR)
     scene.add_mesh(part.mesh, T_base_obj, label="part")

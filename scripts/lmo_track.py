@@ -1,0 +1,97 @@
+#!/usr/bin/env python
+"""Real images: an eye-in-hand recording made from the LM-O frames, tracked, beside per-frame detection.
+
+The LM-O development frames (../shared/data/lmo-dev, one handheld camera moving around a static
+scene) become a recording with one eye-in-hand camera: one part's ground truth supplies the camera's
+motion, as an arm's kinematics would (the base frame is the part's own, so the true ``T_base_obj``
+is the identity), plus the arm's error (a first-order Gauss-Markov process, 1 mm / 1 mrad per step
+innovation, as `tmpl simulate` adds).  Then ``tmpl track`` on it, and as the baseline the error of
+the top-ranked detection of every frame (what the detector alone gives, no tracking).
+
+Usage: python scripts/lmo_track.py [--obj 8] [--data ../shared/data/lmo-dev] [--out out/lmo_track]
+The database is cached in --out (delete it to retrain).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from tmpl.camera import load_camera
+from tmpl.detect import Detector
+from tmpl.frames import invert_T, make_T, rotation_angle
+from tmpl.images import read_image
+from tmpl.pipeline import track_command
+from tmpl.recording import RecordingWriter
+from tmpl.sim.cell import isotropic_workspace
+from tmpl.sim.cell3d import arm_errors
+from tmpl.train import TrainConfig, train
+
+ROOT = Path(__file__).resolve().parent.parent
+NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
+
+
+def bop_T(R, t):
+    return make_T(np.asarray(R, float).reshape(3, 3), np.asarray(t, float) * 1e-3)
+
+
+def make_recording(data, obj, out, rng):
+    scene = data / "test" / "000002"
+    gt = json.loads((scene / "scene_gt.json").read_text())
+    cam_json = json.loads((scene / "scene_camera.json").read_text())
+    ids = sorted((int(k) for k in gt if any(it["obj_id"] == obj for it in gt[k])))
+    ws = isotropic_workspace({"hand": None}, (0.02, 0.02, 0.1), 0.25, 0.001, 0.001,
+                             load_camera(data / "camera.json").to_dict(), "LM-O eye-in-hand workspace")
+    err = arm_errors(len(ids), ws.process_hand_t, ws.process_hand_v, 0.9, rng)
+    with RecordingWriter(out, {"hand": 1}, {NAMES[obj]: 1}, ".png") as w:
+        for k, im in enumerate(ids):
+            T_cam_obj = next(bop_T(it["cam_R_m2c"], it["cam_t_m2c"]) for it in gt[str(im)] if it["obj_id"] == obj)
+            T_base_hand_true = invert_T(T_cam_obj)              # base = the part's frame
+            w.add_step(0.5 * k)
+            K = np.asarray(cam_json[str(im)]["cam_K"], float).reshape(3, 3)
+            w.add_image("hand", k, read_image(scene / "rgb" / f"{im:06d}.png"), K,
+                        invert_T(T_base_hand_true @ err[k]), truth=[(1, T_cam_obj)])
+        w.write_file("workspace.json", json.dumps(ws.to_dict(), indent=1) + "\n")
+        w.close()
+    return ids
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--obj", type=int, default=8, choices=sorted(NAMES))
+    ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "lmo-dev")
+    ap.add_argument("--out", type=Path, default=Path("out/lmo_track"))
+    a = ap.parse_args()
+    name = NAMES[a.obj]
+    rec = a.out / f"rec_{name}"
+    make_recording(a.data, a.obj, rec, np.random.default_rng(0))
+    db = a.out / f"{name}.h5"
+    if not db.exists():
+        cfg = TrainConfig(distances=tuple(np.geomspace(0.5, 1.35, 6).round(3)), camera=load_camera(a.data / "camera.json"))
+        train(a.data / "models" / f"obj_{a.obj:06d}.ply", cfg, db)
+    res = track_command(rec, [db], output=a.out / f"est_{name}.jsonl", truth=True)
+    print(res.summary)
+    # Baseline: the top-ranked detection of each frame on its own.
+    from tmpl.recording import open_recording
+
+    r = open_recording(rec)
+    det = Detector([db]).warm_up()
+    errs = []
+    for k in range(len(r)):
+        img = r.image("hand", k)
+        T = r.truth_cam("hand", k, 1)
+        d = det.detect(img, r.camera("hand", k, img.shape), top_k=1)
+        errs.append((np.linalg.norm(d[0].t_cam_obj - T[:3, 3]), rotation_angle(d[0].R_cam_obj, T[:3, :3]))
+                    if d else (np.inf, np.pi))
+    e = np.array(errs)
+    half = len(e) // 2
+    print(f"per-frame top-ranked detection, last half: median {1000 * np.median(e[half:, 0]):.1f} mm, "
+          f"{np.rad2deg(np.median(e[half:, 1])):.2f} deg; within 5 cm and 15 deg in "
+          f"{np.mean((e[:, 0] < 0.05) & (e[:, 1] < np.deg2rad(15))):.0%} of all {len(e)} frames")
+
+
+if __name__ == "__main__":
+    main()
