@@ -8,9 +8,8 @@ from tmpl.estimation.estimators import BaseEstimator, EstimatorParams, HandEstim
 from tmpl.estimation.fusion import fuse, to_base
 from tmpl.estimation.kalman import KalmanFilter
 from tmpl.estimation.quat_ukf import QuatUKF, intrinsic_mean, left_error, sigma_points
-from tmpl.estimation.types import PoseEstimate
 from tmpl.estimation.run import run_estimation
-from tmpl.estimation.types import Measurement, Step
+from tmpl.estimation.types import Measurement, PoseEstimate, Step
 from tmpl.frames import (exp_so3, invert_T, log_so3, make_T, quat_from_matrix, quat_from_rotvec, quat_mul,
                          quat_to_matrix, quat_to_rotvec)
 from tmpl.sim.cell import default_workspace, simulate_approach
@@ -320,3 +319,35 @@ def test_closed_form_cholesky_matches_numpy(rng):
         np.testing.assert_allclose(chol3(A), np.linalg.cholesky(A), rtol=1e-10, atol=1e-15)
     with pytest.raises(np.linalg.LinAlgError):
         chol3(-np.eye(3))
+
+
+def test_reconciler_restarts_the_less_certain_estimator_from_the_other():
+    """Estimates I and II that disagree beyond the gate for reconcile_after steps: the one with the
+    larger orientation covariance restarts from the other (mapped into its frame); consistent ones
+    are left alone."""
+    from tmpl.estimation.run import Reconciler
+    from tmpl.frames import rotation_angle
+
+    ws = default_workspace()
+    params = EstimatorParams(reconcile_after=3)
+    T_base_hand = make_T(exp_so3([0.2, -0.4, 0.1]), [0.3, -0.2, 0.7])
+    T_base_obj = make_T(exp_so3([0.0, 0.0, 0.5]), [0.6, 0.0, 0.0])
+    T_hand_obj = invert_T(T_base_hand) @ T_base_obj
+    flipped = T_hand_obj @ make_T(exp_so3([0.0, 0.0, np.pi]), np.zeros(3))   # a near-symmetric flip
+
+    def estimate(T, s_t, s_v):
+        return PoseEstimate(T[:3, 3].copy(), quat_from_matrix(T[:3, :3]), np.eye(3) * s_t ** 2, np.eye(3) * s_v ** 2)
+
+    for hand_pose, resets in ((T_hand_obj, 0), (flipped, 1)):
+        base, hand = BaseEstimator(ws, params), HandEstimator(ws, params)
+        base.filter.reset(estimate(T_base_obj, 0.002, 0.01))
+        hand.filter.reset(estimate(hand_pose, 0.01, 0.05))
+        rec = Reconciler(params)
+        for _ in range(3):
+            rec(base, hand, T_base_hand)
+        assert rec.n_resets == resets
+        got = hand.filter.estimate()
+        assert np.allclose(got.t, T_hand_obj[:3, 3], atol=1e-9)
+        assert rotation_angle(quat_to_matrix(got.q), T_hand_obj[:3, :3]) < 1e-6
+        assert np.allclose(base.filter.estimate().t, T_base_obj[:3, 3])          # the sharper one stays
+    assert np.allclose(got.P_v, T_base_hand[:3, :3].T @ (np.eye(3) * 0.01 ** 2) @ T_base_hand[:3, :3])

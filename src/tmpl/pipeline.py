@@ -14,12 +14,14 @@ A :class:`Tracker` holds the detector (databases loaded once) and the two estima
    Mahalanobis distance from its prediction), so that a wrong template loses to the right one.
    Before that estimator has a pose, the other estimator's (mapped into its frame, with its
    covariance) judges the candidates the same way: the fixed cameras pick the eye-in-hand
-   camera's first measurement and vice versa, and a camera whose candidates all contradict the
-   other estimate feeds nothing (for at most ``prior_patience`` steps).  With no pose at all, the
+   camera's first measurement and vice versa; a camera waits (feeds nothing, for at most
+   ``prior_patience`` steps) while that estimate is still vague (its largest std above
+   ``prior_max_std_m``/``prior_max_std_rad``) and while its candidates all contradict it.  With no pose at all, the
    most significant detection goes in; when the camera's own gate accepts none, too (the gate
    rejects it, and a track lost for ``reinit_after`` steps restarts from it).
-4. Update and fusion with the same code as ``tmpl fuse``: the measurements returned, written as
-   measurements JSONL, make ``tmpl fuse`` reproduce the estimates exactly.
+4. Update, reconciliation of inconsistent estimates and fusion with the same code as ``tmpl fuse``
+   (:mod:`tmpl.estimation.run`): the measurements returned, written as measurements JSONL, make
+   ``tmpl fuse`` reproduce the estimates exactly.
 
 Every detection's pose goes to the estimators through one function, :func:`detection_pose`.
 """
@@ -33,7 +35,8 @@ import numpy as np
 
 from .errors import InputError
 from .estimation.estimators import BaseEstimator, EstimatorParams, HandEstimator
-from .estimation.fusion import fuse, to_base
+from .estimation.fusion import to_base
+from .estimation.run import Reconciler, step_estimate
 from .estimation.types import Measurement, Step, StepEstimate
 from .frames import invert_T, rotation_angle
 
@@ -63,6 +66,9 @@ class TrackParams:
     prior_patience : int
         Steps a camera without a pose of its own waits for a candidate that agrees with the other
         estimator's pose, before its most significant detection starts its estimator anyway.
+    prior_max_std_m, prior_max_std_rad : float
+        The other estimator's pose judges candidates once its largest position and orientation
+        std are below these.
     threads : int or None
         Threads of the detection kernels (numba) while tracking; None leaves numba's default (all
         cores).  One by default: the crops are small, and on a loaded 2-core machine the parallel
@@ -78,6 +84,8 @@ class TrackParams:
     region_max_fraction: float = 0.5
     lost_after: int = 3
     prior_patience: int = 30
+    prior_max_std_m: float = 0.02
+    prior_max_std_rad: float = 0.1
     threads: int | None = 1
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
 
@@ -149,6 +157,7 @@ class Tracker:
         self._centre, self._radius = np.asarray(db.model_centre, float), 0.5 * db.diameter
         self.base = BaseEstimator(workspace, params.estimator, self.obj) if workspace.fixed else None
         self.hand = HandEstimator(workspace, params.estimator, self.obj) if workspace.hand else None
+        self.reconcile = Reconciler(params.estimator)
         self.k = 0
         self.misses = {n: params.lost_after for n in workspace.cameras}
 
@@ -203,16 +212,11 @@ class Tracker:
             accepted |= est.update(picks)
         for name in found:
             self.misses[name] = 0 if name in accepted else self.misses[name] + 1
-        estimate = self._estimate(step)
+        self.reconcile(self.base, self.hand, step.T_base_hand)
+        estimate = step_estimate(step, self.base, self.hand)
         t3 = time.perf_counter()
         return TrackStep(estimate, step, found, regions, accepted,
                          {"detect": t2 - t1, "estimate": (t1 - t0) + (t3 - t2)})
-
-    def _estimate(self, step):
-        e1 = self.base.filter.estimate() if self.base else None
-        e2 = self.hand.filter.estimate() if self.hand else None
-        e2b = to_base(e2, step.T_base_hand) if e2 is not None else None
-        return StepEstimate(step.k, step.stamp, e1, e2b, fuse(e1, e2b))
 
     def _camera(self, name, shape):
         return self.ws.camera(name, self.detector.parts[0].db.camera)
@@ -277,6 +281,8 @@ class Tracker:
             prior = self._prior(name, T_base_hand)
             if prior is None or self.misses[name] >= self.params.prior_patience:
                 return ms[0]
+            if not self._confident(prior):
+                return None  # wait for the other estimate to settle
             d2 = est.distances(ms, prior)
         i = int(np.argmin(d2))
         if d2[i] <= self.params.estimator.gate_chi2:
@@ -285,11 +291,17 @@ class Tracker:
 
     def _prior(self, name, T_base_hand):
         """The other estimator's pose in the frame of camera `name`'s estimator, or None."""
-        if name == self.ws.hand:
-            e = self.base.filter.estimate() if self.base else None
-            return None if e is None else to_base(e, invert_T(T_base_hand))
-        e = self.hand.filter.estimate() if self.hand else None
-        return None if e is None else to_base(e, T_base_hand)
+        other = self.base if name == self.ws.hand else self.hand
+        e = other.filter.estimate() if other else None
+        if e is None:
+            return None
+        return to_base(e, invert_T(T_base_hand) if name == self.ws.hand else T_base_hand)
+
+    def _confident(self, est):
+        """Whether a pose estimate is sharp enough to judge another camera's candidates."""
+        p = self.params
+        return (np.sqrt(np.linalg.eigvalsh(est.P_t)[-1]) <= p.prior_max_std_m
+                and np.sqrt(np.linalg.eigvalsh(est.P_v)[-1]) <= p.prior_max_std_rad)
 
 
 @dataclass

@@ -20,6 +20,8 @@ Each estimator tracks one pose with a position :class:`~.kalman.KalmanFilter` an
   that had detections, the filter restarts from the newest one (it had locked onto an outlier or lost
   the object).
 - Steps with no detection predict only; covariances are kept symmetric positive definite.
+- Estimates I and II that stay inconsistent (one locked onto a wrong template, e.g. a part's
+  near-symmetric flip) are reconciled: :func:`tmpl.estimation.run.reconcile`.
 """
 
 from __future__ import annotations
@@ -57,6 +59,10 @@ class EstimatorParams:
         The first estimate's sigmas are this many times the detection's.
     reinit_after : int
         Restart after this many consecutive steps whose detections were all rejected.
+    reconcile_after : int
+        When estimates I and II disagree beyond ``gate_chi2`` (their combined covariance) for this
+        many consecutive steps, the less certain one (larger orientation covariance trace)
+        restarts from the other (:func:`tmpl.estimation.run.reconcile`); 0 never.
     kappa : float
         UKF sigma-point spread.
     mean_tol, mean_max_iter :
@@ -70,6 +76,7 @@ class EstimatorParams:
     significance_exponent: float = 1.0
     init_scale: float = 10.0
     reinit_after: int = 5
+    reconcile_after: int = 5
     kappa: float = 1.0
     mean_tol: float = 1e-12
     mean_max_iter: int = 30
@@ -97,9 +104,14 @@ class _PoseFilter:
     def _init(self, z):
         t, q, R_t, R_v = z
         s2 = self.params.init_scale ** 2
+        self.reset(PoseEstimate(t, q, s2 * R_t, s2 * R_v))
+
+    def reset(self, est):
+        """Restart from a pose estimate (PoseEstimate in this filter's frame)."""
         p = self.params
-        self.kf = KalmanFilter(t, s2 * R_t)
-        self.ukf = QuatUKF(q, s2 * R_v, p.kappa, p.mean_tol, p.mean_max_iter)
+        self.kf = KalmanFilter(np.array(est.t, float), np.array(est.P_t, float))
+        self.ukf = QuatUKF(np.array(est.q, float), np.array(est.P_v, float), p.kappa, p.mean_tol, p.mean_max_iter)
+        self.rejected_steps = 0
 
     def predict(self, R_u, t_u, Q_t, Q_v):
         """Motion ``p -> R_u p + t_u``, ``R -> R_u R`` plus process noise (eq. 7, 8, 12)."""

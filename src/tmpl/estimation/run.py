@@ -2,11 +2,53 @@
 
 from __future__ import annotations
 
+import numpy as np
+
+from ..frames import invert_T
 from .estimators import BaseEstimator, EstimatorParams, HandEstimator
 from .fusion import fuse, to_base
 from .types import StepEstimate
 
-__all__ = ["StepEstimate", "run_estimation"]
+__all__ = ["StepEstimate", "run_estimation", "Reconciler", "step_estimate"]
+
+
+class Reconciler:
+    """Keeps estimates I and II consistent (``EstimatorParams.reconcile_after``).
+
+    After each step: the squared Mahalanobis distance between estimate I and estimate II mapped
+    into the base frame, with their covariances summed (6 dof); when it exceeds ``gate_chi2`` for
+    ``reconcile_after`` consecutive steps, the estimator whose orientation covariance has the larger
+    trace restarts from the other's estimate (mapped into its frame, with its covariances).  Without
+    it, an estimator that started on a wrong template (a near-symmetric flip of the part) keeps
+    gating in measurements that agree with its mistake, and the fusion averages the two.
+    """
+
+    def __init__(self, params):
+        self.params, self.disagree, self.n_resets = params, 0, 0
+
+    def __call__(self, base, hand, T_base_hand):
+        p = self.params
+        if not (p.reconcile_after and base and hand and base.filter.ready and hand.filter.ready):
+            return
+        e1, e2 = base.filter.estimate(), to_base(hand.filter.estimate(), T_base_hand)
+        d2 = base.filter.distances_to(e1, [(e2.t, e2.q, e2.P_t, e2.P_v)])[0]
+        self.disagree = self.disagree + 1 if d2 > p.gate_chi2 else 0
+        if self.disagree < p.reconcile_after:
+            return
+        self.disagree = 0
+        self.n_resets += 1
+        if np.trace(e1.P_v) >= np.trace(e2.P_v):
+            base.filter.reset(e2)
+        else:
+            hand.filter.reset(to_base(e1, invert_T(T_base_hand)))
+
+
+def step_estimate(step, base, hand):
+    """The StepEstimate (I, II in the base frame, fused) of the estimators after `step`."""
+    e1 = base.filter.estimate() if base else None
+    e2 = hand.filter.estimate() if hand else None
+    e2b = to_base(e2, step.T_base_hand) if e2 is not None else None
+    return StepEstimate(step.k, step.stamp, e1, e2b, fuse(e1, e2b))
 
 
 def run_estimation(steps, workspace, params=EstimatorParams(), obj=None):
@@ -29,10 +71,12 @@ def run_estimation(steps, workspace, params=EstimatorParams(), obj=None):
     """
     base = BaseEstimator(workspace, params, obj) if workspace.fixed else None
     hand = HandEstimator(workspace, params, obj) if workspace.hand else None
+    reconcile = Reconciler(params)
     out = []
     for s in steps:
-        e1 = base.step(s) if base else None
-        e2 = hand.step(s) if hand else None
-        e2b = to_base(e2, s.T_base_hand) if e2 is not None else None
-        out.append(StepEstimate(s.k, s.stamp, e1, e2b, fuse(e1, e2b)))
+        for est in (base, hand):
+            if est is not None:
+                est.step(s)
+        reconcile(base, hand, s.T_base_hand)
+        out.append(step_estimate(s, base, hand))
     return out, base, hand
