@@ -46,7 +46,7 @@ def make_recording(data, obj, out, rng):
     ws = isotropic_workspace({"hand": None}, (0.02, 0.02, 0.1), 0.25, 0.001, 0.001,
                              load_camera(data / "camera.json").to_dict(), "LM-O eye-in-hand workspace")
     err = arm_errors(len(ids), ws.process_hand_t, ws.process_hand_v, 0.9, rng)
-    with RecordingWriter(out, {"hand": 1}, {NAMES[obj]: 1}, ".png") as w:
+    with RecordingWriter(out, {"hand": 1}, {f"obj_{obj:06d}": 1}, ".png") as w:  # the database names the part by its file
         for k, im in enumerate(ids):
             T_cam_obj = next(bop_T(it["cam_R_m2c"], it["cam_t_m2c"]) for it in gt[str(im)] if it["obj_id"] == obj)
             T_base_hand_true = invert_T(T_cam_obj)              # base = the part's frame

@@ -322,3 +322,26 @@ def test_hand_filter_is_consistent_with_noise_drawn_by_the_conventions_law():
         nees.append(err @ np.linalg.solve(e.P_t, err))
     # the mean of 40 chi-square(3) draws lies within [2.2, 4.0] with about 99 % probability
     assert 2.2 < np.mean(nees) < 4.0, np.mean(nees)
+
+
+def test_recording_reads_bop_rounded_rotations_and_canonicalises_them(tmp_path):
+    """BOP files round their matrices (LM-O's truth is off orthonormal by ~2e-3): read, projected
+    onto the nearest rotation; a matrix that is no rotation at all is refused in one line."""
+    from tmpl.errors import InputError
+    from tmpl.recording import RecordingWriter, open_recording
+
+    with RecordingWriter(tmp_path / "r", {"a": 1}, {"p": 1}) as w:
+        w.add_step(0.0)
+        w.add_image("a", 0, None, SMALL.K, np.eye(4))
+        w.close()
+    sc = tmp_path / "r" / "000001" / "scene_camera.json"
+    rec = json.loads(sc.read_text())
+    R = exp_so3([0.3, 0.2, -0.1]) * 1.002
+    rec["0"]["cam_R_w2c"] = R.ravel().tolist()
+    sc.write_text(json.dumps(rec))
+    got = open_recording(tmp_path / "r").T_cam_base("a", 0)[:3, :3]
+    assert np.allclose(got @ got.T, np.eye(3), atol=1e-12) and np.allclose(got, exp_so3([0.3, 0.2, -0.1]), atol=1e-9)
+    rec["0"]["cam_R_w2c"] = (R * 1.1).ravel().tolist()
+    sc.write_text(json.dumps(rec))
+    with pytest.raises(InputError, match="scene_camera.json.*not a rotation"):
+        open_recording(tmp_path / "r")

@@ -37,7 +37,7 @@ IMAGE_DIRS = ("rgb", "gray")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif")
 EXTRINSICS_TOL_M = 1e-3      # a fixed camera's extrinsics: recording vs workspace
 EXTRINSICS_TOL_RAD = 1e-3
-_ROT_TOL = 1e-4              # JSON files carry rounded matrices
+_ROT_TOL = 1e-2              # BOP files carry rounded matrices (LM-O's truth: |R R^T - I| ~ 2e-3)
 
 
 class ImageUnavailable(Exception):
@@ -167,9 +167,11 @@ def _rigid_mm(R, t, where):
     except (TypeError, ValueError):
         raise InputError(f"{where}: expected 9 + 3 numbers") from None
     try:
-        return check_rigid(make_T(R, t), where, _ROT_TOL)
+        check_rigid(make_T(R, t), where, _ROT_TOL)
     except ValueError as e:
         raise InputError(str(e)) from None
+    U, _, Vt = np.linalg.svd(R)               # canonicalise: the nearest rotation
+    return make_T(U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt, t)
 
 
 def _read_scene(rec_path, name, scene_id, n_steps):
