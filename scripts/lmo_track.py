@@ -35,7 +35,10 @@ NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11
 
 
 def bop_T(R, t):
-    return make_T(np.asarray(R, float).reshape(3, 3), np.asarray(t, float) * 1e-3)
+    """A BOP pose (row-major R, t in mm) in metres, R projected onto the nearest rotation (LM-O's
+    truth is rounded: up to ~1e-2 off orthonormal)."""
+    U, _, Vt = np.linalg.svd(np.asarray(R, float).reshape(3, 3))
+    return make_T(U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt, np.asarray(t, float) * 1e-3)
 
 
 def make_recording(data, obj, out, rng):

@@ -195,8 +195,8 @@ class Tracker:
             img = frames.get(name)
             if img is None:
                 continue
-            cam = (cameras or {}).get(name) or self._camera(name, img.shape)
-            region = self._region(name, cam, step.T_base_hand)
+            cam = (cameras or {}).get(name) or self.ws.camera(name, self.detector.parts[0].db.camera)
+            region = self._region(name, cam)
             found[name], regions[name] = self._detect(img, cam, region), region
         t2 = time.perf_counter()
         accepted = set()
@@ -218,13 +218,10 @@ class Tracker:
         return TrackStep(estimate, step, found, regions, accepted,
                          {"detect": t2 - t1, "estimate": (t1 - t0) + (t3 - t2)})
 
-    def _camera(self, name, shape):
-        return self.ws.camera(name, self.detector.parts[0].db.camera)
-
     def _estimator(self, name):
         return self.hand if name == self.ws.hand else self.base
 
-    def predicted_T_cam_obj(self, name, T_base_hand):
+    def predicted_T_cam_obj(self, name):
         """The predicted pose of the part in camera `name` (4, 4), or None before any estimate."""
         est = self._estimator(name).filter.estimate()
         if est is None:
@@ -233,11 +230,11 @@ class Tracker:
             return est.T
         return invert_T(self.ws.cameras[name].T_base_cam) @ est.T
 
-    def _region(self, name, cam, T_base_hand):
+    def _region(self, name, cam):
         """The crop ``(x0, y0, w, h)`` to search, or None for the whole image."""
         if self.misses[name] >= self.params.lost_after:
             return None
-        T = self.predicted_T_cam_obj(name, T_base_hand)
+        T = self.predicted_T_cam_obj(name)
         if T is None:
             return None
         c = T[:3, :3] @ self._centre + T[:3, 3]
@@ -245,7 +242,7 @@ class Tracker:
             return None
         u, v = cam.project(c[None])[0]
         half = self.params.region_scale * 0.5 * (cam.fx + cam.fy) * self._radius / c[2] + self.params.region_margin_px
-        align = 16  # the coarsest pyramid grid (2 levels x T 8): crops keep the full image's grid
+        align = 16  # the coarsest grid of the default pyramid (2 levels, T 8): crops keep the image's grid
         x0 = max(0, int(np.floor((u - half) / align)) * align)
         y0 = max(0, int(np.floor((v - half) / align)) * align)
         x1, y1 = min(cam.width, int(np.ceil(u + half))), min(cam.height, int(np.ceil(v + half)))
