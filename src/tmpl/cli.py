@@ -17,6 +17,9 @@ from typer.core import TyperGroup
 
 from . import interrupt
 from .errors import InputError
+from .images import read_image
+from .estimation.estimators import EstimatorParams
+from .sim.cell3d import CellConfig
 
 
 class OneLineErrors(TyperGroup):
@@ -184,13 +187,6 @@ def detect(
         typer.echo(f"{len(dets)} detection(s) in {ms:.1f} ms" + (f" -> {json_out}" if json_out else ""), err=True)
 
 
-def read_image(path):
-    """Read a PNG/JPEG as RGB (or grey) uint8; InputError when it cannot be read (see tmpl.images)."""
-    from .images import read_image as _read
-
-    return _read(path)
-
-
 def _check_training_cameras(image, shape, detector):
     """Without --camera the poses use each database's training camera: it must fit the image."""
     h, w = shape[:2]
@@ -213,6 +209,10 @@ def write_overlay(path, img, dets, camera, detector):
         raise OSError(f"cannot write an image to {path}")
 
 
+_ESTIMATOR = EstimatorParams()  # option defaults come from the dataclasses
+_CELL = CellConfig()
+
+
 @app.command()
 def fuse(
     measurements: Path = typer.Argument(..., help="Measurements JSONL (one step per line)."),
@@ -221,8 +221,10 @@ def fuse(
     truth: Optional[Path] = typer.Option(None, help="True T_base_obj (JSON 4x4): print Table II."),
     plot: Optional[Path] = typer.Option(None, help="Draw Figures 6-7 (position, quaternion over time) here."),
     object_name: Optional[str] = typer.Option(None, "--object", help="Track only this object's detections."),
-    gate: float = typer.Option(22.46, help="Mahalanobis gate (chi-square, 6 dof); 0 disables gating."),
-    score_exponent: float = typer.Option(1.0, help="Sigmas scale by (100 / score) ** this; 0 ignores scores."),
+    gate: float = typer.Option(_ESTIMATOR.gate_chi2, help="Mahalanobis gate (chi-square, 6 dof); 0 disables gating."),
+    score_exponent: float = typer.Option(_ESTIMATOR.score_exponent,
+                                         help="Sigmas scale by (100 / score) ** this (detections without a "
+                                              "significance); 0 ignores scores."),
 ):
     """Estimate the object's pose over time from several cameras: estimators I, II and their fusion."""
     import numpy as np
@@ -257,6 +259,68 @@ def fuse(
         typer.echo(format_table_ii(table_ii(est, T_true)))
     if plot:
         typer.echo(f"wrote {plot}")
+
+
+@app.command()
+def simulate(
+    part: Path = typer.Argument(..., help="The part's CAD file (STL, PLY or OBJ)."),
+    output: Path = typer.Option(..., "-o", "--output", help="Recording folder to write (BOP layout)."),
+    workspace: Optional[Path] = typer.Option(None, "--workspace", help="Cameras and noise model (default: the paper's three cameras)."),
+    steps: int = typer.Option(_CELL.steps, help="Time steps (one image per camera each)."),
+    rate: float = typer.Option(_CELL.rate_hz, help="Camera rate (Hz)."),
+    start: float = typer.Option(_CELL.start_m, help="The eye-in-hand camera's distance to the part at the first step (m)."),
+    end: float = typer.Option(_CELL.end_m, help="... and at the last step (m)."),
+    distractors: Optional[str] = typer.Option(None, help="Comma-separated CAD files of distractor parts."),
+    table_image: Optional[Path] = typer.Option(None, help="A photograph for the table top (PNG or JPEG)."),
+    table: str = typer.Option(_CELL.table, help="The table top without a photograph: 'wood' or 'plain'."),
+    units: Units = typer.Option(Units.mm, help="Units of the CAD files."),
+    image_format: str = typer.Option(_CELL.image_format, help="Image files: 'jpg' or 'png'."),
+    seed: int = typer.Option(_CELL.seed, help="Random seed (pose on the table, wobble, noise, arm error)."),
+    progress: bool = typer.Option(True, help="Show a progress bar."),
+):
+    """Render a cell (table, the part in a stable pose, distractors) seen by an approaching eye-in-hand
+    camera and fixed cameras, and write it as a recording with truth."""
+    from dataclasses import replace
+
+    from .sim.cell3d import simulate_cell
+    from .workspace import load_workspace
+
+    try:
+        ws = load_workspace(workspace) if workspace else None
+        photo = read_image(table_image) if table_image else None
+        others = [Path(p.strip()) for p in distractors.split(",") if p.strip()] if distractors else []
+        cfg = replace(_CELL, steps=steps, rate_hz=rate, start_m=start, end_m=end, seed=seed, image_format=image_format,
+                      table=table)
+        res = simulate_cell(part, output, cfg, ws, others, photo, units.value, progress)
+    except InputError as e:
+        _fail(str(e))
+    typer.echo(f"wrote {res.path}: {res.steps} steps x {len(res.cameras)} cameras ({', '.join(res.cameras)}) "
+               f"in {res.seconds:.1f} s")
+
+
+@app.command()
+def track(
+    recording: Path = typer.Argument(..., help="Recording folder (BOP layout, CONVENTIONS.md)."),
+    db: List[Path] = typer.Option(..., "--db", help="Template database (repeat for several parts; the first is tracked)."),
+    workspace: Optional[Path] = typer.Option(None, "--workspace", help="Workspace JSON (default RECORDING/workspace.json)."),
+    output: Path = typer.Option(..., "-o", "--output", help="Estimates JSONL to write."),
+    measurements: Optional[Path] = typer.Option(None, "--measurements", help="Write the measurements fed to the filters here (JSONL for tmpl fuse)."),
+    truth: bool = typer.Option(False, "--truth", help="Print Table II and each camera's measurement error from the recording's truth."),
+    plot: Optional[Path] = typer.Option(None, help="Draw Figures 6-7 here (with --truth: beside the truth)."),
+    object_name: Optional[str] = typer.Option(None, "--object", help="The part to track (default: the first database's)."),
+    progress: bool = typer.Option(True, help="Show a progress bar."),
+):
+    """Track a part through a multi-camera recording: detection per camera, estimators I and II, fusion."""
+    import numpy as np
+
+    from .pipeline import track_command
+
+    try:
+        res = track_command(recording, db, workspace, output, measurements, truth, object_name, progress,
+                            lambda msg: typer.echo(f"tmpl: warning: {msg}", err=True), plot=plot)
+    except InputError as e:
+        _fail(str(e))
+    typer.echo(res.summary)
 
 
 def _read_truth(path):

@@ -43,7 +43,8 @@ def table_ii(estimates, T_true):
     -------
     table : dict
         ``'std_base' | 'std_hand' | 'std_fused' | 'mean_err_fused' -> (6,)`` over x, y, z (m) and
-        v0, v1, v2 (rad), computed over the last half of the steps.
+        v0, v1, v2 (rad), computed over the last half of the steps (NaN for an estimate that
+        never existed there).
     """
     half = len(estimates) // 2
     out = {}

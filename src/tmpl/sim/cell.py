@@ -12,13 +12,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..formats import Measurement, Step
+from ..estimation.types import Measurement, Step
+from ..formats import measurement_records
 from ..frames import exp_so3, invert_T, make_T
 from ..viewsphere import look_at_pose
 from ..workspace import workspace_from_dict
 
-__all__ = ["default_workspace", "simulate_approach", "Simulation", "camera_looking_at", "steps_to_records",
-           "noisy_measurement"]
+__all__ = ["default_workspace", "isotropic_workspace", "simulate_approach", "Simulation", "camera_looking_at",
+           "steps_to_records", "noisy_measurement"]
 
 
 def camera_looking_at(position, target, up=(0.0, 0.0, 1.0)):
@@ -37,15 +38,32 @@ def default_workspace(sigma_t=0.01, sigma_v=0.01, process_t=0.001, process_v=0.0
     target = np.asarray(target, float)
     torso = camera_looking_at(target + [-0.9, 0.0, 0.8], target)
     side = camera_looking_at(target + [0.1, 1.0, 0.65], target)
-    sig = {"sigma_t": [sigma_t] * 3, "sigma_v": [sigma_v] * 3}
+    return isotropic_workspace({"hand": None, "torso": torso, "side": side}, sigma_t, sigma_v, process_t, process_v,
+                               source="simulated workspace")
+
+
+def isotropic_workspace(cameras, sigma_t, sigma_v, process_t, process_v, camera=None, source="workspace"):
+    """A Workspace whose cameras share their sigmas (at 1 m, growing linearly with distance; one
+    number for all three axes, or three per camera axis); isotropic process noise.
+
+    Parameters
+    ----------
+    cameras : dict of str -> ndarray (4, 4) or None
+        ``T_base_cam`` of each fixed camera; None for the eye-in-hand one.
+    camera : dict, optional
+        camera.json fields given to every camera.
+    """
+    sig = {"sigma_t": np.broadcast_to(np.asarray(sigma_t, float), (3,)).tolist(),
+           "sigma_v": np.broadcast_to(np.asarray(sigma_v, float), (3,)).tolist()}
+    if camera is not None:
+        sig["camera"] = camera
+    cams = {n: ({"mount": "eye_in_hand", **sig} if T is None else {"mount": "fixed", "T_base_cam": np.asarray(T).tolist(), **sig})
+            for n, T in cameras.items()}
     return workspace_from_dict({
-        "format": 1,
-        "cameras": {"hand": {"mount": "eye_in_hand", **sig},
-                    "torso": {"mount": "fixed", "T_base_cam": torso.tolist(), **sig},
-                    "side": {"mount": "fixed", "T_base_cam": side.tolist(), **sig}},
+        "format": 1, "cameras": cams,
         "process": {"hand": {"sigma_t": [process_t] * 3, "sigma_v": [process_v] * 3},
                     "base": {"sigma_t": [process_t] * 3, "sigma_v": [process_v] * 3}},
-        "noise_distance": {"reference_m": 1.0, "exponent": 1.0}}, "simulated workspace")
+        "noise_distance": {"reference_m": 1.0, "exponent": 1.0}}, source)
 
 
 @dataclass
@@ -120,12 +138,5 @@ def simulate_approach(workspace, n_steps=200, rng=None, start_m=1.0, end_m=0.3, 
 
 
 def steps_to_records(steps):
-    """Measurements JSONL records of CONVENTIONS.md for `steps`."""
-    out = []
-    for s in steps:
-        out.append({"k": s.k, "stamp": s.stamp,
-                    "T_base_hand": None if s.T_base_hand is None else s.T_base_hand.tolist(),
-                    "detections": [{"camera": d.camera, "object": d.object, "score": d.score,
-                                    "R_cam_obj": d.R_cam_obj.tolist(), "t_cam_obj": d.t_cam_obj.tolist()}
-                                   for d in s.detections]})
-    return out
+    """Measurements JSONL records of CONVENTIONS.md for `steps` (:func:`tmpl.formats.measurement_records`)."""
+    return measurement_records(steps)
