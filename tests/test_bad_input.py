@@ -1013,6 +1013,9 @@ def test_each_detection_carries_the_camera_of_its_pose(world, tmp_path):
     assert not np.allclose(a.t_cam_obj, b.t_cam_obj)
     with pytest.raises(InputError, match="different cameras"):
         detections_record("x.png", img.shape, dbs[0].camera, found, 1.0, rank="score")
+    only_other = [d for d in found if d.object == "other"]
+    rec = detections_record("x.png", img.shape, dbs[0].camera, only_other, 1.0, rank="score")
+    assert rec["format"] == 1 and np.allclose(rec["K"], dbs[1].camera.K)  # K of the poses, not the first db's
 
 
 def test_an_estimator_that_never_starts_reports_nan_without_warnings(world, tmp_path):

@@ -13,7 +13,8 @@ computed with: ``"camera": {"fx", "fy", "cx", "cy", "width", "height"}`` (camera
 Detections from several databases trained with different cameras, run without a test camera, each
 carry their own training camera; the top-level ``"K"`` stays the test camera, or the first
 database's camera when none was given.  ``--rank score`` still writes format 1 (one camera for
-all: the top-level ``K``), and refuses detections whose cameras differ, which format 1 cannot say.
+all: the top-level ``K``, which is then the detections' camera), and refuses detections whose
+cameras differ, which format 1 cannot say.
 Readers of format 1 and 2 read format 3: it only adds a field.
 """
 
@@ -40,7 +41,8 @@ def detections_record(image_name, image_shape, camera, detections, time_ms, rank
     image_shape : tuple
         ``(H, W[, C])``.
     camera : tmpl.camera.Camera
-        The camera the poses are expressed in.
+        The test camera, or the first database's: the top-level ``K``, and the camera of any
+        detection that does not carry its own.
     detections : list of tmpl.detect.Detection
         In the detector's order.
     time_ms : float
@@ -55,15 +57,20 @@ def detections_record(image_name, image_shape, camera, detections, time_ms, rank
     dets = [d.to_dict() for d in detections]
     for d in dets:
         d.setdefault("camera", camera.to_dict())
+    K = np.asarray(camera.K).tolist()
     if rank == "score":
-        if any(d["camera"] != dets[0]["camera"] for d in dets):
+        used = {json.dumps(d["camera"], sort_keys=True) for d in dets}
+        if len(used) > 1:
             raise InputError("--rank score writes detection JSON format 1, which holds one camera, but the "
                              "databases were trained with different cameras: give the test camera with --camera")
+        if used:  # format 1's K is the camera of its poses (all from one database, maybe not the first)
+            c = dets[0]["camera"]
+            K = [[c["fx"], 0.0, c["cx"]], [0.0, c["fy"], c["cy"]], [0.0, 0.0, 1.0]]
         for d in dets:
             d.pop("significance", None)
             d.pop("camera")
     return {"format": DETECTION_FORMAT if rank == "significance" else 1, "image": str(image_name),
-            "width": int(image_shape[1]), "height": int(image_shape[0]), "K": np.asarray(camera.K).tolist(),
+            "width": int(image_shape[1]), "height": int(image_shape[0]), "K": K,
             "time_ms": round(float(time_ms), 2), "detections": dets}
 
 
