@@ -1002,10 +1002,11 @@ def test_each_detection_carries_the_camera_of_its_pose(world, tmp_path):
     found = Detector(dbs, DetectParams(threshold=0.0, top_k=40, nms_iou=1.0)).detect(img)
     assert {d.object for d in found} == {"block", "other"}
     for d in found:
-        assert d.camera == (dbs[0] if d.object == "block" else dbs[1]).camera
+        assert d.intrinsics == (dbs[0] if d.object == "block" else dbs[1]).camera
     rec = detections_record("x.png", img.shape, dbs[0].camera, found, 1.0)
     assert rec["format"] == 3
-    assert all(r["camera"] == (dbs[0] if r["object"] == "block" else dbs[1]).camera.to_dict() for r in rec["detections"])
+    assert all(r["intrinsics"] == (dbs[0] if r["object"] == "block" else dbs[1]).camera.to_dict()
+               for r in rec["detections"])
     # the same template found at the same place: the pose differs only through the camera
     a = next(d for d in found if d.object == "block")
     b = next(d for d in found if d.object == "other" and d.template_id == a.template_id

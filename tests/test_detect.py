@@ -171,7 +171,7 @@ def test_cli_writes_json_and_overlay(bracket_db, renderer, tmp_path):
     assert rec["format"] == 3 and rec["image"] == "scene.png" and (rec["width"], rec["height"]) == (640, 480)
     assert np.allclose(rec["K"], DEFAULT_CAMERA.K)
     d = rec["detections"][0]
-    assert d["camera"] == DEFAULT_CAMERA.to_dict()  # format 3: the camera of each detection's pose
+    assert d["intrinsics"] == DEFAULT_CAMERA.to_dict()  # format 3: the camera of each detection's pose
     assert d["object"] == "bracket" and d["template_id"] == 300 and d["score"] == pytest.approx(100.0)
     # The template's own pose, corrected by the ray through a centre found to within a pixel or two.
     assert np.degrees(rotation_angle(np.array(d["R_cam_obj"]), T[:3, :3])) < 0.5
@@ -186,7 +186,7 @@ def test_cli_writes_json_and_overlay(bracket_db, renderer, tmp_path):
     # --rank score: CONVENTIONS.md's format 1 exactly, sorted by score
     res = invoke(["detect", png, "--db", bracket_db.path, "--top", "3", "--rank", "score"])
     rec = json.loads(res.stdout)
-    assert rec["format"] == 1 and all("significance" not in r and "camera" not in r for r in rec["detections"])
+    assert rec["format"] == 1 and all("significance" not in r and "intrinsics" not in r for r in rec["detections"])
     assert [r["score"] for r in rec["detections"]] == sorted((r["score"] for r in rec["detections"]), reverse=True)
     refused(invoke(["detect", png, "--db", bracket_db.path, "--rank", "best"]), "--rank")
 

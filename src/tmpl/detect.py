@@ -96,7 +96,7 @@ class Detection:
         Where the part's centre (the point its templates look at) was found.
     significance : float
         Standard deviations above chance (:func:`significance`); NaN where not computed.
-    camera : tmpl.camera.Camera or None
+    intrinsics : tmpl.camera.Camera or None
         The camera the pose was computed with (the test camera, or this part's training camera).
     """
 
@@ -108,18 +108,18 @@ class Detection:
     t_cam_obj: np.ndarray
     centre_px: np.ndarray
     significance: float = float("nan")
-    camera: object = None
+    intrinsics: object = None
 
     def to_dict(self):
         """The detection record of the detection JSON (format 3: format 1 plus ``significance`` and
-        ``camera``, see :mod:`tmpl.formats`)."""
+        ``intrinsics``, see :mod:`tmpl.formats`)."""
         z = float(self.significance)
         d = {"object": self.object, "template_id": int(self.template_id), "score": round(float(self.score), 2),
              "significance": round(z, 2) if np.isfinite(z) else None,
              "bbox": [round(float(v), 1) for v in self.bbox],
              "R_cam_obj": np.asarray(self.R_cam_obj).tolist(), "t_cam_obj": np.asarray(self.t_cam_obj).tolist()}
-        if self.camera is not None:
-            d["camera"] = self.camera.to_dict()
+        if self.intrinsics is not None:
+            d["intrinsics"] = self.intrinsics.to_dict()
         return d
 
 

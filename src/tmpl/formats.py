@@ -9,7 +9,9 @@ by score (``DetectParams(rank="score")``, ``tmpl detect --rank score``), which w
 exactly: sorted by score, no ``significance``.
 
 Detection JSON format 3 (written today) is format 2 plus, per detection, the camera its pose was
-computed with: ``"camera": {"fx", "fy", "cx", "cy", "width", "height"}`` (camera.json fields).
+computed with: ``"intrinsics": {"fx", "fy", "cx", "cy", "width", "height"}`` (camera.json
+fields; not named ``"camera"``, which in measurement records, and in detections the multi-camera
+pipeline writes, is the camera's name).
 Detections from several databases trained with different cameras, run without a test camera, each
 carry their own training camera; the top-level ``"K"`` stays the test camera, or the first
 database's camera when none was given.  ``--rank score`` still writes format 1 (one camera for
@@ -47,7 +49,7 @@ def detections_record(image_name, image_shape, camera, detections, time_ms, rank
         In the detector's order.
     time_ms : float
     rank : {'significance', 'score'}
-        How the detector ranked them: format 3, or format 1 (without ``significance`` and ``camera``).
+        How the detector ranked them: format 3, or format 1 (without ``significance`` and ``intrinsics``).
 
     Raises
     ------
@@ -56,19 +58,19 @@ def detections_record(image_name, image_shape, camera, detections, time_ms, rank
     """
     dets = [d.to_dict() for d in detections]
     for d in dets:
-        d.setdefault("camera", camera.to_dict())
+        d.setdefault("intrinsics", camera.to_dict())
     K = np.asarray(camera.K).tolist()
     if rank == "score":
-        used = {json.dumps(d["camera"], sort_keys=True) for d in dets}
+        used = {json.dumps(d["intrinsics"], sort_keys=True) for d in dets}
         if len(used) > 1:
             raise InputError("--rank score writes detection JSON format 1, which holds one camera, but the "
                              "databases were trained with different cameras: give the test camera with --camera")
         if used:  # format 1's K is the camera of its poses (all from one database, maybe not the first)
-            c = dets[0]["camera"]
+            c = dets[0]["intrinsics"]
             K = [[c["fx"], 0.0, c["cx"]], [0.0, c["fy"], c["cy"]], [0.0, 0.0, 1.0]]
         for d in dets:
             d.pop("significance", None)
-            d.pop("camera")
+            d.pop("intrinsics")
     return {"format": DETECTION_FORMAT if rank == "significance" else 1, "image": str(image_name),
             "width": int(image_shape[1]), "height": int(image_shape[0]), "K": K,
             "time_ms": round(float(time_ms), 2), "detections": dets}

@@ -35,7 +35,7 @@ def draw_detections(image, detections, camera, models):
     detections : list of tmpl.detect.Detection
     camera : tmpl.camera.Camera
         The camera the poses are expressed in, where a detection does not carry its own
-        (``Detection.camera``).
+        (``Detection.intrinsics``).
     models : dict
         ``name -> (surface points (S, 3) m in the object frame, diameter m)``.
 
@@ -52,7 +52,7 @@ def draw_detections(image, detections, camera, models):
         T[:3, :3], T[:3, 3] = d.R_cam_obj, d.t_cam_obj
         p = transform_points(T, verts)
         front = p[:, 2] > 1e-3
-        cam = d.camera if getattr(d, "camera", None) is not None else camera
+        cam = d.intrinsics if getattr(d, "intrinsics", None) is not None else camera
         if front.any():
             uv = cam.project(p[front])
             radius = max(2, int(0.02 * d.bbox[2:].mean()))

@@ -334,14 +334,19 @@ def _sampling(d, path):
     return d
 
 
+def _check_partition(off, total, name, path, min_count=1):
+    """Offsets (N + 1,) must split `total` rows into N runs of at least `min_count` each."""
+    if off[0] != 0 or np.any(np.diff(off) < min_count) or off[-1] != total:
+        raise _damaged(path, f"{name} do not partition the {total} rows (must start at 0, rise by at "
+                             f"least {min_count} for every template, end at {total})")
+
+
 def _level_features(g, n, level, camera, path):
     """Template i's (x, y, bin) features at one level, with offsets and values checked."""
     off = _dataset(g, "offsets", (n + 1,), "i", path).astype(np.int64)
     xyo = _dataset(g, "xyo", (None, 3), "i", path)
     name = f"features/level_{level}"
-    if off[0] != 0 or np.any(np.diff(off) < 1) or off[-1] != len(xyo):
-        raise _damaged(path, f"{name}/offsets do not partition the {len(xyo)} features "
-                             f"(must start at 0, rise for every template, end at {len(xyo)})")
+    _check_partition(off, len(xyo), f"{name}/offsets", path)
     if len(xyo) and (xyo[:, 2].min() < 0 or xyo[:, 2].max() > 7):
         raise _damaged(path, f"{name}/xyo holds orientation bins outside 0..7")
     side = max(camera.width, camera.height) >> level
