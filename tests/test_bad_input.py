@@ -1002,10 +1002,11 @@ def test_each_detection_carries_the_camera_of_its_pose(world, tmp_path):
     found = Detector(dbs, DetectParams(threshold=0.0, top_k=40, nms_iou=1.0)).detect(img)
     assert {d.object for d in found} == {"block", "other"}
     for d in found:
-        assert d.camera == (dbs[0] if d.object == "block" else dbs[1]).camera
+        assert d.intrinsics == (dbs[0] if d.object == "block" else dbs[1]).camera
     rec = detections_record("x.png", img.shape, dbs[0].camera, found, 1.0)
     assert rec["format"] == 3
-    assert all(r["camera"] == (dbs[0] if r["object"] == "block" else dbs[1]).camera.to_dict() for r in rec["detections"])
+    assert all(r["intrinsics"] == (dbs[0] if r["object"] == "block" else dbs[1]).camera.to_dict()
+               for r in rec["detections"])
     # the same template found at the same place: the pose differs only through the camera
     a = next(d for d in found if d.object == "block")
     b = next(d for d in found if d.object == "other" and d.template_id == a.template_id
@@ -1013,6 +1014,9 @@ def test_each_detection_carries_the_camera_of_its_pose(world, tmp_path):
     assert not np.allclose(a.t_cam_obj, b.t_cam_obj)
     with pytest.raises(InputError, match="different cameras"):
         detections_record("x.png", img.shape, dbs[0].camera, found, 1.0, rank="score")
+    only_other = [d for d in found if d.object == "other"]
+    rec = detections_record("x.png", img.shape, dbs[0].camera, only_other, 1.0, rank="score")
+    assert rec["format"] == 1 and np.allclose(rec["K"], dbs[1].camera.K)  # K of the poses, not the first db's
 
 
 def test_an_estimator_that_never_starts_reports_nan_without_warnings(world, tmp_path):
