@@ -5,11 +5,24 @@ user gave is wrong.  Its message is one line that says what was wrong and where;
 and exits with status 2.  Internal bugs stay ordinary exceptions with tracebacks.
 """
 
-__all__ = ["InputError", "read_json"]
+__all__ = ["InputError", "read_json", "read_text"]
 
 
 class InputError(ValueError):
     """Bad user input: the message names what was wrong and where (one line)."""
+
+
+def read_text(path, what):
+    """The text of a file; InputError (one line naming the file) when missing or unreadable."""
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        return path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{path}: {what} not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read {what} ({e})") from None
 
 
 def read_json(path, what):

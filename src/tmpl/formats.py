@@ -59,7 +59,7 @@ def write_json_atomic(obj, path):
 
 from dataclasses import dataclass, field  # noqa: E402
 
-from .errors import InputError  # noqa: E402
+from .errors import InputError, read_text  # noqa: E402
 from .frames import check_rigid, check_rotation  # noqa: E402
 
 __all__ += ["Measurement", "Step", "read_measurements", "estimate_record", "write_jsonl_atomic"]
@@ -188,12 +188,7 @@ def read_measurements(path, cameras=None):
         ``FILE:LINE: what was wrong`` for the first bad line.
     """
     path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except FileNotFoundError:
-        raise InputError(f"{path}: measurements file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: cannot read measurements ({e})") from None
+    lines = read_text(path, "measurements file").splitlines()
     steps = []
     for n, line in enumerate(lines, 1):
         if not line.strip():

@@ -1,0 +1,620 @@
+"""The BOP dataset layout: readers and writers of its files, in metres.
+
+A BOP dataset (bop_toolkit's ``docs/bop_datasets_format.md``)::
+
+    DATASET/
+      camera.json                  the sensor: fx, fy, cx, cy, width, height, depth_scale
+      models/obj_000001.ply        mm; models_info.json beside (diameter, min_*, size_*, symmetries_*)
+      models_eval/                 optional: the models errors are computed on (bop_toolkit prefers them)
+      test_targets_bop19.json      [{"scene_id", "im_id", "obj_id", "inst_count"}, ...]
+      <split>/<scene 6 digits>/    rgb/ (or gray/), depth/, mask/, mask_visib/ images <im 6 digits>.png,
+                                   scene_camera.json, scene_gt.json, scene_gt_info.json
+
+A recording (CONVENTIONS.md "Recording") is itself one split: its scenes sit in its top folder.
+The results of a method are a BOP19 CSV, ``scene_id,im_id,obj_id,score,R,t,time`` (R row-major,
+t in mm, time in seconds per image, the same for every row of an image).
+
+The files are in millimetres; every reader here returns metres and every writer takes metres, so the
+conversion happens at this boundary only (depth images, read for VSD, stay in the files' millimetres:
+see :func:`read_depth_mm`).  Loaders canonicalise dtype and shape (rotations ``(3, 3)`` float64,
+translations ``(3,)`` float64, boxes ``(4,)`` int) and report a bad file as one
+:class:`~tmpl.errors.InputError` line naming the file and the entry.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..atomic import atomic_output
+from ..errors import InputError, read_json, read_text
+
+__all__ = ["MM", "SceneCamera", "GtPose", "GtInfo", "ModelInfo", "Target", "Estimate", "BopSplit",
+           "read_scene_camera", "read_scene_gt", "read_scene_gt_info", "read_models_info", "read_targets",
+           "read_results", "write_results", "write_scene_camera", "write_scene_gt", "write_scene_gt_info",
+           "write_models_info", "write_targets", "write_bop_json", "read_depth_mm", "write_depth_mm",
+           "results_filename", "RESULTS_HEADER"]
+
+MM = 1e-3
+"""Metres per millimetre: BOP files are in mm, tmpl is in m."""
+
+RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
+_ROT_TOL = 1e-2  # BOP's own ground truth (LM-O) is orthonormal only to ~2e-3
+
+
+@dataclass(frozen=True)
+class SceneCamera:
+    """One image's camera (``scene_camera.json`` entry).
+
+    Attributes
+    ----------
+    K : ndarray, shape (3, 3), float64
+        Intrinsics (pixels).
+    depth_scale : float
+        Millimetres per depth-image unit.
+    T_cam_world : ndarray, shape (4, 4), float64, or None
+        ``cam_R_w2c``, ``cam_t_w2c`` (m): the world (for a recording, the robot base) in this camera.
+    """
+
+    K: np.ndarray
+    depth_scale: float = 1.0
+    T_cam_world: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class GtPose:
+    """One ground-truth instance (``scene_gt.json`` entry): ``T_cam_obj`` of object `obj_id`.
+
+    Attributes
+    ----------
+    obj_id : int
+    R_cam_obj : ndarray, shape (3, 3), float64
+    t_cam_obj : ndarray, shape (3,), float64
+        Metres.
+    """
+
+    obj_id: int
+    R_cam_obj: np.ndarray
+    t_cam_obj: np.ndarray
+
+
+@dataclass(frozen=True)
+class GtInfo:
+    """Visibility of one ground-truth instance (``scene_gt_info.json`` entry).
+
+    Boxes are ``[x, y, w, h]`` pixels; counts are pixels; ``visib_fract = px_count_visib / px_count_all``.
+    """
+
+    bbox_obj: tuple
+    bbox_visib: tuple
+    px_count_all: int
+    px_count_valid: int
+    px_count_visib: int
+    visib_fract: float
+
+    def to_json(self):
+        return {"bbox_obj": [int(v) for v in self.bbox_obj], "bbox_visib": [int(v) for v in self.bbox_visib],
+                "px_count_all": int(self.px_count_all), "px_count_valid": int(self.px_count_valid),
+                "px_count_visib": int(self.px_count_visib), "visib_fract": float(self.visib_fract)}
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """One object's ``models_info.json`` entry, in metres.
+
+    Attributes
+    ----------
+    diameter : float
+        Largest distance between two model vertices (m).
+    min_xyz, size_xyz : ndarray, shape (3,)
+        The model's axis-aligned box in its own frame (m).
+    symmetries_discrete : ndarray, shape (S, 4, 4)
+        ``T_obj_obj`` that leave the model's surface (nearly) unchanged; identity not listed (m).
+    symmetries_continuous : tuple of (axis (3,), offset (3,) m)
+        Rotations by any angle about the line through `offset` along unit `axis` (object frame).
+    """
+
+    diameter: float
+    min_xyz: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    size_xyz: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    symmetries_discrete: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    symmetries_continuous: tuple = ()
+
+    @property
+    def symmetric(self):
+        """Whether the model has any symmetry (ADD-S rather than ADD applies)."""
+        return len(self.symmetries_discrete) > 0 or len(self.symmetries_continuous) > 0
+
+    def to_json(self):
+        d = {"diameter": self.diameter / MM}
+        for i, ax in enumerate("xyz"):
+            d[f"min_{ax}"] = float(self.min_xyz[i] / MM)
+            d[f"size_{ax}"] = float(self.size_xyz[i] / MM)
+        if len(self.symmetries_discrete):
+            out = []
+            for T in self.symmetries_discrete:
+                T = np.array(T, float)
+                T[:3, 3] /= MM
+                out.append([float(v) for v in T.reshape(-1)])
+            d["symmetries_discrete"] = out
+        if self.symmetries_continuous:
+            d["symmetries_continuous"] = [{"axis": [float(v) for v in a], "offset": [float(v / MM) for v in o]}
+                                          for a, o in self.symmetries_continuous]
+        return d
+
+
+@dataclass(frozen=True)
+class Target:
+    """An evaluation target: find `inst_count` instances of `obj_id` in image (`scene_id`, `im_id`)."""
+
+    scene_id: int
+    im_id: int
+    obj_id: int
+    inst_count: int
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One row of a BOP19 results CSV, in metres.
+
+    Attributes
+    ----------
+    scene_id, im_id, obj_id : int
+    score : float
+        Confidence, higher is better.
+    R_cam_obj : ndarray, shape (3, 3)
+    t_cam_obj : ndarray, shape (3,)
+        Metres.
+    time : float
+        Seconds the method took for the whole image (-1: not given).
+    line : int
+        The CSV line it came from (1-based; 0 when not read from a file), for messages.
+    """
+
+    scene_id: int
+    im_id: int
+    obj_id: int
+    score: float
+    R_cam_obj: np.ndarray
+    t_cam_obj: np.ndarray
+    time: float = -1.0
+    line: int = 0
+
+
+# --- JSON files -------------------------------------------------------------------------------------
+
+def _read_keyed(path, what):
+    """A BOP JSON object keyed by integer ids (im_id or obj_id), as {int: value}."""
+    data = read_json(path, what)
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: expected a JSON object keyed by id ({what})")
+    out = {}
+    for k, v in data.items():
+        try:
+            out[int(k)] = v
+        except ValueError:
+            raise InputError(f"{path}: key {k!r} is not an integer id") from None
+    return out
+
+
+def _floats(value, n, where):
+    try:
+        a = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: expected {n} numbers, got {value!r}") from None
+    if a.size != n or not np.all(np.isfinite(a)):
+        raise InputError(f"{where}: expected {n} finite numbers, got {value!r}")
+    return a
+
+
+def _rotation(value, where):
+    R = _floats(value, 9, where).reshape(3, 3)
+    if np.abs(R.T @ R - np.eye(3)).max() > _ROT_TOL or np.linalg.det(R) <= 0:
+        raise InputError(f"{where}: R is not a rotation (R^T R differs from I by "
+                         f"{np.abs(R.T @ R - np.eye(3)).max():.2g}, det {np.linalg.det(R):.3g})")
+    return R
+
+
+def _field(rec, key, where):
+    if not isinstance(rec, dict) or key not in rec:
+        raise InputError(f"{where}: missing field {key!r}")
+    return rec[key]
+
+
+def read_scene_camera(path):
+    """``scene_camera.json`` as {im_id: SceneCamera}."""
+    out = {}
+    for im_id, rec in _read_keyed(path, "scene_camera.json").items():
+        where = f"{path}: image {im_id}"
+        K = _floats(_field(rec, "cam_K", where), 9, f"{where} cam_K").reshape(3, 3)
+        T = None
+        if "cam_R_w2c" in rec and "cam_t_w2c" in rec:
+            T = np.eye(4)
+            T[:3, :3] = _rotation(rec["cam_R_w2c"], f"{where} cam_R_w2c")
+            T[:3, 3] = _floats(rec["cam_t_w2c"], 3, f"{where} cam_t_w2c") * MM
+        scale = rec.get("depth_scale", 1.0)
+        if not isinstance(scale, (int, float)) or not scale > 0:
+            raise InputError(f"{where}: depth_scale must be a positive number, got {scale!r}")
+        out[im_id] = SceneCamera(K=K, depth_scale=float(scale), T_cam_world=T)
+    return out
+
+
+def read_scene_gt(path):
+    """``scene_gt.json`` as {im_id: [GtPose, ...]} (list order = gt_id)."""
+    out = {}
+    for im_id, recs in _read_keyed(path, "scene_gt.json").items():
+        if not isinstance(recs, list):
+            raise InputError(f"{path}: image {im_id}: expected a list of instances")
+        gts = []
+        for gt_id, rec in enumerate(recs):
+            where = f"{path}: image {im_id} instance {gt_id}"
+            obj_id = _field(rec, "obj_id", where)
+            if not isinstance(obj_id, int):
+                raise InputError(f"{where}: obj_id must be an integer, got {obj_id!r}")
+            gts.append(GtPose(obj_id, _rotation(_field(rec, "cam_R_m2c", where), where),
+                              _floats(_field(rec, "cam_t_m2c", where), 3, f"{where} cam_t_m2c") * MM))
+        out[im_id] = gts
+    return out
+
+
+def read_scene_gt_info(path):
+    """``scene_gt_info.json`` as {im_id: [GtInfo, ...]} (list order = gt_id)."""
+    out = {}
+    for im_id, recs in _read_keyed(path, "scene_gt_info.json").items():
+        if not isinstance(recs, list):
+            raise InputError(f"{path}: image {im_id}: expected a list of instances")
+        infos = []
+        for gt_id, rec in enumerate(recs):
+            where = f"{path}: image {im_id} instance {gt_id}"
+            try:
+                infos.append(GtInfo(
+                    tuple(int(v) for v in rec.get("bbox_obj", (-1, -1, -1, -1))),
+                    tuple(int(v) for v in rec.get("bbox_visib", (-1, -1, -1, -1))),
+                    int(rec.get("px_count_all", 0)), int(rec.get("px_count_valid", 0)),
+                    int(rec.get("px_count_visib", 0)), float(_field(rec, "visib_fract", where))))
+            except (TypeError, ValueError, AttributeError) as e:
+                raise InputError(f"{where}: bad field ({e})") from None
+        out[im_id] = infos
+    return out
+
+
+def read_models_info(path):
+    """``models_info.json`` as {obj_id: ModelInfo} (metres)."""
+    out = {}
+    for obj_id, rec in _read_keyed(path, "models_info.json").items():
+        where = f"{path}: object {obj_id}"
+        diameter = _field(rec, "diameter", where)
+        if not isinstance(diameter, (int, float)) or not diameter > 0:
+            raise InputError(f"{where}: diameter must be a positive number, got {diameter!r}")
+        mins = np.array([float(rec.get(f"min_{a}", 0.0)) for a in "xyz"]) * MM
+        sizes = np.array([float(rec.get(f"size_{a}", 0.0)) for a in "xyz"]) * MM
+        disc = []
+        for i, s in enumerate(rec.get("symmetries_discrete", [])):
+            T = _floats(s, 16, f"{where} symmetries_discrete[{i}]").reshape(4, 4).copy()
+            T[:3, 3] *= MM
+            disc.append(T)
+        cont = []
+        for i, s in enumerate(rec.get("symmetries_continuous", [])):
+            w = f"{where} symmetries_continuous[{i}]"
+            axis = _floats(_field(s, "axis", w), 3, f"{w} axis")
+            if not np.linalg.norm(axis) > 0:
+                raise InputError(f"{w}: axis must be non-zero")
+            cont.append((axis, _floats(_field(s, "offset", w), 3, f"{w} offset") * MM))
+        out[obj_id] = ModelInfo(float(diameter) * MM, mins, sizes, np.array(disc).reshape(-1, 4, 4), tuple(cont))
+    return out
+
+
+def read_targets(path):
+    """``test_targets_bop19.json`` as a list of Target (file order)."""
+    data = read_json(path, "targets file")
+    if not isinstance(data, list):
+        raise InputError(f"{path}: expected a JSON list of targets")
+    out = []
+    for i, rec in enumerate(data):
+        where = f"{path}: target {i}"
+        vals = [_field(rec, k, where) for k in ("scene_id", "im_id", "obj_id", "inst_count")]
+        if not all(isinstance(v, int) for v in vals):
+            raise InputError(f"{where}: scene_id, im_id, obj_id, inst_count must be integers")
+        out.append(Target(*vals))
+    return out
+
+
+def write_bop_json(obj, path):
+    """Write a JSON object or list as bop_toolkit does: one top-level entry per line (atomically)."""
+    if isinstance(obj, dict):
+        items = sorted(obj.items(), key=lambda kv: kv[0])
+        body = ",\n".join(f"  {json.dumps(str(k))}: {json.dumps(v, sort_keys=True)}" for k, v in items)
+        text = "{\n" + body + "\n}\n"
+    else:
+        text = "[\n" + ",\n".join(f"  {json.dumps(v, sort_keys=True)}" for v in obj) + "\n]\n"
+    with atomic_output(path) as tmp:
+        tmp.write_text(text)
+    return Path(path)
+
+
+def _mm_list(v):
+    return [float(x) for x in np.asarray(v, float).reshape(-1) / MM]
+
+
+def write_scene_camera(cameras, path):
+    """Write {im_id: SceneCamera} as ``scene_camera.json``."""
+    out = {}
+    for im_id, c in cameras.items():
+        rec = {"cam_K": [float(v) for v in np.asarray(c.K).reshape(-1)], "depth_scale": float(c.depth_scale)}
+        if c.T_cam_world is not None:
+            rec["cam_R_w2c"] = [float(v) for v in c.T_cam_world[:3, :3].reshape(-1)]
+            rec["cam_t_w2c"] = _mm_list(c.T_cam_world[:3, 3])
+        out[int(im_id)] = rec
+    return write_bop_json(out, path)
+
+
+def write_scene_gt(gts, path):
+    """Write {im_id: [GtPose, ...]} as ``scene_gt.json`` (mm)."""
+    out = {int(im_id): [{"obj_id": int(g.obj_id), "cam_R_m2c": [float(v) for v in g.R_cam_obj.reshape(-1)],
+                         "cam_t_m2c": _mm_list(g.t_cam_obj)} for g in lst] for im_id, lst in gts.items()}
+    return write_bop_json(out, path)
+
+
+def write_scene_gt_info(infos, path):
+    """Write {im_id: [GtInfo, ...]} as ``scene_gt_info.json``."""
+    return write_bop_json({int(k): [i.to_json() for i in v] for k, v in infos.items()}, path)
+
+
+def write_models_info(infos, path):
+    """Write {obj_id: ModelInfo} as ``models_info.json`` (mm)."""
+    return write_bop_json({int(k): v.to_json() for k, v in infos.items()}, path)
+
+
+def write_targets(targets, path):
+    """Write a list of Target as ``test_targets_bop19.json``."""
+    return write_bop_json([{"im_id": t.im_id, "inst_count": t.inst_count, "obj_id": t.obj_id,
+                            "scene_id": t.scene_id} for t in targets], path)
+
+
+# --- results CSV -------------------------------------------------------------------------------------
+
+def results_filename(method, dataset, split):
+    """The name BOP requires of a results file: ``METHOD_DATASET-SPLIT.csv``.
+
+    Underscores separate the name's parts, so they are replaced by hyphens in `method` and by
+    nothing in `dataset` (BOP's dataset names have none).
+    """
+    return f"{method.replace('_', '-')}_{dataset.replace('_', '')}-{split}.csv"
+
+
+def read_results(path):
+    """Read a BOP19 results CSV.
+
+    Returns
+    -------
+    list of Estimate
+        In file order, metres; ``line`` set to each row's line number.
+
+    Raises
+    ------
+    InputError
+        One line with the file and line number: a wrong header, a row without 7 fields, a field that
+        is not a number, R not a rotation, a negative inst id, or two times for one image that differ
+        by more than 1 ms (bop_toolkit's tolerance).
+    """
+    path = Path(path)
+    lines = read_text(path, "results file").splitlines()
+    if not lines or lines[0].strip().replace(" ", "") != RESULTS_HEADER:
+        got = lines[0].strip()[:60] if lines else "an empty file"
+        raise InputError(f"{path}:1: expected the header {RESULTS_HEADER!r}, got {got!r}")
+    out, times = [], {}
+    for n, text in enumerate(lines[1:], start=2):
+        if not text.strip():
+            continue
+        est = _parse_row(text, f"{path}:{n}", n)
+        key = (est.scene_id, est.im_id)
+        if est.time >= 0:
+            first = times.setdefault(key, (est.time, n))
+            if abs(first[0] - est.time) > 1e-3:
+                raise InputError(f"{path}:{n}: time {est.time:g} s differs from {first[0]:g} s on line "
+                                 f"{first[1]} for the same image (scene {key[0]}, image {key[1]})")
+        out.append(est)
+    return out
+
+
+def _parse_row(text, where, n):
+    f = text.split(",")
+    if len(f) != 7:
+        raise InputError(f"{where}: expected 7 comma-separated fields, got {len(f)}")
+    try:
+        ids = [int(x) for x in f[:3]]
+    except ValueError:
+        raise InputError(f"{where}: scene_id, im_id, obj_id must be integers, got {','.join(f[:3])!r}") from None
+    if min(ids) < 0:
+        raise InputError(f"{where}: ids must be non-negative, got {ids}")
+    try:
+        score, time = float(f[3]), float(f[6])
+        R = [float(x) for x in f[4].split()]
+        t = [float(x) for x in f[5].split()]
+    except ValueError as e:
+        raise InputError(f"{where}: non-numeric field ({e})") from None
+    if not (math.isfinite(score) and math.isfinite(time)):
+        raise InputError(f"{where}: score and time must be finite")
+    if len(R) != 9 or len(t) != 3:
+        raise InputError(f"{where}: R needs 9 and t 3 space-separated numbers, got {len(R)} and {len(t)}")
+    return Estimate(*ids, score, _rotation(R, where), _floats(t, 3, where) * MM, time, n)
+
+
+def _fmt(v):
+    return repr(float(v))
+
+
+def write_results(estimates, path):
+    """Write a BOP19 results CSV (atomically); R row-major, t in mm, full float precision."""
+    rows = [RESULTS_HEADER]
+    for e in estimates:
+        rows.append(f"{e.scene_id},{e.im_id},{e.obj_id},{_fmt(e.score)},"
+                    f"{' '.join(map(_fmt, np.asarray(e.R_cam_obj).reshape(-1)))},"
+                    f"{' '.join(map(_fmt, np.asarray(e.t_cam_obj).reshape(-1) / MM))},{_fmt(e.time)}")
+    with atomic_output(path) as tmp:
+        tmp.write_text("\n".join(rows) + "\n")
+    return Path(path)
+
+
+# --- images -----------------------------------------------------------------------------------------
+
+def read_depth_mm(path, depth_scale):
+    """A depth image in millimetres, (H, W) float32, 0 = no measurement (as bop_toolkit reads it)."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(f"{path}: depth image not found or unreadable")
+    if img.ndim != 2:
+        raise InputError(f"{path}: depth image must have one channel, got shape {img.shape}")
+    d = img.astype(np.float32)
+    d *= np.float32(depth_scale)
+    return d
+
+
+def write_depth_mm(depth_mm, path, depth_scale=1.0):
+    """Write depth (mm) as a 16-bit PNG in units of `depth_scale` mm (rounded, as bop_toolkit does)."""
+    import cv2
+
+    d = np.round(np.asarray(depth_mm, float) / depth_scale)
+    if d.max(initial=0) > 65535:
+        raise InputError(f"{path}: depth {d.max() * depth_scale:.0f} mm does not fit 16 bits at "
+                         f"depth_scale {depth_scale}")
+    with atomic_output(path, suffix=".png") as tmp:
+        if not cv2.imwrite(str(tmp), d.astype(np.uint16)):
+            raise InputError(f"{path}: cannot write depth image")
+
+
+# --- a split ----------------------------------------------------------------------------------------
+
+class BopSplit:
+    """One split of a BOP dataset (or a recording), read lazily.
+
+    Parameters
+    ----------
+    root : path-like
+        The dataset folder (holding ``models/`` and the split folders), or a recording folder.
+    split : str
+        The split folder's name (``test``, ``val``, ``train_tmpl``...); ignored for a recording,
+        whose scenes sit in `root` itself.
+
+    Raises
+    ------
+    InputError
+        When the folder or the split does not exist.
+    """
+
+    def __init__(self, root, split="test"):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise InputError(f"{self.root}: dataset folder not found")
+        if (self.root / split).is_dir():
+            self.path = self.root / split
+        elif _scene_dirs(self.root):
+            self.path = self.root  # a recording: the folder is the split
+        else:
+            raise InputError(f"{self.root}: no split {split!r} (no folder {self.root / split})")
+        self.split = split
+        self._cache = {}
+
+    @property
+    def name(self):
+        """The dataset's name: its folder's name."""
+        return self.root.resolve().name
+
+    def scene_ids(self):
+        """The scenes of this split, ascending."""
+        return sorted(int(p.name) for p in _scene_dirs(self.path))
+
+    def scene_dir(self, scene_id):
+        return self.path / f"{int(scene_id):06d}"
+
+    def _load(self, scene_id, name, reader):
+        key = (scene_id, name)
+        if key not in self._cache:
+            p = self.scene_dir(scene_id) / name
+            if not p.is_file():
+                raise InputError(f"{p}: missing file ({name} of scene {scene_id})")
+            self._cache[key] = reader(p)
+        return self._cache[key]
+
+    def scene_camera(self, scene_id):
+        return self._load(scene_id, "scene_camera.json", read_scene_camera)
+
+    def scene_gt(self, scene_id):
+        return self._load(scene_id, "scene_gt.json", read_scene_gt)
+
+    def scene_gt_info(self, scene_id):
+        return self._load(scene_id, "scene_gt_info.json", read_scene_gt_info)
+
+    def models_dir(self, prefer_eval=True):
+        """``models_eval/`` when present and `prefer_eval` (as bop_toolkit evaluates), else ``models/``."""
+        for name in (("models_eval", "models") if prefer_eval else ("models",)):
+            if (self.root / name / "models_info.json").is_file():
+                return self.root / name
+        raise InputError(f"{self.root / 'models' / 'models_info.json'}: missing file (models_info.json)")
+
+    def models_info(self, prefer_eval=True):
+        key = ("models_info", prefer_eval)
+        if key not in self._cache:
+            self._cache[key] = read_models_info(self.models_dir(prefer_eval) / "models_info.json")
+        return self._cache[key]
+
+    def model_path(self, obj_id, prefer_eval=True):
+        p = self.models_dir(prefer_eval) / f"obj_{int(obj_id):06d}.ply"
+        if not p.is_file():
+            raise InputError(f"{p}: missing file (model of object {obj_id})")
+        return p
+
+    def image_path(self, scene_id, im_id):
+        """The colour (``rgb/``) or grey (``gray/``) image, PNG or JPEG."""
+        d = self.scene_dir(scene_id)
+        for sub in ("rgb", "gray"):
+            for ext in (".png", ".jpg", ".jpeg", ".tif"):
+                p = d / sub / f"{int(im_id):06d}{ext}"
+                if p.is_file():
+                    return p
+        raise InputError(f"{d / 'rgb' / f'{int(im_id):06d}.png'}: missing file (image {im_id} of scene {scene_id})")
+
+    def depth_path(self, scene_id, im_id):
+        """The depth image's path, or None when the split has no depth."""
+        for ext in (".png", ".tif"):
+            p = self.scene_dir(scene_id) / "depth" / f"{int(im_id):06d}{ext}"
+            if p.is_file():
+                return p
+        return None
+
+    def has_depth(self):
+        return any((self.scene_dir(s) / "depth").is_dir() for s in self.scene_ids())
+
+    def image_size(self, scene_id=None, im_id=None):
+        """(width, height) from ``camera.json``, else from the image (scene_id, im_id)."""
+        cam = self.root / "camera.json"
+        if cam.is_file():
+            c = read_json(cam, "camera file")
+            if isinstance(c, dict) and "width" in c and "height" in c:
+                return int(c["width"]), int(c["height"])
+        import cv2
+
+        img = cv2.imread(str(self.image_path(scene_id, im_id)), cv2.IMREAD_UNCHANGED)
+        return int(img.shape[1]), int(img.shape[0])
+
+    def targets(self, path=None):
+        """The targets file (default ``test_targets_bop19.json`` in the dataset or split folder)."""
+        if path is None:
+            for p in (self.root / "test_targets_bop19.json", self.path / "test_targets_bop19.json"):
+                if p.is_file():
+                    path = p
+                    break
+            else:
+                raise InputError(f"{self.root / 'test_targets_bop19.json'}: missing file (targets; "
+                                 f"give --targets)")
+        return read_targets(path)
+
+
+def _scene_dirs(path):
+    return [p for p in Path(path).iterdir() if p.is_dir() and len(p.name) == 6 and p.name.isdigit()]
