@@ -251,6 +251,32 @@ def describe_db(d):
     return "\n".join(lines)
 
 
+@app.command()
+def evaluate(
+    results: Path = typer.Argument(..., help="BOP19 results CSV (scene_id,im_id,obj_id,score,R,t,time)."),
+    dataset: Path = typer.Option(..., "--dataset", help="BOP dataset folder (or a recording)."),
+    split: str = typer.Option("test", help="Split folder of the dataset."),
+    targets: Optional[Path] = typer.Option(None, help="Targets JSON (default: DATASET/test_targets_bop19.json)."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Scores folder (default: RESULTS without .csv)."),
+    vsd: bool = typer.Option(True, help="Compute VSD where the split has depth images (slowest error)."),
+):
+    """Score RESULTS by the BOP19 protocol (VSD, MSSD, MSPD average recalls; ADD(-S), 5cm 5deg)."""
+    from .dataset.bop import BopSplit, read_results, read_targets
+    from .dataset.evaluate import EvalConfig, evaluate as run_evaluate, format_table, write_evaluation
+
+    try:
+        sp = BopSplit(dataset, split)
+        ests = read_results(results)
+        tg = read_targets(targets) if targets else None
+        ev = run_evaluate(sp, ests, tg, EvalConfig(vsd=vsd), source=str(results), progress=True)
+        out = output or results.with_suffix("")
+        path = write_evaluation(ev, out)
+    except InputError as e:
+        _fail(str(e))
+    typer.echo(format_table(ev.scores))
+    typer.echo(f"wrote {path} ({len(ests)} estimates, {ev.seconds:.1f} s)")
+
+
 def _parse_floats(text, name):
     try:
         vals = [float(x) for x in text.split(",") if x.strip()]

@@ -1,0 +1,96 @@
+"""`tmpl evaluate` on the LM-O frames in ../shared/data/lmo-dev (skipped when absent).
+
+The ground truth itself as results scores 1; planted errors give the recalls they must.
+"""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from conftest import shared_data
+from tmpl.cli import app
+from tmpl.dataset.bop import BopSplit, Estimate, write_results
+
+
+@pytest.fixture(scope="module")
+def lmo():
+    return BopSplit(shared_data("lmo-dev"), "test")
+
+
+def invoke(*args):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def _truth(split, shift=None, extra=None):
+    """One estimate per target instance: the truth, optionally shifted (m) or with an extra estimate."""
+    out = []
+    targets = {(t.scene_id, t.im_id, t.obj_id) for t in split.targets()}
+    info = split.models_info()
+    for s in split.scene_ids():
+        for im, gts in sorted(split.scene_gt(s).items()):
+            for g in gts:
+                if (s, im, g.obj_id) not in targets:
+                    continue
+                t = g.t_cam_obj + (shift(info[g.obj_id].diameter) if shift else 0)
+                out.append(Estimate(s, im, g.obj_id, 0.5, g.R_cam_obj, t, 0.25))
+                if extra:
+                    out.append(extra(s, im, g))
+    return out
+
+
+def _evaluate(split, ests, tmp_path, name="m_lmo-test.csv"):
+    csv = write_results(ests, tmp_path / name)
+    res = invoke("evaluate", csv, "--dataset", split.root, "-o", tmp_path / "scores")
+    assert res.exit_code == 0, res.output
+    return json.loads((tmp_path / "scores" / "scores_bop19.json").read_text()), res.output
+
+
+def test_truth_as_results_scores_one(lmo, tmp_path):
+    s, out = _evaluate(lmo, _truth(lmo), tmp_path)
+    assert s["bop19_average_recall_mssd"] == 1.0 and s["bop19_average_recall_mspd"] == 1.0
+    assert s["bop19_average_recall"] == 1.0 and s["add_s_0.1d"] == 1.0 and s["5cm5deg"] == 1.0
+    assert s["bop19_average_recall_vsd"] is None and "no depth" in s["notes"][0]  # lmo-dev has no depth
+    assert s["bop19_average_time_per_image"] == 0.25
+    assert sorted(s["per_object"], key=int) == ["1", "5", "6", "8", "9", "10", "11", "12"]
+    assert s["per_object"]["10"]["adds"] and not s["per_object"]["1"]["adds"]  # eggbox, glue: symmetric
+    errs = json.loads((tmp_path / "scores" / "errors" / "error=mssd_ntop=-1" / "errors_000002.json").read_text())
+    assert len(errs) == len(lmo.targets()) and {"im_id", "obj_id", "est_id", "score", "errors", "scene_id",
+                                                "gt_visib_fracts"} <= set(errs[0])
+    assert (tmp_path / "scores" / "recall.png").stat().st_size > 1000
+    assert "AR_MSSD" in out and "all" in out
+
+
+def test_shifted_truth_has_the_planted_recalls(lmo, tmp_path):
+    # Every estimate 0.22 diameters off along x: MSSD = 0.22 d exactly (symmetries cannot do better
+    # for a pure shift, each being an involution), so MSSD recall is 0 below 0.25 d and 1 from it:
+    # 6 of 10 thresholds.  ADD = 0.22 d > 0.1 d for the asymmetric parts (ADD-S, to the nearest
+    # point, may be less for the symmetric); 5 cm 5 deg holds where 0.22 d < 50 mm.
+    s, _ = _evaluate(lmo, _truth(lmo, shift=lambda d: np.array([0.22 * d, 0, 0])), tmp_path)
+    assert s["bop19_average_recall_mssd"] == pytest.approx(0.6, abs=1e-12)
+    info = lmo.models_info()
+    for o, row in s["per_object"].items():
+        assert row["adds"] or row["add_s_0.1d"] == 0.0
+        assert row["5cm5deg"] == (1.0 if 0.22 * info[int(o)].diameter < 0.05 else 0.0), o
+    assert 0.0 < s["bop19_average_recall_mspd"] < 1.0
+
+
+def test_only_the_top_inst_count_estimates_count(lmo, tmp_path):
+    far = lambda s, im, g, score: Estimate(s, im, g.obj_id, score, g.R_cam_obj, g.t_cam_obj + [0.5, 0, 0], 0.25)
+    # A wrong estimate ranked below the truth changes nothing; ranked above it (every LM-O target has
+    # inst_count 1), it takes the only slot and the truth is not looked at.
+    low, _ = _evaluate(lmo, _truth(lmo, extra=lambda s, im, g: far(s, im, g, 0.1)), tmp_path / "a")
+    high, _ = _evaluate(lmo, _truth(lmo, extra=lambda s, im, g: far(s, im, g, 0.9)), tmp_path / "b")
+    assert low["bop19_average_recall"] == 1.0 and high["bop19_average_recall"] == 0.0
+
+
+def test_unknown_image_names_the_csv_line(lmo, tmp_path):
+    ests = _truth(lmo)[:3] + [Estimate(2, 99999, 1, 0.5, np.eye(3), np.array([0, 0, 1.0]), 0.25)]
+    csv = write_results(ests, tmp_path / "bad_lmo-test.csv")
+    res = invoke("evaluate", csv, "--dataset", lmo.root, "-o", tmp_path / "s")
+    assert res.exit_code == 2 and "bad_lmo-test.csv:5: image 99999 is not in scene 2" in res.output
+    assert not (tmp_path / "s").exists()
+    ests[-1] = Estimate(2, 3, 77, 0.5, np.eye(3), np.array([0, 0, 1.0]), 0.25)
+    res = invoke("evaluate", write_results(ests, csv), "--dataset", lmo.root, "-o", tmp_path / "s")
+    assert res.exit_code == 2 and ":5: object 77 is not in the dataset" in res.output
