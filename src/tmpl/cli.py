@@ -14,6 +14,7 @@ from typing import List, Optional
 
 import typer
 
+from .detect_io import read_image  # noqa: F401  (re-exported: scripts call tmpl.cli.read_image)
 from .errors import InputError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -82,7 +83,7 @@ def train(
 
 @app.command()
 def detect(
-    image: Path = typer.Argument(..., help="PNG or JPEG image, colour or grey, any size."),
+    image: Optional[Path] = typer.Argument(None, help="PNG or JPEG image, colour or grey, any size (or --dataset)."),
     db: List[Path] = typer.Option(..., "--db", help="Template database (repeat for several parts)."),
     camera: Optional[Path] = typer.Option(None, help="Test camera (BOP camera.json); default the training camera."),
     threshold: float = typer.Option(70.0, help="Minimum score, 0-100."),
@@ -91,9 +92,23 @@ def detect(
                              "detection JSON format 2) or by 'score' (plain LINE-2D; format 1)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the detection JSON here instead of stdout."),
     overlay: Optional[Path] = typer.Option(None, help="Draw the detections into this PNG."),
+    dataset: Optional[Path] = typer.Option(None, "--dataset", help="Detect every target image of this BOP "
+                                           "dataset instead of IMAGE: a BOP19 results CSV (see -o)."),
+    split: str = typer.Option("test", help="With --dataset: the split folder."),
+    targets: Optional[Path] = typer.Option(None, help="With --dataset: targets JSON (default DATASET/test_targets_bop19.json)."),
+    obj_map: Optional[List[str]] = typer.Option(None, "--obj-map", help="With --dataset: NAME=ID, the BOP obj_id "
+                                                "of database NAME (default: databases named obj_NNNNNN)."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="With --dataset: results CSV, or a folder "
+                                          "for METHOD_DATASET-SPLIT.csv (BOP's name); also writes the BOP22 "
+                                          "2D-detection JSON beside it."),
 ):
     """Find trained parts in IMAGE: box, score and coarse 6D pose per find (detection JSON)."""
     import json
+
+    if dataset is not None:
+        return _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank)
+    if image is None:
+        _fail("detect: give an IMAGE or --dataset")
 
     from .camera import load_camera
     from .detect import DetectParams, Detector, detect as run_detect
@@ -124,24 +139,27 @@ def detect(
         typer.echo(f"{len(dets)} detection(s) in {ms:.1f} ms" + (f" -> {json_out}" if json_out else ""), err=True)
 
 
-def read_image(path):
-    """Read a PNG/JPEG as RGB (or grey) uint8; InputError when it cannot be read."""
-    import cv2
+def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank):
+    """`tmpl detect --dataset`: every target image of a BOP split into one results CSV."""
+    from .dataset.bop import BopSplit, read_targets, write_results
+    from .dataset.run import detect_dataset, object_ids, parse_obj_map, results_path, write_bbox_json
+    from .detect import DetectParams, Detector
 
-    from .detect import as_rgb
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: image not found")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None or img.size == 0:
-        raise InputError(f"{path}: not a readable image (expected PNG or JPEG)")
-    if img.ndim == 3 and img.shape[2] >= 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
     try:
-        return as_rgb(img)
+        if output is None:
+            raise InputError("detect --dataset: give -o RESULTS.csv (or a folder)")
+        sp = BopSplit(dataset, split)
+        tg = read_targets(targets) if targets else sp.targets()
+        detector = Detector(db, DetectParams(threshold=threshold, top_k=top, rank=rank))
+        ids = object_ids([p.db.name for p in detector.parts], parse_obj_map(obj_map))
+        ests, boxes = detect_dataset(sp, detector.warm_up().detect, ids, tg, ranking=rank, progress=True)
+        path = write_results(ests, results_path(output, dataset, split))
+        write_bbox_json(boxes, path.with_suffix(".json"))
     except InputError as e:
-        raise InputError(f"{path}: {e}") from None
+        _fail(str(e))
+    n_im = len({(e.scene_id, e.im_id) for e in ests})
+    typer.echo(f"wrote {path}: {len(ests)} estimates in {n_im} of {len({(t.scene_id, t.im_id) for t in tg})} "
+               f"images (and {path.with_suffix('.json').name})")
 
 
 def write_overlay(path, img, dets, camera, detector):
@@ -275,6 +293,36 @@ def evaluate(
         _fail(str(e))
     typer.echo(format_table(ev.scores))
     typer.echo(f"wrote {path} ({len(ests)} estimates, {ev.seconds:.1f} s)")
+
+
+@app.command("export")
+def export_cmd(
+    source: Path = typer.Argument(..., help="A template database (.h5), or a recording folder (recording.json)."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Dataset folder to write (database export)."),
+    split: str = typer.Option("train_tmpl", help="Split folder name for the database's views."),
+    obj_id: Optional[int] = typer.Option(None, "--obj-id", help="BOP obj_id of the part (default: from a "
+                                         "database named obj_NNNNNN, else 1)."),
+    model: Optional[Path] = typer.Option(None, help="The CAD model (default: its recorded name beside the database)."),
+    db: Optional[List[Path]] = typer.Option(None, "--db", help="Recording export: the objects' databases (repeat)."),
+):
+    """Export a database's training views as a BOP split (or add models and targets to a recording)."""
+    from .dataset.export import export_database, export_recording
+
+    try:
+        if (source / "recording.json").is_file():
+            tg = export_recording(source, db or [], model)
+            typer.echo(f"wrote {source / 'models'} and {source / 'test_targets_bop19.json'} ({len(tg)} targets)")
+            return
+        if output is None:
+            raise InputError("export: give -o DATASET")
+        if obj_id is not None and obj_id < 1:
+            raise InputError(f"--obj-id: expected a positive integer, got {obj_id}")
+        res = export_database(source, output, split, obj_id, model, progress=True)
+    except InputError as e:
+        _fail(str(e))
+    i = res.info
+    typer.echo(f"wrote {res.path}: {res.n_images} views of object {res.obj_id} (diameter {i.diameter * 1000:.1f} mm, "
+               f"{len(i.symmetries_discrete)} discrete and {len(i.symmetries_continuous)} continuous symmetries)")
 
 
 def _parse_floats(text, name):

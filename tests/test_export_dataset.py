@@ -1,0 +1,177 @@
+"""`tmpl export` of the fixture database, `tmpl detect --dataset` and `tmpl evaluate` (VSD) on it,
+and the symmetry finder on a box, a cylinder and the asymmetric fixture part."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import trimesh
+from typer.testing import CliRunner
+
+from conftest import make_fixture_part
+from tmpl.cli import app
+from tmpl.dataset.bop import BopSplit, Estimate, Target, read_depth_mm, write_results, write_targets
+from tmpl.dataset.symmetry import SymmetryParams, find_symmetries
+from tmpl.frames import rotation_angle
+
+FAST = SymmetryParams(n_query=400, n_surface=12000)
+
+
+def invoke(*args):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def exported(trained, part_stl, tmp_path_factory):
+    out = tmp_path_factory.mktemp("bop") / "block_ds"
+    res = invoke("export", trained.path, "-o", out, "--obj-id", 3, "--model", part_stl)
+    assert res.exit_code == 0, res.output
+    split = BopSplit(out, "train_tmpl")
+    write_targets([Target(1, i, 3, 1) for i in (0, 7, 20, 41, 60)], out / "targets5.json")
+    return trained.db, split, out
+
+
+def test_export_rerenders_the_databases_views(exported, part_stl):
+    import cv2
+
+    from tmpl.cad import load_part
+    from tmpl.frames import make_T
+    from tmpl.render import Renderer
+
+    db, split, _ = exported
+    assert split.scene_ids() == [1] and len(split.scene_camera(1)) == len(db)
+    gts, infos = split.scene_gt(1), split.scene_gt_info(1)
+    for i in range(len(db)):  # the poses round-trip through mm
+        g = gts[i][0]
+        assert g.obj_id == 3 and np.allclose(g.R_cam_obj, db.R_cam_obj[i], atol=1e-12)
+        assert np.allclose(g.t_cam_obj, db.t_cam_obj[i], atol=1e-12)
+        assert infos[i][0].visib_fract == 1.0 and infos[i][0].px_count_visib == infos[i][0].px_count_all
+    assert np.allclose(split.scene_camera(1)[0].K, db.camera.K)
+    r = Renderer(load_part(part_stl).mesh).render(
+        make_T(db.R_cam_obj[7], db.t_cam_obj[7]), db.camera)
+    rgb = cv2.imread(str(split.image_path(1, 7)))[..., ::-1]
+    assert np.array_equal(rgb, r.colour)
+    depth = read_depth_mm(split.depth_path(1, 7), split.scene_camera(1)[7].depth_scale)
+    assert np.abs(depth - r.depth * 1000)[r.mask].max() <= 0.05 + 1e-6  # 0.1 mm steps
+    # The box of each view is the one training recorded (same camera, same pose, same renderer).
+    for i in (0, 7, 20):
+        assert list(infos[i][0].bbox_obj) == list(db.bbox[i])
+    mask = cv2.imread(str(split.scene_dir(1) / "mask_visib" / "000007_000000.png"), cv2.IMREAD_UNCHANGED)
+    assert np.array_equal(mask > 0, r.mask)
+
+
+def test_exported_models_info(exported):
+    db, split, out = exported
+    info = json.loads((out / "models" / "models_info.json").read_text())["3"]
+    assert info["diameter"] == pytest.approx(db.diameter * 1000)
+    assert info["size_x"] == pytest.approx(60.0, abs=1e-6) and info["min_z"] == pytest.approx(-12.5, abs=1e-6)
+    assert "symmetries_discrete" not in info and "symmetries_continuous" not in info  # hole, notch
+    ply = trimesh.load(out / "models" / "obj_000003.ply")
+    assert ply.extents.max() == pytest.approx(60.0)  # mm
+
+
+def test_export_refuses_a_model_that_is_not_the_trained_one(trained, tmp_path):
+    other = tmp_path / "other.stl"
+    trimesh.creation.box(extents=[10, 10, 10]).export(other)
+    res = invoke("export", trained.path, "-o", tmp_path / "ds", "--model", other)
+    assert res.exit_code == 2 and "sha256 differs" in res.output and not (tmp_path / "ds").exists()
+
+
+def test_evaluate_truth_with_vsd_and_an_estimate_off_the_part(exported, tmp_path):
+    db, split, out = exported
+    ests = []
+    for i in (0, 7, 20, 41, 60):
+        g = split.scene_gt(1)[i][0]
+        t = g.t_cam_obj if i != 41 else g.t_cam_obj + [0.2, 0, 0]  # image 41: off the part entirely
+        ests.append(Estimate(1, i, 3, 1.0, g.R_cam_obj, t, 0.1))
+    csv = write_results(ests, tmp_path / "truth_block-train.csv")
+    res = invoke("evaluate", csv, "--dataset", out, "--split", "train_tmpl", "--targets", out / "targets5.json",
+                 "-o", tmp_path / "s")
+    assert res.exit_code == 0, res.output
+    s = json.loads((tmp_path / "s" / "scores_bop19.json").read_text())
+    assert s["bop19_average_recall_vsd"] == pytest.approx(0.8)  # 4 of 5 at every tau and threshold
+    assert s["bop19_average_recall_mssd"] == pytest.approx(0.8) and s["bop19_average_recall"] == pytest.approx(0.8)
+    errs = json.loads((tmp_path / "s" / "errors" / "error=vsd_ntop=-1_delta=15.000_tau=0.050" /
+                       "errors_000001.json").read_text())
+    by_im = {e["im_id"]: e["errors"]["0"][0] for e in errs}
+    assert by_im[41] == 1.0 and all(by_im[i] < 0.01 for i in (0, 7, 20, 60))
+
+
+def test_detect_dataset_finds_the_part_in_its_own_views(exported, tmp_path):
+    db, split, out = exported
+    res = invoke("detect", "--dataset", out, "--split", "train_tmpl", "--targets", out / "targets5.json",
+                 "--db", db.path, "--obj-map", "block=3", "--top", 3, "-o", str(tmp_path) + "/")
+    assert res.exit_code == 0, res.output
+    csv = tmp_path / "tmpl_block-train_tmpl.csv"
+    lines = csv.read_text().splitlines()
+    assert lines[0] == "scene_id,im_id,obj_id,score,R,t,time" and len(lines) > 5
+    times = {}
+    for row in lines[1:]:
+        f = row.split(",")
+        times.setdefault(f[1], set()).add(f[6])
+    assert all(len(v) == 1 for v in times.values())  # one time per image
+    boxes = json.loads(csv.with_suffix(".json").read_text())
+    assert {"scene_id", "image_id", "category_id", "score", "bbox", "time"} <= set(boxes[0])
+    res = invoke("evaluate", csv, "--dataset", out, "--split", "train_tmpl", "--targets", out / "targets5.json",
+                 "-o", tmp_path / "s", "--no-vsd")
+    assert res.exit_code == 0, res.output
+    s = json.loads((tmp_path / "s" / "scores_bop19.json").read_text())
+    assert s["bop19_average_recall_mssd"] >= 0.8  # its own training views: found where trained
+
+
+def test_detect_dataset_needs_object_ids(exported, tmp_path):
+    db, split, out = exported
+    res = invoke("detect", "--dataset", out, "--split", "train_tmpl", "--targets", out / "targets5.json",
+                 "--db", db.path, "-o", tmp_path / "r.csv")
+    assert res.exit_code == 2 and "has no BOP object id" in res.output and "--obj-map block=ID" in res.output
+
+
+def test_export_recording_adds_models_and_targets(trained, part_stl, tmp_path):
+    from tmpl.dataset.bop import GtInfo, GtPose, SceneCamera, write_scene_camera, write_scene_gt, write_scene_gt_info
+    from tmpl.formats import write_json_atomic
+
+    rec = tmp_path / "rec"
+    write_json_atomic({"format": 1, "cameras": {"hand": 1}, "objects": {"block": 4}, "stamps": [0.0, 0.1]},
+                      rec / "recording.json")
+    scene = rec / "000001"
+    K = trained.db.camera.K
+    write_scene_camera({0: SceneCamera(K), 1: SceneCamera(K)}, scene / "scene_camera.json")
+    g = GtPose(4, trained.db.R_cam_obj[0], trained.db.t_cam_obj[0])
+    write_scene_gt({0: [g], 1: [g]}, scene / "scene_gt.json")
+    write_scene_gt_info({0: [GtInfo((0, 0, 9, 9), (0, 0, 9, 9), 81, 81, 81, 1.0)],
+                         1: [GtInfo((0, 0, 9, 9), (0, 0, 1, 1), 81, 81, 5, 5 / 81)]}, scene / "scene_gt_info.json")
+    res = invoke("export", rec, "--db", trained.path, "--model", part_stl)
+    assert res.exit_code == 0, res.output
+    targets = json.loads((rec / "test_targets_bop19.json").read_text())
+    assert targets == [{"im_id": 0, "inst_count": 1, "obj_id": 4, "scene_id": 1}]  # image 1: 6% visible
+    assert (rec / "models" / "obj_000004.ply").is_file() and "4" in json.loads((rec / "models" / "models_info.json").read_text())
+    assert BopSplit(rec).scene_ids() == [1]  # a recording reads as a split
+
+
+def _angles(T):
+    return sorted(round(math.degrees(rotation_angle(t[:3, :3], np.eye(3)))) for t in T)
+
+
+def test_symmetries_of_a_box():
+    box = trimesh.creation.box(extents=[0.06, 0.04, 0.025])
+    disc, cont = find_symmetries(box, float(np.linalg.norm(box.extents)), FAST)
+    assert _angles(disc) == [180, 180, 180] and not cont
+    axes = sorted(tuple(np.round(np.abs(trimesh.transformations.rotation_from_matrix(T)[1]), 6)) for T in disc)
+    assert axes == [(0, 0, 1), (0, 1, 0), (1, 0, 0)]
+
+
+def test_symmetries_of_a_cylinder():
+    cyl = trimesh.creation.cylinder(radius=0.02, height=0.05, sections=48)
+    cyl.apply_translation([0.01, 0, 0])  # the axis does not pass through the origin
+    disc, cont = find_symmetries(cyl, float(np.linalg.norm([0.04, 0.05])), FAST)
+    assert len(cont) == 1 and abs(cont[0][0][2]) == pytest.approx(1.0)
+    assert np.allclose(cont[0][1][:2], [0.01, 0.0], atol=1e-6)  # offset: a point on the axis
+    assert _angles(disc) == [180]  # the flip end over end (turns about the axis are the continuous one)
+
+
+def test_asymmetric_part_has_no_symmetry():
+    part = make_fixture_part()
+    part.apply_scale(1e-3)
+    disc, cont = find_symmetries(part, float(np.linalg.norm(part.extents)), FAST)
+    assert len(disc) == 0 and not cont
