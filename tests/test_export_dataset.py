@@ -175,3 +175,22 @@ def test_asymmetric_part_has_no_symmetry():
     part.apply_scale(1e-3)
     disc, cont = find_symmetries(part, float(np.linalg.norm(part.extents)), FAST)
     assert len(disc) == 0 and not cont
+
+
+def test_vsd_in_windows_equals_vsd_on_full_renders(exported):
+    from tmpl.dataset import metrics as M
+    from tmpl.dataset.evaluate import EvalConfig, _Models, _vsd_windowed
+    from tmpl.frames import exp_so3
+
+    db, split, out = exported
+    models = _Models(split, EvalConfig())
+    taus = [0.05, 0.2, 0.5]
+    for i, (dv, dt) in zip((7, 20), (([0.2, 0, 0], [0.005, 0, 0]), ([0, 0.1, 0.1], [0, -0.01, 0.02]))):
+        g = split.scene_gt(1)[i][0]
+        K = split.scene_camera(1)[i].K
+        depth = read_depth_mm(split.depth_path(1, i), split.scene_camera(1)[i].depth_scale)
+        e = Estimate(1, i, 3, 1.0, exp_so3(dv) @ g.R_cam_obj, g.t_cam_obj + dt)
+        full = M.vsd(depth, models.depth_mm(3, e.R_cam_obj, e.t_cam_obj, K, (640, 480)),
+                     models.depth_mm(3, g.R_cam_obj, g.t_cam_obj, K, (640, 480)), K, 15.0, taus, db.diameter * 1000)
+        win = _vsd_windowed(models, 3, e, g, {}, 0, depth, K, (640, 480), 15.0, taus, db.diameter * 1000)
+        assert 0.05 < full[0] < 1 and np.allclose(win, full, atol=0.01)  # edge pixels may rasterise apart

@@ -10,6 +10,11 @@ The BOP19 protocol as bop_toolkit's ``eval_bop19_pose.py`` runs it:
    truths, recall over them; AR per error = mean recall over its thresholds (VSD: 10 tau x 10
    thresholds); ``bop19_average_recall`` = mean of the ARs.
 
+VSD renders the model at both poses (pyrender, not bop_toolkit's renderer: edge pixels may rasterise
+differently) in the window that holds the two images of the model (the box of its projected
+vertices), not the whole frame: the same pixels, 2.5x faster; an edge pixel or so may rasterise
+differently from a full-frame render (VSD within 0.003 on LM-O with rendered depth, AR_VSD equal).
+Given the same renders, the VSD formula equals bop_toolkit's ``pose_error.vsd`` exactly.
 VSD needs the test depth; a split without depth images gets no VSD, a note says so, and
 ``bop19_average_recall`` is then the mean of MSSD and MSPD (bop_toolkit would refuse such a split).
 Also computed: ADD(-S) < 0.1 d (ADD-S for models with a symmetry in models_info) and 5 cm 5 deg,
@@ -128,8 +133,9 @@ class _Models:
             self._syms[obj_id] = M.symmetry_transforms(self.info[obj_id], self.cfg.max_sym_disc_step)
         return self._syms[obj_id]
 
-    def depth_mm(self, obj_id, R, t, K, size):
-        """The model's z-depth (mm, float64; 0 off the model) at ``T_cam_obj = (R, t)`` in a (w, h) image."""
+    def depth_mm(self, obj_id, R, t, K, size, window=None):
+        """The model's z-depth (mm, float64; 0 off the model) at ``T_cam_obj = (R, t)`` in a (w, h)
+        image, or only in its `window` ``(x0, y0, x1, y1)`` (the same pixels, rendered in a crop)."""
         from ..camera import Camera
         from ..frames import make_T
 
@@ -138,7 +144,53 @@ class _Models:
 
             self._renderers[obj_id] = Renderer(self._mesh(obj_id), uniform_colour=True)
         cam = Camera.from_K(K, size[0], size[1])
+        if window is not None:
+            cam = cam.shifted(window[0], window[1], window[2] - window[0], window[3] - window[1])
         return self._renderers[obj_id].render(make_T(R, t), cam).depth.astype(np.float64) / MM
+
+    def window(self, obj_id, R, t, K, size, margin=2):
+        """Pixels ``(x0, y0, x1, y1)`` (x1, y1 exclusive) holding the model's image at (R, t): the box of
+        its projected vertices (the rendered triangles lie in their hull) plus `margin`, clipped; the
+        whole image when a vertex is behind the camera; None when it is wholly outside."""
+        p = _pts_cam(self.pts(obj_id), R, t)
+        if p[:, 2].min() <= 1e-6:
+            return (0, 0, size[0], size[1])
+        uv = p[:, :2] / p[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        x0, y0 = np.floor(uv.min(axis=0)).astype(int) - margin
+        x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + margin + 1
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, size[0]), min(y1, size[1])
+        return (int(x0), int(y0), int(x1), int(y1)) if x1 > x0 and y1 > y0 else None
+
+
+def _pts_cam(pts, R, t):
+    return pts @ np.asarray(R).T + np.asarray(t).reshape(1, 3)
+
+
+def _vsd_windowed(models, obj_id, e, g, gt_cache, gt_id, depth, K, size, delta, taus, d_mm):
+    """VSD of one estimate against one truth, computed on the union of the two models' windows
+    (pixels outside both renders add nothing to VSD); the truth's render is cached per gt_id."""
+    if gt_id not in gt_cache:
+        w = models.window(obj_id, g.R_cam_obj, g.t_cam_obj, K, size)
+        gt_cache[gt_id] = (w, None if w is None else models.depth_mm(obj_id, g.R_cam_obj, g.t_cam_obj, K, size, w))
+    wg, dg = gt_cache[gt_id]
+    we = models.window(obj_id, e.R_cam_obj, e.t_cam_obj, K, size)
+    de = None if we is None else models.depth_mm(obj_id, e.R_cam_obj, e.t_cam_obj, K, size, we)
+    ws = [w for w in (wg, we) if w is not None]
+    if not ws:
+        return [1.0] * len(taus)
+    u = (min(w[0] for w in ws), min(w[1] for w in ws), max(w[2] for w in ws), max(w[3] for w in ws))
+    shape = (u[3] - u[1], u[2] - u[0])
+
+    def paste(w, d):
+        out = np.zeros(shape)
+        if w is not None:
+            out[w[1] - u[1]:w[3] - u[1], w[0] - u[0]:w[2] - u[0]] = d
+        return out
+
+    Ku = np.array(K, float)
+    Ku[0, 2] -= u[0]
+    Ku[1, 2] -= u[1]
+    return M.vsd(depth[u[1]:u[3], u[0]:u[2]], paste(we, de), paste(wg, dg), Ku, delta, taus, d_mm)
 
 
 def _organise(estimates, split, targets, models_info, source):
@@ -228,11 +280,8 @@ def image_errors(split, models, scene_id, im_id, im_targets, ests, cfg, kinds):
                     if not M.overlapping_sphere_projections(0.5 * d_mm, e.t_cam_obj / MM, g.t_cam_obj / MM):
                         errs["vsd"][gt_id] = [1.0] * len(cfg.vsd_taus)
                         continue
-                    if gt_id not in gt_depth:
-                        gt_depth[gt_id] = models.depth_mm(obj_id, g.R_cam_obj, g.t_cam_obj, K, size)
-                    d_est = models.depth_mm(obj_id, e.R_cam_obj, e.t_cam_obj, K, size)
-                    errs["vsd"][gt_id] = M.vsd(depth, d_est, gt_depth[gt_id], K, cfg.delta_mm(split.name),
-                                               cfg.vsd_taus, d_mm)
+                    errs["vsd"][gt_id] = _vsd_windowed(models, obj_id, e, g, gt_depth, gt_id, depth, K, size,
+                                                       cfg.delta_mm(split.name), cfg.vsd_taus, d_mm)
             for k in kinds:
                 out[k].append({"im_id": im_id, "obj_id": obj_id, "est_id": est_id, "score": e.score,
                                "errors": errs[k], "scene_id": scene_id, "gt_visib_fracts": fracts})
