@@ -231,3 +231,19 @@ def test_bad_scene_gt_is_one_line(tmp_path):
     p.write_text('{"0": [{"obj_id": 1, "cam_R_m2c": [1, 0, 0], "cam_t_m2c": [0, 0, 1]}]}')
     with pytest.raises(InputError, match="image 0 instance 0.*9"):
         read_scene_gt(p)
+
+
+def test_a_missing_dataset_file_is_named(tmp_path):
+    from tmpl.dataset.bop import BopSplit
+
+    write_scene_camera({0: SceneCamera(K)}, tmp_path / "test" / "000001" / "scene_camera.json")
+    split = BopSplit(tmp_path, "test")
+    assert split.scene_ids() == [1] and 0 in split.scene_camera(1)
+    with pytest.raises(InputError, match=r"000001/scene_gt.json: missing file"):
+        split.scene_gt(1)
+    with pytest.raises(InputError, match=r"models_info.json: missing file"):
+        split.models_info()
+    with pytest.raises(InputError, match=r"test_targets_bop19.json: missing file"):
+        split.targets()
+    with pytest.raises(InputError, match=r"no split 'val'"):
+        BopSplit(tmp_path, "val")
