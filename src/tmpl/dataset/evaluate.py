@@ -247,7 +247,11 @@ def image_errors(split, models, scene_id, im_id, im_targets, ests, cfg, kinds):
     if "vsd" in kinds:
         from .bop import read_depth_mm
 
-        depth = read_depth_mm(split.depth_path(scene_id, im_id), cam.depth_scale)
+        path = split.depth_path(scene_id, im_id)
+        if path is None:
+            raise InputError(f"{split.scene_dir(scene_id) / 'depth' / f'{im_id:06d}.png'}: missing file (depth of "
+                             f"image {im_id}, for VSD; --no-vsd skips it)")
+        depth = read_depth_mm(path, cam.depth_scale)
         size = (depth.shape[1], depth.shape[0])
     gt_depth = {}
     out = {k: [] for k in kinds}
