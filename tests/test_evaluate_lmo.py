@@ -52,7 +52,7 @@ def test_truth_as_results_scores_one(lmo, tmp_path):
     assert s["bop19_average_recall_mssd"] == 1.0 and s["bop19_average_recall_mspd"] == 1.0
     assert s["bop19_average_recall"] == 1.0 and s["add_s_0.1d"] == 1.0 and s["5cm5deg"] == 1.0
     assert s["bop19_average_recall_vsd"] is None and "no depth" in s["notes"][0]  # lmo-dev has no depth
-    assert s["bop19_average_time_per_image"] == 0.25
+    assert s["bop19_average_time_per_image"] == 0.25 and s["format"] == 1
     assert sorted(s["per_object"], key=int) == ["1", "5", "6", "8", "9", "10", "11", "12"]
     assert s["per_object"]["10"]["adds"] and not s["per_object"]["1"]["adds"]  # eggbox, glue: symmetric
     errs = json.loads((tmp_path / "scores" / "errors" / "error=mssd_ntop=-1" / "errors_000002.json").read_text())

@@ -39,6 +39,8 @@ __all__ = ["EvalConfig", "Evaluation", "evaluate", "image_errors", "error_signat
            "plot_recalls", "format_table"]
 
 _GRID = M.bop_thresholds(0.05, 0.51, 0.05)
+SCORES_FORMAT = 1
+"""Version of what scores_bop19.json adds to bop_toolkit's keys (per_object, recalls, add_s_0.1d, 5cm5deg, notes)."""
 
 
 @dataclass(frozen=True)
@@ -366,6 +368,7 @@ def evaluate(split, estimates, targets=None, cfg=EvalConfig(), source="results",
     available = bool(estimates) and all(e.time >= 0 for e in estimates)
     scores["bop19_average_time_per_image"] = float(np.mean(list(times.values()))) if available else -1.0
     scores["notes"] = notes
+    scores["format"] = SCORES_FORMAT
     return Evaluation(scores=scores, errors=errors, curves=curves, seconds=time.perf_counter() - t0, notes=notes)
 
 
