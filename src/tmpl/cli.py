@@ -141,7 +141,7 @@ def train(
 
 @app.command()
 def detect(
-    image: Path = typer.Argument(..., help="PNG or JPEG image, colour or grey, any size."),
+    image: Optional[Path] = typer.Argument(None, help="PNG or JPEG image, colour or grey, any size (or --dataset)."),
     db: List[Path] = typer.Option(..., "--db", help="Template database (repeat for several parts)."),
     camera: Optional[Path] = typer.Option(None, help="Test camera (BOP camera.json); default the training camera."),
     threshold: float = typer.Option(70.0, help="Minimum score, 0-100."),
@@ -150,9 +150,23 @@ def detect(
                              "detection JSON format 2) or by 'score' (plain LINE-2D; format 1)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the detection JSON here instead of stdout."),
     overlay: Optional[Path] = typer.Option(None, help="Draw the detections into this PNG."),
+    dataset: Optional[Path] = typer.Option(None, "--dataset", help="Detect every target image of this BOP "
+                                           "dataset instead of IMAGE: a BOP19 results CSV (see -o)."),
+    split: str = typer.Option("test", help="With --dataset: the split folder."),
+    targets: Optional[Path] = typer.Option(None, help="With --dataset: targets JSON (default DATASET/test_targets_bop19.json)."),
+    obj_map: Optional[List[str]] = typer.Option(None, "--obj-map", help="With --dataset: NAME=ID, the BOP obj_id "
+                                                "of database NAME (default: databases named obj_NNNNNN)."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="With --dataset: results CSV, or a folder "
+                                          "for METHOD_DATASET-SPLIT.csv (BOP's name); also writes the BOP22 "
+                                          "2D-detection JSON beside it."),
 ):
     """Find trained parts in IMAGE: box, score and coarse 6D pose per find (detection JSON)."""
     import json
+
+    if dataset is not None:
+        return _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank)
+    if image is None:
+        _fail("detect: give an IMAGE or --dataset")
 
     from .camera import load_camera
     from .checks import integer, number
@@ -195,6 +209,34 @@ def _check_training_cameras(image, shape, detector):
         if (c.width, c.height) != (w, h):
             raise InputError(f"{image}: image is {w}x{h} pixels but {p.db.path} was trained with a "
                              f"{c.width}x{c.height} camera; give the test camera with --camera")
+
+
+def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank):
+    """`tmpl detect --dataset`: every target image of a BOP split into one results CSV."""
+    from .dataset.bop import BopSplit, read_targets, write_results_file
+    from .dataset.run import detect_dataset, object_ids, parse_obj_map, results_path
+    from .detect import DetectParams, Detector
+    from .formats import write_json
+    from .outputs import OutputPlan
+
+    try:
+        if output is None:
+            raise InputError("detect --dataset: give -o RESULTS.csv (or a folder)")
+        path = results_path(output, dataset, split)
+        plan = OutputPlan({"targets file": targets, "database": list(db)})
+        plan.add("-o", path).add("-o (2D detections)", path.with_suffix(".json")).check()
+        sp = BopSplit(dataset, split)
+        tg = read_targets(targets) if targets else sp.targets()
+        detector = Detector(db, DetectParams(threshold=threshold, top_k=top, rank=rank))
+        ids = object_ids([p.db.name for p in detector.parts], parse_obj_map(obj_map))
+        ests, boxes = detect_dataset(sp, detector.warm_up().detect, ids, tg, ranking=rank, progress=True)
+        plan.write({path: lambda tmp: write_results_file(ests, tmp),
+                    path.with_suffix(".json"): lambda tmp: write_json(boxes, tmp)})
+    except InputError as e:
+        _fail(str(e))
+    n_im = len({(e.scene_id, e.im_id) for e in ests})
+    typer.echo(f"wrote {path}: {len(ests)} estimates in {n_im} of {len({(t.scene_id, t.im_id) for t in tg})} "
+               f"images (and {path.with_suffix('.json').name})")
 
 
 def write_overlay(path, img, dets, camera, detector):
@@ -369,6 +411,62 @@ def describe_db(d):
     for level, c in enumerate(counts):
         lines.append(f"  level {level}    {c.mean():.1f} features per template (min {c.min()}, max {c.max()})")
     return "\n".join(lines)
+
+
+@app.command()
+def evaluate(
+    results: Path = typer.Argument(..., help="BOP19 results CSV (scene_id,im_id,obj_id,score,R,t,time)."),
+    dataset: Path = typer.Option(..., "--dataset", help="BOP dataset folder (or a recording)."),
+    split: str = typer.Option("test", help="Split folder of the dataset."),
+    targets: Optional[Path] = typer.Option(None, help="Targets JSON (default: DATASET/test_targets_bop19.json)."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Scores folder (default: RESULTS without .csv)."),
+    vsd: bool = typer.Option(True, help="Compute VSD where the split has depth images (slowest error)."),
+):
+    """Score RESULTS by the BOP19 protocol (VSD, MSSD, MSPD average recalls; ADD(-S), 5cm 5deg)."""
+    from .dataset.bop import BopSplit, read_results, read_targets
+    from .dataset.evaluate import EvalConfig, evaluate as run_evaluate, format_table, write_evaluation
+
+    try:
+        sp = BopSplit(dataset, split)
+        ests = read_results(results)
+        tg = read_targets(targets) if targets else None
+        ev = run_evaluate(sp, ests, tg, EvalConfig(vsd=vsd), source=str(results), progress=True)
+        out = output or results.with_suffix("")
+        path = write_evaluation(ev, out)
+    except InputError as e:
+        _fail(str(e))
+    typer.echo(format_table(ev.scores))
+    typer.echo(f"wrote {path} ({len(ests)} estimates, {ev.seconds:.1f} s)")
+
+
+@app.command("export")
+def export_cmd(
+    source: Path = typer.Argument(..., help="A template database (.h5), or a recording folder (recording.json)."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Dataset folder to write (database export)."),
+    split: str = typer.Option("train_tmpl", help="Split folder name for the database's views."),
+    obj_id: Optional[int] = typer.Option(None, "--obj-id", help="BOP obj_id of the part (default: from a "
+                                         "database named obj_NNNNNN, else 1)."),
+    model: Optional[Path] = typer.Option(None, help="The CAD model (default: its recorded name beside the database)."),
+    db: Optional[List[Path]] = typer.Option(None, "--db", help="Recording export: the objects' databases (repeat)."),
+):
+    """Export a database's training views as a BOP split (or add models and targets to a recording)."""
+    from .dataset.export import export_database, export_recording
+
+    try:
+        if (source / "recording.json").is_file():
+            tg = export_recording(source, db or [], model)
+            typer.echo(f"wrote {source / 'models'} and {source / 'test_targets_bop19.json'} ({len(tg)} targets)")
+            return
+        if output is None:
+            raise InputError("export: give -o DATASET")
+        if obj_id is not None and obj_id < 1:
+            raise InputError(f"--obj-id: expected a positive integer, got {obj_id}")
+        res = export_database(source, output, split, obj_id, model, progress=True)
+    except InputError as e:
+        _fail(str(e))
+    i = res.info
+    typer.echo(f"wrote {res.path}: {res.n_images} views of object {res.obj_id} (diameter {i.diameter * 1000:.1f} mm, "
+               f"{len(i.symmetries_discrete)} discrete and {len(i.symmetries_continuous)} continuous symmetries)")
 
 
 def _parse_floats(text, name, lo, hi, lo_open=False):

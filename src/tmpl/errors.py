@@ -5,7 +5,7 @@ user gave is wrong.  Its message is one line that says what was wrong and where;
 and exits with status 2.  Internal bugs stay ordinary exceptions with tracebacks.
 """
 
-__all__ = ["InputError", "input_file", "read_json", "parse_json", "one_line"]
+__all__ = ["InputError", "input_file", "read_text", "read_json", "parse_json", "one_line"]
 
 
 class InputError(ValueError):
@@ -37,6 +37,23 @@ def input_file(path, what):
     return path
 
 
+def read_text(path, what):
+    """The text of a file (UTF-8, a byte-order mark allowed).
+
+    Raises
+    ------
+    InputError
+        One line naming the file: missing, not a regular file, unreadable, or not text.
+    """
+    path = input_file(path, what)
+    try:
+        return path.read_text(encoding="utf-8-sig")  # a BOM (Windows editors) is not an error
+    except FileNotFoundError:
+        raise InputError(f"{path}: {what} not found") from None
+    except (OSError, UnicodeDecodeError, MemoryError) as e:
+        raise InputError(f"{path}: cannot read {what} ({one_line(e)})") from None
+
+
 def read_json(path, what):
     """The parsed content of a JSON file.
 
@@ -51,14 +68,7 @@ def read_json(path, what):
     InputError
         One line naming the file: missing, unreadable, or not JSON.
     """
-    path = input_file(path, what)
-    try:
-        text = path.read_text(encoding="utf-8-sig")  # a BOM (Windows editors) is not an error
-    except FileNotFoundError:
-        raise InputError(f"{path}: {what} not found") from None
-    except (OSError, UnicodeDecodeError, MemoryError) as e:
-        raise InputError(f"{path}: not a readable JSON {what} ({one_line(e)})") from None
-    return parse_json(text, f"{path}", f"a readable JSON {what}")
+    return parse_json(read_text(path, what), f"{path}", f"a readable JSON {what}")
 
 
 def parse_json(text, where, what="a readable JSON file"):

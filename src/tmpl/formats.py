@@ -94,7 +94,7 @@ def write_json(obj, path):
 
 # --- measurements and estimates (tmpl fuse) --------------------------------------------------------
 
-from .errors import InputError, input_file, one_line, parse_json  # noqa: E402
+from .errors import InputError, parse_json, read_text  # noqa: E402
 from .estimation.types import Measurement, Step  # noqa: E402
 from .frames import check_rotation  # noqa: E402
 
@@ -168,13 +168,8 @@ def read_measurements(path, cameras=None, require_hand=False):
     InputError
         ``FILE:LINE: what was wrong`` for the first bad line.
     """
-    path = input_file(path, "measurements file")
-    try:
-        lines = path.read_text(encoding="utf-8-sig").splitlines()
-    except FileNotFoundError:
-        raise InputError(f"{path}: measurements file not found") from None
-    except (OSError, UnicodeDecodeError, MemoryError) as e:
-        raise InputError(f"{path}: cannot read measurements ({one_line(e)})") from None
+    path = Path(path)
+    lines = read_text(path, "measurements file").splitlines()
     steps = []
     for n, line in enumerate(lines, 1):
         if not line.strip():
