@@ -37,8 +37,11 @@ def input_file(path, what):
     return path
 
 
-def read_text(path, what):
+def read_text(path, what, unreadable=None):
     """The text of a file (UTF-8, a byte-order mark allowed).
+
+    `unreadable` words the message for a file that exists but cannot be read as text (default
+    ``"cannot read <what>"``).
 
     Raises
     ------
@@ -51,7 +54,7 @@ def read_text(path, what):
     except FileNotFoundError:
         raise InputError(f"{path}: {what} not found") from None
     except (OSError, UnicodeDecodeError, MemoryError) as e:
-        raise InputError(f"{path}: cannot read {what} ({one_line(e)})") from None
+        raise InputError(f"{path}: {unreadable or f'cannot read {what}'} ({one_line(e)})") from None
 
 
 def read_json(path, what):
@@ -68,7 +71,8 @@ def read_json(path, what):
     InputError
         One line naming the file: missing, unreadable, or not JSON.
     """
-    return parse_json(read_text(path, what), f"{path}", f"a readable JSON {what}")
+    text = read_text(path, what, f"not a readable JSON {what}")
+    return parse_json(text, f"{path}", f"a readable JSON {what}")
 
 
 def parse_json(text, where, what="a readable JSON file"):
