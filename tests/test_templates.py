@@ -23,6 +23,9 @@ def test_round_trip_keeps_everything(trained, tmp_path):
     assert back.meta["sampling"]["distances_m"] == [0.30]
     assert back.meta["features"]["num_features"] == 63
     assert back.diameter == pytest.approx(db.diameter)
+    assert back.meta["contour"]["n_points"] == 128
+    for a, b in zip(back.contour_points + back.contour_normals, db.contour_points + db.contour_normals):
+        np.testing.assert_array_equal(a, b)
     # Re-saving the loaded database gives the same content.
     again = load_db(save_db(back, tmp_path / "again.h5"))
     np.testing.assert_array_equal(again.bbox, db.bbox)
@@ -84,3 +87,26 @@ def test_failed_write_keeps_the_previous_database(trained, tmp_path, monkeypatch
         save_db(trained.db, target)
     assert target.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["db.h5"]
+
+
+def test_format_1_database_still_loads_without_contour_models(trained, tmp_path):
+    path = save_db(trained.db, tmp_path / "v1.h5")
+    with h5py.File(path, "a") as f:  # what tmpl wrote before contour models
+        f.attrs["format"] = 1
+        del f.attrs["contour"]
+        del f["contours"]
+    old = load_db(path)
+    assert old.meta["format"] == 1 and old.contour_points is None and len(old) == len(trained.db)
+    with h5py.File(save_db(old, tmp_path / "again.h5")) as f:  # re-saved as what it is
+        assert f.attrs["format"] == 1 and "contours" not in f
+
+
+def test_contour_models_lie_on_the_part_with_unit_normals(trained):
+    db = trained.db
+    assert len(db.contour_points) == len(db)
+    counts = np.array([len(p) for p in db.contour_points])
+    assert counts.min() >= 32 and counts.max() <= 128
+    half = np.abs(db.model_vertices).max(0)  # the block is centred: |p| within its half extents
+    for p, n in zip(db.contour_points, db.contour_normals):
+        assert np.all(np.abs(p) <= half + 0.002)
+        np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)

@@ -23,7 +23,8 @@ import cv2
 import numpy as np
 from numba import njit, prange
 
-__all__ = ["FeatureParams", "quantized_orientations", "extract_features", "spread", "N_BINS"]
+__all__ = ["FeatureParams", "ContourParams", "quantized_orientations", "quantize", "gradients", "extract_features",
+           "extract_contour", "spread", "N_BINS"]
 
 N_BINS = 8
 
@@ -55,6 +56,28 @@ class FeatureParams:
     vote: int = 5
     num_features: int = 63
     pyramid_levels: int = 2
+
+    def to_dict(self):
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class ContourParams:
+    """How the contour model of a training view is sampled (stored in every database).
+
+    Attributes
+    ----------
+    n_points : int
+        Contour points per view at most (farthest-point selection over the view's edge pixels).
+    low, high : float
+        Canny hysteresis thresholds (Sobel 3x3 units) on the render with its silhouette lifted
+        (see :func:`extract_contour`): the silhouette always passes; a crease passes where the flat
+        shading of the faces meeting there differs enough to show in an image.
+    """
+
+    n_points: int = 128
+    low: float = 60.0
+    high: float = 120.0
 
     def to_dict(self):
         return asdict(self)
@@ -141,6 +164,23 @@ def _gradients(image, blur_ksize):
     return gx, gy, mag
 
 
+def gradients(image, blur_ksize):
+    """Strongest-channel Sobel gradient of a blurred image (what orientations are quantised from).
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W[, 3]), uint8
+    blur_ksize : int
+        Gaussian kernel size (odd).
+
+    Returns
+    -------
+    gx, gy, magnitude : ndarray, shape (H, W), float32
+        x right, y down; Sobel 3x3 units.
+    """
+    return _gradients(image, blur_ksize)
+
+
 def quantized_orientations(image, params=FeatureParams()):
     """Quantised gradient orientations of an image.
 
@@ -159,9 +199,14 @@ def quantized_orientations(image, params=FeatureParams()):
         Gradient magnitude of the strongest channel.
     """
     gx, gy, mag = _gradients(image, params.blur_ksize)
+    return quantize(gx, gy, mag, params), mag
+
+
+def quantize(gx, gy, mag, params=FeatureParams()):
+    """The orientation bits of :func:`quantized_orientations` from gradients already computed."""
     bits = np.empty(gx.shape, np.uint8)
     _quantize(gx, gy, mag, np.float32(params.weak_threshold), params.vote, _BOUNDS, bits)
-    return bits, mag
+    return bits
 
 
 @njit(cache=True)
@@ -283,3 +328,67 @@ def spread(bits, T):
     for dy in range(1, T):
         out[: h - dy] |= rows[dy:]
     return out
+
+
+def extract_contour(colour, depth, camera, T_cam_obj, params=ContourParams()):
+    """The contour model of one rendered view: its silhouette and crease points in 3-D.
+
+    Edge pixels are Canny edges of the grey render plus 100 grey levels inside the silhouette, so
+    that the silhouette always shows whatever the shading.  Each kept pixel is lifted to 3-D at the
+    front-most depth of its 3x3 neighbourhood (a silhouette pixel outside the mask takes its
+    neighbour's; a depth edge takes the occluding side), and its 2-D edge normal (the gradient
+    direction) is lifted to the 3-D direction ``(n_x, n_y, 0)`` in the camera frame, which projects
+    onto that normal at the point's depth.
+
+    Parameters
+    ----------
+    colour : ndarray, shape (H, W, 3), uint8
+        The render.
+    depth : ndarray, shape (H, W), float32
+        Camera-frame z (m), 0 off the part.
+    camera : tmpl.camera.Camera
+        The camera the view was rendered with (a window's shifted camera is fine).
+    T_cam_obj : ndarray, shape (4, 4)
+    params : ContourParams
+
+    Returns
+    -------
+    points : ndarray, shape (P, 3), float32
+        Object frame, metres; ``P <= params.n_points``.
+    normals : ndarray, shape (P, 3), float32
+        Unit edge normals, object frame.
+    """
+    mask = depth > 0
+    lifted = colour.astype(np.float32).mean(2) + 100.0 * mask
+    lifted = np.clip(lifted, 0, 255).astype(np.uint8)
+    dx = cv2.Sobel(lifted, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    dy = cv2.Sobel(lifted, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    edges = cv2.Canny(dx, dy, params.low, params.high, L2gradient=True) > 0
+    front = cv2.erode(np.where(mask, depth, np.float32(np.inf)).astype(np.float32), np.ones((3, 3), np.uint8))
+    ys, xs = np.nonzero(edges & np.isfinite(front))
+    if len(xs) == 0:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
+    gx, gy = dx[ys, xs].astype(np.float64), dy[ys, xs].astype(np.float64)
+    mag = np.hypot(gx, gy)
+    idx = _scatter(np.stack([xs, ys], 1), mag, params.n_points)
+    z = front[ys[idx], xs[idx]].astype(np.float64)
+    nx, ny = gx[idx] / mag[idx], gy[idx] / mag[idx]
+    u, v = _subpixel_edge(np.hypot(dx, dy, dtype=np.float32), xs[idx], ys[idx], nx, ny)
+    p_cam = np.stack([(u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z], 1)
+    n_cam = np.stack([nx, ny, np.zeros(len(idx))], 1)
+    R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
+    return ((p_cam - t) @ R).astype(np.float32), (n_cam @ R).astype(np.float32)
+
+
+def _subpixel_edge(mag, xs, ys, nx, ny):
+    """Edge pixels moved along their normal to the peak of a parabola through the magnitude at
+    -1, 0, +1 pixel (sampled bilinearly): the edge between two pixels, not on either."""
+    def at(s):
+        mx = (xs + s * nx).astype(np.float32).reshape(1, -1)
+        my = (ys + s * ny).astype(np.float32).reshape(1, -1)
+        return cv2.remap(mag, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0].astype(np.float64)
+
+    lo, mid, hi = at(-1.0), at(0.0), at(1.0)
+    den = lo - 2.0 * mid + hi
+    off = np.where(den < 0, 0.5 * (lo - hi) / np.where(den < 0, den, -1.0), 0.0).clip(-0.5, 0.5)
+    return xs + off * nx, ys + off * ny

@@ -1,11 +1,12 @@
 """The template database: one HDF5 file per part, self-describing and versioned.
 
-Layout (format 1)::
+Layout (format 2; format 1 is the same without ``/contours`` and the ``contour`` attribute)::
 
     /                       attrs: format, tmpl_version, created, frame_convention, units_stored ("m"),
                                    model_name, model_file, model_sha256, model_units, diameter_m,
                                    camera (JSON: fx, fy, cx, cy, width, height),
-                                   sampling (JSON), features (JSON), n_templates, pyramid_levels
+                                   sampling (JSON), features (JSON), contour (JSON), n_templates,
+                                   pyramid_levels
     /model/vertices         (V, 3) float64, m, object frame: a subsample of the mesh's vertices (metrics)
     /model/surface          (S, 3) float64, m, object frame: points spread over the surface (overlays)
     /model/centre           (3,) float64, m: the point every template view looks at
@@ -18,6 +19,13 @@ Layout (format 1)::
     /features/level_<l>/xyo      (M_l, 3) int16: x, y (pixels of pyramid level l, relative to the
                                  level-l bbox corner ``(bbox_x >> l, bbox_y >> l)``), orientation bin
     /features/level_<l>/offsets  (N + 1,) int64: template i's features are xyo[offsets[i]:offsets[i+1]]
+    /contours/points        (P, 3) float32, m, object frame: every view's contour and crease points
+    /contours/normals       (P, 3) float32, object frame: their unit edge normals (see
+                            :func:`tmpl.features.extract_contour`)
+    /contours/offsets       (N + 1,) int64: template i's points are points[offsets[i]:offsets[i+1]]
+
+Format 1 databases (tmpl before pose refinement) still load, with ``contour_points = None``: the
+detector then skips refinement and says so once.
 
 Writes go to a temporary file beside the target and are renamed into place only when complete.
 """
@@ -38,7 +46,8 @@ from .errors import InputError
 
 __all__ = ["TemplateDB", "FORMAT_VERSION", "save_db", "load_db"]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_FORMATS = (1, 2)
 FRAME_CONVENTION = "T_a_b maps points from frame b into frame a; OpenCV camera (x right, y down, z forward)"
 
 
@@ -64,7 +73,10 @@ class TemplateDB:
         relative to ``bbox[i, :2] >> level``.
     meta : dict
         Provenance and parameters: model_file, model_sha256, model_units, diameter_m, sampling,
-        features, tmpl_version, created.
+        features, contour, tmpl_version, created, format.
+    contour_points, contour_normals : list of ndarray, shape (P_i, 3), float32, or None
+        Each template's contour model (object frame; points in metres, unit normals), None when read
+        from a format-1 database.
     """
 
     name: str
@@ -83,6 +95,8 @@ class TemplateDB:
     model_surface: np.ndarray
     meta: dict = field(default_factory=dict)
     path: Path | None = None
+    contour_points: list | None = None
+    contour_normals: list | None = None
 
     def __len__(self):
         return len(self.t_cam_obj)
@@ -117,7 +131,7 @@ def save_db(db, path):
 def _write(f, db):
     meta = db.meta
     f.attrs.update({
-        "format": FORMAT_VERSION,
+        "format": FORMAT_VERSION if db.contour_points is not None else 1,
         "tmpl_version": __version__,
         "created": meta.get("created") or _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "frame_convention": FRAME_CONVENTION,
@@ -130,6 +144,7 @@ def _write(f, db):
         "camera": json.dumps(db.camera.to_dict()),
         "sampling": json.dumps(meta.get("sampling", {})),
         "features": json.dumps(meta.get("features", {})),
+        **({} if db.contour_points is None else {"contour": json.dumps(meta.get("contour", {}))}),
         "n_templates": len(db),
         "pyramid_levels": db.pyramid_levels,
     })
@@ -152,6 +167,14 @@ def _write(f, db):
         lg.create_dataset("offsets", data=np.concatenate([[0], np.cumsum(counts)]))
         xyo = np.concatenate(feats).astype(np.int16) if len(feats) else np.zeros((0, 3), np.int16)
         lg.create_dataset("xyo", data=xyo.reshape(-1, 3), compression="gzip", compression_opts=4)
+    if db.contour_points is None:
+        return  # a format-1 database read back: written as format 1 (see the "format" attribute)
+    cg = f.create_group("contours")
+    counts = np.array([len(a) for a in db.contour_points], np.int64)
+    cg.create_dataset("offsets", data=np.concatenate([[0], np.cumsum(counts)]))
+    for key, arrays in (("points", db.contour_points), ("normals", db.contour_normals)):
+        flat = np.concatenate(arrays).astype(np.float32) if len(arrays) else np.zeros((0, 3), np.float32)
+        cg.create_dataset(key, data=flat.reshape(-1, 3), compression="gzip", compression_opts=4)
 
 
 def load_db(path):
@@ -175,9 +198,10 @@ def load_db(path):
         version = f.attrs.get("format")
         if version is None or "templates" not in f:
             raise InputError(f"{path}: HDF5 file is not a tmpl template database")
-        if int(version) != FORMAT_VERSION:
+        if int(version) not in READABLE_FORMATS:
             raise InputError(f"{path}: unknown database format version {int(version)} "
-                             f"(this tmpl {__version__} reads version {FORMAT_VERSION})")
+                             f"(this tmpl {__version__} reads versions "
+                             f"{', '.join(map(str, READABLE_FORMATS))})")
         try:
             return _read(f, path)
         except (KeyError, ValueError, TypeError) as e:
@@ -202,6 +226,13 @@ def _read(f, path):
     meta["sampling"] = json.loads(f.attrs["sampling"])
     meta["features"] = json.loads(f.attrs["features"])
     meta["format"] = int(f.attrs["format"])
+    points = normals = None
+    if meta["format"] >= 2:
+        meta["contour"] = json.loads(f.attrs["contour"])
+        cg = f["contours"]
+        off, p, n = cg["offsets"][()], cg["points"][()], cg["normals"][()]
+        points = [p[off[i]:off[i + 1]] for i in range(len(off) - 1)]
+        normals = [n[off[i]:off[i + 1]] for i in range(len(off) - 1)]
     name = f.attrs["model_name"]
     return TemplateDB(
         name=name.decode() if isinstance(name, bytes) else str(name), camera=camera,
@@ -211,4 +242,4 @@ def _read(f, path):
         distance_m=t["distance_m"][()], features=features,
         model_vertices=f["model"]["vertices"][()], model_centre=f["model"]["centre"][()],
         model_surface=f["model"]["surface"][()],
-        meta=meta, path=path)
+        meta=meta, path=path, contour_points=points, contour_normals=normals)

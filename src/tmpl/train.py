@@ -21,7 +21,7 @@ import numpy as np
 from .cad import load_part
 from .camera import DEFAULT_CAMERA, Camera
 from .errors import InputError
-from .features import FeatureParams
+from .features import ContourParams, FeatureParams
 from .frames import make_T
 from .templates import TemplateDB, save_db
 from .viewsphere import angular_spacing, default_distances, sample_views
@@ -53,6 +53,8 @@ class TrainConfig:
     camera : Camera
         Training intrinsics and image size.
     features : FeatureParams
+    contour : ContourParams
+        The contour model of each view (for pose refinement and verification).
     min_features : int
         Views with fewer features than this at level 0, or than ``min_features >> l`` at level l,
         are left out (too little edge structure to match reliably).
@@ -66,6 +68,7 @@ class TrainConfig:
     units: str = "mm"
     camera: Camera = DEFAULT_CAMERA
     features: FeatureParams = field(default_factory=FeatureParams)
+    contour: ContourParams = field(default_factory=ContourParams)
     min_features: int = 16
 
     def sampling_dict(self, distances):
@@ -138,8 +141,8 @@ def view_windows(camera, radius, distances, align):
     return out
 
 
-def render_and_extract(renderer, T_cam_obj, camera, window, params):
-    """Render one view in its window and extract its features at every pyramid level.
+def render_and_extract(renderer, T_cam_obj, camera, window, params, contour=ContourParams()):
+    """Render one view in its window; extract its features at every pyramid level and its contour.
 
     Returns
     -------
@@ -147,17 +150,22 @@ def render_and_extract(renderer, T_cam_obj, camera, window, params):
         ``[x, y, w, h]`` of the part's mask in training-image pixels (all zeros if not visible).
     feats : list of ndarray
         Per level, ``(n, 3)`` int16 (x, y, bin) relative to ``bbox[:2] >> level``.
+    model : (ndarray, ndarray)
+        The view's contour points and edge normals, ``(P, 3)`` float32 each, object frame
+        (:func:`tmpl.features.extract_contour`).
     """
     import cv2
 
-    from .features import extract_features
+    from .features import extract_contour, extract_features
 
     x0, y0, w, h = window
-    r = renderer.render(T_cam_obj, camera.shifted(x0, y0, w, h))
+    win_cam = camera.shifted(x0, y0, w, h)
+    r = renderer.render(T_cam_obj, win_cam)
     mask = r.mask
     ys, xs = np.nonzero(mask)
     if len(xs) == 0:
-        return np.zeros(4, np.int32), [np.zeros((0, 3), np.int16)] * params.pyramid_levels
+        empty = np.zeros((0, 3), np.float32)
+        return np.zeros(4, np.int32), [np.zeros((0, 3), np.int16)] * params.pyramid_levels, (empty, empty)
     bbox = np.array([x0 + xs.min(), y0 + ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1], np.int32)
     # Features only need the part's box plus the filters' reach; keep the crop on the pyramid grid.
     a = 2 ** params.pyramid_levels
@@ -177,14 +185,14 @@ def render_and_extract(renderer, T_cam_obj, camera, window, params):
         f[:, 0] += (ox >> level) - (int(bbox[0]) >> level)
         f[:, 1] += (oy >> level) - (int(bbox[1]) >> level)
         feats.append(f.astype(np.int16))
-    return bbox, feats
+    return bbox, feats, extract_contour(r.colour, r.depth, win_cam, T_cam_obj, contour)
 
 
 # --- worker process state -------------------------------------------------------------------------
 _W = {}
 
 
-def _init_worker(mesh, camera, params):
+def _init_worker(mesh, camera, params, contour):
     import cv2
 
     from .render import Renderer
@@ -197,12 +205,13 @@ def _init_worker(mesh, camera, params):
     _W["renderer"] = Renderer(mesh)
     _W["camera"] = camera
     _W["params"] = params
+    _W["contour"] = contour
 
 
 def _work(chunk):
     out = []
     for T, window in chunk:
-        out.append(render_and_extract(_W["renderer"], T, _W["camera"], window, _W["params"]))
+        out.append(render_and_extract(_W["renderer"], T, _W["camera"], window, _W["params"], _W["contour"]))
     return out
 
 
@@ -214,7 +223,7 @@ def _render_only(chunk):
 
 def _run_pool(fn, part, config, chunks, workers, on_result):
     if workers == 1:
-        _init_worker(part.mesh, config.camera, config.features)
+        _init_worker(part.mesh, config.camera, config.features, config.contour)
         try:
             for c in chunks:
                 on_result(fn(c))
@@ -222,7 +231,7 @@ def _run_pool(fn, part, config, chunks, workers, on_result):
             _W.pop("renderer").close()
         return
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker,
-                             initargs=(part.mesh, config.camera, config.features)) as ex:
+                             initargs=(part.mesh, config.camera, config.features, config.contour)) as ex:
         for out in ex.map(fn, chunks):
             on_result(out)
 
@@ -333,7 +342,7 @@ def _check_writable(path):
 
 def _assemble(part, config, views, distances, centre, results):
     params = config.features
-    keep = [i for i, (bbox, feats) in enumerate(results)
+    keep = [i for i, (bbox, feats, _) in enumerate(results)
             if bbox[2] > 0 and all(len(f) >= config.min_features >> lvl for lvl, f in enumerate(feats))]
     if not keep:
         raise InputError(f"{part.path}: no view of the part has {config.min_features} or more strong "
@@ -343,7 +352,7 @@ def _assemble(part, config, views, distances, centre, results):
     meta = {
         "model_file": part.path.name, "model_sha256": part.sha256, "model_units": part.units,
         "diameter_m": part.diameter, "sampling": config.sampling_dict(distances),
-        "features": params.to_dict(),
+        "features": params.to_dict(), "contour": config.contour.to_dict(),
     }
     db = TemplateDB(
         name=part.name, camera=cam, R_cam_obj=views.R_cam_obj[keep], t_cam_obj=views.t_cam_obj[keep],
@@ -353,5 +362,6 @@ def _assemble(part, config, views, distances, centre, results):
         inplane_index=views.inplane_index[keep], distance_m=views.distances[views.distance_index[keep]],
         features=[[results[i][1][level] for i in keep] for level in range(params.pyramid_levels)],
         model_vertices=part.vertex_subsample(), model_centre=centre, model_surface=part.surface_samples(),
-        meta=meta)
+        meta=meta, contour_points=[results[i][2][0] for i in keep],
+        contour_normals=[results[i][2][1] for i in keep])
     return db, len(views) - len(keep)
