@@ -40,13 +40,18 @@ class Render:
         RGB.
     depth : ndarray, shape (H, W), float32
         Camera-frame z in metres; 0 where the part is absent.
+    alpha : ndarray, shape (H, W), float32, or None
+        Coverage 0-1 of each pixel by the part (when asked for).  The renderer antialiases (4x
+        multisampling): `colour` is premultiplied by it over the black background, so a part
+        composited over an image is ``colour + (1 - alpha) * image``.
     """
 
-    __slots__ = ("colour", "depth")
+    __slots__ = ("colour", "depth", "alpha")
 
-    def __init__(self, colour, depth):
+    def __init__(self, colour, depth, alpha=None):
         self.colour = colour
         self.depth = depth
+        self.alpha = alpha
 
     @property
     def mask(self):
@@ -85,8 +90,9 @@ class Renderer:
         self._key_in_cam = make_T(exp_so3(np.deg2rad([30.0, -25.0, 0.0])), np.zeros(3))
         self._renderer = _offscreen(pyrender)
 
-    def render(self, T_cam_obj, camera):
-        """Render the part at ``T_cam_obj`` (4, 4) seen by `camera` (its full image).
+    def render(self, T_cam_obj, camera, alpha=False):
+        """Render the part at ``T_cam_obj`` (4, 4) seen by `camera` (its full image); with `alpha`,
+        also its coverage (:attr:`Render.alpha`).
 
         Returns
         -------
@@ -102,8 +108,10 @@ class Renderer:
         self.scene.set_pose(self._key, pose_gl @ self._key_in_cam)
         self._renderer.viewport_width = camera.width
         self._renderer.viewport_height = camera.height
-        colour, depth = self._renderer.render(self.scene)
-        return Render(np.ascontiguousarray(colour[..., :3]), depth)
+        flags = pr.RenderFlags.RGBA if alpha else pr.RenderFlags.NONE
+        colour, depth = self._renderer.render(self.scene, flags=flags)
+        cover = colour[..., 3].astype(np.float32) / 255.0 if alpha else None
+        return Render(np.ascontiguousarray(colour[..., :3]), depth, cover)
 
     def close(self):
         """Release this part's scene; its GPU buffers go with the next render of another scene."""

@@ -62,7 +62,8 @@ def mask_bbox(mask):
 
 
 def plant(renderer, T_cam_obj, camera, background, rng, noise=4.0, occlude=0.0):
-    """Composite the part over `background`; optionally hide a share `occlude` of its box.
+    """Composite the part over `background` (alpha-blended at its antialiased silhouette); optionally
+    hide a share `occlude` of its box.
 
     Parameters
     ----------
@@ -82,9 +83,10 @@ def plant(renderer, T_cam_obj, camera, background, rng, noise=4.0, occlude=0.0):
     mask : ndarray, shape (H, W), bool
         Where the part was rendered (before occlusion).
     """
-    r = renderer.render(T_cam_obj, camera)
-    img = background.copy()
-    img[r.mask] = r.colour[r.mask]
+    r = renderer.render(T_cam_obj, camera, alpha=True)
+    # Alpha compositing: the antialiased silhouette blends into this background, not into black.
+    a = r.alpha[..., None]
+    img = (r.colour + (1.0 - a) * background).round().clip(0, 255).astype(np.uint8)
     if occlude > 0:
         ys, xs = np.nonzero(r.mask)
         x0, x1, y0, y1 = xs.min(), xs.max(), ys.min(), ys.max()
