@@ -168,22 +168,33 @@ def test_cli_writes_json_and_overlay(bracket_db, renderer, tmp_path):
                   "--overlay", tmp_path / "o.png", "--top", "3"])
     assert res.exit_code == 0, res.output
     rec = json.loads((tmp_path / "d.json").read_text())
-    assert rec["format"] == 2 and rec["image"] == "scene.png" and (rec["width"], rec["height"]) == (640, 480)
+    assert rec["format"] == 3 and rec["image"] == "scene.png" and (rec["width"], rec["height"]) == (640, 480)
     assert np.allclose(rec["K"], DEFAULT_CAMERA.K)
     d = rec["detections"][0]
     assert d["object"] == "bracket" and d["template_id"] == 300 and d["score"] == pytest.approx(100.0)
     # The template's own pose, corrected by the ray through a centre found to within a pixel or two.
     assert np.degrees(rotation_angle(np.array(d["R_cam_obj"]), T[:3, :3])) < 0.5
     assert np.allclose(d["t_cam_obj"], T[:3, 3], atol=3e-3)
+    # Format 3: the refined pose beside it, verified; detections ordered by the verification.
+    assert np.degrees(rotation_angle(np.array(d["R_cam_obj_refined"]), T[:3, :3])) < 0.5
+    assert np.allclose(d["t_cam_obj_refined"], T[:3, 3], atol=2e-3)
+    assert d["verification"] > 0.8 and d["significance"] > 0
+    z = [r["verification_significance"] for r in rec["detections"]]
+    assert z == sorted(z, reverse=True) and z[0] > 3
+    # --no-refine: format 2 (coarse poses, sorted by significance), as before refinement existed
+    res = invoke(["detect", png, "--db", bracket_db.path, "--top", "3", "--no-refine"])
+    rec = json.loads(res.stdout)
+    assert rec["format"] == 2 and all("verification" not in r and "R_cam_obj_refined" not in r
+                                      for r in rec["detections"])
     z = [r["significance"] for r in rec["detections"]]
-    assert z == sorted(z, reverse=True) and z[0] > 0
+    assert z == sorted(z, reverse=True) and z[0] > 0 and rec["detections"][0]["template_id"] == 300
     overlay = cv2.imread(str(tmp_path / "o.png"))
     assert overlay.shape == (480, 640, 3) and np.abs(overlay.astype(int) - img[..., ::-1]).sum() > 0
     # stdout carries the same JSON when --json is not given
     res = invoke(["detect", png, "--db", bracket_db.path, "--top", "1"])
     assert json.loads(res.stdout)["detections"][0]["template_id"] == 300
-    # --rank score: CONVENTIONS.md's format 1 exactly, sorted by score
-    res = invoke(["detect", png, "--db", bracket_db.path, "--top", "3", "--rank", "score"])
+    # --rank score --no-refine: CONVENTIONS.md's format 1 exactly, sorted by score
+    res = invoke(["detect", png, "--db", bracket_db.path, "--top", "3", "--rank", "score", "--no-refine"])
     rec = json.loads(res.stdout)
     assert rec["format"] == 1 and all("significance" not in r for r in rec["detections"])
     assert [r["score"] for r in rec["detections"]] == sorted((r["score"] for r in rec["detections"]), reverse=True)

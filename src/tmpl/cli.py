@@ -87,12 +87,14 @@ def detect(
     camera: Optional[Path] = typer.Option(None, help="Test camera (BOP camera.json); default the training camera."),
     threshold: float = typer.Option(70.0, help="Minimum score, 0-100."),
     top: int = typer.Option(10, "--top", help="Detections kept at most, best first."),
-    rank: str = typer.Option("significance", help="Order detections by 'significance' (above chance; "
-                             "detection JSON format 2) or by 'score' (plain LINE-2D; format 1)."),
+    rank: str = typer.Option("significance", help="Order finds by 'significance' (above chance) or by "
+                             "'score' (plain LINE-2D; with --no-refine: detection JSON format 1)."),
+    refine: bool = typer.Option(True, "--refine/--no-refine", help="Refine and verify the best finds' poses "
+                                "(detection JSON format 3); --no-refine: coarse poses only (format 2)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the detection JSON here instead of stdout."),
     overlay: Optional[Path] = typer.Option(None, help="Draw the detections into this PNG."),
 ):
-    """Find trained parts in IMAGE: box, score and coarse 6D pose per find (detection JSON)."""
+    """Find trained parts in IMAGE: box, score, coarse and refined 6D pose per find (detection JSON)."""
     import json
 
     from .camera import load_camera
@@ -108,10 +110,10 @@ def detect(
             raise InputError(f"--rank: expected 'significance' or 'score', got {rank!r}")
         img = read_image(image)
         cam = load_camera(camera) if camera else None
-        detector = Detector(db, DetectParams(threshold=threshold, top_k=top, rank=rank)).warm_up()
+        detector = Detector(db, DetectParams(threshold=threshold, top_k=top, rank=rank, refine=refine)).warm_up()
         dets, ms = run_detect(img, detector, cam)
         cam_used = cam or detector.parts[0].db.camera
-        record = detections_record(image.name, img.shape, cam_used, dets, ms, rank)
+        record = detections_record(image.name, img.shape, cam_used, dets, ms, rank, refine)
         if json_out:
             write_json_atomic(record, json_out)
         else:

@@ -1,4 +1,4 @@
-"""Detect trained parts in an image: LINE-2D matching, NMS, coarse 6D poses.
+"""Detect trained parts in an image: LINE-2D matching, NMS, coarse 6D poses, refined and verified.
 
 ``Detector(databases)`` prepares every database once; ``Detector.detect(image, camera)`` runs per
 frame (the multi-camera pipeline calls it for every camera at every step).
@@ -11,23 +11,34 @@ many standard deviations the score lies above what the same template scores at a
 the same image, counting features closer than ``evidence_cell_px`` as one piece of evidence.  The
 threshold still applies to the score.  ``DetectParams(rank="score")`` ranks by score as plain
 LINE-2D does.
+
+Refinement (on by default, ``DetectParams(refine=False)`` for the coarse poses alone).  The best
+``refine_top`` finds after NMS are refined against the image's edges and verified
+(:mod:`tmpl.refine`); those that fail verification are dropped and the rest ranked by their
+verification significance.  A Detection keeps its coarse pose in ``R_cam_obj``/``t_cam_obj`` (their
+meaning since detection JSON format 1) and carries the refined one beside it; :attr:`Detection.pose`
+is the best available, the one consumers use.  Parts whose database predates contour models
+(format 1) are not refined: their finds keep the coarse pose, after the verified ones.
 """
 
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .errors import InputError
 from .features import FeatureParams
-from .match import (MAX_SIMILARITY, ImagePyramid, MatchParams, best_per_position, coarse_scores,
-                    prepare_level, refine)
+from .frames import make_T
+from .match import MAX_SIMILARITY, ImagePyramid, MatchParams, box_iou, nms, prepare_level, search
 from .pose import coarse_pose
+from .refine import CameraView, ContourModel, GradientPyramid, RefineParams, refine_pose, verify
 from .templates import TemplateDB, load_db
 
 __all__ = ["DetectParams", "Detection", "Detector", "detect", "significance", "as_rgb", "nms", "box_iou"]
+# nms and box_iou live in tmpl.match (the search); re-exported here where they were first.
 
 
 @dataclass(frozen=True)
@@ -51,6 +62,12 @@ class DetectParams:
         Features of a template within one cell of this size (level-0 pixels) count as one
         independent piece of evidence; None: twice the level-0 spreading size.
     match : MatchParams
+    refine : bool
+        Refine and verify the best finds (see the module notes).
+    refine_top : int
+        How many of the best finds after NMS are refined; the detections are the verified among
+        them (at most `top_k`).
+    refinement : tmpl.refine.RefineParams
     """
 
     threshold: float = 70.0
@@ -60,6 +77,9 @@ class DetectParams:
     rank: str = "significance"
     evidence_cell_px: int | None = None
     match: MatchParams = field(default_factory=MatchParams)
+    refine: bool = True
+    refine_top: int = 5
+    refinement: RefineParams = field(default_factory=RefineParams)
 
     def __post_init__(self):
         if self.rank not in ("significance", "score"):
@@ -91,6 +111,14 @@ class Detection:
         Where the part's centre (the point its templates look at) was found.
     significance : float
         Standard deviations above chance (:func:`significance`); NaN where not computed.
+    R_cam_obj_refined : ndarray, shape (3, 3), or None
+    t_cam_obj_refined : ndarray, shape (3,), or None
+        The refined pose (metres, camera frame); None where not refined.
+    verification : float
+        Share (0-1) of the refined pose's projected contour the image confirms; NaN where not
+        verified.
+    verification_significance : float
+        Standard deviations of that share above its share at random places of the image.
     """
 
     object: str
@@ -101,14 +129,47 @@ class Detection:
     t_cam_obj: np.ndarray
     centre_px: np.ndarray
     significance: float = float("nan")
+    R_cam_obj_refined: np.ndarray | None = None
+    t_cam_obj_refined: np.ndarray | None = None
+    verification: float = float("nan")
+    verification_significance: float = float("nan")
 
-    def to_dict(self):
-        """The detection record of the detection JSON (format 2: format 1 plus ``significance``)."""
+    @property
+    def refined(self):
+        """Whether the detection carries a refined pose."""
+        return self.R_cam_obj_refined is not None
+
+    @property
+    def pose(self):
+        """The best available pose, ``(R_cam_obj (3, 3), t_cam_obj (3,))``: refined, else coarse."""
+        if self.refined:
+            return self.R_cam_obj_refined, self.t_cam_obj_refined
+        return self.R_cam_obj, self.t_cam_obj
+
+    @property
+    def T_cam_obj(self):
+        """The best available pose as a (4, 4) transform."""
+        return make_T(*self.pose)
+
+    def to_dict(self, format=3):
+        """The detection record of the detection JSON (tmpl.formats): format 2 is format 1 plus
+        ``significance``; format 3 adds the refined pose and the verification (null where absent)."""
         z = float(self.significance)
-        return {"object": self.object, "template_id": int(self.template_id), "score": round(float(self.score), 2),
-                "significance": round(z, 2) if np.isfinite(z) else None,
-                "bbox": [round(float(v), 1) for v in self.bbox],
-                "R_cam_obj": np.asarray(self.R_cam_obj).tolist(), "t_cam_obj": np.asarray(self.t_cam_obj).tolist()}
+        out = {"object": self.object, "template_id": int(self.template_id), "score": round(float(self.score), 2),
+               "significance": _round_or_none(z),
+               "bbox": [round(float(v), 1) for v in self.bbox],
+               "R_cam_obj": np.asarray(self.R_cam_obj).tolist(), "t_cam_obj": np.asarray(self.t_cam_obj).tolist()}
+        if format >= 3:
+            out["R_cam_obj_refined"] = np.asarray(self.R_cam_obj_refined).tolist() if self.refined else None
+            out["t_cam_obj_refined"] = np.asarray(self.t_cam_obj_refined).tolist() if self.refined else None
+            out["verification"] = _round_or_none(self.verification, 3)
+            out["verification_significance"] = _round_or_none(self.verification_significance)
+        return out
+
+
+def _round_or_none(x, digits=2):
+    x = float(x)
+    return round(x, digits) if np.isfinite(x) else None
 
 
 def as_rgb(image):
@@ -201,6 +262,7 @@ class _Prepared:
         fp = db.meta.get("features", {})
         self.feature_params = FeatureParams(**{k: fp[k] for k in FeatureParams.__dataclass_fields__ if k in fp})
         self.offset_px = db.centre_px - db.bbox[:, :2]  # centre relative to the bbox corner, level 0
+        self.contour = ContourModel.from_db(db)
 
 
 class Detector:
@@ -218,6 +280,11 @@ class Detector:
         self.parts = [_Prepared(db if isinstance(db, TemplateDB) else load_db(db), params.cell_px) for db in databases]
         if not self.parts:
             raise InputError("detect: no database given")
+        for p in self.parts:
+            if params.refine and p.contour is None:
+                warnings.warn(f"{p.db.path or p.db.name}: database format {p.db.meta.get('format', 1)} has no contour "
+                              f"models; finds of {p.db.name!r} keep their coarse pose (retrain to refine them)",
+                              stacklevel=2)
 
     def warm_up(self):
         """Load (or compile) the numba kernels now, so that the first real frame is timed and served
@@ -260,7 +327,7 @@ class Detector:
             key = (part.feature_params, len(part.levels))
             if key not in pyramids:
                 pyramids[key] = ImagePyramid(img, len(part.levels), part.feature_params, self.params.match)
-            t, score, x, y = self._match_part(part, pyramids[key], thr)
+            t, score, x, y = search(pyramids[key], part.levels, thr, self.params.coarse_margin, self.params.match)
             z = significance(score, part.hist[t], part.n_eff[t], pyramids[key].background)
             found.append((np.full(len(t), i), t, score, z, x, y))
         part_i, t, score, z, x, y = (np.concatenate(a) for a in zip(*found))
@@ -268,55 +335,38 @@ class Detector:
         for i, part in enumerate(self.parts):
             size[part_i == i] = part.db.bbox[t[part_i == i], 2:]
         boxes = np.column_stack([x, y, size])
-        keep = nms(boxes, z if self.params.rank == "significance" else score, self.params.nms_iou, k)
-        return [self._detection(self.parts[part_i[j]], int(t[j]), float(score[j]), float(z[j]), float(x[j]),
+        limit = self.params.refine_top if self.params.refine else k
+        keep = nms(boxes, z if self.params.rank == "significance" else score, self.params.nms_iou, limit)
+        dets = [self._detection(self.parts[part_i[j]], int(t[j]), float(score[j]), float(z[j]), float(x[j]),
                                 float(y[j]), camera or self.parts[part_i[j]].db.camera) for j in keep]
+        if self.params.refine:
+            dets = self._refine(dets, [self.parts[part_i[j]] for j in keep], pyramids, camera)
+        return dets[:k]
 
-    def _match_part(self, part, pyr, thr):
-        """Candidates of one part scoring >= `thr`: (template, score, bbox corner x, corner y)."""
-        mp = self.params.match
-        top = len(part.levels) - 1
-        t, ax, ay, sums = self._coarse_candidates(part, pyr, max(0.0, thr - self.params.coarse_margin))
-        if len(t) == 0:
-            return t, np.zeros(0), np.zeros(0), np.zeros(0)
-        # Anchors at the coarsest level: the true anchor lies in [a, a + T) (forward spreading).
-        # lo_x, lo_y track "anchor estimate - 1" so that each window starts one pixel early.
-        span = mp.T_at(top)
-        lo_x = ax + (span - 1) / 2.0 - 1.0
-        lo_y = ay + (span - 1) / 2.0 - 1.0
-        if top > 0:
-            lo_x, lo_y = ax.astype(float), ay.astype(float)
-        for level in range(top - 1, -1, -1):
-            s_up, s_lo = part.levels[level + 1].shift[t], part.levels[level].shift[t]
-            # Anchor range at this level from the bbox corner at the level above (x2, +1 rounding).
-            x0 = np.floor(2 * (lo_x - s_up[:, 0]) + s_lo[:, 0]).astype(np.int64) - 1
-            y0 = np.floor(2 * (lo_y - s_up[:, 1]) + s_lo[:, 1]).astype(np.int64) - 1
-            win = int(2 * span + 3)
-            sums, bx, by = refine(pyr, level, part.levels[level], t, x0, y0, win)
-            T = mp.T_at(level)
-            # Spreading over [x, x + T) makes a plateau ending at the true anchor: correct the mean.
-            lo_x, lo_y = bx + (T - 1) / 2.0 - 1.0, by + (T - 1) / 2.0 - 1.0
-            span = 2
-            keep = sums >= 0
-            t, lo_x, lo_y, sums = t[keep], lo_x[keep], lo_y[keep], sums[keep]
-        score = 100.0 * sums / (MAX_SIMILARITY * part.n[0][t])
-        ok = score >= thr
-        t, score = t[ok], score[ok]
-        cx = lo_x[ok] + 1.0 - part.levels[0].shift[t, 0]
-        cy = lo_y[ok] + 1.0 - part.levels[0].shift[t, 1]
-        return t, score, cx, cy
-
-    def _coarse_candidates(self, part, pyr, thr):
-        """(template, anchor x, anchor y, summed similarity) at the coarsest level scoring >= `thr`."""
-        mp = self.params.match
-        top = len(part.levels) - 1
-        T = mp.T_at(top)
-        sums = coarse_scores(pyr, part.levels[top])
-        t, gy, gx, score = best_per_position(sums, part.n[top], thr, mp.candidates_per_position)
-        if len(t) > mp.max_candidates:
-            sel = np.argsort(-score, kind="stable")[: mp.max_candidates]
-            t, gy, gx = t[sel], gy[sel], gx[sel]
-        return t, gx * T, gy * T, sums[t, gy, gx].astype(np.int32)
+    def _refine(self, dets, parts, pyramids, camera):
+        """Refine and verify each detection; the verified ones by verification significance, then
+        those of parts without contour models."""
+        rp = self.params.refinement
+        views = {}
+        verified, unrefined = [], []
+        for d, part in zip(dets, parts):
+            if part.contour is None:
+                unrefined.append(d)
+                continue
+            key = (part.feature_params, len(part.levels))
+            cam = camera or part.db.camera
+            if (key, cam) not in views:
+                views[key, cam] = CameraView(GradientPyramid.from_matcher(pyramids[key], part.feature_params), cam)
+            view = views[key, cam]
+            res = refine_pose(part.contour, [view], make_T(d.R_cam_obj, d.t_cam_obj), rp)
+            ver = verify(part.contour, view, res.T_base_obj, rp)
+            if not ver.passed:
+                continue
+            d.R_cam_obj_refined, d.t_cam_obj_refined = res.T_base_obj[:3, :3].copy(), res.T_base_obj[:3, 3].copy()
+            d.verification, d.verification_significance = ver.confirmed, ver.significance
+            verified.append(d)
+        verified.sort(key=lambda d: -d.verification_significance)
+        return verified + unrefined
 
     @staticmethod
     def _detection(part, ti, score, z, corner_x, corner_y, camera):
@@ -326,51 +376,6 @@ class Detector:
         R, tvec = coarse_pose(db.R_cam_obj[ti], db.model_centre, db.distance_m[ti], u, v, camera, db.camera)
         bbox = np.array([corner_x, corner_y, db.bbox[ti, 2], db.bbox[ti, 3]], float)
         return Detection(db.name, ti, score, bbox, R, tvec, np.array([u, v]), z)
-
-
-def box_iou(a, b):
-    """Intersection over union of two ``[x, y, w, h]`` boxes."""
-    x0, y0 = max(a[0], b[0]), max(a[1], b[1])
-    x1, y1 = min(a[0] + a[2], b[0] + b[2]), min(a[1] + a[3], b[1] + b[3])
-    inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
-    return inter / (a[2] * a[3] + b[2] * b[3] - inter + 1e-12)
-
-
-def nms(boxes, scores, iou, limit):
-    """Greedy non-maximum suppression.
-
-    Parameters
-    ----------
-    boxes : ndarray, shape (N, 4)
-        ``[x, y, w, h]``.
-    scores : ndarray, shape (N,)
-    iou : float
-        Boxes overlapping a kept, better box by more than this are dropped.
-    limit : int
-        Stop after this many kept boxes.
-
-    Returns
-    -------
-    keep : list of int
-        Indices into `boxes`, best first.
-    """
-    order = np.argsort(-scores, kind="stable")
-    x0, y0 = boxes[:, 0], boxes[:, 1]
-    x1, y1 = x0 + boxes[:, 2], y0 + boxes[:, 3]
-    area = boxes[:, 2] * boxes[:, 3]
-    keep = []
-    alive = np.ones(len(boxes), bool)
-    for i in order:
-        if not alive[i]:
-            continue
-        keep.append(int(i))
-        if len(keep) >= limit:
-            break
-        iw = np.clip(np.minimum(x1, x1[i]) - np.maximum(x0, x0[i]), 0, None)
-        ih = np.clip(np.minimum(y1, y1[i]) - np.maximum(y0, y0[i]), 0, None)
-        inter = iw * ih
-        alive &= inter / (area + area[i] - inter + 1e-12) <= iou
-    return keep
 
 
 def detect(image, databases, camera=None, params=DetectParams()):

@@ -2,11 +2,25 @@
 
 Detection JSON here; the measurement and estimate JSONL of the estimation stage beside it.
 
-Detection JSON format 2 is CONVENTIONS.md's format 1 with one change: every detection also carries
-``"significance"`` (standard deviations above chance, :func:`tmpl.detect.significance`; null where
-not computed), and detections are sorted by it, best first, unless the detector was asked to rank
-by score (``DetectParams(rank="score")``, ``tmpl detect --rank score``), which writes format 1
-exactly: sorted by score, no ``significance``.
+Detection JSON formats (readers accept all three; each only adds fields, never changes one):
+
+- Format 1 (CONVENTIONS.md): detections sorted by score; ``tmpl detect --rank score --no-refine``.
+- Format 2: every detection also carries ``"significance"`` (standard deviations above chance,
+  :func:`tmpl.detect.significance`; null where not computed), and detections are sorted by it;
+  ``tmpl detect --no-refine``.
+- Format 3 (the default): format 2 plus, per detection, the refined pose and its verification
+  (:mod:`tmpl.refine`)::
+
+      "R_cam_obj_refined": [[...3x3...]] or null,  "t_cam_obj_refined": [x, y, z] or null,
+      "verification": 0.87 or null,                "verification_significance": 9.4 or null
+
+  ``R_cam_obj``/``t_cam_obj`` keep their meaning: the coarse pose of the matched template.  The
+  refined pose is null where the part's database has no contour models (format 1 databases);
+  consumers take the refined pose where present, else the coarse one
+  (:attr:`tmpl.detect.Detection.pose`).  Detections are the verified ones among the best
+  ``refine_top`` finds, sorted by ``verification_significance``, then any unrefined ones.  A
+  detection may also carry ``"camera"`` (the camera's name, written by the multi-camera pipeline);
+  readers ignore fields they do not know.
 """
 
 from __future__ import annotations
@@ -20,10 +34,10 @@ from .atomic import atomic_output
 
 __all__ = ["DETECTION_FORMAT", "detections_record", "write_json_atomic"]
 
-DETECTION_FORMAT = 2
+DETECTION_FORMAT = 3
 
 
-def detections_record(image_name, image_shape, camera, detections, time_ms, rank="significance"):
+def detections_record(image_name, image_shape, camera, detections, time_ms, rank="significance", refined=True):
     """The detection JSON object for one image.
 
     Parameters
@@ -37,13 +51,17 @@ def detections_record(image_name, image_shape, camera, detections, time_ms, rank
         In the detector's order.
     time_ms : float
     rank : {'significance', 'score'}
-        How the detector ranked them: format 2, or format 1 (without ``significance``).
+        How the detector ranked them.
+    refined : bool
+        Whether the detector refined them (``DetectParams.refine``): format 3; else format 2, or
+        format 1 (without ``significance``) with ``rank="score"``.
     """
-    dets = [d.to_dict() for d in detections]
-    if rank == "score":
+    fmt = DETECTION_FORMAT if refined else (2 if rank == "significance" else 1)
+    dets = [d.to_dict(fmt) for d in detections]
+    if fmt == 1:
         for d in dets:
             d.pop("significance", None)
-    return {"format": DETECTION_FORMAT if rank == "significance" else 1, "image": str(image_name),
+    return {"format": fmt, "image": str(image_name),
             "width": int(image_shape[1]), "height": int(image_shape[0]), "K": np.asarray(camera.K).tolist(),
             "time_ms": round(float(time_ms), 2), "detections": dets}
 

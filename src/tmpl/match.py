@@ -12,6 +12,9 @@ Hinterstoisser et al., PAMI 2012, Sec. 3-4.  For one image:
 4. Candidates above the threshold are refined level by level in a small window at stride 1 on the
    (non-linearized) response maps of that level.
 
+:func:`search` runs 3-4 for one part's templates; :func:`nms` then suppresses overlapping finds
+across positions, templates and parts.
+
 The score of a template at a position is ``100 * sum_f S_{o_f}(x + p_f) / (4 * n)``: 100 when every
 feature finds its own orientation nearby.  :func:`similarity_bruteforce` evaluates that definition
 directly, for tests.
@@ -25,10 +28,11 @@ import cv2
 import numpy as np
 from numba import njit, prange
 
-from .features import FeatureParams, quantized_orientations, spread
+from .features import FeatureParams, gradients, quantize, quantized_orientations, spread
 
 __all__ = ["MatchParams", "LUT", "MAX_SIMILARITY", "ImagePyramid", "PreparedLevel", "prepare_level",
-           "response_maps", "background_stats", "linearize", "coarse_scores", "best_per_position", "refine", "similarity_bruteforce"]
+           "response_maps", "background_stats", "linearize", "coarse_scores", "best_per_position", "refine",
+           "search", "coarse_candidates", "nms", "box_iou", "similarity_bruteforce"]
 
 MAX_SIMILARITY = 4
 # Similarity of a template orientation with an image orientation, by circular bin distance 0..4:
@@ -166,6 +170,12 @@ class ImagePyramid:
     shape : list of (h, w)
     background : (ndarray, ndarray), shape (8,) each
         Mean and variance of each response map at level 0 over the image (see `background_stats`).
+    images : list of ndarray
+        The image at each level (level 0 the input).
+    grads : list of (gx, gy, magnitude)
+        Each level's gradients (:func:`tmpl.features.gradients`), for pose refinement.
+    bits : list of ndarray, shape (H_l, W_l), uint8
+        Each level's quantised orientations before spreading.
 
     Parameters
     ----------
@@ -182,12 +192,17 @@ class ImagePyramid:
         self.maps = []
         self.lin = []
         self.shape = []
+        self.images, self.grads, self.bits = [], [], []
         img = image
         for level in range(levels):
             if level:
                 img = cv2.pyrDown(img)
             T = match_params.T_at(level)
-            bits, _ = quantized_orientations(img, feature_params)
+            grad = gradients(img, feature_params.blur_ksize)
+            bits = quantize(*grad, feature_params)
+            self.images.append(img)
+            self.grads.append(grad)
+            self.bits.append(bits)
             h, w = bits.shape
             H, W = -(-h // T) * T, -(-w // T) * T  # pad to multiples of T (no orientation there)
             padded = np.zeros((H, W), np.uint8)
@@ -444,6 +459,137 @@ def _refine_pass(pyr, level, prepared, t, x, y, win, step):
     _refine_kernel(pyr.maps[level], h, w, t, x, y, win, step, prepared.fx, prepared.fy, prepared.fo,
                    prepared.offsets, prepared.width, prepared.height, best_sum, bx, by)
     return best_sum, bx, by
+
+
+def coarse_candidates(pyr, levels, threshold, params):
+    """Candidates at the coarsest level scoring >= `threshold`, the best `params.max_candidates`.
+
+    Parameters
+    ----------
+    pyr : ImagePyramid
+    levels : list of PreparedLevel
+        One part's templates, level 0 first.
+    threshold : float
+        0-100.
+    params : MatchParams
+
+    Returns
+    -------
+    t, x, y : ndarray of int64, shape (C,)
+        Template and anchor position (coarsest-level pixels, multiples of T).
+    sums : ndarray of int32, shape (C,)
+        Summed similarity.
+    """
+    top = len(levels) - 1
+    T = params.T_at(top)
+    sums = coarse_scores(pyr, levels[top])
+    t, gy, gx, score = best_per_position(sums, levels[top].n_features, threshold, params.candidates_per_position)
+    if len(t) > params.max_candidates:
+        sel = np.argsort(-score, kind="stable")[: params.max_candidates]
+        t, gy, gx = t[sel], gy[sel], gx[sel]
+    return t, gx * T, gy * T, sums[t, gy, gx].astype(np.int32)
+
+
+def search(pyr, levels, threshold, coarse_margin, params):
+    """Every template position of one part scoring >= `threshold`: coarse candidates (down to
+    ``threshold - coarse_margin``), then refinement level by level to level 0.
+
+    Parameters
+    ----------
+    pyr : ImagePyramid
+    levels : list of PreparedLevel
+        One part's templates, level 0 first.
+    threshold : float
+        0-100.
+    coarse_margin : float
+    params : MatchParams
+
+    Returns
+    -------
+    t : ndarray of int64, shape (C,)
+        Template indices.
+    score : ndarray, shape (C,)
+        0-100, at level 0.
+    x, y : ndarray, shape (C,)
+        The top-left corner of each template's level-0 bbox in the image (pixels, sub-pixel where
+        spreading leaves a plateau).
+    """
+    top = len(levels) - 1
+    n0 = levels[0].n_features
+    t, ax, ay, sums = coarse_candidates(pyr, levels, max(0.0, threshold - coarse_margin), params)
+    if len(t) == 0:
+        return t, np.zeros(0), np.zeros(0), np.zeros(0)
+    # Anchors at the coarsest level: the true anchor lies in [a, a + T) (forward spreading).
+    # lo_x, lo_y track "anchor estimate - 1" so that each window starts one pixel early.
+    span = params.T_at(top)
+    lo_x = ax + (span - 1) / 2.0 - 1.0
+    lo_y = ay + (span - 1) / 2.0 - 1.0
+    if top > 0:
+        lo_x, lo_y = ax.astype(float), ay.astype(float)
+    for level in range(top - 1, -1, -1):
+        s_up, s_lo = levels[level + 1].shift[t], levels[level].shift[t]
+        # Anchor range at this level from the bbox corner at the level above (x2, +1 rounding).
+        x0 = np.floor(2 * (lo_x - s_up[:, 0]) + s_lo[:, 0]).astype(np.int64) - 1
+        y0 = np.floor(2 * (lo_y - s_up[:, 1]) + s_lo[:, 1]).astype(np.int64) - 1
+        win = int(2 * span + 3)
+        sums, bx, by = refine(pyr, level, levels[level], t, x0, y0, win)
+        T = params.T_at(level)
+        # Spreading over [x, x + T) makes a plateau ending at the true anchor: correct the mean.
+        lo_x, lo_y = bx + (T - 1) / 2.0 - 1.0, by + (T - 1) / 2.0 - 1.0
+        span = 2
+        keep = sums >= 0
+        t, lo_x, lo_y, sums = t[keep], lo_x[keep], lo_y[keep], sums[keep]
+    score = 100.0 * sums / (MAX_SIMILARITY * n0[t])
+    ok = score >= threshold
+    t, score = t[ok], score[ok]
+    cx = lo_x[ok] + 1.0 - levels[0].shift[t, 0]
+    cy = lo_y[ok] + 1.0 - levels[0].shift[t, 1]
+    return t, score, cx, cy
+
+
+def box_iou(a, b):
+    """Intersection over union of two ``[x, y, w, h]`` boxes."""
+    x0, y0 = max(a[0], b[0]), max(a[1], b[1])
+    x1, y1 = min(a[0] + a[2], b[0] + b[2]), min(a[1] + a[3], b[1] + b[3])
+    inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
+    return inter / (a[2] * a[3] + b[2] * b[3] - inter + 1e-12)
+
+
+def nms(boxes, scores, iou, limit):
+    """Greedy non-maximum suppression.
+
+    Parameters
+    ----------
+    boxes : ndarray, shape (N, 4)
+        ``[x, y, w, h]``.
+    scores : ndarray, shape (N,)
+    iou : float
+        Boxes overlapping a kept, better box by more than this are dropped.
+    limit : int
+        Stop after this many kept boxes.
+
+    Returns
+    -------
+    keep : list of int
+        Indices into `boxes`, best first.
+    """
+    order = np.argsort(-scores, kind="stable")
+    x0, y0 = boxes[:, 0], boxes[:, 1]
+    x1, y1 = x0 + boxes[:, 2], y0 + boxes[:, 3]
+    area = boxes[:, 2] * boxes[:, 3]
+    keep = []
+    alive = np.ones(len(boxes), bool)
+    for i in order:
+        if not alive[i]:
+            continue
+        keep.append(int(i))
+        if len(keep) >= limit:
+            break
+        iw = np.clip(np.minimum(x1, x1[i]) - np.maximum(x0, x0[i]), 0, None)
+        ih = np.clip(np.minimum(y1, y1[i]) - np.maximum(y0, y0[i]), 0, None)
+        inter = iw * ih
+        alive &= inter / (area + area[i] - inter + 1e-12) <= iou
+    return keep
 
 
 def similarity_bruteforce(image, features, x, y, T, feature_params=FeatureParams()):

@@ -47,8 +47,7 @@ def draw_detections(image, detections, camera, models):
     for i, d in enumerate(detections):
         col = _COLOURS[i % len(_COLOURS)]
         verts, diameter = models[d.object]
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = d.R_cam_obj, d.t_cam_obj
+        T = d.T_cam_obj  # the best available pose: refined where there is one
         p = transform_points(T, verts)
         front = p[:, 2] > 1e-3
         if front.any():

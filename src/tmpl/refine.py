@@ -1,0 +1,724 @@
+"""6-DoF pose refinement and verification against the image's edges, one camera or several.
+
+Model.  Every training view carries a sparse contour model (:func:`tmpl.features.extract_contour`):
+up to ~128 silhouette and crease points in the object frame, each with the 3-D direction that
+projects onto its 2-D edge normal.  At a pose the refiner uses the model of the training view
+nearest to it (:meth:`ContourModel.nearest`: the viewing direction from the part's centre, then the
+distance) and picks it again at every iteration, as the pose moves.  This is the sparse viewpoint
+model of SRT3D (Stoiber et al., "SRT3D: A Sparse Region-Based 3D Object Tracking Approach for the
+Real World", IJCV 2022), built from the renders that training makes anyway.
+
+Correspondences: moving edges.  Each model point is projected with its normal; the image gradient
+is sampled along the normal (``+-search_px`` pixels, bilinear, one-pixel steps) and the sample
+whose gradient has the largest component along the normal, among those within ``max_angle_deg`` of
+it (polarity ignored: the background is unknown) and above ``min_magnitude``, is the point's edge,
+placed to sub-pixel by a parabola through its neighbours.  The residual is the signed distance
+along the normal, ``e = n . (x_edge - pi(p))`` (RAPID's point-to-line distance, Harris 1990; ViSP's
+moving edges, Comport et al., IEEE TVCG 2006).  Chosen over SRT3D's region-based correspondence
+lines because tmpl's parts are untextured and often the colour of their surroundings: what the
+image reliably shows of them is edges (the very evidence LINE-2D matched on), not a
+foreground/background colour difference; and the image gradients are already computed for
+matching, so the search costs a few hundred bilinear samples per iteration.
+
+Solver.  Damped Gauss-Newton on SE(3) (iteratively reweighted least squares with Tukey's biweight,
+c = 3 robust standard deviations, scale from the MAD of the residuals; stricter than the textbook
+4.685 because a wrong edge along the normal is the common outlier, not heavy-tailed noise), a trust
+region (``max_step_deg``), coarse to fine over the image pyramid (levels 1 and 0 by default,
+searching +-8 pixels of each: +-16 at level 0 at first; level 2 blurs thin parts away and led
+converged poses astray; residuals in each level's pixels), correspondences searched again at every
+iteration, at most ``max_iter`` iterations per level, a level ending when the step falls below
+``tol_rad`` and ``tol_rel`` of the distance (times 2**level).  The increment
+``xi = (omega, v)`` acts in the base frame about the part's current centre ``c``::
+
+    p_base <- c + exp(omega) (p_base - c) + v          (so d p_base = omega x (p_base - c) + v)
+
+which keeps rotation and translation decoupled whatever the object origin, and serves several
+cameras at once: camera i sees ``T_cam_i_base @ T_base_obj`` and contributes its rows to one normal
+equation (:func:`refine_pose`; one camera is the case ``T_cam_base = I``).
+
+Verification (:func:`verify`): at the refined pose, the share of the model's projected contour
+points with an orientation-consistent gradient within a pixel (the matcher's quantised
+orientations, the two bins nearest to the projected normal), against
+the shares the same projected contour reaches at ``verify_placements`` random places and in-plane
+rotations of the same image (its own chance model, as the detector's significance has): the
+significance is ``(confirmed - mean) / std`` over those placements.  A pose passes with at least
+``min_confirmed`` confirmed and ``min_significance`` standard deviations above chance.  A symmetric
+part's equivalent poses project the same contour, so they verify alike.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numba import njit
+
+from .features import FeatureParams, gradients, quantize, spread
+
+__all__ = ["RefineParams", "ContourModel", "GradientPyramid", "CameraView", "RefineResult", "Verification",
+           "refine_pose", "verify", "contour_residuals", "apply_increment"]
+
+
+@dataclass(frozen=True)
+class RefineParams:
+    """Refinement and verification parameters (see the module notes).
+
+    Attributes
+    ----------
+    levels : tuple of int
+        Pyramid levels, coarse to fine (level l is the image downsampled 2**l times).
+    search_px : int
+        Correspondence search along each normal, +- this many pixels of the level.
+    max_iter : int
+        Iterations per level at most.
+    tol_rad, tol_rel : float
+        A level ends when the step rotates less than `tol_rad` and moves less than `tol_rel` of the
+        part's distance.
+    min_magnitude : float
+        Gradient magnitude (Sobel units, as the features' weak threshold) an edge needs.
+    max_angle_deg : float
+        Largest angle between the image gradient and the projected normal of an edge (mod 180).
+    tukey_c : float
+        Tukey's biweight constant, in robust standard deviations.
+    min_scale_px : float
+        Floor of the robust scale (level pixels): residuals below it are never down-weighted.
+    damping : float
+        Levenberg-style damping, as a share of the normal matrix's diagonal.
+    min_points : int
+        Correspondences needed for a step; fewer stops the refinement (not converged).
+    max_step_deg : float
+        Trust region: a step turns the part by at most this (degrees) and moves it by at most the
+        same share of its distance in radians (4 degrees: 7 % of the distance).
+    verify_placements : int
+        Random placements of the contour that estimate what chance confirms in the image.
+    min_confirmed, min_significance : float
+        A verified pose has at least this share of its contour confirmed, and that many standard
+        deviations above the share at random placements.  The share is what separates: refinement
+        fits a hypothesis to whatever edges lie near, so refined poses on clutter alone reach
+        0.4-0.6 confirmed (6-12 standard deviations above random placements, which are not fitted)
+        where planted, unoccluded parts reach 0.9-1.0 (fixture block over synthetic clutter).
+    """
+
+    levels: tuple = (1, 0)
+    search_px: int = 8
+    max_iter: int = 6
+    tol_rad: float = 2e-4
+    tol_rel: float = 2e-4
+    min_magnitude: float = 10.0
+    max_angle_deg: float = 30.0
+    tukey_c: float = 3.0
+    min_scale_px: float = 0.3
+    damping: float = 1e-3
+    min_points: int = 12
+    max_step_deg: float = 4.0
+    verify_placements: int = 32
+    min_confirmed: float = 0.7
+    min_significance: float = 3.0
+
+
+class ContourModel:
+    """The contour models of one part's training views, padded for the kernels.
+
+    Parameters
+    ----------
+    points, normals : list of ndarray, shape (P_i, 3)
+        Per view, object frame (m; unit directions).
+    R_cam_obj : ndarray, shape (N, 3, 3)
+    t_cam_obj : ndarray, shape (N, 3)
+        The views' poses (m).
+    centre_obj : ndarray, shape (3,)
+        The point the views look at (m).
+    """
+
+    def __init__(self, points, normals, R_cam_obj, t_cam_obj, centre_obj):
+        n = len(points)
+        p_max = max(1, max(len(p) for p in points))
+        self.points = np.zeros((n, p_max, 3))
+        self.normals = np.zeros((n, p_max, 3))
+        self.count = np.array([len(p) for p in points], np.int64)
+        for i, (p, q) in enumerate(zip(points, normals)):
+            self.points[i, : len(p)] = p
+            self.normals[i, : len(q)] = q
+        self.centre = np.asarray(centre_obj, float)
+        cam_obj = -np.einsum("nji,nj->ni", R_cam_obj, t_cam_obj)  # camera centres in the object frame
+        d = cam_obj - self.centre
+        self.distance = np.linalg.norm(d, axis=1)
+        self.view_dirs = d / self.distance[:, None]
+
+    @classmethod
+    def from_db(cls, db):
+        """The model of a :class:`tmpl.templates.TemplateDB`; None for a database without one.
+
+        One view per viewpoint and distance (the in-plane rotation nearest zero): the in-plane
+        copies see the same contour, and one point set per viewing direction keeps the refiner from
+        switching between near-identical samplings as the pose moves.
+        """
+        if db.contour_points is None:
+            return None
+        key = db.viewpoint_index.astype(np.int64) * (1 << 20) + db.distance_index
+        order = np.lexsort((np.abs(db.inplane_index - np.median(db.inplane_index)), key))
+        _, first = np.unique(key[order], return_index=True)
+        keep = np.sort(order[first])
+        return cls([db.contour_points[i] for i in keep], [db.contour_normals[i] for i in keep],
+                   db.R_cam_obj[keep], db.t_cam_obj[keep], db.model_centre)
+
+    def nearest(self, R_cam_obj, t_cam_obj, current=-1, margin=0.003):
+        """Index of the view nearest to a pose: most aligned viewing direction, then distance.
+
+        With `current` given, that view stays unless another is better by `margin` (in cosine of
+        the viewing directions' angle), so that the choice does not flicker at a boundary.
+        """
+        o = -R_cam_obj.T @ t_cam_obj - self.centre
+        dist = float(np.linalg.norm(o))
+        key = self.view_dirs @ (o / dist) - 0.01 * np.abs(np.log(self.distance / dist))
+        best = int(np.argmax(key))
+        if current >= 0 and key[best] < key[current] + margin:
+            return current
+        return best
+
+    def view(self, i):
+        """``(points, normals)`` of view i, ``(P_i, 3)`` each."""
+        k = self.count[i]
+        return self.points[i, :k], self.normals[i, :k]
+
+
+class GradientPyramid:
+    """Gradients of one image at pyramid levels 0, 1, ... and its orientations near each pixel,
+    each made on first use.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W[, 3]), uint8
+    feature_params : tmpl.features.FeatureParams
+        The database's (blur, weak threshold, vote).
+    images, grads, bits : list, optional
+        Levels already computed (the matcher's :class:`tmpl.match.ImagePyramid` has them).
+    """
+
+    def __init__(self, image, feature_params=FeatureParams(), images=None, grads=None, bits=None):
+        self.params = feature_params
+        self.images = list(images) if images else [image]
+        self.grads = list(grads) if grads else []
+        self._bits0 = bits[0] if bits else None
+        self._near = None
+
+    @classmethod
+    def from_matcher(cls, pyr, feature_params):
+        """Share the levels an :class:`tmpl.match.ImagePyramid` already computed."""
+        return cls(pyr.images[0], feature_params, pyr.images, pyr.grads, pyr.bits)
+
+    def level(self, level):
+        """``(gx, gy)`` float32 arrays of that level."""
+        while len(self.images) <= level:
+            self.images.append(cv2.pyrDown(self.images[-1]))
+        while len(self.grads) <= level:
+            self.grads.append(gradients(self.images[len(self.grads)], self.params.blur_ksize))
+        return self.grads[level][:2]
+
+    def near_orientations(self):
+        """Level 0, ``(H, W)`` uint8: bit b set where orientation bin b occurs within one pixel
+        (the 3x3 neighbourhood) in the quantised orientations (:func:`tmpl.features.quantize`)."""
+        if self._near is None:
+            if self._bits0 is None:
+                self.level(0)
+                self._bits0 = quantize(*self.grads[0], self.params)
+            s = spread(self._bits0, 3)  # OR over [x, x + 3) x [y, y + 3): centre it
+            near = np.zeros_like(s)
+            near[1:, 1:] = s[:-1, :-1]
+            near[0, 1:] = s[0, :-1]
+            near[1:, 0] = s[:-1, 0]
+            near[0, 0] = s[0, 0]
+            self._near = near
+        return self._near
+
+
+@dataclass
+class CameraView:
+    """One camera's image for the refiner: its gradients, intrinsics and extrinsics.
+
+    Attributes
+    ----------
+    grads : GradientPyramid
+    camera : tmpl.camera.Camera
+    T_cam_base : ndarray, shape (4, 4)
+        Maps base-frame points into this camera (identity: the camera is the base frame).
+    """
+
+    grads: GradientPyramid
+    camera: object
+    T_cam_base: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    @classmethod
+    def from_image(cls, image, camera, T_cam_base=None, feature_params=FeatureParams()):
+        """A view of an RGB (or grey) uint8 image."""
+        return cls(GradientPyramid(np.ascontiguousarray(image), feature_params), camera,
+                   np.eye(4) if T_cam_base is None else np.asarray(T_cam_base, float))
+
+
+@dataclass
+class RefineResult:
+    """What :func:`refine_pose` found.
+
+    Attributes
+    ----------
+    T_base_obj : ndarray, shape (4, 4)
+        The refined pose (in a single camera's frame when that camera is the base).
+    converged : bool
+        The finest level ended by the tolerance, not by `max_iter` or too few correspondences.
+    iterations : int
+        Over all levels.
+    n_inliers : int
+        Correspondences with non-zero weight at the last iteration.
+    """
+
+    T_base_obj: np.ndarray
+    converged: bool
+    iterations: int
+    n_inliers: int
+
+
+@dataclass
+class Verification:
+    """How much of a pose's projected contour the image confirms (:func:`verify`).
+
+    Attributes
+    ----------
+    confirmed : float
+        Share of the contour points (inside the image) with an orientation-consistent edge.
+    chance : float
+        Mean share at random placements of the same projected contour in the same image.
+    significance : float
+        ``(confirmed - chance) / std`` over the random placements.
+    n_points : int
+        Contour points inside the image.
+    passed : bool
+    """
+
+    confirmed: float
+    chance: float
+    significance: float
+    n_points: int
+    passed: bool
+
+
+# --- kernels --------------------------------------------------------------------------------------
+
+@njit(cache=True, inline="always")
+def _grad_at(gx, gy, x, y):
+    """Bilinear gradient at (x, y); (0, 0, False) outside the image."""
+    h, w = gx.shape
+    if not (0.0 <= x <= w - 1.001 and 0.0 <= y <= h - 1.001):
+        return 0.0, 0.0, False
+    x0, y0 = int(x), int(y)
+    ax, ay = x - x0, y - y0
+    w00, w01, w10, w11 = (1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay
+    sx = w00 * gx[y0, x0] + w01 * gx[y0, x0 + 1] + w10 * gx[y0 + 1, x0] + w11 * gx[y0 + 1, x0 + 1]
+    sy = w00 * gy[y0, x0] + w01 * gy[y0, x0 + 1] + w10 * gy[y0 + 1, x0] + w11 * gy[y0 + 1, x0 + 1]
+    return sx, sy, True
+
+
+@njit(cache=True, inline="always")
+def _edge_response(gx, gy, x, y, nu, nv, min_mag, cos_min):
+    """|g . n| where the gradient at (x, y) is strong enough and within the angle of n, else 0."""
+    sx, sy, inside = _grad_at(gx, gy, x, y)
+    if not inside:
+        return 0.0
+    m = math.sqrt(sx * sx + sy * sy)
+    r = abs(sx * nu + sy * nv)
+    if m < min_mag or r < cos_min * m:
+        return 0.0
+    return r
+
+
+@njit(cache=True, inline="always")
+def _mv(R, x0, x1, x2):
+    """``R @ (x0, x1, x2)`` as three scalars."""
+    return (R[0, 0] * x0 + R[0, 1] * x1 + R[0, 2] * x2, R[1, 0] * x0 + R[1, 1] * x1 + R[1, 2] * x2,
+            R[2, 0] * x0 + R[2, 1] * x1 + R[2, 2] * x2)
+
+
+@njit(cache=True, inline="always")
+def _project(p, q, R_bo, t_bo, R_cb, t_cb, K):
+    """Point and normal (object frame) -> base point, camera point, pixel, unit image normal, ok."""
+    b0, b1, b2 = _mv(R_bo, p[0], p[1], p[2])
+    b0, b1, b2 = b0 + t_bo[0], b1 + t_bo[1], b2 + t_bo[2]
+    X, Y, Z = _mv(R_cb, b0, b1, b2)
+    X, Y, Z = X + t_cb[0], Y + t_cb[1], Z + t_cb[2]
+    m0, m1, m2 = _mv(R_bo, q[0], q[1], q[2])
+    n0, n1, n2 = _mv(R_cb, m0, m1, m2)
+    if Z < 1e-6:
+        return b0, b1, b2, X, Y, Z, 0.0, 0.0, 0.0, 0.0, False
+    u = K[0] * X / Z + K[2]
+    v = K[1] * Y / Z + K[3]
+    du = K[0] * (n0 * Z - X * n2) / (Z * Z)
+    dv = K[1] * (n1 * Z - Y * n2) / (Z * Z)
+    nn = math.sqrt(du * du + dv * dv)
+    if nn < 1e-12:
+        return b0, b1, b2, X, Y, Z, u, v, 0.0, 0.0, False
+    return b0, b1, b2, X, Y, Z, u, v, du / nn, dv / nn, True
+
+
+@njit(cache=True)
+def _correspond_kernel(P, Q, R_bo, t_bo, R_cb, t_cb, c_b, K, gx, gy, search, min_mag, cos_min,
+                       fixed_s, out_e, out_J, out_ok):
+    """Moving-edge residuals and their Jacobian rows for one camera (see the module notes).
+
+    With ``fixed_s`` finite, no search: every valid point's edge is placed at that offset (tests).
+    """
+    for k in range(P.shape[0]):
+        pb0, pb1, pb2, X, Y, Z, u, v, nu, nv, ok = _project(P[k], Q[k], R_bo, t_bo, R_cb, t_cb, K)
+        out_ok[k] = False
+        if not ok:
+            continue
+        if math.isfinite(fixed_s):
+            s_best = fixed_s
+        else:
+            best, i_best = 0.0, 0
+            r_prev, r_here = 0.0, _edge_response(gx, gy, u - search * nu, v - search * nv, nu, nv, min_mag, cos_min)
+            r_lo = r_hi = 0.0
+            for i in range(-search, search + 1):
+                r_next = _edge_response(gx, gy, u + (i + 1) * nu, v + (i + 1) * nv, nu, nv, min_mag, cos_min) \
+                    if i < search else 0.0
+                if r_here > best:
+                    best, i_best, r_lo, r_hi = r_here, i, r_prev, r_next
+                r_prev, r_here = r_here, r_next
+            if best <= 0.0:
+                continue
+            den = r_lo - 2.0 * best + r_hi
+            s_best = i_best + (min(max(0.5 * (r_lo - r_hi) / den, -0.5), 0.5) if den < 0.0 else 0.0)
+        # e = n . (x_edge - pi(p)); de/dp_cam = -(nu dpi_u/dp + nv dpi_v/dp)
+        a0 = -nu * K[0] / Z
+        a1 = -nv * K[1] / Z
+        a2 = (nu * K[0] * X + nv * K[1] * Y) / (Z * Z)
+        b0 = a0 * R_cb[0, 0] + a1 * R_cb[1, 0] + a2 * R_cb[2, 0]  # b = a @ R_cam_base
+        b1 = a0 * R_cb[0, 1] + a1 * R_cb[1, 1] + a2 * R_cb[2, 1]
+        b2 = a0 * R_cb[0, 2] + a1 * R_cb[1, 2] + a2 * R_cb[2, 2]
+        q0, q1, q2 = pb0 - c_b[0], pb1 - c_b[1], pb2 - c_b[2]
+        out_J[k, 0] = q1 * b2 - q2 * b1  # d e / d omega = q x b
+        out_J[k, 1] = q2 * b0 - q0 * b2
+        out_J[k, 2] = q0 * b1 - q1 * b0
+        out_J[k, 3] = b0  # d e / d v = b
+        out_J[k, 4] = b1
+        out_J[k, 5] = b2
+        out_e[k] = s_best
+        out_ok[k] = True
+
+
+# --- refinement -----------------------------------------------------------------------------------
+
+@njit(cache=True)
+def _nearest_kernel(R_co, t_co, centre, vdirs, vdist, current, margin):
+    """:meth:`ContourModel.nearest` for the kernels (same rule, same hysteresis)."""
+    o0 = -(R_co[0, 0] * t_co[0] + R_co[1, 0] * t_co[1] + R_co[2, 0] * t_co[2]) - centre[0]
+    o1 = -(R_co[0, 1] * t_co[0] + R_co[1, 1] * t_co[1] + R_co[2, 1] * t_co[2]) - centre[1]
+    o2 = -(R_co[0, 2] * t_co[0] + R_co[1, 2] * t_co[1] + R_co[2, 2] * t_co[2]) - centre[2]
+    d = math.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
+    best, k_best, k_cur = -1e300, 0, -1e300
+    for i in range(len(vdist)):
+        k = (vdirs[i, 0] * o0 + vdirs[i, 1] * o1 + vdirs[i, 2] * o2) / d - 0.01 * abs(math.log(vdist[i] / d))
+        if k > best:
+            best, k_best = k, i
+        if i == current:
+            k_cur = k
+    if current >= 0 and best < k_cur + margin:
+        return current
+    return k_best
+
+
+@njit(cache=True)
+def _mm(A, B, n):
+    """``A[:n, :n] @ B[:n, :n]`` for small matrices of any layout."""
+    out = np.zeros((n, n))
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += A[i, k] * B[k, j]
+            out[i, j] = acc
+    return out
+
+
+@njit(cache=True)
+def _increment_kernel(T, xi, centre):
+    """In place: ``p_base <- c + exp(omega) (p_base - c) + v`` (see :func:`apply_increment`)."""
+    c0, c1, c2 = _mv(T, centre[0], centre[1], centre[2])
+    c0, c1, c2 = c0 + T[0, 3], c1 + T[1, 3], c2 + T[2, 3]
+    th = math.sqrt(xi[0] ** 2 + xi[1] ** 2 + xi[2] ** 2)
+    R = np.eye(3)
+    if th > 1e-12:  # Rodrigues
+        k = xi[:3] / th
+        K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+        R = R + math.sin(th) * K + (1.0 - math.cos(th)) * _mm(K, K, 3)
+    R_new = _mm(R, T, 3)
+    d0, d1, d2 = _mv(R, T[0, 3] - c0, T[1, 3] - c1, T[2, 3] - c2)
+    T[:3, :3] = R_new
+    T[0, 3], T[1, 3], T[2, 3] = d0 + c0 + xi[3], d1 + c1 + xi[4], d2 + c2 + xi[5]
+
+
+@njit(cache=True)
+def _irls_increment(e, J, tukey_c, min_scale, damping):
+    """Tukey-weighted, damped Gauss-Newton step ``-(J' W J + D)^-1 J' W e`` and the inlier count."""
+    med = np.median(e)
+    scale = max(1.4826 * np.median(np.abs(e - med)), min_scale)
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    inliers = 0
+    for k in range(len(e)):
+        r = e[k] / (tukey_c * scale)
+        if abs(r) >= 1.0:
+            continue
+        w = (1.0 - r * r) ** 2
+        inliers += 1
+        for i in range(6):
+            g[i] += w * J[k, i] * e[k]
+            for j in range(i, 6):
+                H[i, j] += w * J[k, i] * J[k, j]
+    tr = 0.0
+    for i in range(6):
+        tr += H[i, i]
+        for j in range(i):
+            H[i, j] = H[j, i]
+    for i in range(6):
+        H[i, i] = H[i, i] * (1.0 + damping) + 1e-12 * tr + 1e-300
+    return -np.linalg.solve(H, g), inliers
+
+
+@njit(cache=True)
+def _refine_level_kernel(Pall, Qall, count, centre, vdirs, vdist, T_bo, T_cb, K, gxs, gys, picked, search,
+                         min_mag, cos_min, tukey_c, min_scale, damping, min_points, max_iter, tol_rad,
+                         tol_rel, max_step):
+    """Gauss-Newton iterations at one level over every camera; `T_bo` and `picked` updated in place.
+
+    Returns (iterations, converged, inliers, failed).
+    """
+    n_cam = T_cb.shape[0]
+    p_max = Pall.shape[1]
+    e = np.empty(n_cam * p_max)
+    J = np.empty((n_cam * p_max, 6))
+    ok = np.empty(p_max, np.bool_)
+    e1 = np.empty(p_max)
+    J1 = np.empty((p_max, 6))
+    c_b = np.empty(3)
+    inliers = 0
+    for it in range(max_iter):
+        c0, c1, c2 = _mv(T_bo, centre[0], centre[1], centre[2])
+        c_b[0], c_b[1], c_b[2] = c0 + T_bo[0, 3], c1 + T_bo[1, 3], c2 + T_bo[2, 3]
+        n = 0
+        for c in range(n_cam):
+            T_co = _mm(T_cb[c], T_bo, 4)
+            picked[c] = _nearest_kernel(T_co[:3, :3], T_co[:3, 3], centre, vdirs, vdist, picked[c], 0.003)
+            m = count[picked[c]]
+            _correspond_kernel(Pall[picked[c], :m], Qall[picked[c], :m], T_bo[:3, :3], T_bo[:3, 3], T_cb[c, :3, :3],
+                               T_cb[c, :3, 3], c_b, K[c], gxs[c], gys[c], search, min_mag, cos_min, math.nan,
+                               e1, J1, ok)
+            for k in range(m):
+                if ok[k]:
+                    e[n] = e1[k]
+                    J[n] = J1[k]
+                    n += 1
+        if n < min_points:
+            return it + 1, False, n, True
+        xi, inliers = _irls_increment(e[:n], J[:n], tukey_c, min_scale, damping)
+        d0, d1, d2 = _mv(T_cb[0], c_b[0], c_b[1], c_b[2])  # the part's distance from the first camera
+        dist = math.sqrt((d0 + T_cb[0, 0, 3]) ** 2 + (d1 + T_cb[0, 1, 3]) ** 2 + (d2 + T_cb[0, 2, 3]) ** 2)
+        # Trust region: no step turns more than max_step rad or moves more than max_step * distance.
+        big = max(math.sqrt(xi[0] ** 2 + xi[1] ** 2 + xi[2] ** 2),
+                  math.sqrt(xi[3] ** 2 + xi[4] ** 2 + xi[5] ** 2) / dist) / max_step
+        if big > 1.0:
+            xi /= big
+        _increment_kernel(T_bo, xi, centre)
+        if math.sqrt(xi[0] ** 2 + xi[1] ** 2 + xi[2] ** 2) < tol_rad and \
+                math.sqrt(xi[3] ** 2 + xi[4] ** 2 + xi[5] ** 2) < tol_rel * dist:
+            return it + 1, True, inliers, False
+    return max_iter, False, inliers, False
+
+
+def _level_K(camera, level):
+    s = 1.0 / (1 << level)  # pyrDown: level pixel j sits on level-0 pixel 2j
+    return np.array([camera.fx * s, camera.fy * s, camera.cx * s, camera.cy * s])
+
+
+def _search_args(params):
+    return int(params.search_px), float(params.min_magnitude), math.cos(math.radians(params.max_angle_deg))
+
+
+def contour_residuals(model, view, T_base_obj, level, params=RefineParams(), index=None, fixed_s=math.nan):
+    """Moving-edge residuals of one camera at one pyramid level (what the solver's kernel computes).
+
+    Parameters
+    ----------
+    model : ContourModel
+    view : CameraView
+    T_base_obj : ndarray, shape (4, 4)
+    level : int
+    params : RefineParams
+    index : int, optional
+        The view of `model` to use; default the one nearest to the pose.
+    fixed_s : float
+        For tests: skip the search and place every edge this many pixels along its normal.
+
+    Returns
+    -------
+    e : ndarray, shape (M,)
+        Signed distances (level pixels) from the projected points to their edges, along the normal.
+    J : ndarray, shape (M, 6)
+        ``d e / d xi`` for the increment of :func:`apply_increment` (omega in rad, v in m).
+    """
+    T_cam_base = view.T_cam_base
+    T_cam_obj = T_cam_base @ T_base_obj
+    P, Q = model.view(model.nearest(T_cam_obj[:3, :3], T_cam_obj[:3, 3]) if index is None else index)
+    gx, gy = view.grads.level(level)
+    n = len(P)
+    e, J, ok = np.empty(n), np.empty((n, 6)), np.empty(n, np.bool_)
+    c_b = T_base_obj[:3, :3] @ model.centre + T_base_obj[:3, 3]
+    _correspond_kernel(P, Q, T_base_obj[:3, :3], T_base_obj[:3, 3], T_cam_base[:3, :3], T_cam_base[:3, 3], c_b,
+                       _level_K(view.camera, level), gx, gy, *_search_args(params), float(fixed_s), e, J, ok)
+    return e[ok], J[ok]
+
+
+def apply_increment(T_base_obj, xi, centre_obj):
+    """``p_base <- c + exp(omega) (p_base - c) + v`` with ``c`` the part's centre in the base frame.
+
+    Parameters
+    ----------
+    T_base_obj : ndarray, shape (4, 4)
+    xi : ndarray, shape (6,)
+        ``(omega, v)``: rotation vector (rad, base frame) and translation (m).
+    centre_obj : ndarray, shape (3,)
+
+    Returns
+    -------
+    T_base_obj : ndarray, shape (4, 4)
+        A new array.
+    """
+    out = np.array(T_base_obj, dtype=np.float64)
+    _increment_kernel(out, np.asarray(xi, np.float64), np.asarray(centre_obj, np.float64))
+    return out
+
+
+def refine_pose(model, views, T_base_obj, params=RefineParams()):
+    """Refine one pose against the edges of one or more images (stacked residuals).
+
+    Parameters
+    ----------
+    model : ContourModel
+    views : sequence of CameraView
+        Each with its ``T_cam_base``; one camera whose frame is the base: ``T_cam_base = I``.
+    T_base_obj : ndarray, shape (4, 4)
+        Initial pose (e.g. a detection's coarse pose, mapped into the base frame).
+    params : RefineParams
+
+    Returns
+    -------
+    RefineResult
+    """
+    T = np.array(T_base_obj, dtype=np.float64)
+    T_cb = np.ascontiguousarray(np.stack([v.T_cam_base for v in views]), dtype=np.float64)
+    picked = np.full(len(views), -1, np.int64)
+    search = _search_args(params)
+    iterations, inliers, converged = 0, 0, False
+    for level in params.levels:
+        grads = [v.grads.level(level) for v in views]
+        K = np.stack([_level_K(v.camera, level) for v in views])
+        scale = 1 << level  # a coarse level needs no finer step than its pixels show
+        it, converged, inliers, failed = _refine_level_kernel(
+            model.points, model.normals, model.count, model.centre, model.view_dirs, model.distance, T, T_cb, K,
+            tuple(g[0] for g in grads), tuple(g[1] for g in grads), picked, *search, float(params.tukey_c),
+            float(params.min_scale_px), float(params.damping), int(params.min_points), int(params.max_iter),
+            scale * float(params.tol_rad), scale * float(params.tol_rel), math.radians(params.max_step_deg))
+        iterations += it
+        if failed:
+            return RefineResult(T, False, iterations, inliers)
+    return RefineResult(T, bool(converged), iterations, int(inliers))
+
+
+# --- verification ---------------------------------------------------------------------------------
+
+def _projected_contour(model, view, T_base_obj):
+    """Level-0 pixels and unit normals of the nearest view's contour points inside the image."""
+    T_cam_obj = view.T_cam_base @ T_base_obj
+    R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
+    P, Q = model.view(model.nearest(R, t))
+    pc = P @ R.T + t
+    nc = Q @ R.T
+    cam = view.camera
+    z = pc[:, 2]
+    u = cam.fx * pc[:, 0] / z + cam.cx
+    v = cam.fy * pc[:, 1] / z + cam.cy
+    du = cam.fx * (nc[:, 0] * z - pc[:, 0] * nc[:, 2]) / z ** 2
+    dv = cam.fy * (nc[:, 1] * z - pc[:, 1] * nc[:, 2]) / z ** 2
+    nn = np.maximum(np.hypot(du, dv), 1e-12)
+    inside = (z > 0) & (u >= 0) & (v >= 0) & (u <= cam.width - 1) & (v <= cam.height - 1)
+    return u[inside], v[inside], (du / nn)[inside], (dv / nn)[inside]
+
+
+@njit(cache=True)
+def _confirmed_share(near, u, v, nu, nv, cos_t, sin_t, fu, fv):
+    """Share of contour points confirmed, with the contour turned by (cos_t, sin_t) about its mean
+    and its mean moved to the fraction (fu, fv) of the range of places where it fits in the image
+    (cos 1, sin 0 and fu = nan: the contour as it is)."""
+    h, w = near.shape
+    n = len(u)
+    cu, cv = u.mean(), v.mean()
+    ru = np.empty(n)
+    rv = np.empty(n)
+    for k in range(n):
+        ru[k] = cos_t * (u[k] - cu) - sin_t * (v[k] - cv)
+        rv[k] = sin_t * (u[k] - cu) + cos_t * (v[k] - cv)
+    if math.isnan(fu):
+        ou, ov = cu, cv
+    else:
+        lo_u, hi_u = -ru.min(), w - 1 - ru.max()
+        lo_v, hi_v = -rv.min(), h - 1 - rv.max()
+        ou = lo_u + fu * max(hi_u - lo_u, 0.0)
+        ov = lo_v + fv * max(hi_v - lo_v, 0.0)
+    hits = 0
+    for k in range(n):
+        x = min(max(int(round(ru[k] + ou)), 0), w - 1)
+        y = min(max(int(round(rv[k] + ov)), 0), h - 1)
+        a = math.degrees(math.atan2(sin_t * nu[k] + cos_t * nv[k], cos_t * nu[k] - sin_t * nv[k])) % 180.0
+        lo = int(math.floor(a / 22.5 - 0.5))  # the two bins whose centres lie within 22.5 degrees
+        bins = (1 << (lo % 8)) | (1 << ((lo + 1) % 8))
+        if near[y, x] & bins:
+            hits += 1
+    return hits / n
+
+
+def verify(model, view, T_base_obj, params=RefineParams()):
+    """Score a pose by the share of its projected contour the image confirms, against chance.
+
+    A contour point is confirmed when the image has a quantised orientation (the matcher's own,
+    :func:`tmpl.features.quantize`) within one pixel of it, in one of the two bins nearest to its
+    projected normal's direction (so within about 34 degrees).  The chance model places the same
+    projected contour at ``params.verify_placements`` random places and in-plane rotations of the
+    same image (seeded: the same placements every call).
+
+    Parameters
+    ----------
+    model : ContourModel
+    view : CameraView
+    T_base_obj : ndarray, shape (4, 4)
+        ``T_cam_obj`` when the camera is the base frame.
+    params : RefineParams
+
+    Returns
+    -------
+    Verification
+    """
+    u, v, nu, nv = _projected_contour(model, view, T_base_obj)
+    if len(u) < params.min_points:
+        return Verification(0.0, float("nan"), float("nan"), len(u), False)
+    near = view.grads.near_orientations()
+    confirmed = _confirmed_share(near, u, v, nu, nv, 1.0, 0.0, math.nan, math.nan)
+    rng = np.random.default_rng(0)
+    m = params.verify_placements
+    th, fu, fv = rng.uniform(0, 2 * np.pi, m), rng.random(m), rng.random(m)
+    shares = np.array([_confirmed_share(near, u, v, nu, nv, math.cos(th[i]), math.sin(th[i]), fu[i], fv[i])
+                       for i in range(m)])
+    chance = float(shares.mean())
+    floor = math.sqrt(max(chance * (1 - chance), 1e-4) / len(u))  # never below a binomial spread
+    z = (confirmed - chance) / max(float(shares.std(ddof=1)), floor)
+    ok = confirmed >= params.min_confirmed and z >= params.min_significance
+    return Verification(confirmed, chance, float(z), len(u), bool(ok))

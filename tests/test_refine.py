@@ -1,0 +1,249 @@
+"""Pose refinement and verification (tmpl.refine): Jacobian, planted parts, symmetry, clutter,
+several cameras."""
+
+import math
+
+import numpy as np
+import pytest
+
+from tmpl.camera import DEFAULT_CAMERA
+from tmpl.detect import DetectParams, Detector
+from tmpl.frames import exp_so3, invert_T, make_T, rotation_angle
+from tmpl.refine import CameraView, ContourModel, apply_increment, contour_residuals, refine_pose, verify
+from tmpl.sim.scenes import between_pose, clutter, plant
+
+from conftest import make_fixture_part
+
+
+def _train(mesh, tmp_path_factory, name, **kw):
+    from tmpl.train import TrainConfig, train
+
+    path = tmp_path_factory.mktemp(name) / f"{name}.stl"
+    mesh.export(path)
+    cfg = TrainConfig(**{"level": 2, "distances": (0.30,), "inplane_step_deg": 10.0, "inplane_range_deg": 20.0,
+                         **kw})
+    return train(path, cfg, workers=1).db
+
+
+@pytest.fixture(scope="module")
+def block(tmp_path_factory):
+    """The fixture block (hole, notch: no symmetry), 15.9-degree viewpoints, in-plane step 10."""
+    from tmpl.render import Renderer
+
+    db = _train(make_fixture_part(), tmp_path_factory, "block")
+    return db, ContourModel.from_db(db), Renderer(_metres(make_fixture_part()))
+
+
+def _metres(mesh):
+    m = mesh.copy()
+    m.apply_scale(0.001)
+    return m
+
+
+def pose_errors(T_est, T_true):
+    """(rotation error in degrees, translation error in mm)."""
+    return (math.degrees(rotation_angle(T_est[:3, :3], T_true[:3, :3])),
+            1000 * float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3])))
+
+
+def _perturb(T, rng, deg, mm, centre):
+    xi = np.concatenate([exp_axis(rng) * math.radians(deg), exp_axis(rng) * mm / 1000])
+    return apply_increment(T, xi, centre)
+
+
+def exp_axis(rng):
+    a = rng.normal(size=3)
+    return a / np.linalg.norm(a)
+
+
+# --- the Jacobian -----------------------------------------------------------------------------------
+
+def _project(T_cam_obj, p, camera):
+    pc = p @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
+    return np.stack([camera.fx * pc[:, 0] / pc[:, 2] + camera.cx, camera.fy * pc[:, 1] / pc[:, 2] + camera.cy], 1)
+
+
+@pytest.mark.parametrize("level", [0, 1])
+def test_jacobian_matches_finite_differences(block, rng, level):
+    """d e / d xi of the kernel against central differences of the residual with its edges held
+    fixed, through `apply_increment`, for a camera that is not the base frame."""
+    db, model, _ = block
+    T_cam_base = make_T(exp_so3([0.3, -0.2, 0.5]), [0.05, -0.02, 0.1])
+    view = CameraView.from_image(clutter(rng), DEFAULT_CAMERA, T_cam_base)
+    i = 40
+    T_cam_obj = make_T(db.R_cam_obj[i], db.t_cam_obj[i])
+    T_base_obj = invert_T(T_cam_base) @ T_cam_obj
+    s = 0.7  # every edge 0.7 px along its normal
+    e, J = contour_residuals(model, view, T_base_obj, level, index=model.nearest(*_rt(T_cam_obj)), fixed_s=s)
+    P, Q = model.view(model.nearest(*_rt(T_cam_obj)))
+    assert len(e) == len(P) and np.allclose(e, s)
+    cam = DEFAULT_CAMERA
+    scale = 2.0 ** -level
+    uv0 = _project(T_cam_obj, P, cam) * scale
+    n0 = (_project(T_cam_obj, P + 1e-4 * Q, cam) * scale - uv0)
+    n0 /= np.linalg.norm(n0, axis=1, keepdims=True)
+    edge = uv0 + s * n0
+    J_fd = np.empty_like(J)
+    for k in range(6):
+        h = 1e-6 if k < 3 else 1e-7
+        xi = np.zeros(6)
+        xi[k] = h
+        up = _project(T_cam_base @ apply_increment(T_base_obj, xi, model.centre), P, cam) * scale
+        dn = _project(T_cam_base @ apply_increment(T_base_obj, -xi, model.centre), P, cam) * scale
+        J_fd[:, k] = (np.sum(n0 * (edge - up), 1) - np.sum(n0 * (edge - dn), 1)) / (2 * h)
+    np.testing.assert_allclose(J, J_fd, rtol=1e-4, atol=1e-3 * np.abs(J_fd).max())
+
+
+def _rt(T):
+    return T[:3, :3], T[:3, 3]
+
+
+def test_increment_rotates_about_the_centre(block):
+    _, model, _ = block
+    T = make_T(exp_so3([0.1, 0.2, -0.3]), [0.01, 0.02, 0.3])
+    c = T[:3, :3] @ model.centre + T[:3, 3]
+    T2 = apply_increment(T, np.array([0.0, 0.0, 0.4, 0.0, 0.0, 0.0]), model.centre)
+    np.testing.assert_allclose(T2[:3, :3] @ model.centre + T2[:3, 3], c, atol=1e-12)  # the centre stays
+    assert math.degrees(rotation_angle(T2[:3, :3], T[:3, :3])) == pytest.approx(math.degrees(0.4))
+    T3 = apply_increment(T, np.array([0, 0, 0, 0.01, -0.02, 0.03]), model.centre)
+    np.testing.assert_allclose(T3[:3, 3] - T[:3, 3], [0.01, -0.02, 0.03], atol=1e-15)
+
+
+# --- planted parts ----------------------------------------------------------------------------------
+
+def test_planted_between_templates_refined_to_2_deg_and_2_mm(block):
+    """Parts rendered between the template poses over clutter, started from the detector's coarse
+    pose: refined to within 2 degrees and 2 mm (coarse: up to about 10 degrees and 10 mm)."""
+    db, model, renderer = block
+    det = Detector([db], DetectParams(threshold=70, top_k=1, refine=False))
+    rng = np.random.default_rng(3)
+    coarse, fine = [], []
+    for _ in range(10):
+        T = between_pose(db, rng, off_axis=0.1)
+        img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+        found = det.detect(img)
+        assert found
+        T0 = make_T(found[0].R_cam_obj, found[0].t_cam_obj)
+        res = refine_pose(model, [CameraView.from_image(img, DEFAULT_CAMERA)], T0)
+        coarse.append(pose_errors(T0, T))
+        fine.append(pose_errors(res.T_base_obj, T))
+    coarse, fine = np.array(coarse), np.array(fine)
+    # Where the matcher picked a template of the right view (not one of the block's near-flips,
+    # 50-180 degrees away, which no local refinement undoes): refined to 2 degrees and 2 mm, all
+    # but one in eight (seen: one at 2.2 degrees), none beyond 3.
+    near = coarse[:, 0] < 20.0
+    good = (fine[:, 0] < 2.0) & (fine[:, 1] < 2.0)
+    table = np.column_stack([coarse, fine]).round(2).tolist()
+    assert near.sum() >= 5 and good[near].mean() >= 0.85 and fine[near].max() < 3.0, table
+    assert np.median(coarse[near, 0]) > 3.0  # the test starts where refinement has work to do
+
+
+def test_detector_refines_and_verifies_by_default(block):
+    db, model, renderer = block
+    rng = np.random.default_rng(11)
+    T = between_pose(db, rng, off_axis=0.1)
+    img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+    d = Detector([db], DetectParams(threshold=70, top_k=3)).detect(img)[0]
+    assert d.refined and d.verification > 0.6 and d.verification_significance > 3
+    rot, mm = pose_errors(d.T_cam_obj, T)
+    assert rot < 2.0 and mm < 2.0
+    assert d.pose[0] is d.R_cam_obj_refined  # the best available pose is the refined one
+    assert pose_errors(make_T(d.R_cam_obj, d.t_cam_obj), T)[0] > rot  # the coarse one is kept beside it
+
+
+def test_several_cameras_refine_one_base_pose(block):
+    """Two cameras with known extrinsics, 45 degrees apart, each seeing the part (from a trained
+    viewing direction, between the in-plane steps): one T_base_obj from their stacked residuals."""
+    db, model, renderer = block
+    rng = np.random.default_rng(7)
+    T_base_obj = make_T(exp_so3([0.4, -0.3, 0.2]), [0.1, -0.05, 0.02])
+    dirs = -db.R_cam_obj[:, 2, :]  # the views' directions from the part to the camera, object frame
+    i = int(np.argmax(dirs[:, 2]))  # the view from the top, and one 45 degrees away from it
+    j = int(np.argmin(np.abs(dirs @ dirs[i] - np.cos(np.radians(45)))))
+    views = []
+    for k in (i, j):
+        T_cam_obj = make_T(exp_so3([0, 0, np.radians(5)]) @ db.R_cam_obj[k], db.t_cam_obj[k])
+        T_cam_base = T_cam_obj @ invert_T(T_base_obj)
+        img, _ = plant(renderer, T_cam_obj, DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+        views.append(CameraView.from_image(img, DEFAULT_CAMERA, T_cam_base))
+    for _ in range(3):
+        start = _perturb(T_base_obj, rng, 6.0, 8.0, model.centre)
+        both = refine_pose(model, views, start)
+        rot, mm = pose_errors(both.T_base_obj, T_base_obj)
+        assert rot < 1.0 and mm < 1.0, (rot, mm)
+        for v in views:  # each verifies the common pose in its own image
+            assert verify(model, v, both.T_base_obj).passed
+
+
+# --- symmetry ---------------------------------------------------------------------------------------
+
+def test_symmetric_box_converges_to_an_equivalent_pose(tmp_path_factory):
+    """A 60 x 40 x 25 mm box: started near a pose turned 180 degrees about its z axis (the same
+    box), the refiner lands on that equivalent, which verifies as well as the truth."""
+    import trimesh
+
+    from tmpl.render import Renderer
+
+    box = trimesh.creation.box(extents=[60, 40, 25])
+    db = _train(box, tmp_path_factory, "box", level=1, inplane_step_deg=20.0)
+    model = ContourModel.from_db(db)
+    renderer = Renderer(_metres(box))
+    rng = np.random.default_rng(2)
+    T = between_pose(db, rng, off_axis=0.05)
+    img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+    view = CameraView.from_image(img, DEFAULT_CAMERA)
+    flips = [make_T(exp_so3(np.pi * a), np.zeros(3)) for a in np.eye(3)] + [np.eye(4)]
+    for flip in flips[2:]:
+        start = _perturb(T @ flip, rng, 5.0, 4.0, model.centre)
+        res = refine_pose(model, [view], start)
+        errs = [pose_errors(res.T_base_obj, T @ f) for f in flips]
+        best = min(errs)
+        assert best[0] < 2.0 and best[1] < 2.0, errs
+        assert verify(model, view, res.T_base_obj).passed
+
+
+# --- verification -----------------------------------------------------------------------------------
+
+def test_hypotheses_on_clutter_fail_verification(block):
+    """The part's contour laid on clutter (no part there) fails; the same image with the part
+    planted passes at the true pose and fails at a pose 10 degrees off."""
+    db, model, renderer = block
+    rng = np.random.default_rng(21)
+    passed = []
+    for _ in range(10):
+        bg = clutter(rng)
+        T = between_pose(db, rng, off_axis=0.2)
+        passed.append(verify(model, CameraView.from_image(bg, DEFAULT_CAMERA), T).passed)
+        img, _ = plant(renderer, T, DEFAULT_CAMERA, bg, rng, noise=3.0)
+        view = CameraView.from_image(img, DEFAULT_CAMERA)
+        v = verify(model, view, T)
+        assert v.passed and v.confirmed > 0.8 and v.significance > 5, v
+        off = verify(model, view, _perturb(T, rng, 10.0, 0.0, model.centre))
+        assert off.confirmed < v.confirmed
+    assert not any(passed)
+
+
+def test_detector_on_clutter_alone_returns_nothing_verified(block):
+    db, _, _ = block
+    det = Detector([db], DetectParams(threshold=60, top_k=5))
+    raw = Detector([db], DetectParams(threshold=60, top_k=5, refine=False))
+    rng = np.random.default_rng(8)
+    n_raw = n_verified = 0
+    for _ in range(4):
+        img = clutter(rng)
+        n_raw += len(raw.detect(img))
+        n_verified += len(det.detect(img))
+    assert n_raw > 0 and n_verified == 0, (n_raw, n_verified)
+
+
+def test_format_1_database_is_detected_unrefined_with_one_warning(block):
+    from dataclasses import replace
+
+    db, _, renderer = block
+    old = replace(db, contour_points=None, contour_normals=None)
+    with pytest.warns(UserWarning, match="no contour models") as rec:
+        det = Detector([old], DetectParams(threshold=70, top_k=1))
+    assert len(rec) == 1 and len(str(rec[0].message).splitlines()) == 1
+    T = make_T(db.R_cam_obj[40], db.t_cam_obj[40])
+    d = det.detect(renderer.render(T, DEFAULT_CAMERA).colour)[0]
+    assert not d.refined and np.isnan(d.verification) and d.pose[0] is d.R_cam_obj
