@@ -250,6 +250,11 @@ def describe_db(d):
     ]
     for level, c in enumerate(counts):
         lines.append(f"  level {level}    {c.mean():.1f} features per template (min {c.min()}, max {c.max()})")
+    if d.contour_points is None:
+        lines.append("contours     none (format 1: detections are not refined; retrain to refine them)")
+    else:
+        n = np.array([len(p) for p in d.contour_points])
+        lines.append(f"contours     {n.mean():.1f} points per template (min {n.min()}, max {n.max()}) for refinement")
     return "\n".join(lines)
 
 
