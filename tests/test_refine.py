@@ -47,11 +47,11 @@ def pose_errors(T_est, T_true):
 
 
 def _perturb(T, rng, deg, mm, centre):
-    xi = np.concatenate([exp_axis(rng) * math.radians(deg), exp_axis(rng) * mm / 1000])
+    xi = np.concatenate([_random_axis(rng) * math.radians(deg), _random_axis(rng) * mm / 1000])
     return apply_increment(T, xi, centre)
 
 
-def exp_axis(rng):
+def _random_axis(rng):
     a = rng.normal(size=3)
     return a / np.linalg.norm(a)
 

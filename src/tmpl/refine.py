@@ -38,12 +38,14 @@ equation (:func:`refine_pose`; one camera is the case ``T_cam_base = I``).
 
 Verification (:func:`verify`): at the refined pose, the share of the model's projected contour
 points with an orientation-consistent gradient within a pixel (the matcher's quantised
-orientations, the two bins nearest to the projected normal), against
-the shares the same projected contour reaches at ``verify_placements`` random places and in-plane
-rotations of the same image (its own chance model, as the detector's significance has): the
-significance is ``(confirmed - mean) / std`` over those placements.  A pose passes with at least
-``min_confirmed`` confirmed and ``min_significance`` standard deviations above chance.  A symmetric
-part's equivalent poses project the same contour, so they verify alike.
+orientations, the two bins nearest to the projected normal), against the shares the same projected
+contour reaches at ``verify_placements`` random places and in-plane rotations of the same image
+(its own chance model, as the detector's significance has): the significance is
+``(confirmed - mean) / std`` over those placements.  A pose passes with at least ``min_confirmed``
+confirmed and ``min_significance`` standard deviations above chance.  Random placements are not
+fitted to the image as a refined pose is, so the share carries most of the decision (see
+:class:`RefineParams`).  A symmetric part's equivalent poses project the same contour, so they
+verify alike.
 """
 
 from __future__ import annotations
