@@ -49,6 +49,9 @@ def main():
     ap.add_argument("--level", type=int, default=2)
     ap.add_argument("--frames", type=int, default=0, help="use only the first N frames (0: all)")
     ap.add_argument("--no-linemod", action="store_true", help="skip the cv2.linemod baseline (tmpl only)")
+    ap.add_argument("--no-refine", action="store_true", help="tmpl: coarse poses only (no refinement)")
+    ap.add_argument("--refine-top", type=int, default=16, help="tmpl: finds refined and verified per frame")
+    ap.add_argument("--keep-unverified", action="store_true", help="tmpl: keep finds failing verification")
     args = ap.parse_args()
     if not args.data.is_dir():
         raise SystemExit(f"LM-O data not found at {args.data}")
@@ -77,7 +80,8 @@ def main():
     lm = None if args.no_linemod else LinemodBaseline(parts)
     print(f"tmpl: {sum(len(d) for d in dbs)} templates"
           + ("" if lm is None else f"; cv2.linemod: {lm.n_templates} templates (trained in {time.perf_counter() - t:.0f} s)"))
-    ours = Detector(dbs, DetectParams(threshold=args.threshold, top_k=50, nms_iou=0.7))
+    ours = Detector(dbs, DetectParams(threshold=args.threshold, top_k=50, nms_iou=0.7, refine=not args.no_refine,
+                                      refine_top=args.refine_top, keep_unverified=args.keep_unverified)).warm_up()
 
     scene = args.data / "test" / "000002"
     gt = json.loads((scene / "scene_gt.json").read_text())
@@ -107,9 +111,10 @@ def main():
                     continue
                 d = mine[0]  # best first
                 ok = box_iou(d.bbox, gi["bbox_obj"]) >= 0.5
-                e = mssd(d.R_cam_obj, d.t_cam_obj, R_g, t_g, pts[name] / 1000.0)
-                results[method][name].append((ok, np.degrees(rotation_angle(d.R_cam_obj, R_g)),
-                                              1000 * np.linalg.norm(d.t_cam_obj - t_g), e <= 0.2 * diam[name]))
+                R_e, t_e = d.pose  # the refined pose where there is one
+                e = mssd(R_e, t_e, R_g, t_g, pts[name] / 1000.0)
+                results[method][name].append((ok, np.degrees(rotation_angle(R_e, R_g)),
+                                              1000 * np.linalg.norm(t_e - t_g), e <= 0.2 * diam[name]))
     print(f"\n{len(frames)} frames, threshold {args.threshold:g}; per object: detected (IoU>=0.5), "
           f"median rot (deg) / trans (mm) error of the detected, share MSSD <= 0.2 d")
     header = f"{'object':<13}" + "".join(f"{m + ' det':>16}{'rot':>7}{'trans':>7}{'mssd':>6}" for m in results)

@@ -178,7 +178,7 @@ def test_cli_writes_json_and_overlay(bracket_db, renderer, tmp_path):
     # Format 3: the refined pose beside it, verified; detections ordered by the verification.
     assert np.degrees(rotation_angle(np.array(d["R_cam_obj_refined"]), T[:3, :3])) < 0.5
     assert np.allclose(d["t_cam_obj_refined"], T[:3, 3], atol=2e-3)
-    assert d["verification"] > 0.8 and d["significance"] > 0
+    assert d["verification"] > 0.8 and d["verified"] is True and d["significance"] > 0
     z = [r["verification_significance"] for r in rec["detections"]]
     assert z == sorted(z, reverse=True) and z[0] > 3
     # --no-refine: format 2 (coarse poses, sorted by significance), as before refinement existed

@@ -144,7 +144,7 @@ def test_detector_refines_and_verifies_by_default(block):
     T = between_pose(db, rng, off_axis=0.1)
     img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
     d = Detector([db], DetectParams(threshold=70, top_k=3)).detect(img)[0]
-    assert d.refined and d.verification > 0.6 and d.verification_significance > 3
+    assert d.refined and d.verified and d.verification > 0.6 and d.verification_significance > 3
     rot, mm = pose_errors(d.T_cam_obj, T)
     assert rot < 2.0 and mm < 2.0
     assert d.pose[0] is d.R_cam_obj_refined  # the best available pose is the refined one
@@ -227,12 +227,15 @@ def test_detector_on_clutter_alone_returns_nothing_verified(block):
     db, _, _ = block
     det = Detector([db], DetectParams(threshold=60, top_k=5))
     raw = Detector([db], DetectParams(threshold=60, top_k=5, refine=False))
+    keep = Detector([db], DetectParams(threshold=60, top_k=5, keep_unverified=True))
     rng = np.random.default_rng(8)
     n_raw = n_verified = 0
     for _ in range(4):
         img = clutter(rng)
         n_raw += len(raw.detect(img))
         n_verified += len(det.detect(img))
+        kept = keep.detect(img)  # kept, refined, but marked as failing
+        assert all(d.refined and not d.verified for d in kept)
     assert n_raw > 0 and n_verified == 0, (n_raw, n_verified)
 
 

@@ -68,6 +68,11 @@ class DetectParams:
         How many of the best finds after NMS are refined; the detections are the verified among
         them (at most `top_k`).
     refinement : tmpl.refine.RefineParams
+    keep_unverified : bool
+        Keep the refined finds that fail verification, after the verified ones (``verified``
+        False), instead of dropping them.  Dropping removes clutter finds on synthetic scenes; on the
+        LM-O frames (occlusion, dense texture) verification separates poorly and dropping lowered
+        the detected share from 0.10 to 0.03, so a consumer that prefers recall can keep them.
     """
 
     threshold: float = 70.0
@@ -80,6 +85,7 @@ class DetectParams:
     refine: bool = True
     refine_top: int = 5
     refinement: RefineParams = field(default_factory=RefineParams)
+    keep_unverified: bool = False
 
     def __post_init__(self):
         if self.rank not in ("significance", "score"):
@@ -119,6 +125,8 @@ class Detection:
         verified.
     verification_significance : float
         Standard deviations of that share above its share at random places of the image.
+    verified : bool
+        The refined pose passed verification.
     """
 
     object: str
@@ -133,6 +141,7 @@ class Detection:
     t_cam_obj_refined: np.ndarray | None = None
     verification: float = float("nan")
     verification_significance: float = float("nan")
+    verified: bool = False
 
     @property
     def refined(self):
@@ -164,6 +173,7 @@ class Detection:
             out["t_cam_obj_refined"] = np.asarray(self.t_cam_obj_refined).tolist() if self.refined else None
             out["verification"] = _round_or_none(self.verification, 3)
             out["verification_significance"] = _round_or_none(self.verification_significance)
+            out["verified"] = bool(self.verified)
         return out
 
 
@@ -345,10 +355,11 @@ class Detector:
 
     def _refine(self, dets, parts, pyramids, camera):
         """Refine and verify each detection; the verified ones by verification significance, then
-        those of parts without contour models."""
+        (with ``keep_unverified``) the failed ones likewise, then those of parts without contour
+        models."""
         rp = self.params.refinement
         views = {}
-        verified, unrefined = [], []
+        verified, failed, unrefined = [], [], []
         for d, part in zip(dets, parts):
             if part.contour is None:
                 unrefined.append(d)
@@ -360,13 +371,15 @@ class Detector:
             view = views[key, cam]
             res = refine_pose(part.contour, [view], make_T(d.R_cam_obj, d.t_cam_obj), rp)
             ver = verify(part.contour, view, res.T_base_obj, rp)
-            if not ver.passed:
+            if not (ver.passed or self.params.keep_unverified):
                 continue
             d.R_cam_obj_refined, d.t_cam_obj_refined = res.T_base_obj[:3, :3].copy(), res.T_base_obj[:3, 3].copy()
             d.verification, d.verification_significance = ver.confirmed, ver.significance
-            verified.append(d)
+            d.verified = ver.passed
+            (verified if ver.passed else failed).append(d)
         verified.sort(key=lambda d: -d.verification_significance)
-        return verified + unrefined
+        failed.sort(key=lambda d: -d.verification_significance)
+        return verified + failed + unrefined
 
     @staticmethod
     def _detection(part, ti, score, z, corner_x, corner_y, camera):

@@ -12,13 +12,16 @@ Detection JSON formats (readers accept all three; each only adds fields, never c
   (:mod:`tmpl.refine`)::
 
       "R_cam_obj_refined": [[...3x3...]] or null,  "t_cam_obj_refined": [x, y, z] or null,
-      "verification": 0.87 or null,                "verification_significance": 9.4 or null
+      "verification": 0.87 or null,                "verification_significance": 9.4 or null,
+      "verified": true
 
   ``R_cam_obj``/``t_cam_obj`` keep their meaning: the coarse pose of the matched template.  The
   refined pose is null where the part's database has no contour models (format 1 databases);
   consumers take the refined pose where present, else the coarse one
   (:attr:`tmpl.detect.Detection.pose`).  Detections are the verified ones among the best
-  ``refine_top`` finds, sorted by ``verification_significance``, then any unrefined ones.  A
+  ``refine_top`` finds, sorted by ``verification_significance``, then (only with
+  ``DetectParams(keep_unverified=True)``) the refined ones that failed verification
+  (``"verified": false``), then any unrefined ones.  A
   detection may also carry ``"camera"`` (the camera's name, written by the multi-camera pipeline);
   readers ignore fields they do not know.
 """
