@@ -106,8 +106,8 @@ class RefineParams:
     levels: tuple = (1, 0)
     search_px: int = 8
     max_iter: int = 6
-    tol_rad: float = 2e-4
-    tol_rel: float = 2e-4
+    tol_rad: float = 1e-3
+    tol_rel: float = 5e-4
     min_magnitude: float = 10.0
     max_angle_deg: float = 30.0
     tukey_c: float = 3.0
