@@ -81,6 +81,9 @@ def main():
     ap.add_argument("--level", type=int, default=2)
     ap.add_argument("--frames", type=int, default=0, help="use only the first N target images (0: all)")
     ap.add_argument("--no-linemod", action="store_true", help="skip the cv2.linemod baseline (tmpl only)")
+    ap.add_argument("--no-refine", action="store_true", help="tmpl: coarse poses only (no refinement)")
+    ap.add_argument("--refine-top", type=int, default=16, help="tmpl: finds refined and verified per frame")
+    ap.add_argument("--keep-unverified", action="store_true", help="tmpl: keep finds failing verification")
     args = ap.parse_args()
     if not args.data.is_dir():
         raise SystemExit(f"LM-O data not found at {args.data}")
@@ -94,7 +97,9 @@ def main():
         keep = set(target_images(targets)[: args.frames])
         targets = [t for t in targets if (t.scene_id, t.im_id) in keep]
     ids = {name: oid for oid, name in NAMES.items()}
-    methods = {"tmpl": Detector(dbs, DetectParams(threshold=args.threshold, top_k=50, nms_iou=0.7)).warm_up()}
+    methods = {"tmpl": Detector(dbs, DetectParams(threshold=args.threshold, top_k=50, nms_iou=0.7, refine=not args.no_refine,
+                                                 refine_top=args.refine_top,
+                                                 keep_unverified=args.keep_unverified)).warm_up()}
     if not args.no_linemod:
         t = time.perf_counter()
         methods["linemod"] = LinemodBaseline(parts)

@@ -146,8 +146,10 @@ def detect(
     camera: Optional[Path] = typer.Option(None, help="Test camera (BOP camera.json); default the training camera."),
     threshold: float = typer.Option(70.0, help="Minimum score, 0-100."),
     top: int = typer.Option(10, "--top", help="Detections kept at most, best first."),
-    rank: str = typer.Option("significance", help="Order detections by 'significance' (above chance; "
-                             "detection JSON format 2) or by 'score' (plain LINE-2D; format 1)."),
+    rank: str = typer.Option("significance", help="Order finds by 'significance' (above chance) or by "
+                             "'score' (plain LINE-2D; with --no-refine: detection JSON format 1)."),
+    refine: bool = typer.Option(True, "--refine/--no-refine", help="Refine and verify the best finds' poses "
+                                "(detection JSON format 3); --no-refine: coarse poses only (refined fields null)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the detection JSON here instead of stdout."),
     overlay: Optional[Path] = typer.Option(None, help="Draw the detections into this PNG."),
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="Detect every target image of this BOP "
@@ -160,11 +162,11 @@ def detect(
                                           "for METHOD_DATASET-SPLIT.csv (BOP's name); also writes the BOP22 "
                                           "2D-detection JSON beside it."),
 ):
-    """Find trained parts in IMAGE: box, score and coarse 6D pose per find (detection JSON)."""
+    """Find trained parts in IMAGE: box, score, coarse and refined 6D pose per find (detection JSON)."""
     import json
 
     if dataset is not None:
-        return _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank)
+        return _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank, refine)
     if image is None:
         _fail("detect: give an IMAGE or --dataset")
 
@@ -185,12 +187,12 @@ def detect(
         cam = load_camera(camera) if camera else None
         if cam is not None:
             cam.check_image(img.shape, f"{image} with --camera {camera}")
-        detector = Detector(db, DetectParams(threshold=threshold, top_k=top, rank=rank))
+        detector = Detector(db, DetectParams(threshold=threshold, top_k=top, rank=rank, refine=refine))
         if cam is None:
             _check_training_cameras(image, img.shape, detector)
         dets, ms = run_detect(img, detector.warm_up(), cam)
         cam_used = cam or detector.parts[0].db.camera
-        record = detections_record(image.name, img.shape, cam_used, dets, ms, rank)
+        record = detections_record(image.name, img.shape, cam_used, dets, ms, rank, refine)
         plan.write({json_out: json_out and (lambda tmp: write_json(record, tmp)),
                     overlay: overlay and (lambda tmp: write_overlay(tmp, img, dets, cam_used, detector))})
         if not json_out:
@@ -211,7 +213,7 @@ def _check_training_cameras(image, shape, detector):
                              f"{c.width}x{c.height} camera; give the test camera with --camera")
 
 
-def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank):
+def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank, refine):
     """`tmpl detect --dataset`: every target image of a BOP split into one results CSV."""
     from .dataset.bop import BopSplit, read_targets, write_results_file
     from .dataset.run import detect_dataset, object_ids, parse_obj_map, results_path
@@ -227,7 +229,7 @@ def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top
         plan.add("-o", path).add("-o (2D detections)", path.with_suffix(".json")).check()
         sp = BopSplit(dataset, split)
         tg = read_targets(targets) if targets else sp.targets()
-        detector = Detector(db, DetectParams(threshold=threshold, top_k=top, rank=rank))
+        detector = Detector(db, DetectParams(threshold=threshold, top_k=top, rank=rank, refine=refine))
         ids = object_ids([p.db.name for p in detector.parts], parse_obj_map(obj_map))
         ests, boxes = detect_dataset(sp, detector.warm_up().detect, ids, tg, ranking=rank, progress=True)
         plan.write({path: lambda tmp: write_results_file(ests, tmp),
@@ -410,6 +412,11 @@ def describe_db(d):
     ]
     for level, c in enumerate(counts):
         lines.append(f"  level {level}    {c.mean():.1f} features per template (min {c.min()}, max {c.max()})")
+    if d.contour_points is None:
+        lines.append("contours     none (format 1: detections are not refined; retrain to refine them)")
+    else:
+        n = np.array([len(p) for p in d.contour_points])
+        lines.append(f"contours     {n.mean():.1f} points per template (min {n.min()}, max {n.max()}) for refinement")
     return "\n".join(lines)
 
 

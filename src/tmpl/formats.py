@@ -8,22 +8,32 @@ Measurements JSONL: CONVENTIONS.md's format, plus one optional field per detecti
 ``"significance"`` (the detector's, :func:`tmpl.detect.significance`; absent or null: unknown).  Old
 files read as before.
 
-Detection JSON format 2 is CONVENTIONS.md's format 1 with one change: every detection also carries
-``"significance"`` (standard deviations above chance, :func:`tmpl.detect.significance`; null where
-not computed), and detections are sorted by it, best first, unless the detector was asked to rank
-by score (``DetectParams(rank="score")``, ``tmpl detect --rank score``), which writes format 1
-exactly: sorted by score, no ``significance``.
+Detection JSON formats (readers accept all three; each only adds fields, never changes one):
 
-Detection JSON format 3 (written today) is format 2 plus, per detection, the camera its pose was
-computed with: ``"intrinsics": {"fx", "fy", "cx", "cy", "width", "height"}`` (camera.json
-fields; not named ``"camera"``, which in measurement records, and in detections the multi-camera
-pipeline writes, is the camera's name).
-Detections from several databases trained with different cameras, run without a test camera, each
-carry their own training camera; the top-level ``"K"`` stays the test camera, or the first
-database's camera when none was given.  ``--rank score`` still writes format 1 (one camera for
-all: the top-level ``K``, which is then the detections' camera), and refuses detections whose
-cameras differ, which format 1 cannot say.
-Readers of format 1 and 2 read format 3: it only adds a field.
+- Format 1 (CONVENTIONS.md): detections sorted by score, one camera (the top-level ``K``) for
+  all; ``tmpl detect --rank score --no-refine``, which refuses detections whose cameras differ
+  (format 1 cannot say so).
+- Format 2: every detection also carries ``"significance"`` (standard deviations above chance,
+  :func:`tmpl.detect.significance`; null where not computed), and detections are sorted by it.
+  Read, no longer written.
+- Format 3 (written by every other ``tmpl detect``): format 2 plus, per detection, the camera its
+  pose was computed with and the refined pose with its verification (:mod:`tmpl.refine`)::
+
+      "intrinsics": {"fx", "fy", "cx", "cy", "width", "height"},
+      "R_cam_obj_refined": [[...3x3...]] or null,  "t_cam_obj_refined": [x, y, z] or null,
+      "verification": 0.87 or null,                "verification_significance": 9.4 or null,
+      "verified": true
+
+  ``intrinsics`` are camera.json's fields (not named ``"camera"``, which in measurement records is
+  the camera's name): detections from several databases trained with different cameras, run
+  without a test camera, each carry their own training camera; the top-level ``"K"`` stays the
+  test camera, or the first database's.  ``R_cam_obj``/``t_cam_obj`` keep their meaning: the coarse
+  pose of the matched template.  The refined pose is null with ``--no-refine`` and where the part's
+  database has no contour models (format 1 databases); consumers take the refined pose where
+  present, else the coarse one (:attr:`tmpl.detect.Detection.pose`).  With refinement the
+  detections are the verified ones among the best ``refine_top`` finds, sorted by
+  ``verification_significance``, then (only with ``DetectParams(keep_unverified=True)``) the
+  refined ones that failed verification (``"verified": false``), then any unrefined ones.
 """
 
 from __future__ import annotations
@@ -40,7 +50,7 @@ __all__ = ["DETECTION_FORMAT", "detections_record", "write_json_atomic"]
 DETECTION_FORMAT = 3
 
 
-def detections_record(image_name, image_shape, camera, detections, time_ms, rank="significance"):
+def detections_record(image_name, image_shape, camera, detections, time_ms, rank="significance", refined=True):
     """The detection JSON object for one image.
 
     Parameters
@@ -55,29 +65,32 @@ def detections_record(image_name, image_shape, camera, detections, time_ms, rank
         In the detector's order.
     time_ms : float
     rank : {'significance', 'score'}
-        How the detector ranked them: format 3, or format 1 (without ``significance`` and ``intrinsics``).
+        How the detector ranked them.
+    refined : bool
+        Whether the detector refined them (``DetectParams.refine``).  Format 3, or format 1 (no
+        ``significance``, ``intrinsics`` nor refined pose) with ``rank="score"`` and ``refined=False``.
 
     Raises
     ------
     InputError
-        Format 1 (rank 'score') for detections whose cameras differ.
+        Format 1 for detections whose cameras differ.
     """
-    dets = [d.to_dict() for d in detections]
-    for d in dets:
-        d.setdefault("intrinsics", camera.to_dict())
+    fmt = DETECTION_FORMAT if (refined or rank == "significance") else 1
+    dets = [d.to_dict(fmt) for d in detections]
     K = np.asarray(camera.K).tolist()
-    if rank == "score":
-        used = {json.dumps(d["intrinsics"], sort_keys=True) for d in dets}
+    if fmt == 1:
+        used = {json.dumps((d.intrinsics or camera).to_dict(), sort_keys=True) for d in detections}
         if len(used) > 1:
             raise InputError("--rank score writes detection JSON format 1, which holds one camera, but the "
                              "databases were trained with different cameras: give the test camera with --camera")
-        if used:  # format 1's K is the camera of its poses (all from one database, maybe not the first)
-            c = dets[0]["intrinsics"]
-            K = [[c["fx"], 0.0, c["cx"]], [0.0, c["fy"], c["cy"]], [0.0, 0.0, 1.0]]
+        if detections and detections[0].intrinsics is not None:  # format 1's K: the camera of its poses
+            K = np.asarray(detections[0].intrinsics.K).tolist()
         for d in dets:
             d.pop("significance", None)
-            d.pop("intrinsics")
-    return {"format": DETECTION_FORMAT if rank == "significance" else 1, "image": str(image_name),
+    else:
+        for d in dets:
+            d.setdefault("intrinsics", camera.to_dict())
+    return {"format": fmt, "image": str(image_name),
             "width": int(image_shape[1]), "height": int(image_shape[0]), "K": K,
             "time_ms": round(float(time_ms), 2), "detections": dets}
 

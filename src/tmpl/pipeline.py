@@ -93,10 +93,10 @@ class TrackParams:
 def detection_pose(det):
     """The pose a detection contributes to the estimators: ``(R_cam_obj (3, 3), t_cam_obj (3,))``.
 
-    Today the detector's coarse pose (the template's, corrected for the ray); the one place to
-    switch to a refined pose.
+    The refined pose where the detector refined it (:attr:`tmpl.detect.Detection.pose`), else its
+    coarse pose (the template's, corrected for the ray).
     """
-    return det.R_cam_obj, det.t_cam_obj
+    return det.pose
 
 
 def to_measurement(camera, det):

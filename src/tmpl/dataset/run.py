@@ -111,8 +111,8 @@ def detect_dataset(split, detect_fn, names_to_ids, targets=None, ranking="score"
                 raise InputError(f"detect: detection of '{d.object}', which has no BOP object id")
             score = float(d.significance if ranking == "significance" and np.isfinite(d.significance) else d.score)
             obj = names_to_ids[d.object]
-            estimates.append(Estimate(scene_id, im_id, obj, score, np.asarray(d.R_cam_obj, float),
-                                      np.asarray(d.t_cam_obj, float), seconds))
+            R, t = d.pose  # the refined pose where there is one
+            estimates.append(Estimate(scene_id, im_id, obj, score, np.asarray(R, float), np.asarray(t, float), seconds))
             boxes.append({"scene_id": scene_id, "image_id": im_id, "category_id": obj, "score": score,
                           "bbox": [float(v) for v in d.bbox], "time": seconds})
     return estimates, boxes
