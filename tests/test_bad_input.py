@@ -688,7 +688,7 @@ def mutate_db(path, data):
         level = data.draw(st.integers(0, 1))
         if kind == "attr":
             key, values = data.draw(st.sampled_from([
-                ("format", ["1", 1.5, np.array([1, 1]), 2, 0]), ("pyramid_levels", [0, 9, "2", 3, 1, 1.0]),
+                ("format", ["1", 1.5, np.array([1, 1]), 99, 0]), ("pyramid_levels", [0, 9, "2", 3, 1, 1.0]),
                 ("n_templates", [n + 1, n - 1, -1, "x"]), ("diameter_m", [NAN, -1.0, 0.0, "x", INF]),
                 ("features", ["{", "[]", "{}", *[json.dumps(dict(fp, **{k: v})) for k, v in
                                                   [("blur_ksize", 4), ("vote", "5"), ("num_features", 0),
@@ -999,7 +999,7 @@ def test_each_detection_carries_the_camera_of_its_pose(world, tmp_path):
         f.attrs["model_name"] = "other"
     dbs = [load_db(world.db), load_db(other)]
     img = np.random.default_rng(2).integers(0, 256, (480, 640, 3), dtype=np.uint8)
-    found = Detector(dbs, DetectParams(threshold=0.0, top_k=40, nms_iou=1.0)).detect(img)
+    found = Detector(dbs, DetectParams(threshold=0.0, top_k=40, nms_iou=1.0, refine=False)).detect(img)
     assert {d.object for d in found} == {"block", "other"}
     for d in found:
         assert d.intrinsics == (dbs[0] if d.object == "block" else dbs[1]).camera
@@ -1013,9 +1013,9 @@ def test_each_detection_carries_the_camera_of_its_pose(world, tmp_path):
              and np.allclose(d.bbox, a.bbox))
     assert not np.allclose(a.t_cam_obj, b.t_cam_obj)
     with pytest.raises(InputError, match="different cameras"):
-        detections_record("x.png", img.shape, dbs[0].camera, found, 1.0, rank="score")
+        detections_record("x.png", img.shape, dbs[0].camera, found, 1.0, rank="score", refined=False)
     only_other = [d for d in found if d.object == "other"]
-    rec = detections_record("x.png", img.shape, dbs[0].camera, only_other, 1.0, rank="score")
+    rec = detections_record("x.png", img.shape, dbs[0].camera, only_other, 1.0, rank="score", refined=False)
     assert rec["format"] == 1 and np.allclose(rec["K"], dbs[1].camera.K)  # K of the poses, not the first db's
 
 

@@ -182,11 +182,12 @@ def test_cli_writes_json_and_overlay(bracket_db, renderer, tmp_path):
     assert d["verification"] > 0.8 and d["verified"] is True and d["significance"] > 0
     z = [r["verification_significance"] for r in rec["detections"]]
     assert z == sorted(z, reverse=True) and z[0] > 3
-    # --no-refine: format 2 (coarse poses, sorted by significance), as before refinement existed
+    # --no-refine: coarse poses sorted by significance, as before refinement existed; format 3 still
+    # (each detection's camera), its refined fields null
     res = invoke(["detect", png, "--db", bracket_db.path, "--top", "3", "--no-refine"])
     rec = json.loads(res.stdout)
-    assert rec["format"] == 2 and all("verification" not in r and "R_cam_obj_refined" not in r
-                                      for r in rec["detections"])
+    assert rec["format"] == 3 and all(r["verification"] is None and r["R_cam_obj_refined"] is None
+                                      and "intrinsics" in r for r in rec["detections"])
     z = [r["significance"] for r in rec["detections"]]
     assert z == sorted(z, reverse=True) and z[0] > 0 and rec["detections"][0]["template_id"] == 300
     overlay = cv2.imread(str(tmp_path / "o.png"))
