@@ -14,7 +14,6 @@ by a run that fails).
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import tempfile
@@ -27,7 +26,7 @@ from .camera import Camera
 from . import interrupt
 from .atomic import _umask
 from .errors import InputError, read_json
-from .frames import check_rigid, invert_T, make_T
+from .frames import invert_T, make_T
 from .images import read_image
 
 __all__ = ["RECORDING_FORMAT", "Recording", "RecordingCamera", "open_recording", "RecordingWriter",
@@ -38,7 +37,6 @@ IMAGE_DIRS = ("rgb", "gray")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif")
 EXTRINSICS_TOL_M = 1e-3      # a fixed camera's extrinsics: recording vs workspace
 EXTRINSICS_TOL_RAD = 1e-3
-_ROT_TOL = 1e-2              # BOP files carry rounded matrices (LM-O's truth: |R R^T - I| ~ 2e-3)
 
 
 class ImageUnavailable(Exception):
@@ -161,57 +159,40 @@ def _varies(T_by_k):
     return any(not np.allclose(T, Ts[0], atol=1e-9) for T in Ts[1:])
 
 
-def _rigid_mm(R, t, where):
-    try:
-        R = np.asarray(R, dtype=float).reshape(3, 3)
-        t = np.asarray(t, dtype=float).reshape(3) * 1e-3
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: expected 9 + 3 numbers") from None
-    try:
-        check_rigid(make_T(R, t), where, _ROT_TOL)
-    except ValueError as e:
-        raise InputError(str(e)) from None
-    U, _, Vt = np.linalg.svd(R)               # canonicalise: the nearest rotation
+def _nearest_rigid(R, t):
+    """A pose read from BOP's rounded matrices, canonicalised: the nearest rotation to `R` (within
+    the reader's tolerance already), with `t` (m)."""
+    U, _, Vt = np.linalg.svd(R)
     return make_T(U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt, t)
 
 
 def _read_scene(rec_path, name, scene_id, n_steps):
+    """One camera's scene through BOP's readers (:mod:`tmpl.dataset.bop`), then what a recording adds:
+    every step's camera with its extrinsics, positive focal lengths."""
+    from .dataset.bop import read_scene_camera, read_scene_gt
+
     folder = rec_path / f"{scene_id:06d}"
     sc_path = folder / "scene_camera.json"
     if not sc_path.is_file():
         raise InputError(f"{sc_path}: missing (camera {name!r} has no scene_camera.json)")
-    sc = read_json(sc_path, "scene_camera file")
-    if not isinstance(sc, dict):
-        raise InputError(f"{sc_path}: expected a JSON object keyed by image id")
+    cams = read_scene_camera(sc_path)
     K, T = {}, {}
     for k in range(n_steps):
-        rec = sc.get(str(k))
         where = f"{sc_path}: \"{k}\""
-        if not isinstance(rec, dict):
+        c = cams.get(k)
+        if c is None:
             raise InputError(f"{where}: missing (recording.json has {n_steps} steps)")
-        for key in ("cam_K", "cam_R_w2c", "cam_t_w2c"):
-            if key not in rec:
-                raise InputError(f"{where}: missing '{key}'")
-        try:
-            K[k] = np.asarray(rec["cam_K"], dtype=float).reshape(3, 3)
-        except (TypeError, ValueError):
-            raise InputError(f"{where}.cam_K: expected 9 numbers") from None
-        if not np.all(np.isfinite(K[k])) or K[k][0, 0] <= 0 or K[k][1, 1] <= 0:
+        if c.T_cam_world is None:
+            raise InputError(f"{where}: missing 'cam_R_w2c'/'cam_t_w2c'")
+        if c.K[0, 0] <= 0 or c.K[1, 1] <= 0:
             raise InputError(f"{where}.cam_K: expected finite numbers with positive focal lengths")
-        T[k] = _rigid_mm(rec["cam_R_w2c"], rec["cam_t_w2c"], f"{where}: cam_R_w2c/cam_t_w2c")
-    gt = {}
+        K[k] = c.K
+        T[k] = _nearest_rigid(c.T_cam_world[:3, :3], c.T_cam_world[:3, 3])
     gt_path = folder / "scene_gt.json"
+    gt = {}
     if gt_path.is_file():
-        data = read_json(gt_path, "scene_gt file")
-        if not isinstance(data, dict):
-            raise InputError(f"{gt_path}: expected a JSON object keyed by image id")
-        for key, items in data.items():
-            where = f"{gt_path}: \"{key}\""
-            if not key.isdigit() or not isinstance(items, list):
-                raise InputError(f"{where}: expected an image id and a list of objects")
-            gt[int(key)] = [(int(it.get("obj_id", -1)),
-                             _rigid_mm(it.get("cam_R_m2c"), it.get("cam_t_m2c"), f"{where}: cam_R_m2c/cam_t_m2c"))
-                            for it in items]
+        gt = {k: [(g.obj_id, _nearest_rigid(g.R_cam_obj, g.t_cam_obj)) for g in items]
+              for k, items in read_scene_gt(gt_path).items()}
     return RecordingCamera(name, scene_id, folder, K, T, gt)
 
 
@@ -282,11 +263,6 @@ def open_recording(path, workspace=None):
     return rec
 
 
-def _bop_pose(T):
-    """``cam_R``/``cam_t`` fields (row-major, millimetres) of a 4x4 transform in metres."""
-    return np.asarray(T[:3, :3]).ravel().tolist(), (np.asarray(T[:3, 3]) * 1000.0).tolist()
-
-
 class RecordingWriter:
     """Write a recording step by step; :meth:`close` moves it into place.
 
@@ -348,15 +324,15 @@ class RecordingWriter:
         """
         import cv2
 
+        from .dataset.bop import GtPose, SceneCamera
+
         folder = self.folder(name)
-        R, t = _bop_pose(T_cam_base)
-        self._camera[name][str(k)] = {"cam_K": np.asarray(K, float).ravel().tolist(), "cam_R_w2c": R,
-                                      "cam_t_w2c": t, "depth_scale": 1.0}
+        T_cam_base = np.asarray(T_cam_base, float)
+        self._camera[name][k] = SceneCamera(np.asarray(K, float), 1.0, T_cam_base)
         if truth:
-            self._gt[name][str(k)] = [{"obj_id": int(o), "cam_R_m2c": _bop_pose(T)[0], "cam_t_m2c": _bop_pose(T)[1]}
-                                      for o, T in truth]
+            self._gt[name][k] = [GtPose(int(o), np.asarray(T)[:3, :3], np.asarray(T)[:3, 3]) for o, T in truth]
         if gt_info:
-            self._gt_info[name][str(k)] = list(gt_info)
+            self._gt_info[name][k] = list(gt_info)
         if rgb is not None:
             _imwrite(folder / "rgb" / f"{k:06d}{self.suffix}", cv2.cvtColor(np.asarray(rgb), cv2.COLOR_RGB2BGR))
         if depth_m is not None:
@@ -372,17 +348,20 @@ class RecordingWriter:
         p.write_text(text)
 
     def close(self):
-        """Write the JSON files and move the folder into place."""
+        """Write the JSON files (BOP's writers, :mod:`tmpl.dataset.bop`) and move the folder into place."""
+        from .dataset.bop import write_bop_json, write_scene_camera, write_scene_gt
+        from .formats import write_json
+
         for name in self.cameras:
             folder = self.folder(name)
             folder.mkdir(parents=True, exist_ok=True)
-            _dump(folder / "scene_camera.json", self._camera[name])
+            write_scene_camera(self._camera[name], folder / "scene_camera.json")
             if self._gt[name]:
-                _dump(folder / "scene_gt.json", self._gt[name])
+                write_scene_gt(self._gt[name], folder / "scene_gt.json")
             if self._gt_info[name]:
-                _dump(folder / "scene_gt_info.json", self._gt_info[name])
-        _dump(self.tmp / "recording.json", {"format": RECORDING_FORMAT, "cameras": self.cameras,
-                                            "objects": self.objects, "stamps": self.stamps})
+                write_bop_json(self._gt_info[name], folder / "scene_gt_info.json")
+        write_json({"format": RECORDING_FORMAT, "cameras": self.cameras, "objects": self.objects,
+                    "stamps": self.stamps}, self.tmp / "recording.json")
         os.chmod(self.tmp, 0o777 & ~_umask())
         old = None
         with interrupt.deferred(check_first=True):  # the two renames are one commit
@@ -413,7 +392,3 @@ def _imwrite(path, img):
     path.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(path), img):
         raise InputError(f"{path}: cannot write image")
-
-
-def _dump(path, obj):
-    path.write_text(json.dumps(obj) + "\n")
