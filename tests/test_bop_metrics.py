@@ -41,6 +41,17 @@ def test_translation_gives_known_mssd_mspd_add():
     assert M.mspd(R, t_est, R, t, K, CORNERS, NO_SYM) == pytest.approx(600.0 * dx / z_near)
 
 
+def test_add_is_the_mean_and_adi_the_mean_nearest_distance():
+    """Hand-computed: two points, the estimate turned 180 deg about z through the first one.  ADD's
+    distances are 0 and 2 (mean 1, not the max 2 that MSSD takes); ADI pairs the turned second point
+    with the first (distance 1), so 0.5."""
+    pts = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    t = np.array([0.0, 0.0, 3.0])
+    R_flip = _rot([0, 0, 1], math.pi)
+    assert M.add(R_flip, t, np.eye(3), t, pts) == pytest.approx(1.0)
+    assert M.adi(R_flip, t, np.eye(3), t, pts) == pytest.approx(0.5)
+
+
 def test_rotation_error_degrees():
     assert M.re_deg(_rot([0, 0, 1], math.radians(30)) @ R0, R0) == pytest.approx(30.0)
     assert M.re_deg(_rot([1, 0, 0], math.pi) @ R0, R0) == pytest.approx(180.0)
