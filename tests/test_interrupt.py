@@ -67,11 +67,11 @@ def old_db(trained):
     return trained.path
 
 
-def _signalled_run(part_stl, target, sig, delay_s, group, after_workers=False):
+def _signalled_run(part_stl, target, sig, delay_s, group, after_workers=False, train_args=TRAIN):
     """Run `tmpl train` with 2 workers, send `sig` after `delay_s` (counted from when both workers and
     the resource tracker run, if `after_workers`); (rc, stdout, stderr, every descendant seen)."""
     p = subprocess.Popen([sys.executable, "-m", "tmpl", "train", str(part_stl), "-o", str(target), "--workers", "2",
-                          *TRAIN], env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          *train_args], env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          start_new_session=True)
     seen = set()
     t_end = time.monotonic() + delay_s
@@ -137,7 +137,11 @@ def test_signal_at_a_random_moment_of_training_with_workers(part_stl, old_db, tm
 
 def test_sigkill_leaves_no_process_and_the_next_run_removes_its_temporary(part_stl, trained, tmp_path):
     target = tmp_path / "block.h5"
-    rc, out, err, seen = _signalled_run(part_stl, target, signal.SIGKILL, 0.5, False, after_workers=True)
+    # Enough views (~450) that the workers are still rendering 0.5 s after they start, even on an
+    # idle machine with warm kernel caches (with TRAIN's 8 views the run could end first).
+    busy = ["--level", "2", "--distances", "0.3", "--inplane-range", "30", "--no-progress"]
+    rc, out, err, seen = _signalled_run(part_stl, target, signal.SIGKILL, 0.5, False, after_workers=True,
+                                        train_args=busy)
     assert rc == -signal.SIGKILL and len(seen) >= 3  # two workers and the resource tracker
     assert not _no_survivors(seen), "worker or resource tracker outlived its SIGKILLed parent"
     # What SIGKILL leaves when it strikes during the save: a temporary file of a writer that is gone.
