@@ -194,3 +194,92 @@ def test_vsd_in_windows_equals_vsd_on_full_renders(exported):
                      models.depth_mm(3, g.R_cam_obj, g.t_cam_obj, K, (640, 480)), K, 15.0, taus, db.diameter * 1000)
         win = _vsd_windowed(models, 3, e, g, {}, 0, depth, K, (640, 480), 15.0, taus, db.diameter * 1000)
         assert 0.05 < full[0] < 1 and np.allclose(win, full, atol=0.01)  # edge pixels may rasterise apart
+
+
+# --- all-or-nothing outputs of export and evaluate --------------------------------------------------
+
+def _tree(folder):
+    """Every path below `folder` with its bytes (None for folders): to compare before and after."""
+    return {str(p.relative_to(folder)): (None if p.is_dir() else p.read_bytes()) for p in sorted(folder.rglob("*"))}
+
+
+def test_export_refuses_a_folder_that_is_not_a_dataset_before_any_work(trained, part_stl, tmp_path, monkeypatch):
+    import tmpl.render
+    import tmpl.templates
+
+    def no_render(*a, **k):
+        raise AssertionError("rendering started before the output was checked")
+
+    monkeypatch.setattr(tmpl.render.Renderer, "render", no_render)
+    docs = tmp_path / "docs"
+    docs.mkdir()
+    (docs / "camera.txt").write_text("my notes")
+    (docs / "models").mkdir()
+    before = _tree(docs)
+    res = invoke("export", trained.path, "-o", docs, "--model", part_stl)
+    assert res.exit_code == 2 and "is not a BOP dataset" in res.output and len(res.output.splitlines()) == 1
+    assert _tree(docs) == before
+    res = invoke("export", trained.path, "-o", trained.path, "--model", part_stl)  # the database itself
+    assert res.exit_code == 2 and "is a file" in res.output
+    assert len(tmpl.templates.load_db(trained.path)) == len(trained.db)
+
+
+def test_export_adds_a_split_to_a_dataset_and_keeps_its_models(exported, trained, part_stl, tmp_path):
+    import shutil
+
+    _, _, out = exported
+    ds = tmp_path / "ds"
+    shutil.copytree(out, ds)
+    camera_before = (ds / "camera.json").read_bytes()
+    res = invoke("export", trained.path, "-o", ds, "--obj-id", 5, "--model", part_stl, "--split", "second")
+    assert res.exit_code == 0, res.output
+    infos = json.loads((ds / "models" / "models_info.json").read_text())
+    assert sorted(infos) == ["3", "5"] and (ds / "models" / "obj_000003.ply").is_file()
+    assert (ds / "camera.json").read_bytes() == camera_before
+    assert len(BopSplit(ds, "second").scene_gt(1)) == len(trained.db)
+    assert not [p for p in ds.rglob("*") if ".tmp-" in p.name]
+
+
+@pytest.mark.parametrize("existing", ["none", "dataset"])
+def test_a_failed_export_leaves_no_trace(exported, trained, part_stl, tmp_path, monkeypatch, existing):
+    import shutil
+
+    import tmpl.dataset.export
+    import tmpl.render
+
+    real = tmpl.render.Renderer.render
+    calls = []
+
+    def failing(self, *a, **k):  # the disk fills up at the fifth view
+        calls.append(1)
+        if len(calls) == 5:
+            raise OSError(28, "No space left on device")
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(tmpl.render.Renderer, "render", failing)
+    ds = tmp_path / "ds"
+    if existing == "dataset":
+        shutil.copytree(exported[2], ds)
+    before = _tree(tmp_path)
+    with pytest.raises(OSError):
+        tmpl.dataset.export.export_database(trained.path, ds, "fresh", 5, part_stl)
+    assert len(calls) == 5 and _tree(tmp_path) == before  # no split, no model, no temporary folder
+
+
+def test_evaluate_refuses_a_file_as_scores_folder_before_work_and_replaces_old_errors(exported, tmp_path):
+    db, split, out = exported
+    g = split.scene_gt(1)[0][0]
+    csv = write_results([Estimate(1, 0, 3, 1.0, g.R_cam_obj, g.t_cam_obj, 0.1)], tmp_path / "t_block-train.csv")
+    args = ("evaluate", csv, "--dataset", out, "--split", "train_tmpl", "--targets", out / "targets5.json",
+            "--no-vsd")
+    res = invoke(*args, "-o", csv)
+    assert res.exit_code == 2 and "is a file" in res.output
+    scores = tmp_path / "s"
+    stale = scores / "errors" / "error=old" / "errors_000001.json"
+    stale.parent.mkdir(parents=True)
+    stale.write_text("[]")
+    res = invoke(*args, "-o", scores)
+    assert res.exit_code == 0, res.output
+    assert not stale.exists()  # the older evaluation's errors went with it, not mixed into the new one
+    assert (scores / "recall.png").is_file() and json.loads((scores / "scores_bop19.json").read_text())
+    assert not [p for p in tmp_path.rglob("*") if ".tmp-" in p.name]

@@ -9,12 +9,18 @@ A temporary file is named ``<name>.tmp-<host>-<pid>-<random>``: the writer's hos
 SIGINT and SIGTERM delete it on the way out (:mod:`tmpl.interrupt`); a writer killed with SIGKILL
 cannot, so the next write to the same target deletes the temporary files of this host whose process
 no longer exists (live writers' files, and other hosts', are left alone).
+
+A command that writes a folder of many files (a recording, an exported BOP scene) stages the whole
+folder the same way (:func:`make_temporary_folder`, or the `folders` of :func:`atomic_outputs`) and
+renames it into place in the same commit as its other outputs; stale temporary folders are swept
+like files.
 """
 
 from __future__ import annotations
 
 import os
 import re
+import shutil
 import socket
 import tempfile
 from contextlib import contextmanager
@@ -23,7 +29,8 @@ from pathlib import Path
 from . import interrupt
 from .errors import InputError
 
-__all__ = ["atomic_output", "atomic_outputs", "replace_all", "temp_prefix", "remove_stale_temporaries"]
+__all__ = ["atomic_output", "atomic_outputs", "replace_all", "temp_prefix", "remove_stale_temporaries",
+           "make_temporary_folder", "remove_temporary"]
 
 
 @contextmanager
@@ -51,42 +58,46 @@ def atomic_output(path, suffix=""):
     finally:
         if tmp is not None:
             with interrupt.deferred():
-                tmp.unlink(missing_ok=True)
+                remove_temporary(tmp)
 
 
 @contextmanager
-def atomic_outputs(paths):
-    """Yield temporary paths beside each of `paths`; on success rename them all in one commit.
+def atomic_outputs(paths, folders=()):
+    """Yield temporary paths beside each of `paths` (and `folders`); on success rename them all in
+    one commit.
 
     The several-file form of :func:`atomic_output`: a failure or an interrupt before the commit
-    leaves every target as it was and deletes every temporary file.
+    leaves every target as it was and deletes every temporary file and folder.
 
     Parameters
     ----------
     paths : list of path-like
-        The targets; each temporary file keeps the target's suffix (writers choose formats by it).
+        The target files; each temporary file keeps the target's suffix (writers choose formats by it).
+    folders : list of path-like
+        Target folders: each gets an empty temporary folder to fill; an existing target folder is
+        replaced by it at the commit (see :func:`replace_all`).
 
     Yields
     ------
     list of Path
-        The temporary files, in the order of `paths`.
+        The temporary files in the order of `paths`, then the temporary folders in that of `folders`.
     """
-    targets = [Path(p) for p in paths]
+    targets = [Path(p) for p in paths] + [Path(p) for p in folders]
     tmps = []
     try:
-        for path in targets:
+        for i, path in enumerate(targets):
             with interrupt.deferred():
-                tmps.append(_create_temporary(path, path.suffix))
+                tmps.append(_create_temporary(path, path.suffix) if i < len(paths) else make_temporary_folder(path))
         yield list(tmps)
         replace_all(list(zip(tmps, targets)))
     finally:
         with interrupt.deferred():
             for tmp in tmps:
-                tmp.unlink(missing_ok=True)
+                remove_temporary(tmp)
 
 
 def replace_all(pairs):
-    """Rename each finished temporary file onto its target: the commit of a run's outputs.
+    """Rename each finished temporary file (or folder) onto its target: the commit of a run's outputs.
 
     A SIGINT/SIGTERM that came before renames nothing (it is raised here); one that comes during
     the renames waits for them, and after them the run has succeeded
@@ -95,14 +106,49 @@ def replace_all(pairs):
     Parameters
     ----------
     pairs : list of (path-like, path-like)
-        ``(temporary, target)``; each temporary file gets the permissions of a plainly created one.
+        ``(temporary, target)``; each temporary file gets the permissions of a plainly created one
+        (0666 less the umask; 0777 less the umask for a folder).  A temporary folder whose target
+        folder exists replaces it: the old folder is renamed aside (a temporary name of this
+        process), the new one renamed in, and the old one deleted after the commit.
     """
-    mode = 0o666 & ~_umask()
-    with interrupt.deferred(check_first=True):
-        for tmp, path in pairs:
-            os.chmod(tmp, mode)
-            os.replace(tmp, path)
-        interrupt.mark_committed()
+    mask = _umask()
+    old = []
+    try:
+        with interrupt.deferred(check_first=True):
+            for tmp, path in pairs:
+                tmp, path = Path(tmp), Path(path)
+                is_dir = tmp.is_dir()
+                os.chmod(tmp, (0o777 if is_dir else 0o666) & ~mask)
+                if is_dir and path.is_dir():
+                    aside = path.with_name(temp_prefix(path) + "old")
+                    os.replace(path, aside)
+                    old.append(aside)
+                os.replace(tmp, path)
+            interrupt.mark_committed()
+    finally:
+        for aside in old:
+            shutil.rmtree(aside, ignore_errors=True)
+
+
+def make_temporary_folder(path):
+    """Create an empty temporary folder beside the folder `path` (named as the temporary files are,
+    so that a SIGKILLed writer's folder is swept by the next write); returns it."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(path)
+        return Path(tempfile.mkdtemp(prefix=temp_prefix(path), dir=path.parent))
+    except OSError as e:
+        raise InputError(f"{path}: cannot write output ({e.strerror or e})") from None
+
+
+def remove_temporary(tmp):
+    """Delete a temporary file or folder if it is still there."""
+    tmp = Path(tmp)
+    if tmp.is_dir() and not tmp.is_symlink():
+        shutil.rmtree(tmp, ignore_errors=True)
+    else:
+        tmp.unlink(missing_ok=True)
 
 
 def temp_prefix(path):
@@ -111,12 +157,12 @@ def temp_prefix(path):
 
 
 def remove_stale_temporaries(path):
-    """Delete the temporary files for `path` left by writers of this host that no longer run.
+    """Delete the temporary files and folders for `path` left by writers of this host that no longer run.
 
     Returns
     -------
     list of Path
-        The files deleted.
+        The files and folders deleted.
     """
     path = Path(path)
     stem = f"{path.name}.tmp-{_host()}-"
@@ -130,7 +176,7 @@ def remove_stale_temporaries(path):
         m = pid_re.match(name, len(stem))
         if m and not _running(int(m.group(1))):
             try:
-                (path.parent / name).unlink()
+                remove_temporary(path.parent / name)
                 removed.append(path.parent / name)
             except OSError:
                 pass

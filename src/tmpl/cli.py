@@ -431,14 +431,16 @@ def evaluate(
 ):
     """Score RESULTS by the BOP19 protocol (VSD, MSSD, MSPD average recalls; ADD(-S), 5cm 5deg)."""
     from .dataset.bop import BopSplit, read_results, read_targets
-    from .dataset.evaluate import EvalConfig, evaluate as run_evaluate, format_table, write_evaluation
+    from .dataset.evaluate import (EvalConfig, check_evaluation_output, evaluate as run_evaluate, format_table,
+                                   write_evaluation)
 
     try:
+        out = output or results.with_suffix("")
+        check_evaluation_output(out, {"results": results, "targets": targets})
         sp = BopSplit(dataset, split)
         ests = read_results(results)
         tg = read_targets(targets) if targets else None
         ev = run_evaluate(sp, ests, tg, EvalConfig(vsd=vsd), source=str(results), progress=True)
-        out = output or results.with_suffix("")
         path = write_evaluation(ev, out)
     except InputError as e:
         _fail(str(e))

@@ -14,17 +14,13 @@ by a run that fails).
 
 from __future__ import annotations
 
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .camera import Camera
-from . import interrupt
-from .atomic import _umask
+from .atomic import make_temporary_folder, remove_temporary, replace_all
 from .errors import InputError, read_json
 from .frames import invert_T, make_T
 from .images import read_image
@@ -286,11 +282,9 @@ class RecordingWriter:
             # replacing the folder would delete whatever it holds: only an older recording may go
             raise InputError(f"{self.path}: exists and is not a recording (no recording.json); "
                              f"refusing to replace it")
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.tmp = Path(tempfile.mkdtemp(prefix=self.path.name + ".tmp-", dir=self.path.parent))
-        except OSError as e:
-            raise InputError(f"{self.path}: cannot write output ({e.strerror or e})") from None
+        if self.path.exists() and not self.path.is_dir():
+            raise InputError(f"{self.path}: exists and is not a folder; refusing to replace it")
+        self.tmp = make_temporary_folder(self.path)  # swept by the next write if this process is SIGKILLed
         self.stamps = []
         self._camera = {n: {} for n in cameras}
         self._gt = {n: {} for n in cameras}
@@ -362,20 +356,11 @@ class RecordingWriter:
                 write_bop_json(self._gt_info[name], folder / "scene_gt_info.json")
         write_json({"format": RECORDING_FORMAT, "cameras": self.cameras, "objects": self.objects,
                     "stamps": self.stamps}, self.tmp / "recording.json")
-        os.chmod(self.tmp, 0o777 & ~_umask())
-        old = None
-        with interrupt.deferred(check_first=True):  # the two renames are one commit
-            if self.path.exists():
-                old = self.path.with_name(self.path.name + f".old-{os.getpid()}")
-                os.replace(self.path, old)
-            os.replace(self.tmp, self.path)
-            interrupt.mark_committed()
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        replace_all([(self.tmp, self.path)])  # an older recording there is replaced in the same commit
         return self.path
 
     def abort(self):
-        shutil.rmtree(self.tmp, ignore_errors=True)
+        remove_temporary(self.tmp)
 
     def __enter__(self):
         return self

@@ -435,9 +435,34 @@ def _score(split, tg, records, models, cfg):
     return scores, curves, errors
 
 
+def check_evaluation_output(out_dir, inputs):
+    """Refuse, before any work, a scores folder :func:`write_evaluation` could not write.
+
+    Parameters
+    ----------
+    out_dir : path-like
+    inputs : dict of str -> path-like
+        The evaluation's input files by label (results, targets): none may be an output.
+
+    Raises
+    ------
+    InputError
+        `out_dir` is a file, or its files could not be written.
+    """
+    from pathlib import Path
+
+    from ..outputs import OutputPlan
+
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"-o {out}: is a file, not a scores folder")
+    OutputPlan(inputs).add("-o", out / "scores_bop19.json").add("-o", out / "recall.png", "matplotlib").check()
+
+
 def write_evaluation(ev, out_dir):
     """Write ``scores_bop19.json``, the errors (``errors/<signature>/errors_<scene>.json``, bop_toolkit's
-    layout) and ``recall.png`` into `out_dir` (each file atomically).
+    layout) and ``recall.png`` into `out_dir`, all in one commit: an older evaluation there is
+    replaced whole (its ``errors/`` folder included) or, on failure, left as it was.
 
     Returns
     -------
@@ -446,15 +471,19 @@ def write_evaluation(ev, out_dir):
     """
     from pathlib import Path
 
-    from ..formats import write_json_atomic
+    from ..atomic import atomic_outputs
+    from ..formats import write_json
     from .bop import write_bop_json
 
     out = Path(out_dir)
-    for sign, scenes in ev.errors.items():
-        for scene_id, recs in scenes.items():
-            write_bop_json(recs, out / "errors" / sign / f"errors_{scene_id:06d}.json")
-    plot_recalls(ev.curves, out / "recall.png")
-    return write_json_atomic(ev.scores, out / "scores_bop19.json")
+    with atomic_outputs([out / "recall.png", out / "scores_bop19.json"], folders=[out / "errors"]) as tmps:
+        plot, scores, errors = tmps
+        for sign, scenes in ev.errors.items():
+            for scene_id, recs in scenes.items():
+                write_bop_json(recs, errors / sign / f"errors_{scene_id:06d}.json")
+        plot_recalls(ev.curves, plot)
+        write_json(ev.scores, scores)
+    return out / "scores_bop19.json"
 
 
 def plot_recalls(curves, path):

@@ -72,20 +72,74 @@ def model_info(part, symmetry_params=None):
     return ModelInfo(part.diameter, np.asarray(lo, float), np.asarray(hi - lo, float), disc, tuple(cont))
 
 
-def _write_model(part, obj_id, models_dir, info):
-    from ..atomic import atomic_output
-
+def _write_ply(part, path):
     mesh = part.mesh.copy()
     mesh.apply_scale(1.0 / MM)
-    with atomic_output(models_dir / f"obj_{obj_id:06d}.ply", suffix=".ply") as tmp:
-        mesh.export(tmp, file_type="ply")
+    mesh.export(path, file_type="ply")
+
+
+def _models_infos(models_dir, obj_id, info):
+    """The dataset's models_info entries with this part's added (or replaced)."""
     infos = {}
     if (models_dir / "models_info.json").is_file():
         from .bop import read_models_info
 
         infos = read_models_info(models_dir / "models_info.json")
     infos[obj_id] = info
-    write_models_info(infos, models_dir / "models_info.json")
+    return infos
+
+
+def _is_dataset(folder):
+    """Whether `folder` looks like a BOP dataset: models, a camera file or a split of scenes."""
+    if (folder / "models" / "models_info.json").is_file() or (folder / "camera.json").is_file():
+        return True
+    return any(sc.is_dir() and (sc / "scene_camera.json").is_file()
+               for sp in folder.iterdir() if sp.is_dir() for sc in sp.iterdir())
+
+
+def plan_export(out_root, split, inputs):
+    """Check, before any work, where a database export will write, and what it stages.
+
+    Parameters
+    ----------
+    out_root : path-like
+        The dataset folder: new, empty, or a BOP dataset (other splits and models are kept).
+    split : str
+    inputs : dict of str -> path-like
+        The export's input files by label (database, model): none may be an output.
+
+    Returns
+    -------
+    staged : Path
+        The topmost new folder (the dataset, the split or the scene), renamed into place at the commit.
+    files : list of Path
+        The files written beside it in the same commit (the model, models_info.json, camera.json).
+
+    Raises
+    ------
+    InputError
+        `out_root` is a file, an existing folder that is not a dataset, or the scene exists already.
+    """
+    from ..outputs import OutputPlan
+
+    out_root = Path(out_root)
+    if out_root.exists() and not out_root.is_dir():
+        raise InputError(f"-o {out_root}: is a file, not a dataset folder")
+    if out_root.is_dir() and any(out_root.iterdir()) and not _is_dataset(out_root):
+        raise InputError(f"-o {out_root}: exists and is not a BOP dataset (no models/, camera.json or "
+                         f"split of scenes); refusing to write into it")
+    scene = out_root / split / f"{SCENE_ID:06d}"
+    if scene.exists():
+        raise InputError(f"{scene}: already exists (export into a new split or dataset)")
+    plan = OutputPlan(inputs)
+    for name in ("camera.json", "models/models_info.json", f"{split}/{SCENE_ID:06d}/scene_gt.json"):
+        plan.add("-o", out_root / name)
+    plan.check()
+    if not out_root.exists():
+        return out_root, []
+    staged = scene if scene.parent.exists() else scene.parent
+    return staged, [out_root / "models" / "models_info.json"] + (
+        [] if (out_root / "camera.json").is_file() else [out_root / "camera.json"])
 
 
 def _gt_info(mask):
@@ -135,13 +189,16 @@ def export_database(db_path, out_root, split="train_tmpl", obj_id=None, model=No
     import cv2
     from tqdm import tqdm
 
-    from ..formats import write_json_atomic
+    from ..atomic import atomic_outputs
+    from ..formats import write_json
     from ..frames import make_T
     from ..render import Renderer
     from ..templates import load_db
     from .bop import write_depth_mm
     from .run import object_ids
 
+    out_root = Path(out_root)
+    staged, files = plan_export(out_root, split, {"database": db_path, "model": model})
     db = load_db(db_path)
     part = find_model(db, model)
     if obj_id is None:
@@ -149,32 +206,46 @@ def export_database(db_path, out_root, split="train_tmpl", obj_id=None, model=No
             obj_id = object_ids([db.name])[db.name]
         except InputError:
             obj_id = 1
-    out_root = Path(out_root)
-    scene = out_root / split / f"{SCENE_ID:06d}"
-    if scene.exists():
-        raise InputError(f"{scene}: already exists (export into a new split or dataset)")
+    ply = out_root / "models" / f"obj_{obj_id:06d}.ply"
+    if files:
+        files.insert(0, ply)
     cam = db.camera
-    renderer = Renderer(part.mesh)
-    cams, gts, infos = {}, {}, {}
-    for i in tqdm(range(len(db)), disable=not progress, unit="view", leave=False):
-        r = renderer.render(make_T(db.R_cam_obj[i], db.t_cam_obj[i]), cam)
-        name = f"{i:06d}"
-        _write_png(cv2.cvtColor(r.colour, cv2.COLOR_RGB2BGR), scene / "rgb" / f"{name}.png")
-        write_depth_mm(r.depth.astype(np.float64) / MM, scene / "depth" / f"{name}.png", DEPTH_SCALE_MM)
-        mask = r.mask.astype(np.uint8) * 255
-        for sub in ("mask", "mask_visib"):
-            _write_png(mask, scene / sub / f"{name}_000000.png")
-        cams[i] = SceneCamera(cam.K, DEPTH_SCALE_MM)
-        gts[i] = [GtPose(obj_id, db.R_cam_obj[i], db.t_cam_obj[i])]
-        infos[i] = [_gt_info(r.mask)]
-    renderer.close()
-    write_scene_camera(cams, scene / "scene_camera.json")
-    write_scene_gt(gts, scene / "scene_gt.json")
-    write_scene_gt_info(infos, scene / "scene_gt_info.json")
     info = model_info(part, symmetry_params)
-    _write_model(part, obj_id, out_root / "models", info)
-    if not (out_root / "camera.json").is_file():
-        write_json_atomic(dict(cam.to_dict(), depth_scale=DEPTH_SCALE_MM), out_root / "camera.json")
+    infos = _models_infos(out_root / "models", obj_id, info)
+    with atomic_outputs(files, folders=[staged]) as tmps:
+        tmp_of = dict(zip(files + [staged], tmps))
+        inside = tmp_of[staged]  # what lies below `staged` is written into its temporary folder
+        root = inside if staged == out_root else out_root
+        scene = (inside if staged.name == f"{SCENE_ID:06d}" else
+                 inside / f"{SCENE_ID:06d}" if staged.name == split else inside / split / f"{SCENE_ID:06d}")
+        renderer = Renderer(part.mesh)
+        cams, gts, gt_infos = {}, {}, {}
+        for i in tqdm(range(len(db)), disable=not progress, unit="view", leave=False):
+            r = renderer.render(make_T(db.R_cam_obj[i], db.t_cam_obj[i]), cam)
+            name = f"{i:06d}"
+            _write_png(cv2.cvtColor(r.colour, cv2.COLOR_RGB2BGR), scene / "rgb" / f"{name}.png")
+            write_depth_mm(r.depth.astype(np.float64) / MM, scene / "depth" / f"{name}.png", DEPTH_SCALE_MM)
+            mask = r.mask.astype(np.uint8) * 255
+            for sub in ("mask", "mask_visib"):
+                _write_png(mask, scene / sub / f"{name}_000000.png")
+            cams[i] = SceneCamera(cam.K, DEPTH_SCALE_MM)
+            gts[i] = [GtPose(obj_id, db.R_cam_obj[i], db.t_cam_obj[i])]
+            gt_infos[i] = [_gt_info(r.mask)]
+        renderer.close()
+        write_scene_camera(cams, scene / "scene_camera.json")
+        write_scene_gt(gts, scene / "scene_gt.json")
+        write_scene_gt_info(gt_infos, scene / "scene_gt_info.json")
+        camera = dict(cam.to_dict(), depth_scale=DEPTH_SCALE_MM)
+        if root is inside:  # a new dataset: models and camera inside the staged folder
+            (root / "models").mkdir()
+            _write_ply(part, root / "models" / ply.name)
+            write_models_info(infos, root / "models" / "models_info.json")
+            write_json(camera, root / "camera.json")
+        else:
+            _write_ply(part, tmp_of[ply])
+            write_models_info(infos, tmp_of[out_root / "models" / "models_info.json"])
+            if out_root / "camera.json" in tmp_of:
+                write_json(camera, tmp_of[out_root / "camera.json"])
     return ExportResult(out_root / split, len(db), obj_id, info)
 
 
@@ -213,6 +284,7 @@ def export_recording(rec, db_paths, model=None, symmetry_params=None):
     -------
     list of Target
     """
+    from ..atomic import atomic_outputs
     from ..templates import load_db
 
     rec = Path(rec)
@@ -221,12 +293,21 @@ def export_recording(rec, db_paths, model=None, symmetry_params=None):
                          "lie beside them)")
     meta = read_json(rec / "recording.json", "recording file")
     objects = meta.get("objects", {}) if isinstance(meta, dict) else {}
+    parts, infos = {}, {}
     for p in db_paths:
         db = load_db(p)
         if db.name not in objects:
             raise InputError(f"{p}: object '{db.name}' is not among the recording's objects {sorted(objects)}")
-        part = find_model(db, model)
-        _write_model(part, int(objects[db.name]), rec / "models", model_info(part, symmetry_params))
+        obj_id = int(objects[db.name])
+        parts[obj_id] = find_model(db, model)
+        infos = _models_infos(rec / "models", obj_id, model_info(parts[obj_id], symmetry_params)) | infos
     targets = targets_from_truth(rec)
-    write_targets(targets, rec / "test_targets_bop19.json")
+    plies = [rec / "models" / f"obj_{o:06d}.ply" for o in parts]
+    files = plies + ([rec / "models" / "models_info.json"] if parts else []) + [rec / "test_targets_bop19.json"]
+    with atomic_outputs(files) as tmps:  # the models and the targets in one commit
+        for (obj_id, part), tmp in zip(parts.items(), tmps):
+            _write_ply(part, tmp)
+        if parts:
+            write_models_info(infos, tmps[len(plies)])
+        write_targets(targets, tmps[-1])
     return targets
