@@ -16,6 +16,7 @@ import typer
 from typer.core import TyperGroup
 
 from . import interrupt
+from .cluster import check_executor
 from .errors import InputError
 from .images import read_image
 from .estimation.estimators import EstimatorParams
@@ -80,6 +81,15 @@ class Sphere(str, Enum):
     full = "full"
 
 
+class ExecutorName(str, Enum):
+    local = "local"
+    ray = "ray"
+
+
+_EXECUTOR_HELP = "Where the work runs: 'local' processes, or 'ray' (a local Ray instance, or --address)."
+_ADDRESS_HELP = "With --executor ray: the Ray cluster to join (e.g. ray://head:10001, auto)."
+
+
 def _fail(msg, limit=1000):
     """Print ``tmpl: error: msg`` as one line (control characters of file names escaped, at most
     `limit` characters) and exit with status 2."""
@@ -95,8 +105,11 @@ def _warn_line(message, category, filename, lineno, file=None, line=None):
 
 @app.command()
 def train(
-    model: Path = typer.Argument(..., help="CAD model: STL, PLY or OBJ."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Database file (default templates/<part>.h5)."),
+    models: List[Path] = typer.Argument(..., metavar="MODEL...", help="CAD models: STL, PLY or OBJ (several: a catalogue)."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Database file (default templates/<part>.h5); "
+                                          "only with one part."),
+    output_dir: Path = typer.Option(Path("templates"), "--output-dir", help="Folder of the databases <part>.h5 "
+                                    "(without -o)."),
     units: Units = typer.Option(Units.mm, help="Units of the CAD file."),
     sphere: Sphere = typer.Option(Sphere.upper, help="Viewpoints over the upper hemisphere or the full sphere."),
     level: int = typer.Option(2, help="Icosphere subdivision level (2: ~15 deg between viewpoints)."),
@@ -105,10 +118,17 @@ def train(
     inplane_range: float = typer.Option(30.0, help="In-plane rotations span -range..+range (degrees); 180 = full circle."),
     features: int = typer.Option(63, help="Features per template at full resolution (half as many per coarser pyramid level)."),
     camera: Optional[Path] = typer.Option(None, help="Training camera (BOP camera.json); default 640x480."),
-    workers: Optional[int] = typer.Option(None, help="Parallel processes (default: all cores)."),
+    workers: Optional[int] = typer.Option(None, help="Parallel processes (default: all cores); with --executor ray, "
+                                          "the CPUs of a local Ray instance."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
+    executor: ExecutorName = typer.Option(ExecutorName.local, help=_EXECUTOR_HELP),
+    address: Optional[str] = typer.Option(None, help=_ADDRESS_HELP),
 ):
-    """Render MODEL over a viewing sphere and store its LINE-2D templates in an HDF5 database."""
+    """Render each MODEL over a viewing sphere and store its LINE-2D templates in an HDF5 database.
+
+    Several models (or --executor ray) train a catalogue: one line per part, parts whose database is
+    up to date (same model sha256 and parameters) skipped; exit status 0 when every part was written
+    or up to date, 2 when any failed (each failure one line, the other parts trained)."""
     from .camera import DEFAULT_CAMERA, load_camera
     from .checks import integer, number
     from .features import FeatureParams
@@ -129,7 +149,11 @@ def train(
                           inplane_range_deg=inplane_range, units=units.value, camera=cam,
                           features=FeatureParams(num_features=features),
                           min_features=min(16, features))
-        out = output or Path("templates") / f"{model.stem}.h5"
+        if len(models) > 1 or executor is not ExecutorName.local or address is not None:
+            check_executor(executor.value, address)
+            return _train_catalogue(models, output, output_dir, cfg, executor.value, address, workers, progress, camera)
+        model = models[0]
+        out = output or output_dir / f"{model.stem}.h5"
         res = run_train(model, cfg, out, workers=workers, progress=progress, log=typer.echo,
                         inputs={"camera file": camera})
     except InputError as e:
@@ -137,6 +161,30 @@ def train(
     dropped = f" ({res.n_dropped} views with too few features left out)" if res.n_dropped else ""
     typer.echo(f"wrote {res.path}: {len(res.db)} templates{dropped} in {res.seconds:.1f} s "
                f"({res.templates_per_s:.1f} templates/s)")
+
+
+def _train_catalogue(models, output, output_dir, cfg, executor, address, workers, progress, camera):
+    """`tmpl train A.stl B.stl ...`: one line per part, exit status 2 when any failed."""
+    from .cluster import make_executor
+    from .train import catalogue_outputs, train_catalogue
+
+    if output is not None and len(models) > 1:
+        raise InputError(f"-o: only with one part ({len(models)} given); a catalogue writes "
+                         f"--output-dir/<part>.h5 (default templates/)")
+    outputs = [output] if output is not None else catalogue_outputs(models, output_dir)
+
+    def report(o):
+        if o.ok:
+            typer.echo(o.line())
+        else:
+            typer.echo(f"tmpl: error: {o.line()}", err=True)
+
+    with make_executor(executor, workers, address) as ex:
+        outcomes = train_catalogue(models, cfg, outputs, ex, progress, on_part=report, inputs={"camera file": camera})
+    failed = sum(not o.ok for o in outcomes)
+    if failed:
+        typer.echo(f"tmpl: {failed} of {len(outcomes)} parts failed; the others are written or up to date", err=True)
+        raise typer.Exit(2)
 
 
 @app.command()
@@ -161,14 +209,24 @@ def detect(
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="With --dataset: results CSV, or a folder "
                                           "for METHOD_DATASET-SPLIT.csv (BOP's name); also writes the BOP22 "
                                           "2D-detection JSON beside it."),
+    executor: ExecutorName = typer.Option(ExecutorName.local, help="With --dataset: " + _EXECUTOR_HELP
+                                          + " 'ray': one task per image."),
+    address: Optional[str] = typer.Option(None, help=_ADDRESS_HELP),
 ):
     """Find trained parts in IMAGE: box, score, coarse and refined 6D pose per find (detection JSON)."""
     import json
 
     if dataset is not None:
-        return _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank, refine)
+        try:
+            check_executor(executor.value, address)
+        except InputError as e:
+            _fail(str(e))
+        return _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank, refine,
+                               executor.value, address)
     if image is None:
         _fail("detect: give an IMAGE or --dataset")
+    if executor is not ExecutorName.local or address is not None:
+        _fail("--executor/--address: only with --dataset (one image is detected here)")
 
     from .camera import load_camera
     from .checks import integer, number
@@ -213,7 +271,8 @@ def _check_training_cameras(image, shape, detector):
                              f"{c.width}x{c.height} camera; give the test camera with --camera")
 
 
-def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank, refine):
+def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank, refine, executor="local",
+                    address=None):
     """`tmpl detect --dataset`: every target image of a BOP split into one results CSV."""
     from .dataset.bop import BopSplit, read_targets, write_results_file
     from .dataset.run import detect_dataset, object_ids, parse_obj_map, results_path
@@ -231,7 +290,9 @@ def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top
         tg = read_targets(targets) if targets else sp.targets()
         detector = Detector(db, DetectParams(threshold=threshold, top_k=top, rank=rank, refine=refine))
         ids = object_ids([p.db.name for p in detector.parts], parse_obj_map(obj_map))
-        ests, boxes = detect_dataset(sp, detector.warm_up().detect, ids, tg, ranking=rank, progress=True)
+        with _dataset_executor(executor, address) as ex:
+            ests, boxes = detect_dataset(sp, detector if ex else detector.warm_up().detect, ids, tg, ranking=rank,
+                                         progress=True, executor=ex)
         plan.write({path: lambda tmp: write_results_file(ests, tmp),
                     path.with_suffix(".json"): lambda tmp: write_json(boxes, tmp)})
     except InputError as e:
@@ -239,6 +300,15 @@ def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top
     n_im = len({(e.scene_id, e.im_id) for e in ests})
     typer.echo(f"wrote {path}: {len(ests)} estimates in {n_im} of {len({(t.scene_id, t.im_id) for t in tg})} "
                f"images (and {path.with_suffix('.json').name})")
+
+
+def _dataset_executor(name, address):
+    """Per-image work: None (this process, as always) for 'local', a Ray executor for 'ray'."""
+    from contextlib import nullcontext
+
+    from .cluster import make_executor
+
+    return nullcontext(None) if name == "local" else make_executor(name, None, address)
 
 
 def write_overlay(path, img, dets, camera, detector):
@@ -428,16 +498,20 @@ def evaluate(
     targets: Optional[Path] = typer.Option(None, help="Targets JSON (default: DATASET/test_targets_bop19.json)."),
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="Scores folder (default: RESULTS without .csv)."),
     vsd: bool = typer.Option(True, help="Compute VSD where the split has depth images (slowest error)."),
+    executor: ExecutorName = typer.Option(ExecutorName.local, help=_EXECUTOR_HELP + " 'ray': one task per image."),
+    address: Optional[str] = typer.Option(None, help=_ADDRESS_HELP),
 ):
     """Score RESULTS by the BOP19 protocol (VSD, MSSD, MSPD average recalls; ADD(-S), 5cm 5deg)."""
     from .dataset.bop import BopSplit, read_results, read_targets
     from .dataset.evaluate import EvalConfig, evaluate as run_evaluate, format_table, write_evaluation
 
     try:
+        check_executor(executor.value, address)
         sp = BopSplit(dataset, split)
         ests = read_results(results)
         tg = read_targets(targets) if targets else None
-        ev = run_evaluate(sp, ests, tg, EvalConfig(vsd=vsd), source=str(results), progress=True)
+        with _dataset_executor(executor.value, address) as ex:
+            ev = run_evaluate(sp, ests, tg, EvalConfig(vsd=vsd), source=str(results), progress=True, executor=ex)
         out = output or results.with_suffix("")
         path = write_evaluation(ev, out)
     except InputError as e:

@@ -9,18 +9,15 @@ so every level's coordinates agree with the full training image.
 from __future__ import annotations
 
 import math
-import os
 import time
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 
 from . import interrupt
 from .cad import load_part
+from .cluster import default_workers
 from .camera import DEFAULT_CAMERA, Camera
 from .errors import InputError
 from .features import ContourParams, FeatureParams
@@ -30,7 +27,7 @@ from .templates import TemplateDB, save_db
 from .viewsphere import angular_spacing, default_distances, icosphere_viewpoints, inplane_angles, sample_views
 
 __all__ = ["TrainConfig", "TrainResult", "train", "plan_views", "view_windows", "render_and_extract",
-           "default_workers"]
+           "default_workers", "train_catalogue", "PartOutcome", "up_to_date", "catalogue_outputs"]
 
 _MARGIN_PX = 10
 _MIN_SPAN_PX = 16  # a part spanning fewer pixels than this at a distance yields no template
@@ -99,14 +96,6 @@ class TrainResult:
     @property
     def templates_per_s(self):
         return len(self.db) / self.seconds if self.seconds > 0 else float("inf")
-
-
-def default_workers():
-    """The cores this process may use."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
 
 
 def _bounding_sphere(mesh):
@@ -207,80 +196,49 @@ def render_and_extract(renderer, T_cam_obj, camera, window, params, contour=Cont
 
 
 # --- worker process state -------------------------------------------------------------------------
-_W = {}
+class _WorkerState:
+    """What a training worker holds for one part: its renderer and the extraction parameters."""
+
+    def __init__(self, mesh, camera, params, contour):
+        from .cluster import single_threaded
+        from .render import Renderer
+
+        single_threaded()  # parallelism comes from the worker processes, not threads within them
+        self.renderer = Renderer(mesh)
+        self.camera, self.params, self.contour = camera, params, contour
+
+    def close(self):
+        self.renderer.close()
 
 
-def _init_worker(mesh, camera, params, contour):
-    import cv2
-
-    from ._numba import numba
-    from .render import Renderer
-
-    cv2.setNumThreads(1)  # parallelism comes from the worker processes, not threads within them
-    numba.set_num_threads(1)
-
-    _W["renderer"] = Renderer(mesh)
-    _W["camera"] = camera
-    _W["params"] = params
-    _W["contour"] = contour
+def _setup_worker(context):
+    """A worker's state for one part: ``context = (mesh, camera, feature params, contour params)``."""
+    return _WorkerState(*context)
 
 
-def _init_spawned_worker(parent_pid, payload):
-    """A pool worker's start: tie it to its parent before the slow imports that unpickling the part
-    and its parameters brings (trimesh, OpenCV, numba), then set up as `_init_worker`."""
-    interrupt.tie_to_parent(parent_pid)
-    import pickle
-
-    _init_worker(*pickle.loads(payload))
+def _work(state, chunk):
+    return [render_and_extract(state.renderer, T, state.camera, window, state.params, state.contour)
+            for T, window in chunk]
 
 
-def _work(chunk):
-    out = []
+def _render_only(state, chunk):
     for T, window in chunk:
-        out.append(render_and_extract(_W["renderer"], T, _W["camera"], window, _W["params"], _W["contour"]))
-    return out
-
-
-def _render_only(chunk):
-    for T, window in chunk:
-        _W["renderer"].render(T, _W["camera"].shifted(*window))
+        state.renderer.render(T, state.camera.shifted(*window))
     return len(chunk)
 
 
+def _part_task(fn, part, config):
+    """The executor's task for one part: every worker renders its mesh (sent once per worker)."""
+    from .cluster import Task
+
+    return Task(_setup_worker, fn, (part.mesh, config.camera, config.features, config.contour))
+
+
 def _run_pool(fn, part, config, chunks, workers, on_result):
-    if workers == 1:
-        _init_worker(part.mesh, config.camera, config.features, config.contour)
-        try:
-            for c in chunks:
-                on_result(fn(c))
-        finally:
-            _W.pop("renderer").close()
-        return
-    import pickle
+    from .cluster import LocalExecutor
 
-    payload = pickle.dumps((part.mesh, config.camera, config.features, config.contour))
-    ex = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_spawned_worker,
-                             initargs=(os.getpid(), payload))
-    try:
-        with interrupt.blocked():  # the workers start with SIGINT/SIGTERM blocked, until tied to us
-            results = ex.map(fn, chunks)
-        for out in results:
-            on_result(out)
-    except BrokenProcessPool:
-        interrupt.check()  # a SIGTERM sent to the whole group killed the workers too
-        raise
-    except BaseException:
-        with interrupt.deferred():
-            _kill_workers(ex)  # stateless: no reason to wait for the views they are rendering
-        raise
-    finally:
-        with interrupt.deferred():  # a second Ctrl-C must not cut the shutdown short
-            ex.shutdown(wait=True, cancel_futures=True)
-
-
-def _kill_workers(ex):
-    for p in list((getattr(ex, "_processes", None) or {}).values()):  # CPython's pool keeps them there
-        p.kill()
+    with LocalExecutor(workers) as ex:
+        ex.map(_part_task(fn, part, config), chunks, on_result)
 
 
 def _prepare(model_path, config):
@@ -408,3 +366,189 @@ def _assemble(part, config, views, distances, centre, results):
         meta=meta, contour_points=[results[i][2][0] for i in keep],
         contour_normals=[results[i][2][1] for i in keep])
     return db, len(views) - len(keep)
+
+
+# --- a catalogue of parts -------------------------------------------------------------------------
+@dataclass
+class PartOutcome:
+    """What became of one part of a catalogue.
+
+    Attributes
+    ----------
+    model, path : Path
+        The CAD file and its database.
+    status : {'written', 'up to date', 'failed'}
+        'up to date': the database was there with the same model sha256 and parameters (skipped).
+    n_templates, n_dropped : int
+    seconds : float
+        From the part's planning to its database written.
+    error : str or None
+        The one-line reason of a failure.
+    """
+
+    model: Path
+    path: Path
+    status: str
+    n_templates: int = 0
+    n_dropped: int = 0
+    seconds: float = 0.0
+    error: str | None = None
+
+    @property
+    def ok(self):
+        return self.status != "failed"
+
+    def line(self):
+        """The part's one line (a failure's is its error)."""
+        if self.status == "failed":
+            return self.error
+        if self.status == "up to date":
+            return f"skipped {self.path}: up to date ({self.n_templates} templates, same model sha256 and parameters)"
+        dropped = f" ({self.n_dropped} views with too few features left out)" if self.n_dropped else ""
+        rate = self.n_templates / self.seconds if self.seconds > 0 else float("inf")
+        return f"wrote {self.path}: {self.n_templates} templates{dropped} in {self.seconds:.1f} s ({rate:.1f} templates/s)"
+
+
+def expected_meta(part, config, distances):
+    """The provenance a database of `part` trained with `config` carries (JSON values, as stored)."""
+    import json
+
+    meta = {"model_sha256": part.sha256, "model_units": part.units, "sampling": config.sampling_dict(distances),
+            "features": config.features.to_dict(), "contour": config.contour.to_dict(),
+            "camera": config.camera.to_dict()}
+    return json.loads(json.dumps(meta))
+
+
+def up_to_date(path, part, config, distances):
+    """The database at `path` if it holds `part` trained with `config` (same model sha256 and
+    parameters, the current format), else None (absent, damaged, or other parameters)."""
+    import json
+
+    from .templates import FORMAT_VERSION, load_db
+
+    if not Path(path).is_file():
+        return None
+    try:
+        db = load_db(path)
+    except InputError:
+        return None
+    have = {k: db.meta.get(k) for k in ("model_sha256", "model_units", "sampling", "features", "contour")}
+    have["camera"] = db.camera.to_dict()
+    same = json.dumps(json.loads(json.dumps(have)), sort_keys=True) == json.dumps(
+        expected_meta(part, config, distances), sort_keys=True)
+    return db if same and db.meta.get("format") == FORMAT_VERSION else None
+
+
+def catalogue_outputs(models, out_dir):
+    """``out_dir/<stem>.h5`` per model; InputError when two parts would write the same database."""
+    outputs, seen = [], {}
+    for m in models:
+        p = Path(out_dir) / f"{Path(m).stem}.h5"
+        if p in seen:
+            raise InputError(f"{m}: its database {p} is also {seen[p]}'s (parts need distinct file names)")
+        seen[p] = m
+        outputs.append(p)
+    return outputs
+
+
+def train_catalogue(models, config=TrainConfig(), outputs=None, executor=None, progress=False, on_part=None,
+                    inputs=None, out_dir="templates"):
+    """Train a catalogue of parts, each part's views split into chunks across the executor's workers.
+
+    The driver (this process) plans each part (mesh, views), sends its mesh to the workers once, and
+    assembles and writes each database atomically as its chunks come back, while the workers go on
+    with the next part (with Ray).  A part whose database is there already with the same model
+    sha256 and parameters is skipped (a run interrupted half-way resumes where it stopped); a part
+    that fails (a bad mesh, an unwritable output) is reported and the others are trained.  The
+    databases equal those `train` makes, template for template, for any executor.
+
+    Parameters
+    ----------
+    models : list of path-like
+        CAD files (``config.units``).
+    config : TrainConfig
+    outputs : list of path-like, optional
+        One database per model (default ``out_dir/<stem>.h5``).
+    executor : LocalExecutor or RayExecutor, optional
+        Default: local workers on every core.  Not closed here.
+    progress : bool
+        One tqdm bar over the catalogue's views (stderr); its total grows as parts are planned.
+    on_part : callable, optional
+        Called with each :class:`PartOutcome` as the part finishes (in catalogue order).
+    inputs : dict of str -> path-like, optional
+        Other input files (a camera file): no output may be one of them.
+
+    Returns
+    -------
+    list of PartOutcome
+        In catalogue order.
+    """
+    from tqdm import tqdm
+
+    from .cluster import LocalExecutor
+    from .outputs import OutputPlan
+
+    models = [Path(m) for m in models]
+    outputs = [Path(p) for p in outputs] if outputs is not None else catalogue_outputs(models, out_dir)
+    if len(outputs) != len(models):
+        raise ValueError(f"outputs: expected {len(models)}, got {len(outputs)}")
+    on_part = on_part or (lambda o: None)
+    own = executor is None
+    executor = executor or LocalExecutor()
+    bar = tqdm(total=0, unit="view", disable=not progress, leave=False)
+    outcomes = []
+
+    def batches():
+        for model, out in zip(models, outputs):
+            t0 = time.perf_counter()
+            try:
+                OutputPlan({"model": models, **(inputs or {})}).add("-o", out).check()
+                part, views, centre, distances, chunks = _prepare(model, config)
+            except InputError as e:
+                yield (model, out, t0, None), None, e
+                continue
+            interrupt.check()
+            db = up_to_date(out, part, config, distances)
+            if db is not None:
+                yield (model, out, t0, len(db)), None, None
+                continue
+            bar.total += len(views)
+            bar.refresh()
+            yield (model, out, t0, (part, views, centre, distances)), _part_task(_work, part, config), chunks
+
+    def collect(out):
+        interrupt.check()
+        bar.update(len(out))
+
+    try:
+        for (model, out, t0, plan), res in executor.map_many(batches(), collect):
+            outcome = _finish_part(model, out, t0, plan, res, config)
+            outcomes.append(outcome)
+            bar.clear()
+            on_part(outcome)
+            bar.refresh()
+    finally:
+        bar.close()
+        if own:
+            executor.close()
+    return outcomes
+
+
+def _finish_part(model, out, t0, plan, res, config):
+    """A part's outcome: its database assembled and written, skipped, or its failure."""
+    from .templates import save_db
+
+    if isinstance(plan, int):
+        return PartOutcome(model, out, "up to date", n_templates=plan)
+    if isinstance(res, Exception):
+        msg = str(res) if isinstance(res, InputError) else f"{model}: training failed ({type(res).__name__}: {res})"
+        return PartOutcome(model, out, "failed", error=" ".join(msg.split()))
+    part, views, centre, distances = plan
+    results = [r for chunk in res for r in chunk]
+    try:
+        db, dropped = _assemble(part, config, views, distances, centre, results)
+        save_db(db, out)
+    except InputError as e:
+        return PartOutcome(model, out, "failed", error=str(e))
+    return PartOutcome(model, out, "written", n_templates=len(db), n_dropped=dropped,
+                       seconds=time.perf_counter() - t0)

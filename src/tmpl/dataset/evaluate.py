@@ -315,7 +315,7 @@ def _recall(split, tg, records, thresholds, normalise):
     return M.localization_scores(gt_recs)
 
 
-def evaluate(split, estimates, targets=None, cfg=EvalConfig(), source="results", progress=False):
+def evaluate(split, estimates, targets=None, cfg=EvalConfig(), source="results", progress=False, executor=None):
     """Evaluate `estimates` on `split` by the BOP19 protocol.
 
     Parameters
@@ -329,6 +329,9 @@ def evaluate(split, estimates, targets=None, cfg=EvalConfig(), source="results",
         The results file's name, for messages (``FILE:LINE: ...``).
     progress : bool
         A progress bar over images (stderr).
+    executor : tmpl.cluster.LocalExecutor or RayExecutor, optional
+        Each image's errors as one task (:func:`image_errors`); the split and the configuration go
+        to each worker once, which loads the models it needs once.  The same scores as without.
 
     Returns
     -------
@@ -357,11 +360,25 @@ def evaluate(split, estimates, targets=None, cfg=EvalConfig(), source="results",
             raise InputError(f"targets: object {t.obj_id} is not in the dataset's models_info.json")
     records = {k: {} for k in kinds}
     ims = [(s, i) for s in sorted(tg) for i in sorted(tg[s])]
-    for scene_id, im_id in tqdm(ims, disable=not progress, unit="image", leave=False):
+    for scene_id, im_id in ims:
         if im_id not in split.scene_camera(scene_id):
             raise InputError(f"targets: image {im_id} is not in scene {scene_id}")
-        ests = est.get((scene_id, im_id), {})
-        for k, recs in image_errors(split, models, scene_id, im_id, tg[scene_id][im_id], ests, cfg, kinds).items():
+    items = [(scene_id, im_id, tg[scene_id][im_id], est.get((scene_id, im_id), {}), kinds) for scene_id, im_id in ims]
+    bar = tqdm(total=len(items), disable=not progress, unit="image", leave=False)
+    try:
+        if executor is None:
+            per_image = []
+            for it in items:
+                per_image.append(_image_task((split, models, cfg), it))
+                bar.update(1)
+        else:
+            from ..cluster import Task
+
+            per_image = executor.map(Task(_setup_image_task, _image_task, (split, cfg)), items, lambda r: bar.update(1))
+    finally:
+        bar.close()
+    for (scene_id, _), errs in zip(ims, per_image):
+        for k, recs in errs.items():
             records[k].setdefault(scene_id, []).extend(recs)
     scores, curves, errors = _score(split, tg, records, models, cfg)
     times = {(e.scene_id, e.im_id): e.time for e in estimates if e.time >= 0}
@@ -370,6 +387,20 @@ def evaluate(split, estimates, targets=None, cfg=EvalConfig(), source="results",
     scores["notes"] = notes
     scores["format"] = SCORES_FORMAT
     return Evaluation(scores=scores, errors=errors, curves=curves, seconds=time.perf_counter() - t0, notes=notes)
+
+
+def _setup_image_task(context):
+    """A worker's state for :func:`image_errors`: the split, its models (renderers made on first
+    use) and the configuration; ``context = (split, cfg)``."""
+    split, cfg = context
+    return split, _Models(split, cfg), cfg
+
+
+def _image_task(state, item):
+    """``image_errors`` of one item ``(scene_id, im_id, {obj_id: inst_count}, {obj_id: [Estimate]}, kinds)``."""
+    split, models, cfg = state
+    scene_id, im_id, im_targets, ests, kinds = item
+    return image_errors(split, models, scene_id, im_id, im_targets, ests, cfg, kinds)
 
 
 def _score(split, tg, records, models, cfg):

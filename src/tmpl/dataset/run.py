@@ -67,15 +67,16 @@ def target_images(targets):
     return list(dict.fromkeys((t.scene_id, t.im_id) for t in targets))
 
 
-def detect_dataset(split, detect_fn, names_to_ids, targets=None, ranking="score", progress=False):
+def detect_dataset(split, detect_fn, names_to_ids, targets=None, ranking="score", progress=False, executor=None):
     """Run a detector over every target image of a split.
 
     Parameters
     ----------
     split : tmpl.dataset.bop.BopSplit
-    detect_fn : callable
-        ``detect_fn(image (H, W, 3) uint8 RGB, camera) -> list of Detection`` (tmpl's Detector or the
-        cv2.linemod baseline).
+    detect_fn : callable or tmpl.detect.Detector
+        ``detect_fn(image (H, W, 3) uint8 RGB, camera) -> list of Detection`` (tmpl's Detector's
+        ``detect`` or the cv2.linemod baseline).  With an `executor`, a :class:`tmpl.detect.Detector`:
+        its databases and parameters go to each worker once, and each worker detects whole images.
     names_to_ids : dict
         Database name -> BOP obj_id (:func:`object_ids`).
     targets : list of Target, optional
@@ -83,6 +84,10 @@ def detect_dataset(split, detect_fn, names_to_ids, targets=None, ranking="score"
     ranking : {'score', 'significance'}
         Which detection field becomes the BOP score (the one the detector ranked by).
     progress : bool
+    executor : tmpl.cluster.LocalExecutor or RayExecutor, optional
+        One task per image (the images are read by the workers: on a cluster the dataset must be at
+        the same path on every node).  The estimates are the same as without one; only each image's
+        ``time`` differs.
 
     Returns
     -------
@@ -93,19 +98,24 @@ def detect_dataset(split, detect_fn, names_to_ids, targets=None, ranking="score"
     """
     from tqdm import tqdm
 
-    from ..images import read_image
-
     targets = split.targets() if targets is None else targets
+    images = target_images(targets)
+    bar = tqdm(total=len(images), disable=not progress, unit="image", leave=False)
+    try:
+        if executor is None:
+            state, found = _DetectState(split, detect_fn), []
+            for im in images:
+                found.append(_detect_image(state, im))
+                bar.update(1)
+        else:
+            from ..cluster import Task
+
+            task = Task(_setup_detect, _detect_image, (split, [p.db for p in detect_fn.parts], detect_fn.params))
+            found = executor.map(task, images, lambda r: bar.update(1))
+    finally:
+        bar.close()
     estimates, boxes = [], []
-    for scene_id, im_id in tqdm(target_images(targets), disable=not progress, unit="image", leave=False):
-        cams = split.scene_camera(scene_id)
-        if im_id not in cams:
-            raise InputError(f"targets: image {im_id} is not in scene {scene_id} ({split.scene_dir(scene_id)})")
-        img = read_image(split.image_path(scene_id, im_id))
-        cam = Camera.from_K(cams[im_id].K, img.shape[1], img.shape[0])
-        t0 = time.perf_counter()
-        dets = detect_fn(img, cam)
-        seconds = time.perf_counter() - t0
+    for (scene_id, im_id), (dets, seconds) in zip(images, found):
         for d in dets:
             if d.object not in names_to_ids:
                 raise InputError(f"detect: detection of '{d.object}', which has no BOP object id")
@@ -116,6 +126,38 @@ def detect_dataset(split, detect_fn, names_to_ids, targets=None, ranking="score"
             boxes.append({"scene_id": scene_id, "image_id": im_id, "category_id": obj, "score": score,
                           "bbox": [float(v) for v in d.bbox], "time": seconds})
     return estimates, boxes
+
+
+class _DetectState:
+    """A worker's split and detector (``detect_fn(image, camera)``)."""
+
+    def __init__(self, split, detect_fn):
+        self.split, self.detect_fn = split, detect_fn
+
+
+def _setup_detect(context):
+    """A worker's state: ``context = (split, databases, DetectParams)``; the Detector warmed up, so
+    that every image's time is a detection's, not a compilation's."""
+    from ..detect import Detector
+
+    split, dbs, params = context
+    return _DetectState(split, Detector(dbs, params).warm_up().detect)
+
+
+def _detect_image(state, image):
+    """One target image ``(scene_id, im_id)``: its detections and the detection's wall time (s)."""
+    from ..images import read_image
+
+    scene_id, im_id = image
+    split = state.split
+    cams = split.scene_camera(scene_id)
+    if im_id not in cams:
+        raise InputError(f"targets: image {im_id} is not in scene {scene_id} ({split.scene_dir(scene_id)})")
+    img = read_image(split.image_path(scene_id, im_id))
+    cam = Camera.from_K(cams[im_id].K, img.shape[1], img.shape[0])
+    t0 = time.perf_counter()
+    dets = state.detect_fn(img, cam)
+    return dets, time.perf_counter() - t0
 
 
 def write_bbox_json(boxes, path):
