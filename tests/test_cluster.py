@@ -246,3 +246,22 @@ def test_ctrl_c_on_a_ray_catalogue_leaves_the_old_database_and_no_process(part_s
     assert err.strip().splitlines()[-1] == "tmpl: interrupted"
     assert not _no_survivors(seen, wait_s=10.0), "a Ray process (raylet, GCS, worker) outlived the run"
     assert target.read_bytes() == old and _temporaries(tmp_path) == []
+
+
+from test_track import recording, small_db  # noqa: E402,F401 - the six-step rendered cell and its database
+
+
+def test_cameras_detected_in_parallel_track_exactly_as_one_after_another(ray_session, recording, small_db, tmp_path):
+    from typer.testing import CliRunner
+
+    from tmpl.cli import app
+
+    outs = {}
+    for label, extra in (("serial", []), ("pool", ["--camera-workers", "2"]), ("ray", ["--executor", "ray"])):
+        outs[label] = tmp_path / f"{label}.jsonl"
+        res = CliRunner().invoke(app, ["track", str(recording), "--db", str(small_db), "-o", str(outs[label]),
+                                       "--no-progress", *extra])
+        assert res.exit_code == 0, res.output
+    serial = outs["serial"].read_text()
+    assert len(serial.splitlines()) == 6
+    assert outs["pool"].read_text() == serial and outs["ray"].read_text() == serial

@@ -302,13 +302,17 @@ def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top
                f"images (and {path.with_suffix('.json').name})")
 
 
-def _dataset_executor(name, address):
-    """Per-image work: None (this process, as always) for 'local', a Ray executor for 'ray'."""
+def _nothing():
     from contextlib import nullcontext
 
+    return nullcontext(None)
+
+
+def _dataset_executor(name, address):
+    """Per-image work: None (this process, as always) for 'local', a Ray executor for 'ray'."""
     from .cluster import make_executor
 
-    return nullcontext(None) if name == "local" else make_executor(name, None, address)
+    return _nothing() if name == "local" else make_executor(name, None, address)
 
 
 def write_overlay(path, img, dets, camera, detector):
@@ -423,15 +427,27 @@ def track(
     plot: Optional[Path] = typer.Option(None, help="Draw Figures 6-7 here (with --truth: beside the truth)."),
     object_name: Optional[str] = typer.Option(None, "--object", help="The part to track (default: the first database's)."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
+    camera_workers: int = typer.Option(1, help="Detect each step's cameras in parallel on this many worker "
+                                       "processes (1: one after another, here)."),
+    executor: ExecutorName = typer.Option(ExecutorName.local, help="With --camera-workers > 1: " + _EXECUTOR_HELP),
+    address: Optional[str] = typer.Option(None, help=_ADDRESS_HELP),
 ):
     """Track a part through a multi-camera recording: detection per camera, estimators I and II, fusion."""
     import numpy as np
 
+    from .cluster import make_executor
     from .pipeline import track_command
 
     try:
-        res = track_command(recording, db, workspace, output, measurements, truth, object_name, progress,
-                            lambda msg: typer.echo(f"tmpl: warning: {msg}", err=True), plot=plot)
+        check_executor(executor.value, address)
+        from .checks import integer
+
+        integer(camera_workers, "--camera-workers", 1, 64)
+        parallel = camera_workers > 1 or executor is not ExecutorName.local
+        workers = camera_workers if camera_workers > 1 else None  # ray alone: every core of a local instance
+        with make_executor(executor.value, workers, address) if parallel else _nothing() as ex:
+            res = track_command(recording, db, workspace, output, measurements, truth, object_name, progress,
+                                lambda msg: typer.echo(f"tmpl: warning: {msg}", err=True), plot=plot, executor=ex)
     except InputError as e:
         _fail(str(e))
     typer.echo(res.summary)

@@ -39,7 +39,7 @@ from typing import Any, Callable
 from . import interrupt
 from .errors import InputError
 
-__all__ = ["Task", "LocalExecutor", "RayExecutor", "make_executor", "check_executor", "default_workers", "EXECUTORS",
+__all__ = ["Task", "LocalExecutor", "RayExecutor", "DetectorPool", "make_executor", "check_executor", "detector_setup", "default_workers", "EXECUTORS",
            "RAY_MISSING"]
 
 EXECUTORS = ("local", "ray")
@@ -435,3 +435,38 @@ class RayExecutor(_Executor):
         if self._owns:
             with interrupt.deferred():
                 self._ray.shutdown()
+
+
+# --- a Detector on every worker ------------------------------------------------------------------
+
+def detector_setup(context):
+    """A worker's Detector: ``context = (list of TemplateDB, DetectParams)``, warmed up (kernels
+    loaded) so that every later detection is timed and served like the others."""
+    from .detect import Detector
+
+    dbs, params = context
+    return Detector(dbs, params).warm_up()
+
+
+def _detect_request(detector, request):
+    image, camera, kw = request
+    return detector.detect(image, camera, **kw)
+
+
+class DetectorPool:
+    """A tracker's ``detect_many``: one step's cameras detected in parallel on an executor's workers,
+    each holding a copy of `detector` (its databases sent once, not per frame).
+
+    Parameters
+    ----------
+    executor : LocalExecutor or RayExecutor
+    detector : tmpl.detect.Detector
+    """
+
+    def __init__(self, executor, detector):
+        self.executor = executor
+        self.task = Task(detector_setup, _detect_request, ([p.db for p in detector.parts], detector.params))
+
+    def __call__(self, requests):
+        """``[detector.detect(image, camera, **kw) for image, camera, kw in requests]``, in parallel."""
+        return self.executor.map(self.task, requests)

@@ -145,10 +145,15 @@ class Tracker:
     params : TrackParams
     obj : str, optional
         The tracked part's name (default: the detector's first database's part).
+    detect_many : callable, optional
+        ``detect_many([(image, camera, kwargs), ...]) -> [detections, ...]``: how a step's cameras
+        are detected, e.g. in parallel (:class:`tmpl.cluster.DetectorPool`); default one after
+        another with `detector`, here.
     """
 
-    def __init__(self, detector, workspace, params=TrackParams(), obj=None):
+    def __init__(self, detector, workspace, params=TrackParams(), obj=None, detect_many=None):
         self.detector, self.ws, self.params = detector, workspace, params
+        self.detect_many = detect_many or (lambda reqs: [detector.detect(im, cam, **kw) for im, cam, kw in reqs])
         names = [p.db.name for p in detector.parts]
         self.obj = obj or names[0]
         if self.obj not in names:
@@ -190,14 +195,16 @@ class Tracker:
             if est is not None:
                 est.predict(step)
         t1 = time.perf_counter()
-        found, regions = {}, {}
+        regions, requests = {}, {}
         for name in self.ws.cameras:
             img = frames.get(name)
             if img is None:
                 continue
             cam = (cameras or {}).get(name) or self.ws.camera(name, self.detector.parts[0].db.camera)
-            region = self._region(name, cam)
-            found[name], regions[name] = self._detect(img, cam, region), region
+            regions[name] = self._region(name, cam)
+            requests[name] = self._request(img, cam, regions[name])
+        found = {name: self._own(dets, regions[name])
+                 for name, dets in zip(requests, self.detect_many(list(requests.values())))}
         t2 = time.perf_counter()
         accepted = set()
         # Fixed cameras first: their estimate (this step's) judges the eye-in-hand camera's
@@ -253,18 +260,22 @@ class Tracker:
             return None
         return (x0, y0, w, h)
 
-    def _detect(self, img, cam, region):
-        """The tracked part's detections (best first, at most ``candidates``), in full-image pixels."""
+    def _request(self, img, cam, region):
+        """What to detect for one camera: ``(image or its crop, camera, detect kwargs)``."""
         kw = {"top_k": self.params.candidates}
         if self.params.threshold is not None:
             kw["threshold"] = self.params.threshold
         if region is None:
-            dets = self.detector.detect(img, cam, **kw)
-        else:
-            x0, y0, w, h = region
-            crop = np.ascontiguousarray(img[y0:y0 + h, x0:x0 + w])
+            return img, cam, kw
+        x0, y0, w, h = region
+        return np.ascontiguousarray(img[y0:y0 + h, x0:x0 + w]), cam.shifted(x0, y0, w, h), kw
+
+    def _own(self, dets, region):
+        """The tracked part's detections (best first, at most ``candidates``), in full-image pixels."""
+        if region is not None:
+            x0, y0 = region[:2]
             dets = [replace(d, bbox=d.bbox + np.array([x0, y0, 0, 0], float), centre_px=d.centre_px + [x0, y0])
-                    for d in self.detector.detect(crop, cam.shifted(x0, y0, w, h), **kw)]
+                    for d in dets]
         return [d for d in dets if d.object == self.obj]
 
     def _choose(self, name, ms, T_base_hand):
@@ -440,7 +451,7 @@ class TrackResult:
 
 
 def track_command(recording, databases, workspace=None, output=None, measurements=None, truth=False, obj=None,
-                  progress=False, on_warning=None, params=TrackParams(), plot=None):
+                  progress=False, on_warning=None, params=TrackParams(), plot=None, executor=None):
     """``tmpl track``: open and check everything, track, write the estimates (and measurements).
 
     Parameters
@@ -454,6 +465,9 @@ def track_command(recording, databases, workspace=None, output=None, measurement
         run (:class:`tmpl.outputs.OutputPlan`) and written together only when it completes.
     truth : bool
         Report Table II and the measurement errors against the recording's truth.
+    executor : tmpl.cluster.LocalExecutor or RayExecutor, optional
+        Detect each step's cameras in parallel on its workers (:class:`tmpl.cluster.DetectorPool`);
+        default one after another, here.
 
     Returns
     -------
@@ -481,7 +495,13 @@ def track_command(recording, databases, workspace=None, output=None, measurement
     ws = load_workspace(workspace)
     rec = open_recording(recording, ws)
     set_threads(params.threads)
-    tracker = Tracker(Detector(databases).warm_up(), ws, params, obj)
+    detector = Detector(databases).warm_up()
+    pool = None
+    if executor is not None:
+        from .cluster import DetectorPool
+
+        pool = DetectorPool(executor, detector)
+    tracker = Tracker(detector, ws, params, obj, detect_many=pool)
     T_true = truth_poses(rec, tracker.obj) if truth else None
     run = track_recording(rec, tracker, progress, on_warning)
     est_records = [estimate_record(e.k, e.stamp, e.as_dict()) for e in run.estimates]

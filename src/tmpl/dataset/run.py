@@ -138,10 +138,10 @@ class _DetectState:
 def _setup_detect(context):
     """A worker's state: ``context = (split, databases, DetectParams)``; the Detector warmed up, so
     that every image's time is a detection's, not a compilation's."""
-    from ..detect import Detector
+    from ..cluster import detector_setup
 
     split, dbs, params = context
-    return _DetectState(split, Detector(dbs, params).warm_up().detect)
+    return _DetectState(split, detector_setup((dbs, params)).detect)
 
 
 def _detect_image(state, image):
