@@ -265,3 +265,15 @@ def test_cameras_detected_in_parallel_track_exactly_as_one_after_another(ray_ses
     serial = outs["serial"].read_text()
     assert len(serial.splitlines()) == 6
     assert outs["pool"].read_text() == serial and outs["ray"].read_text() == serial
+
+
+def test_o_is_refused_with_several_parts_before_any_work(parts, tmp_path):
+    from typer.testing import CliRunner
+
+    from tmpl.cli import app
+
+    res = CliRunner().invoke(app, ["train", *map(str, parts), "-o", str(tmp_path / "x.h5"), "--no-progress"])
+    assert res.exit_code == 2
+    assert res.stderr.strip().splitlines() == ["tmpl: error: -o: only with one part (2 given); a catalogue writes "
+                                               "--output-dir/<part>.h5 (default templates/)"]
+    assert list(tmp_path.iterdir()) == []

@@ -376,13 +376,16 @@ class RayExecutor(_Executor):
                     raise
 
     def map_many(self, batches, on_result=None, lookahead=2):
-        """As :meth:`_Executor.map_many`, with the items of the next `lookahead` batches already
-        submitted: the workers go on while the caller takes one batch's results (writes a database)."""
+        """As :meth:`_Executor.map_many`, with the items of the next batches already submitted: at
+        least `lookahead` batches, and more while fewer than four items per CPU of the cluster are in
+        flight (a big cluster works on many parts at once).  The workers go on while the caller takes
+        one batch's results (writes a database)."""
         batches = iter(batches)
         pending = []  # (tag, task, refs or exception)
+        enough = 4 * self.workers
 
         def fill():
-            while len(pending) < lookahead:
+            while len(pending) < lookahead or sum(len(p[2]) for p in pending if p[1] is not None) < enough:
                 b = next(batches, None)
                 if b is None:
                     return
