@@ -277,3 +277,27 @@ def test_o_is_refused_with_several_parts_before_any_work(parts, tmp_path):
     assert res.stderr.strip().splitlines() == ["tmpl: error: -o: only with one part (2 given); a catalogue writes "
                                                "--output-dir/<part>.h5 (default templates/)"]
     assert list(tmp_path.iterdir()) == []
+
+
+def test_detect_dataset_and_evaluate_commands_with_executor_ray(ray_session, trained, dataset, tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from tmpl.cli import app
+
+    split, _ = dataset
+    root = split.root
+    for label, extra in (("local", []), ("ray", ["--executor", "ray"])):
+        args = ["detect", "--dataset", root, "--split", "train_tmpl", "--targets", root / "targets5.json", "--db",
+                trained.path, "--obj-map", "block=3", "--top", 3, "-o", tmp_path / f"{label}.csv", *extra]
+        res = CliRunner().invoke(app, [str(a) for a in args])
+        assert res.exit_code == 0, res.output
+        res = CliRunner().invoke(app, [str(a) for a in ["evaluate", tmp_path / f"{label}.csv", "--dataset", root,
+                                                        "--split", "train_tmpl", "--targets", root / "targets5.json",
+                                                        "--no-vsd", *extra]])
+        assert res.exit_code == 0, res.output
+    assert _rows(tmp_path / "local.csv") == _rows(tmp_path / "ray.csv")
+    scores = [json.loads((tmp_path / label / "scores_bop19.json").read_text()) for label in ("local", "ray")]
+    assert scores[0]["bop19_average_recall"] == scores[1]["bop19_average_recall"] > 0.5
+    assert ray_session.is_initialized()
