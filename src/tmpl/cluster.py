@@ -224,8 +224,8 @@ class LocalExecutor(_Executor):
                 out.append(r)
                 on_result(r)
         except BrokenProcessPool:
-            interrupt.check()  # a SIGTERM sent to the whole group killed the workers too
             self._drop_pool(kill=True)
+            interrupt.check()  # a SIGTERM sent to the whole group killed the workers too
             raise
         except BaseException:
             self._drop_pool(kill=True)
