@@ -105,7 +105,7 @@ def _warn_line(message, category, filename, lineno, file=None, line=None):
 
 @app.command()
 def train(
-    models: List[Path] = typer.Argument(..., metavar="MODEL...", help="CAD models: STL, PLY or OBJ (several: a catalogue)."),
+    models: List[Path] = typer.Argument(..., metavar="MODEL", help="CAD models: STL, PLY or OBJ (several: a catalogue)."),
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="Database file (default templates/<part>.h5); "
                                           "only with one part."),
     output_dir: Path = typer.Option(Path("templates"), "--output-dir", help="Folder of the databases <part>.h5 "
@@ -126,9 +126,10 @@ def train(
 ):
     """Render each MODEL over a viewing sphere and store its LINE-2D templates in an HDF5 database.
 
-    Several models (or --executor ray) train a catalogue: one line per part, parts whose database is
-    up to date (same model sha256 and parameters) skipped; exit status 0 when every part was written
-    or up to date, 2 when any failed (each failure one line, the other parts trained)."""
+    Several models (or --executor ray): a catalogue, one line per part; a part whose database is \
+up to date (same model sha256 and parameters) is skipped; exit status 0 when every part was written \
+or up to date, 2 when any failed (one line each; the others are trained).
+    """
     from .camera import DEFAULT_CAMERA, load_camera
     from .checks import integer, number
     from .features import FeatureParams
