@@ -16,6 +16,7 @@ import typer
 from typer.core import TyperGroup
 
 from . import interrupt
+from .cluster import check_executor
 from .errors import InputError
 from .images import read_image
 from .estimation.estimators import EstimatorParams
@@ -80,6 +81,15 @@ class Sphere(str, Enum):
     full = "full"
 
 
+class ExecutorName(str, Enum):
+    local = "local"
+    ray = "ray"
+
+
+_EXECUTOR_HELP = "Where the work runs: 'local' processes, or 'ray' (a local Ray instance, or --address)."
+_ADDRESS_HELP = "With --executor ray: the Ray cluster to join (e.g. ray://head:10001, auto)."
+
+
 def _fail(msg, limit=1000):
     """Print ``tmpl: error: msg`` as one line (control characters of file names escaped, at most
     `limit` characters) and exit with status 2."""
@@ -95,8 +105,11 @@ def _warn_line(message, category, filename, lineno, file=None, line=None):
 
 @app.command()
 def train(
-    model: Path = typer.Argument(..., help="CAD model: STL, PLY or OBJ."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Database file (default templates/<part>.h5)."),
+    models: List[Path] = typer.Argument(..., metavar="MODEL", help="CAD models: STL, PLY or OBJ (several: a catalogue)."),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="Database file (default templates/<part>.h5); "
+                                          "only with one part."),
+    output_dir: Path = typer.Option(Path("templates"), "--output-dir", help="Folder of the databases <part>.h5 "
+                                    "(without -o)."),
     units: Units = typer.Option(Units.mm, help="Units of the CAD file."),
     sphere: Sphere = typer.Option(Sphere.upper, help="Viewpoints over the upper hemisphere or the full sphere."),
     level: int = typer.Option(2, help="Icosphere subdivision level (2: ~15 deg between viewpoints)."),
@@ -105,10 +118,18 @@ def train(
     inplane_range: float = typer.Option(30.0, help="In-plane rotations span -range..+range (degrees); 180 = full circle."),
     features: int = typer.Option(63, help="Features per template at full resolution (half as many per coarser pyramid level)."),
     camera: Optional[Path] = typer.Option(None, help="Training camera (BOP camera.json); default 640x480."),
-    workers: Optional[int] = typer.Option(None, help="Parallel processes (default: all cores)."),
+    workers: Optional[int] = typer.Option(None, help="Parallel processes (default: all cores); with --executor ray, "
+                                          "the CPUs of a local Ray instance."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
+    executor: ExecutorName = typer.Option(ExecutorName.local, help=_EXECUTOR_HELP),
+    address: Optional[str] = typer.Option(None, help=_ADDRESS_HELP),
 ):
-    """Render MODEL over a viewing sphere and store its LINE-2D templates in an HDF5 database."""
+    """Render each MODEL over a viewing sphere and store its LINE-2D templates in an HDF5 database.
+
+    Several models (or --executor ray): a catalogue, one line per part; a part whose database is \
+up to date (same model sha256 and parameters) is skipped; exit status 0 when every part was written \
+or up to date, 2 when any failed (one line each; the others are trained).
+    """
     from .camera import DEFAULT_CAMERA, load_camera
     from .checks import integer, number
     from .features import FeatureParams
@@ -129,7 +150,11 @@ def train(
                           inplane_range_deg=inplane_range, units=units.value, camera=cam,
                           features=FeatureParams(num_features=features),
                           min_features=min(16, features))
-        out = output or Path("templates") / f"{model.stem}.h5"
+        if len(models) > 1 or executor is not ExecutorName.local or address is not None:
+            check_executor(executor.value, address)
+            return _train_catalogue(models, output, output_dir, cfg, executor.value, address, workers, progress, camera)
+        model = models[0]
+        out = output or output_dir / f"{model.stem}.h5"
         res = run_train(model, cfg, out, workers=workers, progress=progress, log=typer.echo,
                         inputs={"camera file": camera})
     except InputError as e:
@@ -137,6 +162,30 @@ def train(
     dropped = f" ({res.n_dropped} views with too few features left out)" if res.n_dropped else ""
     typer.echo(f"wrote {res.path}: {len(res.db)} templates{dropped} in {res.seconds:.1f} s "
                f"({res.templates_per_s:.1f} templates/s)")
+
+
+def _train_catalogue(models, output, output_dir, cfg, executor, address, workers, progress, camera):
+    """`tmpl train A.stl B.stl ...`: one line per part, exit status 2 when any failed."""
+    from .cluster import make_executor
+    from .train import catalogue_outputs, train_catalogue
+
+    if output is not None and len(models) > 1:
+        raise InputError(f"-o: only with one part ({len(models)} given); a catalogue writes "
+                         f"--output-dir/<part>.h5 (default templates/)")
+    outputs = [output] if output is not None else catalogue_outputs(models, output_dir)
+
+    def report(o):
+        if o.ok:
+            typer.echo(o.line())
+        else:
+            typer.echo(f"tmpl: error: {o.line()}", err=True)
+
+    with make_executor(executor, workers, address) as ex:
+        outcomes = train_catalogue(models, cfg, outputs, ex, progress, on_part=report, inputs={"camera file": camera})
+    failed = sum(not o.ok for o in outcomes)
+    if failed:
+        typer.echo(f"tmpl: {failed} of {len(outcomes)} parts failed; the others are written or up to date", err=True)
+        raise typer.Exit(2)
 
 
 @app.command()
@@ -161,14 +210,24 @@ def detect(
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="With --dataset: results CSV, or a folder "
                                           "for METHOD_DATASET-SPLIT.csv (BOP's name); also writes the BOP22 "
                                           "2D-detection JSON beside it."),
+    executor: ExecutorName = typer.Option(ExecutorName.local, help="With --dataset: " + _EXECUTOR_HELP
+                                          + " 'ray': one task per image."),
+    address: Optional[str] = typer.Option(None, help=_ADDRESS_HELP),
 ):
     """Find trained parts in IMAGE: box, score, coarse and refined 6D pose per find (detection JSON)."""
     import json
 
     if dataset is not None:
-        return _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank, refine)
+        try:
+            check_executor(executor.value, address)
+        except InputError as e:
+            _fail(str(e))
+        return _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank, refine,
+                               executor.value, address)
     if image is None:
         _fail("detect: give an IMAGE or --dataset")
+    if executor is not ExecutorName.local or address is not None:
+        _fail("--executor/--address: only with --dataset (one image is detected here)")
 
     from .camera import load_camera
     from .checks import integer, number
@@ -213,7 +272,8 @@ def _check_training_cameras(image, shape, detector):
                              f"{c.width}x{c.height} camera; give the test camera with --camera")
 
 
-def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank, refine):
+def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank, refine, executor="local",
+                    address=None):
     """`tmpl detect --dataset`: every target image of a BOP split into one results CSV."""
     from .dataset.bop import BopSplit, read_targets, write_results_file
     from .dataset.run import detect_dataset, object_ids, parse_obj_map, results_path
@@ -231,7 +291,9 @@ def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top
         tg = read_targets(targets) if targets else sp.targets()
         detector = Detector(db, DetectParams(threshold=threshold, top_k=top, rank=rank, refine=refine))
         ids = object_ids([p.db.name for p in detector.parts], parse_obj_map(obj_map))
-        ests, boxes = detect_dataset(sp, detector.warm_up().detect, ids, tg, ranking=rank, progress=True)
+        with _dataset_executor(executor, address) as ex:
+            ests, boxes = detect_dataset(sp, detector if ex else detector.warm_up().detect, ids, tg, ranking=rank,
+                                         progress=True, executor=ex)
         plan.write({path: lambda tmp: write_results_file(ests, tmp),
                     path.with_suffix(".json"): lambda tmp: write_json(boxes, tmp)})
     except InputError as e:
@@ -239,6 +301,19 @@ def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top
     n_im = len({(e.scene_id, e.im_id) for e in ests})
     typer.echo(f"wrote {path}: {len(ests)} estimates in {n_im} of {len({(t.scene_id, t.im_id) for t in tg})} "
                f"images (and {path.with_suffix('.json').name})")
+
+
+def _nothing():
+    from contextlib import nullcontext
+
+    return nullcontext(None)
+
+
+def _dataset_executor(name, address):
+    """Per-image work: None (this process, as always) for 'local', a Ray executor for 'ray'."""
+    from .cluster import make_executor
+
+    return _nothing() if name == "local" else make_executor(name, None, address)
 
 
 def write_overlay(path, img, dets, camera, detector):
@@ -353,15 +428,27 @@ def track(
     plot: Optional[Path] = typer.Option(None, help="Draw Figures 6-7 here (with --truth: beside the truth)."),
     object_name: Optional[str] = typer.Option(None, "--object", help="The part to track (default: the first database's)."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
+    camera_workers: int = typer.Option(1, help="Detect each step's cameras in parallel on this many worker "
+                                       "processes (1: one after another, here)."),
+    executor: ExecutorName = typer.Option(ExecutorName.local, help="With --camera-workers > 1: " + _EXECUTOR_HELP),
+    address: Optional[str] = typer.Option(None, help=_ADDRESS_HELP),
 ):
     """Track a part through a multi-camera recording: detection per camera, estimators I and II, fusion."""
     import numpy as np
 
+    from .cluster import make_executor
     from .pipeline import track_command
 
     try:
-        res = track_command(recording, db, workspace, output, measurements, truth, object_name, progress,
-                            lambda msg: typer.echo(f"tmpl: warning: {msg}", err=True), plot=plot)
+        check_executor(executor.value, address)
+        from .checks import integer
+
+        integer(camera_workers, "--camera-workers", 1, 64)
+        parallel = camera_workers > 1 or executor is not ExecutorName.local
+        workers = camera_workers if camera_workers > 1 else None  # ray alone: every core of a local instance
+        with make_executor(executor.value, workers, address) if parallel else _nothing() as ex:
+            res = track_command(recording, db, workspace, output, measurements, truth, object_name, progress,
+                                lambda msg: typer.echo(f"tmpl: warning: {msg}", err=True), plot=plot, executor=ex)
     except InputError as e:
         _fail(str(e))
     typer.echo(res.summary)
@@ -428,6 +515,8 @@ def evaluate(
     targets: Optional[Path] = typer.Option(None, help="Targets JSON (default: DATASET/test_targets_bop19.json)."),
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="Scores folder (default: RESULTS without .csv)."),
     vsd: bool = typer.Option(True, help="Compute VSD where the split has depth images (slowest error)."),
+    executor: ExecutorName = typer.Option(ExecutorName.local, help=_EXECUTOR_HELP + " 'ray': one task per image."),
+    address: Optional[str] = typer.Option(None, help=_ADDRESS_HELP),
 ):
     """Score RESULTS by the BOP19 protocol (VSD, MSSD, MSPD average recalls; ADD(-S), 5cm 5deg)."""
     from .dataset.bop import BopSplit, read_results, read_targets
@@ -437,10 +526,12 @@ def evaluate(
     try:
         out = output or results.with_suffix("")
         check_evaluation_output(out, {"results": results, "targets": targets})
+        check_executor(executor.value, address)
         sp = BopSplit(dataset, split)
         ests = read_results(results)
         tg = read_targets(targets) if targets else None
-        ev = run_evaluate(sp, ests, tg, EvalConfig(vsd=vsd), source=str(results), progress=True)
+        with _dataset_executor(executor.value, address) as ex:
+            ev = run_evaluate(sp, ests, tg, EvalConfig(vsd=vsd), source=str(results), progress=True, executor=ex)
         path = write_evaluation(ev, out)
     except InputError as e:
         _fail(str(e))
