@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Set up tmpl on a fresh Debian/Ubuntu machine: the Mesa EGL libraries pyrender needs headless
-# (installed with apt-get only where missing), then a virtual environment in .venv with tmpl and its
-# test dependencies.  Safe to run again: it only installs what is missing.
+# (installed with apt-get only where missing), then a virtual environment in .venv with tmpl, its
+# test dependencies and the optional extras whose tests CI runs (sim: pybullet for `tmpl servo`).
+# Safe to run again: it only installs what is missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -29,6 +30,6 @@ pip_install() {  # quiet pip, its failures kept; drops the local-index location 
     return "$rc"
 }
 pip_install --upgrade pip
-pip_install -e '.[test]'
+pip_install -e '.[test,sim]'
 .venv/bin/python -c "import tmpl, cv2; assert hasattr(cv2, 'linemod'), 'cv2 without contrib: uninstall opencv-python*'" 
 echo "setup: ready (.venv)"

@@ -20,6 +20,7 @@ from .errors import InputError
 from .images import read_image
 from .estimation.estimators import EstimatorParams
 from .sim.cell3d import CellConfig
+from .sim.servo import ServoConfig
 
 
 class OneLineErrors(TyperGroup):
@@ -365,6 +366,41 @@ def track(
     except InputError as e:
         _fail(str(e))
     typer.echo(res.summary)
+
+
+_SERVO = ServoConfig()
+
+
+@app.command()
+def servo(
+    part: Path = typer.Argument(..., help="The part's CAD file (STL, PLY or OBJ; mm)."),
+    db: List[Path] = typer.Option(..., "--db", help="The part's template database (trained with the hand camera, 320x240)."),
+    output: Path = typer.Option(Path("out/servo"), "-o", "--output", help="Folder for summary.json, trials.jsonl, errors.png, montage.png."),
+    trials: int = typer.Option(_SERVO.trials, help="Trials (each its own seeded world)."),
+    seed: int = typer.Option(_SERVO.seed, help="Seed of the first trial (trial i uses seed + i)."),
+    fault: str = typer.Option(_SERVO.fault, help="none, dark-camera (a fixed camera dark for 1 s), push (the part moved 3 cm) or fk-bias (2 mm / 0.2 deg)."),
+    distractors: Optional[str] = typer.Option(None, help="Comma-separated CAD files of distractor parts (mm)."),
+    grasp: Optional[Path] = typer.Option(None, help="Grasp JSON (default: from the mesh, across its narrowest width, from above)."),
+    rate: float = typer.Option(_SERVO.rate_hz, help="Camera and control rate of the approach (Hz)."),
+):
+    """Closed-loop visual servoing in simulation (pybullet): a Panda reaches the part's pre-grasp with
+    PBVS on the fused pose of three cameras, then picks it; prints the success rate."""
+    from dataclasses import replace
+
+    from .checks import integer, number
+    from .sim.servo import servo_command
+
+    try:
+        integer(trials, "--trials", 1, 100000)
+        number(rate, "--rate (Hz)", 1.0, 100.0)
+        cfg = replace(_SERVO, trials=trials, seed=seed, fault=fault, rate_hz=rate)
+        others = [Path(p.strip()) for p in distractors.split(",") if p.strip()] if distractors else []
+        done = lambda i, t: typer.echo(f"trial {i}: {'picked' if t.success else t.cause}"
+                                       + (f", reached in {t.reached_s:.1f} s" if t.reached_s is not None else ""), err=True)
+        _, lines = servo_command(part, db, output, cfg, others, grasp, done)
+    except InputError as e:
+        _fail(str(e))
+    typer.echo("\n".join(lines))
 
 
 def _read_truth(path):

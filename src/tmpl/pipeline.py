@@ -145,10 +145,14 @@ class Tracker:
     params : TrackParams
     obj : str, optional
         The tracked part's name (default: the detector's first database's part).
+    plausible : callable, optional
+        ``plausible(T_base_obj (4, 4)) -> bool``: what the cell knows of where the part can be (on
+        the table, upright, in the work area); a detection whose pose it refuses is dropped before
+        the choice.  None keeps every detection.
     """
 
-    def __init__(self, detector, workspace, params=TrackParams(), obj=None):
-        self.detector, self.ws, self.params = detector, workspace, params
+    def __init__(self, detector, workspace, params=TrackParams(), obj=None, plausible=None):
+        self.detector, self.ws, self.params, self.plausible = detector, workspace, params, plausible
         names = [p.db.name for p in detector.parts]
         self.obj = obj or names[0]
         if self.obj not in names:
@@ -198,6 +202,9 @@ class Tracker:
             cam = (cameras or {}).get(name) or self.ws.camera(name, self.detector.parts[0].db.camera)
             region = self._region(name, cam)
             found[name], regions[name] = self._detect(img, cam, region), region
+            if self.plausible is not None:
+                T_base_cam = step.T_base_hand if name == self.ws.hand else self.ws.cameras[name].T_base_cam
+                found[name] = [d for d in found[name] if self.plausible(T_base_cam @ d.T_cam_obj)]
         t2 = time.perf_counter()
         accepted = set()
         # Fixed cameras first: their estimate (this step's) judges the eye-in-hand camera's
