@@ -31,6 +31,7 @@ def main(argv=None):
     ap.add_argument("--fault-parts", type=int, default=1, help="fault runs for the first N parts only")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
+    from tmpl.cad import load_part
     from tmpl.train import train
 
     rows = []
@@ -38,7 +39,7 @@ def main(argv=None):
         db = args.dbdir / f"{part.stem}.h5"
         if not db.exists():
             args.dbdir.mkdir(parents=True, exist_ok=True)
-            res = train(part, servo_train_config(), db, workers=1)
+            res = train(part, servo_train_config(load_part(part).mesh), db, workers=1)
             print(f"trained {db}: {len(res.db)} templates in {res.seconds:.0f} s", flush=True)
         others = [p for p in args.parts if p != part]
         runs = [("none", args.trials)]
@@ -48,7 +49,9 @@ def main(argv=None):
             cfg = ServoConfig(trials=n, seed=args.seed, fault=fault)
             t0 = time.perf_counter()
             try:
-                run, lines = servo_command(part, [db], args.out / part.stem / fault, cfg, others)
+                run, lines = servo_command(part, [db], args.out / part.stem / fault, cfg, others,
+                                           progress=lambda j, t: print(f"  {part.stem} {fault} trial {j}: "
+                                                                       f"{'picked' if t.success else t.cause}", flush=True))
             except InputError as e:
                 print(f"{part}: {fault}: {e}", file=sys.stderr)
                 continue

@@ -82,6 +82,8 @@ def test_wilson_interval_against_hand_computed_values():
 def test_grasp_from_mesh_closes_across_the_narrowest_width_from_above():
     import trimesh
 
+    from tmpl.sim.servo import _tool_goals
+
     box = trimesh.creation.box(extents=[0.06, 0.03, 0.04])
     T_rest = make_T(np.eye(3), [0, 0, 0.02])
     g = grasp_from_mesh(box, T_rest)
@@ -90,9 +92,29 @@ def test_grasp_from_mesh_closes_across_the_narrowest_width_from_above():
     np.testing.assert_allclose(T_rest_tcp[:3, 2], [0, 0, -1], atol=1e-9)  # fingers point down
     assert abs(T_rest_tcp[1, 1]) == pytest.approx(1.0)  # closing along the 30 mm side (y)
     np.testing.assert_allclose(T_rest_tcp[:3, 3], [0, 0, 0.02], atol=1e-9)  # 2 cm below the 4 cm top
-    np.testing.assert_allclose((T_rest @ g.T_obj_pregrasp)[:3, 3], [0, 0, 0.12], atol=1e-9)
+    T_grasp, T_pre = _tool_goals(make_T(exp_so3([0, 0.2, 0]), [0.5, 0, 0.02]), g, np.eye(4))  # a tilted estimate
+    np.testing.assert_allclose(T_grasp[:3, 2], [0, 0, -1], atol=1e-9)  # ... still grasped straight from above
+    np.testing.assert_allclose(T_pre[:3, 3], T_grasp[:3, 3] + [0, 0, 0.10], atol=1e-9)
+    assert not g.yaw_free
     with pytest.raises(InputError, match="too wide"):
         grasp_from_mesh(trimesh.creation.box(extents=[0.1, 0.09, 0.04]), T_rest)
+
+
+def test_a_round_grasp_keeps_the_gripper_yaw():
+    import trimesh
+
+    from tmpl.sim.servo import _goal
+
+    g = grasp_from_mesh(trimesh.creation.cylinder(radius=0.02, height=0.05, sections=64), make_T(np.eye(3), [0, 0, 0.025]))
+    assert g.yaw_free and g.width_m == pytest.approx(0.04, abs=1e-3)
+    T_goal = make_T(exp_so3([np.pi, 0, 0]) @ exp_so3([0, 0, 0.7]), [0.5, 0.1, 0.02])  # fingers down, some yaw
+    T_now = make_T(exp_so3([np.pi, 0, 0]) @ exp_so3([0, 0, -0.4]), [0.3, 0.0, 0.3])
+    out = _goal(T_goal, T_now, True)
+    np.testing.assert_allclose(out[:3, 3], T_goal[:3, 3])
+    np.testing.assert_allclose(out[:3, :3], T_now[:3, :3], atol=1e-12)  # the goal's axis is T_now's: only yaw differed
+    flipped = _goal(T_goal, T_now, False)
+    assert np.rad2deg(np.arccos((np.trace(flipped[:3, :3].T @ T_goal[:3, :3]) - 1) / 2)) in (pytest.approx(0, abs=1e-6),
+                                                                                            pytest.approx(180, abs=1e-6))
 
 
 def test_table_prior_refuses_tilted_floating_and_far_poses():
@@ -168,7 +190,7 @@ def test_grasp_holds_the_bracket_through_lift_and_hold(cell):
     from pathlib import Path
 
     from tmpl.cad import load_part
-    from tmpl.sim.servo import TrialResult, _T_GRIPPER_TCP, _move_tcp, _nearest_flip, _pick, _stable
+    from tmpl.sim.servo import TrialResult, _T_GRIPPER_TCP, _move_tcp, _pick, _stable, _tool_goals
 
     path = Path(__file__).resolve().parent.parent / "cad" / "bracket.stl"
     part = load_part(path)
@@ -180,7 +202,7 @@ def test_grasp_holds_the_bracket_through_lift_and_hold(cell):
         cell.step(0.5)
         T0 = cell.pose("part")
         cfg = ServoConfig()
-        pre = _nearest_flip(T0 @ grasp.T_obj_pregrasp, cell.T_base_gripper() @ _T_GRIPPER_TCP)
+        pre = _tool_goals(T0, grasp, cell.T_base_gripper() @ _T_GRIPPER_TCP)[1]
         assert _move_tcp(cell, pre, cfg, 6.0)
         res = TrialResult(False, None, 0.0, 0.0, 0.0, np.zeros((0, 5)))
         _pick(cell, T0, grasp, cfg, np.eye(4), res, T0, False)

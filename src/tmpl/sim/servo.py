@@ -8,7 +8,8 @@ A trial (:func:`run_trial`) in the pybullet cell of :mod:`tmpl.sim.arm`:
 2. Approach, at ``rate_hz``: the three cameras' images (pybullet's TinyRenderer) and the hand
    camera's pose from the arm's forward kinematics go to :class:`tmpl.pipeline.Tracker` (detect,
    estimators I and II, fusion).  From the fused ``T_base_obj`` the desired hand-camera pose is the
-   pre-grasp's, ``T_base_cd = T_base_obj @ T_obj_pregrasp @ T_tcp_cam``; the PBVS law
+   pre-grasp's, ``T_base_cd = T_base_pregrasp @ T_tcp_cam`` (the grasp ``T_base_obj @ T_obj_grasp``
+   levelled, fingers straight down, and raised by ``pregrasp_m``); the PBVS law
    (:mod:`tmpl.sim.pbvs`) gives the camera's twist, the damped least-squares inverse of the
    Jacobian the joint velocities.  The approach ends when the estimated error is within 5 mm and
    3 degrees (``PBVSParams``), or at ``approach_timeout_s``.
@@ -52,13 +53,17 @@ start to 0.25 m at the pre-grasp; the fixed cameras' longer lens (450 px against
 their 0.6-0.8 m look like 0.38-0.5 m to templates rendered with the hand camera."""
 
 
-def servo_train_config():
-    """The :class:`tmpl.train.TrainConfig` of a part's database for the servo cell (the hand
-    camera's intrinsics, :data:`DB_DISTANCES_M`, the other settings ``tmpl train``'s defaults)."""
+def servo_train_config(mesh=None):
+    """The :class:`tmpl.train.TrainConfig` of a part's database for the servo cell: the hand
+    camera's intrinsics, :data:`DB_DISTANCES_M`, the other settings ``tmpl train``'s defaults;
+    the full viewing sphere where the part rests with its +z more than 30 degrees from up (the
+    cameras above the table then see it from its own lower hemisphere: T-LESS obj 4 rests upside
+    down), else the upper hemisphere."""
     from ..train import TrainConfig
     from .arm import HAND_CAMERA
 
-    return TrainConfig(distances=DB_DISTANCES_M, camera=HAND_CAMERA)
+    upright = mesh is None or _stable(mesh)[2, 2] >= np.cos(np.deg2rad(30.0))
+    return TrainConfig(distances=DB_DISTANCES_M, camera=HAND_CAMERA, sphere="upper" if upright else "full")
 
 
 @dataclass(frozen=True)
@@ -71,22 +76,23 @@ class Grasp:
         The tool frame (``tcp``: z along the fingers, pointing down for a grasp from above; y the
         closing direction) at the grasp.
     pregrasp_m : float
-        The pre-grasp is this far back along the tool's z (m).
+        The pre-grasp is this far straight above the grasp (m).
     width_m : float
         The part's width across the fingers (m).
+    yaw_free : bool
+        The fingers may close from any direction about the tool's z (what they hold is round: a
+        hub, a turned part), so the loop keeps the gripper's current yaw instead of the estimated
+        one (which a nearly symmetric part leaves poorly observed).
     """
 
     T_obj_grasp: np.ndarray
     pregrasp_m: float = 0.10
     width_m: float = float("nan")
-
-    @property
-    def T_obj_pregrasp(self):
-        """The pre-grasp tool pose in the part's frame (4, 4)."""
-        return self.T_obj_grasp @ make_T(np.eye(3), [0.0, 0.0, -self.pregrasp_m])
+    yaw_free: bool = False
 
 
-def grasp_from_mesh(mesh, T_rest_obj, max_opening_m=0.08, finger_depth_m=0.02, pregrasp_m=0.10):
+
+def grasp_from_mesh(mesh, T_rest_obj, max_opening_m=0.08, finger_depth_m=0.02, pregrasp_m=0.10, round_tol_m=0.003):
     """A grasp from above, across the part's narrowest horizontal width where the fingers hold it.
 
     Parameters
@@ -99,6 +105,8 @@ def grasp_from_mesh(mesh, T_rest_obj, max_opening_m=0.08, finger_depth_m=0.02, p
         The gripper's largest opening; the width must leave 1 cm to spare.
     finger_depth_m : float
         The finger tips go this far below the part's top (at most to half its height).
+    round_tol_m : float
+        The grasp is ``yaw_free`` when the part's widths there, over every direction, differ by less.
 
     Returns
     -------
@@ -131,7 +139,7 @@ def grasp_from_mesh(mesh, T_rest_obj, max_opening_m=0.08, finger_depth_m=0.02, p
     y = np.array([n[0], n[1], 0.0])
     zt = np.array([0.0, 0.0, -1.0])
     T_rest_tcp = make_T(np.stack([np.cross(y, zt), y, zt], axis=1), [centre[0], centre[1], z])
-    return Grasp(invert_T(T_rest_obj) @ T_rest_tcp, pregrasp_m, width)
+    return Grasp(invert_T(T_rest_obj) @ T_rest_tcp, pregrasp_m, width, bool(widths.max() - width < round_tol_m))
 
 
 def _above(V, edges, z):
@@ -143,7 +151,8 @@ def _above(V, edges, z):
 
 
 def load_grasp(path):
-    """A grasp JSON file: ``{"format": 1, "T_obj_grasp": 4x4 (m), "pregrasp_m": 0.1, "width_m": 0.04}``."""
+    """A grasp JSON file: ``{"format": 1, "T_obj_grasp": 4x4 (m), "pregrasp_m": 0.1, "width_m": 0.04,
+    "yaw_free": false}`` (:class:`Grasp`; all but the pose optional)."""
     from ..checks import number, rigid
     from ..errors import read_json
 
@@ -153,8 +162,11 @@ def load_grasp(path):
     if "T_obj_grasp" not in d:
         raise InputError(f"{path}: missing 'T_obj_grasp'")
     T = rigid(d["T_obj_grasp"], f"{path}: T_obj_grasp", 1e-6)
+    yaw_free = d.get("yaw_free", False)
+    if not isinstance(yaw_free, bool):
+        raise InputError(f"{path}: yaw_free: expected true or false, got {yaw_free!r}")
     return Grasp(T, number(d.get("pregrasp_m", 0.1), f"{path}: pregrasp_m", 0.0, 1.0),
-                 number(d.get("width_m", float("nan")), f"{path}: width_m", 0.0, 0.08) if "width_m" in d else float("nan"))
+                 number(d["width_m"], f"{path}: width_m", 0.0, 0.08) if "width_m" in d else float("nan"), yaw_free)
 
 
 @dataclass(frozen=True)
@@ -321,6 +333,34 @@ def _move_tcp(cell, T_base_goal, config, timeout_s, tol_m=0.002, bias=np.eye(4))
     return False
 
 
+def _goal(T_goal, T_now, yaw_free):
+    """The tool's goal (4, 4) as a grasp from above allows, nearest to `T_now` (the tool's pose).
+
+    Levelled: the fingers straight down, closing along the horizontal part of `T_goal`'s y, so
+    that a tilt of the estimate (or of the part on the table) does not tilt the approach; then the
+    one of the two finger orders nearer to `T_now` (:func:`_nearest_flip`), or with `yaw_free`
+    `T_now`'s own yaw.
+    """
+    z = np.array([0.0, 0.0, -1.0])
+    y = T_goal[:3, 1] - (T_goal[:3, 1] @ z) * z
+    if np.linalg.norm(y) < 1e-6:
+        y = np.cross(z, T_goal[:3, 0])
+    if yaw_free:
+        x = T_now[:3, 0] - (T_now[:3, 0] @ z) * z
+        if np.linalg.norm(x) > 1e-6:
+            y = np.cross(z, x)
+    y /= np.linalg.norm(y)
+    level = make_T(np.stack([np.cross(y, z), y, z], axis=1), T_goal[:3, 3])
+    return _nearest_flip(level, T_now)
+
+
+def _tool_goals(T_base_obj, grasp, T_now):
+    """The grasp and pre-grasp tool poses ``(T_base_grasp, T_base_pregrasp)`` (:func:`_goal`; the
+    pre-grasp ``pregrasp_m`` straight above the grasp)."""
+    T_grasp = _goal(T_base_obj @ grasp.T_obj_grasp, T_now, grasp.yaw_free)
+    return T_grasp, make_T(np.eye(3), [0.0, 0.0, grasp.pregrasp_m]) @ T_grasp
+
+
 def _nearest_flip(T_goal, T_now):
     """`T_goal` or `T_goal` turned by pi about its z (a parallel gripper's symmetry), whichever is
     nearer in rotation to `T_now`."""
@@ -329,10 +369,30 @@ def _nearest_flip(T_goal, T_now):
 
 
 # --- the world of one trial ------------------------------------------------------------------------------
-def _stable(mesh):
+_STABLE = {}
+
+
+def _stable(mesh, upright=True):
+    """:func:`tmpl.sim.cell3d.stable_pose` of a mesh, computed once per mesh (trimesh's
+    ``compute_stable_poses`` takes about a second)."""
     from .cell3d import stable_pose
 
-    return stable_pose(mesh)
+    key = (id(mesh), upright)
+    if key not in _STABLE or _STABLE[key][0] is not mesh:
+        _STABLE[key] = (mesh, stable_pose(mesh, upright=upright))
+    return _STABLE[key][1]
+
+
+_PARTS = {}
+
+
+def _distractor_mesh(path):
+    """A distractor's mesh (metres), loaded once per file."""
+    from ..cad import load_part
+
+    if str(path) not in _PARTS:
+        _PARTS[str(path)] = load_part(path).mesh
+    return _PARTS[str(path)]
 
 
 def _place_world(cell, part, part_path, T_rest, distractors, config, rng):
@@ -358,21 +418,13 @@ def _place_world(cell, part, part_path, T_rest, distractors, config, rng):
         if kind == "box":
             _add_box(cell, f"distractor{i}", yaw, rng.uniform(0.015, 0.035, 3), colour)
         else:
-            from ..cad import load_part
-
-            m = load_part(kind).mesh
-            cell.add_mesh(f"distractor{i}", kind, yaw @ _stable_any(m), colour)
+            m = _distractor_mesh(kind)
+            cell.add_mesh(f"distractor{i}", kind, yaw @ _stable(m, upright=False), colour)
     cell.light = {"lightDirection": [float(rng.uniform(-0.6, 0.6)), float(rng.uniform(-0.6, 0.6)), 1.0],
                   "lightColor": [1, 1, 1], "lightAmbientCoeff": float(rng.uniform(0.35, 0.55)),
                   "lightDiffuseCoeff": float(rng.uniform(0.45, 0.7)), "lightSpecularCoeff": 0.1}
     cell.step(0.5)  # settle
     return cell.pose("part")
-
-
-def _stable_any(mesh):
-    from .cell3d import stable_pose
-
-    return stable_pose(mesh, upright=False)
 
 
 def _add_box(cell, name, T, half, colour):
@@ -450,7 +502,7 @@ def run_trial(cell, detector, grasp, part, part_path, config=ServoConfig(), rng=
         if record_frames and k % 5 == 0:
             frames.append({"t": t, "images": imgs})
         fused = res.estimate.fused
-        T_true_goal = _nearest_flip(cell.pose("part") @ grasp.T_obj_pregrasp, cell.T_base_gripper() @ _T_GRIPPER_TCP) @ T_tcp_cam
+        T_true_goal = _tool_goals(cell.pose("part"), grasp, cell.T_base_gripper() @ _T_GRIPPER_TCP)[1] @ T_tcp_cam
         true_err = pbvs_error(invert_T(T_true_goal) @ cell.T_base_hand())
         if fused is None:
             cell.set_joint_velocities(np.zeros(7))
@@ -459,7 +511,7 @@ def run_trial(cell, detector, grasp, part, part_path, config=ServoConfig(), rng=
             continue
         est_T = fused.T
         T_tcp_rep = T_hand_rep @ invert_T(T_tcp_cam)
-        T_cd = _nearest_flip(est_T @ grasp.T_obj_pregrasp, T_tcp_rep) @ T_tcp_cam
+        T_cd = _tool_goals(est_T, grasp, T_tcp_rep)[1] @ T_tcp_cam
         T_cd_c = invert_T(T_cd) @ T_hand_rep
         s = pbvs_error(T_cd_c)
         hist.append([t, np.linalg.norm(s[:3]), np.linalg.norm(s[3:]), np.linalg.norm(true_err[:3]),
@@ -502,7 +554,7 @@ def _apply_fault(cell, config, t, rng, pushed):
 def _pick(cell, est_T, grasp, config, bias, result, T_base_obj0, record_frames):
     """Descend, close, lift, hold: sets ``result.success`` and ``result.cause``."""
     T_tcp = cell.T_base_gripper() @ _T_GRIPPER_TCP @ bias
-    T_goal = _nearest_flip(est_T @ grasp.T_obj_grasp, T_tcp)
+    T_goal = _tool_goals(est_T, grasp, T_tcp)[0]
     _move_tcp(cell, T_goal, config, 3.0, bias=bias)
     cell.grip(0.0)
     cell.step(0.8)
