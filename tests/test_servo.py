@@ -117,15 +117,23 @@ def test_a_round_grasp_keeps_the_gripper_yaw():
                                                                                             pytest.approx(180, abs=1e-6))
 
 
-def test_table_prior_refuses_tilted_floating_and_far_poses():
+def test_table_prior_puts_detections_on_the_table_and_refuses_tilted_and_far_ones():
     T_rest = make_T(exp_so3([np.pi / 2, 0, 0]), [0, 0, 0.01])  # the object's +y points up at rest
     prior = TablePrior(T_rest, (0.5, 0.0), 0.15)
-    at = make_T(exp_so3([0, 0, 1.0]), [0.55, 0.05, 0.0]) @ T_rest
-    assert prior(at)
-    assert not prior(make_T(np.eye(3), [0, 0, 0.05]) @ at)
-    assert not prior(make_T(np.eye(3), [0.2, 0, 0]) @ at)
-    assert prior(at @ make_T(exp_so3([0.0, 2.0, 0.0]), np.zeros(3)))  # turned about its up axis: a yaw
-    assert not prior(at @ make_T(exp_so3([0.6, 0.0, 0.0]), np.zeros(3)))  # tilted 34 degrees
+    T_base_cam = make_T(np.eye(3), [0.2, -0.3, 0.6])  # only its position matters
+    true = make_T(exp_so3([0, 0, 1.0]), [0.55, 0.05, 0.0]) @ T_rest
+    np.testing.assert_allclose(prior(T_base_cam, true), true, atol=1e-12)
+    ray = true[:3, 3] - T_base_cam[:3, 3]
+    far = make_T(exp_so3([0.1, -0.05, 0.0]), np.zeros(3)) @ true  # 6 degrees of tilt ...
+    far[:3, 3] = T_base_cam[:3, 3] + 1.2 * ray  # ... and 20 % too deep along the ray
+    np.testing.assert_allclose(prior(T_base_cam, far)[:3, 3], true[:3, 3], atol=1e-12)  # back on the table
+    assert np.rad2deg(np.arccos((np.trace(prior(T_base_cam, far)[:3, :3].T @ true[:3, :3]) - 1) / 2)) < 1.0
+    deep = true.copy()
+    deep[:3, 3] = T_base_cam[:3, 3] + 1.6 * ray
+    assert prior(T_base_cam, deep) is None  # a slide of 1/1.6 is too far
+    assert prior(T_base_cam, make_T(np.eye(3), [0.25, 0, 0]) @ true) is None  # off the work area
+    assert prior(T_base_cam, true @ make_T(exp_so3([0.0, 2.0, 0.0]), np.zeros(3))) is not None  # about its up axis: a yaw
+    assert prior(T_base_cam, true @ make_T(exp_so3([0.0, 0.0, 0.6]), np.zeros(3))) is None  # tilted 34 degrees
 
 
 def test_unknown_fault_is_one_line():

@@ -145,14 +145,16 @@ class Tracker:
     params : TrackParams
     obj : str, optional
         The tracked part's name (default: the detector's first database's part).
-    plausible : callable, optional
-        ``plausible(T_base_obj (4, 4)) -> bool``: what the cell knows of where the part can be (on
-        the table, upright, in the work area); a detection whose pose it refuses is dropped before
-        the choice.  None keeps every detection.
+    prior : callable, optional
+        ``prior(T_base_cam (4, 4), T_base_obj (4, 4)) -> T_base_obj (4, 4) or None``: what the cell
+        knows of where the part can be (resting on the table in its stable pose, in the work area).
+        A detection it refuses (None) is dropped before the choice; one it returns a pose for goes
+        on with that pose (e.g. slid along the camera's ray onto the table).  None keeps every
+        detection as it is.
     """
 
-    def __init__(self, detector, workspace, params=TrackParams(), obj=None, plausible=None):
-        self.detector, self.ws, self.params, self.plausible = detector, workspace, params, plausible
+    def __init__(self, detector, workspace, params=TrackParams(), obj=None, prior=None):
+        self.detector, self.ws, self.params, self.prior = detector, workspace, params, prior
         names = [p.db.name for p in detector.parts]
         self.obj = obj or names[0]
         if self.obj not in names:
@@ -202,9 +204,9 @@ class Tracker:
             cam = (cameras or {}).get(name) or self.ws.camera(name, self.detector.parts[0].db.camera)
             region = self._region(name, cam)
             found[name], regions[name] = self._detect(img, cam, region), region
-            if self.plausible is not None:
+            if self.prior is not None:
                 T_base_cam = step.T_base_hand if name == self.ws.hand else self.ws.cameras[name].T_base_cam
-                found[name] = [d for d in found[name] if self.plausible(T_base_cam @ d.T_cam_obj)]
+                found[name] = self._apply_prior(found[name], T_base_cam)
         t2 = time.perf_counter()
         accepted = set()
         # Fixed cameras first: their estimate (this step's) judges the eye-in-hand camera's
@@ -224,6 +226,16 @@ class Tracker:
         t3 = time.perf_counter()
         return TrackStep(estimate, step, found, regions, accepted,
                          {"detect": t2 - t1, "estimate": (t1 - t0) + (t3 - t2)})
+
+    def _apply_prior(self, dets, T_base_cam):
+        """The detections the prior keeps, each with the pose it gives (as the refined pose)."""
+        out = []
+        for d in dets:
+            T = self.prior(T_base_cam, T_base_cam @ d.T_cam_obj)
+            if T is not None:
+                T_cam_obj = invert_T(T_base_cam) @ T
+                out.append(replace(d, R_cam_obj_refined=T_cam_obj[:3, :3], t_cam_obj_refined=T_cam_obj[:3, 3]))
+        return out
 
     def _estimator(self, name):
         return self.hand if name == self.ws.hand else self.base

@@ -205,7 +205,7 @@ class PandaCell:
         self.dt = 1.0 / config.physics_hz
         self.t = 0.0
         self._table()
-        self.arm = pb.loadURDF("franka_panda/panda.urdf", [0, 0, 0], useFixedBase=True,
+        self.arm = pb.loadURDF(self._lite_panda(pybullet_data.getDataPath()), [0, 0, 0], useFixedBase=True,
                                flags=pb.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT, physicsClientId=self.cid)
         for j in _FINGERS:
             pb.changeDynamics(self.arm, j, lateralFriction=config.friction, spinningFriction=0.01,
@@ -216,6 +216,7 @@ class PandaCell:
                              "torso": camera_looking_at(config.torso_eye, target)}
         self.cameras = {"hand": HAND_CAMERA, "stand": FIXED_CAMERA, "torso": FIXED_CAMERA}
         self.bodies = {}
+        self.cache = {}  # what the cell's users compute once per cell (e.g. a part's settled pose)
         self.light = {"lightDirection": [0.4, -0.3, 1.0], "lightColor": [1, 1, 1], "lightAmbientCoeff": 0.45,
                       "lightDiffuseCoeff": 0.6, "lightSpecularCoeff": 0.1}
         self.dark = set()
@@ -263,6 +264,17 @@ class PandaCell:
                           rollingFriction=0.0005, physicsClientId=cid)
         self.bodies[name] = body
         return body
+
+    def _lite_panda(self, data):
+        """pybullet_data's Panda URDF with its collision meshes as visuals too (written to the cell's
+        temporary folder): TinyRenderer's cost grows with triangles, and the visual meshes (9 MB)
+        made a 320x240 image 73 ms against 32 ms on this machine; the fixed cameras see a plainer arm."""
+        folder = Path(data) / "franka_panda"
+        urdf = (folder / "panda.urdf").read_text()
+        mesh = str(folder / "meshes" / "collision") + "/"
+        out = Path(self._tmp.name) / "panda_lite.urdf"
+        out.write_text(urdf.replace("package://meshes/visual/", mesh).replace("package://meshes/collision/", mesh))
+        return str(out)
 
     def _decomposed(self, path, units_scale):
         """The V-HACD convex parts of a CAD file, in metres, as an OBJ file in the cell's temporary folder."""

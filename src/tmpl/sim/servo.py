@@ -278,24 +278,44 @@ def servo_workspace(cell, sigma_t=(0.02, 0.02, 0.1), sigma_v=0.25, process_t=0.0
 
 @dataclass(frozen=True)
 class TablePrior:
-    """What the cell knows of the part's pose: resting on the table, upright, in the work area.
+    """What the cell knows of the part's pose: it rests on the table in its stable pose, in the
+    work area (the :class:`tmpl.pipeline.Tracker`'s ``prior``).
 
-    Called with a detection's ``T_base_obj`` (4, 4): True when the part's origin is within ``dz_m``
-    of its resting height, its up axis (the stable pose's) within ``tilt_rad`` of the vertical and
-    its position within ``reach_m`` (x and y) of the work area's centre.
+    Called with a camera's pose and a detection's ``T_base_obj`` (both (4, 4)).  The detection is
+    refused (None) when the part's up axis (the stable pose's) is more than ``tilt_rad`` from the
+    vertical, or when it lies outside ``reach_m`` (x and y) of the work area's centre.  Otherwise it
+    is put on the table: slid along the camera's ray through it until its origin is at its resting
+    height (a monocular pose errs mostly in depth: 10 cm at 0.7 m from the fixed cameras here; the
+    slide must stay within ``depth_range`` of the measured depth, or it is refused), and turned
+    upright about the part's origin (the stable pose, keeping the measured yaw).  What is left is
+    the table's three degrees of freedom (x, y, yaw) that the cameras must measure.
     """
 
     T_rest_obj: np.ndarray
     work_xy: tuple
     reach_m: float
-    dz_m: float = 0.03
     tilt_rad: float = float(np.deg2rad(25.0))
+    depth_range: tuple = (0.7, 1.4)
 
-    def __call__(self, T_base_obj):
+    def __call__(self, T_base_cam, T_base_obj):
         up = T_base_obj[:3, :3] @ self.T_rest_obj[2, :3]  # the object's axis that points up at rest
-        return bool(abs(T_base_obj[2, 3] - self.T_rest_obj[2, 3]) <= self.dz_m
-                    and up[2] >= np.cos(self.tilt_rad)
-                    and np.all(np.abs(T_base_obj[:2, 3] - np.asarray(self.work_xy)) <= self.reach_m))
+        if up[2] < np.cos(self.tilt_rad):
+            return None
+        c = T_base_cam[:3, 3]
+        ray = T_base_obj[:3, 3] - c
+        if ray[2] >= -1e-6:
+            return None
+        scale = (self.T_rest_obj[2, 3] - c[2]) / ray[2]
+        if not self.depth_range[0] <= scale <= self.depth_range[1]:
+            return None
+        p = c + scale * ray
+        if np.any(np.abs(p[:2] - np.asarray(self.work_xy)) > self.reach_m):
+            return None
+        # upright: the rest pose turned about the vertical by the measured yaw of its x axis
+        R_yaw_meas = T_base_obj[:3, :3] @ self.T_rest_obj[:3, :3].T  # ~ Rz(yaw) when upright
+        yaw = np.arctan2(R_yaw_meas[1, 0] - R_yaw_meas[0, 1], R_yaw_meas[0, 0] + R_yaw_meas[1, 1])
+        R = exp_so3([0.0, 0.0, yaw]) @ self.T_rest_obj[:3, :3]
+        return make_T(R, p)
 
 
 # --- the arm's Cartesian motion -------------------------------------------------------------------------
@@ -384,6 +404,25 @@ def _stable(mesh, upright=True):
 
 
 _PARTS = {}
+
+
+def rest_pose(cell, part, part_path):
+    """``T_table_obj`` (4, 4) of the part as it settles in the cell's physics: dropped in its
+    upright stable pose (trimesh's, :func:`tmpl.sim.cell3d.stable_pose`) at the work area's centre,
+    left to settle for a second, its yaw and position on the table taken out.  trimesh's pose can
+    differ from where the physics lets the part lie (T-LESS obj 4: by 15 degrees); the cell's is the
+    one the trials see.  Computed once per cell and file."""
+    key = ("rest", str(part_path))
+    if key not in cell.cache:
+        wx, wy = cell.config.work_xy
+        cell.add_mesh("_rest", part_path, make_T(np.eye(3), [wx, wy, 0.002]) @ _stable(part.mesh))
+        cell.step(1.0)
+        T = cell.pose("_rest")
+        cell.remove("_rest")
+        R = T[:3, :3]
+        yaw = np.arctan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1])
+        cell.cache[key] = make_T(exp_so3([0.0, 0.0, -yaw]), [0.0, 0.0, 0.0]) @ make_T(R, [0.0, 0.0, T[2, 3]])
+    return cell.cache[key]
 
 
 def _distractor_mesh(path):
@@ -481,11 +520,12 @@ def run_trial(cell, detector, grasp, part, part_path, config=ServoConfig(), rng=
     rng = rng or np.random.default_rng(config.seed)
     _clear_world(cell)
     cell.reset_arm()
-    T_rest = _stable(part.mesh)
+    T_rest = rest_pose(cell, part, part_path)
     T_base_obj0 = _place_world(cell, part, part_path, T_rest, distractors, config, rng)
     bias = _fk_bias(config, rng)
     prior = TablePrior(T_rest, cell.config.work_xy, config.spread_m + config.push_m + 0.04)
-    tracker = Tracker(detector, servo_workspace(cell), track_params or TrackParams(), plausible=prior)
+    ws = servo_workspace(cell, sigma_v=np.pi if grasp.yaw_free else 0.25)
+    tracker = Tracker(detector, ws, track_params or TrackParams(), prior=prior)
     T_tcp_cam = invert_T(_T_GRIPPER_TCP) @ cell.T_gripper_cam
     dt = 1.0 / config.rate_hz
     hist, frames = [], []
@@ -622,7 +662,7 @@ def run_servo(part_path, databases, config=ServoConfig(), distractors=(), grasp=
     distractors : sequence of path-like
         CAD files (mm) of distractor parts.
     grasp : Grasp, optional
-        Default :func:`grasp_from_mesh` on the part's upright stable pose.
+        Default :func:`grasp_from_mesh` on the part's resting pose in the cell (:func:`rest_pose`).
     progress : callable, optional
         Called with ``(i, TrialResult)`` after each trial.
 
@@ -637,7 +677,6 @@ def run_servo(part_path, databases, config=ServoConfig(), distractors=(), grasp=
 
     t0 = time.perf_counter()
     part = load_part(part_path)
-    grasp = grasp or grasp_from_mesh(part.mesh, _stable(part.mesh))
     detector = Detector(databases).warm_up()
     if part.name not in [p.db.name for p in detector.parts]:
         raise InputError(f"--db: no database for part {part.name!r} (given: "
@@ -645,6 +684,7 @@ def run_servo(part_path, databases, config=ServoConfig(), distractors=(), grasp=
     set_threads(1)
     trials = []
     with PandaCell() as cell:
+        grasp = grasp or grasp_from_mesh(part.mesh, rest_pose(cell, part, part_path))
         for i in range(config.trials):
             rng = np.random.default_rng(config.seed + i)
             trials.append(run_trial(cell, detector, grasp, part, part_path, config, rng, distractors,
