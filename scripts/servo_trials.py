@@ -25,7 +25,9 @@ def main(argv=None):
     ap.add_argument("parts", nargs="+", type=Path, help="CAD files (mm)")
     ap.add_argument("-o", "--out", type=Path, default=Path("out/servo"))
     ap.add_argument("--dbdir", type=Path, default=Path("/tmp/servo_dbs"))
-    ap.add_argument("--trials", type=int, default=100, help="trials without a fault, per part")
+    ap.add_argument("--trials", type=int, default=100, help="trials without a fault, per part (0: none)")
+    ap.add_argument("--distractors", default="", help="comma-separated CAD files (mm) added as distractors "
+                                                      "(besides the other parts given)")
     ap.add_argument("--fault-trials", type=int, default=30, help="trials per fault (0: no fault runs)")
     ap.add_argument("--faults", default=",".join(f for f in FAULTS if f != "none"))
     ap.add_argument("--fault-parts", type=int, default=1, help="fault runs for the first N parts only")
@@ -41,8 +43,8 @@ def main(argv=None):
             args.dbdir.mkdir(parents=True, exist_ok=True)
             res = train(part, servo_train_config(load_part(part).mesh), db, workers=1)
             print(f"trained {db}: {len(res.db)} templates in {res.seconds:.0f} s", flush=True)
-        others = [p for p in args.parts if p != part]
-        runs = [("none", args.trials)]
+        others = [p for p in args.parts if p != part] + [Path(p) for p in args.distractors.split(",") if p]
+        runs = [("none", args.trials)] if args.trials > 0 else []
         if i < args.fault_parts and args.fault_trials > 0:
             runs += [(f, args.fault_trials) for f in args.faults.split(",") if f]
         for fault, n in runs:
