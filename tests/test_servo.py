@@ -268,3 +268,17 @@ def test_tmpl_works_without_pybullet_and_servo_says_what_to_install(tmp_path, pa
                           str(tmp_path / "ws.json"), "-o", str(tmp_path / "e.jsonl")], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     assert json.loads((tmp_path / "e.jsonl").read_text().splitlines()[0])["fused"] is not None
+
+
+def test_servo_command_refuses_bad_options_in_one_line(tmp_path, part_stl):
+    from typer.testing import CliRunner
+
+    from tmpl.cli import app
+
+    for args, msg in ((["--fault", "earthquake"], "--fault: expected one of none, dark-camera, push, fk-bias"),
+                      (["--trials", "0"], "--trials"), (["--rate", "0.5"], "--rate")):
+        res = CliRunner().invoke(app, ["servo", str(part_stl), "--db", str(tmp_path / "x.h5"), "-o", str(tmp_path / "o"), *args])
+        assert res.exit_code == 2, res.output
+        lines = res.stderr.strip().splitlines() if hasattr(res, "stderr") else res.output.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("tmpl: error: ") and msg in lines[0], lines
+    assert not (tmp_path / "o").exists()

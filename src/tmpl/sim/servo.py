@@ -18,8 +18,9 @@ A trial (:func:`run_trial`) in the pybullet cell of :mod:`tmpl.sim.arm`:
    Success: the part stays at least 5 cm above its resting height during the hold.
 
 Failure causes: ``not detected`` (no estimate at the timeout), ``timeout`` (estimates, but the
-approach never converged), ``wrong pose`` (the fingers closed on nothing: the estimate put the
-grasp off the part), ``grasp slipped`` (closed on the part, which did not stay up).
+approach never converged), ``wrong pose`` (the fingers closed on nothing, or the approach ended
+more than ``wrong_pose_m`` from the true pre-grasp: the estimate put the grasp off the part),
+``grasp slipped`` (closed near the right pose, and the part did not stay up).
 
 Faults (:class:`ServoConfig` ``fault``): ``dark-camera`` (the stand camera's images are black for
 1 s from ``fault_at_s``), ``push`` (the part is moved 3 cm sideways, in a random direction, at
@@ -188,6 +189,9 @@ class ServoConfig:
         Lift by 10 cm; success when the part stays 5 cm above its resting height for 1 s.
     damping : float
         Damping (m, rad) of the Jacobian's least-squares inverse.
+    wrong_pose_m : float
+        A failed pick whose true pre-grasp error exceeded this (m) failed for the wrong pose (the
+        fingers may have closed on a distractor), else the grasp slipped.
     fault : str
         One of FAULTS.
     fault_at_s : float
@@ -205,6 +209,7 @@ class ServoConfig:
     success_rise_m: float = 0.05
     hold_s: float = 1.0
     damping: float = 0.02
+    wrong_pose_m: float = 0.02
     fault: str = "none"
     fault_at_s: float = 1.0
     push_m: float = 0.03
@@ -611,7 +616,8 @@ def _pick(cell, est_T, grasp, config, bias, result, T_base_obj0, record_frames):
     cell.grip(0.08)
     result.success = bool(held)
     if not held:
-        result.cause = "wrong pose" if closed_on_nothing else "grasp slipped"
+        off = result.final_error_m > config.wrong_pose_m
+        result.cause = "wrong pose" if closed_on_nothing or off else "grasp slipped"
 
 
 # --- many trials ------------------------------------------------------------------------------------------
