@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Set up tmpl on a fresh Debian/Ubuntu machine: the Mesa EGL libraries pyrender needs headless
-# (installed with apt-get only where missing), then a virtual environment in .venv with tmpl and its
-# test dependencies (and the optional extras whose tests the suite runs: cluster = Ray).  Safe to run again: it only installs what is missing.
+# (installed with apt-get only where missing), then a virtual environment in .venv with tmpl, its
+# test dependencies and the optional extras whose tests CI runs (sim: pybullet for `tmpl servo`;
+# cluster: Ray for `--executor ray`).  Safe to run again: it only installs what is missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -29,6 +30,6 @@ pip_install() {  # quiet pip, its failures kept; drops the local-index location 
     return "$rc"
 }
 pip_install --upgrade pip
-pip_install -e '.[test,cluster]'  # cluster: Ray, so that the scale-out tests run (an optional extra)
+pip_install -e '.[test,sim,cluster]'  # the optional extras too, so that their tests run
 .venv/bin/python -c "import tmpl, cv2; assert hasattr(cv2, 'linemod'), 'cv2 without contrib: uninstall opencv-python*'" 
 echo "setup: ready (.venv)"
