@@ -2,6 +2,7 @@
 tracker's choice among candidates; bad recordings refused in one line."""
 
 import json
+from dataclasses import replace
 import shutil
 
 import numpy as np
@@ -12,7 +13,7 @@ from tmpl.camera import Camera
 from tmpl.cli import app
 from test_cli_fuse import refused
 from tmpl.formats import write_json_atomic
-from tmpl.frames import exp_so3, invert_T, make_T
+from tmpl.frames import exp_so3, invert_T, make_T, rotation_angle
 from tmpl.sim.cell import camera_looking_at, isotropic_workspace
 
 SMALL = Camera(fx=572.4114 / 2, fy=573.57043 / 2, cx=159.5, cy=119.5, width=320, height=240)
@@ -345,3 +346,189 @@ def test_recording_reads_bop_rounded_rotations_and_canonicalises_them(tmp_path):
     sc.write_text(json.dumps(rec))
     with pytest.raises(InputError, match="scene_camera.json.*not a rotation"):
         open_recording(tmp_path / "r")
+
+
+class _TruthOnly:
+    """A recording's truth and nothing else (what calibrate_noise and camera_errors read)."""
+
+    def __init__(self, truth_cam):
+        self.objects, self._truth = {"p": 1}, truth_cam
+
+    def truth_cam(self, name, k, obj_id):
+        return self._truth[name][k]
+
+
+def _draw(rng, sig_t, sig_v, factor, bias_t=0.0):
+    """A measurement error drawn per camera axis with sigma * factor (the law written out by the caller)."""
+    return rng.normal(size=3) * sig_t * factor + bias_t, rng.normal(size=3) * sig_v * factor
+
+
+def test_calibrate_noise_recovers_each_cameras_sigmas_per_camera_axis():
+    """Errors drawn per camera axis with sigma * (z / reference_m) ** exponent * (20 / significance),
+    the law written out here, and a constant depth bias on the fixed camera (as a static camera errs):
+    calibrate_noise gives back each camera's sigmas (the RMS, bias included) within 10 %."""
+    from tmpl.estimation.types import Measurement, Step
+    from tmpl.pipeline import calibrate_noise
+
+    rng = np.random.default_rng(3)
+    ws = isotropic_workspace({"hand": None, "left": make_T(np.eye(3), [0.0, 0.0, 1.0])}, 0.02, 0.25, 0.001, 0.001)
+    ws = workspace_with_law(ws, reference_m=0.5, exponent=2.0)
+    want = {"hand": (np.array([0.001, 0.002, 0.01]), np.array([0.1, 0.05, 0.01])),
+            "left": (np.array([0.0002, 0.0003, 0.004]), np.array([0.005, 0.008, 0.001]))}
+    bias = {"hand": 0.0, "left": np.array([0.0, 0.0, 0.006])}
+    truth, steps = {"hand": {}, "left": {}}, []
+    for k in range(600):
+        dets = []
+        for name, (st, sv) in want.items():
+            z, sig = rng.uniform(0.3, 0.9), rng.uniform(8.0, 40.0)
+            R, t = exp_so3(rng.normal(size=3)), np.array([0.01, -0.02, z])
+            truth[name][k] = make_T(R, t)
+            factor = (z / 0.5) ** 2 * (20.0 / sig)
+            et, ev = _draw(rng, st, sv, factor, bias[name] * factor)
+            dets.append(Measurement(name, "p", 90.0, exp_so3(ev) @ R, t + et, sig))
+        steps.append(Step(k, float(k), np.eye(4), dets))
+    cal, counts = calibrate_noise(steps, _TruthOnly(truth), "p", ws)
+    assert counts == {"hand": 600, "left": 600}
+    for name, (st, sv) in want.items():
+        st_rms = np.sqrt(st ** 2 + np.asarray(bias[name]) ** 2)
+        assert np.allclose(cal.cameras[name].sigma_t, st_rms, rtol=0.1), (name, cal.cameras[name].sigma_t, st_rms)
+        assert np.allclose(cal.cameras[name].sigma_v, sv, rtol=0.1), (name, cal.cameras[name].sigma_v, sv)
+
+
+def workspace_with_law(ws, reference_m, exponent):
+    from dataclasses import replace
+
+    return replace(ws, reference_m=reference_m, exponent=exponent)
+
+
+def test_errors_count_a_pose_equivalent_under_a_symmetry_as_right(tmp_path):
+    """A part with a half-turn symmetry about an axis off its origin: the estimate at the turned truth
+    has no error modulo the symmetry (models_info.json as BOP writes it), a half-turn without it."""
+    from tmpl.dataset.bop import ModelInfo, write_models_info
+    from tmpl.estimation.report import errors, nearest_equivalent
+    from tmpl.estimation.types import PoseEstimate, StepEstimate
+    from tmpl.frames import quat_from_matrix
+    from tmpl.pipeline import part_symmetries
+
+    c = np.array([0.01, 0.02, 0.0])                       # the axis passes through c, along z
+    S_half = make_T(exp_so3([0.0, 0.0, np.pi]), c - exp_so3([0.0, 0.0, np.pi]) @ c)
+    (tmp_path / "models").mkdir()
+    write_models_info({1: ModelInfo(0.08, np.zeros(3), np.ones(3) * 0.05, S_half[None], ())},
+                      tmp_path / "models" / "models_info.json")
+    rec = type("Rec", (), {"path": tmp_path, "objects": {"p": 1}})()
+    S = part_symmetries(rec, "p")
+    assert len(S) == 2 and np.allclose(S[0], np.eye(4)) and np.allclose(S[1], S_half, atol=1e-9)
+    T_true = make_T(exp_so3([0.3, -0.2, 0.5]), [0.6, 0.1, 0.02])
+    T_est = T_true @ S_half
+    assert np.allclose(nearest_equivalent(T_est[:3, :3], T_true, S), T_est, atol=1e-9)
+    est = PoseEstimate(T_est[:3, 3], quat_from_matrix(T_est[:3, :3]), np.eye(3), np.eye(3))
+    run = [StepEstimate(0, 0.0, est, None, est)]
+    assert np.abs(errors(run, "fused", T_true, S)).max() < 1e-9
+    plain = errors(run, "fused", T_true)
+    assert np.isclose(np.linalg.norm(plain[0, 3:]), np.pi) and np.linalg.norm(plain[0, :3]) > 0.01
+    # No models_info: the identity alone.
+    assert len(part_symmetries(type("Rec", (), {"path": tmp_path / "none", "objects": {"p": 1}})(), "p")) == 1
+
+
+def _half_turn_about_centre(db_path):
+    from tmpl.templates import load_db
+
+    c = np.asarray(load_db(db_path).model_centre, float)
+    R = exp_so3([0.0, 0.0, np.pi])
+    return make_T(R, c - R @ c)
+
+
+def test_tracker_leaves_a_near_symmetric_twin_for_the_pose_the_images_confirm(recording, small_db):
+    """Both estimators put on the block's half-turned twin after the first step (as a flipped first
+    detection would): the candidates then stand for their twins, so the measurements alone would keep
+    the twin; the multi-camera test of the held pose against its twin finds the truth and switches."""
+    from tmpl.detect import Detector
+    from tmpl.estimation.types import PoseEstimate
+    from tmpl.frames import quat_from_matrix
+    from tmpl.pipeline import TrackParams, Tracker
+    from tmpl.recording import open_recording
+    from tmpl.workspace import load_workspace
+
+    ws = load_workspace(recording / "workspace.json")
+    rec = open_recording(recording, ws)
+    S = _half_turn_about_centre(small_db)
+    tracker = Tracker(Detector([small_db]).warm_up(), ws, TrackParams(hypothesis_every=1, hypothesis_votes=2),
+                      near_symmetries=S[None])
+
+    def frames(k):
+        return {n: rec.image(n, k) for n in ws.cameras}, {n: rec.camera(n, k, rec.image(n, k).shape) for n in ws.cameras}
+
+    def fused_error_deg(out, k):
+        return np.rad2deg(rotation_angle(out.estimate.fused.T[:3, :3], rec.truth(k, 1)[:3, :3]))
+
+    imgs, cams = frames(0)
+    tracker.params = replace(tracker.params, hypothesis_every=0)
+    tracker.step(imgs, rec.T_base_hand("hand", 0), 0.0, cams)
+    tracker.params = replace(tracker.params, hypothesis_every=1)
+    for est in (tracker.base, tracker.hand):
+        e = est.filter.estimate()
+        T = e.T @ S
+        est.filter.reset(PoseEstimate(T[:3, 3], quat_from_matrix(T[:3, :3]), e.P_t, e.P_v))
+    errs = []
+    for k in range(1, 6):
+        imgs, cams = frames(k)
+        errs.append(fused_error_deg(tracker.step(imgs, rec.T_base_hand("hand", k), float(k), cams), k))
+    assert errs[0] > 150, errs               # held on the twin at first
+    assert tracker.n_switches == 1 and errs[-1] < 10, errs
+
+
+def _paper_cell_steps(ws, sigmas, rng, n=200):
+    """The default cell's approach with measurement errors drawn per camera axis at sigma * z (m, rad; the
+    law written out, significance 20 = the reference): a fixed camera errs by a bias drawn once (it films a
+    static scene) plus a tenth of it as white noise, the eye-in-hand camera by a first-order Gauss-Markov
+    error (correlation 0.75 per step), as the rendered run's detections do."""
+    from tmpl.estimation.types import Measurement, Step
+    from tmpl.sim.cell3d import CellConfig, approach_poses
+
+    T_base_obj = make_T(exp_so3([0.0, 0.0, 0.7]), [0.6, 0.0, 0.0])
+    T_hand = approach_poses(CellConfig(steps=n), T_base_obj[:3, 3], rng)
+    bias = {c: rng.normal(size=6) for c in ws.fixed}
+    ar, steps, truth = rng.normal(size=6), [], []
+    for k in range(n):
+        ar = 0.75 * ar + np.sqrt(1 - 0.75 ** 2) * rng.normal(size=6)
+        dets = []
+        for c in ws.cameras:
+            T_base_cam = T_hand[k] if c == ws.hand else ws.cameras[c].T_base_cam
+            T = invert_T(T_base_cam) @ T_base_obj
+            u = ar if c == ws.hand else bias[c] + 0.1 * rng.normal(size=6)
+            e = u * np.concatenate(sigmas[c]) * T[2, 3]
+            dets.append(Measurement(c, "p", 90.0, exp_so3(e[3:]) @ T[:3, :3], T[:3, 3] + e[:3], 20.0))
+        steps.append(Step(k, k / 30.0, T_hand[k], dets))
+        truth.append((T_base_obj, {d.camera: rotation_angle(d.R_cam_obj, (invert_T(T_hand[k] if d.camera == ws.hand else
+                                                                                     ws.cameras[d.camera].T_base_cam) @ T_base_obj)[:3, :3])
+                                   for d in dets}))
+    return steps, truth
+
+
+def test_fused_orientation_beats_every_camera_with_the_paper_cells_noise_model():
+    """The default cell's noise model (PAPER_SIGMAS, per camera axis, calibrated on the rendered run)
+    against errors drawn at those levels: the fused orientation is closer than any camera's
+    measurements and than estimate II over the last half.  With the isotropic sigmas it replaced
+    (0.25 rad on every axis of every camera) the fusion trusts the eye-in-hand camera's tilts as much
+    as its roll, and the fused orientation is pulled toward estimate II, worse than the left camera."""
+    from tmpl.estimation.run import run_estimation
+    from tmpl.sim.cell3d import PAPER_SIGMAS, paper_workspace
+
+    def medians(ws, seed):
+        steps, truth = _paper_cell_steps(ws, PAPER_SIGMAS, np.random.default_rng(seed))
+        est, _, _ = run_estimation(steps, ws)
+        half = len(steps) // 2
+        rot = lambda key: np.median([rotation_angle(getattr(e, key).T[:3, :3], T[:3, :3])  # noqa: E731
+                                     for e, (T, _) in zip(est[half:], truth[half:])])
+        cams = {c: np.median([t[1][c] for t in truth[half:]]) for c in ws.cameras}
+        return rot("fused"), rot("hand"), cams
+
+    def means(ws):   # over cells: a fixed camera's bias is drawn once per cell, so one cell can be lucky
+        runs = [medians(ws, seed) for seed in range(6)]
+        return (np.mean([r[0] for r in runs]), np.mean([r[1] for r in runs]),
+                {c: np.mean([r[2][c] for r in runs]) for c in ws.cameras})
+
+    fused, hand, cams = means(paper_workspace())
+    assert fused < min(cams.values()) and fused < hand, (fused, hand, cams)
+    fused, hand, cams = means(paper_workspace(sigmas={c: ((0.02, 0.02, 0.1), (0.25,) * 3) for c in PAPER_SIGMAS}))
+    assert fused > cams["left"], (fused, cams)

@@ -353,6 +353,7 @@ def track(
     plot: Optional[Path] = typer.Option(None, help="Draw Figures 6-7 here (with --truth: beside the truth)."),
     object_name: Optional[str] = typer.Option(None, "--object", help="The part to track (default: the first database's)."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
+    calibrate: Optional[Path] = typer.Option(None, "--calibrate", help="Write the workspace with each camera's sigmas calibrated on this run against the truth (implies --truth)."),
 ):
     """Track a part through a multi-camera recording: detection per camera, estimators I and II, fusion."""
     import numpy as np
@@ -361,7 +362,7 @@ def track(
 
     try:
         res = track_command(recording, db, workspace, output, measurements, truth, object_name, progress,
-                            lambda msg: typer.echo(f"tmpl: warning: {msg}", err=True), plot=plot)
+                            lambda msg: typer.echo(f"tmpl: warning: {msg}", err=True), plot=plot, calibrate=calibrate)
     except InputError as e:
         _fail(str(e))
     typer.echo(res.summary)

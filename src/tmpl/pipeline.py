@@ -23,6 +23,17 @@ A :class:`Tracker` holds the detector (databases loaded once) and the two estima
    (:mod:`tmpl.estimation.run`): the measurements returned, written as measurements JSONL, make
    ``tmpl fuse`` reproduce the estimates exactly.
 
+5. Near-symmetric parts (``near_symmetries``: turns that map the part's surface within a few
+   per cent of its diameter onto itself, such as the flange's six bolt positions or a T-LESS part's
+   half-turn): a detection cannot be trusted to tell a pose from its twins, so once an estimator
+   has a pose each candidate stands for itself and its twins, and the one nearest to the
+   prediction is fed; which twin the estimators hold is decided on the images.  Every
+   ``hypothesis_every`` steps the held pose and each twin are refined against every camera's image
+   at once (one ``T_base_obj``, :func:`tmpl.refine.refine_pose`) and scored by the mean share of
+   their contour the images confirm (:func:`tmpl.refine.verify`); a twin that wins by
+   ``hypothesis_margin`` in ``hypothesis_votes`` consecutive tests replaces the held pose in both
+   estimators.
+
 Every detection's pose goes to the estimators through one function, :func:`detection_pose`.
 """
 
@@ -38,10 +49,11 @@ from .estimation.estimators import BaseEstimator, EstimatorParams, HandEstimator
 from .estimation.fusion import to_base
 from .estimation.run import Reconciler, step_estimate
 from .estimation.types import Measurement, Step, StepEstimate
-from .frames import invert_T, rotation_angle
+from .frames import invert_T, quat_from_matrix, rotation_angle
 
 __all__ = ["TrackParams", "Tracker", "TrackStep", "TrackRun", "TrackResult", "detection_pose", "to_measurement", "track_command",
-           "track_recording", "set_threads", "measurement_errors", "truth_poses"]
+           "track_recording", "set_threads", "measurement_errors", "camera_errors", "calibrate_noise",
+           "part_symmetries", "truth_poses"]
 
 
 @dataclass(frozen=True)
@@ -69,6 +81,19 @@ class TrackParams:
     prior_max_std_m, prior_max_std_rad : float
         The other estimator's pose judges candidates once its largest position and orientation
         std are below these.
+    near_symmetry_tol : float
+        ``tmpl track``: turns of the part that move its surface by at most this share of its
+        diameter count as its near-symmetries (:func:`near_symmetries`; 0: none); the exact ones
+        (1 %) are among them.
+    hypothesis_every : int
+        With near-symmetries given to the Tracker: every this many steps, once estimator I or II
+        has a pose, the pose and each of its near-symmetric twins are refined against every
+        camera's image together (:func:`tmpl.refine.refine_pose`, one ``T_base_obj``) and scored by
+        the mean share of their contour the images confirm (:func:`tmpl.refine.verify`); 0 never.
+    hypothesis_margin : float
+        A twin that beats the held pose by this mean confirmed share ...
+    hypothesis_votes : int
+        ... in this many consecutive tests replaces it in both estimators.
     threads : int or None
         Threads of the detection kernels (numba) while tracking; None leaves numba's default (all
         cores).  One by default: the crops are small, and on a loaded 2-core machine the parallel
@@ -86,6 +111,10 @@ class TrackParams:
     prior_patience: int = 30
     prior_max_std_m: float = 0.02
     prior_max_std_rad: float = 0.1
+    near_symmetry_tol: float = 0.06
+    hypothesis_every: int = 10
+    hypothesis_margin: float = 0.01
+    hypothesis_votes: int = 2
     threads: int | None = 1
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
 
@@ -145,9 +174,14 @@ class Tracker:
     params : TrackParams
     obj : str, optional
         The tracked part's name (default: the detector's first database's part).
+    near_symmetries : ndarray, shape (n, 4, 4), optional
+        ``T_obj_obj`` that turn the part into a near copy of itself (:func:`near_symmetries`), the
+        identity left out.  Each candidate then stands for its twins too (the one nearest to the
+        prediction is fed), and the held pose is tested against its twins on the images (module
+        notes, 5).
     """
 
-    def __init__(self, detector, workspace, params=TrackParams(), obj=None):
+    def __init__(self, detector, workspace, params=TrackParams(), obj=None, near_symmetries=None):
         self.detector, self.ws, self.params = detector, workspace, params
         names = [p.db.name for p in detector.parts]
         self.obj = obj or names[0]
@@ -160,6 +194,10 @@ class Tracker:
         self.reconcile = Reconciler(params.estimator)
         self.k = 0
         self.misses = {n: params.lost_after for n in workspace.cameras}
+        self.twins = np.zeros((0, 4, 4)) if near_symmetries is None else np.asarray(near_symmetries, float).reshape(-1, 4, 4)
+        self._model = None
+        self._votes = (None, 0)    # (twin index, consecutive tests it won)
+        self.n_switches = 0
 
     def step(self, frames, T_base_hand=None, stamp=None, cameras=None):
         """Process one time step.
@@ -213,10 +251,14 @@ class Tracker:
         for name in found:
             self.misses[name] = 0 if name in accepted else self.misses[name] + 1
         self.reconcile(self.base, self.hand, step.T_base_hand)
-        estimate = step_estimate(step, self.base, self.hand)
         t3 = time.perf_counter()
+        p = self.params
+        if len(self.twins) and p.hypothesis_every and k % p.hypothesis_every == 0:
+            self._test_twins(frames, cameras, step)
+        t4 = time.perf_counter()
+        estimate = step_estimate(step, self.base, self.hand)
         return TrackStep(estimate, step, found, regions, accepted,
-                         {"detect": t2 - t1, "estimate": (t1 - t0) + (t3 - t2)})
+                         {"detect": t2 - t1, "estimate": (t1 - t0) + (t3 - t2), "twins": t4 - t3})
 
     def _estimator(self, name):
         return self.hand if name == self.ws.hand else self.base
@@ -272,6 +314,8 @@ class Tracker:
         if not ms:
             return None
         est = self._estimator(name)
+        if len(self.twins) and (est.filter.ready or self._prior(name, T_base_hand) is not None):
+            ms = [t for m in ms for t in self._with_twins(m)]
         if est.filter.ready:
             d2 = est.distances(ms)
         else:
@@ -285,6 +329,64 @@ class Tracker:
         if d2[i] <= self.params.estimator.gate_chi2:
             return ms[i]
         return None if not est.filter.ready else ms[0]
+
+    def _with_twins(self, m):
+        """A measurement and its near-symmetric twins ``T_cam_obj @ S`` (the measurement first)."""
+        out = [m]
+        for S in self.twins:
+            out.append(replace(m, R_cam_obj=m.R_cam_obj @ S[:3, :3], t_cam_obj=m.R_cam_obj @ S[:3, 3] + m.t_cam_obj))
+        return out
+
+    def _views(self, frames, cameras, T_base_hand):
+        """Every camera's image of this step as a refinement view (with its ``T_cam_base``)."""
+        from .refine import CameraView
+
+        views = []
+        for name, img in frames.items():
+            if img is None:
+                continue
+            cam = (cameras or {}).get(name) or self.ws.camera(name, self.detector.parts[0].db.camera)
+            T_base_cam = T_base_hand if name == self.ws.hand else self.ws.cameras[name].T_base_cam
+            views.append(CameraView.from_image(img, cam, invert_T(T_base_cam)))
+        return views
+
+    def _test_twins(self, frames, cameras, step):
+        """The held pose against its near-symmetric twins on this step's images (module notes, 5)."""
+        from .estimation.fusion import fuse
+        from .refine import ContourModel, refine_pose, verify
+
+        e1 = self.base.filter.estimate() if self.base else None
+        e2 = self.hand.filter.estimate() if self.hand else None
+        e2b = to_base(e2, step.T_base_hand) if e2 is not None else None
+        held = fuse(e1, e2b)
+        if held is None:
+            return
+        if self._model is None:
+            db = next(p.db for p in self.detector.parts if p.db.name == self.obj)
+            self._model = ContourModel.from_db(db) or False
+        views = self._views(frames, cameras, step.T_base_hand)
+        if not self._model or not views:
+            return
+        scores = []
+        for S in [np.eye(4), *self.twins]:
+            T = refine_pose(self._model, views, held.T @ S).T_base_obj
+            scores.append((np.mean([verify(self._model, v, T).confirmed for v in views]), T))
+        best = 1 + int(np.argmax([c for c, _ in scores[1:]]))
+        if scores[best][0] < scores[0][0] + self.params.hypothesis_margin:
+            self._votes = (None, 0)
+            return
+        votes = self._votes[1] + 1 if self._votes[0] == best else 1
+        self._votes = (best, votes)
+        if votes < self.params.hypothesis_votes:
+            return
+        self._votes = (None, 0)
+        self.n_switches += 1
+        S = self.twins[best - 1]
+        for est, T_frame_base in ((self.base, np.eye(4)), (self.hand, invert_T(step.T_base_hand) if self.hand else None)):
+            e = est.filter.estimate() if est else None
+            if e is not None:   # the twin of each estimate, with its covariances (the part turned in its own frame)
+                T = e.T @ S
+                est.filter.reset(replace(e, t=T[:3, 3], q=quat_from_matrix(T[:3, :3])))
 
     def _prior(self, name, T_base_hand):
         """The other estimator's pose in the frame of camera `name`'s estimator, or None."""
@@ -349,7 +451,7 @@ def track_recording(recording, tracker, progress=False, on_warning=None):
     from .recording import ImageUnavailable
 
     hand = tracker.ws.hand
-    run = TrackRun([], [], [], {"read": 0.0, "detect": 0.0, "estimate": 0.0})
+    run = TrackRun([], [], [], {"read": 0.0, "detect": 0.0, "estimate": 0.0, "twins": 0.0})
     for k in _progress(range(len(recording)), progress):
         t0 = time.perf_counter()
         frames, cams = {}, {}
@@ -403,14 +505,59 @@ def truth_poses(recording, obj):
     return np.array(out)
 
 
-def measurement_errors(steps, recording, obj, steps_range=None):
-    """Each camera's measurement errors against the recording's truth.
+def part_symmetries(recording, obj):
+    """The symmetry transformations of part `obj` of a recording, from its BOP ``models_info.json``.
 
     Returns
     -------
-    errors : dict of str -> ndarray, shape (n, 2)
-        Per camera, per measurement fed: position error (m) and rotation error (rad).
+    S : ndarray, shape (n, 4, 4)
+        ``T_obj_obj`` (m), the identity first (:func:`tmpl.dataset.metrics.symmetry_transforms`,
+        continuous symmetries discretised as bop_toolkit does); the identity alone where the
+        recording has no ``models/models_info.json``, or it lists no symmetry for the part (BOP: none).
     """
+    from .dataset.bop import read_models_info
+    from .dataset.metrics import symmetry_transforms
+
+    path = recording.path / "models" / "models_info.json"
+    info = read_models_info(path).get(recording.objects[obj]) if path.is_file() else None
+    return np.eye(4)[None] if info is None else symmetry_transforms(info)
+
+
+def near_symmetries(recording, obj, tol):
+    """Turns ``T_obj_obj`` (n, 4, 4) that map part `obj`'s surface within `tol` diameters of itself,
+    from the recording's model (``models/obj_NNNNNN.ply``, mm; :func:`tmpl.dataset.symmetry.find_symmetries`),
+    the identity left out; none (shape (0, 4, 4)) without a model, or for `tol` 0."""
+    from .cad import load_part
+    from .dataset.symmetry import SymmetryParams, find_symmetries
+
+    path = recording.path / "models" / f"obj_{recording.objects[obj]:06d}.ply"
+    if not tol or not path.is_file():
+        return np.zeros((0, 4, 4))
+    part = load_part(path, "mm")
+    return find_symmetries(part.mesh, part.diameter, SymmetryParams(tol=tol))[0]
+
+
+def camera_errors(steps, recording, obj, steps_range=None, S=None):
+    """Each camera's measurement errors against the recording's truth, per camera axis.
+
+    Parameters
+    ----------
+    steps : list of Step
+    recording : tmpl.recording.Recording
+    obj : str
+    steps_range : slice, optional
+    S : ndarray, shape (n, 4, 4), optional
+        The part's symmetries: each error against the equivalent true pose nearest to the measurement.
+
+    Returns
+    -------
+    errors : dict of str -> list of (Measurement, ndarray (6,))
+        Per camera, per measurement fed: ``t_meas - t_true`` (m) and ``log(R_meas R_true^T)`` (rad),
+        both in the camera's axes (the left perturbation of CONVENTIONS.md).
+    """
+    from .estimation.report import nearest_equivalent
+    from .frames import log_so3
+
     oid = recording.objects[obj]
     out = {}
     for s in steps if steps_range is None else steps[steps_range]:
@@ -418,9 +565,52 @@ def measurement_errors(steps, recording, obj, steps_range=None):
             T = recording.truth_cam(m.camera, s.k, oid)
             if T is None:
                 continue
-            out.setdefault(m.camera, []).append((float(np.linalg.norm(m.t_cam_obj - T[:3, 3])),
-                                                 rotation_angle(m.R_cam_obj, T[:3, :3])))
-    return {n: np.array(v) for n, v in out.items()}
+            T = nearest_equivalent(m.R_cam_obj, T, S)
+            out.setdefault(m.camera, []).append(
+                (m, np.concatenate([m.t_cam_obj - T[:3, 3], log_so3(m.R_cam_obj @ T[:3, :3].T)])))
+    return out
+
+
+def measurement_errors(steps, recording, obj, steps_range=None, S=None):
+    """Each camera's measurement errors against the recording's truth (modulo the symmetries `S`).
+
+    Returns
+    -------
+    errors : dict of str -> ndarray, shape (n, 2)
+        Per camera, per measurement fed: position error (m) and rotation error (rad).
+    """
+    return {n: np.array([(np.linalg.norm(e[:3]), np.linalg.norm(e[3:])) for _, e in v])
+            for n, v in camera_errors(steps, recording, obj, steps_range, S).items()}
+
+
+def calibrate_noise(steps, recording, obj, workspace, params=EstimatorParams(), steps_range=None, S=None):
+    """Each camera's measurement sigmas calibrated on a run with truth, as the paper calibrated its Table I.
+
+    A camera's sigma per camera axis, at ``reference_m``, is the root mean square over its
+    measurements of the error (:func:`camera_errors`) divided by the noise law's factor
+    (:func:`tmpl.estimation.estimators.noise_factor`: distance and significance), so that the law
+    reproduces the errors the detector made: the image-plane position and the rotation about the
+    optical axis come out far sharper than the depth and the tilts, which a shared isotropic sigma
+    cannot express.  Biases count (RMS, not std): a fixed camera errs the same way at every step.
+
+    Returns
+    -------
+    workspace : tmpl.workspace.Workspace
+        `workspace` with the cameras' ``sigma_t``/``sigma_v`` replaced (cameras without a
+        measurement keep theirs), each at least ``MIN_MEASUREMENT_SIGMA``.
+    counts : dict of str -> int
+        Measurements per camera used.
+    """
+    from .estimation.estimators import noise_factor
+    from .workspace import MIN_MEASUREMENT_SIGMA
+
+    cams, counts = dict(workspace.cameras), {}
+    for name, rows in camera_errors(steps, recording, obj, steps_range, S).items():
+        r = np.array([e / noise_factor(m, workspace, params) for m, e in rows])
+        rms = np.maximum(np.sqrt(np.mean(r * r, axis=0)), MIN_MEASUREMENT_SIGMA)
+        cams[name] = replace(cams[name], sigma_t=rms[:3], sigma_v=rms[3:])
+        counts[name] = len(rows)
+    return replace(workspace, cameras=cams, source=f"{workspace.source} (calibrated)"), counts
 
 
 # Table II of Di Stefano et al. (their real Baxter system), rows as in tmpl.estimation.report.table_ii
@@ -440,7 +630,7 @@ class TrackResult:
 
 
 def track_command(recording, databases, workspace=None, output=None, measurements=None, truth=False, obj=None,
-                  progress=False, on_warning=None, params=TrackParams(), plot=None):
+                  progress=False, on_warning=None, params=TrackParams(), plot=None, calibrate=None):
     """``tmpl track``: open and check everything, track, write the estimates (and measurements).
 
     Parameters
@@ -453,7 +643,11 @@ def track_command(recording, databases, workspace=None, output=None, measurement
         Estimates JSONL; measurements JSONL (for ``tmpl fuse``); Figures 6-7.  All checked before the
         run (:class:`tmpl.outputs.OutputPlan`) and written together only when it completes.
     truth : bool
-        Report Table II and the measurement errors against the recording's truth.
+        Report Table II and the measurement errors against the recording's truth, modulo the part's
+        symmetries (:func:`part_symmetries`).
+    calibrate : path-like, optional
+        Write the workspace with each camera's sigmas calibrated on this run's measurements over
+        its last half (:func:`calibrate_noise`; needs the truth, implies `truth`).
 
     Returns
     -------
@@ -463,7 +657,7 @@ def track_command(recording, databases, workspace=None, output=None, measurement
 
     from .detect import Detector
     from .estimation.report import format_table_ii, plot_run, table_ii
-    from .formats import estimate_record, measurement_records, write_jsonl
+    from .formats import estimate_record, measurement_records, write_json, write_jsonl
     from .outputs import OutputPlan
     from .recording import open_recording
     from .workspace import load_workspace
@@ -477,42 +671,63 @@ def track_command(recording, databases, workspace=None, output=None, measurement
             raise InputError(f"{recording}: no workspace.json in the recording; give --workspace")
     plan = OutputPlan({"recording": recording / "recording.json", "workspace file": workspace,
                        "database": list(databases)})
-    plan.add("-o", output).add("--measurements", measurements).add("--plot", plot, kind="matplotlib").check()
+    plan.add("-o", output).add("--measurements", measurements).add("--plot", plot, kind="matplotlib")
+    plan.add("--calibrate", calibrate).check()
+    truth = truth or calibrate is not None
     ws = load_workspace(workspace)
     rec = open_recording(recording, ws)
     set_threads(params.threads)
-    tracker = Tracker(Detector(databases).warm_up(), ws, params, obj)
+    detector = Detector(databases).warm_up()
+    name = obj or detector.parts[0].db.name
+    twins = near_symmetries(rec, name, params.near_symmetry_tol) if name in rec.objects else None
+    tracker = Tracker(detector, ws, params, obj, twins)
     T_true = truth_poses(rec, tracker.obj) if truth else None
+    S = part_symmetries(rec, tracker.obj) if truth else None
     run = track_recording(rec, tracker, progress, on_warning)
+    ws_cal = None
+    if calibrate is not None:
+        ws_cal, counts = calibrate_noise(run.steps, rec, tracker.obj, ws, params.estimator,
+                                         slice(len(run.steps) // 2, None), S)
     est_records = [estimate_record(e.k, e.stamp, e.as_dict()) for e in run.estimates]
     meas_records = measurement_records(run.steps)
     T_plot = T_true if T_true is not None else np.full((4, 4), np.nan)
     plan.write({output: output and (lambda tmp: write_jsonl(est_records, tmp)),
                 measurements: measurements and (lambda tmp: write_jsonl(meas_records, tmp)),
-                plot: plot and (lambda tmp: plot_run(run.estimates, T_plot, tmp))})
+                plot: plot and (lambda tmp: plot_run(run.estimates, T_plot, tmp)),
+                calibrate: calibrate and (lambda tmp: write_json(ws_cal.to_dict(), tmp))})
     n = len(run.steps)
     per_cam = {c: sum(1 for s in run.steps for m in s.detections if m.camera == c) for c in ws.cameras}
     total = sum(run.seconds.values())
     lines = [f"tracked {tracker.obj!r} over {n} steps: measurements per camera "
              + ", ".join(f"{c} {v}" for c, v in per_cam.items())
              + f"; {sum(e.filter.n_rejected for e in (tracker.base, tracker.hand) if e)} rejected by the gate; "
-             f"{n / total:.1f} steps/s (read {1000 * run.seconds['read'] / n:.1f}, detect "
-             f"{1000 * run.seconds['detect'] / n:.1f}, estimate {1000 * run.seconds['estimate'] / n:.1f} ms per step)"]
+             + (f"{len(tracker.twins)} near-symmetric twins tested, {tracker.n_switches} switches; " if len(tracker.twins) else "")
+             + f"{n / total:.1f} steps/s (read {1000 * run.seconds['read'] / n:.1f}, detect "
+             f"{1000 * run.seconds['detect'] / n:.1f}, estimate {1000 * run.seconds['estimate'] / n:.1f}, twins "
+             f"{1000 * run.seconds['twins'] / n:.1f} ms per step)"]
     if output is not None:
         lines.append(f"wrote {output}" + (f" and {measurements}" if measurements is not None else ""))
     if plot is not None:
         lines.append(f"wrote {plot}")
+    if calibrate is not None:
+        lines.append(f"wrote {calibrate}: sigmas calibrated on the last half ("
+                     + ", ".join(f"{c} {n} measurements" for c, n in counts.items()) + ")")
     if T_true is not None:
-        lines += ["", "Table II, this run:", format_table_ii(table_ii(run.estimates, T_true)),
+        sym = (f"errors modulo the part's {len(S) - 1} symmetries (models_info.json)" if len(S) > 1 else
+               "the part has no symmetry in the recording's models_info.json: errors against the truth as it is")
+        lines += ["", sym, "Table II, this run:", format_table_ii(table_ii(run.estimates, T_true, S)),
                   "Table II, the paper (real Baxter cell):", format_table_ii(PAPER_TABLE_II).split("\n", 1)[1],
-                  "", _error_summary(run, rec, tracker.obj, T_true)]
+                  "", _error_summary(run, rec, tracker.obj, T_true, S, tracker.twins)]
     return TrackResult(run, T_true, "\n".join(lines))
 
 
-def _error_summary(run, rec, obj, T_true):
-    """Median measurement error per camera beside the fused estimate's, over the last half."""
+def _error_summary(run, rec, obj, T_true, S=None, twins=()):
+    """Median measurement error per camera beside the fused estimate's, over the last half; with
+    near-symmetric twins, the fused error modulo them too (a diagnostic: a twin is not right)."""
+    from .estimation.report import nearest_equivalent
+
     half = len(run.steps) // 2
-    errs = measurement_errors(run.steps, rec, obj, slice(half, None))
+    errs = measurement_errors(run.steps, rec, obj, slice(half, None), S)
     lines = [f"last half (steps {half}-{len(run.steps) - 1}): median error position (mm), rotation (deg)"]
     for name, e in errs.items():
         lines.append(f"  {name + ' measurements':<24}{1000 * np.median(e[:, 0]):8.1f} {np.rad2deg(np.median(e[:, 1])):8.2f}"
@@ -522,9 +737,21 @@ def _error_summary(run, rec, obj, T_true):
         for est, T in zip(run.estimates[half:], T_true[half:]):
             e = getattr(est, key)
             if e is not None:
+                T = nearest_equivalent(e.T[:3, :3], T, S)
                 ts.append(np.linalg.norm(e.t - T[:3, 3]))
                 rs.append(rotation_angle(e.T[:3, :3], T[:3, :3]))
         if ts:
             lines.append(f"  {label:<24}{1000 * np.median(ts):8.1f} {np.rad2deg(np.median(rs)):8.2f}"
                          f"   (max {1000 * np.max(ts):.1f} mm, {np.rad2deg(np.max(rs)):.2f} deg)")
+    if len(twins):
+        near = np.concatenate([np.eye(4)[None] if S is None else S, twins])
+        ts, rs = [], []
+        for est, T in zip(run.estimates[half:], T_true[half:]):
+            if est.fused is not None:
+                T = nearest_equivalent(est.fused.T[:3, :3], T, near)
+                ts.append(np.linalg.norm(est.fused.t - T[:3, 3]))
+                rs.append(rotation_angle(est.fused.T[:3, :3], T[:3, :3]))
+        if ts:
+            lines.append(f"  {'fused modulo twins':<24}{1000 * np.median(ts):8.1f} {np.rad2deg(np.median(rs)):8.2f}"
+                         f"   (a diagnostic: the {len(twins)} near-symmetric twins forgiven)")
     return "\n".join(lines)

@@ -4,6 +4,11 @@ Errors are ``estimate - truth`` for position (base frame, m) and ``log(R_est @ R
 orientation (rad, base frame: the left-perturbation error, CONVENTIONS.md).  Over the last half of
 the run: the std of each estimate's error per axis, and the fused estimate's mean absolute error per
 axis.
+
+For a symmetric part a pose equivalent to the truth under one of its symmetries is right: given the
+part's symmetry transformations ``S`` (``T_obj_obj``, identity first; BOP's
+:func:`tmpl.dataset.metrics.symmetry_transforms`), every error is taken against the equivalent true
+pose ``T_true @ S_i`` nearest to the estimate (:func:`nearest_equivalent`).
 """
 
 from __future__ import annotations
@@ -12,12 +17,36 @@ import numpy as np
 
 from ..frames import log_so3, quat_to_matrix
 
-__all__ = ["errors", "table_ii", "format_table_ii", "plot_run"]
+__all__ = ["errors", "table_ii", "format_table_ii", "plot_run", "nearest_equivalent"]
 
 AXES = ("x", "y", "z", "v0", "v1", "v2")
 
 
-def errors(estimates, key, T_true):
+def nearest_equivalent(R_est, T_true, S=None):
+    """The true pose equivalent under the part's symmetries that is nearest to an estimate.
+
+    Parameters
+    ----------
+    R_est : ndarray, shape (3, 3)
+        The estimated rotation (``R_a_obj``, any frame a).
+    T_true : ndarray, shape (4, 4)
+        The true ``T_a_obj``.
+    S : ndarray, shape (n, 4, 4), optional
+        The part's symmetry transformations ``T_obj_obj``; None: the identity alone.
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        ``T_true @ S_i`` with the least rotation angle to `R_est` (the first such: the identity on a tie).
+    """
+    if S is None or len(S) <= 1:
+        return np.asarray(T_true, float)
+    R = np.einsum("ij,njk->nik", T_true[:3, :3], S[:, :3, :3])
+    cos = (np.einsum("ij,nij->n", R_est, R) - 1.0) / 2.0      # cos of the angle of R_est^T R_i
+    return T_true @ S[int(np.argmax(cos))]
+
+
+def errors(estimates, key, T_true, S=None):
     """(K, 6) errors of one estimate stream (NaN where not initialised).
 
     Parameters
@@ -25,18 +54,22 @@ def errors(estimates, key, T_true):
     estimates : list of StepEstimate
     key : {'base', 'hand', 'fused'}
     T_true : ndarray, shape (4, 4) or (K, 4, 4)
+    S : ndarray, shape (n, 4, 4), optional
+        The part's symmetries: errors against the nearest equivalent true pose.
     """
     T_true = np.broadcast_to(T_true, (len(estimates), 4, 4))
     out = np.full((len(estimates), 6), np.nan)
     for i, (s, T) in enumerate(zip(estimates, T_true)):
         e = getattr(s, key)
         if e is not None:
+            R = quat_to_matrix(e.q)
+            T = nearest_equivalent(R, T, S)
             out[i, :3] = e.t - T[:3, 3]
-            out[i, 3:] = log_so3(quat_to_matrix(e.q) @ T[:3, :3].T)
+            out[i, 3:] = log_so3(R @ T[:3, :3].T)
     return out
 
 
-def table_ii(estimates, T_true):
+def table_ii(estimates, T_true, S=None):
     """Std of estimates I, II and fused, and the fused mean absolute error, per axis.
 
     Returns

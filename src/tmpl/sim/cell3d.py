@@ -40,7 +40,7 @@ from ..errors import InputError
 from ..frames import exp_so3, invert_T, make_T
 from .cell import camera_looking_at, isotropic_workspace
 
-__all__ = ["CellConfig", "SimulateResult", "paper_workspace", "simulate_cell", "stable_pose", "approach_poses", "wood_texture"]
+__all__ = ["CellConfig", "SimulateResult", "PAPER_SIGMAS", "paper_workspace", "simulate_cell", "stable_pose", "approach_poses", "wood_texture"]
 
 _TABLE_COLOUR = (0.55, 0.47, 0.38, 1.0)
 _DISTRACTOR_COLOURS = [(0.35, 0.45, 0.65, 1.0), (0.65, 0.35, 0.30, 1.0), (0.40, 0.60, 0.40, 1.0),
@@ -108,21 +108,34 @@ class SimulateResult:
     T_base_obj: np.ndarray = field(repr=False, default=None)
 
 
-def paper_workspace(camera=DEFAULT_CAMERA, target=(0.6, 0.0, 0.02), sigma_t=(0.02, 0.02, 0.1), sigma_v=0.25,
-                    process_t=0.001, process_v=0.001):
+# Each camera's measurement sigmas at 1 m (m and rad per camera axis x, y, z): the errors of tmpl's
+# refined detections in the default cell, calibrated as the paper calibrated its Table I, by
+#   tmpl simulate cad/bracket.stl -o cell --distractors cad/flange.stl   (seed 0, 200 steps)
+#   tmpl train cad/bracket.stl --distances 0.3,0.37,0.45,0.55,0.67,0.82,1.0 -o bracket.h5
+#   tmpl track cell --db bracket.h5 -o est.jsonl --calibrate ws.json     (RMS over steps 100-199)
+# and checked on another part (T-LESS obj 05).  What they say: every camera sees its image-plane
+# position (x, y) and the rotation about its optical axis (z) 10-100x better than the depth and the
+# tilts; the eye-in-hand camera's tilts are poor (the bracket's contour barely changes under a 10
+# degree tilt at 0.3-0.5 m).  The coarse template poses these replace erred about 0.25 rad.
+PAPER_SIGMAS = {"hand": ((0.00058, 0.0034, 0.0089), (0.16, 0.058, 0.023)),
+                "left": ((0.000078, 0.00011, 0.01), (0.0049, 0.0083, 0.0013)),
+                "torso": ((0.00013, 0.00022, 0.0034), (0.011, 0.012, 0.0017))}
+
+
+def paper_workspace(camera=DEFAULT_CAMERA, target=(0.6, 0.0, 0.02), sigmas=None, process_t=0.001, process_v=0.001):
     """The paper's cell (Sec. III, Table I): three cameras on a Baxter-like robot.
 
     - ``hand``: the moving arm's eye-in-hand camera;
     - ``left``: the other arm's hand camera, held still about 0.6 m from the work area, from the side;
     - ``torso``: the camera on the robot's torso, above and behind, about 0.8 m from the work area.
 
-    Every camera measures with ``sigma_t`` (m, per camera axis x, y, z) and ``sigma_v`` (rad) at 1 m,
-    growing linearly with distance; process noise ``process_t``/``process_v`` per step (Table I's Q).
-    The paper calibrated its Table I (0.01 m, 0.01 rad at 1 m) on its detector; the defaults here
-    are calibrated the same way on tmpl's coarse template poses in this cell (median errors of the
-    three cameras over a run, scaled to 1 m: the depth, quantised by the templates' distances, errs
-    about 5x more than the image-plane position; orientations by about 0.25 rad).  With Table I's
-    values the gate would reject nearly every coarse pose.
+    Each camera measures with its sigmas at 1 m, growing linearly with distance (and with the
+    detector's significance, :func:`tmpl.estimation.estimators.noise_factor`); process noise
+    ``process_t``/``process_v`` per step (Table I's Q).  The paper calibrated its Table I (0.01 m,
+    0.01 rad at 1 m) on its detector; the defaults, :data:`PAPER_SIGMAS`, are calibrated the same way
+    on tmpl's refined detections in this cell (``tmpl track --calibrate``), per camera axis: an
+    isotropic sigma would tell the fusion that the eye-in-hand camera's tilts are as good as its
+    roll, and pull the fused orientation toward its errors.
 
     Parameters
     ----------
@@ -130,14 +143,21 @@ def paper_workspace(camera=DEFAULT_CAMERA, target=(0.6, 0.0, 0.02), sigma_t=(0.0
         The intrinsics of every camera (written into the workspace's ``camera`` fields).
     target : (float, float, float)
         The work area the fixed cameras look at (base frame, m).
+    sigmas : dict of str -> (sigma_t (3,), sigma_v (3,)), optional
+        Per camera, m and rad at 1 m; default :data:`PAPER_SIGMAS`.
     """
+    from dataclasses import replace
+
     target = np.asarray(target, float)
     left_dir = np.array([np.cos(np.deg2rad(50)) * np.cos(np.deg2rad(75)),
                          np.cos(np.deg2rad(50)) * np.sin(np.deg2rad(75)), np.sin(np.deg2rad(50))])
     left = camera_looking_at(target + 0.6 * left_dir, target)
     torso = camera_looking_at([0.05, -0.05, 0.58], target)
-    return isotropic_workspace({"hand": None, "left": left, "torso": torso}, sigma_t, sigma_v, process_t, process_v,
-                               camera.to_dict(), "paper workspace (tmpl.sim.cell3d)")
+    ws = isotropic_workspace({"hand": None, "left": left, "torso": torso}, 0.01, 0.01, process_t, process_v,
+                             camera.to_dict(), "paper workspace (tmpl.sim.cell3d)")
+    sig = PAPER_SIGMAS if sigmas is None else sigmas
+    return replace(ws, cameras={n: replace(c, sigma_t=np.array(sig[n][0], float), sigma_v=np.array(sig[n][1], float))
+                                for n, c in ws.cameras.items()})
 
 
 def stable_pose(mesh, min_probability=0.05, upright=True):
@@ -371,16 +391,16 @@ def _render_view(scene, T_cam_base, camera):
 
 
 def _write_model(writer, part):
-    """BOP's models/obj_000001.ply (mm) and models_info.json."""
+    """BOP's models/obj_000001.ply (mm) and models_info.json, with the symmetries found from the mesh
+    (:func:`tmpl.dataset.export.model_info`), so that ``tmpl track --truth`` counts a pose
+    equivalent under them as right."""
     import trimesh
+
+    from ..dataset.export import model_info
 
     m = part.mesh.copy()
     m.apply_scale(1000.0)
-    lo, hi = m.bounds
-    info = {"1": {"diameter": part.diameter * 1000.0, "min_x": lo[0], "min_y": lo[1], "min_z": lo[2],
-                  "size_x": hi[0] - lo[0], "size_y": hi[1] - lo[1], "size_z": hi[2] - lo[2]}}
-    writer.write_file("models/models_info.json", json.dumps({k: {a: float(b) for a, b in v.items()}
-                                                             for k, v in info.items()}, indent=1) + "\n")
+    writer.write_file("models/models_info.json", json.dumps({"1": model_info(part).to_json()}, indent=1) + "\n")
     data = trimesh.exchange.ply.export_ply(m, encoding="binary")
     p = writer.tmp / "models" / "obj_000001.ply"
     p.write_bytes(data)
