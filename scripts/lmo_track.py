@@ -27,7 +27,7 @@ from tmpl.images import read_image
 from tmpl.pipeline import track_command
 from tmpl.recording import RecordingWriter
 from tmpl.sim.cell import isotropic_workspace
-from tmpl.sim.cell3d import arm_errors
+from tmpl.sim.cell3d import arm_errors, with_arm_error
 from tmpl.train import TrainConfig, train
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -48,6 +48,7 @@ def make_recording(data, obj, out, rng):
     ids = sorted((int(k) for k in gt if any(it["obj_id"] == obj for it in gt[k])))
     ws = isotropic_workspace({"hand": None}, (0.02, 0.02, 0.1), 0.25, 0.001, 0.001,
                              load_camera(data / "camera.json").to_dict(), "LM-O eye-in-hand workspace")
+    ws = with_arm_error(ws, 0.9)
     err = arm_errors(len(ids), ws.process_hand_t, ws.process_hand_v, 0.9, rng)
     with RecordingWriter(out, {"hand": 1}, {f"obj_{obj:06d}": 1}, ".png") as w:  # the database names the part by its file
         for k, im in enumerate(ids):
@@ -77,23 +78,27 @@ def main():
         train(a.data / "models" / f"obj_{a.obj:06d}.ply", cfg, db)
     res = track_command(rec, [db], output=a.out / f"est_{name}.jsonl", truth=True)
     print(res.summary)
-    # Baseline: the top-ranked detection of each frame on its own.
+    # Baseline: the top-ranked detection of each frame on its own, and how often the right pose is
+    # among the candidates the tracker chooses from at all (the ceiling of any choice among them).
     from tmpl.recording import open_recording
 
     r = open_recording(rec)
     det = Detector([db]).warm_up()
-    errs = []
+    top, any_right, n_det = [], 0, 0
     for k in range(len(r)):
         img = r.image("hand", k)
         T = r.truth_cam("hand", k, 1)
-        d = det.detect(img, r.camera("hand", k, img.shape), top_k=1)
-        errs.append((np.linalg.norm(d[0].t_cam_obj - T[:3, 3]), rotation_angle(d[0].R_cam_obj, T[:3, :3]))
-                    if d else (np.inf, np.pi))
-    e = np.array(errs)
-    half = len(e) // 2
-    print(f"per-frame top-ranked detection, last half: median {1000 * np.median(e[half:, 0]):.1f} mm, "
-          f"{np.rad2deg(np.median(e[half:, 1])):.2f} deg; within 5 cm and 15 deg in "
-          f"{np.mean((e[:, 0] < 0.05) & (e[:, 1] < np.deg2rad(15))):.0%} of all {len(e)} frames")
+        ds = det.detect(img, r.camera("hand", k, img.shape), top_k=5)
+        errs = [(np.linalg.norm(d.pose[1] - T[:3, 3]), rotation_angle(d.pose[0], T[:3, :3])) for d in ds]
+        n_det += bool(ds)
+        any_right += any(e[0] < 0.05 and e[1] < np.deg2rad(15) for e in errs)
+        if errs:
+            top.append(errs[0])
+    e = np.array(top).reshape(-1, 2)
+    print(f"per-frame top-ranked detection (refined, verified): {n_det} of {len(r)} frames have one; over those, "
+          f"median {1000 * np.median(e[:, 0]):.1f} mm, {np.rad2deg(np.median(e[:, 1])):.2f} deg; within 5 cm and "
+          f"15 deg in {np.mean((e[:, 0] < 0.05) & (e[:, 1] < np.deg2rad(15))) * n_det / len(r):.0%} of all frames; "
+          f"the right pose is among the top 5 in {any_right} of {len(r)} frames")
 
 
 if __name__ == "__main__":

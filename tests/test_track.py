@@ -358,15 +358,13 @@ class _TruthOnly:
         return self._truth[name][k]
 
 
-def _draw(rng, sig_t, sig_v, factor, bias_t=0.0):
-    """A measurement error drawn per camera axis with sigma * factor (the law written out by the caller)."""
-    return rng.normal(size=3) * sig_t * factor + bias_t, rng.normal(size=3) * sig_v * factor
-
-
 def test_calibrate_noise_recovers_each_cameras_sigmas_per_camera_axis():
     """Errors drawn per camera axis with sigma * (z / reference_m) ** exponent * (20 / significance),
-    the law written out here, and a constant depth bias on the fixed camera (as a static camera errs):
-    calibrate_noise gives back each camera's sigmas (the RMS, bias included) within 10 %."""
+    the law written out here: the fixed camera's white, plus a constant depth bias (a static camera
+    errs the same way at every step), the eye-in-hand camera's first-order autocorrelated (rho 0.75
+    per step, stationary std sigma).  calibrate_noise gives back sqrt(bias^2 + sigma^2) for the fixed
+    camera and sigma * sqrt((1 + rho) / (1 - rho)) for the eye-in-hand one (what a mean of such
+    errors scatters by), within 10 % and 15 %."""
     from tmpl.estimation.types import Measurement, Step
     from tmpl.pipeline import calibrate_noise
 
@@ -375,24 +373,27 @@ def test_calibrate_noise_recovers_each_cameras_sigmas_per_camera_axis():
     ws = workspace_with_law(ws, reference_m=0.5, exponent=2.0)
     want = {"hand": (np.array([0.001, 0.002, 0.01]), np.array([0.1, 0.05, 0.01])),
             "left": (np.array([0.0002, 0.0003, 0.004]), np.array([0.005, 0.008, 0.001]))}
-    bias = {"hand": 0.0, "left": np.array([0.0, 0.0, 0.006])}
-    truth, steps = {"hand": {}, "left": {}}, []
-    for k in range(600):
+    bias = np.array([0.0, 0.0, 0.006, 0.0, 0.0, 0.0])
+    truth, steps, ar, rho = {"hand": {}, "left": {}}, [], rng.normal(size=6), 0.75
+    for k in range(4000):
+        ar = rho * ar + np.sqrt(1 - rho ** 2) * rng.normal(size=6)
         dets = []
         for name, (st, sv) in want.items():
             z, sig = rng.uniform(0.3, 0.9), rng.uniform(8.0, 40.0)
             R, t = exp_so3(rng.normal(size=3)), np.array([0.01, -0.02, z])
             truth[name][k] = make_T(R, t)
             factor = (z / 0.5) ** 2 * (20.0 / sig)
-            et, ev = _draw(rng, st, sv, factor, bias[name] * factor)
-            dets.append(Measurement(name, "p", 90.0, exp_so3(ev) @ R, t + et, sig))
+            u = ar if name == "hand" else rng.normal(size=6) + bias / np.concatenate([st, sv])
+            e = u * np.concatenate([st, sv]) * factor
+            dets.append(Measurement(name, "p", 90.0, exp_so3(e[3:]) @ R, t + e[:3], sig))
         steps.append(Step(k, float(k), np.eye(4), dets))
     cal, counts = calibrate_noise(steps, _TruthOnly(truth), "p", ws)
-    assert counts == {"hand": 600, "left": 600}
-    for name, (st, sv) in want.items():
-        st_rms = np.sqrt(st ** 2 + np.asarray(bias[name]) ** 2)
-        assert np.allclose(cal.cameras[name].sigma_t, st_rms, rtol=0.1), (name, cal.cameras[name].sigma_t, st_rms)
-        assert np.allclose(cal.cameras[name].sigma_v, sv, rtol=0.1), (name, cal.cameras[name].sigma_v, sv)
+    assert counts == {"hand": 4000, "left": 4000}
+    hand = np.concatenate(want["hand"]) * np.sqrt((1 + rho) / (1 - rho))
+    left = np.sqrt(np.concatenate(want["left"]) ** 2 + bias ** 2)
+    got = {n: np.concatenate([cal.cameras[n].sigma_t, cal.cameras[n].sigma_v]) for n in want}
+    assert np.allclose(got["hand"], hand, rtol=0.15), (got["hand"], hand)
+    assert np.allclose(got["left"], left, rtol=0.1), (got["left"], left)
 
 
 def workspace_with_law(ws, reference_m, exponent):
@@ -505,30 +506,43 @@ def _paper_cell_steps(ws, sigmas, rng, n=200):
     return steps, truth
 
 
-def test_fused_orientation_beats_every_camera_with_the_paper_cells_noise_model():
-    """The default cell's noise model (PAPER_SIGMAS, per camera axis, calibrated on the rendered run)
-    against errors drawn at those levels: the fused orientation is closer than any camera's
-    measurements and than estimate II over the last half.  With the isotropic sigmas it replaced
-    (0.25 rad on every axis of every camera) the fusion trusts the eye-in-hand camera's tilts as much
-    as its roll, and the fused orientation is pulled toward estimate II, worse than the left camera."""
+# Each camera's error levels in the seed-0 bracket cell (m, rad at 1 m per camera axis; `tmpl track
+# --calibrate` on it): the image-plane position and a fixed camera's roll 10-100x sharper than the rest.
+SEED0_LEVELS = {"hand": ((0.00058, 0.0034, 0.0089), (0.16, 0.058, 0.023)),
+                "left": ((0.000078, 0.00011, 0.01), (0.0049, 0.0083, 0.0013)),
+                "torso": ((0.00013, 0.00022, 0.0034), (0.011, 0.012, 0.0017))}
+
+
+def test_fused_pose_beats_every_camera_when_the_noise_model_is_per_camera_and_axis():
+    """The default cell with errors drawn per camera axis at the seed-0 cell's levels.  With sigmas per
+    camera and axis (as calibrate_noise gives them) the fused orientation is closer than any camera's
+    measurements and than estimate II over the last half.  With one sigma shared by every camera and
+    axis (the model tmpl had) the fusion trusts the eye-in-hand camera's tilts as much as a fixed
+    camera's roll and the fused orientation is pulled toward estimate II, behind the left camera; with
+    each camera's sigmas spread evenly over its axes the fused position is 5x worse (a fixed camera's
+    depth counted as good as its image-plane position)."""
     from tmpl.estimation.run import run_estimation
-    from tmpl.sim.cell3d import PAPER_SIGMAS, paper_workspace
+    from tmpl.sim.cell3d import paper_workspace
 
     def medians(ws, seed):
-        steps, truth = _paper_cell_steps(ws, PAPER_SIGMAS, np.random.default_rng(seed))
+        steps, truth = _paper_cell_steps(ws, SEED0_LEVELS, np.random.default_rng(seed))
         est, _, _ = run_estimation(steps, ws)
         half = len(steps) // 2
         rot = lambda key: np.median([rotation_angle(getattr(e, key).T[:3, :3], T[:3, :3])  # noqa: E731
                                      for e, (T, _) in zip(est[half:], truth[half:])])
+        pos = np.median([np.linalg.norm(e.fused.t - T[:3, 3]) for e, (T, _) in zip(est[half:], truth[half:])])
         cams = {c: np.median([t[1][c] for t in truth[half:]]) for c in ws.cameras}
-        return rot("fused"), rot("hand"), cams
+        return rot("fused"), rot("hand"), pos, cams
 
-    def means(ws):   # over cells: a fixed camera's bias is drawn once per cell, so one cell can be lucky
-        runs = [medians(ws, seed) for seed in range(6)]
-        return (np.mean([r[0] for r in runs]), np.mean([r[1] for r in runs]),
-                {c: np.mean([r[2][c] for r in runs]) for c in ws.cameras})
+    def means(sigmas):   # over cells: a fixed camera's bias is drawn once per cell, so one cell can be lucky
+        runs = [medians(paper_workspace(sigmas=sigmas), seed) for seed in range(6)]
+        return (*(np.mean([r[i] for r in runs]) for i in range(3)), {c: np.mean([r[3][c] for r in runs]) for c in sigmas})
 
-    fused, hand, cams = means(paper_workspace())
+    fused, hand, pos, cams = means(SEED0_LEVELS)
     assert fused < min(cams.values()) and fused < hand, (fused, hand, cams)
-    fused, hand, cams = means(paper_workspace(sigmas={c: ((0.02, 0.02, 0.1), (0.25,) * 3) for c in PAPER_SIGMAS}))
-    assert fused > cams["left"], (fused, cams)
+    rms = lambda a: np.full(3, np.sqrt(np.mean(np.square(a))))  # noqa: E731
+    shared = {c: (rms([v[0] for v in SEED0_LEVELS.values()]), rms([v[1] for v in SEED0_LEVELS.values()])) for c in SEED0_LEVELS}
+    fused_shared, _, _, cams = means(shared)
+    assert fused_shared > cams["left"], (fused_shared, cams)
+    _, _, pos_even, _ = means({c: (rms(v[0]), rms(v[1])) for c, v in SEED0_LEVELS.items()})
+    assert pos_even > 5 * pos, (pos_even, pos)

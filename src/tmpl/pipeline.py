@@ -46,8 +46,8 @@ import numpy as np
 
 from .errors import InputError
 from .estimation.estimators import BaseEstimator, EstimatorParams, HandEstimator
-from .estimation.fusion import to_base
-from .estimation.run import Reconciler, step_estimate
+from .estimation.fusion import to_base, to_hand
+from .estimation.run import Reconciler, kinematics, step_estimate
 from .estimation.types import Measurement, Step, StepEstimate
 from .frames import invert_T, quat_from_matrix, rotation_angle
 
@@ -352,13 +352,9 @@ class Tracker:
 
     def _test_twins(self, frames, cameras, step):
         """The held pose against its near-symmetric twins on this step's images (module notes, 5)."""
-        from .estimation.fusion import fuse
         from .refine import ContourModel, refine_pose, verify
 
-        e1 = self.base.filter.estimate() if self.base else None
-        e2 = self.hand.filter.estimate() if self.hand else None
-        e2b = to_base(e2, step.T_base_hand) if e2 is not None else None
-        held = fuse(e1, e2b)
+        held = step_estimate(step, self.base, self.hand).fused
         if held is None:
             return
         if self._model is None:
@@ -394,7 +390,8 @@ class Tracker:
         e = other.filter.estimate() if other else None
         if e is None:
             return None
-        return to_base(e, invert_T(T_base_hand) if name == self.ws.hand else T_base_hand)
+        kin = kinematics(self.ws)
+        return to_hand(e, T_base_hand, kin) if name == self.ws.hand else to_base(e, T_base_hand, kin)
 
     def _confident(self, est):
         """Whether a pose estimate is sharp enough to judge another camera's candidates."""
@@ -583,15 +580,19 @@ def measurement_errors(steps, recording, obj, steps_range=None, S=None):
             for n, v in camera_errors(steps, recording, obj, steps_range, S).items()}
 
 
-def calibrate_noise(steps, recording, obj, workspace, params=EstimatorParams(), steps_range=None, S=None):
+def calibrate_noise(steps, recording, obj, workspace, params=EstimatorParams(), steps_range=None, S=None, max_rho=0.9):
     """Each camera's measurement sigmas calibrated on a run with truth, as the paper calibrated its Table I.
 
-    A camera's sigma per camera axis, at ``reference_m``, is the root mean square over its
-    measurements of the error (:func:`camera_errors`) divided by the noise law's factor
-    (:func:`tmpl.estimation.estimators.noise_factor`: distance and significance), so that the law
-    reproduces the errors the detector made: the image-plane position and the rotation about the
-    optical axis come out far sharper than the depth and the tilts, which a shared isotropic sigma
-    cannot express.  Biases count (RMS, not std): a fixed camera errs the same way at every step.
+    A camera's errors (:func:`camera_errors`) are divided by the noise law's factor
+    (:func:`tmpl.estimation.estimators.noise_factor`: distance and significance); per camera axis,
+    at ``reference_m``, the sigma is then ``sqrt(mean^2 + var * (1 + rho) / (1 - rho))``: the
+    bias counts in full (a fixed camera errs the same way at every step), and the scatter about it
+    by the variance of a mean of first-order autocorrelated errors (rho, the lag-1
+    autocorrelation over consecutive measurements, clipped to [0, ``max_rho``]), since the filters
+    average the measurements as if each were new: errors that persist for a few steps (the
+    eye-in-hand camera's, rho about 0.75) are worth fewer measurements than they count.  The
+    image-plane position and a fixed camera's rotation about its optical axis come out far sharper
+    than the depth and the tilts, which a shared isotropic sigma cannot express.
 
     Returns
     -------
@@ -607,8 +608,12 @@ def calibrate_noise(steps, recording, obj, workspace, params=EstimatorParams(), 
     cams, counts = dict(workspace.cameras), {}
     for name, rows in camera_errors(steps, recording, obj, steps_range, S).items():
         r = np.array([e / noise_factor(m, workspace, params) for m, e in rows])
-        rms = np.maximum(np.sqrt(np.mean(r * r, axis=0)), MIN_MEASUREMENT_SIGMA)
-        cams[name] = replace(cams[name], sigma_t=rms[:3], sigma_v=rms[3:])
+        mean = r.mean(axis=0)
+        d = r - mean
+        var = np.mean(d * d, axis=0)
+        rho = np.clip(np.sum(d[1:] * d[:-1], axis=0) / np.maximum(np.sum(d * d, axis=0), 1e-300), 0.0, max_rho)
+        sig = np.maximum(np.sqrt(mean ** 2 + var * (1 + rho) / (1 - rho)), MIN_MEASUREMENT_SIGMA)
+        cams[name] = replace(cams[name], sigma_t=sig[:3], sigma_v=sig[3:])
         counts[name] = len(rows)
     return replace(workspace, cameras=cams, source=f"{workspace.source} (calibrated)"), counts
 

@@ -16,6 +16,9 @@ from .errors import InputError, read_json
 __all__ = ["CameraSpec", "Workspace", "load_workspace", "workspace_from_dict", "WORKSPACE_FORMAT"]
 
 WORKSPACE_FORMAT = 1
+WORKSPACE_FORMATS = (1, 2)
+"""Format 2 adds the optional ``kinematics`` entry (the arm's pose error); a workspace without it is
+written as format 1, so files that do not use it stay readable by format-1 readers."""
 
 
 @dataclass(frozen=True)
@@ -57,6 +60,11 @@ class Workspace:
         Std per step (m, rad) of the base-frame random walk (estimator I).
     reference_m, exponent : float
         Measurement sigmas hold at ``reference_m`` and scale as ``(z / reference_m) ** exponent``.
+    kinematics_t, kinematics_v : ndarray, shape (3,)
+        Std (m, rad) of the arm's forward kinematics ``T_base_hand`` against the true pose, in the
+        hand frame (``T_true = T_reported @ exp(error)``): the uncertainty estimate II takes on
+        when it is mapped into the base frame (:func:`tmpl.estimation.fusion.to_base`).  Zero:
+        exact kinematics (format 1).
     """
 
     cameras: dict
@@ -67,6 +75,8 @@ class Workspace:
     reference_m: float = 1.0
     exponent: float = 1.0
     source: str = field(default="workspace", compare=False)
+    kinematics_t: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    kinematics_v: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     @property
     def hand(self):
@@ -105,10 +115,14 @@ class Workspace:
             if c.camera is not None:
                 d["camera"] = c.camera
             cams[n] = d
-        return {"format": WORKSPACE_FORMAT, "cameras": cams,
-                "process": {"hand": {"sigma_t": self.process_hand_t.tolist(), "sigma_v": self.process_hand_v.tolist()},
-                            "base": {"sigma_t": self.process_base_t.tolist(), "sigma_v": self.process_base_v.tolist()}},
-                "noise_distance": {"reference_m": self.reference_m, "exponent": self.exponent}}
+        out = {"format": WORKSPACE_FORMAT, "cameras": cams,
+               "process": {"hand": {"sigma_t": self.process_hand_t.tolist(), "sigma_v": self.process_hand_v.tolist()},
+                           "base": {"sigma_t": self.process_base_t.tolist(), "sigma_v": self.process_base_v.tolist()}},
+               "noise_distance": {"reference_m": self.reference_m, "exponent": self.exponent}}
+        if np.any(self.kinematics_t) or np.any(self.kinematics_v):
+            out["format"] = 2
+            out["kinematics"] = {"sigma_t": self.kinematics_t.tolist(), "sigma_v": self.kinematics_v.tolist()}
+        return out
 
 
 MAX_SIGMA_T_M = 100.0
@@ -167,8 +181,8 @@ def workspace_from_dict(data, source="workspace"):
 
     mapping(data, source)
     fmt = data.get("format")
-    if fmt != WORKSPACE_FORMAT or isinstance(fmt, bool):
-        raise InputError(f"{source}: unknown workspace format {fmt!r} (expected {WORKSPACE_FORMAT})")
+    if fmt not in WORKSPACE_FORMATS or isinstance(fmt, bool):
+        raise InputError(f"{source}: unknown workspace format {fmt!r} (expected 1 or 2)")
     cams = data.get("cameras")
     if not isinstance(cams, dict) or not cams:
         raise InputError(f"{source}: 'cameras' must be a non-empty object")
@@ -184,11 +198,17 @@ def workspace_from_dict(data, source="workspace"):
     nd = mapping(data.get("noise_distance", {"reference_m": 1.0, "exponent": 1.0}), f"{source}: noise_distance")
     ref = number(nd.get("reference_m", 1.0), f"{source}: noise_distance.reference_m", 1e-3, 1e3)
     exp = number(nd.get("exponent", 1.0), f"{source}: noise_distance.exponent", 0.0, 4.0)
+    kin = {"sigma_t": [0.0] * 3, "sigma_v": [0.0] * 3}
+    if fmt == 2 and "kinematics" in data:
+        kin = mapping(data["kinematics"], f"{source}: kinematics")
+    elif "kinematics" in data:
+        raise InputError(f"{source}: 'kinematics' needs workspace format 2, got format {fmt}")
     return Workspace(out, _sigmas(ph, "sigma_t", f"{source}: process.hand", 0.0),
                      _sigmas(ph, "sigma_v", f"{source}: process.hand", 0.0),
                      _sigmas(pb, "sigma_t", f"{source}: process.base", 0.0),
                      _sigmas(pb, "sigma_v", f"{source}: process.base", 0.0),
-                     ref, exp, source)
+                     ref, exp, source, _sigmas(kin, "sigma_t", f"{source}: kinematics", 0.0),
+                     _sigmas(kin, "sigma_v", f"{source}: kinematics", 0.0))
 
 
 def load_workspace(path):

@@ -15,10 +15,35 @@ from ..frames import q_from_R_s, qcanon_s, qconj_s, qexp_s, qlog_s, qmul_s
 from .kalman import symmetrize
 from .types import PoseEstimate
 
-__all__ = ["to_base", "fuse"]
+__all__ = ["to_base", "to_hand", "fuse", "kinematic_covariance"]
 
 
-def to_base(est_hand, T_base_hand):
+def kinematic_covariance(t_hand_obj, kinematics):
+    """The covariances (3, 3) x 2 a pose of the part in the hand frame takes on from the arm's error.
+
+    With ``T_true = T_reported @ exp(e)`` (``e = (e_t, e_v)``, hand frame, std `kinematics`), the
+    part's pose mapped through the reported kinematics errs by ``e_t - [t]x e_v`` in position and
+    ``e_v`` in orientation (first order, hand axes; ``t = t_hand_obj``: the rotation error's lever arm).
+
+    Parameters
+    ----------
+    t_hand_obj : ndarray, shape (3,)
+    kinematics : (ndarray (3,), ndarray (3,))
+        Std of ``e_t`` (m) and ``e_v`` (rad).
+
+    Returns
+    -------
+    C_t, C_v : ndarray, shape (3, 3)
+        m^2 and rad^2, hand axes.
+    """
+    s_t, s_v = (np.asarray(k, float) for k in kinematics)
+    x, y, z = np.asarray(t_hand_obj, float)
+    skew = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    C_v = np.diag(s_v ** 2)
+    return np.diag(s_t ** 2) + skew @ C_v @ skew.T, C_v
+
+
+def to_base(est_hand, T_base_hand, kinematics=None):
     """Map ``T_hand_obj`` with its covariances into the base frame (eq. 32).
 
     Parameters
@@ -26,6 +51,9 @@ def to_base(est_hand, T_base_hand):
     est_hand : PoseEstimate
         In the hand frame.
     T_base_hand : ndarray, shape (4, 4)
+    kinematics : (ndarray (3,), ndarray (3,)), optional
+        Std of the arm's kinematic error (m, rad; hand frame, :attr:`tmpl.workspace.Workspace.kinematics_t`):
+        its covariance (:func:`kinematic_covariance`) is added; None: exact kinematics.
 
     Returns
     -------
@@ -35,7 +63,27 @@ def to_base(est_hand, T_base_hand):
     R = T_base_hand[:3, :3]
     t = R @ est_hand.t + T_base_hand[:3, 3]
     q = np.array(qcanon_s(qmul_s(q_from_R_s(R.ravel().tolist()), est_hand.q.tolist())))
-    return PoseEstimate(t, q, symmetrize(R @ est_hand.P_t @ R.T), symmetrize(R @ est_hand.P_v @ R.T))
+    P_t, P_v = est_hand.P_t, est_hand.P_v
+    if kinematics is not None:
+        C_t, C_v = kinematic_covariance(est_hand.t, kinematics)
+        P_t, P_v = P_t + C_t, P_v + C_v
+    return PoseEstimate(t, q, symmetrize(R @ P_t @ R.T), symmetrize(R @ P_v @ R.T))
+
+
+def to_hand(est_base, T_base_hand, kinematics=None):
+    """Map ``T_base_obj`` with its covariances into the hand frame, the inverse of :func:`to_base`
+    (the kinematic error's covariance, where given, is added in the hand frame).
+
+    Returns
+    -------
+    PoseEstimate
+        ``T_hand_obj = inv(T_base_hand) @ T_base_obj``.
+    """
+    e = to_base(est_base, np.linalg.inv(T_base_hand))
+    if kinematics is None:
+        return e
+    C_t, C_v = kinematic_covariance(e.t, kinematics)
+    return PoseEstimate(e.t, e.q, symmetrize(e.P_t + C_t), symmetrize(e.P_v + C_v))
 
 
 def fuse(a, b):

@@ -6,10 +6,10 @@ import numpy as np
 
 from ..frames import invert_T
 from .estimators import BaseEstimator, EstimatorParams, HandEstimator
-from .fusion import fuse, to_base
+from .fusion import fuse, to_base, to_hand
 from .types import StepEstimate
 
-__all__ = ["StepEstimate", "run_estimation", "Reconciler", "step_estimate"]
+__all__ = ["StepEstimate", "run_estimation", "Reconciler", "step_estimate", "kinematics"]
 
 
 class Reconciler:
@@ -18,7 +18,8 @@ class Reconciler:
     After each step: the squared Mahalanobis distance between estimate I and estimate II mapped
     into the base frame, with their covariances summed (6 dof); when it exceeds ``gate_chi2`` for
     ``reconcile_after`` consecutive steps, the estimator whose orientation covariance has the larger
-    trace restarts from the other's estimate (mapped into its frame, with its covariances).  Without
+    trace restarts from the other's estimate (mapped into its frame, with its covariances and the
+    arm's kinematic error, :func:`kinematics`).  Without
     it, an estimator that started on a wrong template (a near-symmetric flip of the part) keeps
     gating in measurements that agree with its mistake, and the fusion averages the two.
     """
@@ -30,7 +31,8 @@ class Reconciler:
         p = self.params
         if not (p.reconcile_after and base and hand and base.filter.ready and hand.filter.ready):
             return
-        e1, e2 = base.filter.estimate(), to_base(hand.filter.estimate(), T_base_hand)
+        kin = kinematics(hand.ws)
+        e1, e2 = base.filter.estimate(), to_base(hand.filter.estimate(), T_base_hand, kin)
         d2 = base.filter.distances_to(e1, [(e2.t, e2.q, e2.P_t, e2.P_v)])[0]
         self.disagree = self.disagree + 1 if d2 > p.gate_chi2 else 0
         if self.disagree < p.reconcile_after:
@@ -40,14 +42,22 @@ class Reconciler:
         if np.trace(e1.P_v) >= np.trace(e2.P_v):
             base.filter.reset(e2)
         else:
-            hand.filter.reset(to_base(e1, invert_T(T_base_hand)))
+            hand.filter.reset(to_hand(e1, T_base_hand, kin))
+
+
+def kinematics(workspace):
+    """The arm's kinematic error std ``(sigma_t (3,), sigma_v (3,))`` of a workspace, or None when exact."""
+    if not (np.any(workspace.kinematics_t) or np.any(workspace.kinematics_v)):
+        return None
+    return workspace.kinematics_t, workspace.kinematics_v
 
 
 def step_estimate(step, base, hand):
-    """The StepEstimate (I, II in the base frame, fused) of the estimators after `step`."""
+    """The StepEstimate (I, II in the base frame, fused) of the estimators after `step`: estimate II
+    mapped through the arm's kinematics carries their error's covariance (:func:`kinematics`)."""
     e1 = base.filter.estimate() if base else None
     e2 = hand.filter.estimate() if hand else None
-    e2b = to_base(e2, step.T_base_hand) if e2 is not None else None
+    e2b = to_base(e2, step.T_base_hand, kinematics(hand.ws)) if e2 is not None else None
     return StepEstimate(step.k, step.stamp, e1, e2b, fuse(e1, e2b))
 
 

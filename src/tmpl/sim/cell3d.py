@@ -40,7 +40,7 @@ from ..errors import InputError
 from ..frames import exp_so3, invert_T, make_T
 from .cell import camera_looking_at, isotropic_workspace
 
-__all__ = ["CellConfig", "SimulateResult", "PAPER_SIGMAS", "paper_workspace", "simulate_cell", "stable_pose", "approach_poses", "wood_texture"]
+__all__ = ["CellConfig", "SimulateResult", "PAPER_SIGMAS", "paper_workspace", "with_arm_error", "arm_errors", "simulate_cell", "stable_pose", "approach_poses", "wood_texture"]
 
 _TABLE_COLOUR = (0.55, 0.47, 0.38, 1.0)
 _DISTRACTOR_COLOURS = [(0.35, 0.45, 0.65, 1.0), (0.65, 0.35, 0.30, 1.0), (0.40, 0.60, 0.40, 1.0),
@@ -109,17 +109,21 @@ class SimulateResult:
 
 
 # Each camera's measurement sigmas at 1 m (m and rad per camera axis x, y, z): the errors of tmpl's
-# refined detections in the default cell, calibrated as the paper calibrated its Table I, by
-#   tmpl simulate cad/bracket.stl -o cell --distractors cad/flange.stl   (seed 0, 200 steps)
+# refined detections in the default cell, calibrated as the paper calibrated its Table I, on two cells
+# (seeds 0 and 1: the part turned differently on the table), pooled (RMS over both; computed before
+# calibrate_noise counted autocorrelated errors, which changes them by less than 1.6x, the hand's v0):
+#   tmpl simulate cad/bracket.stl -o cell --distractors cad/flange.stl --seed S   (200 steps)
 #   tmpl train cad/bracket.stl --distances 0.3,0.37,0.45,0.55,0.67,0.82,1.0 -o bracket.h5
-#   tmpl track cell --db bracket.h5 -o est.jsonl --calibrate ws.json     (RMS over steps 100-199)
-# and checked on another part (T-LESS obj 05).  What they say: every camera sees its image-plane
-# position (x, y) and the rotation about its optical axis (z) 10-100x better than the depth and the
-# tilts; the eye-in-hand camera's tilts are poor (the bracket's contour barely changes under a 10
-# degree tilt at 0.3-0.5 m).  The coarse template poses these replace erred about 0.25 rad.
-PAPER_SIGMAS = {"hand": ((0.00058, 0.0034, 0.0089), (0.16, 0.058, 0.023)),
-                "left": ((0.000078, 0.00011, 0.01), (0.0049, 0.0083, 0.0013)),
-                "torso": ((0.00013, 0.00022, 0.0034), (0.011, 0.012, 0.0017))}
+#   tmpl track cell --db bracket.h5 -o est.jsonl --calibrate ws.json              (RMS over steps 100-199)
+# and checked on another cell (seed 2) and another part (T-LESS obj 05).  What they say: every camera
+# sees its image-plane position (x, y) far better than its depth, and a fixed camera the rotation about
+# its optical axis (z) far better than its tilts; the eye-in-hand camera's orientation is poor on every
+# axis at 0.3-0.5 m (the bracket's contour barely changes under a 10 degree tilt there), and a fixed
+# camera that films a static scene repeats its error at every step (seed 1: the left camera 9 degrees
+# off throughout), which the RMS counts.  The coarse template poses these replace erred about 0.25 rad.
+PAPER_SIGMAS = {"hand": ((0.002, 0.0052, 0.016), (0.13, 0.31, 0.43)),
+                "left": ((0.002, 0.00053, 0.017), (0.091, 0.12, 0.02)),
+                "torso": ((0.00096, 0.00066, 0.015), (0.049, 0.051, 0.095))}
 
 
 def paper_workspace(camera=DEFAULT_CAMERA, target=(0.6, 0.0, 0.02), sigmas=None, process_t=0.001, process_v=0.001):
@@ -205,6 +209,17 @@ def approach_poses(config, target, rng):
         roll = np.deg2rad(config.wobble_roll_deg) * np.sin(0.7 * tau[k] + phase[3])
         out[k] = camera_looking_at(pos, look) @ make_T(exp_so3([0.0, 0.0, roll]), np.zeros(3))
     return out
+
+
+def with_arm_error(ws, corr):
+    """`ws` with the std of the arm error :func:`arm_errors` draws from its ``process.hand`` sigmas
+    (``sigma / sqrt(1 - corr^2)``) as its ``kinematics``, unless it gives its own."""
+    from dataclasses import replace
+
+    if np.any(ws.kinematics_t) or np.any(ws.kinematics_v):
+        return ws
+    s = 1.0 / np.sqrt(1.0 - corr ** 2)
+    return replace(ws, kinematics_t=ws.process_hand_t * s, kinematics_v=ws.process_hand_v * s)
 
 
 def arm_errors(n, sigma_t, sigma_v, corr, rng):
@@ -338,6 +353,7 @@ def simulate_cell(part_path, out, config=CellConfig(), workspace=None, distracto
         raise InputError(f"--steps: expected at least 1, got {config.steps}")
     if not config.rate_hz > 0:
         raise InputError(f"--rate: expected a positive rate, got {config.rate_hz:g}")
+    ws = with_arm_error(ws, config.arm_error_corr)
     rng = np.random.default_rng(config.seed)
     part = load_part(part_path, units)
     others = [load_part(p, units).mesh for p in distractors]
