@@ -76,7 +76,8 @@ def main():
         cropped = sum(1 for reg in run.regions for v in reg.values() if v is not None)
         bare = bare_detection(rec, detector, list(ws.cameras), steps, params.candidates)
         print(f"round {r}: track {steps / total:6.1f} steps/s  (per step: read {1000 * run.seconds['read'] / steps:5.1f} ms, "
-              f"detect {1000 * run.seconds['detect'] / steps:6.1f} ms, estimate {1000 * run.seconds['estimate'] / steps:4.1f} ms; "
+              f"detect {1000 * run.seconds['detect'] / steps:6.1f} ms, estimate {1000 * run.seconds['estimate'] / steps:4.1f} ms, "
+              f"twins {1000 * run.seconds['twins'] / steps:4.1f} ms; "
               f"{cropped}/{steps * len(ws.cameras)} frames searched in a region)")
         print(f"         bare whole-image detection of the same frames: {1000 * bare / steps:6.1f} ms per step "
               f"= {steps / bare:6.1f} steps/s (detection only, images preloaded)")

@@ -25,7 +25,8 @@ def invoke(*args):
 
 
 def small_workspace():
-    """The paper's three cameras at 320x240, the fixed ones 0.3 m from the part; sigmas as paper_workspace's."""
+    """The paper's three cameras at 320x240, the fixed ones 0.3 m from the part; the isotropic sigmas
+    tmpl calibrated on coarse poses (loose enough for this small setup's coarse finds)."""
     left = camera_looking_at(TARGET + 0.3 * np.array([0.16, 0.61, 0.77]), TARGET)
     torso = camera_looking_at(TARGET + 0.3 * np.array([-0.7, -0.1, 0.7]), TARGET)
     return isotropic_workspace({"hand": None, "left": left, "torso": torso}, (0.02, 0.02, 0.1), 0.25, 0.001, 0.001,

@@ -110,20 +110,21 @@ class SimulateResult:
 
 # Each camera's measurement sigmas at 1 m (m and rad per camera axis x, y, z): the errors of tmpl's
 # refined detections in the default cell, calibrated as the paper calibrated its Table I, on two cells
-# (seeds 0 and 1: the part turned differently on the table), pooled (RMS over both; computed before
-# calibrate_noise counted autocorrelated errors, which changes them by less than 1.6x, the hand's v0):
+# (seeds 0 and 1: the part turned differently on the table), pooled over both (calibrate_noise: bias
+# and autocorrelated scatter), in two rounds (the candidates the gate lets through depend on the sigmas):
 #   tmpl simulate cad/bracket.stl -o cell --distractors cad/flange.stl --seed S   (200 steps)
 #   tmpl train cad/bracket.stl --distances 0.3,0.37,0.45,0.55,0.67,0.82,1.0 -o bracket.h5
-#   tmpl track cell --db bracket.h5 -o est.jsonl --calibrate ws.json              (RMS over steps 100-199)
+#   tmpl track cell --db bracket.h5 -o est.jsonl --calibrate ws.json              (steps 100-199)
 # and checked on another cell (seed 2) and another part (T-LESS obj 05).  What they say: every camera
-# sees its image-plane position (x, y) far better than its depth, and a fixed camera the rotation about
-# its optical axis (z) far better than its tilts; the eye-in-hand camera's orientation is poor on every
-# axis at 0.3-0.5 m (the bracket's contour barely changes under a 10 degree tilt there), and a fixed
-# camera that films a static scene repeats its error at every step (seed 1: the left camera 9 degrees
-# off throughout), which the RMS counts.  The coarse template poses these replace erred about 0.25 rad.
-PAPER_SIGMAS = {"hand": ((0.002, 0.0052, 0.016), (0.13, 0.31, 0.43)),
-                "left": ((0.002, 0.00053, 0.017), (0.091, 0.12, 0.02)),
-                "torso": ((0.00096, 0.00066, 0.015), (0.049, 0.051, 0.095))}
+# sees its image-plane position (x, y) far better than its depth, and its rotation about its optical
+# axis (z) better than its tilts; the eye-in-hand camera's tilt about its x axis is poor at 0.3-0.5 m
+# (the bracket's contour barely changes under a 10 degree tilt there) and its errors persist for a few
+# steps; a fixed camera filming a static scene repeats its error at every step (seed 1: the left camera
+# 9 degrees off throughout), which the calibration counts in full.  The coarse template poses these
+# replace erred about 0.25 rad on every axis.
+PAPER_SIGMAS = {"hand": ((0.00096, 0.0041, 0.012), (0.2, 0.061, 0.026)),
+                "left": ((0.0016, 0.00048, 0.017), (0.089, 0.094, 0.02)),
+                "torso": ((0.00086, 0.00073, 0.0093), (0.039, 0.019, 0.022))}
 
 
 def paper_workspace(camera=DEFAULT_CAMERA, target=(0.6, 0.0, 0.02), sigmas=None, process_t=0.001, process_v=0.001):
