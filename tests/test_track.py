@@ -471,12 +471,22 @@ def test_tracker_leaves_a_near_symmetric_twin_for_the_pose_the_images_confirm(re
         e = est.filter.estimate()
         T = e.T @ S
         est.filter.reset(PoseEstimate(T[:3, 3], quat_from_matrix(T[:3, :3]), e.P_t, e.P_v))
-    errs = []
+    errs, steps = [], []
     for k in range(1, 6):
         imgs, cams = frames(k)
-        errs.append(fused_error_deg(tracker.step(imgs, rec.T_base_hand("hand", k), float(k), cams), k))
+        out = tracker.step(imgs, rec.T_base_hand("hand", k), float(k), cams)
+        errs.append(fused_error_deg(out, k))
+        steps.append(out.step)
     assert errs[0] > 150, errs               # held on the twin at first
     assert tracker.n_switches == 1 and errs[-1] < 10, errs
+    # The turn is part of the measurements written, so that tmpl fuse turns its estimators too.
+    from tmpl.formats import _parse_step, measurement_records
+
+    turned = [s for s in steps if s.twin is not None]
+    assert len(turned) == 1 and np.allclose(turned[0].twin, S)
+    back = [_parse_step(r, "test", None) for r in measurement_records(steps)]
+    assert [b.twin is not None for b in back] == [s.twin is not None for s in steps]
+    assert np.allclose(next(b.twin for b in back if b.twin is not None), S)
 
 
 def _paper_cell_steps(ws, sigmas, rng, n=200):
@@ -547,3 +557,29 @@ def test_fused_pose_beats_every_camera_when_the_noise_model_is_per_camera_and_ax
     assert fused_shared > cams["left"], (fused_shared, cams)
     _, _, pos_even, _ = means({c: (rms(v[0]), rms(v[1])) for c, v in SEED0_LEVELS.items()})
     assert pos_even > 5 * pos, (pos_even, pos)
+
+
+def test_fuse_turns_its_estimators_where_the_measurements_say_the_tracker_did():
+    """A step carrying a twin turn (T_obj_obj): run_estimation (tmpl fuse) turns both estimators by it
+    after that step's update, as the Tracker did, so the estimates from then on hold the turned pose."""
+    from tmpl.estimation.run import run_estimation
+    from tmpl.estimation.types import Measurement, Step
+
+    ws = isotropic_workspace({"hand": None, "left": make_T(np.eye(3), [0.6, 0.0, 0.8])}, 0.01, 0.02, 0.001, 0.001)
+    S = make_T(exp_so3([0.0, 0.0, np.pi]), [0.01, 0.0, 0.0])
+    T_bo = make_T(exp_so3([0.2, 0.1, 0.3]), [0.6, 0.0, 0.0])
+    T_bh = make_T(exp_so3([np.pi, 0.0, 0.0]), [0.6, 0.0, 0.5])
+
+    def steps(twin_at):
+        out = []
+        for k in range(4):
+            dets = [Measurement(c, "p", 90.0, (invert_T(T) @ T_bo)[:3, :3], (invert_T(T) @ T_bo)[:3, 3], 20.0)
+                    for c, T in (("hand", T_bh), ("left", ws.cameras["left"].T_base_cam))] if k <= twin_at else []
+            out.append(Step(k, float(k), T_bh, dets, S if k == twin_at else None))
+        return out
+
+    est, _, _ = run_estimation(steps(1), ws)
+    assert rotation_angle(est[0].fused.T[:3, :3], T_bo[:3, :3]) < 1e-6
+    for e in est[1:]:   # turned at step 1, predicting only after
+        for key in ("base", "hand", "fused"):
+            assert np.allclose(getattr(e, key).T, T_bo @ S, atol=1e-6), key

@@ -157,7 +157,8 @@ def _parse_step(rec, where, cameras, require_hand=False):
         sig = d.get("significance")
         sig = float("nan") if sig is None else number(sig, f"{w}: 'significance'", -1e6, 1e6)
         dets.append(Measurement(cam, obj, score, R, t, sig))
-    return Step(k, stamp, T, dets)
+    twin = None if rec.get("twin") is None else rigid(rec["twin"], f"{where}: twin", _ROT_TOL)
+    return Step(k, stamp, T, dets, twin)
 
 
 def read_measurements(path, cameras=None, require_hand=False):
@@ -203,7 +204,9 @@ def measurement_records(steps):
     reads back to the same numbers exactly (floats are written in full precision).
 
     A detection with a known significance carries it as ``"significance"`` (an optional field:
-    files without it read as before, and the estimators then weigh by score).
+    files without it read as before, and the estimators then weigh by score).  A step at which the
+    tracker turned its estimators to a near-symmetric twin carries the turn as ``"twin"``
+    (``T_obj_obj``, 4x4, metres; optional: files without it read as before).
 
     Parameters
     ----------
@@ -218,9 +221,12 @@ def measurement_records(steps):
             if np.isfinite(d.significance):
                 rec["significance"] = float(d.significance)
             dets.append(rec)
-        out.append({"k": int(s.k), "stamp": float(s.stamp),
-                    "T_base_hand": None if s.T_base_hand is None else np.asarray(s.T_base_hand).tolist(),
-                    "detections": dets})
+        rec = {"k": int(s.k), "stamp": float(s.stamp),
+               "T_base_hand": None if s.T_base_hand is None else np.asarray(s.T_base_hand).tolist(),
+               "detections": dets}
+        if s.twin is not None:
+            rec["twin"] = np.asarray(s.twin).tolist()
+        out.append(rec)
     return out
 
 

@@ -32,7 +32,8 @@ A :class:`Tracker` holds the detector (databases loaded once) and the two estima
    at once (one ``T_base_obj``, :func:`tmpl.refine.refine_pose`) and scored by the mean share of
    their contour the images confirm (:func:`tmpl.refine.verify`); a twin that wins by
    ``hypothesis_margin`` in ``hypothesis_votes`` consecutive tests replaces the held pose in both
-   estimators.
+   estimators; the step records the turn (:attr:`tmpl.estimation.types.Step.twin`, written as
+   ``"twin"`` in the measurements JSONL), so that ``tmpl fuse`` turns its estimators there too.
 
 Every detection's pose goes to the estimators through one function, :func:`detection_pose`.
 """
@@ -47,9 +48,9 @@ import numpy as np
 from .errors import InputError
 from .estimation.estimators import BaseEstimator, EstimatorParams, HandEstimator
 from .estimation.fusion import to_base, to_hand
-from .estimation.run import Reconciler, kinematics, step_estimate
+from .estimation.run import Reconciler, kinematics, step_estimate, turn_estimators
 from .estimation.types import Measurement, Step, StepEstimate
-from .frames import invert_T, quat_from_matrix, rotation_angle
+from .frames import invert_T, rotation_angle
 
 __all__ = ["TrackParams", "Tracker", "TrackStep", "TrackRun", "TrackResult", "detection_pose", "to_measurement", "track_command",
            "track_recording", "set_threads", "measurement_errors", "camera_errors", "calibrate_noise",
@@ -377,12 +378,8 @@ class Tracker:
             return
         self._votes = (None, 0)
         self.n_switches += 1
-        S = self.twins[best - 1]
-        for est, T_frame_base in ((self.base, np.eye(4)), (self.hand, invert_T(step.T_base_hand) if self.hand else None)):
-            e = est.filter.estimate() if est else None
-            if e is not None:   # the twin of each estimate, with its covariances (the part turned in its own frame)
-                T = e.T @ S
-                est.filter.reset(replace(e, t=T[:3, 3], q=quat_from_matrix(T[:3, :3])))
+        step.twin = self.twins[best - 1]      # recorded, so that tmpl fuse turns its estimators too
+        turn_estimators(self.base, self.hand, step.twin)
 
     def _prior(self, name, T_base_hand):
         """The other estimator's pose in the frame of camera `name`'s estimator, or None."""

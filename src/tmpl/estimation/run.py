@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from ..frames import invert_T
@@ -9,7 +11,7 @@ from .estimators import BaseEstimator, EstimatorParams, HandEstimator
 from .fusion import fuse, to_base, to_hand
 from .types import StepEstimate
 
-__all__ = ["StepEstimate", "run_estimation", "Reconciler", "step_estimate", "kinematics"]
+__all__ = ["StepEstimate", "run_estimation", "Reconciler", "step_estimate", "kinematics", "turn_estimators"]
 
 
 class Reconciler:
@@ -43,6 +45,18 @@ class Reconciler:
             base.filter.reset(e2)
         else:
             hand.filter.reset(to_hand(e1, T_base_hand, kin))
+
+
+def turn_estimators(base, hand, S):
+    """Turn the part held by both estimators by ``S = T_obj_obj`` (4, 4) in its own frame:
+    ``T <- T @ S``, covariances kept (a left perturbation is unchanged by a turn on the right)."""
+    from ..frames import quat_from_matrix
+
+    for est in (base, hand):
+        e = est.filter.estimate() if est else None
+        if e is not None:
+            T = e.T @ S
+            est.filter.reset(replace(e, t=T[:3, 3], q=quat_from_matrix(T[:3, :3])))
 
 
 def kinematics(workspace):
@@ -88,5 +102,7 @@ def run_estimation(steps, workspace, params=EstimatorParams(), obj=None):
             if est is not None:
                 est.step(s)
         reconcile(base, hand, s.T_base_hand)
+        if s.twin is not None:
+            turn_estimators(base, hand, s.twin)
         out.append(step_estimate(s, base, hand))
     return out, base, hand

@@ -59,12 +59,17 @@ class Step:
     T_base_hand : ndarray, shape (4, 4) or None
         The eye-in-hand camera's pose from forward kinematics.
     detections : list of Measurement
+    twin : ndarray, shape (4, 4) or None
+        ``T_obj_obj``: after this step's update both estimators hold the part turned by it (the
+        tracker found, on the images, that a near-symmetric twin of the held pose is the right one;
+        :func:`tmpl.estimation.run.turn_estimators`).  None: no turn.
     """
 
     k: int
     stamp: float
     T_base_hand: np.ndarray | None
     detections: list = field(default_factory=list)
+    twin: np.ndarray | None = None
 
 
 @dataclass
