@@ -433,6 +433,7 @@ def track(
                                        "processes (1: one after another, here)."),
     executor: ExecutorName = typer.Option(ExecutorName.local, help="With --camera-workers > 1: " + _EXECUTOR_HELP),
     address: Optional[str] = typer.Option(None, help=_ADDRESS_HELP),
+    calibrate: Optional[Path] = typer.Option(None, "--calibrate", help="Write the workspace with each camera's sigmas calibrated on this run against the truth (implies --truth)."),
 ):
     """Track a part through a multi-camera recording: detection per camera, estimators I and II, fusion."""
     import numpy as np
@@ -449,7 +450,8 @@ def track(
         workers = camera_workers if camera_workers > 1 else None  # ray alone: every core of a local instance
         with make_executor(executor.value, workers, address) if parallel else _nothing() as ex:
             res = track_command(recording, db, workspace, output, measurements, truth, object_name, progress,
-                                lambda msg: typer.echo(f"tmpl: warning: {msg}", err=True), plot=plot, executor=ex)
+                                lambda msg: typer.echo(f"tmpl: warning: {msg}", err=True), plot=plot, executor=ex,
+                                calibrate=calibrate)
     except InputError as e:
         _fail(str(e))
     typer.echo(res.summary)

@@ -40,7 +40,7 @@ from ..errors import InputError
 from ..frames import exp_so3, invert_T, make_T
 from .cell import camera_looking_at, isotropic_workspace
 
-__all__ = ["CellConfig", "SimulateResult", "paper_workspace", "simulate_cell", "stable_pose", "approach_poses", "wood_texture"]
+__all__ = ["CellConfig", "SimulateResult", "PAPER_SIGMAS", "paper_workspace", "with_arm_error", "arm_errors", "simulate_cell", "stable_pose", "approach_poses", "wood_texture"]
 
 _TABLE_COLOUR = (0.55, 0.47, 0.38, 1.0)
 _DISTRACTOR_COLOURS = [(0.35, 0.45, 0.65, 1.0), (0.65, 0.35, 0.30, 1.0), (0.40, 0.60, 0.40, 1.0),
@@ -108,21 +108,39 @@ class SimulateResult:
     T_base_obj: np.ndarray = field(repr=False, default=None)
 
 
-def paper_workspace(camera=DEFAULT_CAMERA, target=(0.6, 0.0, 0.02), sigma_t=(0.02, 0.02, 0.1), sigma_v=0.25,
-                    process_t=0.001, process_v=0.001):
+# Each camera's measurement sigmas at 1 m (m and rad per camera axis x, y, z): the errors of tmpl's
+# refined detections in the default cell, calibrated as the paper calibrated its Table I, on two cells
+# (seeds 0 and 1: the part turned differently on the table), pooled over both (calibrate_noise: bias
+# and autocorrelated scatter), in two rounds (the candidates the gate lets through depend on the sigmas):
+#   tmpl simulate cad/bracket.stl -o cell --distractors cad/flange.stl --seed S   (200 steps)
+#   tmpl train cad/bracket.stl --distances 0.3,0.37,0.45,0.55,0.67,0.82,1.0 -o bracket.h5
+#   tmpl track cell --db bracket.h5 -o est.jsonl --calibrate ws.json              (steps 100-199)
+# and checked on another cell (seed 2) and another part (T-LESS obj 05).  What they say: every camera
+# sees its image-plane position (x, y) far better than its depth, and its rotation about its optical
+# axis (z) better than its tilts; the eye-in-hand camera's tilt about its x axis is poor at 0.3-0.5 m
+# (the bracket's contour barely changes under a 10 degree tilt there) and its errors persist for a few
+# steps; a fixed camera filming a static scene repeats its error at every step (seed 1: the left camera
+# 9 degrees off throughout), which the calibration counts in full.  The coarse template poses these
+# replace erred about 0.25 rad on every axis.
+PAPER_SIGMAS = {"hand": ((0.00096, 0.0041, 0.012), (0.2, 0.061, 0.026)),
+                "left": ((0.0016, 0.00048, 0.017), (0.089, 0.094, 0.02)),
+                "torso": ((0.00086, 0.00073, 0.0093), (0.039, 0.019, 0.022))}
+
+
+def paper_workspace(camera=DEFAULT_CAMERA, target=(0.6, 0.0, 0.02), sigmas=None, process_t=0.001, process_v=0.001):
     """The paper's cell (Sec. III, Table I): three cameras on a Baxter-like robot.
 
     - ``hand``: the moving arm's eye-in-hand camera;
     - ``left``: the other arm's hand camera, held still about 0.6 m from the work area, from the side;
     - ``torso``: the camera on the robot's torso, above and behind, about 0.8 m from the work area.
 
-    Every camera measures with ``sigma_t`` (m, per camera axis x, y, z) and ``sigma_v`` (rad) at 1 m,
-    growing linearly with distance; process noise ``process_t``/``process_v`` per step (Table I's Q).
-    The paper calibrated its Table I (0.01 m, 0.01 rad at 1 m) on its detector; the defaults here
-    are calibrated the same way on tmpl's coarse template poses in this cell (median errors of the
-    three cameras over a run, scaled to 1 m: the depth, quantised by the templates' distances, errs
-    about 5x more than the image-plane position; orientations by about 0.25 rad).  With Table I's
-    values the gate would reject nearly every coarse pose.
+    Each camera measures with its sigmas at 1 m, growing linearly with distance (and with the
+    detector's significance, :func:`tmpl.estimation.estimators.noise_factor`); process noise
+    ``process_t``/``process_v`` per step (Table I's Q).  The paper calibrated its Table I (0.01 m,
+    0.01 rad at 1 m) on its detector; the defaults, :data:`PAPER_SIGMAS`, are calibrated the same way
+    on tmpl's refined detections in this cell (``tmpl track --calibrate``), per camera axis: an
+    isotropic sigma would tell the fusion that the eye-in-hand camera's tilts are as good as its
+    roll, and pull the fused orientation toward its errors.
 
     Parameters
     ----------
@@ -130,14 +148,21 @@ def paper_workspace(camera=DEFAULT_CAMERA, target=(0.6, 0.0, 0.02), sigma_t=(0.0
         The intrinsics of every camera (written into the workspace's ``camera`` fields).
     target : (float, float, float)
         The work area the fixed cameras look at (base frame, m).
+    sigmas : dict of str -> (sigma_t (3,), sigma_v (3,)), optional
+        Per camera, m and rad at 1 m; default :data:`PAPER_SIGMAS`.
     """
+    from dataclasses import replace
+
     target = np.asarray(target, float)
     left_dir = np.array([np.cos(np.deg2rad(50)) * np.cos(np.deg2rad(75)),
                          np.cos(np.deg2rad(50)) * np.sin(np.deg2rad(75)), np.sin(np.deg2rad(50))])
     left = camera_looking_at(target + 0.6 * left_dir, target)
     torso = camera_looking_at([0.05, -0.05, 0.58], target)
-    return isotropic_workspace({"hand": None, "left": left, "torso": torso}, sigma_t, sigma_v, process_t, process_v,
-                               camera.to_dict(), "paper workspace (tmpl.sim.cell3d)")
+    ws = isotropic_workspace({"hand": None, "left": left, "torso": torso}, 0.01, 0.01, process_t, process_v,
+                             camera.to_dict(), "paper workspace (tmpl.sim.cell3d)")
+    sig = PAPER_SIGMAS if sigmas is None else sigmas
+    return replace(ws, cameras={n: replace(c, sigma_t=np.array(sig[n][0], float), sigma_v=np.array(sig[n][1], float))
+                                for n, c in ws.cameras.items()})
 
 
 def stable_pose(mesh, min_probability=0.05, upright=True):
@@ -185,6 +210,17 @@ def approach_poses(config, target, rng):
         roll = np.deg2rad(config.wobble_roll_deg) * np.sin(0.7 * tau[k] + phase[3])
         out[k] = camera_looking_at(pos, look) @ make_T(exp_so3([0.0, 0.0, roll]), np.zeros(3))
     return out
+
+
+def with_arm_error(ws, corr):
+    """`ws` with the std of the arm error :func:`arm_errors` draws from its ``process.hand`` sigmas
+    (``sigma / sqrt(1 - corr^2)``) as its ``kinematics``, unless it gives its own."""
+    from dataclasses import replace
+
+    if np.any(ws.kinematics_t) or np.any(ws.kinematics_v):
+        return ws
+    s = 1.0 / np.sqrt(1.0 - corr ** 2)
+    return replace(ws, kinematics_t=ws.process_hand_t * s, kinematics_v=ws.process_hand_v * s)
 
 
 def arm_errors(n, sigma_t, sigma_v, corr, rng):
@@ -318,6 +354,7 @@ def simulate_cell(part_path, out, config=CellConfig(), workspace=None, distracto
         raise InputError(f"--steps: expected at least 1, got {config.steps}")
     if not config.rate_hz > 0:
         raise InputError(f"--rate: expected a positive rate, got {config.rate_hz:g}")
+    ws = with_arm_error(ws, config.arm_error_corr)
     rng = np.random.default_rng(config.seed)
     part = load_part(part_path, units)
     others = [load_part(p, units).mesh for p in distractors]
@@ -371,16 +408,16 @@ def _render_view(scene, T_cam_base, camera):
 
 
 def _write_model(writer, part):
-    """BOP's models/obj_000001.ply (mm) and models_info.json."""
+    """BOP's models/obj_000001.ply (mm) and models_info.json, with the symmetries found from the mesh
+    (:func:`tmpl.dataset.export.model_info`), so that ``tmpl track --truth`` counts a pose
+    equivalent under them as right."""
     import trimesh
+
+    from ..dataset.export import model_info
 
     m = part.mesh.copy()
     m.apply_scale(1000.0)
-    lo, hi = m.bounds
-    info = {"1": {"diameter": part.diameter * 1000.0, "min_x": lo[0], "min_y": lo[1], "min_z": lo[2],
-                  "size_x": hi[0] - lo[0], "size_y": hi[1] - lo[1], "size_z": hi[2] - lo[2]}}
-    writer.write_file("models/models_info.json", json.dumps({k: {a: float(b) for a, b in v.items()}
-                                                             for k, v in info.items()}, indent=1) + "\n")
+    writer.write_file("models/models_info.json", json.dumps({"1": model_info(part).to_json()}, indent=1) + "\n")
     data = trimesh.exchange.ply.export_ply(m, encoding="binary")
     p = writer.tmp / "models" / "obj_000001.ply"
     p.write_bytes(data)
