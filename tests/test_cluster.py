@@ -210,7 +210,8 @@ def _cmdline(pid):
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-def test_ctrl_c_on_a_ray_catalogue_leaves_the_old_database_and_no_process(part_stl, trained, tmp_path):
+@pytest.mark.parametrize("moment", ["log_monitor", "_call_ray"], ids=["while-ray-starts", "while-a-worker-renders"])
+def test_ctrl_c_on_a_ray_catalogue_leaves_the_old_database_and_no_process(part_stl, trained, tmp_path, moment):
     pytest.importorskip("ray", reason="Ray is not installed (the 'cluster' extra)")
     from test_interrupt import _descendants, _no_survivors, _temporaries
 
@@ -228,12 +229,12 @@ def test_ctrl_c_on_a_ray_catalogue_leaves_the_old_database_and_no_process(part_s
         for pid, _ in seen:
             names[pid] = names.get(pid, "") + " " + _cmdline(pid)  # titles change: ray::IDLE, ray::_call_ray
 
-    while time.monotonic() < t_end and p.poll() is None:  # until a Ray worker renders our views
+    while time.monotonic() < t_end and p.poll() is None:  # until Ray starts, or a Ray worker renders our views
         look()
-        if any("_call_ray" in c for c in names.values()):
+        if any(moment in c for c in names.values()):
             break
         time.sleep(0.05)
-    time.sleep(0.5)
+    time.sleep(0.5 if moment == "_call_ray" else 0.0)
     look()
     os.killpg(p.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
     try:
@@ -241,7 +242,7 @@ def test_ctrl_c_on_a_ray_catalogue_leaves_the_old_database_and_no_process(part_s
     except subprocess.TimeoutExpired:
         p.kill()
         raise
-    assert any("raylet" in c for c in names.values()) and any("_call_ray" in c for c in names.values())
+    assert any(moment in c for c in names.values())
     assert p.returncode == 130, (p.returncode, err)
     assert err.strip().splitlines()[-1] == "tmpl: interrupted"
     assert not _no_survivors(seen, wait_s=10.0), "a Ray process (raylet, GCS, worker) outlived the run"

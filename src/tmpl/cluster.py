@@ -322,9 +322,16 @@ class RayExecutor(_Executor):
         if self._owns:
             kw = {"address": address} if address else {"num_cpus": num_cpus or default_workers()}
             try:
-                ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False, **kw)
+                with interrupt.deferred():  # a Ctrl-C while Ray starts waits for it: a half-started
+                    ray.init(include_dashboard=False, log_to_driver=False,  # instance leaves processes
+                             configure_logging=False, **kw)
             except (ConnectionError, RuntimeError, ValueError) as e:
+                ray.shutdown()
                 raise InputError(f"--address {address}: cannot join the Ray cluster ({e})") from None
+            except BaseException:
+                with interrupt.deferred():
+                    ray.shutdown()
+                raise
         self._remote = ray.remote(_call_ray)
 
     @property
