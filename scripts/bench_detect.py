@@ -10,10 +10,11 @@ noise) at poses between the templates over two kinds of background, 640x480:
 - real: the LM-O test photographs in ../shared/data/lmo-dev/test (read here, never copied), which
   hold other objects, a cluttered desk and real sensor texture.
 
-On every image, in one process and interleaved: tmpl (matching, coarse pose, refinement of the
-best 5 and verification: what ``tmpl detect`` does), tmpl without refinement, and cv2.linemod's
-match() with the same NMS and coarse-pose code, all at the same threshold (default 80).  Printed per
-part and background:
+On every image, in one process and interleaved: tmpl (matching, coarse pose, screening, refinement
+and verification at its defaults: what ``tmpl detect`` does; with refinement tmpl also searches
+``DetectParams.refine_margin`` below the threshold and keeps what verification confirms there),
+tmpl without refinement, and cv2.linemod's match() with the same NMS and coarse-pose code, all at
+the same threshold (default 80).  Printed per part and background:
 
 - ms/image: median and 10th percentile of the wall time of detect() (the percentile is the
   steadier figure on a shared machine: contention only ever adds time);
@@ -22,7 +23,11 @@ part and background:
 - rot / trans: median rotation error (degrees, over the symmetries) and translation error (% of
   the distance) of the best detection, over images where it overlaps the truth (IoU >= 0.5).
 
+With ``--breakdown``, untimed extra passes say per image where tmpl's recall@1 is lost
+(:class:`Breakdown`).
+
 Usage: python scripts/bench_detect.py [--model M ...] [--images 30] [--threshold 80] [--threads 1]
+       [--breakdown] [--cache DIR]
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from tmpl.baseline import LinemodBaseline
 from tmpl.cad import load_part
 from tmpl.camera import DEFAULT_CAMERA
 from tmpl.detect import DetectParams, Detector, box_iou
+from tmpl.match import MatchParams
 from tmpl.frames import exp_so3, rotation_angle
 from tmpl.render import Renderer
 from tmpl.sim.scenes import between_pose, clutter, mask_bbox, plant
@@ -79,6 +85,89 @@ def pose_errors(R, t, T_true, points, sym, centre):
     return best
 
 
+class Breakdown:
+    """Where tmpl's recall@1 is lost, per image (run untimed beside the benchmark).
+
+    Every image falls in the first that applies:
+
+    - ``ok``: the top detection overlaps the truth and its pose is correct;
+    - ``no box``: no search hit at all (any template, any position, before NMS, down to the
+      refinement's margin below the threshold) overlaps the truth;
+      split by whether one does with the coarse level's cuts lifted (10 candidates per position,
+      no limit: ``coarse cut``), or only 10 below the threshold, or not even there;
+    - ``not refined: place N``: hits overlap the truth, but no find tmpl returns does; N is the
+      rank of the truth's place among the places after NMS (tmpl screens ``refine_top`` of them
+      and verifies ``refine_keep``);
+    - ``wrong pose``: a refined find overlaps the truth, but no overlapping one is refined to a
+      correct pose (split by whether its coarse pose was already correct: ``refined away``, or the
+      pool held a correct coarse pose at all: ``pool had one``);
+    - ``failed verification``: an overlapping find is refined correctly but fails verification;
+    - ``outranked``: it passes but another find ranks above it.
+    """
+
+    def __init__(self, db, threshold, truth):
+        self.truth = truth
+        # The pool refinement draws from: finds down to refine_margin below the threshold.
+        threshold = threshold - DetectParams().refine_margin
+        self.pool = Detector([db], DetectParams(threshold=threshold, top_k=100000, nms_iou=1.0, refine=False))
+        self.places = Detector([db], DetectParams(threshold=threshold, top_k=100, refine=False))
+        self.refined = Detector([db], DetectParams(threshold=threshold + DetectParams().refine_margin, top_k=100,
+                                                   keep_unverified=True))
+        wide = MatchParams(candidates_per_position=10, max_candidates=100000)
+        self.wide = Detector([db], DetectParams(threshold=threshold, top_k=100000, nms_iou=1.0, refine=False,
+                                                match=wide))
+        self.low = Detector([db], DetectParams(threshold=threshold - 10, top_k=100000, nms_iou=1.0, refine=False,
+                                               match=wide))
+        self.rows = []
+
+    def _correct(self, pose, T):
+        pts, sym, centre, diameter = self.truth
+        rot, _, add = pose_errors(*pose, T, pts, sym, centre)
+        return add <= 0.1 * diameter, rot
+
+    def add(self, kind, img, T, box):
+        pool = [d for d in self.pool.detect(img, DEFAULT_CAMERA) if box_iou(d.bbox, box) >= 0.5]
+        pool_ok = any(self._correct((d.R_cam_obj, d.t_cam_obj), T)[0] for d in pool)
+        best_rot = min((self._correct((d.R_cam_obj, d.t_cam_obj), T)[1] for d in pool), default=np.nan)
+        found = self.refined.detect(img, DEFAULT_CAMERA)
+        over = [(r, d) for r, d in enumerate(found) if box_iou(d.bbox, box) >= 0.5]
+        good = [(r, d) for r, d in over if self._correct(d.pose, T)[0]]
+        if found and found[0].verified and good and good[0][0] == 0:
+            cat = "ok"
+        elif not pool:
+            if any(box_iou(d.bbox, box) >= 0.5 for d in self.wide.detect(img, DEFAULT_CAMERA)):
+                cat = "no box: coarse cut"
+            elif any(box_iou(d.bbox, box) >= 0.5 for d in self.low.detect(img, DEFAULT_CAMERA)):
+                cat = "no box: below threshold by <10"
+            else:
+                cat = "no box: none at threshold-10"
+        elif not over:
+            rank = [i for i, d in enumerate(self.places.detect(img, DEFAULT_CAMERA)) if box_iou(d.bbox, box) >= 0.5]
+            cat = f"not refined: place {rank[0] + 1 if rank else '-'}"
+        elif not good:
+            coarse_ok = any(self._correct((d.R_cam_obj, d.t_cam_obj), T)[0] for _, d in over)
+            cat = "wrong pose: refined away" if coarse_ok else (
+                "wrong pose: pool had one" if pool_ok else "wrong pose: none in pool")
+        elif not any(d.verified for _, d in good):
+            cat = "failed verification"
+        else:
+            cat = "outranked"
+        ver = [round(float(d.verification), 2) for _, d in good]
+        self.rows.append((kind, cat, len(pool), best_rot, ver))
+
+    def report(self, kind):
+        rows = [r for r in self.rows if r[0] == kind]
+        cats = {}
+        for r in rows:
+            cats.setdefault(r[1], []).append(r)
+        print(f"    breakdown ({kind}, tmpl, {len(rows)} images): " +
+              ", ".join(f"{c} {len(v)}" for c, v in sorted(cats.items(), key=lambda kv: -len(kv[1]))))
+        for c, v in sorted(cats.items()):
+            if c != "ok":
+                print(f"      {c:<26} hits on truth {[r[2] for r in v]}, best coarse rot deg "
+                      f"{[round(float(r[3]), 1) for r in v]}, verification of correct {[r[4] for r in v]}")
+
+
 def backgrounds(kind, rng, n):
     if kind == "synthetic":
         return [clutter(rng) for _ in range(n)]
@@ -94,7 +183,14 @@ def backgrounds(kind, rng, n):
 
 def bench_part(model, args):
     cfg = TrainConfig()
-    db = train(model, cfg).db
+    if args.cache:
+        from tmpl.templates import load_db
+
+        args.cache.mkdir(parents=True, exist_ok=True)
+        path = args.cache / f"{Path(model).stem}.h5"
+        db = load_db(path) if path.exists() else train(model, cfg, path).db
+    else:
+        db = train(model, cfg).db
     part = load_part(model)
     t0 = time.perf_counter()
     lm = LinemodBaseline([(part.name, part, cfg)])
@@ -109,6 +205,8 @@ def bench_part(model, args):
     }
     renderer = Renderer(part.mesh)
     rng = np.random.default_rng(args.seed)
+    truth = (pts, sym, centre, part.diameter)
+    audit = Breakdown(db, args.threshold, truth) if args.breakdown else None
     print(f"  {'background':<11}{'method':<18}{'ms/image':>9}{'p10 ms':>8}{'recall@1':>10}{'IoU>=.5':>9}"
           f"{'rot deg':>9}{'trans %':>9}")
     for kind in ("synthetic", "real"):
@@ -132,6 +230,8 @@ def bench_part(model, args):
                     rot, tr, add = pose_errors(*found[0].pose, T, pts, sym, centre)
                     ok = add <= 0.1 * part.diameter
                 rows[name].append((ms, hit and ok, hit, rot, 100 * tr / dist))
+            if audit is not None:
+                audit.add(kind, img, T, box)
         for name, r in rows.items():
             a = np.array(r, float)
             hit = a[:, 2] > 0
@@ -140,6 +240,8 @@ def bench_part(model, args):
             print(f"  {kind:<11}{name:<18}{np.median(a[:, 0]):>9.1f}{np.percentile(a[:, 0], 10):>8.1f}"
                   f"{a[:, 1].mean():>10.2f}{hit.mean():>9.2f}"
                   f"{rot:>9.2f}{tr:>9.2f}")
+        if audit is not None:
+            audit.report(kind)
     renderer.close()
 
 
@@ -151,6 +253,9 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0,
                     help="threads for numba and OpenCV alike (0: their defaults); 1 times both per core")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="also say, per image, where tmpl's recall@1 is lost (untimed extra passes)")
+    ap.add_argument("--cache", type=Path, help="keep the trained tmpl databases in this folder")
     args = ap.parse_args()
     if args.threads:
         import numba

@@ -15,7 +15,7 @@ The same is available to any user without this script::
     tmpl evaluate out/lmo/tmpl_lmo-test.csv --dataset ../shared/data/lmo-dev
 
 Usage: python scripts/eval_lmo.py [--data ../shared/data/lmo-dev] [--out out/lmo] [--threshold 70]
-       [--frames N] [--no-linemod]
+       [--frames N] [--no-linemod] [--no-refine] [--objects ape,can,...]
 Databases are cached in --out; delete them to retrain.
 """
 
@@ -41,10 +41,13 @@ ROOT = Path(__file__).resolve().parent.parent
 NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
 
 
-def train_all(data, out, cfg):
-    """The eight databases (cached), named after the objects: each trained from a symlink NAME.ply."""
+def train_all(data, out, cfg, objects=None):
+    """The databases (cached) of `objects` (names; default all eight), named after the objects:
+    each trained from a symlink NAME.ply."""
     dbs, parts = [], []
     for oid, name in NAMES.items():
+        if objects and name not in objects:
+            continue
         db_path = out / f"{name}.h5"
         link = out / f"{name}.ply"
         if not db_path.exists():
@@ -83,22 +86,32 @@ def main():
     ap.add_argument("--no-linemod", action="store_true", help="skip the cv2.linemod baseline (tmpl only)")
     ap.add_argument("--no-refine", action="store_true", help="tmpl: coarse poses only (no refinement)")
     ap.add_argument("--refine-top", type=int, default=16, help="tmpl: finds refined and verified per frame")
+    ap.add_argument("--refine-keep", type=int, default=16,
+                    help="tmpl: places refined to the end and verified per frame (after screening)")
     ap.add_argument("--keep-unverified", action="store_true", help="tmpl: keep finds failing verification")
+    ap.add_argument("--objects", help="comma-separated object names (default all eight): targets of the others "
+                                      "are left out")
     args = ap.parse_args()
     if not args.data.is_dir():
         raise SystemExit(f"LM-O data not found at {args.data}")
     cfg = TrainConfig(level=args.level, distances=tuple(np.geomspace(0.5, 1.35, 6).round(3)),
                       inplane_step_deg=15, inplane_range_deg=30, camera=load_camera(args.data / "camera.json"))
     args.out.mkdir(parents=True, exist_ok=True)
-    dbs, parts = train_all(args.data, args.out, cfg)
+    objects = args.objects.split(",") if args.objects else None
+    if objects and set(objects) - set(NAMES.values()):
+        raise SystemExit(f"--objects: unknown {sorted(set(objects) - set(NAMES.values()))}; known {sorted(NAMES.values())}")
+    dbs, parts = train_all(args.data, args.out, cfg, objects)
     split = BopSplit(args.data, "test")
     targets = split.targets()
+    if objects:
+        keep_ids = {oid for oid, name in NAMES.items() if name in objects}
+        targets = [t for t in targets if t.obj_id in keep_ids]
     if args.frames:
         keep = set(target_images(targets)[: args.frames])
         targets = [t for t in targets if (t.scene_id, t.im_id) in keep]
     ids = {name: oid for oid, name in NAMES.items()}
     methods = {"tmpl": Detector(dbs, DetectParams(threshold=args.threshold, top_k=50, nms_iou=0.7, refine=not args.no_refine,
-                                                 refine_top=args.refine_top,
+                                                 refine_top=args.refine_top, refine_keep=args.refine_keep,
                                                  keep_unverified=args.keep_unverified)).warm_up()}
     if not args.no_linemod:
         t = time.perf_counter()
@@ -124,6 +137,8 @@ def print_table(scores, boxes_recall):
     print("\nBOP19 on lmo-dev (no depth: no VSD); box = best box IoU >= 0.5")
     print(head)
     for oid, name in NAMES.items():
+        if not any(str(oid) in s["per_object"] for s in scores.values()):
+            continue
         row = f"{name:<13}"
         for m, s in scores.items():
             r = s["per_object"].get(str(oid), {})

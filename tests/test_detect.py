@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from tmpl.sim.scenes import between_pose, clutter, plant
 from tmpl.camera import DEFAULT_CAMERA, Camera
 from tmpl.cli import app
-from tmpl.detect import DetectParams, Detector, nms
+from tmpl.detect import DetectParams, Detector, box_iou, nms
 from tmpl.frames import make_T, rotation_angle
 from tmpl.match import ImagePyramid, coarse_scores, prepare_level, refine, similarity_bruteforce
 
@@ -292,3 +292,72 @@ print(before, compiled(), found[0].template_id)
     assert res.returncode == 0, res.stderr
     before, after, tid = map(int, res.stdout.split())
     assert before > 0 and after == before and tid == 300
+
+
+# The refined pose (T_cam_obj, metres) tmpl detect returned second on the README demo scene at
+# commit 79d9c6c (default training, --top 3): the part laid over the orange clutter triangle below
+# the bracket, 79 degrees and 106 mm from the truth, which the verification of that commit passed
+# with 0.70 of its contour confirmed.
+_DEMO_CLUTTER_POSE = np.array([
+    [-0.05829249355311035, 0.9015202954227315, -0.428792656346015, 0.0636346764153682],
+    [-0.46087554700182404, -0.40531372143507816, -0.7895027025870253, 0.07803365470894709],
+    [-0.8855482569409359, 0.15159796884311735, 0.43911540677993893, 0.36082571627149834],
+    [0.0, 0.0, 0.0, 1.0]])
+
+
+def test_demo_scene_clutter_triangle_fails_verification_and_the_bracket_passes(bracket_db):
+    """The README's demo scene: the bracket at its true pose passes verification, the clutter
+    triangle's hypothesis fails; the detector's best find is the bracket (within 2 degrees and
+    2 mm after refinement) and it verifies no other find."""
+    from tmpl.images import read_image
+    from tmpl.refine import CameraView, RefineParams, verify
+
+    img = read_image(ROOT / "cad" / "scenes" / "bracket_scene.png")
+    T_true = np.array(json.loads((ROOT / "cad" / "scenes" / "bracket_scene_truth.json").read_text())["T_cam_obj"])
+    det = Detector([bracket_db])
+    part = det.parts[0]
+    view = CameraView.from_image(img, DEFAULT_CAMERA, feature_params=part.feature_params)
+    truth = verify(part.contour, view, T_true)
+    clutter_find = verify(part.contour, view, _DEMO_CLUTTER_POSE)
+    assert truth.passed and truth.confirmed > 0.9, truth
+    assert not clutter_find.passed, clutter_find
+    # What the previous verification (the matcher's orientation bands, no coverage, no local chance
+    # model) decided: the triangle passed.  Kept so that this test shows what it guards against.
+    old = RefineParams(thin_edges=False, min_confirmed=0.7, min_coverage=0.0, min_margin=0.0)
+    assert verify(part.contour, view, _DEMO_CLUTTER_POSE, old).passed
+    found = det.detect(img)
+    assert found and found[0].verified and len(found) == 1, [(d.template_id, d.verification) for d in found]
+    R, t = found[0].pose
+    assert np.degrees(rotation_angle(R, T_true[:3, :3])) < 2.0 and np.linalg.norm(t - T_true[:3, 3]) < 0.002
+
+
+def test_verified_finds_below_the_threshold_are_detections(bracket_db, renderer):
+    """With refinement, finds down to `refine_margin` below the threshold are refined, and those
+    the image verifies are detections (a part between template poses scores below the best
+    template's); without refinement, and below the margin, the threshold holds."""
+    rng = np.random.default_rng(17)
+    coarse = Detector([bracket_db], DetectParams(threshold=0, top_k=100000, nms_iou=1.0, refine=False))
+    trials = confirmed = 0
+    for _ in range(4):
+        T = between_pose(bracket_db, rng)
+        img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+        finds = coarse.detect(img)
+        best = finds[0]
+        if errors(best, T, bracket_db)[0] > 20:  # a flip or a miss: not this test's subject
+            continue
+        trials += 1
+        thr = max(d.score for d in finds if box_iou(d.bbox, best.bbox) >= 0.5) + 5.0  # above every find there
+
+        def on_part(dets):  # refined to the truth (the find may carry another template than `best`)
+            return [d for d in dets if np.degrees(rotation_angle(d.pose[0], T[:3, :3])) < 2.0
+                    and np.linalg.norm(d.pose[1] - T[:3, 3]) < 0.002]
+
+        unrefined = Detector([bracket_db], DetectParams(threshold=thr, refine=False)).detect(img)
+        assert not [d for d in unrefined if box_iou(d.bbox, best.bbox) >= 0.5]
+        everything = Detector([bracket_db], DetectParams(threshold=thr, keep_unverified=True)).detect(img)
+        assert all(d.verified or d.score >= thr for d in everything)  # below it only what verification confirms
+        found = on_part([d for d in everything if d.verified])
+        confirmed += bool(found) and found[0].score < thr
+        assert not on_part(Detector([bracket_db], DetectParams(threshold=thr, refine_margin=2.0)).detect(img))
+    # Seen: 3 of 4 trials (the first, refined to 1.4 deg and 1.8 mm, confirmed 0.73 < 0.75).
+    assert trials >= 3 and confirmed >= trials - 1, (trials, confirmed)

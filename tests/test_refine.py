@@ -250,3 +250,47 @@ def test_format_1_database_is_detected_unrefined_with_one_warning(block):
     T = make_T(db.R_cam_obj[40], db.t_cam_obj[40])
     d = det.detect(renderer.render(T, DEFAULT_CAMERA).colour)[0]
     assert not d.refined and np.isnan(d.verification) and d.pose[0] is d.R_cam_obj
+
+
+def test_thin_edges_mark_each_edge_once_in_the_matchers_bin():
+    """A blurred disc (every orientation): the thin-edge map marks about one pixel per ray across
+    the rim (not the blurred band the matcher's orientations mark), each in the bin the matcher's
+    quantisation gives its gradient."""
+    import cv2
+
+    from tmpl.features import FeatureParams, _bin_of, _BOUNDS, gradients
+    from tmpl.refine import _thin_edges
+
+    img = np.zeros((200, 200, 3), np.uint8)
+    cv2.circle(img, (100, 100), 60, (200, 200, 200), -1, lineType=cv2.LINE_AA)
+    gx, gy, mag = gradients(img, FeatureParams().blur_ksize)
+    bits = np.empty(gx.shape, np.uint8)
+    _thin_edges(gx, gy, mag, 10.0, bits)
+    ys, xs = np.nonzero(bits)
+    r = np.hypot(xs - 100, ys - 100)
+    assert np.all(np.abs(r - 60) < 2.0)  # on the rim only
+    band = np.count_nonzero(mag >= 10.0)
+    assert len(xs) < 0.35 * band and len(xs) > 0.8 * 2 * np.pi * 60, (len(xs), band)  # thin, and closed
+    for x, y in zip(xs, ys):
+        assert bits[y, x] == 1 << _bin_of(gx[y, x], gy[y, x], _BOUNDS)
+
+
+def test_distinctive_shares_prefer_the_true_pose_over_its_near_flip(block):
+    """Seen from the top, the block turned by 180 degrees about its long axis shows nearly the
+    same outline (its hole goes through; only the notch moves to the other corner): where the two
+    contours differ, the image confirms the true pose's points and not the flip's."""
+    from tmpl.refine import distinctive_shares
+
+    db, model, renderer = block
+    rng = np.random.default_rng(4)
+    i = int(np.argmax(-db.R_cam_obj[:, 2, 2]))  # the view from the top: the notch's corner shows
+    T = make_T(db.R_cam_obj[i], db.t_cam_obj[i])
+    img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+    view = CameraView.from_image(img, DEFAULT_CAMERA)
+    c = model.centre
+    flip = make_T(exp_so3([np.pi, 0, 0]), c - exp_so3([np.pi, 0, 0]) @ c)  # about the x axis through the centre
+    a, b = distinctive_shares(model, view, T, T @ flip)
+    assert a > 0.8 and b < 0.5, (a, b)
+    b2, a2 = distinctive_shares(model, view, T @ flip, T)
+    assert (a2, b2) == (a, b)
+    assert np.isnan(distinctive_shares(model, view, T, T)[0])  # the same contour: nothing to tell apart

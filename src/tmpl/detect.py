@@ -13,9 +13,12 @@ threshold still applies to the score.  ``DetectParams(rank="score")`` ranks by s
 LINE-2D does.
 
 Refinement (on by default, ``DetectParams(refine=False)`` for the coarse poses alone).  The best
-``refine_top`` finds after NMS are refined against the image's edges and verified
-(:mod:`tmpl.refine`); those that fail verification are dropped and the rest ranked by their
-verification significance.  A Detection keeps its coarse pose in ``R_cam_obj``/``t_cam_obj`` (their
+``refine_top`` places after NMS (finds down to ``refine_margin`` below the threshold), each with up
+to ``refine_alternatives`` templates of different viewpoints, are screened by a quick refinement;
+the best ``refine_keep`` places are refined against the image's edges to the end and verified
+(:mod:`tmpl.refine`, :meth:`Detector._refine`); those that fail verification are dropped and the
+rest ranked by their verification significance.  Where the recall is lost and why these stages
+exist: ``scripts/bench_detect.py --breakdown``.  A Detection keeps its coarse pose in ``R_cam_obj``/``t_cam_obj`` (their
 meaning since detection JSON format 1) and carries the refined one beside it; :attr:`Detection.pose`
 is the best available, the one consumers use.  Parts whose database predates contour models
 (format 1) are not refined: their finds keep the coarse pose, after the verified ones.
@@ -25,7 +28,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -35,7 +38,8 @@ from .frames import make_T
 from .images import as_rgb
 from .match import MAX_SIMILARITY, ImagePyramid, MatchParams, box_iou, nms, prepare_level, search
 from .pose import coarse_pose
-from .refine import CameraView, ContourModel, GradientPyramid, RefineParams, refine_pose, verify
+from .refine import (CameraView, ContourModel, GradientPyramid, RefineParams, confirmed_share, distinctive_shares,
+                     projected_box, refine_pose, verify)
 from .templates import TemplateDB, load_db
 
 __all__ = ["DetectParams", "Detection", "Detector", "detect", "significance", "as_rgb", "nms", "box_iou"]
@@ -49,7 +53,8 @@ class DetectParams:
     Attributes
     ----------
     threshold : float
-        Minimum final score (0-100) of a detection.
+        Minimum final score (0-100) of a detection (of an unverified one, with refinement: see
+        `refine_margin`).
     coarse_margin : float
         The coarsest level keeps candidates down to ``threshold - coarse_margin``.
     top_k : int
@@ -69,6 +74,25 @@ class DetectParams:
         How many of the best finds after NMS are refined; the detections are the verified among
         them (at most `top_k`).
     refinement : tmpl.refine.RefineParams
+    refine_alternatives : int
+        Templates refined per place at most: the best find kept by NMS and the best of those it
+        suppressed whose templates turn the part by at least `alternative_min_deg` from every one
+        chosen before (another viewpoint of the same place: the best-scoring template of a place is
+        often a flipped or far-off view of a part whose true view scores a little lower); the
+        place keeps its best-verified refinement.  1: the kept find alone.
+    alternative_min_deg : float
+    refine_margin : float
+        With refinement, finds scoring down to ``threshold - refine_margin`` are refined too, and
+        those that pass verification are detections whatever their score: a part seen between
+        two template poses scores below the best template's, and the verification at the
+        refined pose, not the coarse score, is then the evidence.  Finds below the threshold that
+        fail verification are dropped even with `keep_unverified`.
+    refine_keep : int
+        Places refined to the end and verified at most, the best after screening (see
+        :meth:`Detector._refine`).
+    screen_step, screen_iter : int
+        Screening refines with every `screen_step`-th contour point, at most `screen_iter`
+        iterations.
     keep_unverified : bool
         Keep the refined finds that fail verification, after the verified ones (``verified``
         False), instead of dropping them.  Dropping removes clutter finds on synthetic scenes; on the
@@ -84,9 +108,15 @@ class DetectParams:
     evidence_cell_px: int | None = None
     match: MatchParams = field(default_factory=MatchParams)
     refine: bool = True
-    refine_top: int = 5
+    refine_top: int = 8
     refinement: RefineParams = field(default_factory=RefineParams)
     keep_unverified: bool = False
+    refine_alternatives: int = 3
+    alternative_min_deg: float = 20.0
+    refine_margin: float = 10.0
+    refine_keep: int = 4
+    screen_step: int = 2
+    screen_iter: int = 4
 
     def __post_init__(self):
         if self.rank not in ("significance", "score"):
@@ -95,6 +125,12 @@ class DetectParams:
             raise ValueError(f"threshold: expected 0..100, got {self.threshold!r}")
         if not (isinstance(self.top_k, int) and self.top_k >= 1):
             raise ValueError(f"top_k: expected an integer >= 1, got {self.top_k!r}")
+        for name in ("refine_top", "refine_alternatives", "refine_keep", "screen_step", "screen_iter"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+        if not self.refine_margin >= 0.0:  # also refuses NaN
+            raise ValueError(f"refine_margin: expected >= 0, got {self.refine_margin!r}")
 
     @property
     def cell_px(self):
@@ -330,7 +366,8 @@ class Detector:
             key = (part.feature_params, len(part.levels))
             if key not in pyramids:
                 pyramids[key] = ImagePyramid(img, len(part.levels), part.feature_params, self.params.match)
-            t, score, x, y = search(pyramids[key], part.levels, thr, self.params.coarse_margin, self.params.match)
+            t, score, x, y = search(pyramids[key], part.levels, thr - self._refine_margin(part),
+                                    self.params.coarse_margin, self.params.match)
             z = significance(score, part.hist[t], part.n_eff[t], pyramids[key].background)
             found.append((np.full(len(t), i), t, score, z, x, y))
         part_i, t, score, z, x, y = (np.concatenate(a) for a in zip(*found))
@@ -338,41 +375,147 @@ class Detector:
         for i, part in enumerate(self.parts):
             size[part_i == i] = part.db.bbox[t[part_i == i], 2:]
         boxes = np.column_stack([x, y, size])
+        rank = z if self.params.rank == "significance" else score
         limit = self.params.refine_top if self.params.refine else k
-        keep = nms(boxes, z if self.params.rank == "significance" else score, self.params.nms_iou, limit)
-        dets = [self._detection(self.parts[part_i[j]], int(t[j]), float(score[j]), float(z[j]), float(x[j]),
-                                float(y[j]), camera or self.parts[part_i[j]].db.camera) for j in keep]
-        if self.params.refine:
-            dets = self._refine(dets, [self.parts[part_i[j]] for j in keep], pyramids, camera)
-        return dets[:k]
+        keep = nms(boxes, rank, self.params.nms_iou, limit)
 
-    def _refine(self, dets, parts, pyramids, camera):
-        """Refine and verify each detection; the verified ones by verification significance, then
-        (with ``keep_unverified``) the failed ones likewise, then those of parts without contour
-        models."""
+        def make(j):
+            return self._detection(self.parts[part_i[j]], int(t[j]), float(score[j]), float(z[j]), float(x[j]),
+                                   float(y[j]), camera or self.parts[part_i[j]].db.camera)
+
+        if not self.params.refine:
+            return [make(j) for j in keep][:k]
+        groups = self._alternatives(keep, boxes, rank, part_i, t)
+        dets = self._refine([[make(j) for j in g] for g in groups], [self.parts[part_i[g[0]]] for g in groups],
+                            pyramids, camera)
+        # Below the threshold only what verification confirms.
+        return [d for d in dets if d.verified or d.score >= thr][:k]
+
+    def _refine_margin(self, part):
+        """How far below the threshold this part's finds are searched (those that refinement and
+        verification can confirm)."""
+        return self.params.refine_margin if self.params.refine and part.contour is not None else 0.0
+
+    def _alternatives(self, keep, boxes, rank, part_i, t):
+        """Per find kept by NMS, the finds it suppressed (same part, overlapping it by more than
+        ``nms_iou``) whose templates turn the part by at least ``alternative_min_deg`` from every
+        one chosen before, best first: up to ``refine_alternatives`` per place, the kept one first.
+
+        Returns
+        -------
+        groups : list of list of int
+            Indices into the search's finds.
+        """
+        n_alt = self.params.refine_alternatives
+        cos_min = np.cos(np.radians(self.params.alternative_min_deg))
+        x0, y0, x1, y1 = boxes[:, 0], boxes[:, 1], boxes[:, 0] + boxes[:, 2], boxes[:, 1] + boxes[:, 3]
+        area = boxes[:, 2] * boxes[:, 3]
+        groups = []
+        for j in keep:
+            group = [j]
+            if n_alt > 1:
+                inter = (np.clip(np.minimum(x1, x1[j]) - np.maximum(x0, x0[j]), 0, None)
+                         * np.clip(np.minimum(y1, y1[j]) - np.maximum(y0, y0[j]), 0, None))
+                near = np.flatnonzero((inter / (area + area[j] - inter + 1e-12) > self.params.nms_iou)
+                                      & (part_i == part_i[j]))
+                R = self.parts[part_i[j]].db.R_cam_obj
+                chosen = [R[t[j]]]
+                for i in near[np.argsort(-rank[near], kind="stable")]:
+                    # cos of the angle between two rotations: (trace(Ra' Rb) - 1) / 2
+                    if all((np.sum(Rc * R[t[i]]) - 1) / 2 < cos_min for Rc in chosen):
+                        group.append(int(i))
+                        chosen.append(R[t[i]])
+                        if len(group) >= n_alt:
+                            break
+            groups.append(group)
+        return groups
+
+    def _refine(self, groups, parts, pyramids, camera):
+        """Refine and verify the finds of each place, in two stages.
+
+        Screening: every find is refined at the first of the refinement's levels alone and
+        scored by the share of its contour the image confirms there (no chance model; less the
+        local chance model's share, as tried, lost one of 12 synthetic scenes and won none).  Finds
+        whose screened contours overlap by more than ``nms_iou`` are one place.  The best
+        ``refine_keep`` places, by their best screened share, are refined on (the remaining
+        levels) and verified, each with its two best finds turned at least
+        ``alternative_min_deg`` apart; each place keeps its best (:meth:`_best_of_place`).
+
+        Returns the verified places by verification significance, then (with
+        ``keep_unverified``) the failed ones likewise, then those of parts without contour models.
+        """
         rp = self.params.refinement
+        first = replace(rp, levels=tuple(rp.levels[:1]), max_iter=self.params.screen_iter)
+        rest = replace(rp, levels=tuple(rp.levels[1:]))
         views = {}
-        verified, failed, unrefined = [], [], []
-        for d, part in zip(dets, parts):
+        screened, unrefined = [], []  # screened: [share, detection, part, view, pose, box]
+        for group, part in zip(groups, parts):
             if part.contour is None:
-                unrefined.append(d)
+                unrefined.append(group[0])
                 continue
             key = (part.feature_params, len(part.levels))
             cam = camera or part.db.camera
             if (key, cam) not in views:
                 views[key, cam] = CameraView(GradientPyramid.from_matcher(pyramids[key], part.feature_params), cam)
             view = views[key, cam]
-            res = refine_pose(part.contour, [view], make_T(d.R_cam_obj, d.t_cam_obj), rp)
-            ver = verify(part.contour, view, res.T_base_obj, rp)
-            if not (ver.passed or self.params.keep_unverified):
+            for d in group:
+                T = refine_pose(part.contour.thinned(self.params.screen_step), [view], make_T(d.R_cam_obj, d.t_cam_obj),
+                                first).T_base_obj
+                share = confirmed_share(part.contour, view, T, rp)
+                screened.append((share, d, part, view, T, projected_box(part.contour, view, T)))
+        screened.sort(key=lambda r: -r[0])
+        verified, failed = [], []
+        taken = np.zeros(len(screened), bool)
+        cos_min = np.cos(np.radians(self.params.alternative_min_deg))
+        for i, (_, _, part, view, _, box) in enumerate(screened):
+            if taken[i]:
                 continue
-            d.R_cam_obj_refined, d.t_cam_obj_refined = res.T_base_obj[:3, :3].copy(), res.T_base_obj[:3, 3].copy()
-            d.verification, d.verification_significance = ver.confirmed, ver.significance
-            d.verified = ver.passed
-            (verified if ver.passed else failed).append(d)
+            if len(verified) + len(failed) >= self.params.refine_keep:
+                break
+            same = [j for j in range(i, len(screened)) if not taken[j] and screened[j][2] is part
+                    and box_iou(screened[j][5], box) > self.params.nms_iou]
+            taken[same] = True
+            chosen = [same[0]] + [j for j in same[1:] if (np.sum(screened[j][4][:3, :3] * screened[i][4][:3, :3]) - 1) / 2
+                                  < cos_min][:1]
+            place = []
+            for j in chosen:
+                _, d, _, _, T, _ = screened[j]
+                T = refine_pose(part.contour, [view], T, rest).T_base_obj if rest.levels else T
+                ver = verify(part.contour, view, T, rp)
+                d.R_cam_obj_refined, d.t_cam_obj_refined = T[:3, :3].copy(), T[:3, 3].copy()
+                d.verification, d.verification_significance = ver.confirmed, ver.significance
+                d.verified = ver.passed
+                place.append(d)
+            best = self._best_of_place(place, part, view)
+            if best.verified or self.params.keep_unverified:
+                (verified if best.verified else failed).append(best)
         verified.sort(key=lambda d: -d.verification_significance)
         failed.sort(key=lambda d: -d.verification_significance)
         return verified + failed + unrefined
+
+    def _best_of_place(self, group, part, view):
+        """The best refined find of one place: verified first, then by the share confirmed,
+        except that a verified find turned by at least ``alternative_min_deg`` from the leader
+        replaces it when the image confirms more of what distinguishes the two
+        (:func:`tmpl.refine.distinctive_shares`): near-identical outlines verify alike."""
+        # Within a place the confirmed share decides (its significance depends on each contour's
+        # chance spread, which on a plain background is near zero and makes it arbitrary).
+        ranked = sorted(group, key=lambda d: (not d.verified, -d.verification, -d.verification_significance))
+        best = ranked[0]
+        cos_min = np.cos(np.radians(self.params.alternative_min_deg))
+        for d in ranked[1:]:
+            if not (best.verified and d.verified) or (np.sum(best.R_cam_obj_refined * d.R_cam_obj_refined) - 1) / 2 > cos_min:
+                continue
+            a, b = distinctive_shares(part.contour, view, best.T_cam_obj, d.T_cam_obj, self.params.refinement)
+            if b > a:
+                best = d
+        # Finds refined to the same pose (within 2 degrees and 1 % of the distance) are one: the
+        # best coarse find among them carries it (its template, score and coarse pose).
+        R, t = best.pose
+        same = [d for d in group if d.verified == best.verified
+                and (np.sum(R * d.R_cam_obj_refined) - 1) / 2 > np.cos(np.radians(2.0))
+                and np.linalg.norm(d.t_cam_obj_refined - t) < 0.01 * np.linalg.norm(t)]
+        return max(same, key=lambda d: d.significance if self.params.rank == "significance" else d.score)
 
     @staticmethod
     def _detection(part, ti, score, z, corner_x, corner_y, camera):

@@ -37,15 +37,25 @@ cameras at once: camera i sees ``T_cam_i_base @ T_base_obj`` and contributes its
 equation (:func:`refine_pose`; one camera is the case ``T_cam_base = I``).
 
 Verification (:func:`verify`): at the refined pose, the share of the model's projected contour
-points with an orientation-consistent gradient within a pixel (the matcher's quantised
-orientations, the two bins nearest to the projected normal), against the shares the same projected
-contour reaches at ``verify_placements`` random places and in-plane rotations of the same image
-(its own chance model, as the detector's significance has): the significance is
-``(confirmed - mean) / std`` over those placements.  A pose passes with at least ``min_confirmed``
-confirmed and ``min_significance`` standard deviations above chance.  Random placements are not
-fitted to the image as a refined pose is, so the share carries most of the decision (see
-:class:`RefineParams`).  A symmetric part's equivalent poses project the same contour, so they
-verify alike.
+points with an orientation-consistent *thin* edge within a pixel (Canny's non-maximum suppression
+of the gradient magnitude, :meth:`GradientPyramid.edge_orientations`, in the matcher's 8 bins, the
+two nearest to the projected normal).  The matcher's own orientations mark a blurred edge over a
+band several pixels wide and, on real photographs, texture nearly everywhere; against them a
+contour shifted by 3 pixels kept 80-90 % of its share and clutter hypotheses confirmed up to 0.92.
+Three chance checks follow: (1) the shares the same projected contour reaches at
+``verify_placements`` random places and in-plane rotations of the image (the significance
+``(confirmed - mean) / std``); (2) a *local* chance model, the mean share of the same contour
+shifted by ``perturb_px`` in 8 directions and turned by ``+-perturb_deg``: a pose fitted to long
+straight clutter edges keeps its share when slid along them, a true one loses it (its
+``margin``, confirmed less local, must reach ``min_margin``); (3) *coverage*, the share of 8
+angular sectors about the contour's centre that are at least half confirmed (evidence spread
+around the contour, not concentrated on one segment).  On the bracket planted over LM-O
+photographs and synthetic clutter (``out``-of-tree analysis, 16 images, 8 hypotheses each) true
+poses confirmed 0.88-0.99 with margins 0.41-0.58; false ones at most 0.77, and the README demo's
+clutter triangle 0.64 (it passed the old check at 0.70).  A symmetric part's equivalent poses
+project the same contour, so they verify alike; a part whose outline is nearly symmetric (a flip
+about an axis of its outline) verifies alike too, and :func:`distinctive_shares` decides between
+two such poses on the contour points that tell them apart.
 """
 
 from __future__ import annotations
@@ -60,7 +70,7 @@ from numba import njit
 from .features import FeatureParams, gradients, quantize, spread
 
 __all__ = ["RefineParams", "ContourModel", "GradientPyramid", "CameraView", "RefineResult", "Verification",
-           "refine_pose", "verify", "contour_residuals", "apply_increment"]
+           "refine_pose", "verify", "confirmed_share", "distinctive_shares", "projected_box", "contour_residuals", "apply_increment"]
 
 
 @dataclass(frozen=True)
@@ -97,10 +107,20 @@ class RefineParams:
         Random placements of the contour that estimate what chance confirms in the image.
     min_confirmed, min_significance : float
         A verified pose has at least this share of its contour confirmed, and that many standard
-        deviations above the share at random placements.  The share is what separates: refinement
-        fits a hypothesis to whatever edges lie near, so refined poses on clutter alone reach
-        0.4-0.6 confirmed (6-12 standard deviations above random placements, which are not fitted)
-        where planted, unoccluded parts reach 0.9-1.0 (fixture block over synthetic clutter).
+        deviations above the share at random placements.  Refinement fits a hypothesis to
+        whatever edges lie near, so random placements (not fitted) are a lenient chance model:
+        the local one (`min_margin`) and the coverage carry the rest of the decision.
+    thin_edges : bool
+        Confirm against thin edges (:meth:`GradientPyramid.edge_orientations`); False: against
+        the matcher's orientation bands (the check before; kept for comparison).
+    verify_sectors : int
+        Angular sectors of the coverage.
+    min_coverage : float
+        Share of the sectors a verified pose has at least half confirmed.
+    perturb_px, perturb_deg : float
+        The local chance model's shifts (level-0 pixels) and turns (degrees).
+    min_margin : float
+        Confirmed share less the local chance model's that a verified pose reaches.
     """
 
     levels: tuple = (1, 0)
@@ -116,8 +136,14 @@ class RefineParams:
     min_points: int = 12
     max_step_deg: float = 4.0
     verify_placements: int = 32
-    min_confirmed: float = 0.7
+    min_confirmed: float = 0.75
     min_significance: float = 3.0
+    thin_edges: bool = True
+    verify_sectors: int = 8
+    min_coverage: float = 0.75
+    perturb_px: float = 3.0
+    perturb_deg: float = 4.0
+    min_margin: float = 0.25
 
 
 class ContourModel:
@@ -180,6 +206,19 @@ class ContourModel:
             return current
         return best
 
+    def thinned(self, step):
+        """This model with every `step`-th contour point of each view (a cheaper screening model;
+        the views, their poses and the centre are shared).  Made once per step."""
+        cache = self.__dict__.setdefault("_thinned", {})
+        if step not in cache:
+            m = object.__new__(ContourModel)
+            m.__dict__.update({k: v for k, v in self.__dict__.items() if k != "_thinned"})
+            m.points = np.ascontiguousarray(self.points[:, ::step])
+            m.normals = np.ascontiguousarray(self.normals[:, ::step])
+            m.count = -(-self.count // step)
+            cache[step] = m
+        return cache[step]
+
     def view(self, i):
         """``(points, normals)`` of view i, ``(P_i, 3)`` each."""
         k = self.count[i]
@@ -205,6 +244,7 @@ class GradientPyramid:
         self.grads = list(grads) if grads else []
         self._bits0 = bits[0] if bits else None
         self._near = None
+        self._edges = None
 
     @classmethod
     def from_matcher(cls, pyr, feature_params):
@@ -219,6 +259,22 @@ class GradientPyramid:
             self.grads.append(gradients(self.images[len(self.grads)], self.params.blur_ksize))
         return self.grads[level][:2]
 
+    def edge_orientations(self, min_magnitude):
+        """Level 0, ``(H, W)`` uint8: bit b set where a thin edge of orientation bin b lies within one
+        pixel (the 3x3 neighbourhood).  A thin edge is a pixel whose gradient magnitude is at least
+        `min_magnitude` and no smaller than its two neighbours along the gradient (Canny's
+        non-maximum suppression); its bin is that of its own gradient (the 8 bins of
+        :func:`tmpl.features.quantize`).  Unlike the matcher's orientations, which a blurred edge
+        marks over a band several pixels wide, this marks each edge once, at its centre."""
+        key = float(min_magnitude)
+        if self._edges is None or self._edges[0] != key:
+            self.level(0)
+            gx, gy, mag = self.grads[0][:3]
+            thin = np.empty(gx.shape, np.uint8)
+            _thin_edges(gx, gy, mag, key, thin)
+            self._edges = (key, _centred_3x3(spread(thin, 3)))
+        return self._edges[1]
+
     def near_orientations(self):
         """Level 0, ``(H, W)`` uint8: bit b set where orientation bin b occurs within one pixel
         (the 3x3 neighbourhood) in the quantised orientations (:func:`tmpl.features.quantize`)."""
@@ -226,14 +282,52 @@ class GradientPyramid:
             if self._bits0 is None:
                 self.level(0)
                 self._bits0 = quantize(*self.grads[0], self.params)
-            s = spread(self._bits0, 3)  # OR over [x, x + 3) x [y, y + 3): centre it
-            near = np.zeros_like(s)
-            near[1:, 1:] = s[:-1, :-1]
-            near[0, 1:] = s[0, :-1]
-            near[1:, 0] = s[:-1, 0]
-            near[0, 0] = s[0, 0]
-            self._near = near
+            self._near = _centred_3x3(spread(self._bits0, 3))
         return self._near
+
+
+def _centred_3x3(s):
+    """A spread over ``[x, x + 3) x [y, y + 3)`` (:func:`tmpl.features.spread`) moved to be centred
+    on each pixel (edge rows and columns keep their own)."""
+    near = np.zeros_like(s)
+    near[1:, 1:] = s[:-1, :-1]
+    near[0, 1:] = s[0, :-1]
+    near[1:, 0] = s[:-1, 0]
+    near[0, 0] = s[0, 0]
+    return near
+
+
+@njit(cache=True)
+def _thin_edges(gx, gy, mag, min_mag, out):
+    """Orientation bits (``1 << bin``, 8 bins over 180 degrees) of the pixels whose magnitude is at
+    least `min_mag` and not below either neighbour along the gradient (4 directions), else 0."""
+    h, w = mag.shape
+    t1, t3 = math.tan(math.pi / 8), math.tan(3 * math.pi / 8)  # 22.5 and 67.5 degrees as slopes
+    out[:] = 0
+    for y in range(1, h - 1):
+        for x in range(1, w - 1):
+            m = mag[y, x]
+            if m < min_mag:
+                continue
+            ax, ay = gx[y, x], gy[y, x]
+            if ay < 0 or (ay == 0 and ax < 0):  # polarity ignored: the upper half-plane
+                ax, ay = -ax, -ay
+            r = ay / max(abs(ax), 1e-12)  # tan of the angle to the x axis, folded into [0, 90]
+            if ax > 0:  # bin b covers [b, b + 1) * 22.5 degrees
+                b = 0 if r < t1 else 1 if r < 1.0 else 2 if r < t3 else 3
+            else:  # 180 degrees less the angle: the boundaries belong to the bin above
+                b = 7 - (0 if r <= t1 else 1 if r <= 1.0 else 2 if r <= t3 else 3)
+            # the neighbours along the gradient: the nearest of 0, 45, 90, 135 degrees
+            if r < t1:
+                m1, m2 = mag[y, x - 1], mag[y, x + 1]
+            elif r >= t3:
+                m1, m2 = mag[y - 1, x], mag[y + 1, x]
+            elif ax >= 0:
+                m1, m2 = mag[y - 1, x - 1], mag[y + 1, x + 1]
+            else:
+                m1, m2 = mag[y - 1, x + 1], mag[y + 1, x - 1]
+            if m >= m1 and m >= m2:
+                out[y, x] = 1 << b
 
 
 @dataclass
@@ -296,6 +390,14 @@ class Verification:
     n_points : int
         Contour points inside the image.
     passed : bool
+    coverage : float
+        Share of the angular sectors about the contour's centre (those with 3 points or more)
+        at least half confirmed.
+    balanced : float
+        Mean confirmed share over those sectors.
+    local : float
+        Mean share of the contour shifted by ``perturb_px`` and turned by ``perturb_deg``
+        (``confirmed - local`` is the margin).
     """
 
     confirmed: float
@@ -303,6 +405,9 @@ class Verification:
     significance: float
     n_points: int
     passed: bool
+    coverage: float = float("nan")
+    balanced: float = float("nan")
+    local: float = float("nan")
 
 
 # --- kernels --------------------------------------------------------------------------------------
@@ -656,46 +761,110 @@ def _projected_contour(model, view, T_base_obj):
     return u[inside], v[inside], (du / nn)[inside], (dv / nn)[inside]
 
 
+def _confirming_edges(view, params):
+    """The orientation map verification confirms against (see :class:`RefineParams`)."""
+    if params.thin_edges:
+        return view.grads.edge_orientations(params.min_magnitude)
+    return view.grads.near_orientations()
+
+
+def _local_share(near, u, v, nu, nv, params):
+    """Chance nearby: the mean share of the contour shifted by ``perturb_px`` in 8 directions and
+    turned by ``+-perturb_deg`` about its mean."""
+    a = np.arange(8) * np.pi / 4
+    r = params.perturb_px
+    ou = np.r_[u.mean() + r * np.cos(a), u.mean(), u.mean()]
+    ov = np.r_[v.mean() + r * np.sin(a), v.mean(), v.mean()]
+    th = np.r_[np.zeros(8), np.radians([-params.perturb_deg, params.perturb_deg])]
+    return float(_placement_shares(near, u, v, nu, nv, th, ou, ov, ou, ov).mean())
+
+
+def confirmed_share(model, view, T_base_obj, params=RefineParams()):
+    """Share of a pose's projected contour points (inside the image) the image confirms, as
+    :func:`verify` counts them, without its chance models; 0 where no point is inside."""
+    u, v, nu, nv = _projected_contour(model, view, T_base_obj)
+    if len(u) == 0:
+        return 0.0
+    hits = np.empty(len(u), np.bool_)
+    near = _confirming_edges(view, params)
+    return float(_contour_hits(near, u, v, nu, nv, 1.0, 0.0, float(u.mean()), float(v.mean()), hits))
+
+
+def projected_box(model, view, T_base_obj):
+    """``[x, y, w, h]`` (level-0 pixels) of the pose's projected contour points inside the image
+    (zeros where none is)."""
+    u, v, _, _ = _projected_contour(model, view, T_base_obj)
+    if len(u) == 0:
+        return np.zeros(4)
+    return np.array([u.min(), v.min(), u.max() - u.min() + 1, v.max() - v.min() + 1])
+
+
 @njit(cache=True)
-def _confirmed_share(near, u, v, nu, nv, cos_t, sin_t, fu, fv):
-    """Share of contour points confirmed, with the contour turned by (cos_t, sin_t) about its mean
-    and its mean moved to the fraction (fu, fv) of the range of places where it fits in the image
-    (cos 1, sin 0 and fu = nan: the contour as it is)."""
+def _contour_hits(near, u, v, nu, nv, cos_t, sin_t, ou, ov, out):
+    """Per contour point (in `out`): confirmed, with the contour turned by (cos_t, sin_t) about its
+    mean and its mean moved to (ou, ov) (cos 1, sin 0 and the mean itself: the contour as it is).
+    Returns the share confirmed."""
     h, w = near.shape
     n = len(u)
     cu, cv = u.mean(), v.mean()
-    ru = np.empty(n)
-    rv = np.empty(n)
-    for k in range(n):
-        ru[k] = cos_t * (u[k] - cu) - sin_t * (v[k] - cv)
-        rv[k] = sin_t * (u[k] - cu) + cos_t * (v[k] - cv)
-    if math.isnan(fu):
-        ou, ov = cu, cv
-    else:
-        lo_u, hi_u = -ru.min(), w - 1 - ru.max()
-        lo_v, hi_v = -rv.min(), h - 1 - rv.max()
-        ou = lo_u + fu * max(hi_u - lo_u, 0.0)
-        ov = lo_v + fv * max(hi_v - lo_v, 0.0)
     hits = 0
     for k in range(n):
-        x = min(max(int(round(ru[k] + ou)), 0), w - 1)
-        y = min(max(int(round(rv[k] + ov)), 0), h - 1)
+        x = min(max(int(round(cos_t * (u[k] - cu) - sin_t * (v[k] - cv) + ou)), 0), w - 1)
+        y = min(max(int(round(sin_t * (u[k] - cu) + cos_t * (v[k] - cv) + ov)), 0), h - 1)
         a = math.degrees(math.atan2(sin_t * nu[k] + cos_t * nv[k], cos_t * nu[k] - sin_t * nv[k])) % 180.0
         lo = int(math.floor(a / 22.5 - 0.5))  # the two bins whose centres lie within 22.5 degrees
-        bins = (1 << (lo % 8)) | (1 << ((lo + 1) % 8))
-        if near[y, x] & bins:
-            hits += 1
+        out[k] = (near[y, x] & ((1 << (lo % 8)) | (1 << ((lo + 1) % 8)))) != 0
+        hits += out[k]
     return hits / n
+
+
+@njit(cache=True)
+def _placement_shares(near, u, v, nu, nv, theta, ou, ov, fu, fv):
+    """Shares confirmed with the contour turned by each `theta` about its mean and its mean moved
+    to (`ou`, `ov`), or where `ou` is NaN, to the fractions (`fu`, `fv`) of the range of places
+    at which it fits in the image."""
+    h, w = near.shape
+    n = len(u)
+    cu, cv = u.mean(), v.mean()
+    scratch = np.empty(n, np.bool_)
+    out = np.empty(len(theta))
+    for i in range(len(theta)):
+        c, s = math.cos(theta[i]), math.sin(theta[i])
+        x, y = ou[i], ov[i]
+        if math.isnan(x):
+            lo_u, hi_u, lo_v, hi_v = 1e300, -1e300, 1e300, -1e300
+            for k in range(n):
+                ru = c * (u[k] - cu) - s * (v[k] - cv)
+                rv = s * (u[k] - cu) + c * (v[k] - cv)
+                lo_u, hi_u, lo_v, hi_v = min(lo_u, ru), max(hi_u, ru), min(lo_v, rv), max(hi_v, rv)
+            x = -lo_u + fu[i] * max(w - 1 - hi_u + lo_u, 0.0)
+            y = -lo_v + fv[i] * max(h - 1 - hi_v + lo_v, 0.0)
+        out[i] = _contour_hits(near, u, v, nu, nv, c, s, x, y, scratch)
+    return out
+
+
+def _sector_shares(u, v, hits, sectors, min_points=3):
+    """Confirmed share per angular sector about the contour's mean (sectors with at least
+    `min_points` points), ``(S,)``."""
+    a = np.arctan2(v - v.mean(), u - u.mean())
+    s = np.minimum(((a + np.pi) / (2 * np.pi) * sectors).astype(np.int64), sectors - 1)
+    n = np.bincount(s, minlength=sectors)
+    k = np.bincount(s, weights=hits, minlength=sectors)
+    ok = n >= min_points
+    return k[ok] / n[ok]
 
 
 def verify(model, view, T_base_obj, params=RefineParams()):
     """Score a pose by the share of its projected contour the image confirms, against chance.
 
-    A contour point is confirmed when the image has a quantised orientation (the matcher's own,
-    :func:`tmpl.features.quantize`) within one pixel of it, in one of the two bins nearest to its
-    projected normal's direction (so within about 34 degrees).  The chance model places the same
-    projected contour at ``params.verify_placements`` random places and in-plane rotations of the
-    same image (seeded: the same placements every call).
+    A contour point is confirmed when the image has a thin edge (``params.thin_edges``; else the
+    matcher's quantised orientations, :func:`tmpl.features.quantize`) within one pixel of it, in
+    one of the two bins nearest to its projected normal's direction (so within about 34 degrees).
+    The far chance model places the same projected contour at ``params.verify_placements`` random
+    places and in-plane rotations of the same image (seeded: the same placements every call); the
+    local one shifts and turns it a little (see the module notes).  A pose passes with at least
+    ``min_confirmed`` confirmed, ``min_significance`` standard deviations above the far chance,
+    ``min_margin`` above the local chance and ``min_coverage`` of the sectors confirmed.
 
     Parameters
     ----------
@@ -712,15 +881,66 @@ def verify(model, view, T_base_obj, params=RefineParams()):
     u, v, nu, nv = _projected_contour(model, view, T_base_obj)
     if len(u) < params.min_points:
         return Verification(0.0, float("nan"), float("nan"), len(u), False)
-    near = view.grads.near_orientations()
-    confirmed = _confirmed_share(near, u, v, nu, nv, 1.0, 0.0, math.nan, math.nan)
+    near = _confirming_edges(view, params)
+    hits = np.empty(len(u), np.bool_)
+    confirmed = _contour_hits(near, u, v, nu, nv, 1.0, 0.0, float(u.mean()), float(v.mean()), hits)
+    # Chance far away: random places and in-plane turns of the image (seeded).
     rng = np.random.default_rng(0)
     m = params.verify_placements
-    th, fu, fv = rng.uniform(0, 2 * np.pi, m), rng.random(m), rng.random(m)
-    shares = np.array([_confirmed_share(near, u, v, nu, nv, math.cos(th[i]), math.sin(th[i]), fu[i], fv[i])
-                       for i in range(m)])
+    nan = np.full(m, np.nan)
+    shares = _placement_shares(near, u, v, nu, nv, rng.uniform(0, 2 * np.pi, m), nan, nan, rng.random(m),
+                               rng.random(m))
     chance = float(shares.mean())
     floor = math.sqrt(max(chance * (1 - chance), 1e-4) / len(u))  # never below a binomial spread
     z = (confirmed - chance) / max(float(shares.std(ddof=1)), floor)
-    ok = confirmed >= params.min_confirmed and z >= params.min_significance
-    return Verification(confirmed, chance, float(z), len(u), bool(ok))
+    local = _local_share(near, u, v, nu, nv, params)
+    sector = _sector_shares(u, v, hits.astype(float), params.verify_sectors)
+    coverage = float(np.mean(sector >= 0.5)) if len(sector) else 0.0
+    ok = (confirmed >= params.min_confirmed and z >= params.min_significance and coverage >= params.min_coverage
+          and confirmed - local >= params.min_margin)
+    return Verification(confirmed, chance, float(z), len(u), bool(ok), coverage, float(np.mean(sector)), local)
+
+
+def distinctive_shares(model, view, T_a, T_b, params=RefineParams(), radius_px=2.0, min_distinct=5):
+    """Which of two poses the image prefers where their projected contours differ.
+
+    Two poses can project nearly the same contour (a part turned by 180 degrees about an axis of
+    its outline's symmetry, whose details differ): both then verify alike.  Here only the points
+    that tell them apart count: a contour point of one pose is *distinctive* when no point of the
+    other lies within `radius_px` pixels with a normal within ``max_angle_deg``; each pose
+    scores the share of its distinctive points the image confirms (as :func:`verify` confirms).
+
+    Parameters
+    ----------
+    model : ContourModel
+    view : CameraView
+    T_a, T_b : ndarray, shape (4, 4)
+        ``T_base_obj`` of the two poses.
+    params : RefineParams
+    radius_px : float
+        Level-0 pixels (verification confirms within one).
+    min_distinct : int
+        Fewer distinctive points than this on either side: no preference (NaN shares).
+
+    Returns
+    -------
+    share_a, share_b : float
+        NaN where undecided.
+    """
+    ua, va, nua, nva = _projected_contour(model, view, T_a)
+    ub, vb, nub, nvb = _projected_contour(model, view, T_b)
+    if min(len(ua), len(ub)) == 0:
+        return float("nan"), float("nan")
+    d2 = (ua[:, None] - ub[None]) ** 2 + (va[:, None] - vb[None]) ** 2
+    same = (d2 <= radius_px ** 2) & \
+        (np.abs(nua[:, None] * nub[None] + nva[:, None] * nvb[None]) >= math.cos(math.radians(params.max_angle_deg)))
+    only_a, only_b = ~same.any(1), ~same.any(0)
+    if min(only_a.sum(), only_b.sum()) < min_distinct:
+        return float("nan"), float("nan")
+    near = _confirming_edges(view, params)
+    out = []
+    for u, v, nu, nv, only in ((ua, va, nua, nva, only_a), (ub, vb, nub, nvb, only_b)):
+        hits = np.empty(len(u), np.bool_)
+        _contour_hits(near, u, v, nu, nv, 1.0, 0.0, float(u.mean()), float(v.mean()), hits)
+        out.append(float(hits[only].mean()))
+    return out[0], out[1]
