@@ -282,3 +282,32 @@ def test_servo_command_refuses_bad_options_in_one_line(tmp_path, part_stl):
         lines = res.stderr.strip().splitlines() if hasattr(res, "stderr") else res.output.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("tmpl: error: ") and msg in lines[0], lines
     assert not (tmp_path / "o").exists()
+
+
+def test_first_estimate_waits_for_two_cameras_that_agree():
+    """TrackParams.init_agree_m: the pair of candidates (any two cameras) nearest to each other in
+    the base frame starts the estimators, a distractor seen by one camera does not."""
+    from tmpl.estimation.types import Measurement
+    from tmpl.pipeline import TrackParams, Tracker
+    from tmpl.sim.cell3d import paper_workspace
+
+    ws = paper_workspace()
+    tr = Tracker.__new__(Tracker)
+    tr.ws, tr.params = ws, TrackParams(init_agree_m=0.04)
+    part = np.array([0.6, 0.0, 0.02])
+    T_base_hand = make_T(exp_so3([np.pi, 0, 0]), [0.5, 0.0, 0.5])
+
+    def seen(name, p_base, T_base_cam=None):
+        T = ws.cameras[name].T_base_cam if T_base_cam is None else T_base_cam
+        return Measurement(name, "p", 90.0, np.eye(3), invert_T(T)[:3, :3] @ p_base + invert_T(T)[:3, 3], 20.0)
+
+    ms = {"left": [seen("left", part + [0.15, 0.05, 0.0]), seen("left", part + [0.008, 0, 0])],
+          "torso": [seen("torso", part + [-0.01, 0.01, 0.0])],
+          "hand": [seen("hand", part + [0.2, -0.1, 0], T_base_hand), seen("hand", part, T_base_hand)]}
+    out = tr._agreeing(ms, T_base_hand)
+    assert set(out) == {"left", "torso", "hand"}
+    assert out["left"] is ms["left"][1] and out["hand"] is ms["hand"][1]
+    alone = {"left": ms["left"][:1], "torso": ms["torso"]}  # the left camera sees only a distractor
+    assert tr._agreeing(alone, T_base_hand) == {}
+    tr.params = TrackParams(init_agree_m=0.01)
+    assert tr._agreeing(ms, T_base_hand) == {"left": ms["left"][1], "hand": ms["hand"][1]}  # 8 mm apart

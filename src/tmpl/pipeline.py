@@ -69,6 +69,13 @@ class TrackParams:
     prior_max_std_m, prior_max_std_rad : float
         The other estimator's pose judges candidates once its largest position and orientation
         std are below these.
+    init_agree_m : float or None
+        Before either estimator has a pose: start them only from the candidates of two cameras
+        whose parts lie within this distance of each other in the base frame (the nearest such
+        pair, plus each other camera's candidate nearest to them; the eye-in-hand camera's through
+        ``T_base_hand``); while none agree, feed none (for at most ``prior_patience`` steps, then
+        each camera's most significant).  None: each camera's most significant, as before.  A
+        distractor seen by one camera then no longer pulls the first estimate off the part.
     threads : int or None
         Threads of the detection kernels (numba) while tracking; None leaves numba's default (all
         cores).  One by default: the crops are small, and on a loaded 2-core machine the parallel
@@ -88,6 +95,7 @@ class TrackParams:
     prior_max_std_rad: float = 0.1
     threads: int | None = 1
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
+    init_agree_m: float | None = None
 
 
 def detection_pose(det):
@@ -209,13 +217,20 @@ class Tracker:
                 found[name] = self._apply_prior(found[name], T_base_cam)
         t2 = time.perf_counter()
         accepted = set()
+        agreed = None
+        if self._needs_agreement(found):
+            agreed = self._agreeing({n: [to_measurement(n, d) for d in found[n]] for n in found if found[n]},
+                                    step.T_base_hand)
         # Fixed cameras first: their estimate (this step's) judges the eye-in-hand camera's
         # candidates until estimator II has a pose of its own.
         for est, names in ((self.base, self.ws.fixed), (self.hand, [self.ws.hand])):
             if est is None:
                 continue
-            picks = [self._choose(n, [to_measurement(n, d) for d in found[n]], step.T_base_hand)
-                     for n in names if n in found]
+            if agreed is not None:
+                picks = [agreed[n] for n in names if n in agreed]
+            else:
+                picks = [self._choose(n, [to_measurement(n, d) for d in found[n]], step.T_base_hand)
+                         for n in names if n in found]
             picks = [m for m in picks if m is not None]
             step.detections += picks
             accepted |= est.update(picks)
@@ -226,6 +241,40 @@ class Tracker:
         t3 = time.perf_counter()
         return TrackStep(estimate, step, found, regions, accepted,
                          {"detect": t2 - t1, "estimate": (t1 - t0) + (t3 - t2)})
+
+    def _needs_agreement(self, found):
+        """Whether the first estimate waits for two cameras that agree (``init_agree_m``)."""
+        if self.params.init_agree_m is None or self.k > self.params.prior_patience:
+            return False
+        if any(e is not None and e.filter.ready for e in (self.base, self.hand)):
+            return False  # an estimate judges the candidates (_choose)
+        return sum(1 for n in found if found[n]) >= 2
+
+    def _agreeing(self, ms, T_base_hand):
+        """``{camera: measurement}`` of the cameras that agree (``init_agree_m``), or empty."""
+        pos = {}
+        for n, v in ms.items():
+            T = T_base_hand if n == self.ws.hand else self.ws.cameras[n].T_base_cam
+            pos[n] = [T[:3, :3] @ m.t_cam_obj + T[:3, 3] for m in v]
+        names = list(ms)
+        best = None
+        for a in range(len(names)):
+            for b in range(a + 1, len(names)):
+                for i, pa in enumerate(pos[names[a]]):
+                    for j, pb in enumerate(pos[names[b]]):
+                        d = float(np.linalg.norm(pa - pb))
+                        if best is None or d < best[0]:
+                            best = (d, names[a], i, names[b], j)
+        if best is None or best[0] > self.params.init_agree_m:
+            return {}
+        _, na, i, nb, j = best
+        centre = 0.5 * (pos[na][i] + pos[nb][j])
+        out = {na: ms[na][i], nb: ms[nb][j]}
+        for n in names:
+            d = [float(np.linalg.norm(p - centre)) for p in pos[n]]
+            if n not in out and min(d) <= self.params.init_agree_m:
+                out[n] = ms[n][int(np.argmin(d))]
+        return out
 
     def _apply_prior(self, dets, T_base_cam):
         """The detections the prior keeps, each with the pose it gives (as the refined pose)."""

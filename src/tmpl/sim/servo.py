@@ -189,6 +189,9 @@ class ServoConfig:
         Lift by 10 cm; success when the part stays 5 cm above its resting height for 1 s.
     damping : float
         Damping (m, rad) of the Jacobian's least-squares inverse.
+    init_agree_m : float or None
+        :class:`tmpl.pipeline.TrackParams` ``init_agree_m``: the fixed cameras start estimator I
+        only where two of them agree within this (m; their poses on the table).
     wrong_pose_m : float
         A failed pick whose true pre-grasp error exceeded this (m) failed for the wrong pose (the
         fingers may have closed on a distractor), else the grasp slipped.
@@ -210,6 +213,7 @@ class ServoConfig:
     hold_s: float = 1.0
     damping: float = 0.02
     wrong_pose_m: float = 0.02
+    init_agree_m: float | None = 0.04
     fault: str = "none"
     fault_at_s: float = 1.0
     push_m: float = 0.03
@@ -530,7 +534,7 @@ def run_trial(cell, detector, grasp, part, part_path, config=ServoConfig(), rng=
     bias = _fk_bias(config, rng)
     prior = TablePrior(T_rest, cell.config.work_xy, config.spread_m + config.push_m + 0.04)
     ws = servo_workspace(cell, sigma_v=np.pi if grasp.yaw_free else 0.25)
-    tracker = Tracker(detector, ws, track_params or TrackParams(), prior=prior)
+    tracker = Tracker(detector, ws, track_params or TrackParams(init_agree_m=config.init_agree_m), prior=prior)
     T_tcp_cam = invert_T(_T_GRIPPER_TCP) @ cell.T_gripper_cam
     dt = 1.0 / config.rate_hz
     hist, frames = [], []
