@@ -234,8 +234,10 @@ def test_detector_on_clutter_alone_returns_nothing_verified(block):
         img = clutter(rng)
         n_raw += len(raw.detect(img))
         n_verified += len(det.detect(img))
-        kept = keep.detect(img)  # kept, refined, but marked as failing
-        assert all(d.refined and not d.verified for d in kept)
+        kept = keep.detect(img)  # kept but marked as failing: the refined first, then unfinished places
+        assert not any(d.verified for d in kept)
+        refined = [d.refined for d in kept]
+        assert refined == sorted(refined, reverse=True)
     assert n_raw > 0 and n_verified == 0, (n_raw, n_verified)
 
 

@@ -95,8 +95,9 @@ class DetectParams:
         iterations.
     keep_unverified : bool
         Keep the refined finds that fail verification, after the verified ones (``verified``
-        False), instead of dropping them.  Dropping removes clutter finds on synthetic scenes; on the
-        LM-O frames (occlusion, dense texture) verification separates poorly and dropping lowered
+        False), instead of dropping them, and after them the places refinement did not finish
+        (beyond `refine_keep` or `refine_top`, up to `top_k`) with their coarse pose.  Dropping
+        removes clutter finds on synthetic scenes; on the LM-O frames (occlusion, dense texture) verification separates poorly and dropping lowered
         the detected share from 0.10 to 0.03, so a consumer that prefers recall can keep them.
     """
 
@@ -376,7 +377,8 @@ class Detector:
             size[part_i == i] = part.db.bbox[t[part_i == i], 2:]
         boxes = np.column_stack([x, y, size])
         rank = z if self.params.rank == "significance" else score
-        limit = self.params.refine_top if self.params.refine else k
+        reach = self.params.refine_top
+        limit = (max(reach, k) if self.params.keep_unverified else reach) if self.params.refine else k
         keep = nms(boxes, rank, self.params.nms_iou, limit)
 
         def make(j):
@@ -385,9 +387,13 @@ class Detector:
 
         if not self.params.refine:
             return [make(j) for j in keep][:k]
-        groups = self._alternatives(keep, boxes, rank, part_i, t)
-        dets = self._refine([[make(j) for j in g] for g in groups], [self.parts[part_i[g[0]]] for g in groups],
-                            pyramids, camera)
+        groups = [[make(j) for j in g] for g in self._alternatives(keep[:reach], boxes, rank, part_i, t)]
+        dets = self._refine(groups, [self.parts[part_i[j]] for j in keep[:reach]], pyramids, camera)
+        if self.params.keep_unverified:
+            # The places refinement did not finish (beyond refine_keep or refine_top) keep their
+            # coarse pose, after the refined ones, where no refined find covers them.
+            rest = [g[0] for g in groups if not any(d.refined for d in g)] + [make(j) for j in keep[reach:]]
+            dets += [d for d in rest if all(box_iou(d.bbox, r.bbox) <= self.params.nms_iou for r in dets)]
         # Below the threshold only what verification confirms.
         return [d for d in dets if d.verified or d.score >= thr][:k]
 
