@@ -361,3 +361,23 @@ def test_verified_finds_below_the_threshold_are_detections(bracket_db, renderer)
         assert not on_part(Detector([bracket_db], DetectParams(threshold=thr, refine_margin=2.0)).detect(img))
     # Seen: 3 of 4 trials (the first, refined to 1.4 deg and 1.8 mm, confirmed 0.73 < 0.75).
     assert trials >= 3 and confirmed >= trials - 1, (trials, confirmed)
+
+
+def test_params_given_per_image_equal_a_detector_built_with_them(bracket_db, renderer):
+    """``detect(image, params=p)`` (the tracker's lighter refinement in a region) gives what a
+    Detector made with `p` gives, and leaves the detector's own settings as they were."""
+    rng = np.random.default_rng(5)
+    img, _ = plant(renderer, between_pose(bracket_db, rng), DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+    own = DetectParams()
+    light = DetectParams(refine_top=1, refine_alternatives=1, refine_keep=1, top_k=3)
+    det = Detector([bracket_db], own)
+
+    def summary(dets):
+        return [(d.template_id, round(d.score, 6), d.verified, None if d.t_cam_obj_refined is None
+                 else tuple(np.round(d.t_cam_obj_refined, 9))) for d in dets]
+
+    got = summary(det.detect(img, params=light))
+    assert got == summary(Detector([bracket_db], light).detect(img))
+    assert det.params is own and summary(det.detect(img)) == summary(Detector([bracket_db], own).detect(img))
+    with pytest.raises(TypeError):
+        det.with_params({"refine_top": 1})

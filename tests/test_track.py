@@ -234,13 +234,17 @@ class _PlantedDetector:
     """Detections planted per call: a list of (R, t, significance) per step, best first."""
 
     def __init__(self, plan):
-        self.parts = [_StubPart(_StubDB())]
-        self.plan, self.calls = plan, []
+        from tmpl.detect import DetectParams
 
-    def detect(self, image, camera, top_k=10, threshold=None):
+        self.parts = [_StubPart(_StubDB())]
+        self.plan, self.calls, self.params_seen = plan, [], []
+        self.params = DetectParams()
+
+    def detect(self, image, camera, top_k=10, threshold=None, params=None):
         from tmpl.detect import Detection
 
         self.calls.append(camera.width)
+        self.params_seen.append(params)
         out = [Detection("p", 0, 90.0, np.array([0, 0, 10, 10.0]), R, t, np.zeros(2), z)
                for R, t, z in self.plan.pop(0)]
         return out[:top_k]
@@ -264,6 +268,11 @@ def test_tracker_chooses_the_candidate_the_gate_accepts_best():
         assert np.allclose(m.R_cam_obj, R) and m.significance in (20.0, 18.0), k
         assert out.accepted == {"hand"}
     assert det.calls[0] == 320 and all(w < 320 for w in det.calls[1:])  # whole image, then a region
+    # the whole image with the detector's own refinement, each region with TrackParams' lighter one
+    assert det.params_seen[0] is None
+    p = TrackParams()
+    assert all((q.refine_top, q.refine_alternatives, q.refine_keep) ==
+               (p.region_refine_top, p.region_refine_alternatives, p.region_refine_keep) for q in det.params_seen[1:])
 
 
 def test_noise_law_against_the_conventions_text():

@@ -335,7 +335,17 @@ class Detector:
     def n_templates(self):
         return sum(len(p.db) for p in self.parts)
 
-    def detect(self, image, camera=None, threshold=None, top_k=None):
+    def with_params(self, params):
+        """This detector (its loaded databases shared, nothing reloaded) with other parameters."""
+        import copy
+
+        if not isinstance(params, DetectParams):
+            raise TypeError(f"params: expected DetectParams, got {type(params).__name__}")
+        other = copy.copy(self)
+        other.params = params
+        return other
+
+    def detect(self, image, camera=None, threshold=None, top_k=None, params=None):
         """Detect every part in one image.
 
         Parameters
@@ -349,6 +359,9 @@ class Detector:
             Overrides ``params.threshold``.
         top_k : int, optional
             Overrides ``params.top_k``.
+        params : DetectParams, optional
+            Overrides the detector's parameters for this image (e.g. a lighter refinement in a
+            tracked region, :class:`tmpl.pipeline.TrackParams`).
 
         Returns
         -------
@@ -356,6 +369,8 @@ class Detector:
             Best first (by significance, or by score with ``params.rank == "score"``), after
             non-maximum suppression across positions, templates and parts.
         """
+        if params is not None and params != self.params:
+            return self.with_params(params).detect(image, camera, threshold, top_k)
         img = as_rgb(image)
         if camera is not None:
             camera.check_image(img.shape)

@@ -74,6 +74,11 @@ class TrackParams:
         Added on each side of the region (pixels).
     region_max_fraction : float
         A region covering more than this share of the image is not worth cropping.
+    region_refine_top, region_refine_alternatives, region_refine_keep : int
+        Inside a tracked region the detector's refinement is capped at these (places screened,
+        templates per place, places refined to the end: :class:`tmpl.detect.DetectParams`): the
+        crop holds the part and little else, and the filters' gate chooses among the finds.  The
+        whole-image search keeps the detector's own settings.
     lost_after : int
         Steps without an accepted measurement after which a camera searches its whole image again.
     prior_patience : int
@@ -115,6 +120,9 @@ class TrackParams:
     region_scale: float = 2.0
     region_margin_px: int = 24
     region_max_fraction: float = 0.5
+    region_refine_top: int = 3
+    region_refine_alternatives: int = 2
+    region_refine_keep: int = 2
     lost_after: int = 3
     prior_patience: int = 30
     prior_max_std_m: float = 0.02
@@ -204,6 +212,11 @@ class Tracker:
                  prior=None):
         self.detector, self.ws, self.params, self.prior = detector, workspace, params, prior
         self.detect_many = detect_many or (lambda reqs: [detector.detect(im, cam, **kw) for im, cam, kw in reqs])
+        dp = getattr(detector, "params", None)  # a detector of another kind keeps its own settings
+        self._region_params = None if dp is None else replace(
+            dp, refine_top=min(dp.refine_top, params.region_refine_top),
+            refine_alternatives=min(dp.refine_alternatives, params.region_refine_alternatives),
+            refine_keep=min(dp.refine_keep, params.region_refine_keep))
         names = [p.db.name for p in detector.parts]
         self.obj = obj or names[0]
         if self.obj not in names:
@@ -380,6 +393,8 @@ class Tracker:
             kw["threshold"] = self.params.threshold
         if region is None:
             return img, cam, kw
+        if self._region_params is not None:
+            kw["params"] = self._region_params
         x0, y0, w, h = region
         return np.ascontiguousarray(img[y0:y0 + h, x0:x0 + w]), cam.shifted(x0, y0, w, h), kw
 
