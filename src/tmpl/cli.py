@@ -436,8 +436,6 @@ def track(
     calibrate: Optional[Path] = typer.Option(None, "--calibrate", help="Write the workspace with each camera's sigmas calibrated on this run against the truth (implies --truth)."),
 ):
     """Track a part through a multi-camera recording: detection per camera, estimators I and II, fusion."""
-    import numpy as np
-
     from .cluster import make_executor
     from .pipeline import track_command
 
