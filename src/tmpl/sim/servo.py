@@ -192,13 +192,6 @@ class ServoConfig:
     init_agree_m : float or None
         :class:`tmpl.pipeline.TrackParams` ``init_agree_m``: the fixed cameras start estimator I
         only where two of them agree within this (m; their poses on the table).
-    keep_unverified : bool
-        The detector's :class:`tmpl.detect.DetectParams` ``keep_unverified``: finds whose refined
-        contour the image does not confirm still reach the tracker (after the verified ones), where
-        the table prior, the cameras' agreement and the filters' gate choose.  TinyRenderer's images
-        are not the renders the templates came from, and verification alone dropped true finds
-        there, leaving a distractor as the only candidate (bracket, 100 trials: 91 picks without,
-        see the closing note of session 4).
     wrong_pose_m : float
         A failed pick whose true pre-grasp error exceeded this (m) failed for the wrong pose (the
         fingers may have closed on a distractor), else the grasp slipped.
@@ -220,7 +213,6 @@ class ServoConfig:
     hold_s: float = 1.0
     damping: float = 0.02
     wrong_pose_m: float = 0.02
-    keep_unverified: bool = True
     init_agree_m: float | None = 0.04
     fault: str = "none"
     fault_at_s: float = 1.0
@@ -689,13 +681,13 @@ def run_servo(part_path, databases, config=ServoConfig(), distractors=(), grasp=
     ServoRun
     """
     from ..cad import load_part
-    from ..detect import DetectParams, Detector
+    from ..detect import Detector
     from ..pipeline import set_threads
     from .arm import PandaCell
 
     t0 = time.perf_counter()
     part = load_part(part_path)
-    detector = Detector(databases, DetectParams(keep_unverified=config.keep_unverified)).warm_up()
+    detector = Detector(databases).warm_up()
     if part.name not in [p.db.name for p in detector.parts]:
         raise InputError(f"--db: no database for part {part.name!r} (given: "
                          f"{', '.join(p.db.name for p in detector.parts)})")
