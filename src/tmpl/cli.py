@@ -408,7 +408,7 @@ def simulate(
     try:
         ws = load_workspace(workspace) if workspace else None
         photo = read_image(table_image) if table_image else None
-        others = [Path(p.strip()) for p in distractors.split(",") if p.strip()] if distractors else []
+        others = _parse_paths(distractors)
         cfg = replace(_CELL, steps=steps, rate_hz=rate, start_m=start, end_m=end, seed=seed, image_format=image_format,
                       table=table)
         res = simulate_cell(part, output, cfg, ws, others, photo, units.value, progress)
@@ -481,7 +481,7 @@ def servo(
         integer(trials, "--trials", 1, 100000)
         number(rate, "--rate (Hz)", 1.0, 100.0)
         cfg = replace(_SERVO, trials=trials, seed=seed, fault=fault, rate_hz=rate)
-        others = [Path(p.strip()) for p in distractors.split(",") if p.strip()] if distractors else []
+        others = _parse_paths(distractors)
         done = lambda i, t: typer.echo(f"trial {i}: {'picked' if t.success else t.cause}"
                                        + (f", reached in {t.reached_s:.1f} s" if t.reached_s is not None else ""), err=True)
         _, lines = servo_command(part, db, output, cfg, others, grasp, done)
@@ -603,6 +603,11 @@ def export_cmd(
     i = res.info
     typer.echo(f"wrote {res.path}: {res.n_images} views of object {res.obj_id} (diameter {i.diameter * 1000:.1f} mm, "
                f"{len(i.symmetries_discrete)} discrete and {len(i.symmetries_continuous)} continuous symmetries)")
+
+
+def _parse_paths(text):
+    """Comma-separated file paths (``--distractors``); none for an empty or absent option."""
+    return [Path(p.strip()) for p in text.split(",") if p.strip()] if text else []
 
 
 def _parse_floats(text, name, lo, hi, lo_open=False):
