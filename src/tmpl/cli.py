@@ -185,7 +185,9 @@ def _train_catalogue(models, output, output_dir, cfg, executor, address, workers
         outcomes = train_catalogue(models, cfg, outputs, ex, progress, on_part=report, inputs={"camera file": camera})
     failed = sum(not o.ok for o in outcomes)
     if failed:
-        typer.echo(f"tmpl: {failed} of {len(outcomes)} parts failed; the others are written or up to date", err=True)
+        if len(outcomes) > 1:  # one part: its error line says it all (one line, exit 2)
+            typer.echo(f"tmpl: {failed} of {len(outcomes)} parts failed; the others are written or up to date",
+                       err=True)
         raise typer.Exit(2)
 
 
