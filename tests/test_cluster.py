@@ -188,10 +188,10 @@ def test_without_ray_the_ray_executor_names_what_to_install_and_local_runs_work(
                                          "(pip install 'tmpl[cluster]', or pip install ray)"], r.stderr
     r = subprocess.run([sys.executable, "-c", code, "train", str(part_stl), str(part_stl.with_name("nope.stl")),
                         "--output-dir", str(tmp_path), *fast], env=ENV, capture_output=True, text=True, cwd=tmp_path)
-    assert r.returncode == 2  # a catalogue with a missing part, on local workers: the other part is written
-    assert r.stdout.startswith(f"wrote {tmp_path / 'block.h5'}: 8 templates")
-    assert r.stderr.splitlines()[0] == f"tmpl: error: {part_stl.with_name('nope.stl')}: model file not found"
-    assert load_db(tmp_path / "block.h5").name == "block"
+    assert r.returncode == 2  # a catalogue with a missing part: refused before the first part is trained
+    assert r.stdout == ""
+    assert r.stderr.splitlines() == [f"tmpl: error: {part_stl.with_name('nope.stl')}: model file not found"]
+    assert not (tmp_path / "block.h5").exists()
 
 
 def test_ray_is_imported_only_by_the_cluster_module():

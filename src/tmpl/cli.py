@@ -129,7 +129,8 @@ def train(
 
     Several models (or --executor ray): a catalogue, one line per part; a part whose database is \
 up to date (same model sha256 and parameters) is skipped; exit status 0 when every part was written \
-or up to date, 2 when any failed (one line each; the others are trained).
+or up to date, 2 when any failed (one line each; the others are trained). A missing or unreadable \
+MODEL stops the run before anything is trained.
     """
     from .camera import DEFAULT_CAMERA, load_camera
     from .checks import integer, number

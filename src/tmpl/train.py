@@ -19,7 +19,7 @@ from . import interrupt
 from .cad import load_part
 from .cluster import default_workers
 from .camera import DEFAULT_CAMERA, Camera
-from .errors import InputError
+from .errors import InputError, input_file
 from .features import ContourParams, FeatureParams
 from .frames import make_T
 from .outputs import OutputPlan
@@ -451,6 +451,15 @@ def catalogue_outputs(models, out_dir):
     return outputs
 
 
+def _check_model_file(path):
+    """InputError unless `path` names a readable model file of a supported format (not its content)."""
+    from .cad import SUPPORTED_SUFFIXES
+
+    if path.suffix.lower() not in SUPPORTED_SUFFIXES:
+        raise InputError(f"{path}: unsupported model format {path.suffix!r} (expected STL, PLY or OBJ)")
+    input_file(path, "model file")
+
+
 def train_catalogue(models, config=TrainConfig(), outputs=None, executor=None, progress=False, on_part=None,
                     inputs=None, out_dir="templates"):
     """Train a catalogue of parts, each part's views split into chunks across the executor's workers.
@@ -459,7 +468,9 @@ def train_catalogue(models, config=TrainConfig(), outputs=None, executor=None, p
     assembles and writes each database atomically as its chunks come back, while the workers go on
     with the next part (with Ray).  A part whose database is there already with the same model
     sha256 and parameters is skipped (a run interrupted half-way resumes where it stopped); a part
-    that fails (a bad mesh, an unwritable output) is reported and the others are trained.  The
+    that fails (a bad mesh, an unwritable output) is reported and the others are trained.  A model
+    file that is missing, unreadable or of an unknown format is refused before anything is trained
+    (InputError), since rerunning the corrected list skips the parts already trained.  The
     databases equal those `train` makes, template for template, for any executor.
 
     Parameters
@@ -489,6 +500,8 @@ def train_catalogue(models, config=TrainConfig(), outputs=None, executor=None, p
     from .outputs import OutputPlan
 
     models = [Path(m) for m in models]
+    for m in models:  # a typo in the list is refused before hours of training, not found at its turn
+        _check_model_file(m)
     outputs = [Path(p) for p in outputs] if outputs is not None else catalogue_outputs(models, out_dir)
     if len(outputs) != len(models):
         raise ValueError(f"outputs: expected {len(models)}, got {len(outputs)}")
