@@ -304,3 +304,46 @@ def test_an_error_caused_by_a_swallowed_ctrl_c_is_reported_as_the_interrupt(part
     res = subprocess.run([sys.executable, "-c", _SWALLOWING_LOAD.format(exc=exc), str(part_stl), str(tmp_path / "db.h5")],
                          env=ENV, capture_output=True, text=True)
     assert (res.returncode, res.stderr) == (130, "tmpl: interrupted\n")
+
+
+_FINALIZER = """
+import os, signal, sys, time
+from tmpl import interrupt
+interrupt.install()
+if sys.argv[1] == "default-hook":
+    sys.unraisablehook = sys.__unraisablehook__
+class Finalized:
+    def __del__(self):
+        if sys.argv[2] == "signal":
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(2000):  # the handler runs here, inside the finalizer
+                time.sleep(0.001)
+        else:
+            raise ValueError("a bug in a finalizer")
+obj = Finalized()
+del obj
+try:
+    interrupt.check()
+except interrupt.Interrupted as e:
+    print(e.message, file=sys.stderr)
+    sys.exit(e.exit_status)
+print("went on")
+"""
+
+
+@pytest.mark.parametrize("hook", ["tmpl", "default-hook"])
+def test_a_signal_swallowed_by_a_finalizer_ends_the_run_with_its_one_line(hook):
+    r = subprocess.run([sys.executable, "-c", _FINALIZER, hook, "signal"], env=ENV, capture_output=True, text=True)
+    assert r.returncode == 128 + signal.SIGTERM, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert lines[-1] == "tmpl: interrupted by SIGTERM"
+    if hook == "tmpl":
+        assert lines == ["tmpl: interrupted by SIGTERM"], r.stderr
+    else:  # without tmpl's hook Python reports the swallowed copy: the case the hook is for
+        assert "Exception ignored" in r.stderr
+
+
+def test_other_exceptions_in_finalizers_are_still_reported():
+    r = subprocess.run([sys.executable, "-c", _FINALIZER, "tmpl", "bug"], env=ENV, capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.strip() == "went on"
+    assert "Exception ignored" in r.stderr and "a bug in a finalizer" in r.stderr

@@ -68,6 +68,7 @@ class _State:
     raised = False      # an Interrupted was raised by the handler already: later signals only record
     depth = 0           # nesting of deferred()
     committed = False   # the run's outputs are in place
+    unraisablehook = staticmethod(sys.__unraisablehook__)  # the hook `_unraisable` hands others to
 
 
 _S = _State()
@@ -82,6 +83,21 @@ def install():
         _S.installed, _S.pending, _S.raised, _S.depth, _S.committed = True, None, False, 0, False
     for s in _SIGNALS:
         signal.signal(s, _handler)
+    if sys.unraisablehook is not _unraisable:
+        _S.unraisablehook, sys.unraisablehook = sys.unraisablehook, _unraisable
+
+
+def _unraisable(unraisable):
+    """Keep quiet about an `Interrupted` that Python had to swallow.
+
+    A signal that arrives while a finalizer runs (a ``__del__``, a weakref callback) raises there,
+    and Python prints "Exception ignored in ..." and goes on.  The signal is still pending, so the
+    next checkpoint raises it again and the run ends with its one line; the swallowed copy is not
+    worth a second one.  Anything else goes to the hook that was there before.
+    """
+    if isinstance(unraisable.exc_value, Interrupted) and _S.pending is not None:
+        return
+    _S.unraisablehook(unraisable)
 
 
 def uninstall():
