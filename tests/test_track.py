@@ -592,3 +592,27 @@ def test_fuse_turns_its_estimators_where_the_measurements_say_the_tracker_did():
     for e in est[1:]:   # turned at step 1, predicting only after
         for key in ("base", "hand", "fused"):
             assert np.allclose(getattr(e, key).T, T_bo @ S, atol=1e-6), key
+
+
+def test_twin_gains_prefer_the_true_pose_on_the_points_that_differ(recording, small_db):
+    """The held pose against its half-turned twin, on every camera's image at once: held at the
+    truth the twin gains less than nothing where the two differ; held at the twin, the truth (its
+    own half-turn) gains.  The hand camera with its true pose (the kinematics carry the arm's
+    error), so that the test judges the scoring alone."""
+    from tmpl.pipeline import twin_gains
+    from tmpl.recording import open_recording
+    from tmpl.refine import CameraView, ContourModel
+    from tmpl.templates import load_db
+    from tmpl.workspace import load_workspace
+
+    ws = load_workspace(recording / "workspace.json")
+    rec = open_recording(recording, ws)
+    model = ContourModel.from_db(load_db(small_db))
+    S = _half_turn_about_centre(small_db)
+    k = 4
+    T = rec.truth(k, 1)
+    views = [CameraView.from_image(rec.image(n, k), rec.camera(n, k, rec.image(n, k).shape),
+                                   rec.truth_cam(n, k, 1) @ invert_T(T)) for n in ws.cameras]
+    at_truth = twin_gains(model, views, T, S[None])
+    at_twin = twin_gains(model, views, T @ S, S[None])
+    assert at_truth[0] < -0.2 and at_twin[0] > 0.2, (at_truth, at_twin)

@@ -28,9 +28,9 @@ A :class:`Tracker` holds the detector (databases loaded once) and the two estima
    half-turn): a detection cannot be trusted to tell a pose from its twins, so once an estimator
    has a pose each candidate stands for itself and its twins, and the one nearest to the
    prediction is fed; which twin the estimators hold is decided on the images.  Every
-   ``hypothesis_every`` steps the held pose and each twin are refined against every camera's image
-   at once (one ``T_base_obj``, :func:`tmpl.refine.refine_pose`) and scored by the mean share of
-   their contour the images confirm (:func:`tmpl.refine.verify`); a twin that wins by
+   ``hypothesis_every`` steps the held pose is refined against every camera's image at once (one
+   ``T_base_obj``, :func:`tmpl.refine.refine_pose`) and compared with each twin on the contour
+   points that tell the two apart (:func:`twin_gains`); a twin that wins by
    ``hypothesis_margin`` in ``hypothesis_votes`` consecutive tests replaces the held pose in both
    estimators; the step records the turn (:attr:`tmpl.estimation.types.Step.twin`, written as
    ``"twin"`` in the measurements JSONL), so that ``tmpl fuse`` turns its estimators there too.
@@ -54,7 +54,7 @@ from .frames import invert_T, rotation_angle
 
 __all__ = ["TrackParams", "Tracker", "TrackStep", "TrackRun", "TrackResult", "detection_pose", "to_measurement", "track_command",
            "track_recording", "set_threads", "measurement_errors", "camera_errors", "calibrate_noise",
-           "part_symmetries", "truth_poses"]
+           "part_symmetries", "truth_poses", "twin_gains"]
 
 
 @dataclass(frozen=True)
@@ -93,13 +93,19 @@ class TrackParams:
         (1 %) are among them.
     hypothesis_every : int
         With near-symmetries given to the Tracker: every this many steps, once estimator I or II
-        has a pose, the pose and each of its near-symmetric twins are refined against every
-        camera's image together (:func:`tmpl.refine.refine_pose`, one ``T_base_obj``) and scored by
-        the mean share of their contour the images confirm (:func:`tmpl.refine.verify`); 0 never.
+        has a pose, the pose is refined against every camera's image together
+        (:func:`tmpl.refine.refine_pose`, one ``T_base_obj``) and compared with each of its
+        near-symmetric twins on the contour points that tell the two apart (:func:`twin_gains`);
+        0 never.
     hypothesis_margin : float
-        A twin that beats the held pose by this mean confirmed share ...
+        A twin whose distinctive points the images confirm by this share more than the held
+        pose's (mean over the cameras) ...
     hypothesis_votes : int
         ... in this many consecutive tests replaces it in both estimators.
+    hypothesis_radius_px, hypothesis_min_distinct :
+        A contour point is distinctive when no point of the other pose lies within this many
+        pixels (with a like normal); a camera with fewer distinctive points on either side does
+        not vote (:func:`tmpl.refine.distinctive_shares`).
     init_agree_m : float or None
         Before either estimator has a pose: start them only from the candidates of two cameras
         whose parts lie within this distance of each other in the base frame (the nearest such
@@ -129,8 +135,10 @@ class TrackParams:
     prior_max_std_rad: float = 0.1
     near_symmetry_tol: float = 0.06
     hypothesis_every: int = 10
-    hypothesis_margin: float = 0.01
+    hypothesis_margin: float = 0.1
     hypothesis_votes: int = 2
+    hypothesis_radius_px: float = 4.0
+    hypothesis_min_distinct: int = 2
     threads: int | None = 1
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
     init_agree_m: float | None = None
@@ -449,7 +457,7 @@ class Tracker:
 
     def _test_twins(self, frames, cameras, step):
         """The held pose against its near-symmetric twins on this step's images (module notes, 5)."""
-        from .refine import ContourModel, refine_pose, verify
+        from .refine import ContourModel, refine_pose
 
         held = step_estimate(step, self.base, self.hand).fused
         if held is None:
@@ -460,14 +468,14 @@ class Tracker:
         views = self._views(frames, cameras, step.T_base_hand)
         if not self._model or not views:
             return
-        scores = []
-        for S in [np.eye(4), *self.twins]:
-            T = refine_pose(self._model, views, held.T @ S).T_base_obj
-            scores.append((np.mean([verify(self._model, v, T).confirmed for v in views]), T))
-        best = 1 + int(np.argmax([c for c, _ in scores[1:]]))
-        if scores[best][0] < scores[0][0] + self.params.hypothesis_margin:
+        T = refine_pose(self._model, views, held.T).T_base_obj
+        gains = twin_gains(self._model, views, T, self.twins, self.params.hypothesis_radius_px,
+                           self.params.hypothesis_min_distinct)
+        best = int(np.nanargmax(gains)) if np.isfinite(gains).any() else -1
+        if best < 0 or gains[best] < self.params.hypothesis_margin:
             self._votes = (None, 0)
             return
+        best += 1
         votes = self._votes[1] + 1 if self._votes[0] == best else 1
         self._votes = (best, votes)
         if votes < self.params.hypothesis_votes:
@@ -491,6 +499,48 @@ class Tracker:
         p = self.params
         return (np.sqrt(np.linalg.eigvalsh(est.P_t)[-1]) <= p.prior_max_std_m
                 and np.sqrt(np.linalg.eigvalsh(est.P_v)[-1]) <= p.prior_max_std_rad)
+
+
+def twin_gains(model, views, T_base_obj, twins, radius_px=4.0, min_distinct=2):
+    """How much more the images confirm each near-symmetric twin of a pose than the pose itself,
+    where the two differ.
+
+    A pose and its twin ``T_base_obj @ S`` project nearly the same contour (that is what makes it a
+    twin: the flange's bolt holes land on bolt holes), so the share of the whole contour each
+    confirms is decided by the few points that differ (the flange's notch: 4 of 128) and drowned
+    by the sampling of the training views nearest to each (the two poses see the part from
+    directions 60 degrees apart, so their contour points are different samples: at the truth the
+    flange's wrong twins confirmed more of their contours than the true pose in 7 of 8 steps of its
+    left camera).  Only the distinctive points count here
+    (:func:`tmpl.refine.distinctive_shares`), pooled over the cameras that have enough of them.
+
+    Parameters
+    ----------
+    model : tmpl.refine.ContourModel
+    views : list of tmpl.refine.CameraView
+    T_base_obj : ndarray, shape (4, 4)
+        The held pose (refined against `views`).
+    twins : ndarray, shape (n, 4, 4)
+        ``T_obj_obj``.
+    radius_px, min_distinct :
+        Of :func:`tmpl.refine.distinctive_shares`.
+
+    Returns
+    -------
+    gains : ndarray, shape (n,)
+        Mean over the cameras of the twin's distinctive share less the pose's; NaN where no camera
+        tells the two apart.
+    """
+    from .refine import distinctive_shares
+
+    out = np.full(len(twins), np.nan)
+    for j, S in enumerate(twins):
+        d = [distinctive_shares(model, v, T_base_obj, T_base_obj @ S, radius_px=radius_px, min_distinct=min_distinct)
+             for v in views]
+        d = [b - a for a, b in d if a == a]
+        if d:
+            out[j] = float(np.mean(d))
+    return out
 
 
 @dataclass
