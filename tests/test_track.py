@@ -616,3 +616,22 @@ def test_twin_gains_prefer_the_true_pose_on_the_points_that_differ(recording, sm
     at_truth = twin_gains(model, views, T, S[None])
     at_twin = twin_gains(model, views, T @ S, S[None])
     assert at_truth[0] < -0.2 and at_twin[0] > 0.2, (at_truth, at_twin)
+
+
+def test_twin_gains_compare_every_pair_of_hypotheses(monkeypatch):
+    """Held on a wrong twin A, with another wrong twin B and the truth C: B beats A where they differ
+    by more than C does, but C beats B; each hypothesis scores against all the others, so C gains
+    most (compared with the held pose alone, B would).  The shares per pair are stubbed."""
+    import tmpl.refine
+    from tmpl.pipeline import twin_gains
+
+    shares = {(0, 1): (0.2, 0.7), (0, 2): (0.3, 0.6), (1, 2): (0.1, 0.8)}   # (i, j): (share i, share j)
+
+    def stub(model, view, T_a, T_b, **kw):
+        return shares[(round(T_a[0, 3]), round(T_b[0, 3]))]
+
+    monkeypatch.setattr(tmpl.refine, "distinctive_shares", stub)
+    twins = np.array([make_T(np.eye(3), [1.0, 0, 0]), make_T(np.eye(3), [2.0, 0, 0])])
+    gains = twin_gains(None, [None], np.eye(4), twins)
+    assert np.argmax(gains) == 1 and gains[1] > gains[0] > 0, gains
+    np.testing.assert_allclose(gains, [0.15, 0.45])

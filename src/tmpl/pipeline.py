@@ -137,8 +137,8 @@ class TrackParams:
     hypothesis_every: int = 10
     hypothesis_margin: float = 0.1
     hypothesis_votes: int = 2
-    hypothesis_radius_px: float = 4.0
-    hypothesis_min_distinct: int = 2
+    hypothesis_radius_px: float = 2.5
+    hypothesis_min_distinct: int = 3
     threads: int | None = 1
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
     init_agree_m: float | None = None
@@ -501,18 +501,24 @@ class Tracker:
                 and np.sqrt(np.linalg.eigvalsh(est.P_v)[-1]) <= p.prior_max_std_rad)
 
 
-def twin_gains(model, views, T_base_obj, twins, radius_px=4.0, min_distinct=2):
-    """How much more the images confirm each near-symmetric twin of a pose than the pose itself,
-    where the two differ.
+def twin_gains(model, views, T_base_obj, twins, radius_px=2.5, min_distinct=3):
+    """How much better the images confirm each near-symmetric twin of a pose than the pose itself,
+    where the poses differ.
 
     A pose and its twin ``T_base_obj @ S`` project nearly the same contour (that is what makes it a
     twin: the flange's bolt holes land on bolt holes), so the share of the whole contour each
     confirms is decided by the few points that differ (the flange's notch: 4 of 128) and drowned
     by the sampling of the training views nearest to each (the two poses see the part from
-    directions 60 degrees apart, so their contour points are different samples: at the truth the
-    flange's wrong twins confirmed more of their contours than the true pose in 7 of 8 steps of its
-    left camera).  Only the distinctive points count here
-    (:func:`tmpl.refine.distinctive_shares`), pooled over the cameras that have enough of them.
+    directions 60 degrees apart, so their contour points are different samples: in the flange's
+    cell, at steps 40-180, a wrong twin placed at the truth's exact turn confirmed more of its
+    contour in the left camera than the true pose at all 8 steps tested, and 6 of 8 when each was
+    refined).  Only the distinctive points count here (:func:`tmpl.refine.distinctive_shares`):
+    every pair of hypotheses (the pose and its twins) is compared in every camera that has enough
+    of them, each hypothesis scores the mean of its share less the other's over its pairs (a round
+    robin: two wrong twins of the flange differ at the notch as much as a wrong twin and the truth
+    do, and a held wrong twin compared with the others alone switched to another wrong one in 2
+    of 5 tests), and the gain of a twin is half its score less the pose's (with one twin: its
+    distinctive share less the pose's, averaged over the cameras).
 
     Parameters
     ----------
@@ -528,19 +534,22 @@ def twin_gains(model, views, T_base_obj, twins, radius_px=4.0, min_distinct=2):
     Returns
     -------
     gains : ndarray, shape (n,)
-        Mean over the cameras of the twin's distinctive share less the pose's; NaN where no camera
-        tells the two apart.
+        NaN for a twin that no camera tells from any other hypothesis.
     """
     from .refine import distinctive_shares
 
-    out = np.full(len(twins), np.nan)
-    for j, S in enumerate(twins):
-        d = [distinctive_shares(model, v, T_base_obj, T_base_obj @ S, radius_px=radius_px, min_distinct=min_distinct)
-             for v in views]
-        d = [b - a for a, b in d if a == a]
-        if d:
-            out[j] = float(np.mean(d))
-    return out
+    poses = [T_base_obj] + [T_base_obj @ S for S in twins]
+    n = len(poses)
+    diff = [[] for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1, n):
+            for v in views:
+                a, b = distinctive_shares(model, v, poses[i], poses[j], radius_px=radius_px, min_distinct=min_distinct)
+                if a == a:
+                    diff[i].append(a - b)
+                    diff[j].append(b - a)
+    score = np.array([np.mean(d) if d else np.nan for d in diff])
+    return 0.5 * (score[1:] - (score[0] if score[0] == score[0] else 0.0))
 
 
 @dataclass
