@@ -98,8 +98,9 @@ class TrackParams:
         near-symmetric twins on the contour points that tell the two apart (:func:`twin_gains`);
         0 never.
     hypothesis_margin : float
-        A twin whose distinctive points the images confirm by this share more than the held
-        pose's (mean over the cameras) ...
+        A twin that gains this much over the held pose (:func:`twin_gains`: with one twin, the
+        share of its distinctive points the images confirm less the held pose's, mean over the
+        cameras) ...
     hypothesis_votes : int
         ... in this many consecutive tests replaces it in both estimators.
     hypothesis_radius_px, hypothesis_min_distinct :
