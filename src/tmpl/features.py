@@ -102,20 +102,36 @@ def _bin_of(gx, gy, bounds):
 
 @njit(cache=True, parallel=True)
 def _strongest_channel(dx, dy, out_gx, out_gy, out_mag):
-    """Per pixel, the channel with the largest Sobel magnitude: its (gx, gy) and magnitude."""
+    """Per pixel, the channel with the largest Sobel magnitude (the first of equals): its (gx, gy)
+    and magnitude.  Squared magnitudes in int32: exact, as int16 Sobel responses of 8-bit images
+    stay below 2**24 squared and summed, so the float32 magnitudes are the correctly rounded roots."""
     h, w, nc = dx.shape
     for y in prange(h):
-        for x in range(w):
-            best, bx, by = -1.0, 0.0, 0.0
-            for c in range(nc):
-                gx = np.float32(dx[y, x, c])
-                gy = np.float32(dy[y, x, c])
-                m = gx * gx + gy * gy
-                if m > best:
-                    best, bx, by = m, gx, gy
-            out_gx[y, x] = bx
-            out_gy[y, x] = by
-            out_mag[y, x] = np.sqrt(best)
+        rx, ry = dx[y], dy[y]
+        ogx, ogy, om = out_gx[y], out_gy[y], out_mag[y]
+        if nc == 3:  # RGB unrolled: selects, no inner loop
+            for x in range(w):
+                x0, y0 = np.int32(rx[x, 0]), np.int32(ry[x, 0])
+                x1, y1 = np.int32(rx[x, 1]), np.int32(ry[x, 1])
+                x2, y2 = np.int32(rx[x, 2]), np.int32(ry[x, 2])
+                m0, m1, m2 = x0 * x0 + y0 * y0, x1 * x1 + y1 * y1, x2 * x2 + y2 * y2
+                s1 = m1 > m0
+                bm, bx, by = (m1, x1, y1) if s1 else (m0, x0, y0)
+                s2 = m2 > bm
+                bm, bx, by = (m2, x2, y2) if s2 else (bm, bx, by)
+                ogx[x], ogy[x] = bx, by
+                om[x] = np.sqrt(np.float32(bm))
+        else:
+            for x in range(w):
+                bx, by = np.int32(rx[x, 0]), np.int32(ry[x, 0])
+                bm = bx * bx + by * by
+                for c in range(1, nc):
+                    gx, gy = np.int32(rx[x, c]), np.int32(ry[x, c])
+                    m = gx * gx + gy * gy
+                    if m > bm:
+                        bm, bx, by = m, gx, gy
+                ogx[x], ogy[x] = bx, by
+                om[x] = np.sqrt(np.float32(bm))
 
 
 @njit(cache=True, parallel=True)
@@ -126,22 +142,38 @@ def _quantize(gx, gy, mag, weak, vote, bounds, out_bits):
         for x in range(w):
             raw[y, x] = _bin_of(gx[y, x], gy[y, x], bounds)
     for y in prange(h):
+        r0, r1, r2 = raw[max(y - 1, 0)], raw[y], raw[min(y + 1, h - 1)]  # borders replicated
+        mr, o = mag[y], out_bits[y]
         counts = np.zeros(8, np.int32)
         for x in range(w):
-            out_bits[y, x] = 0
-            if mag[y, x] <= weak:
+            o[x] = 0
+            if mr[x] <= weak:
                 continue
-            counts[:] = 0
-            for yy in range(y - 1, y + 2):
-                cy = min(max(yy, 0), h - 1)  # borders replicated
-                for xx in range(x - 1, x + 2):
-                    counts[raw[cy, min(max(xx, 0), w - 1)]] += 1
+            xm, xp = max(x - 1, 0), min(x + 1, w - 1)
+            if 2 * vote > 9:
+                # A bin reaching `vote` is the majority of the 9: Boyer-Moore's candidate, counted.
+                cand, cnt = r0[xm], 1
+                for v in (r0[x], r0[xp], r1[xm], r1[x], r1[xp], r2[xm], r2[x], r2[xp]):
+                    if cnt == 0:
+                        cand, cnt = v, 1
+                    elif v == cand:
+                        cnt += 1
+                    else:
+                        cnt -= 1
+                n = ((r0[xm] == cand) + (r0[x] == cand) + (r0[xp] == cand) + (r1[xm] == cand) + (r1[x] == cand)
+                     + (r1[xp] == cand) + (r2[xm] == cand) + (r2[x] == cand) + (r2[xp] == cand))
+                if n >= vote:
+                    o[x] = 1 << cand
+                continue
+            counts[:] = 0  # a weaker vote: the most frequent bin, the lowest of equals
+            for v in (r0[xm], r0[x], r0[xp], r1[xm], r1[x], r1[xp], r2[xm], r2[x], r2[xp]):
+                counts[v] += 1
             b = 0
             for k in range(1, 8):
                 if counts[k] > counts[b]:
                     b = k
             if counts[b] >= vote:
-                out_bits[y, x] = 1 << b
+                o[x] = 1 << b
 
 
 def _gradients(image, blur_ksize):

@@ -213,6 +213,18 @@ class ImagePyramid:
             if level == 0:
                 self.background = background_stats(maps, h, w)
             self.lin.append(linearize(maps, T) if level == levels - 1 else None)
+        self._halves = {}
+
+    def column_halves(self, level):
+        """The level's response maps split by column parity, ``(2, 8, H_l, ceil(W_l / 2))``:
+        ``[p, o, y, j] = maps[o, y, 2 j + p]`` (a stride-2 search reads contiguous runs); made on
+        first use, once per level."""
+        if level not in self._halves:
+            n, H, W = self.maps[level].shape
+            out = np.empty((2, n, H, (W + 1) // 2), np.uint8)
+            _column_halves(self.maps[level], out)
+            self._halves[level] = out
+        return self._halves[level]
 
 
 @dataclass
@@ -375,10 +387,11 @@ def best_per_position(sums, n_features, threshold, k):
 
 
 @njit(parallel=True, cache=True, boundscheck=False)
-def _refine_kernel(maps, h, w, cand_t, cand_x, cand_y, win, step, fx, fy, fo, offsets, width, height,
+def _refine_kernel(maps, halves, h, w, cand_t, cand_x, cand_y, order, win, step, fx, fy, fo, offsets, width, height,
                    best_sum, best_x, best_y):
     nw = (win + step - 1) // step
-    for c in prange(len(cand_t)):
+    for i in prange(len(order)):
+        c = order[i]  # candidates in image order: neighbours read the same rows of the maps
         t = cand_t[c]
         x0, y0 = cand_x[c], cand_y[c]
         # Window positions (as multiples of `step`) where the whole template fits in the image.
@@ -390,14 +403,19 @@ def _refine_kernel(maps, h, w, cand_t, cand_x, cand_y, win, step, fx, fy, fo, of
         if ix1 <= ix0 or iy1 <= iy0:
             continue
         acc = np.zeros((nw, nw), np.int32)
+        n = ix1 - ix0
         for k in range(offsets[t], offsets[t + 1]):
-            plane = maps[fo[k]]
-            for iy in range(iy0, iy1):
-                row = plane[y0 + iy * step + fy[k]]
-                dst = acc[iy]
-                base = x0 + fx[k]
-                for ix in range(ix0, ix1):   # feature-major: rows of the response map in order
-                    dst[ix] += row[base + ix * step]
+            base = x0 + fx[k] + ix0 * step  # >= 0
+            if step == 2:  # the window's columns are every other pixel: contiguous in one half
+                plane = halves[base & 1, fo[k]]
+                base >>= 1
+            else:
+                plane = maps[fo[k]]
+            for iy in range(iy0, iy1):   # feature-major: rows of the response map in order
+                src = plane[y0 + iy * step + fy[k], base:base + n]
+                dst = acc[iy, ix0:ix1]
+                for j in range(n):
+                    dst[j] += src[j]
         bs = -1
         sx = 0.0
         sy = 0.0
@@ -417,6 +435,19 @@ def _refine_kernel(maps, h, w, cand_t, cand_x, cand_y, win, step, fx, fy, fo, of
         best_sum[c] = bs
         best_x[c] = sx / nt
         best_y[c] = sy / nt
+
+
+@njit(parallel=True, cache=True, boundscheck=False)
+def _column_halves(maps, out):
+    """``out[p, o, y, j] = maps[o, y, 2 j + p]`` (0 past the last column)."""
+    n, H, W = maps.shape
+    for o in prange(n):
+        for y in range(H):
+            src = maps[o, y]
+            e, d = out[0, o, y], out[1, o, y]
+            for j in range(out.shape[3]):
+                e[j] = src[2 * j] if 2 * j < W else 0
+                d[j] = src[2 * j + 1] if 2 * j + 1 < W else 0
 
 
 def refine(pyr, level, prepared, cand_t, cand_x, cand_y, win):
@@ -456,8 +487,9 @@ def _refine_pass(pyr, level, prepared, t, x, y, win, step):
     best_sum = np.empty(c, np.int32)
     bx = x.astype(np.float64)
     by = y.astype(np.float64)
-    _refine_kernel(pyr.maps[level], h, w, t, x, y, win, step, prepared.fx, prepared.fy, prepared.fo,
-                   prepared.offsets, prepared.width, prepared.height, best_sum, bx, by)
+    halves = pyr.column_halves(level) if step == 2 else np.zeros((2, 1, 1, 1), np.uint8)
+    _refine_kernel(pyr.maps[level], halves, h, w, t, x, y, np.lexsort((x, y)), win, step, prepared.fx, prepared.fy,
+                   prepared.fo, prepared.offsets, prepared.width, prepared.height, best_sum, bx, by)
     return best_sum, bx, by
 
 

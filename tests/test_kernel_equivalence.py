@@ -1,0 +1,164 @@
+"""The speed-tuned kernels give exactly what the straightforward code they replaced gave.
+
+Each reference below is the definition written plainly in numpy (what the kernel computed before it
+was tuned); the kernels must agree bit for bit, and a whole detection run with the references
+patched in must return the same detections (boxes, scores, poses, verification shares) as the
+tuned code.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import tmpl.features as F
+import tmpl.match as M
+import tmpl.refine as RF
+from tmpl.camera import DEFAULT_CAMERA
+from tmpl.sim.scenes import between_pose, clutter, plant
+
+
+def ref_strongest_channel(dx, dy, out_gx, out_gy, out_mag):
+    """Per pixel the channel of largest squared magnitude (the first of equals), float32."""
+    gx, gy = dx.astype(np.float32), dy.astype(np.float32)
+    m = gx * gx + gy * gy
+    c = np.argmax(m, axis=2)[..., None]
+    out_gx[:] = np.take_along_axis(gx, c, 2)[..., 0]
+    out_gy[:] = np.take_along_axis(gy, c, 2)[..., 0]
+    out_mag[:] = np.sqrt(np.take_along_axis(m, c, 2)[..., 0].astype(np.float64)).astype(np.float32)
+
+
+def ref_bins(gx, gy, bounds):
+    """`tmpl.features._bin_of` over an image."""
+    gx, gy = gx.astype(np.float64), gy.astype(np.float64)
+    flip = (gy < 0) | ((gy == 0) & (gx < 0))
+    gx, gy = np.where(flip, -gx, gx), np.where(flip, -gy, gy)
+    return sum((bounds[k, 0] * gy - bounds[k, 1] * gx >= 0).astype(np.uint8) for k in range(7))
+
+
+def ref_quantize(gx, gy, mag, weak, vote, bounds, out_bits):
+    """3x3 majority vote (borders replicated): the most frequent bin, the lowest of equals, where it
+    has at least `vote` of the 9 and the magnitude exceeds `weak`."""
+    raw = np.pad(ref_bins(gx, gy, bounds), 1, mode="edge")
+    h, w = gx.shape
+    counts = np.zeros((8, h, w), np.int32)
+    for dy in range(3):
+        for dx in range(3):
+            win = raw[dy:dy + h, dx:dx + w]
+            for b in range(8):
+                counts[b] += win == b
+    best = np.argmax(counts, axis=0)
+    n = np.take_along_axis(counts, best[None], 0)[0]
+    out_bits[:] = np.where((mag > weak) & (n >= vote), (1 << best).astype(np.uint8), 0)
+
+
+def ref_refine_pass(pyr, level, prepared, t, x, y, win, step):
+    """Every window position of every candidate summed from the response maps directly."""
+    maps = pyr.maps[level]
+    h, w = pyr.shape[level]
+    best_sum = np.empty(len(t), np.int32)
+    bx, by = x.astype(np.float64), y.astype(np.float64)
+    for c in range(len(t)):
+        k = slice(prepared.offsets[t[c]], prepared.offsets[t[c] + 1])
+        fx, fy, fo = prepared.fx[k], prepared.fy[k], prepared.fo[k]
+        sums = {}
+        for iy in range(0, win, step):
+            for ix in range(0, win, step):
+                px, py = x[c] + ix, y[c] + iy
+                if px < 0 or py < 0 or px + prepared.width[t[c]] > w or py + prepared.height[t[c]] > h:
+                    continue
+                sums[px, py] = int(maps[fo, py + fy, px + fx].sum())
+        best_sum[c] = -1
+        if sums:
+            top = max(sums.values())
+            at = np.array([p for p, s in sums.items() if s == top], float)
+            best_sum[c], bx[c], by[c] = top, at[:, 0].mean(), at[:, 1].mean()
+    return best_sum, bx, by
+
+
+def _image(rng, shape=(157, 203)):
+    img = clutter(rng)[: shape[0], : shape[1]]
+    return np.ascontiguousarray(img)
+
+
+@pytest.mark.parametrize("grey", [False, True])
+def test_gradients_and_quantisation_equal_their_definitions(grey):
+    rng = np.random.default_rng(3)
+    img = _image(rng)
+    if grey:
+        img = np.ascontiguousarray(img[..., 1])
+    gx, gy, mag = F.gradients(img, 7)
+    dx = F.cv2.Sobel(F.cv2.GaussianBlur(img, (7, 7), 0, borderType=F.cv2.BORDER_REPLICATE), F.cv2.CV_16S, 1, 0,
+                     ksize=3, borderType=F.cv2.BORDER_REPLICATE)
+    dy = F.cv2.Sobel(F.cv2.GaussianBlur(img, (7, 7), 0, borderType=F.cv2.BORDER_REPLICATE), F.cv2.CV_16S, 0, 1,
+                     ksize=3, borderType=F.cv2.BORDER_REPLICATE)
+    if dx.ndim == 2:
+        dx, dy = dx[..., None], dy[..., None]
+    ref = [np.empty_like(gx) for _ in range(3)]
+    ref_strongest_channel(dx, dy, *ref)
+    for a, b in zip((gx, gy, mag), ref):
+        assert np.array_equal(a, b)
+    assert (mag > 10).mean() > 0.05  # the image has edges to vote on
+    for vote in (3, 4, 5, 6, 9):  # a strict majority (Boyer-Moore) and the counting path
+        got = F.quantize(gx, gy, mag, F.FeatureParams(vote=vote))
+        want = np.empty_like(got)
+        ref_quantize(gx, gy, mag, np.float32(10.0), vote, F._BOUNDS, want)
+        assert np.array_equal(got, want), vote
+        assert got.any()
+
+
+def test_refine_windows_equal_their_definition(trained):
+    """Both passes of the level search (stride 2 over the column halves, stride 1), candidates at
+    and past the image borders included."""
+    from tmpl.detect import Detector
+
+    rng = np.random.default_rng(4)
+    det = Detector([trained.db])
+    part = det.parts[0]
+    pyr = M.ImagePyramid(_image(rng, (301, 397)), 2, part.feature_params, det.params.match)
+    for level in (0, 1):
+        h, w = pyr.shape[level]
+        n = 60
+        t = rng.integers(0, len(trained.db), n).astype(np.int64)
+        lvl = part.levels[level]
+        x = (rng.random(n) * (w - lvl.width[t] + 16)).astype(np.int64) - 12
+        y = (rng.random(n) * (h - lvl.height[t] + 16)).astype(np.int64) - 12
+        for win, step in ((19, 2), (20, 2), (5, 1), (7, 1)):
+            got = M._refine_pass(pyr, level, part.levels[level], t, x, y, win, step)
+            want = ref_refine_pass(pyr, level, part.levels[level], t, x, y, win, step)
+            assert (want[0] >= 0).sum() > 10
+            for a, b in zip(got, want):
+                assert np.array_equal(a, b), (level, win, step)
+
+
+def _records(dets):
+    return [(d.object, d.template_id, d.score, tuple(d.bbox), d.significance, d.R_cam_obj.tobytes(),
+             d.t_cam_obj.tobytes(), None if d.R_cam_obj_refined is None else d.R_cam_obj_refined.tobytes(),
+             None if d.t_cam_obj_refined is None else d.t_cam_obj_refined.tobytes(), d.verification,
+             d.verification_significance, d.verified) for d in dets]
+
+
+def test_detections_equal_those_of_the_reference_kernels(trained, part_stl, monkeypatch):
+    """A planted scene detected with the tuned kernels and with the references patched in: the same
+    detections, bit for bit (refined poses and verification included)."""
+    from tmpl.cad import load_part
+    from tmpl.detect import DetectParams, Detector
+    from tmpl.render import Renderer
+
+    db = trained.db
+    rng = np.random.default_rng(7)
+    part = load_part(part_stl)
+    renderer = Renderer(part.mesh)
+    try:
+        T = between_pose(db, rng)
+        img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(rng), rng)
+    finally:
+        renderer.close()
+    params = DetectParams(threshold=70, top_k=5, keep_unverified=True)
+    fast = _records(Detector([db], params).detect(img, DEFAULT_CAMERA))
+    monkeypatch.setattr(F, "_strongest_channel", ref_strongest_channel)
+    monkeypatch.setattr(F, "_quantize", ref_quantize)
+    monkeypatch.setattr(M, "_refine_pass", ref_refine_pass)
+    slow = _records(Detector([db], params).detect(img, DEFAULT_CAMERA))
+    assert fast and any(r[-1] for r in fast)  # something refined and verified to compare
+    assert fast == slow
