@@ -100,12 +100,12 @@ def response_maps(spread_bits):
 
 
 @njit(cache=True, boundscheck=False)
-def _map_moments(maps, h, w, step):
+def _map_moments(maps, h, w, ystep, xstep):
     s1 = np.zeros(8)
     s2 = np.zeros(8)
     n = 0
-    for y in range(0, h, step):
-        for x in range(0, w, step):
+    for y in range(0, h, ystep):
+        for x in range(0, w, xstep):
             n += 1
             for o in range(8):
                 v = maps[o, y, x]
@@ -134,7 +134,10 @@ def background_stats(maps, h, w, step=2):
     mean, var : ndarray, shape (8,)
         In similarity units (0..MAX_SIMILARITY).
     """
-    s1, s2, n = _map_moments(maps, h, w, step)
+    return _moments_to_stats(*_map_moments(maps, h, w, step, step))
+
+
+def _moments_to_stats(s1, s2, n):
     mean = s1 / max(n, 1)
     return mean, np.maximum(s2 / max(n, 1) - mean * mean, 0.0)
 
@@ -189,10 +192,13 @@ class ImagePyramid:
     def __init__(self, image, levels, feature_params, match_params):
         self.levels = levels
         self.params = match_params
-        self.maps = []
         self.lin = []
         self.shape = []
+        self.padded_shape = []
         self.images, self.grads, self.bits = [], [], []
+        # The coarsest level's maps are linearized; the finer levels' are searched at stride 2
+        # first and kept split by column parity (`column_halves`), the full maps made on demand.
+        self._maps, self._halves = [], []
         img = image
         for level in range(levels):
             if level:
@@ -207,24 +213,55 @@ class ImagePyramid:
             H, W = -(-h // T) * T, -(-w // T) * T  # pad to multiples of T (no orientation there)
             padded = np.zeros((H, W), np.uint8)
             padded[:h, :w] = bits
-            maps = response_maps(spread(padded, T))
-            self.maps.append(maps)
+            spread_bits = spread(padded, T)
+            top = level == levels - 1
+            self._maps.append(response_maps(spread_bits) if top else None)
+            self._halves.append(None if top else _response_halves(spread_bits))
             self.shape.append((h, w))
-            if level == 0:
-                self.background = background_stats(maps, h, w)
-            self.lin.append(linearize(maps, T) if level == levels - 1 else None)
-        self._halves = {}
+            self.padded_shape.append((H, W))
+            if level == 0:  # every other row and column: the even columns' half
+                self.background = (background_stats(self._maps[0], h, w) if top else
+                                   _moments_to_stats(*_map_moments(self._halves[0][0], h, (w + 1) // 2, 2, 1)))
+            self.lin.append(linearize(self._maps[level], T) if top else None)
+
+    @property
+    def maps(self):
+        """Each level's response maps, ``(8, H_l, W_l)`` uint8 (the padded size)."""
+        for level, halves in enumerate(self._halves):
+            if self._maps[level] is None:
+                H, W = self.padded_shape[level]
+                full = np.empty((halves.shape[1], H, W), np.uint8)
+                full[:, :, 0::2] = halves[0, :, :, : (W + 1) // 2]
+                full[:, :, 1::2] = halves[1, :, :, : W // 2]
+                self._maps[level] = full
+        return self._maps
 
     def column_halves(self, level):
         """The level's response maps split by column parity, ``(2, 8, H_l, ceil(W_l / 2))``:
-        ``[p, o, y, j] = maps[o, y, 2 j + p]`` (a stride-2 search reads contiguous runs); made on
-        first use, once per level."""
-        if level not in self._halves:
-            n, H, W = self.maps[level].shape
-            out = np.empty((2, n, H, (W + 1) // 2), np.uint8)
-            _column_halves(self.maps[level], out)
+        ``[p, o, y, j] = maps[o, y, 2 j + p]`` (0 past the last column), what the window search
+        reads (a stride-2 pass reads contiguous runs)."""
+        if self._halves[level] is None:
+            maps = self._maps[level]
+            n, H, W = maps.shape
+            out = np.zeros((2, n, H, (W + 1) // 2), np.uint8)
+            out[0] = maps[:, :, 0::2]
+            out[1, :, :, : W // 2] = maps[:, :, 1::2]
             self._halves[level] = out
         return self._halves[level]
+
+
+def _response_halves(spread_bits):
+    """:func:`response_maps` of the even and of the odd columns, ``(2, 8, H, ceil(W / 2))`` (0 past
+    the last column)."""
+    H, W = spread_bits.shape
+    half = np.zeros((2, H, (W + 1) // 2), np.uint8)
+    half[0] = spread_bits[:, 0::2]
+    half[1, :, : W // 2] = spread_bits[:, 1::2]
+    out = np.empty((2, 8, H, (W + 1) // 2), np.uint8)
+    for p in range(2):
+        for o in range(8):
+            cv2.LUT(half[p], LUT[o], dst=out[p, o])
+    return out
 
 
 @dataclass
@@ -271,7 +308,7 @@ def prepare_level(features):
 
 
 @njit(parallel=True, cache=True, boundscheck=False)
-def _coarse_kernel(lin, T, hs, ws, fx, fy, fo, offsets, width, height, out):
+def _coarse_kernel(lin, T, hs, ws, fx, fy, fo, offsets, width, height, out, out_max):
     n_t = len(offsets) - 1
     L = hs * ws
     for t in prange(n_t):
@@ -298,10 +335,12 @@ def _coarse_kernel(lin, T, hs, ws, fx, fy, fo, offsets, width, height, out):
         # Positions where the template does not fit inside the image score nothing.
         gw = ws - (width[t] - 1) // T
         gh = hs - (height[t] - 1) // T
-        for gy in range(hs):
-            for gx in range(ws):
-                if gy >= gh or gx >= gw:
-                    acc[gy * ws + gx] = 0
+        for gy in range(hs):  # whole rows below gh, the row's tail right of gw
+            acc[gy * ws + (max(gw, 0) if gy < gh else 0): (gy + 1) * ws] = 0
+        top = 0
+        for i in range(L):
+            top = max(top, acc[i])
+        out_max[t] = top
 
 
 def coarse_scores(pyr, prepared):
@@ -313,21 +352,27 @@ def coarse_scores(pyr, prepared):
         ``sums[t, gy, gx]`` is template t's summed similarity with its anchor at level pixel
         ``(gx * T, gy * T)``.
     """
+    return _coarse_scores(pyr, prepared)[0]
+
+
+def _coarse_scores(pyr, prepared):
+    """:func:`coarse_scores` and each template's best sum over the grid, ``(N,)`` uint16."""
     level = pyr.levels - 1
     T = pyr.params.T_at(level)
     lin = pyr.lin[level]
-    H, W = pyr.maps[level].shape[1:]
+    H, W = pyr.padded_shape[level]
     hs, ws = H // T, W // T
     n_t = len(prepared.offsets) - 1
     out = np.empty((n_t, hs * ws), np.uint16)
+    top = np.empty(n_t, np.uint16)
     _coarse_kernel(lin, T, hs, ws, prepared.fx, prepared.fy, prepared.fo, prepared.offsets,
-                   prepared.width, prepared.height, out)
-    return out.reshape(n_t, hs, ws)
+                   prepared.width, prepared.height, out, top)
+    return out.reshape(n_t, hs, ws), top
 
 
 @njit(parallel=True, cache=True)
-def _best_per_position_kernel(sums, n_feat, need, k, out_t, out_s):
-    n_t, P = sums.shape
+def _best_per_position_kernel(sums, n_feat, need, active, k, out_t, out_s):
+    P = sums.shape[1]
     block = 64  # positions per task: rows of `sums` are read contiguously
     for b in prange((P + block - 1) // block):
         p0, p1 = b * block, min((b + 1) * block, P)
@@ -335,7 +380,7 @@ def _best_per_position_kernel(sums, n_feat, need, k, out_t, out_s):
             for j in range(k):
                 out_t[p, j] = -1
                 out_s[p, j] = -1.0
-        for t in range(n_t):
+        for t in active:  # ascending: equal scores keep the lower template first
             row = sums[t, p0:p1]
             nt = need[t]
             inv = 1.0 / n_feat[t]
@@ -356,7 +401,7 @@ def _best_per_position_kernel(sums, n_feat, need, k, out_t, out_s):
                 out_t[p, j] = t
 
 
-def best_per_position(sums, n_features, threshold, k):
+def best_per_position(sums, n_features, threshold, k, top=None):
     """The `k` best templates at each coarse grid position, among those scoring >= `threshold`.
 
     Parameters
@@ -368,6 +413,9 @@ def best_per_position(sums, n_features, threshold, k):
     threshold : float
         Minimum score, 0-100.
     k : int
+    top : ndarray, shape (N,), optional
+        Each template's best sum over the grid (:func:`coarse_scores` computes it beside the sums):
+        templates that reach the threshold nowhere are skipped.
 
     Returns
     -------
@@ -380,14 +428,15 @@ def best_per_position(sums, n_features, threshold, k):
     need = np.ceil(threshold / 100.0 * MAX_SIMILARITY * n_features - 1e-9).astype(np.int64)
     out_t = np.empty((hs * ws, k), np.int64)
     out_s = np.empty((hs * ws, k), np.float64)
-    _best_per_position_kernel(sums.reshape(n_t, hs * ws), n_features.astype(np.float64), need, k, out_t, out_s)
+    active = np.arange(n_t) if top is None else np.flatnonzero(top >= need)
+    _best_per_position_kernel(sums.reshape(n_t, hs * ws), n_features.astype(np.float64), need, active, k, out_t, out_s)
     pos, j = np.nonzero(out_t >= 0)
     t = out_t[pos, j]
     return t, pos // ws, pos % ws, out_s[pos, j] * (100.0 / MAX_SIMILARITY)
 
 
 @njit(parallel=True, cache=True, boundscheck=False)
-def _refine_kernel(maps, halves, h, w, cand_t, cand_x, cand_y, order, win, step, fx, fy, fo, offsets, width, height,
+def _refine_kernel(halves, h, w, cand_t, cand_x, cand_y, order, win, step, fx, fy, fo, offsets, width, height,
                    best_sum, best_x, best_y):
     nw = (win + step - 1) // step
     for i in prange(len(order)):
@@ -408,14 +457,21 @@ def _refine_kernel(maps, halves, h, w, cand_t, cand_x, cand_y, order, win, step,
             base = x0 + fx[k] + ix0 * step  # >= 0
             if step == 2:  # the window's columns are every other pixel: contiguous in one half
                 plane = halves[base & 1, fo[k]]
-                base >>= 1
-            else:
-                plane = maps[fo[k]]
-            for iy in range(iy0, iy1):   # feature-major: rows of the response map in order
-                src = plane[y0 + iy * step + fy[k], base:base + n]
-                dst = acc[iy, ix0:ix1]
-                for j in range(n):
-                    dst[j] += src[j]
+                b = base >> 1
+                for iy in range(iy0, iy1):   # feature-major: rows of the response map in order
+                    src = plane[y0 + iy * step + fy[k], b:b + n]
+                    dst = acc[iy, ix0:ix1]
+                    for j in range(n):
+                        dst[j] += src[j]
+            else:  # stride 1: the columns alternate between the halves
+                even, odd = halves[0, fo[k]], halves[1, fo[k]]
+                for iy in range(iy0, iy1):
+                    yy = y0 + iy * step + fy[k]
+                    re, ro = even[yy], odd[yy]
+                    dst = acc[iy, ix0:ix1]
+                    for j in range(n):
+                        x = base + j
+                        dst[j] += ro[x >> 1] if x & 1 else re[x >> 1]
         bs = -1
         sx = 0.0
         sy = 0.0
@@ -435,19 +491,6 @@ def _refine_kernel(maps, halves, h, w, cand_t, cand_x, cand_y, order, win, step,
         best_sum[c] = bs
         best_x[c] = sx / nt
         best_y[c] = sy / nt
-
-
-@njit(parallel=True, cache=True, boundscheck=False)
-def _column_halves(maps, out):
-    """``out[p, o, y, j] = maps[o, y, 2 j + p]`` (0 past the last column)."""
-    n, H, W = maps.shape
-    for o in prange(n):
-        for y in range(H):
-            src = maps[o, y]
-            e, d = out[0, o, y], out[1, o, y]
-            for j in range(out.shape[3]):
-                e[j] = src[2 * j] if 2 * j < W else 0
-                d[j] = src[2 * j + 1] if 2 * j + 1 < W else 0
 
 
 def refine(pyr, level, prepared, cand_t, cand_x, cand_y, win):
@@ -487,8 +530,7 @@ def _refine_pass(pyr, level, prepared, t, x, y, win, step):
     best_sum = np.empty(c, np.int32)
     bx = x.astype(np.float64)
     by = y.astype(np.float64)
-    halves = pyr.column_halves(level) if step == 2 else np.zeros((2, 1, 1, 1), np.uint8)
-    _refine_kernel(pyr.maps[level], halves, h, w, t, x, y, np.lexsort((x, y)), win, step, prepared.fx, prepared.fy,
+    _refine_kernel(pyr.column_halves(level), h, w, t, x, y, np.lexsort((x, y)), win, step, prepared.fx, prepared.fy,
                    prepared.fo, prepared.offsets, prepared.width, prepared.height, best_sum, bx, by)
     return best_sum, bx, by
 
@@ -514,8 +556,8 @@ def coarse_candidates(pyr, levels, threshold, params):
     """
     top = len(levels) - 1
     T = params.T_at(top)
-    sums = coarse_scores(pyr, levels[top])
-    t, gy, gx, score = best_per_position(sums, levels[top].n_features, threshold, params.candidates_per_position)
+    sums, best = _coarse_scores(pyr, levels[top])
+    t, gy, gx, score = best_per_position(sums, levels[top].n_features, threshold, params.candidates_per_position, best)
     if len(t) > params.max_candidates:
         sel = np.argsort(-score, kind="stable")[: params.max_candidates]
         t, gy, gx = t[sel], gy[sel], gx[sel]
