@@ -18,9 +18,11 @@ from tmpl.camera import DEFAULT_CAMERA
 from tmpl.sim.scenes import between_pose, clutter, plant
 
 
-def ref_strongest_channel(dx, dy, out_gx, out_gy, out_mag):
-    """Per pixel the channel of largest squared magnitude (the first of equals), float32."""
-    gx, gy = dx.astype(np.float32), dy.astype(np.float32)
+def ref_strongest_channel(d, out_gx, out_gy, out_mag):
+    """Per pixel the channel of largest squared magnitude (the first of equals), float32; `d` holds
+    each channel's x and y derivatives, ``(2 C, H, W)``."""
+    gx = np.moveaxis(d[0::2], 0, -1).astype(np.float32)
+    gy = np.moveaxis(d[1::2], 0, -1).astype(np.float32)
     m = gx * gx + gy * gy
     c = np.argmax(m, axis=2)[..., None]
     out_gx[:] = np.take_along_axis(gx, c, 2)[..., 0]
@@ -88,6 +90,7 @@ def test_gradients_and_quantisation_equal_their_definitions(grey):
     if grey:
         img = np.ascontiguousarray(img[..., 1])
     gx, gy, mag = F.gradients(img, 7)
+    # cv2.Sobel per channel, as the gradients were computed before cv2.spatialGradient
     dx = F.cv2.Sobel(F.cv2.GaussianBlur(img, (7, 7), 0, borderType=F.cv2.BORDER_REPLICATE), F.cv2.CV_16S, 1, 0,
                      ksize=3, borderType=F.cv2.BORDER_REPLICATE)
     dy = F.cv2.Sobel(F.cv2.GaussianBlur(img, (7, 7), 0, borderType=F.cv2.BORDER_REPLICATE), F.cv2.CV_16S, 0, 1,
@@ -95,7 +98,7 @@ def test_gradients_and_quantisation_equal_their_definitions(grey):
     if dx.ndim == 2:
         dx, dy = dx[..., None], dy[..., None]
     ref = [np.empty_like(gx) for _ in range(3)]
-    ref_strongest_channel(dx, dy, *ref)
+    ref_strongest_channel(np.stack([v for c in range(dx.shape[2]) for v in (dx[..., c], dy[..., c])]), *ref)
     for a, b in zip((gx, gy, mag), ref):
         assert np.array_equal(a, b)
     assert (mag > 10).mean() > 0.05  # the image has edges to vote on
@@ -162,3 +165,18 @@ def test_detections_equal_those_of_the_reference_kernels(trained, part_stl, monk
     slow = _records(Detector([db], params).detect(img, DEFAULT_CAMERA))
     assert fast and any(r[-1] for r in fast)  # something refined and verified to compare
     assert fast == slow
+
+
+@pytest.mark.parametrize("shape", [(1, 9, 3), (9, 1, 3), (2, 2, 3), (3, 5), (480, 640, 3)])
+def test_gradients_equal_per_channel_sobel_at_any_size(shape):
+    """cv2.spatialGradient (both derivatives in one pass) gives cv2.Sobel's values, borders
+    included, at degenerate sizes too."""
+    img = np.random.default_rng(1).integers(0, 256, shape, dtype=np.uint8)
+    gx, gy, mag = F.gradients(img, 3)
+    smooth = F.cv2.GaussianBlur(img, (3, 3), 0, borderType=F.cv2.BORDER_REPLICATE)
+    dx = F.cv2.Sobel(smooth, F.cv2.CV_16S, 1, 0, ksize=3, borderType=F.cv2.BORDER_REPLICATE).reshape(shape[:2] + (-1,))
+    dy = F.cv2.Sobel(smooth, F.cv2.CV_16S, 0, 1, ksize=3, borderType=F.cv2.BORDER_REPLICATE).reshape(shape[:2] + (-1,))
+    ref = [np.empty_like(gx) for _ in range(3)]
+    ref_strongest_channel(np.stack([v for c in range(dx.shape[2]) for v in (dx[..., c], dy[..., c])]), *ref)
+    for a, b in zip((gx, gy, mag), ref):
+        assert np.array_equal(a, b)

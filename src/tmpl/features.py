@@ -101,19 +101,21 @@ def _bin_of(gx, gy, bounds):
 
 
 @njit(cache=True, parallel=True)
-def _strongest_channel(dx, dy, out_gx, out_gy, out_mag):
+def _strongest_channel(d, out_gx, out_gy, out_mag):
     """Per pixel, the channel with the largest Sobel magnitude (the first of equals): its (gx, gy)
-    and magnitude.  Squared magnitudes in int32: exact, as int16 Sobel responses of 8-bit images
+    and magnitude.  `d` is ``(2 C, H, W)`` int16, ``d[2 c]`` and ``d[2 c + 1]`` channel c's x and y
+    derivatives.  Squared magnitudes in int32: exact, as 3x3 Sobel responses of 8-bit images
     stay below 2**24 squared and summed, so the float32 magnitudes are the correctly rounded roots."""
-    h, w, nc = dx.shape
+    nc = d.shape[0] // 2
+    h, w = d.shape[1:]
     for y in prange(h):
-        rx, ry = dx[y], dy[y]
         ogx, ogy, om = out_gx[y], out_gy[y], out_mag[y]
         if nc == 3:  # RGB unrolled: selects, no inner loop
+            a0, b0, a1, b1, a2, b2 = d[0, y], d[1, y], d[2, y], d[3, y], d[4, y], d[5, y]
             for x in range(w):
-                x0, y0 = np.int32(rx[x, 0]), np.int32(ry[x, 0])
-                x1, y1 = np.int32(rx[x, 1]), np.int32(ry[x, 1])
-                x2, y2 = np.int32(rx[x, 2]), np.int32(ry[x, 2])
+                x0, y0 = np.int32(a0[x]), np.int32(b0[x])
+                x1, y1 = np.int32(a1[x]), np.int32(b1[x])
+                x2, y2 = np.int32(a2[x]), np.int32(b2[x])
                 m0, m1, m2 = x0 * x0 + y0 * y0, x1 * x1 + y1 * y1, x2 * x2 + y2 * y2
                 s1 = m1 > m0
                 bm, bx, by = (m1, x1, y1) if s1 else (m0, x0, y0)
@@ -123,10 +125,10 @@ def _strongest_channel(dx, dy, out_gx, out_gy, out_mag):
                 om[x] = np.sqrt(np.float32(bm))
         else:
             for x in range(w):
-                bx, by = np.int32(rx[x, 0]), np.int32(ry[x, 0])
+                bx, by = np.int32(d[0, y, x]), np.int32(d[1, y, x])
                 bm = bx * bx + by * by
                 for c in range(1, nc):
-                    gx, gy = np.int32(rx[x, c]), np.int32(ry[x, c])
+                    gx, gy = np.int32(d[2 * c, y, x]), np.int32(d[2 * c + 1, y, x])
                     m = gx * gx + gy * gy
                     if m > bm:
                         bm, bx, by = m, gx, gy
@@ -179,20 +181,21 @@ def _quantize(gx, gy, mag, weak, vote, bounds, out_bits):
 def _gradients(image, blur_ksize):
     """Per-pixel strongest-channel Sobel gradient: (gx, gy, magnitude), float32 (H, W) each.
 
-    Gaussian blur, then OpenCV's 3x3 Sobel on every channel (borders replicated, int16), then the
-    channel with the largest magnitude per pixel.
+    Gaussian blur, then OpenCV's 3x3 Sobel on every channel (borders replicated, int16; by
+    ``cv2.spatialGradient``, which gives both derivatives of a channel in one pass, the very values
+    of ``cv2.Sobel``), then the channel with the largest magnitude per pixel.
     """
     img = np.asarray(image)
     smooth = cv2.GaussianBlur(img, (blur_ksize, blur_ksize), 0, borderType=cv2.BORDER_REPLICATE)
-    dx = cv2.Sobel(smooth, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
-    dy = cv2.Sobel(smooth, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
-    if dx.ndim == 2:
-        dx, dy = dx[..., None], dy[..., None]
-    h, w = dx.shape[:2]
+    channels = [smooth] if smooth.ndim == 2 else cv2.split(smooth)
+    h, w = smooth.shape[:2]
+    d = np.empty((2 * len(channels), h, w), np.int16)
+    for c, ch in enumerate(channels):
+        cv2.spatialGradient(np.ascontiguousarray(ch), d[2 * c], d[2 * c + 1], 3, cv2.BORDER_REPLICATE)
     gx = np.empty((h, w), np.float32)
     gy = np.empty((h, w), np.float32)
     mag = np.empty((h, w), np.float32)
-    _strongest_channel(dx, dy, gx, gy, mag)
+    _strongest_channel(d, gx, gy, mag)
     return gx, gy, mag
 
 
