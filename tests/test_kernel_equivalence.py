@@ -78,6 +78,40 @@ def ref_refine_pass(pyr, level, prepared, t, x, y, win, step):
     return best_sum, bx, by
 
 
+def ref_contour_hits(near, u, v, nu, nv, cos_t, sin_t, ou, ov, out):
+    """The confirmed share with the bin pair from the angle itself (atan2), as before."""
+    import math
+
+    h, w = near.shape
+    cu, cv = u.mean(), v.mean()
+    for k in range(len(u)):
+        x = min(max(int(round(cos_t * (u[k] - cu) - sin_t * (v[k] - cv) + ou)), 0), w - 1)
+        y = min(max(int(round(sin_t * (u[k] - cu) + cos_t * (v[k] - cv) + ov)), 0), h - 1)
+        a = math.degrees(math.atan2(sin_t * nu[k] + cos_t * nv[k], cos_t * nu[k] - sin_t * nv[k])) % 180.0
+        lo = int(math.floor(a / 22.5 - 0.5))
+        out[k] = (near[y, x] & ((1 << (lo % 8)) | (1 << ((lo + 1) % 8)))) != 0
+    return out.sum() / len(u)
+
+
+def ref_placement_shares(near, u, v, nu, nv, theta, ou, ov, fu, fv):
+    """`tmpl.refine._placement_shares` over `ref_contour_hits`."""
+    import math
+
+    h, w = near.shape
+    cu, cv = u.mean(), v.mean()
+    out = np.empty(len(theta))
+    for i in range(len(theta)):
+        c, s = math.cos(theta[i]), math.sin(theta[i])
+        x, y = ou[i], ov[i]
+        if math.isnan(x):
+            ru = c * (u - cu) - s * (v - cv)
+            rv = s * (u - cu) + c * (v - cv)
+            x = -ru.min() + fu[i] * max(w - 1 - ru.max() + ru.min(), 0.0)
+            y = -rv.min() + fv[i] * max(h - 1 - rv.max() + rv.min(), 0.0)
+        out[i] = ref_contour_hits(near, u, v, nu, nv, c, s, x, y, np.empty(len(u), np.bool_))
+    return out
+
+
 def _image(rng, shape=(157, 203)):
     img = clutter(rng)[: shape[0], : shape[1]]
     return np.ascontiguousarray(img)
@@ -162,6 +196,9 @@ def test_detections_equal_those_of_the_reference_kernels(trained, part_stl, monk
     monkeypatch.setattr(F, "_strongest_channel", ref_strongest_channel)
     monkeypatch.setattr(F, "_quantize", ref_quantize)
     monkeypatch.setattr(M, "_refine_pass", ref_refine_pass)
+    monkeypatch.setattr(RF, "_contour_hits", ref_contour_hits)
+    monkeypatch.setattr(RF, "_placement_shares", ref_placement_shares)
+    monkeypatch.setattr(RF, "_projected_contour", RF._project_contour)  # no cache
     slow = _records(Detector([db], params).detect(img, DEFAULT_CAMERA))
     assert fast and any(r[-1] for r in fast)  # something refined and verified to compare
     assert fast == slow
@@ -180,3 +217,24 @@ def test_gradients_equal_per_channel_sobel_at_any_size(shape):
     ref_strongest_channel(np.stack([v for c in range(dx.shape[2]) for v in (dx[..., c], dy[..., c])]), *ref)
     for a, b in zip((gx, gy, mag), ref):
         assert np.array_equal(a, b)
+
+
+def test_bin_pair_equals_the_angle_formula():
+    """The verification's bin pair by cross products equals ``floor(degrees(atan2) % 180 / 22.5 -
+    0.5)``: random directions, the axes (signed zeros too), and directions on and within 1e-15 to
+    1e-6 radians of every boundary, turned as the random placements turn them."""
+    import math
+
+    rng = np.random.default_rng(0)
+    a = list(rng.uniform(-np.pi, np.pi, 20000))
+    for k in range(16):
+        b = math.radians(11.25 + 22.5 * k)
+        a += [b + s * d for d in (0.0, 1e-15, 1e-12, 1e-9, 1e-7, 1e-6) for s in (-1, 1)]
+    dirs = [(math.sin(t), math.cos(t)) for t in a]
+    dirs += [(0.0, 1.0), (0.0, -1.0), (-0.0, 1.0), (-0.0, -1.0), (1.0, 0.0), (-1.0, 0.0), (1.0, -0.0), (-1.0, -0.0)]
+    for th in (0.0, 0.3, 2.0):
+        c, s = math.cos(th), math.sin(th)
+        for ny, nx in dirs:
+            y, x = s * nx + c * ny, c * nx - s * ny
+            want = int(math.floor((math.degrees(math.atan2(y, x)) % 180.0) / 22.5 - 0.5))
+            assert RF._bin_pair(y, x, RF._PAIR_COS, RF._PAIR_SIN) == want, (y, x)

@@ -168,9 +168,16 @@ class ImagePyramid:
     Attributes
     ----------
     maps : list of ndarray, shape (8, H_l, W_l), uint8
+        Made on first use at the finer levels, which keep them split by column parity
+        (:meth:`column_halves`: what the window search reads).
     lin : list
-        Linearized memories of the coarsest level (None at the others).
+        Linearized memories of the coarsest level (None at the others): views of `lin_padded`.
+    lin_padded : ndarray, shape (8, T, T, L + 64), uint8
+        The coarsest level's linearized memories with 64 zeros past each row (the coarse kernel
+        adds whole vector blocks).
     shape : list of (h, w)
+    padded_shape : list of (H, W)
+        Each level's size padded to multiples of its T (the maps' size).
     background : (ndarray, ndarray), shape (8,) each
         Mean and variance of each response map at level 0 over the image (see `background_stats`).
     images : list of ndarray
@@ -222,7 +229,12 @@ class ImagePyramid:
             if level == 0:  # every other row and column: the even columns' half
                 self.background = (background_stats(self._maps[0], h, w) if top else
                                    _moments_to_stats(*_map_moments(self._halves[0][0], h, (w + 1) // 2, 2, 1)))
-            self.lin.append(linearize(self._maps[level], T) if top else None)
+            if top:  # rows padded with zeros for the coarse kernel; `lin` holds the views
+                n, H_, W_ = self._maps[level].shape
+                L = (H_ // T) * (W_ // T)
+                self.lin_padded = np.zeros((n, T, T, L + _LIN_PAD), np.uint8)
+                self.lin_padded[..., :L] = linearize(self._maps[level], T)
+            self.lin.append(self.lin_padded[..., :L] if top else None)
 
     @property
     def maps(self):
@@ -291,6 +303,15 @@ class PreparedLevel:
     def n_features(self):
         return np.diff(self.offsets).astype(np.int32)
 
+    def grid_split(self, T):
+        """``(fx // T, fy // T, fx % T, fy % T)``, int32 (M,) each: the features on a grid of
+        spacing T (the linearized memories'), computed once per T."""
+        cache = self.__dict__.setdefault("_grid", {})
+        if T not in cache:
+            cache[T] = tuple(np.ascontiguousarray(a, np.int32) for a in (self.fx // T, self.fy // T, self.fx % T,
+                                                                          self.fy % T))
+        return cache[T]
+
 
 def prepare_level(features):
     """Flatten a list of (n, 3) feature arrays (x, y, bin) into a PreparedLevel."""
@@ -307,40 +328,48 @@ def prepare_level(features):
                          width, height, shift)
 
 
+_LIN_PAD = 64  # zero bytes past each row of the coarse search's linearized memories
+
+
 @njit(parallel=True, cache=True, boundscheck=False)
-def _coarse_kernel(lin, T, hs, ws, fx, fy, fo, offsets, width, height, out, out_max):
+def _coarse_kernel(lin, T, hs, ws, qx, qy, rx, ry, fo, offsets, width, height, out, out_max):
+    """`lin`: linearized memories whose rows carry _LIN_PAD zeros past the L positions."""
     n_t = len(offsets) - 1
     L = hs * ws
-    for t in prange(n_t):
-        acc = out[t]
-        acc[:] = 0
-        acc8 = np.zeros(L, np.uint8)
-        k0 = offsets[t]
-        while k0 < offsets[t + 1]:
-            # Up to 63 features of at most 4 each sum within a byte: add bytes (wide SIMD), then widen.
-            k1 = min(k0 + 63, offsets[t + 1])
-            acc8[:] = 0
-            for k in range(k0, k1):
-                x, y, o = fx[k], fy[k], fo[k]
-                start = (y // T) * ws + (x // T)
-                n = L - start
-                # Local slices let LLVM see contiguous, in-bounds runs and vectorise the loop.
-                dst = acc8[:n]
-                src = lin[o, y % T, x % T, start:L]
-                for i in range(n):
-                    dst[i] = dst[i] + src[i]
+    block = 16  # templates per task: one scratch row each
+    for b in prange((n_t + block - 1) // block):
+        acc8 = np.empty(L + _LIN_PAD, np.uint8)
+        for t in range(b * block, min((b + 1) * block, n_t)):
+            acc = out[t]
+            acc[:] = 0
+            k0 = offsets[t]
+            while k0 < offsets[t + 1]:
+                # Up to 63 features of at most 4 each sum within a byte: add bytes (wide SIMD), then widen.
+                k1 = min(k0 + 63, offsets[t + 1])
+                acc8[:] = 0
+                for k in range(k0, k1):
+                    # the feature's grid cell (qx, qy) and its place in the cell (rx, ry): x = qx T + rx
+                    start = qy[k] * ws + qx[k]
+                    # L - start positions, rounded up to whole vector blocks over the zero padding:
+                    # no scalar tail (on a small crop the tail was most of the work).
+                    n = (L - start + _LIN_PAD - 1) // _LIN_PAD * _LIN_PAD
+                    # Local slices let LLVM see contiguous, in-bounds runs and vectorise the loop.
+                    dst = acc8[:n]
+                    src = lin[fo[k], ry[k], rx[k], start:start + n]
+                    for i in range(n):
+                        dst[i] = dst[i] + src[i]
+                for i in range(L):
+                    acc[i] = acc[i] + acc8[i]
+                k0 = k1
+            # Positions where the template does not fit inside the image score nothing.
+            gw = ws - (width[t] - 1) // T
+            gh = hs - (height[t] - 1) // T
+            for gy in range(hs):  # whole rows below gh, the row's tail right of gw
+                acc[gy * ws + (max(gw, 0) if gy < gh else 0): (gy + 1) * ws] = 0
+            top = 0
             for i in range(L):
-                acc[i] = acc[i] + acc8[i]
-            k0 = k1
-        # Positions where the template does not fit inside the image score nothing.
-        gw = ws - (width[t] - 1) // T
-        gh = hs - (height[t] - 1) // T
-        for gy in range(hs):  # whole rows below gh, the row's tail right of gw
-            acc[gy * ws + (max(gw, 0) if gy < gh else 0): (gy + 1) * ws] = 0
-        top = 0
-        for i in range(L):
-            top = max(top, acc[i])
-        out_max[t] = top
+                top = max(top, acc[i])
+            out_max[t] = top
 
 
 def coarse_scores(pyr, prepared):
@@ -359,14 +388,15 @@ def _coarse_scores(pyr, prepared):
     """:func:`coarse_scores` and each template's best sum over the grid, ``(N,)`` uint16."""
     level = pyr.levels - 1
     T = pyr.params.T_at(level)
-    lin = pyr.lin[level]
+    lin = pyr.lin_padded
     H, W = pyr.padded_shape[level]
     hs, ws = H // T, W // T
     n_t = len(prepared.offsets) - 1
     out = np.empty((n_t, hs * ws), np.uint16)
     top = np.empty(n_t, np.uint16)
-    _coarse_kernel(lin, T, hs, ws, prepared.fx, prepared.fy, prepared.fo, prepared.offsets,
-                   prepared.width, prepared.height, out, top)
+    qx, qy, rx, ry = prepared.grid_split(T)
+    _coarse_kernel(lin, T, hs, ws, qx, qy, rx, ry, prepared.fo, prepared.offsets, prepared.width, prepared.height,
+                   out, top)
     return out.reshape(n_t, hs, ws), top
 
 

@@ -744,7 +744,24 @@ def refine_pose(model, views, T_base_obj, params=RefineParams()):
 # --- verification ---------------------------------------------------------------------------------
 
 def _projected_contour(model, view, T_base_obj):
-    """Level-0 pixels and unit normals of the nearest view's contour points inside the image."""
+    """Level-0 pixels and unit normals of the nearest view's contour points inside the image.
+
+    Kept on the view per model and pose (screening, verification and the choice within a place
+    project the same poses again); the arrays returned are shared: read them, never write."""
+    cache = view.__dict__.setdefault("_projected", {})
+    key = (id(model), np.asarray(T_base_obj, float).tobytes(), np.asarray(view.T_cam_base, float).tobytes())
+    hit = cache.get(key)
+    if hit is not None and hit[0] is model:
+        return hit[1]
+    out = _project_contour(model, view, T_base_obj)
+    if len(cache) >= 256:  # a view kept for long (many poses): bounded
+        cache.clear()
+    cache[key] = (model, out)
+    return out
+
+
+def _project_contour(model, view, T_base_obj):
+    """:func:`_projected_contour`, computed."""
     T_cam_obj = view.T_cam_base @ T_base_obj
     R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
     P, Q = model.view(model.nearest(R, t))
@@ -799,6 +816,34 @@ def projected_box(model, view, T_base_obj):
     return np.array([u.min(), v.min(), u.max() - u.min() + 1, v.max() - v.min() + 1])
 
 
+# Directions of the boundaries between the pairs of bins a contour normal accepts (11.25 + 22.5 k
+# degrees, k = 0..7), for the quick pair choice of `_bin_pair`.
+_PAIR_COS = np.cos(np.radians(11.25 + 22.5 * np.arange(8)))
+_PAIR_SIN = np.sin(np.radians(11.25 + 22.5 * np.arange(8)))
+
+
+@njit(cache=True, inline="always")
+def _bin_pair(ny, nx, pair_cos, pair_sin):
+    """``floor(a / 22.5 - 0.5)`` with ``a = degrees(atan2(ny, nx)) % 180``: the lower of the two
+    bins whose centres lie within 22.5 degrees of the direction (-1..7).
+
+    Counted by cross products with the boundaries (polarity folded into the upper half-plane), the
+    same integer as the angle gives; a direction within 1e-9 (of its length, about 6e-8 degrees)
+    of a boundary, where rounding could tell the two apart, takes the angle itself."""
+    fx, fy = nx, ny
+    if fy < 0 or (fy == 0 and fx < 0):
+        fx, fy = -fx, -fy
+    tol = 1e-9 * (abs(fx) + abs(fy))
+    c = 0
+    for j in range(8):
+        cr = pair_cos[j] * fy - pair_sin[j] * fx
+        if abs(cr) <= tol:
+            return int(math.floor((math.degrees(math.atan2(ny, nx)) % 180.0) / 22.5 - 0.5))
+        if cr > 0:
+            c += 1
+    return c - 1
+
+
 @njit(cache=True)
 def _contour_hits(near, u, v, nu, nv, cos_t, sin_t, ou, ov, out):
     """Per contour point (in `out`): confirmed, with the contour turned by (cos_t, sin_t) about its
@@ -811,8 +856,8 @@ def _contour_hits(near, u, v, nu, nv, cos_t, sin_t, ou, ov, out):
     for k in range(n):
         x = min(max(int(round(cos_t * (u[k] - cu) - sin_t * (v[k] - cv) + ou)), 0), w - 1)
         y = min(max(int(round(sin_t * (u[k] - cu) + cos_t * (v[k] - cv) + ov)), 0), h - 1)
-        a = math.degrees(math.atan2(sin_t * nu[k] + cos_t * nv[k], cos_t * nu[k] - sin_t * nv[k])) % 180.0
-        lo = int(math.floor(a / 22.5 - 0.5))  # the two bins whose centres lie within 22.5 degrees
+        # the two bins whose centres lie within 22.5 degrees of the turned normal
+        lo = _bin_pair(sin_t * nu[k] + cos_t * nv[k], cos_t * nu[k] - sin_t * nv[k], _PAIR_COS, _PAIR_SIN)
         out[k] = (near[y, x] & ((1 << (lo % 8)) | (1 << ((lo + 1) % 8)))) != 0
         hits += out[k]
     return hits / n
