@@ -101,21 +101,39 @@ def _bin_of(gx, gy, bounds):
 
 
 @njit(cache=True, parallel=True)
-def _strongest_channel(dx, dy, out_gx, out_gy, out_mag):
-    """Per pixel, the channel with the largest Sobel magnitude: its (gx, gy) and magnitude."""
-    h, w, nc = dx.shape
+def _strongest_channel(d, out_gx, out_gy, out_mag):
+    """Per pixel, the channel with the largest Sobel magnitude (the first of equals): its (gx, gy)
+    and magnitude.  `d` is ``(2 C, H, W)`` int16, ``d[2 c]`` and ``d[2 c + 1]`` channel c's x and y
+    derivatives.  Squared magnitudes in int32: exact, as 3x3 Sobel responses of 8-bit images
+    stay below 2**24 squared and summed, so the float32 magnitudes are the correctly rounded roots."""
+    nc = d.shape[0] // 2
+    h, w = d.shape[1:]
     for y in prange(h):
-        for x in range(w):
-            best, bx, by = -1.0, 0.0, 0.0
-            for c in range(nc):
-                gx = np.float32(dx[y, x, c])
-                gy = np.float32(dy[y, x, c])
-                m = gx * gx + gy * gy
-                if m > best:
-                    best, bx, by = m, gx, gy
-            out_gx[y, x] = bx
-            out_gy[y, x] = by
-            out_mag[y, x] = np.sqrt(best)
+        ogx, ogy, om = out_gx[y], out_gy[y], out_mag[y]
+        if nc == 3:  # RGB unrolled: selects, no inner loop
+            a0, b0, a1, b1, a2, b2 = d[0, y], d[1, y], d[2, y], d[3, y], d[4, y], d[5, y]
+            for x in range(w):
+                x0, y0 = np.int32(a0[x]), np.int32(b0[x])
+                x1, y1 = np.int32(a1[x]), np.int32(b1[x])
+                x2, y2 = np.int32(a2[x]), np.int32(b2[x])
+                m0, m1, m2 = x0 * x0 + y0 * y0, x1 * x1 + y1 * y1, x2 * x2 + y2 * y2
+                s1 = m1 > m0
+                bm, bx, by = (m1, x1, y1) if s1 else (m0, x0, y0)
+                s2 = m2 > bm
+                bm, bx, by = (m2, x2, y2) if s2 else (bm, bx, by)
+                ogx[x], ogy[x] = bx, by
+                om[x] = np.sqrt(np.float32(bm))
+        else:
+            for x in range(w):
+                bx, by = np.int32(d[0, y, x]), np.int32(d[1, y, x])
+                bm = bx * bx + by * by
+                for c in range(1, nc):
+                    gx, gy = np.int32(d[2 * c, y, x]), np.int32(d[2 * c + 1, y, x])
+                    m = gx * gx + gy * gy
+                    if m > bm:
+                        bm, bx, by = m, gx, gy
+                ogx[x], ogy[x] = bx, by
+                om[x] = np.sqrt(np.float32(bm))
 
 
 @njit(cache=True, parallel=True)
@@ -126,41 +144,58 @@ def _quantize(gx, gy, mag, weak, vote, bounds, out_bits):
         for x in range(w):
             raw[y, x] = _bin_of(gx[y, x], gy[y, x], bounds)
     for y in prange(h):
+        r0, r1, r2 = raw[max(y - 1, 0)], raw[y], raw[min(y + 1, h - 1)]  # borders replicated
+        mr, o = mag[y], out_bits[y]
         counts = np.zeros(8, np.int32)
         for x in range(w):
-            out_bits[y, x] = 0
-            if mag[y, x] <= weak:
+            o[x] = 0
+            if mr[x] <= weak:
                 continue
-            counts[:] = 0
-            for yy in range(y - 1, y + 2):
-                cy = min(max(yy, 0), h - 1)  # borders replicated
-                for xx in range(x - 1, x + 2):
-                    counts[raw[cy, min(max(xx, 0), w - 1)]] += 1
+            xm, xp = max(x - 1, 0), min(x + 1, w - 1)
+            if 2 * vote > 9:
+                # A bin reaching `vote` is the majority of the 9: Boyer-Moore's candidate, counted.
+                cand, cnt = r0[xm], 1
+                for v in (r0[x], r0[xp], r1[xm], r1[x], r1[xp], r2[xm], r2[x], r2[xp]):
+                    if cnt == 0:
+                        cand, cnt = v, 1
+                    elif v == cand:
+                        cnt += 1
+                    else:
+                        cnt -= 1
+                n = ((r0[xm] == cand) + (r0[x] == cand) + (r0[xp] == cand) + (r1[xm] == cand) + (r1[x] == cand)
+                     + (r1[xp] == cand) + (r2[xm] == cand) + (r2[x] == cand) + (r2[xp] == cand))
+                if n >= vote:
+                    o[x] = 1 << cand
+                continue
+            counts[:] = 0  # a weaker vote: the most frequent bin, the lowest of equals
+            for v in (r0[xm], r0[x], r0[xp], r1[xm], r1[x], r1[xp], r2[xm], r2[x], r2[xp]):
+                counts[v] += 1
             b = 0
             for k in range(1, 8):
                 if counts[k] > counts[b]:
                     b = k
             if counts[b] >= vote:
-                out_bits[y, x] = 1 << b
+                o[x] = 1 << b
 
 
 def _gradients(image, blur_ksize):
     """Per-pixel strongest-channel Sobel gradient: (gx, gy, magnitude), float32 (H, W) each.
 
-    Gaussian blur, then OpenCV's 3x3 Sobel on every channel (borders replicated, int16), then the
-    channel with the largest magnitude per pixel.
+    Gaussian blur, then OpenCV's 3x3 Sobel on every channel (borders replicated, int16; by
+    ``cv2.spatialGradient``, which gives both derivatives of a channel in one pass, the very values
+    of ``cv2.Sobel``), then the channel with the largest magnitude per pixel.
     """
     img = np.asarray(image)
     smooth = cv2.GaussianBlur(img, (blur_ksize, blur_ksize), 0, borderType=cv2.BORDER_REPLICATE)
-    dx = cv2.Sobel(smooth, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
-    dy = cv2.Sobel(smooth, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
-    if dx.ndim == 2:
-        dx, dy = dx[..., None], dy[..., None]
-    h, w = dx.shape[:2]
+    channels = [smooth] if smooth.ndim == 2 else cv2.split(smooth)
+    h, w = smooth.shape[:2]
+    d = np.empty((2 * len(channels), h, w), np.int16)
+    for c, ch in enumerate(channels):
+        cv2.spatialGradient(np.ascontiguousarray(ch), d[2 * c], d[2 * c + 1], 3, cv2.BORDER_REPLICATE)
     gx = np.empty((h, w), np.float32)
     gy = np.empty((h, w), np.float32)
     mag = np.empty((h, w), np.float32)
-    _strongest_channel(dx, dy, gx, gy, mag)
+    _strongest_channel(d, gx, gy, mag)
     return gx, gy, mag
 
 
