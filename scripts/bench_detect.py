@@ -21,7 +21,9 @@ the same threshold (default 80).  Printed per part and background:
 - recall@1: the best detection overlaps the true box with IoU >= 0.5 and its pose is correct
   (ADD below 10 % of the part's diameter, over the part's symmetries found from its vertices);
 - rot / trans: median rotation error (degrees, over the symmetries) and translation error (% of
-  the distance) of the best detection, over images where it overlaps the truth (IoU >= 0.5).
+  the distance) of the best detection, over images where it overlaps the truth (IoU >= 0.5);
+- FP: verified detections (of the top 5) off the part (IoU < 0.5 with its box), over all images:
+  the clutter that verification admits (0 for the methods that do not verify).
 
 With ``--breakdown``, untimed extra passes say per image where tmpl's recall@1 is lost
 (:class:`Breakdown`).
@@ -208,7 +210,7 @@ def bench_part(model, args):
     truth = (pts, sym, centre, part.diameter)
     audit = Breakdown(db, args.threshold, truth) if args.breakdown else None
     print(f"  {'background':<11}{'method':<18}{'ms/image':>9}{'p10 ms':>8}{'recall@1':>10}{'IoU>=.5':>9}"
-          f"{'rot deg':>9}{'trans %':>9}")
+          f"{'rot deg':>9}{'trans %':>9}{'FP':>6}")
     for kind in ("synthetic", "real"):
         rows = {m: [] for m in (*methods, "cv2.linemod")}
         for bg in backgrounds(kind, rng, args.images):
@@ -229,7 +231,8 @@ def bench_part(model, args):
                 if hit:
                     rot, tr, add = pose_errors(*found[0].pose, T, pts, sym, centre)
                     ok = add <= 0.1 * part.diameter
-                rows[name].append((ms, hit and ok, hit, rot, 100 * tr / dist))
+                fp = sum(bool(getattr(d, "verified", False)) and box_iou(d.bbox, box) < 0.5 for d in found)
+                rows[name].append((ms, hit and ok, hit, rot, 100 * tr / dist, fp))
             if audit is not None:
                 audit.add(kind, img, T, box)
         for name, r in rows.items():
@@ -239,7 +242,7 @@ def bench_part(model, args):
             tr = np.median(a[hit, 4]) if hit.any() else np.nan
             print(f"  {kind:<11}{name:<18}{np.median(a[:, 0]):>9.1f}{np.percentile(a[:, 0], 10):>8.1f}"
                   f"{a[:, 1].mean():>10.2f}{hit.mean():>9.2f}"
-                  f"{rot:>9.2f}{tr:>9.2f}")
+                  f"{rot:>9.2f}{tr:>9.2f}{int(a[:, 5].sum()):>6d}")
         if audit is not None:
             audit.report(kind)
     renderer.close()

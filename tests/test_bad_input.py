@@ -1114,6 +1114,8 @@ def test_files_from_windows_editors_are_read(world, tmp_path):
     ("tmpl.detect:DetectParams", {"threshold": NAN}),
     ("tmpl.detect:DetectParams", {"threshold": 120}),
     ("tmpl.detect:DetectParams", {"top_k": 0}),
+    ("tmpl.detect:DetectParams", {"turn_tol": NAN}),
+    ("tmpl.detect:DetectParams", {"turn_tol": -0.01}),
     ("tmpl.estimation.estimators:EstimatorParams", {"gate_chi2": -5.0}),
     ("tmpl.estimation.estimators:EstimatorParams", {"gate_chi2": NAN}),
     ("tmpl.estimation.estimators:EstimatorParams", {"score_exponent": NAN}),

@@ -296,3 +296,82 @@ def test_distinctive_shares_prefer_the_true_pose_over_its_near_flip(block):
     b2, a2 = distinctive_shares(model, view, T @ flip, T)
     assert (a2, b2) == (a, b)
     assert np.isnan(distinctive_shares(model, view, T, T)[0])  # the same contour: nothing to tell apart
+
+
+# --- near-symmetries ----------------------------------------------------------------------------------
+
+def _edge_cloud(extents, step=0.002, bump=None):
+    """Points along the 12 edges of a box (m) centred on the origin, with normals (unused here),
+    optionally with a bump: extra points on a short segment off one corner."""
+    h = np.asarray(extents) / 2
+    pts = []
+    for axis in range(3):
+        others = [a for a in range(3) if a != axis]
+        for s0 in (-1, 1):
+            for s1 in (-1, 1):
+                t = np.arange(-h[axis], h[axis] + 1e-9, step)
+                p = np.zeros((len(t), 3))
+                p[:, axis] = t
+                p[:, others[0]], p[:, others[1]] = s0 * h[others[0]], s1 * h[others[1]]
+                pts.append(p)
+    if bump is not None:
+        t = np.arange(0.0, bump, step)
+        pts.append(np.column_stack([h[0] + t, np.full(len(t), h[1]), np.full(len(t), h[2])]))
+    return np.concatenate(pts)
+
+
+def _cloud_model(points):
+    """A ContourModel of one view holding `points` (the near-symmetries look at the points alone)."""
+    return ContourModel([points], [np.tile([1.0, 0, 0], (len(points), 1))], np.eye(3)[None], np.array([[0, 0, 0.5]]),
+                        points.mean(0))
+
+
+def test_near_symmetries_of_a_box_and_of_a_box_with_a_bump():
+    """A 60 x 40 x 25 mm box's edges: the three half turns about its axes map them onto themselves
+    (and no third or quarter turn does); with a 30 mm bump off one corner none is within 3 % of the
+    extent, and a looser tolerance admits the turns that keep the box and move the bump."""
+    box = _edge_cloud([0.06, 0.04, 0.025])
+    S = _cloud_model(box).near_symmetries(0.03)
+    assert len(S) == 3
+    for T in S:
+        assert math.degrees(rotation_angle(T[:3, :3], np.eye(3))) == pytest.approx(180.0, abs=0.5)
+        np.testing.assert_allclose(T[:3, :3] @ box.mean(0) + T[:3, 3], box.mean(0), atol=1e-12)  # about the centroid
+    bumped = _cloud_model(_edge_cloud([0.06, 0.04, 0.025], bump=0.03))
+    assert len(bumped.near_symmetries(0.03)) == 0
+    assert len(bumped.near_symmetries(0.15)) >= 1
+
+
+def test_a_find_of_the_turned_view_is_turned_back(block):
+    """The block seen from 45 degrees above, turned 180 degrees about its vertical axis (seen from
+    the other side), shows nearly the same outline (the notch and the hole's side move): with only
+    the turned view's templates to match, the detector's find is the turned pose unless it tries
+    the part's near-symmetries (`turn_tol`), which turn it back to the truth, verified."""
+    from dataclasses import replace
+
+    db, model, renderer = block
+    S = model.near_symmetries(DetectParams().turn_tol)
+    assert len(S) >= 1
+    i = int(np.argmin(np.abs(-db.R_cam_obj[:, 2, 2] - 0.7)))  # a view from about 45 degrees above
+    T = make_T(exp_so3([0, 0, math.radians(5)]) @ db.R_cam_obj[i], db.t_cam_obj[i])  # between in-plane steps
+    rng = np.random.default_rng(6)
+    img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+    turned = [T @ s for s in S]
+    near = [k for k in range(len(db))
+            if min(rotation_angle(db.R_cam_obj[k], t[:3, :3]) for t in turned) < np.radians(25)]
+    per_template = ("R_cam_obj", "t_cam_obj", "bbox", "centre_px", "viewpoint_index", "distance_index",
+                    "inplane_index", "distance_m")
+    sub = replace(db, **{f: getattr(db, f)[near] for f in per_template},
+                  features=[[lvl[k] for k in near] for lvl in db.features],
+                  contour_points=[db.contour_points[k] for k in near],
+                  contour_normals=[db.contour_normals[k] for k in near])
+    errs = {}
+    for tol in (0.0, DetectParams().turn_tol):
+        det = Detector([sub], DetectParams(threshold=60, top_k=1, turn_tol=tol, keep_unverified=True))
+        assert len(det.parts[0].db) == len(near) < 20  # only the turned view's templates
+        det.parts[0].contour = model  # the refiner knows every view; the matcher only the turned ones
+        found = det.detect(img)
+        assert found and found[0].refined, tol
+        errs[tol] = (found[0].verified, *pose_errors(found[0].T_cam_obj, T))
+    assert errs[0.0][1] > 170.0, errs  # the turned pose (confirming 0.75 of its contour, failing the lift)
+    verified, rot, mm = errs[DetectParams().turn_tol]
+    assert verified and rot < 2.0 and mm < 2.0, errs

@@ -17,7 +17,9 @@ Refinement (on by default, ``DetectParams(refine=False)`` for the coarse poses a
 to ``refine_alternatives`` templates of different viewpoints, are screened by a quick refinement;
 the best ``refine_keep`` places are refined against the image's edges to the end and verified
 (:mod:`tmpl.refine`, :meth:`Detector._refine`); those that fail verification are dropped and the
-rest ranked by their verification significance.  Where the recall is lost and why these stages
+rest ranked by their verification significance.  Each place's verified best is refined once
+more turned by each near-symmetry of its part (``turn_tol``), and the image decides between the
+two where their contours differ.  Where the recall is lost and why these stages
 exist: ``scripts/bench_detect.py --breakdown``.  A Detection keeps its coarse pose in ``R_cam_obj``/``t_cam_obj`` (their
 meaning since detection JSON format 1) and carries the refined one beside it; :attr:`Detection.pose`
 is the best available, the one consumers use.  Parts whose database predates contour models
@@ -93,6 +95,15 @@ class DetectParams:
     screen_step, screen_iter : int
         Screening refines with every `screen_step`-th contour point, at most `screen_iter`
         iterations.
+    turn_tol : float
+        Each place's best refined find, where it confirms at least ``min_confirmed`` of its
+        contour (:class:`tmpl.refine.RefineParams`), is also refined turned by
+        every near-symmetry of its part (:meth:`tmpl.refine.ContourModel.near_symmetries` with
+        this tolerance; 0: none), and the place keeps the better of the two where the image
+        confirms more of what tells them apart (:meth:`_best_of_place`): a part whose outline is
+        nearly symmetric is found by templates of either turn alike, and the matcher's best is
+        often the wrong one (T-LESS obj 05 turned by 180 degrees about its axis was the top find
+        on 5 of 24 analysis scenes, seed 100 of the benchmark's scene generator).
     keep_unverified : bool
         Keep the refined finds that fail verification, after the verified ones (``verified``
         False), instead of dropping them, and after them the places refinement did not finish
@@ -118,6 +129,7 @@ class DetectParams:
     refine_keep: int = 4
     screen_step: int = 2
     screen_iter: int = 4
+    turn_tol: float = 0.03
 
     def __post_init__(self):
         if self.rank not in ("significance", "score"):
@@ -130,6 +142,8 @@ class DetectParams:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+        if not self.turn_tol >= 0.0:  # also refuses NaN
+            raise ValueError(f"turn_tol: expected >= 0, got {self.turn_tol!r}")
         if not self.refine_margin >= 0.0:  # also refuses NaN
             raise ValueError(f"refine_margin: expected >= 0, got {self.refine_margin!r}")
 
@@ -460,7 +474,9 @@ class Detector:
         whose screened contours overlap by more than ``nms_iou`` are one place.  The best
         ``refine_keep`` places, by their best screened share, are refined on (the remaining
         levels) and verified, each with its two best finds turned at least
-        ``alternative_min_deg`` apart; each place keeps its best (:meth:`_best_of_place`).
+        ``alternative_min_deg`` apart, and the better of them, where it confirms ``min_confirmed``, turned
+        by each near-symmetry of the part (``turn_tol``); each place keeps its best
+        (:meth:`_best_of_place`).
 
         Returns the verified places by verification significance, then (with
         ``keep_unverified``) the failed ones likewise, then those of parts without contour models.
@@ -498,21 +514,28 @@ class Detector:
             taken[same] = True
             chosen = [same[0]] + [j for j in same[1:] if (np.sum(screened[j][4][:3, :3] * screened[i][4][:3, :3]) - 1) / 2
                                   < cos_min][:1]
-            place = []
-            for j in chosen:
-                _, d, _, _, T, _ = screened[j]
-                T = refine_pose(part.contour, [view], T, rest).T_base_obj if rest.levels else T
-                ver = verify(part.contour, view, T, rp)
-                d.R_cam_obj_refined, d.t_cam_obj_refined = T[:3, :3].copy(), T[:3, 3].copy()
-                d.verification, d.verification_significance = ver.confirmed, ver.significance
-                d.verified = ver.passed
-                place.append(d)
+            place = [self._finish(screened[j][1], screened[j][4], part, view, rest) for j in chosen]
+            turns = part.contour.near_symmetries(self.params.turn_tol) if self.params.turn_tol > 0 else ()
+            lead = min(place, key=lambda d: (not d.verified, -d.verification))
+            # A turn of a find the image hardly confirms confirms about as little: tried where the
+            # find passes or only its chance checks fail it (a wrong turn can fail the lift).
+            if len(turns) and (lead.verified or lead.verification >= rp.min_confirmed):
+                place += [self._finish(replace(lead), lead.T_cam_obj @ S, part, view, rest) for S in turns]
             best = self._best_of_place(place, part, view)
             if best.verified or self.params.keep_unverified:
                 (verified if best.verified else failed).append(best)
         verified.sort(key=lambda d: -d.verification_significance)
         failed.sort(key=lambda d: -d.verification_significance)
         return verified + failed + unrefined
+
+    def _finish(self, d, T, part, view, rest):
+        """Refine `d` from `T` at the remaining levels (`rest`), verify it, record both in `d`."""
+        T = refine_pose(part.contour, [view], T, rest).T_base_obj if rest.levels else T
+        ver = verify(part.contour, view, T, self.params.refinement)
+        d.R_cam_obj_refined, d.t_cam_obj_refined = T[:3, :3].copy(), T[:3, 3].copy()
+        d.verification, d.verification_significance = ver.confirmed, ver.significance
+        d.verified = ver.passed
+        return d
 
     def _best_of_place(self, group, part, view):
         """The best refined find of one place: verified first, then by the share confirmed,

@@ -52,10 +52,19 @@ angular sectors about the contour's centre that are at least half confirmed (evi
 around the contour, not concentrated on one segment).  On the bracket planted over LM-O
 photographs and synthetic clutter (``out``-of-tree analysis, 16 images, 8 hypotheses each) true
 poses confirmed 0.88-0.99 with margins 0.41-0.58; false ones at most 0.77, and the README demo's
-clutter triangle 0.64 (it passed the old check at 0.70).  A symmetric part's equivalent poses
+clutter triangle 0.64 (it passed the old check at 0.70).  (4) the *lift*, the margin as a share of
+what the local chance model leaves unconfirmed, ``(confirmed - local) / (1 - local)``: on a plain
+background ``local`` is about 0.3-0.4 and a lift of 0.6 asks about the old 0.75 confirmed, on
+dense texture (``local`` 0.45-0.55 on the LM-O photographs) it asks 0.78-0.82, where clutter
+hypotheses fitted by the refiner confirmed 0.75-0.85.  With it ``min_confirmed`` is a floor (0.65)
+rather than the deciding check: on analysis scenes (seed 100 of ``scripts/bench_detect.py``'s
+generator, not the benchmark's seed), true poses on plain backgrounds confirming 0.70-0.73 pass,
+and T-LESS obj 05 hypotheses on LM-O clutter confirming 0.76-0.79 (lift 0.54-0.59) fail.
+A symmetric part's equivalent poses
 project the same contour, so they verify alike; a part whose outline is nearly symmetric (a flip
 about an axis of its outline) verifies alike too, and :func:`distinctive_shares` decides between
-two such poses on the contour points that tell them apart.
+two such poses on the contour points that tell them apart; :meth:`ContourModel.near_symmetries`
+finds the turns that make such pairs, so that the detector can try both.
 """
 
 from __future__ import annotations
@@ -68,9 +77,11 @@ import numpy as np
 from numba import njit
 
 from .features import FeatureParams, gradients, quantize, spread
+from .frames import exp_so3
 
 __all__ = ["RefineParams", "ContourModel", "GradientPyramid", "CameraView", "RefineResult", "Verification",
-           "refine_pose", "verify", "confirmed_share", "distinctive_shares", "projected_box", "contour_residuals", "apply_increment"]
+           "refine_pose", "verify", "confirmed_share", "lift_over_chance", "distinctive_shares",
+           "projected_box", "contour_residuals", "apply_increment"]
 
 
 @dataclass(frozen=True)
@@ -121,6 +132,12 @@ class RefineParams:
         The local chance model's shifts (level-0 pixels) and turns (degrees).
     min_margin : float
         Confirmed share less the local chance model's that a verified pose reaches.
+    min_lift : float
+        The margin as a share of what the local chance model leaves unconfirmed,
+        ``(confirmed - local) / (1 - local)``, that a verified pose reaches (0: no such check).
+        On dense texture chance nearby confirms much (``local`` 0.4-0.5 on the LM-O photographs),
+        and a pose fitted to it can clear `min_margin` with a high share; the lift asks the same
+        of every background: that the pose confirm most of what chance nearby does not.
     """
 
     levels: tuple = (1, 0)
@@ -136,7 +153,7 @@ class RefineParams:
     min_points: int = 12
     max_step_deg: float = 4.0
     verify_placements: int = 32
-    min_confirmed: float = 0.75
+    min_confirmed: float = 0.65
     min_significance: float = 3.0
     thin_edges: bool = True
     verify_sectors: int = 8
@@ -144,6 +161,7 @@ class RefineParams:
     perturb_px: float = 3.0
     perturb_deg: float = 4.0
     min_margin: float = 0.25
+    min_lift: float = 0.6
 
 
 class ContourModel:
@@ -205,6 +223,40 @@ class ContourModel:
         if current >= 0 and key[best] < key[current] + margin:
             return current
         return best
+
+    def near_symmetries(self, tol=0.03):
+        """Turns of the part that map its edges nearly onto themselves: ``(K, 4, 4)`` transforms
+        ``S`` (object frame) with ``T_cam_obj @ S`` the turned pose.
+
+        The candidates are turns by 360/n degrees, n = 2, 3, 4, about the principal axes of the
+        cloud of every view's contour points, through its centroid; a turn is kept where the
+        turned points lie, in the mean, within `tol` of the cloud's extent (its bounding box's
+        diagonal) of the nearest point of the cloud.  Such a turn projects nearly the outline of
+        the pose it turns (T-LESS obj 05 turned by 180 degrees about its axis: 0.6 % of its
+        extent, its details 7 % at most), so the matcher's templates and the refiner find either
+        alike; :func:`distinctive_shares` tells them apart on the image.  An exact symmetry is
+        kept too (its turned pose verifies alike and changes nothing).  Made once per `tol`.
+        """
+        from scipy.spatial import cKDTree
+
+        cache = self.__dict__.setdefault("_symmetries", {})
+        if tol not in cache:
+            pts = np.concatenate([self.view(i)[0] for i in range(len(self.count))]).astype(np.float64)
+            out = []
+            if len(pts) >= 3:
+                c = pts.mean(0)
+                p = pts - c
+                extent = float(np.linalg.norm(p.max(0) - p.min(0)))
+                tree = cKDTree(p)
+                for axis in np.linalg.eigh(p.T @ p)[1].T:
+                    for n in (2, 3, 4):
+                        R = exp_so3(axis * 2 * np.pi / n)
+                        if tree.query(p @ R.T)[0].mean() <= tol * extent:
+                            S = np.eye(4)
+                            S[:3, :3], S[:3, 3] = R, c - R @ c
+                            out.append(S)
+            cache[tol] = np.array(out).reshape(-1, 4, 4)
+        return cache[tol]
 
     def thinned(self, step):
         """This model with every `step`-th contour point of each view (a cheaper screening model;
@@ -398,6 +450,8 @@ class Verification:
     local : float
         Mean share of the contour shifted by ``perturb_px`` and turned by ``perturb_deg``
         (``confirmed - local`` is the margin).
+    lift : float
+        ``(confirmed - local) / (1 - local)`` (:attr:`RefineParams.min_lift`).
     """
 
     confirmed: float
@@ -408,6 +462,13 @@ class Verification:
     coverage: float = float("nan")
     balanced: float = float("nan")
     local: float = float("nan")
+    lift: float = float("nan")
+
+
+def lift_over_chance(confirmed, local):
+    """``(confirmed - local) / (1 - local)``: the margin over chance nearby as a share of what that
+    chance leaves unconfirmed (0 where chance confirms everything)."""
+    return (confirmed - local) / (1.0 - local) if local < 1.0 else 0.0
 
 
 # --- kernels --------------------------------------------------------------------------------------
@@ -864,7 +925,8 @@ def verify(model, view, T_base_obj, params=RefineParams()):
     places and in-plane rotations of the same image (seeded: the same placements every call); the
     local one shifts and turns it a little (see the module notes).  A pose passes with at least
     ``min_confirmed`` confirmed, ``min_significance`` standard deviations above the far chance,
-    ``min_margin`` above the local chance and ``min_coverage`` of the sectors confirmed.
+    ``min_margin`` above the local chance, a lift of ``min_lift`` over it and ``min_coverage`` of
+    the sectors confirmed.
 
     Parameters
     ----------
@@ -896,9 +958,10 @@ def verify(model, view, T_base_obj, params=RefineParams()):
     local = _local_share(near, u, v, nu, nv, params)
     sector = _sector_shares(u, v, hits.astype(float), params.verify_sectors)
     coverage = float(np.mean(sector >= 0.5)) if len(sector) else 0.0
+    lift = lift_over_chance(confirmed, local)
     ok = (confirmed >= params.min_confirmed and z >= params.min_significance and coverage >= params.min_coverage
-          and confirmed - local >= params.min_margin)
-    return Verification(confirmed, chance, float(z), len(u), bool(ok), coverage, float(np.mean(sector)), local)
+          and confirmed - local >= params.min_margin and lift >= params.min_lift)
+    return Verification(confirmed, chance, float(z), len(u), bool(ok), coverage, float(np.mean(sector)), local, lift)
 
 
 def distinctive_shares(model, view, T_a, T_b, params=RefineParams(), radius_px=2.0, min_distinct=5):
