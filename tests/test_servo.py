@@ -311,3 +311,99 @@ def test_first_estimate_waits_for_two_cameras_that_agree():
     assert tr._agreeing(alone, T_base_hand) == {}
     tr.params = TrackParams(init_agree_m=0.01)
     assert tr._agreeing(ms, T_base_hand) == {"left": ms["left"][1], "hand": ms["hand"][1]}  # 8 mm apart
+    # strong flags (corroborate_unverified): a hypothesis needs a strong member or three cameras,
+    # and the one with more cameras wins over one with more strong members
+    tr.params = TrackParams(init_agree_m=0.04)
+    junk = part + [0.15, 0.05, 0.0]
+    ms = {"left": [seen("left", junk), seen("left", part + [0.008, 0, 0])], "torso": [seen("torso", junk)],
+          "hand": [seen("hand", part, T_base_hand)]}
+    strong = {"left": [True, False], "torso": [False], "hand": [False]}
+    assert tr._agreeing(ms, T_base_hand, strong) == {"left": ms["left"][0], "torso": ms["torso"][0]}
+    ms["torso"].append(seen("torso", part + [-0.01, 0.01, 0.0]))
+    strong["torso"].append(False)
+    assert tr._agreeing(ms, T_base_hand, strong) == {"left": ms["left"][1], "torso": ms["torso"][1],
+                                                     "hand": ms["hand"][0]}  # three weak ones
+    assert tr._agreeing({"left": ms["left"][1:], "hand": ms["hand"]}, T_base_hand,
+                        {"left": [False], "hand": [False]}) == {}  # two weak ones
+
+
+class _Part:
+    """A planted detector's part: a database stub and a contour model (so that finds can fail verification)."""
+
+    def __init__(self):
+        from tmpl.sim.arm import HAND_CAMERA
+
+        self.db = type("DB", (), {"name": "p", "model_centre": np.zeros(3), "diameter": 0.05, "camera": HAND_CAMERA})()
+        self.contour = object()
+
+
+class _PlantedDetector:
+    """Per call (the cameras in the workspace's order, one step after another), the planted finds:
+    ``(p_base, verified[, share confirmed])`` each, best first; each find's pose refined, upright, at p_base."""
+
+    def __init__(self, poses, plan):
+        from tmpl.detect import DetectParams
+
+        self.parts, self.params, self.poses, self.plan, self.params_seen = [_Part()], DetectParams(), poses, plan, []
+
+    def detect(self, image, camera, top_k=10, threshold=None, params=None):
+        from tmpl.detect import Detection
+
+        self.params_seen.append(params)
+        name, finds = self.plan.pop(0)
+        T_cam_base = invert_T(self.poses[name]())
+        out = []
+        for p, ok, *share in finds:
+            R, t = T_cam_base[:3, :3], T_cam_base[:3, :3] @ p + T_cam_base[:3, 3]
+            out.append(Detection("p", 0, 90.0, np.array([0, 0, 10, 10.0]), R, t, np.zeros(2), 20.0,
+                                 R_cam_obj_refined=R, t_cam_obj_refined=t, verified=ok,
+                                 verification=share[0] if share else (0.9 if ok else 0.7)))
+        return out[:top_k]
+
+
+def test_an_unverified_find_counts_only_where_another_camera_corroborates_it():
+    """TrackParams.corroborate_unverified: finds that failed verification (weak, with at least
+    weak_min_confirmed of their contour confirmed; others are dropped) come from the detector
+    (keep_unverified); two weak finds that agree do not start the estimators, nor does one camera's
+    verified find alone; a verified find and another camera's weak one that agree do.
+    Then a fixed camera's weak find is not fed under its own estimator's gate, and the hand
+    camera's weak find goes in where estimator I's pose gates it in."""
+    from tmpl.pipeline import TrackParams, Tracker
+    from tmpl.sim.arm import HAND_CAMERA
+    from tmpl.sim.cell import camera_looking_at, isotropic_workspace
+
+    part = np.array([0.55, 0.0, 0.02])
+    junk = part + [0.15, 0.05, 0.0]   # a distractor that looks like the part
+    T_a = camera_looking_at(part + [0.0, -0.5, 0.5], part)
+    T_b = camera_looking_at(part + [-0.6, 0.1, 0.4], part)
+    T_hand = camera_looking_at(part + [0.0, 0.05, 0.45], part)
+    ws = isotropic_workspace({"a": T_a, "b": T_b, "hand": None}, 0.005, 0.02, 1e-4, 1e-4, HAND_CAMERA.to_dict())
+    poses = {"a": lambda: T_a, "b": lambda: T_b, "hand": lambda: T_hand}
+    plan = [("a", [(junk, True), (part, False)]), ("b", [(part, False)]), ("hand", []),   # weak + weak: wait
+            ("a", [(junk, True)]), ("b", []), ("hand", []),                                # one camera alone: wait
+            ("a", [(part, True), (junk, True)]), ("b", [(junk, False, 0.3), (part + [0.01, 0, 0], False)]),
+            ("hand", []),                                  # agree: start (b's junk confirms too little to count)
+            ("a", [(part, False)]), ("b", []), ("hand", [(part, False)])]   # own gate: strong only; hand: prior's
+    det = _PlantedDetector(poses, [list(x) for x in plan])
+    tr = Tracker(det, ws, TrackParams(init_agree_m=0.04, corroborate_unverified=True, region_max_fraction=0.0))
+    img = np.zeros((240, 320, 3), np.uint8)
+    frames = {"a": img, "b": img, "hand": img}
+    fed = []
+    for k in range(4):
+        out = tr.step(frames, T_hand, 0.1 * k)
+        fed.append({m.camera: _base_point(ws, T_hand, m) for m in out.step.detections})
+    assert fed[0] == {} and fed[1] == {}
+    assert set(fed[2]) == {"a", "b"}
+    np.testing.assert_allclose(fed[2]["a"], part, atol=1e-9)   # the verified true find, not the distractor
+    assert set(fed[3]) == {"hand"}
+    np.testing.assert_allclose(tr.base.filter.estimate().t, part, atol=0.01)
+    assert all(p is not None and p.keep_unverified for p in det.params_seen)
+    # without it, the detector's own (verified) finds only, as before
+    det = _PlantedDetector(poses, [])
+    assert Tracker(det, ws, TrackParams(init_agree_m=0.04))._full_params is None
+
+
+def _base_point(ws, T_base_hand, m):
+    """A measurement's position in the base frame."""
+    T = T_base_hand if m.camera == ws.hand else ws.cameras[m.camera].T_base_cam
+    return T[:3, :3] @ m.t_cam_obj + T[:3, 3]

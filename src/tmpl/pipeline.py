@@ -107,6 +107,25 @@ class TrackParams:
         ``T_base_hand``); while none agree, feed none (for at most ``prior_patience`` steps, then
         each camera's most significant).  None: each camera's most significant, as before.  A
         distractor seen by one camera then no longer pulls the first estimate off the part.
+    corroborate_unverified : bool
+        Ask the detector for the refined finds that fail verification too
+        (:attr:`tmpl.detect.DetectParams.keep_unverified`; the coarse finds refinement did not
+        reach stay out) and let such a *weak* find stand in for a verified one only where another
+        camera corroborates it: as a member of the first estimate's agreeing pair
+        (``init_agree_m``) whose other member is verified (or as a third camera joining them), and
+        as a candidate that the other estimator's pose gates in before this camera's estimator has
+        a pose of its own.  Never as the most significant fallback (after ``prior_patience``, or
+        when the gate accepts none), nor under the camera's own estimator's gate.  For cameras
+        whose images come from another renderer than the templates' (a domain gap: ``tmpl
+        servo``'s TinyRenderer), verification drops true finds, and a distractor was then the only
+        candidate left.  False: verified finds only, as the detector returns them.
+    weak_min_confirmed : float
+        With ``corroborate_unverified``, a find that failed verification is weak (usable where
+        corroborated) only with at least this share of its contour confirmed
+        (:attr:`tmpl.detect.Detection.verification`), else dropped.  Verification itself asks for
+        0.75 and more (:class:`tmpl.refine.RefineParams`); in the servo cell the true finds that
+        fail it confirm 0.6-0.8 (they fail on the local chance model's margin), clutter fitted
+        by refinement often below 0.5.
     threads : int or None
         Threads of the detection kernels (numba) while tracking; None leaves numba's default (all
         cores).  One by default: the crops are small, and on a loaded 2-core machine the parallel
@@ -134,6 +153,16 @@ class TrackParams:
     threads: int | None = 1
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
     init_agree_m: float | None = None
+    corroborate_unverified: bool = False
+    weak_min_confirmed: float = 0.6
+
+    def __post_init__(self):
+        if not isinstance(self.corroborate_unverified, bool):
+            raise InputError(f"corroborate_unverified: expected true or false, got {self.corroborate_unverified!r}")
+        if self.init_agree_m is not None and not self.init_agree_m > 0.0:  # also refuses NaN
+            raise InputError(f"init_agree_m: expected a distance > 0 (m) or None, got {self.init_agree_m!r}")
+        if not 0.0 <= self.weak_min_confirmed <= 1.0:  # also refuses NaN
+            raise InputError(f"weak_min_confirmed: expected a share in 0..1, got {self.weak_min_confirmed!r}")
 
 
 def detection_pose(det):
@@ -212,16 +241,21 @@ class Tracker:
                  prior=None):
         self.detector, self.ws, self.params, self.prior = detector, workspace, params, prior
         self.detect_many = detect_many or (lambda reqs: [detector.detect(im, cam, **kw) for im, cam, kw in reqs])
-        dp = getattr(detector, "params", None)  # a detector of another kind keeps its own settings
-        self._region_params = None if dp is None else replace(
-            dp, refine_top=min(dp.refine_top, params.region_refine_top),
-            refine_alternatives=min(dp.refine_alternatives, params.region_refine_alternatives),
-            refine_keep=min(dp.refine_keep, params.region_refine_keep))
         names = [p.db.name for p in detector.parts]
         self.obj = obj or names[0]
         if self.obj not in names:
             raise InputError(f"track: no database for part {self.obj!r} (given: {', '.join(names)})")
-        db = next(p.db for p in detector.parts if p.db.name == self.obj)
+        part = next(p for p in detector.parts if p.db.name == self.obj)
+        db = part.db
+        dp = getattr(detector, "params", None)  # a detector of another kind keeps its own settings
+        # Weak finds (refined, failed verification) exist only where the part has a contour model.
+        self._weak = params.corroborate_unverified and dp is not None and getattr(part, "contour", None) is not None
+        keep = dp is not None and (dp.keep_unverified or self._weak)
+        self._full_params = replace(dp, keep_unverified=True) if self._weak and not dp.keep_unverified else None
+        self._region_params = None if dp is None else replace(
+            dp, refine_top=min(dp.refine_top, params.region_refine_top),
+            refine_alternatives=min(dp.refine_alternatives, params.region_refine_alternatives),
+            refine_keep=min(dp.refine_keep, params.region_refine_keep), keep_unverified=keep)
         self._centre, self._radius = np.asarray(db.model_centre, float), 0.5 * db.diameter
         self.base = BaseEstimator(workspace, params.estimator, self.obj) if workspace.fixed else None
         self.hand = HandEstimator(workspace, params.estimator, self.obj) if workspace.hand else None
@@ -279,9 +313,10 @@ class Tracker:
         t2 = time.perf_counter()
         accepted = set()
         agreed = None
-        if self._needs_agreement(found):
-            agreed = self._agreeing({n: [to_measurement(n, d) for d in found[n]] for n in found if found[n]},
-                                    step.T_base_hand)
+        ms = {n: [to_measurement(n, d) for d in found[n]] for n in found}
+        strong = {n: [self._strong(d) for d in found[n]] for n in found}
+        if self._needs_agreement():
+            agreed = self._agreeing({n: ms[n] for n in ms if ms[n]}, step.T_base_hand, strong)
         # Fixed cameras first: their estimate (this step's) judges the eye-in-hand camera's
         # candidates until estimator II has a pose of its own.
         for est, names in ((self.base, self.ws.fixed), (self.hand, [self.ws.hand])):
@@ -290,8 +325,7 @@ class Tracker:
             if agreed is not None:
                 picks = [agreed[n] for n in names if n in agreed]
             else:
-                picks = [self._choose(n, [to_measurement(n, d) for d in found[n]], step.T_base_hand)
-                         for n in names if n in found]
+                picks = [self._choose(n, ms[n], step.T_base_hand, strong[n]) for n in names if n in found]
             picks = [m for m in picks if m is not None]
             step.detections += picks
             accepted |= est.update(picks)
@@ -307,39 +341,59 @@ class Tracker:
         return TrackStep(estimate, step, found, regions, accepted,
                          {"detect": t2 - t1, "estimate": (t1 - t0) + (t3 - t2), "twins": t4 - t3})
 
-    def _needs_agreement(self, found):
-        """Whether the first estimate waits for two cameras that agree (``init_agree_m``)."""
-        if self.params.init_agree_m is None or self.k > self.params.prior_patience:
+    def _needs_agreement(self):
+        """Whether the first estimate waits for two cameras that agree (``init_agree_m``): while
+        neither estimator has a pose, for ``prior_patience`` steps, in a workspace of two cameras
+        or more (a step where fewer than two cameras found the part then feeds nothing, rather
+        than one camera's find alone starting an estimator)."""
+        if self.params.init_agree_m is None or self.k > self.params.prior_patience or len(self.ws.cameras) < 2:
             return False
-        if any(e is not None and e.filter.ready for e in (self.base, self.hand)):
-            return False  # an estimate judges the candidates (_choose)
-        return sum(1 for n in found if found[n]) >= 2
+        return not any(e is not None and e.filter.ready for e in (self.base, self.hand))
 
-    def _agreeing(self, ms, T_base_hand):
-        """``{camera: measurement}`` of the cameras that agree (``init_agree_m``), or empty."""
+    def _strong(self, det):
+        """Whether a detection may go in on its own (verified), or only where another camera
+        corroborates it (``corroborate_unverified``: a refined find that failed verification)."""
+        return not self._weak or bool(det.verified)
+
+    def _agreeing(self, ms, T_base_hand, strong=None):
+        """``{camera: measurement}`` of the cameras that agree (``init_agree_m``), or empty.
+
+        Every pair of candidates of two cameras within ``init_agree_m`` of each other is a
+        hypothesis, joined by each other camera's candidate nearest to the pair's midpoint where
+        it lies within ``init_agree_m`` of it.  `strong` (per camera, a bool per measurement;
+        default all True; :meth:`_strong`): a hypothesis needs one strong member, or three
+        cameras.  The one with the most cameras wins, then the most strong members, then the
+        closest pair.
+        """
         pos = {}
         for n, v in ms.items():
             T = T_base_hand if n == self.ws.hand else self.ws.cameras[n].T_base_cam
             pos[n] = [T[:3, :3] @ m.t_cam_obj + T[:3, 3] for m in v]
-        names = list(ms)
-        best = None
+        ok = {n: [True] * len(v) for n, v in ms.items()} if strong is None else strong
+        names, tol = list(ms), self.params.init_agree_m
+        best, best_key = {}, None
         for a in range(len(names)):
             for b in range(a + 1, len(names)):
-                for i, pa in enumerate(pos[names[a]]):
-                    for j, pb in enumerate(pos[names[b]]):
+                na, nb = names[a], names[b]
+                for i, pa in enumerate(pos[na]):
+                    for j, pb in enumerate(pos[nb]):
                         d = float(np.linalg.norm(pa - pb))
-                        if best is None or d < best[0]:
-                            best = (d, names[a], i, names[b], j)
-        if best is None or best[0] > self.params.init_agree_m:
-            return {}
-        _, na, i, nb, j = best
-        centre = 0.5 * (pos[na][i] + pos[nb][j])
-        out = {na: ms[na][i], nb: ms[nb][j]}
-        for n in names:
-            d = [float(np.linalg.norm(p - centre)) for p in pos[n]]
-            if n not in out and min(d) <= self.params.init_agree_m:
-                out[n] = ms[n][int(np.argmin(d))]
-        return out
+                        if d > tol:
+                            continue
+                        centre = 0.5 * (pa + pb)
+                        pick = {na: i, nb: j}
+                        for n in names:
+                            if n not in pick:
+                                dn = [float(np.linalg.norm(p - centre)) for p in pos[n]]
+                                if min(dn) <= tol:
+                                    pick[n] = int(np.argmin(dn))
+                        n_strong = sum(ok[n][k] for n, k in pick.items())
+                        if n_strong == 0 and len(pick) < 3:
+                            continue
+                        key = (len(pick), n_strong, -d)
+                        if best_key is None or key > best_key:
+                            best, best_key = {n: ms[n][k] for n, k in pick.items()}, key
+        return best
 
     def _apply_prior(self, dets, T_base_cam):
         """The detections the prior keeps, each with the pose it gives (as the refined pose)."""
@@ -392,6 +446,8 @@ class Tracker:
         if self.params.threshold is not None:
             kw["threshold"] = self.params.threshold
         if region is None:
+            if self._full_params is not None:
+                kw["params"] = self._full_params
             return img, cam, kw
         if self._region_params is not None:
             kw["params"] = self._region_params
@@ -399,33 +455,47 @@ class Tracker:
         return np.ascontiguousarray(img[y0:y0 + h, x0:x0 + w]), cam.shifted(x0, y0, w, h), kw
 
     def _own(self, dets, region):
-        """The tracked part's detections (best first, at most ``candidates``), in full-image pixels."""
+        """The tracked part's detections (best first, at most ``candidates``), in full-image pixels;
+        with ``corroborate_unverified`` the refined ones only: verified, or weak with at least
+        ``weak_min_confirmed`` of their contour confirmed (the coarse finds refinement did not
+        reach, which ``keep_unverified`` returns too, stay out)."""
         if region is not None:
             x0, y0 = region[:2]
             dets = [replace(d, bbox=d.bbox + np.array([x0, y0, 0, 0], float), centre_px=d.centre_px + [x0, y0])
                     for d in dets]
-        return [d for d in dets if d.object == self.obj]
+        w = self.params.weak_min_confirmed
+        return [d for d in dets if d.object == self.obj
+                and (not self._weak or (d.refined and (d.verified or d.verification >= w)))]
 
-    def _choose(self, name, ms, T_base_hand):
-        """The measurement of one camera (module notes, 3), or None."""
-        if not ms:
-            return None
+    def _choose(self, name, ms, T_base_hand, strong=None):
+        """The measurement of one camera (module notes, 3), or None.
+
+        `strong` (a bool per measurement, default all True; :meth:`_strong`): a weak one goes in
+        only where the other estimator's pose gates it in, before this camera's estimator has a
+        pose (``corroborate_unverified``)."""
+        strong = [True] * len(ms) if strong is None else list(strong)
         est = self._estimator(name)
         if len(self.twins) and (est.filter.ready or self._prior(name, T_base_hand) is not None):
+            n_twins = 1 + len(self.twins)
             ms = [t for m in ms for t in self._with_twins(m)]
+            strong = [s for s in strong for _ in range(n_twins)]
+        first = next((m for m, s in zip(ms, strong) if s), None)  # the most significant strong one
         if est.filter.ready:
+            ms = [m for m, s in zip(ms, strong) if s]  # the own gate takes strong measurements only
+            if not ms:
+                return None
             d2 = est.distances(ms)
         else:
             prior = self._prior(name, T_base_hand)
             if prior is None or self.misses[name] >= self.params.prior_patience:
-                return ms[0]
-            if not self._confident(prior):
+                return first
+            if not ms or not self._confident(prior):
                 return None  # wait for the other estimate to settle
             d2 = est.distances(ms, prior)
         i = int(np.argmin(d2))
         if d2[i] <= self.params.estimator.gate_chi2:
             return ms[i]
-        return None if not est.filter.ready else ms[0]
+        return None if not est.filter.ready else first
 
     def _with_twins(self, m):
         """A measurement and its near-symmetric twins ``T_cam_obj @ S`` (the measurement first)."""

@@ -192,6 +192,11 @@ class ServoConfig:
     init_agree_m : float or None
         :class:`tmpl.pipeline.TrackParams` ``init_agree_m``: the fixed cameras start estimator I
         only where two of them agree within this (m; their poses on the table).
+    corroborate_unverified : bool
+        :class:`tmpl.pipeline.TrackParams` ``corroborate_unverified``: a find that fails
+        verification (TinyRenderer's images against pyrender's templates drop true finds) counts
+        only where another camera corroborates it (an agreeing verified find of another camera
+        at the start, the other estimator's pose before the camera's own has one).
     wrong_pose_m : float
         A failed pick whose true pre-grasp error exceeded this (m) failed for the wrong pose (the
         fingers may have closed on a distractor), else the grasp slipped.
@@ -214,6 +219,7 @@ class ServoConfig:
     damping: float = 0.02
     wrong_pose_m: float = 0.02
     init_agree_m: float | None = 0.04
+    corroborate_unverified: bool = True
     fault: str = "none"
     fault_at_s: float = 1.0
     push_m: float = 0.03
@@ -224,6 +230,8 @@ class ServoConfig:
     def __post_init__(self):
         if self.fault not in FAULTS:
             raise InputError(f"--fault: expected one of {', '.join(FAULTS)}, got {self.fault!r}")
+        if not isinstance(self.corroborate_unverified, bool):
+            raise InputError(f"corroborate_unverified: expected true or false, got {self.corroborate_unverified!r}")
 
 
 @dataclass
@@ -534,7 +542,8 @@ def run_trial(cell, detector, grasp, part, part_path, config=ServoConfig(), rng=
     bias = _fk_bias(config, rng)
     prior = TablePrior(T_rest, cell.config.work_xy, config.spread_m + config.push_m + 0.04)
     ws = servo_workspace(cell, sigma_v=np.pi if grasp.yaw_free else 0.25)
-    tracker = Tracker(detector, ws, track_params or TrackParams(init_agree_m=config.init_agree_m), prior=prior)
+    tracker = Tracker(detector, ws, track_params or TrackParams(
+        init_agree_m=config.init_agree_m, corroborate_unverified=config.corroborate_unverified), prior=prior)
     T_tcp_cam = invert_T(_T_GRIPPER_TCP) @ cell.T_gripper_cam
     dt = 1.0 / config.rate_hz
     hist, frames = [], []
