@@ -18,7 +18,10 @@ A :class:`Tracker` holds the detector (databases loaded once) and the two estima
    ``prior_patience`` steps) while that estimate is still vague (its largest std above
    ``prior_max_std_m``/``prior_max_std_rad``) and while its candidates all contradict it.  With no pose at all, the
    most significant detection goes in; when the camera's own gate accepts none, too (the gate
-   rejects it, and a track lost for ``reinit_after`` steps restarts from it).
+   rejects it, and a track lost for ``reinit_after`` steps restarts from it).  With
+   ``init_agree_m`` the first estimate waits for cameras that agree in the base frame; with
+   ``corroborate_unverified`` finds that failed verification come too, and count only where
+   another camera corroborates them (:class:`TrackParams`).
 4. Update, reconciliation of inconsistent estimates and fusion with the same code as ``tmpl fuse``
    (:mod:`tmpl.estimation.run`): the measurements returned, written as measurements JSONL, make
    ``tmpl fuse`` reproduce the estimates exactly.
@@ -102,11 +105,13 @@ class TrackParams:
         ... in this many consecutive tests replaces it in both estimators.
     init_agree_m : float or None
         Before either estimator has a pose: start them only from the candidates of two cameras
-        whose parts lie within this distance of each other in the base frame (the nearest such
-        pair, plus each other camera's candidate nearest to them; the eye-in-hand camera's through
-        ``T_base_hand``); while none agree, feed none (for at most ``prior_patience`` steps, then
-        each camera's most significant).  None: each camera's most significant, as before.  A
-        distractor seen by one camera then no longer pulls the first estimate off the part.
+        whose parts lie within this distance of each other in the base frame (such a pair plus
+        each other camera's candidate nearest to it: the hypothesis with the most cameras, then
+        the closest pair; the eye-in-hand camera's through ``T_base_hand``); while none agree
+        (also while fewer than two cameras found anything), feed none (for at most
+        ``prior_patience`` steps, then each camera's most significant).  None: each camera's most
+        significant, as before.  A distractor seen by one camera then no longer pulls the first
+        estimate off the part.
     corroborate_unverified : bool
         Ask the detector for the refined finds that fail verification too
         (:attr:`tmpl.detect.DetectParams.keep_unverified`; the coarse finds refinement did not
