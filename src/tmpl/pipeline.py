@@ -135,9 +135,10 @@ class TrackParams:
         With ``corroborate_unverified``, a find that failed verification is weak (usable where
         corroborated) only with at least this share of its contour confirmed
         (:attr:`tmpl.detect.Detection.verification`), else dropped.  Verification itself asks for
-        0.75 and more (:class:`tmpl.refine.RefineParams`); in the servo cell the true finds that
-        fail it confirm 0.6-0.8 (they fail on the local chance model's margin), clutter fitted
-        by refinement often below 0.5.
+        more than a share (:class:`tmpl.refine.RefineParams`: a floor of ``min_confirmed``, a
+        margin and a lift over the local chance model, coverage); in the servo cell the true finds
+        that fail it confirm 0.6-0.8 (they fail on the local chance model), clutter fitted by
+        refinement often below 0.5.
     threads : int or None
         Threads of the detection kernels (numba) while tracking; None leaves numba's default (all
         cores).  One by default: the crops are small, and on a loaded 2-core machine the parallel
