@@ -15,9 +15,10 @@ LINE-2D does.
 Refinement (on by default, ``DetectParams(refine=False)`` for the coarse poses alone).  The best
 ``refine_top`` places after NMS (finds down to ``refine_margin`` below the threshold), each with up
 to ``refine_alternatives`` templates of different viewpoints, are screened by a quick refinement;
-the best ``refine_keep`` places are refined against the image's edges to the end and verified
-(:mod:`tmpl.refine`, :meth:`Detector._refine`); those that fail verification are dropped and the
-rest ranked by their verification significance.  Each place's verified best is refined once
+the places, best screened first, are refined against the image's edges to the end and verified
+(:mod:`tmpl.refine`, :meth:`Detector._refine`) until ``refine_keep`` are kept; those that fail
+verification are dropped (so they do not count towards ``refine_keep``, and on a cluttered image
+every screened place may be refined) and the rest ranked by their verification significance.  Each place's verified best is refined once
 more turned by each near-symmetry of its part (``turn_tol``), and the image decides between the
 two where their contours differ.  Where the recall is lost and why these stages
 exist: ``scripts/bench_detect.py --breakdown``.  A Detection keeps its coarse pose in ``R_cam_obj``/``t_cam_obj`` (their
@@ -90,8 +91,9 @@ class DetectParams:
         refined pose, not the coarse score, is then the evidence.  Finds below the threshold that
         fail verification are dropped even with `keep_unverified`.
     refine_keep : int
-        Places refined to the end and verified at most, the best after screening (see
-        :meth:`Detector._refine`).
+        Places kept at most: the screened places are refined to the end and verified, best
+        screened first, until this many are kept (verified ones; with `keep_unverified`, any), see
+        :meth:`Detector._refine`.
     screen_step, screen_iter : int
         Screening refines with every `screen_step`-th contour point, at most `screen_iter`
         iterations.
@@ -471,9 +473,9 @@ class Detector:
         Screening: every find is refined at the first of the refinement's levels alone and
         scored by the share of its contour the image confirms there (no chance model; less the
         local chance model's share, as tried, lost one of 12 synthetic scenes and won none).  Finds
-        whose screened contours overlap by more than ``nms_iou`` are one place.  The best
-        ``refine_keep`` places, by their best screened share, are refined on (the remaining
-        levels) and verified, each with its two best finds turned at least
+        whose screened contours overlap by more than ``nms_iou`` are one place.  Places, by their
+        best screened share, are refined on (the remaining levels) and verified until
+        ``refine_keep`` are kept (a dropped place does not count), each with its two best finds turned at least
         ``alternative_min_deg`` apart, and the better of them, where it confirms ``min_confirmed``, turned
         by each near-symmetry of the part (``turn_tol``); each place keeps its best
         (:meth:`_best_of_place`).
