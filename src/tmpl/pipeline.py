@@ -323,8 +323,7 @@ class Tracker:
                  for name, dets in zip(requests, self.detect_many(list(requests.values())))}
         if self.prior is not None:
             for name in found:
-                T_base_cam = step.T_base_hand if name == self.ws.hand else self.ws.cameras[name].T_base_cam
-                found[name] = self._apply_prior(found[name], T_base_cam)
+                found[name] = self._apply_prior(found[name], self._T_base_cam(name, step.T_base_hand))
         t2 = time.perf_counter()
         accepted = set()
         agreed = None
@@ -356,6 +355,11 @@ class Tracker:
         return TrackStep(estimate, step, found, regions, accepted,
                          {"detect": t2 - t1, "estimate": (t1 - t0) + (t3 - t2), "twins": t4 - t3})
 
+    def _T_base_cam(self, name, T_base_hand):
+        """Camera `name`'s pose in the base frame at a step: the forward kinematics `T_base_hand`
+        for the eye-in-hand camera, the workspace's calibration for a fixed one."""
+        return T_base_hand if name == self.ws.hand else self.ws.cameras[name].T_base_cam
+
     def _needs_agreement(self):
         """Whether the first estimate waits for two cameras that agree (``init_agree_m``): while
         neither estimator has a pose, for ``prior_patience`` steps, in a workspace of two cameras
@@ -382,7 +386,7 @@ class Tracker:
         """
         pos = {}
         for n, v in ms.items():
-            T = T_base_hand if n == self.ws.hand else self.ws.cameras[n].T_base_cam
+            T = self._T_base_cam(n, T_base_hand)
             pos[n] = [T[:3, :3] @ m.t_cam_obj + T[:3, 3] for m in v]
         ok = {n: [True] * len(v) for n, v in ms.items()} if strong is None else strong
         names, tol = list(ms), self.params.init_agree_m
@@ -528,8 +532,7 @@ class Tracker:
             if img is None:
                 continue
             cam = (cameras or {}).get(name) or self.ws.camera(name, self.detector.parts[0].db.camera)
-            T_base_cam = T_base_hand if name == self.ws.hand else self.ws.cameras[name].T_base_cam
-            views.append(CameraView.from_image(img, cam, invert_T(T_base_cam)))
+            views.append(CameraView.from_image(img, cam, invert_T(self._T_base_cam(name, T_base_hand))))
         return views
 
     def _test_twins(self, frames, cameras, step):
