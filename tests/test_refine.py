@@ -9,7 +9,7 @@ import pytest
 from tmpl.camera import DEFAULT_CAMERA
 from tmpl.detect import DetectParams, Detector
 from tmpl.frames import exp_so3, invert_T, make_T, rotation_angle
-from tmpl.refine import CameraView, ContourModel, apply_increment, contour_residuals, refine_pose, verify
+from tmpl.refine import CameraView, ContourModel, RefineParams, apply_increment, contour_residuals, refine_pose, verify
 from tmpl.sim.scenes import between_pose, clutter, plant
 
 from conftest import make_fixture_part
@@ -375,3 +375,12 @@ def test_a_find_of_the_turned_view_is_turned_back(block):
     assert errs[0.0][1] > 170.0, errs  # the turned pose (confirming 0.75 of its contour, failing the lift)
     verified, rot, mm = errs[DetectParams().turn_tol]
     assert verified and rot < 2.0 and mm < 2.0, errs
+
+
+@pytest.mark.parametrize("name, value", [("min_lift", float("nan")), ("min_lift", 2.0), ("min_confirmed", -0.1),
+                                         ("min_coverage", ""), ("min_margin", float("inf"))])
+def test_verification_thresholds_are_shares_of_the_contour(name, value):
+    from tmpl.errors import InputError
+
+    with pytest.raises(InputError, match=f"^{name}: expected"):
+        RefineParams(**{name: value})

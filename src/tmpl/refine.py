@@ -163,6 +163,12 @@ class RefineParams:
     min_margin: float = 0.25
     min_lift: float = 0.6
 
+    def __post_init__(self):
+        from .checks import number
+
+        for name in ("min_confirmed", "min_coverage", "min_margin", "min_lift"):  # shares of a contour
+            number(getattr(self, name), name, 0.0, 1.0)
+
 
 class ContourModel:
     """The contour models of one part's training views, padded for the kernels.
