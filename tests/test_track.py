@@ -635,3 +635,29 @@ def test_twin_gains_compare_every_pair_of_hypotheses(monkeypatch):
     gains = twin_gains(None, [None], np.eye(4), twins)
     assert np.argmax(gains) == 1 and gains[1] > gains[0] > 0, gains
     np.testing.assert_allclose(gains, [0.15, 0.45])
+
+
+def test_an_image_that_does_not_fit_its_camera_is_skipped_and_shared_scene_ids_are_refused(recording, tmp_path):
+    import cv2
+
+    from tmpl.errors import InputError
+    from tmpl.recording import ImageUnavailable, open_recording
+
+    rec = tmp_path / "rec"
+    shutil.copytree(recording, rec)
+    hand = rec / "000001" / "rgb"
+    cv2.imwrite(str(hand / "000001.png"), np.zeros((100, 100, 3), np.uint8))   # principal point outside
+    cv2.imwrite(str(hand / "000002.png"), np.zeros((250, 330, 3), np.uint8))   # fits, but not the camera's size
+    r = open_recording(rec)
+    assert r.image("hand", 0).shape == (240, 320, 3)
+    with pytest.raises(ImageUnavailable, match=r"000001\.png: a 100x100 image does not fit its camera"):
+        r.image("hand", 1)
+    with pytest.raises(ImageUnavailable, match=r"000002\.png: a 330x250 image where camera 'hand''s images are 320x240"):
+        r.image("hand", 2)
+    assert r.image("hand", 3).shape == (240, 320, 3)
+
+    meta = json.loads((rec / "recording.json").read_text())
+    meta["cameras"] = {"hand": 1, "left": 1, "torso": 3}
+    (rec / "recording.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError, match="cameras 'hand' and 'left' share BOP scene id 1"):
+        open_recording(rec)

@@ -93,6 +93,7 @@ class Recording:
 
     def __init__(self, path, cameras, objects, stamps):
         self.path, self.cameras, self.objects, self.stamps = Path(path), cameras, objects, np.asarray(stamps, float)
+        self._sizes = {}     # camera name -> (width, height) of its first usable image
 
     def __len__(self):
         return len(self.stamps)
@@ -111,16 +112,27 @@ class Recording:
         Raises
         ------
         ImageUnavailable
-            No image file for this step, or one that cannot be read (the message names the file).
+            No image file for this step, one that cannot be read, or one that does not fit the camera:
+            its principal point (step k's ``cam_K``) outside the image, or a size other than the
+            camera's first usable image's (the message names the file).
         """
         cam = self.cameras[name]
         p = cam.image_path(k)
         if p is None:
             raise ImageUnavailable(f"{cam.expected_image_path(k)}: no image")
         try:
-            return read_image(p)
+            img = read_image(p)
         except InputError as e:
             raise ImageUnavailable(str(e)) from None
+        h, w = img.shape[:2]
+        cx, cy = cam.K[k][0, 2], cam.K[k][1, 2]
+        if not (0 <= cx <= w and 0 <= cy <= h):
+            raise ImageUnavailable(f"{p}: a {w}x{h} image does not fit its camera (the principal point "
+                                   f"({cx:.1f}, {cy:.1f}) of scene_camera.json is outside it)")
+        first = self._sizes.setdefault(name, (w, h))
+        if first != (w, h):
+            raise ImageUnavailable(f"{p}: a {w}x{h} image where camera {name!r}'s images are {first[0]}x{first[1]}")
+        return img
 
     @property
     def has_truth(self):
@@ -246,6 +258,12 @@ def open_recording(path, workspace=None):
     cams, objs, stamps = meta.get("cameras"), meta.get("objects", {}), meta.get("stamps")
     if not isinstance(cams, dict) or not cams or not all(isinstance(v, int) and v >= 0 for v in cams.values()):
         raise InputError(f"{meta_path}: 'cameras' must map camera names to BOP scene ids")
+    by_id = {}
+    for name, sid in cams.items():
+        if sid in by_id:
+            raise InputError(f"{meta_path}: cameras {by_id[sid]!r} and {name!r} share BOP scene id {sid} "
+                             "(one scene per camera)")
+        by_id[sid] = name
     if not isinstance(objs, dict) or not all(isinstance(v, int) and v > 0 for v in objs.values()):
         raise InputError(f"{meta_path}: 'objects' must map object names to BOP obj_ids")
     if not isinstance(stamps, list) or not stamps or not all(isinstance(s, (int, float)) for s in stamps):
