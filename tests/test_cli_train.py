@@ -115,4 +115,4 @@ def test_console_script_trains_and_reports(part_stl, tmp_path):
     info = subprocess.run([*exe, "info", str(out)], capture_output=True, text=True)
     assert info.returncode == 0
     assert "part         block" in info.stdout and "level 1" in info.stdout
-    assert "for refinement" in info.stdout and "format 2" in info.stdout
+    assert "for refinement" in info.stdout and "format 3" in info.stdout

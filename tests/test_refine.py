@@ -2,6 +2,7 @@
 several cameras."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -363,7 +364,8 @@ def test_a_find_of_the_turned_view_is_turned_back(block):
     sub = replace(db, **{f: getattr(db, f)[near] for f in per_template},
                   features=[[lvl[k] for k in near] for lvl in db.features],
                   contour_points=[db.contour_points[k] for k in near],
-                  contour_normals=[db.contour_normals[k] for k in near])
+                  contour_normals=[db.contour_normals[k] for k in near],
+                  contour_polar=[db.contour_polar[k] for k in near])
     errs = {}
     for tol in (0.0, DetectParams().turn_tol):
         det = Detector([sub], DetectParams(threshold=60, top_k=1, turn_tol=tol, keep_unverified=True))
@@ -384,3 +386,124 @@ def test_verification_thresholds_are_shares_of_the_contour(name, value):
 
     with pytest.raises(InputError, match=f"^{name}: expected"):
         RefineParams(**{name: value})
+
+
+# --- polarity and the flange's turn about its axis -------------------------------------------------
+
+def _line_model(n, u_px, z=0.5, polar=True):
+    """n points on a vertical image line at column `u_px` of DEFAULT_CAMERA (identity pose, depth
+    `z`), their normals along +x (image +u), polar or not."""
+    cam = DEFAULT_CAMERA
+    v = np.linspace(60, cam.height - 60, n)
+    P = np.stack([np.full(n, (u_px - cam.cx) / cam.fx * z), (v - cam.cy) / cam.fy * z, np.full(n, z)], 1)
+    Q = np.tile([1.0, 0.0, 0.0], (n, 1))
+    return P, Q, np.full(n, polar)
+
+
+def test_polar_points_match_the_edge_of_their_polarity_up_to_one_sign_per_image():
+    """A synthetic profile along each search line: 40 reference points on a single dark-to-bright
+    step (their polarity as rendered) and 10 test points whose line crosses a dark band, its
+    bright-to-dark edge 2.5 px along the normal and its dark-to-bright one 8.5 px.  Polarity-free,
+    the test points take the first of the two equal edges; polar, the one of their polarity.  With
+    the image's intensities reversed (other lighting) the reference points vote the sign round and
+    the test points still take the far edge, now the bright-to-dark one."""
+    cam = DEFAULT_CAMERA
+    u0 = 300.0
+    img = np.full((cam.height, cam.width), 200, np.uint8)
+    img[:, :200] = 60  # reference lines (u = 150): dark-to-bright step at u = 150 + 0.5
+    img[:, 150 + 1:200] = 200
+    img[:, int(u0) + 3:int(u0) + 9] = 60  # test lines: a band between u0 + 2.5 and u0 + 8.5
+    Pa, Qa, Wa = _line_model(40, 150.0)
+    Pb, Qb, Wb = _line_model(10, u0)
+    T = np.eye(4)
+    for reverse in (False, True):
+        image = np.dstack([255 - img if reverse else img] * 3)
+        view = CameraView.from_image(image, cam)
+        for polar, expect in ((False, 2.5), (True, 8.5)):
+            model = ContourModel([np.r_[Pa, Pb]], [np.r_[Qa, Qb]], np.eye(3)[None], np.array([[0.0, 0.0, 0.5]]),
+                                 np.zeros(3), [np.r_[Wa, Wb] & polar])
+            e, _ = contour_residuals(model, view, T, 0, RefineParams(search_px=12), index=0)
+            assert len(e) == 50
+            np.testing.assert_allclose(e[:40], 0.5, atol=0.3)
+            np.testing.assert_allclose(e[40:], expect, atol=0.5, err_msg=f"reverse {reverse} polar {polar}")
+
+
+@pytest.fixture(scope="module")
+def flange():
+    """The flange of cad/ (metres), its renderer, and a contour model of 9 views around 40 degrees
+    of tilt at 0.45 m (the refiner's nearest-view model, views 6 degrees apart) built with
+    :func:`tmpl.features.extract_contour` as training builds it."""
+    import trimesh
+
+    from tmpl.features import extract_contour
+    from tmpl.render import Renderer
+    from tmpl.viewsphere import look_at_pose
+
+    mesh = trimesh.load(Path(__file__).resolve().parents[1] / "cad" / "flange.stl")
+    mesh.apply_scale(0.001)
+    renderer = Renderer(mesh)
+    centre = np.array([0.0, 0.0, 0.015])
+    pts, nrm, pol, Rs, ts = [], [], [], [], []
+    for dt in (-6, 0, 6):
+        for da in (-6, 0, 6):
+            tilt, az = np.radians(40 + dt), np.radians(20 + da)
+            R, t = look_at_pose([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], 0.45, 0.0, centre)
+            r = renderer.render(make_T(R, t), DEFAULT_CAMERA)
+            p, q, w = extract_contour(r.colour, r.depth, DEFAULT_CAMERA, make_T(R, t))
+            pts.append(p), nrm.append(q), pol.append(w), Rs.append(R), ts.append(t)
+    model = ContourModel(pts, nrm, np.array(Rs), np.array(ts), centre, pol)
+    tilt, az = np.radians(43), np.radians(23)  # between the model's views
+    R, t = look_at_pose([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], 0.45, 0.1, centre)
+    return renderer, model, make_T(R, t)
+
+
+def _axis_turn(T_cam_obj, deg):
+    return T_cam_obj @ make_T(exp_so3([0.0, 0.0, math.radians(deg)]), np.zeros(3))
+
+
+@pytest.mark.parametrize("deg", [-15.0, 15.0])
+def test_flange_turned_a_bolt_hole_about_its_axis_refines_back(flange, deg):
+    """The flange over clutter, started turned by 15 degrees about its axis (one bolt-hole
+    diameter along the bolt circle: where each hole's model edge lies on the image's other edge of
+    the same hole): polar matching with the robust scale's floor starting wide refines it back to
+    within 2 degrees and 2 mm.  The refiner before (polarity-free, the floor at 0.3 px from the
+    first iteration) stays turned: the false minimum the tracker's flange measurements clustered
+    at.  (On 4 scenes, seeds 11-14, x 7 starts -15..15 degrees: 24 of 28 within 2 degrees, 8
+    before, 8 with polarity alone; seed 11 at +15 stays at 4 degrees.)"""
+    renderer, model, T = flange
+    rng = np.random.default_rng(14)
+    img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+    view = CameraView.from_image(img, DEFAULT_CAMERA)
+    T0 = _axis_turn(T, deg)
+    polar = refine_pose(model, [view], T0, RefineParams()).T_base_obj
+    rot, mm = pose_errors(polar, T)
+    assert rot < 2.0 and mm < 2.0, (rot, mm)
+    before = refine_pose(model, [view], T0, RefineParams(polarity=False, start_scale=0.0)).T_base_obj
+    assert pose_errors(before, T)[0] > 5.0  # the test starts in the false minimum
+
+
+def test_flange_from_its_true_pose_stays_there(flange):
+    """Started at the truth the refined flange stays within 1 degree and 1 mm."""
+    renderer, model, T = flange
+    rng = np.random.default_rng(12)
+    img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+    rot, mm = pose_errors(refine_pose(model, [CameraView.from_image(img, DEFAULT_CAMERA)], T).T_base_obj, T)
+    assert rot < 1.0 and mm < 1.0, (rot, mm)
+
+
+def test_oblique_flange_contour_keeps_its_bolt_holes_polar(flange):
+    """At 34-46 degrees of tilt (the cell's cameras) each view of the flange keeps its bolt holes
+    (points within 4.5 mm of a hole's axis, on the disc: before, the render's faces saturated when
+    the silhouette was lifted and 2-3 hole points of 128 were left), their edges against the
+    hole's own wall polar (where a hole shows the background through it, that edge is
+    silhouette), and the half of the outer rim that borders the background is not polar."""
+    _, model, _ = flange
+    a = np.radians(np.arange(0, 360, 60) + 30)
+    holes = 0.030 * np.stack([np.cos(a), np.sin(a)], 1)
+    for i in range(len(model.count)):
+        P, _ = model.view(i)
+        W = model.polarity(i)
+        near = np.linalg.norm(P[:, None, :2] - holes[None], axis=2).min(1) < 0.0045
+        assert near.sum() >= 12 and W[near].sum() >= 8, (i, near.sum(), W[near].sum())
+        rim = np.hypot(P[:, 0], P[:, 1]) > 0.0395  # the disc's outer rim (half of it the silhouette)
+        assert (~W[rim]).sum() >= 30

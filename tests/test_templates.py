@@ -26,6 +26,10 @@ def test_round_trip_keeps_everything(trained, tmp_path):
     assert back.meta["contour"]["n_points"] == 128
     for a, b in zip(back.contour_points + back.contour_normals, db.contour_points + db.contour_normals):
         np.testing.assert_array_equal(a, b)
+    for a, b in zip(back.contour_polar, db.contour_polar):
+        assert a.dtype == bool
+        np.testing.assert_array_equal(a, b)
+    assert any(p.any() for p in db.contour_polar) and not all(p.all() for p in db.contour_polar)
     # Re-saving the loaded database gives the same content.
     again = load_db(save_db(back, tmp_path / "again.h5"))
     np.testing.assert_array_equal(again.bbox, db.bbox)
@@ -105,8 +109,30 @@ def test_contour_models_lie_on_the_part_with_unit_normals(trained):
     db = trained.db
     assert len(db.contour_points) == len(db)
     counts = np.array([len(p) for p in db.contour_points])
-    assert counts.min() >= 32 and counts.max() <= 128
+    assert counts.min() >= 32 and counts.max() <= 128 + 64  # silhouette and interior points (ContourParams)
     half = np.abs(db.model_vertices).max(0)  # the block is centred: |p| within its half extents
     for p, n in zip(db.contour_points, db.contour_normals):
         assert np.all(np.abs(p) <= half + 0.002)
         np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
+
+
+def test_format_2_database_loads_polarity_free_and_a_damaged_polarity_is_refused(trained, tmp_path):
+    """What tmpl wrote before format 3 (no /contours/polar) loads with no polarity flags, its
+    model refined polarity-free, and is re-saved as format 2; a flag other than 0 or 1 is one
+    line naming the dataset."""
+    from tmpl.refine import ContourModel
+
+    path = save_db(trained.db, tmp_path / "v2.h5")
+    with h5py.File(path, "a") as f:
+        f.attrs["format"] = 2
+        del f["contours/polar"]
+    old = load_db(path)
+    assert old.meta["format"] == 2 and old.contour_polar is None and old.contour_points is not None
+    assert not ContourModel.from_db(old).polar.any()
+    with h5py.File(save_db(old, tmp_path / "again.h5")) as f:
+        assert f.attrs["format"] == 2 and "polar" not in f["contours"]
+    bad = save_db(trained.db, tmp_path / "bad.h5")
+    with h5py.File(bad, "a") as f:
+        f["contours/polar"][0] = 2
+    with pytest.raises(InputError, match="contours/polar holds values other than 0 and 1"):
+        load_db(bad)

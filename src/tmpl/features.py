@@ -68,16 +68,23 @@ class ContourParams:
     Attributes
     ----------
     n_points : int
-        Contour points per view at most (farthest-point selection over the view's edge pixels).
+        Silhouette points per view at most (farthest-point selection over the view's edge pixels
+        that border the background).
     low, high : float
         Canny hysteresis thresholds (Sobel 3x3 units) on the render with its silhouette lifted
         (see :func:`extract_contour`): the silhouette always passes; a crease passes where the flat
         shading of the faces meeting there differs enough to show in an image.
+    n_interior : int
+        Interior (polar) points per view at most, besides the `n_points` of the silhouette.
+    polar_px : int
+        An edge is polar where the part lies this many pixels along its normal on both sides.
     """
 
     n_points: int = 128
     low: float = 60.0
     high: float = 120.0
+    n_interior: int = 64
+    polar_px: int = 2
 
     def to_dict(self):
         return asdict(self)
@@ -369,11 +376,23 @@ def extract_contour(colour, depth, camera, T_cam_obj, params=ContourParams()):
     """The contour model of one rendered view: its silhouette and crease points in 3-D.
 
     Edge pixels are Canny edges of the grey render plus 100 grey levels inside the silhouette, so
-    that the silhouette always shows whatever the shading.  Each kept pixel is lifted to 3-D at the
-    front-most depth of its 3x3 neighbourhood (a silhouette pixel outside the mask takes its
-    neighbour's; a depth edge takes the occluding side), and its 2-D edge normal (the gradient
-    direction) is lifted to the 3-D direction ``(n_x, n_y, 0)`` in the camera frame, which projects
-    onto that normal at the point's depth.
+    that the silhouette always shows whatever the shading (kept unclipped, as 16-bit Sobel
+    gradients: clipped to 8 bits, a bright part's faces all saturated at 255 and its holes and
+    creases vanished from the model; the flange at 45 degrees kept 2 bolt-hole points of 128).
+    Each kept pixel is lifted to 3-D at the front-most depth of its 3x3 neighbourhood (a
+    silhouette pixel outside the mask takes its neighbour's; a depth edge takes the occluding
+    side), and its 2-D edge normal (the gradient direction, which points to the brighter side) is
+    lifted to the 3-D direction ``(n_x, n_y, 0)`` in the camera frame, which projects onto that
+    normal at the point's depth.
+
+    An edge whose both sides (``polar_px`` pixels along the normal either way) lie on the part is
+    *polar*: the render says which side is brighter (the normal's side), a hole's near and far
+    rims pointing opposite ways, and the refiner (:func:`tmpl.refine.refine_pose`) matches it only
+    to an image edge of the same polarity (up to one sign per image: the lighting decides).  The
+    silhouette borders the unknown background: its polarity is free.  The two are sampled apart,
+    by farthest-point selection: at most ``n_points`` silhouette points (the outline that
+    verification counts) and at most ``n_interior`` interior ones (the flange's bolt holes and
+    notch, which alone fix its turn about its axis).
 
     Parameters
     ----------
@@ -389,30 +408,51 @@ def extract_contour(colour, depth, camera, T_cam_obj, params=ContourParams()):
     Returns
     -------
     points : ndarray, shape (P, 3), float32
-        Object frame, metres; ``P <= params.n_points``.
+        Object frame, metres; ``P <= params.n_points + params.n_interior``, the silhouette's first.
     normals : ndarray, shape (P, 3), float32
         Unit edge normals, object frame.
+    polar : ndarray, shape (P,), bool
+        The edge's polarity is known: the part is brighter along +normal in an image (interior
+        edges); False on the silhouette.
     """
     mask = depth > 0
-    lifted = colour.astype(np.float32).mean(2) + 100.0 * mask
-    lifted = np.clip(lifted, 0, 255).astype(np.uint8)
-    dx = cv2.Sobel(lifted, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
-    dy = cv2.Sobel(lifted, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    lifted = colour.astype(np.float32).mean(2) + np.float32(100.0) * mask
+    dxf = cv2.Sobel(lifted, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    dyf = cv2.Sobel(lifted, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    dx, dy = np.rint(dxf).astype(np.int16), np.rint(dyf).astype(np.int16)  # |.| <= 4 * 355
     edges = cv2.Canny(dx, dy, params.low, params.high, L2gradient=True) > 0
     front = cv2.erode(np.where(mask, depth, np.float32(np.inf)).astype(np.float32), np.ones((3, 3), np.uint8))
     ys, xs = np.nonzero(edges & np.isfinite(front))
+    empty = np.zeros((0, 3), np.float32)
     if len(xs) == 0:
-        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
-    gx, gy = dx[ys, xs].astype(np.float64), dy[ys, xs].astype(np.float64)
+        return empty, empty, np.zeros(0, bool)
+    gx, gy = dxf[ys, xs].astype(np.float64), dyf[ys, xs].astype(np.float64)
     mag = np.hypot(gx, gy)
-    idx = _scatter(np.stack([xs, ys], 1), mag, params.n_points)
+    nx, ny = gx / mag, gy / mag
+    polar = _on_part(mask, xs, ys, nx, ny, params.polar_px)
+    xy = np.stack([xs, ys], 1)
+    outer, inner = np.flatnonzero(~polar), np.flatnonzero(polar)
+    idx = np.r_[outer[_scatter(xy[outer], mag[outer], params.n_points)],
+                inner[_scatter(xy[inner], mag[inner], params.n_interior)]].astype(np.int64)
     z = front[ys[idx], xs[idx]].astype(np.float64)
-    nx, ny = gx[idx] / mag[idx], gy[idx] / mag[idx]
-    u, v = _subpixel_edge(np.hypot(dx, dy, dtype=np.float32), xs[idx], ys[idx], nx, ny)
+    nx, ny = nx[idx], ny[idx]
+    u, v = _subpixel_edge(np.hypot(dxf, dyf), xs[idx], ys[idx], nx, ny)
     p_cam = np.stack([(u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z], 1)
     n_cam = np.stack([nx, ny, np.zeros(len(idx))], 1)
     R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
-    return ((p_cam - t) @ R).astype(np.float32), (n_cam @ R).astype(np.float32)
+    return ((p_cam - t) @ R).astype(np.float32), (n_cam @ R).astype(np.float32), polar[idx]
+
+
+def _on_part(mask, xs, ys, nx, ny, reach):
+    """Per edge pixel: the part's mask holds at every whole pixel from `reach` before it to `reach`
+    after it along its normal (both sides of the edge are the part), ``(M,)`` bool."""
+    h, w = mask.shape
+    out = np.ones(len(xs), bool)
+    for s in range(-reach, reach + 1):
+        x = np.clip(np.rint(xs + s * nx).astype(np.int64), 0, w - 1)
+        y = np.clip(np.rint(ys + s * ny).astype(np.int64), 0, h - 1)
+        out &= mask[y, x]
+    return out
 
 
 def _subpixel_edge(mag, xs, ys, nx, ny):

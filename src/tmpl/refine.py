@@ -1,8 +1,9 @@
 """6-DoF pose refinement and verification against the image's edges, one camera or several.
 
 Model.  Every training view carries a sparse contour model (:func:`tmpl.features.extract_contour`):
-up to ~128 silhouette and crease points in the object frame, each with the 3-D direction that
-projects onto its 2-D edge normal.  At a pose the refiner uses the model of the training view
+up to 128 silhouette and 64 interior (crease, hole) points in the object frame, each with the 3-D
+direction that projects onto its 2-D edge normal, the interior ones *polar* (the render says which
+side of the edge is brighter; database format 3).  At a pose the refiner uses the model of the training view
 nearest to it (:meth:`ContourModel.nearest`: the viewing direction from the part's centre, then the
 distance) and picks it again at every iteration, as the pose moves.  This is the sparse viewpoint
 model of SRT3D (Stoiber et al., "SRT3D: A Sparse Region-Based 3D Object Tracking Approach for the
@@ -11,8 +12,20 @@ Real World", IJCV 2022), built from the renders that training makes anyway.
 Correspondences: moving edges.  Each model point is projected with its normal; the image gradient
 is sampled along the normal (``+-search_px`` pixels, bilinear, one-pixel steps) and the sample
 whose gradient has the largest component along the normal, among those within ``max_angle_deg`` of
-it (polarity ignored: the background is unknown) and above ``min_magnitude``, is the point's edge,
-placed to sub-pixel by a parabola through its neighbours.  The residual is the signed distance
+it and above ``min_magnitude``, is the point's edge, placed to sub-pixel by a parabola through its
+neighbours.  A silhouette point ignores polarity (the background is unknown).  A polar point takes
+only an edge of its polarity, up to one sign per image (:func:`_polarity_sign`: the polar points
+vote with the sign of their strongest edge within 2 pixels; decided on a majority of a third):
+the render's lights move with its camera, the cell's are fixed, and in the flange's cells 80-100 %
+of the polar points showed the render's contrast reversed, the bolt holes all of them, so the
+render's sign alone would be wrong and a per-image one is right for most.  This is what keeps a
+bolt hole's model edge off the image's other edge of the same hole (the two are parallel, one
+hole diameter, 15 degrees about the flange's axis, apart, and have opposite polarities): without
+it the flange had false minima at +-15 degrees about its axis.  Chosen over nearest-edge and
+multiple-hypothesis matching (ViSP's moving edges keep several candidates per line): at the false
+minimum the nearest edge is the wrong one, and several hypotheses leave the choice to the robust
+weights, which follow the majority, the rim, blind to the turn; polarity removes the wrong edge
+from the line.  The residual is the signed distance
 along the normal, ``e = n . (x_edge - pi(p))`` (RAPID's point-to-line distance, Harris 1990; ViSP's
 moving edges, Comport et al., IEEE TVCG 2006).  Chosen over SRT3D's region-based correspondence
 lines because tmpl's parts are untextured and often the colour of their surroundings: what the
@@ -22,10 +35,19 @@ matching, so the search costs a few hundred bilinear samples per iteration.
 
 Solver.  Damped Gauss-Newton on SE(3) (iteratively reweighted least squares with Tukey's biweight,
 c = 3 robust standard deviations, scale from the MAD of the residuals; stricter than the textbook
-4.685 because a wrong edge along the normal is the common outlier, not heavy-tailed noise), a trust
-region (``max_step_deg``), coarse to fine over the image pyramid (levels 1 and 0 by default,
+4.685 because a wrong edge along the normal is the common outlier, not heavy-tailed noise), the
+polarity-matched points' scale floored at first at ``start_scale`` of the part's projected
+diameter, halving every iteration to the others' (the rim and hub, symmetric about the flange's
+axis, fit at any turn and set a MAD of a fraction of a pixel, which rejected the holes' true
+edges 10 pixels away as outliers; a polar edge cannot be the hole's other side, so it may pull
+from afar; on 4 planted flange scenes x 7 turns of -15..15 degrees 24 of 28 came back within 2
+degrees with both, 8 with polarity alone and 8 with neither; a wide floor for every point led the
+bracket astray in its far cameras), a trust region (``max_step_deg``), coarse to fine over the image pyramid (levels 1 and 0 by default,
 searching +-8 pixels of each: +-16 at level 0 at first; level 2 blurs thin parts away and led
-converged poses astray; residuals in each level's pixels), correspondences searched again at every
+converged poses astray; residuals in each level's pixels; the interior points join at level
+``interior_max_level``, 0: at coarser levels the bracket's creases, seen from 1.2 m, blur into
+each other, and refined with them from its coarse poses it went astray in half of the torso
+camera's images, in none without), correspondences searched again at every
 iteration, at most ``max_iter`` iterations per level, a level ending when the step falls below
 ``tol_rad`` and ``tol_rel`` of the distance (times 2**level).  The increment
 ``xi = (omega, v)`` acts in the base frame about the part's current centre ``c``::
@@ -36,8 +58,9 @@ which keeps rotation and translation decoupled whatever the object origin, and s
 cameras at once: camera i sees ``T_cam_i_base @ T_base_obj`` and contributes its rows to one normal
 equation (:func:`refine_pose`; one camera is the case ``T_cam_base = I``).
 
-Verification (:func:`verify`): at the refined pose, the share of the model's projected contour
-points with an orientation-consistent *thin* edge within a pixel (Canny's non-maximum suppression
+Verification (:func:`verify`): at the refined pose, the share of the model's projected outline
+(its silhouette points: interior edges show only where the lighting makes their faces differ, and
+the thresholds below were set on outlines) points with an orientation-consistent *thin* edge within a pixel (Canny's non-maximum suppression
 of the gradient magnitude, :meth:`GradientPyramid.edge_orientations`, in the matcher's 8 bins, the
 two nearest to the projected normal).  The matcher's own orientations mark a blurred edge over a
 band several pixels wide and, on real photographs, texture nearly everywhere; against them a
@@ -138,6 +161,17 @@ class RefineParams:
         On dense texture chance nearby confirms much (``local`` 0.4-0.5 on the LM-O photographs),
         and a pose fitted to it can clear `min_margin` with a high share; the lift asks the same
         of every background: that the pose confirm most of what chance nearby does not.
+    polarity : bool
+        Match the model's polar (interior) edges only to image edges of their polarity (False:
+        every edge polarity-free, as before database format 3; for comparison).
+    start_scale : float
+        The robust scale's floor for the polarity-matched points at a level's first iteration, as
+        a share of the part's projected diameter (in the first camera); it halves every
+        iteration down to `min_scale_px`, and a level ends by the tolerance only once it has
+        (0: the floor is `min_scale_px` throughout, as before).
+    interior_max_level : int
+        The interior (polar) points join the refinement at this pyramid level and finer; coarser
+        levels refine the outline alone.
     """
 
     levels: tuple = (1, 0)
@@ -162,6 +196,9 @@ class RefineParams:
     perturb_deg: float = 4.0
     min_margin: float = 0.25
     min_lift: float = 0.6
+    polarity: bool = True
+    start_scale: float = 0.08
+    interior_max_level: int = 0
 
     def __post_init__(self):
         from .checks import number
@@ -182,22 +219,29 @@ class ContourModel:
         The views' poses (m).
     centre_obj : ndarray, shape (3,)
         The point the views look at (m).
+    polar : list of ndarray, shape (P_i,), bool, optional
+        Per view, the points whose edge polarity is known (the image brighter along +normal:
+        :func:`tmpl.features.extract_contour`); default none (every edge polarity-free).
     """
 
-    def __init__(self, points, normals, R_cam_obj, t_cam_obj, centre_obj):
+    def __init__(self, points, normals, R_cam_obj, t_cam_obj, centre_obj, polar=None):
         n = len(points)
         p_max = max(1, max(len(p) for p in points))
         self.points = np.zeros((n, p_max, 3))
         self.normals = np.zeros((n, p_max, 3))
+        self.polar = np.zeros((n, p_max), np.bool_)
         self.count = np.array([len(p) for p in points], np.int64)
         for i, (p, q) in enumerate(zip(points, normals)):
             self.points[i, : len(p)] = p
             self.normals[i, : len(q)] = q
+            if polar is not None:
+                self.polar[i, : len(p)] = polar[i]
         self.centre = np.asarray(centre_obj, float)
         cam_obj = -np.einsum("nji,nj->ni", R_cam_obj, t_cam_obj)  # camera centres in the object frame
         d = cam_obj - self.centre
         self.distance = np.linalg.norm(d, axis=1)
         self.view_dirs = d / self.distance[:, None]
+        self.radius = float(np.linalg.norm(self.points - self.centre, axis=2).max(initial=0.0))
 
     @classmethod
     def from_db(cls, db):
@@ -213,8 +257,9 @@ class ContourModel:
         order = np.lexsort((np.abs(db.inplane_index - np.median(db.inplane_index)), key))
         _, first = np.unique(key[order], return_index=True)
         keep = np.sort(order[first])
+        polar = None if db.contour_polar is None else [db.contour_polar[i] for i in keep]
         return cls([db.contour_points[i] for i in keep], [db.contour_normals[i] for i in keep],
-                   db.R_cam_obj[keep], db.t_cam_obj[keep], db.model_centre)
+                   db.R_cam_obj[keep], db.t_cam_obj[keep], db.model_centre, polar)
 
     def nearest(self, R_cam_obj, t_cam_obj, current=-1, margin=0.003):
         """Index of the view nearest to a pose: most aligned viewing direction, then distance.
@@ -241,13 +286,18 @@ class ContourModel:
         the pose it turns (T-LESS obj 05 turned by 180 degrees about its axis: 0.6 % of its
         extent, its details 7 % at most), so the matcher's templates and the refiner find either
         alike; :func:`distinctive_shares` tells them apart on the image.  An exact symmetry is
-        kept too (its turned pose verifies alike and changes nothing).  Made once per `tol`.
+        kept too (its turned pose verifies alike and changes nothing).  The cloud is the views'
+        silhouette points (those not polar): the outline the matcher's templates mostly see.
+        Made once per `tol`.
         """
         from scipy.spatial import cKDTree
 
         cache = self.__dict__.setdefault("_symmetries", {})
         if tol not in cache:
-            pts = np.concatenate([self.view(i)[0] for i in range(len(self.count))]).astype(np.float64)
+            # the outline: the silhouette points (interior edges, polar, are the details a near
+            # symmetry moves; a model without polarity flags has all its points here)
+            outline = self.outline()
+            pts = np.concatenate([outline.view(i)[0] for i in range(len(outline.count))]).astype(np.float64)
             out = []
             if len(pts) >= 3:
                 c = pts.mean(0)
@@ -270,17 +320,41 @@ class ContourModel:
         cache = self.__dict__.setdefault("_thinned", {})
         if step not in cache:
             m = object.__new__(ContourModel)
-            m.__dict__.update({k: v for k, v in self.__dict__.items() if k != "_thinned"})
+            m.__dict__.update({k: v for k, v in self.__dict__.items() if k not in ("_thinned", "_outline")})
             m.points = np.ascontiguousarray(self.points[:, ::step])
             m.normals = np.ascontiguousarray(self.normals[:, ::step])
+            m.polar = np.ascontiguousarray(self.polar[:, ::step])
             m.count = -(-self.count // step)
             cache[step] = m
         return cache[step]
+
+    def outline(self):
+        """This model with each view's silhouette points only (those not polar; the views, their
+        poses and the centre shared): what a near-symmetric turn of the part maps onto itself
+        (:meth:`near_symmetries`).  The model itself where no point is polar.  Made once."""
+        if not self.polar.any():
+            return self
+        if "_outline" not in self.__dict__:
+            m = object.__new__(ContourModel)
+            m.__dict__.update({k: v for k, v in self.__dict__.items() if k not in ("_thinned", "_symmetries")})
+            keep = [np.flatnonzero(~self.polarity(i)) for i in range(len(self.count))]
+            p_max = max(1, max(len(k) for k in keep))
+            m.points, m.normals = np.zeros((len(keep), p_max, 3)), np.zeros((len(keep), p_max, 3))
+            m.polar = np.zeros((len(keep), p_max), np.bool_)
+            m.count = np.array([len(k) for k in keep], np.int64)
+            for i, k in enumerate(keep):
+                m.points[i, : len(k)], m.normals[i, : len(k)] = self.points[i, k], self.normals[i, k]
+            self.__dict__["_outline"] = m
+        return self.__dict__["_outline"]
 
     def view(self, i):
         """``(points, normals)`` of view i, ``(P_i, 3)`` each."""
         k = self.count[i]
         return self.points[i, :k], self.normals[i, :k]
+
+    def polarity(self, i):
+        """View i's polarity flags, ``(P_i,)`` bool (True: the edge's polarity is known)."""
+        return self.polar[i, : self.count[i]]
 
 
 class GradientPyramid:
@@ -494,13 +568,14 @@ def _grad_at(gx, gy, x, y):
 
 
 @njit(cache=True, inline="always")
-def _edge_response(gx, gy, x, y, nu, nv, min_mag, cos_min):
-    """|g . n| where the gradient at (x, y) is strong enough and within the angle of n, else 0."""
+def _edge_response(gx, gy, x, y, nu, nv, min_mag, cos_min, sign):
+    """|g . n| where the gradient at (x, y) is strong enough and within the angle of n, else 0;
+    with `sign` +-1, ``sign * g . n`` within the angle of ``sign * n`` only (one polarity)."""
     sx, sy, inside = _grad_at(gx, gy, x, y)
     if not inside:
         return 0.0
     m = math.sqrt(sx * sx + sy * sy)
-    r = abs(sx * nu + sy * nv)
+    r = sign * (sx * nu + sy * nv) if sign != 0 else abs(sx * nu + sy * nv)
     if m < min_mag or r < cos_min * m:
         return 0.0
     return r
@@ -535,26 +610,63 @@ def _project(p, q, R_bo, t_bo, R_cb, t_cb, K):
 
 
 @njit(cache=True)
-def _correspond_kernel(P, Q, R_bo, t_bo, R_cb, t_cb, c_b, K, gx, gy, search, min_mag, cos_min,
-                       fixed_s, out_e, out_J, out_ok):
+def _polarity_sign(P, Q, W, R_bo, t_bo, R_cb, t_cb, K, gx, gy, search, min_mag, cos_min):
+    """The image's polarity of the polar points relative to the render's: +1 (as rendered), -1
+    (reversed: the lighting differs) or 0 (undecided), by a vote of the polar points, each the
+    sign of ``g . n`` of its strongest orientation-consistent edge within `search` pixels along
+    its normal; decided where the majority is at least a third of the points voting."""
+    votes, voters = 0, 0
+    for k in range(P.shape[0]):
+        if not W[k]:
+            continue
+        _, _, _, _, _, _, u, v, nu, nv, ok = _project(P[k], Q[k], R_bo, t_bo, R_cb, t_cb, K)
+        if not ok:
+            continue
+        best, s_best = 0.0, 0.0
+        for i in range(-search, search + 1):
+            sx, sy, inside = _grad_at(gx, gy, u + i * nu, v + i * nv)
+            d = sx * nu + sy * nv
+            m = math.sqrt(sx * sx + sy * sy)
+            if inside and m >= min_mag and abs(d) >= cos_min * m and abs(d) > best:
+                best, s_best = abs(d), d
+        if s_best != 0.0:
+            voters += 1
+            votes += 1 if s_best > 0.0 else -1
+    if 3 * abs(votes) < voters or voters == 0:
+        return 0
+    return 1 if votes > 0 else -1
+
+
+@njit(cache=True)
+def _correspond_kernel(P, Q, W, R_bo, t_bo, R_cb, t_cb, c_b, K, gx, gy, search, min_mag, cos_min,
+                       fixed_s, out_e, out_J, out_ok, out_polar):
     """Moving-edge residuals and their Jacobian rows for one camera (see the module notes).
 
+    `W` (P,) bool: the points whose edge polarity is known up to one sign for the image
+    (:func:`_polarity_sign`), matched only to edges of that polarity; the others, either.
+    `out_polar`: the points matched with their polarity (polar, and the image's sign decided).
     With ``fixed_s`` finite, no search: every valid point's edge is placed at that offset (tests).
     """
+    sign = 0 if math.isfinite(fixed_s) else _polarity_sign(P, Q, W, R_bo, t_bo, R_cb, t_cb, K, gx, gy,
+                                                           min(search, 2), min_mag, cos_min)
     for k in range(P.shape[0]):
         pb0, pb1, pb2, X, Y, Z, u, v, nu, nv, ok = _project(P[k], Q[k], R_bo, t_bo, R_cb, t_cb, K)
         out_ok[k] = False
+        out_polar[k] = False
         if not ok:
             continue
         if math.isfinite(fixed_s):
             s_best = fixed_s
         else:
             best, i_best = 0.0, 0
-            r_prev, r_here = 0.0, _edge_response(gx, gy, u - search * nu, v - search * nv, nu, nv, min_mag, cos_min)
+            pol = sign if W[k] else 0
+            out_polar[k] = pol != 0
+            r_prev, r_here = 0.0, _edge_response(gx, gy, u - search * nu, v - search * nv, nu, nv, min_mag, cos_min,
+                                                 pol)
             r_lo = r_hi = 0.0
             for i in range(-search, search + 1):
-                r_next = _edge_response(gx, gy, u + (i + 1) * nu, v + (i + 1) * nv, nu, nv, min_mag, cos_min) \
-                    if i < search else 0.0
+                r_next = _edge_response(gx, gy, u + (i + 1) * nu, v + (i + 1) * nv, nu, nv, min_mag, cos_min,
+                                        pol) if i < search else 0.0
                 if r_here > best:
                     best, i_best, r_lo, r_hi = r_here, i, r_prev, r_next
                 r_prev, r_here = r_here, r_next
@@ -632,15 +744,16 @@ def _increment_kernel(T, xi, centre):
 
 
 @njit(cache=True)
-def _irls_increment(e, J, tukey_c, min_scale, damping):
-    """Tukey-weighted, damped Gauss-Newton step ``-(J' W J + D)^-1 J' W e`` and the inlier count."""
+def _irls_increment(e, J, wide, tukey_c, min_scale, wide_scale, damping):
+    """Tukey-weighted, damped Gauss-Newton step ``-(J' W J + D)^-1 J' W e`` and the inlier count;
+    the residuals flagged `wide` are weighed with a scale of at least `wide_scale`."""
     med = np.median(e)
     scale = max(1.4826 * np.median(np.abs(e - med)), min_scale)
     H = np.zeros((6, 6))
     g = np.zeros(6)
     inliers = 0
     for k in range(len(e)):
-        r = e[k] / (tukey_c * scale)
+        r = e[k] / (tukey_c * (max(scale, wide_scale) if wide[k] else scale))
         if abs(r) >= 1.0:
             continue
         w = (1.0 - r * r) ** 2
@@ -660,9 +773,9 @@ def _irls_increment(e, J, tukey_c, min_scale, damping):
 
 
 @njit(cache=True)
-def _refine_level_kernel(Pall, Qall, count, centre, vdirs, vdist, T_bo, T_cb, K, gxs, gys, picked, search,
+def _refine_level_kernel(Pall, Qall, Wall, count, centre, vdirs, vdist, T_bo, T_cb, K, gxs, gys, picked, search,
                          min_mag, cos_min, tukey_c, min_scale, damping, min_points, max_iter, tol_rad,
-                         tol_rel, max_step):
+                         tol_rel, max_step, start_scale):
     """Gauss-Newton iterations at one level over every camera; `T_bo` and `picked` updated in place.
 
     Returns (iterations, converged, inliers, failed).
@@ -672,6 +785,8 @@ def _refine_level_kernel(Pall, Qall, count, centre, vdirs, vdist, T_bo, T_cb, K,
     e = np.empty(n_cam * p_max)
     J = np.empty((n_cam * p_max, 6))
     ok = np.empty(p_max, np.bool_)
+    pol = np.empty(p_max, np.bool_)
+    wide = np.empty(n_cam * p_max, np.bool_)
     e1 = np.empty(p_max)
     J1 = np.empty((p_max, 6))
     c_b = np.empty(3)
@@ -684,17 +799,20 @@ def _refine_level_kernel(Pall, Qall, count, centre, vdirs, vdist, T_bo, T_cb, K,
             T_co = _mm(T_cb[c], T_bo, 4)
             picked[c] = _nearest_kernel(T_co[:3, :3], T_co[:3, 3], centre, vdirs, vdist, picked[c], 0.003)
             m = count[picked[c]]
-            _correspond_kernel(Pall[picked[c], :m], Qall[picked[c], :m], T_bo[:3, :3], T_bo[:3, 3], T_cb[c, :3, :3],
+            _correspond_kernel(Pall[picked[c], :m], Qall[picked[c], :m], Wall[picked[c], :m], T_bo[:3, :3], T_bo[:3, 3], T_cb[c, :3, :3],
                                T_cb[c, :3, 3], c_b, K[c], gxs[c], gys[c], search, min_mag, cos_min, math.nan,
-                               e1, J1, ok)
+                               e1, J1, ok, pol)
             for k in range(m):
                 if ok[k]:
                     e[n] = e1[k]
                     J[n] = J1[k]
+                    wide[n] = pol[k]
                     n += 1
         if n < min_points:
             return it + 1, False, n, True
-        xi, inliers = _irls_increment(e[:n], J[:n], tukey_c, min_scale, damping)
+        # the polarity-matched points' robust scale starts at start_scale and halves every
+        # iteration to the others' (their edge cannot be the hole's other side)
+        xi, inliers = _irls_increment(e[:n], J[:n], wide[:n], tukey_c, min_scale, start_scale * 0.5 ** it, damping)
         d0, d1, d2 = _mv(T_cb[0], c_b[0], c_b[1], c_b[2])  # the part's distance from the first camera
         dist = math.sqrt((d0 + T_cb[0, 0, 3]) ** 2 + (d1 + T_cb[0, 1, 3]) ** 2 + (d2 + T_cb[0, 2, 3]) ** 2)
         # Trust region: no step turns more than max_step rad or moves more than max_step * distance.
@@ -703,7 +821,8 @@ def _refine_level_kernel(Pall, Qall, count, centre, vdirs, vdist, T_bo, T_cb, K,
         if big > 1.0:
             xi /= big
         _increment_kernel(T_bo, xi, centre)
-        if math.sqrt(xi[0] ** 2 + xi[1] ** 2 + xi[2] ** 2) < tol_rad and \
+        # converged: a small step once every weight is the robust scale's (the wide floor ended)
+        if start_scale * 0.5 ** it <= min_scale and math.sqrt(xi[0] ** 2 + xi[1] ** 2 + xi[2] ** 2) < tol_rad and \
                 math.sqrt(xi[3] ** 2 + xi[4] ** 2 + xi[5] ** 2) < tol_rel * dist:
             return it + 1, True, inliers, False
     return max_iter, False, inliers, False
@@ -742,13 +861,15 @@ def contour_residuals(model, view, T_base_obj, level, params=RefineParams(), ind
     """
     T_cam_base = view.T_cam_base
     T_cam_obj = T_cam_base @ T_base_obj
-    P, Q = model.view(model.nearest(T_cam_obj[:3, :3], T_cam_obj[:3, 3]) if index is None else index)
+    i = model.nearest(T_cam_obj[:3, :3], T_cam_obj[:3, 3]) if index is None else index
+    P, Q = model.view(i)
+    W = model.polarity(i) & params.polarity
     gx, gy = view.grads.level(level)
     n = len(P)
-    e, J, ok = np.empty(n), np.empty((n, 6)), np.empty(n, np.bool_)
+    e, J, ok, polar = np.empty(n), np.empty((n, 6)), np.empty(n, np.bool_), np.empty(n, np.bool_)
     c_b = T_base_obj[:3, :3] @ model.centre + T_base_obj[:3, 3]
-    _correspond_kernel(P, Q, T_base_obj[:3, :3], T_base_obj[:3, 3], T_cam_base[:3, :3], T_cam_base[:3, 3], c_b,
-                       _level_K(view.camera, level), gx, gy, *_search_args(params), float(fixed_s), e, J, ok)
+    _correspond_kernel(P, Q, np.ascontiguousarray(W), T_base_obj[:3, :3], T_base_obj[:3, 3], T_cam_base[:3, :3], T_cam_base[:3, 3], c_b,
+                       _level_K(view.camera, level), gx, gy, *_search_args(params), float(fixed_s), e, J, ok, polar)
     return e[ok], J[ok]
 
 
@@ -796,12 +917,17 @@ def refine_pose(model, views, T_base_obj, params=RefineParams()):
     for level in params.levels:
         grads = [v.grads.level(level) for v in views]
         K = np.stack([_level_K(v.camera, level) for v in views])
+        c_cam = T_cb[0] @ T @ np.r_[model.centre, 1.0]  # the part's projected diameter in the first camera
+        start = params.start_scale * 2.0 * model.radius * K[0, 0] / max(float(c_cam[2]), 1e-6)
         scale = 1 << level  # a coarse level needs no finer step than its pixels show
+        m = model if level <= params.interior_max_level else model.outline()
+        polar = m.polar if params.polarity else np.zeros_like(m.polar)
         it, converged, inliers, failed = _refine_level_kernel(
-            model.points, model.normals, model.count, model.centre, model.view_dirs, model.distance, T, T_cb, K,
-            tuple(g[0] for g in grads), tuple(g[1] for g in grads), picked, *search, float(params.tukey_c),
+            m.points, m.normals, polar, m.count, model.centre, model.view_dirs, model.distance, T, T_cb,
+            K, tuple(g[0] for g in grads), tuple(g[1] for g in grads), picked, *search, float(params.tukey_c),
             float(params.min_scale_px), float(params.damping), int(params.min_points), int(params.max_iter),
-            scale * float(params.tol_rad), scale * float(params.tol_rel), math.radians(params.max_step_deg))
+            scale * float(params.tol_rad), scale * float(params.tol_rel), math.radians(params.max_step_deg),
+            float(start))
         iterations += it
         if failed:
             return RefineResult(T, False, iterations, inliers)
@@ -811,10 +937,15 @@ def refine_pose(model, views, T_base_obj, params=RefineParams()):
 # --- verification ---------------------------------------------------------------------------------
 
 def _projected_contour(model, view, T_base_obj):
-    """Level-0 pixels and unit normals of the nearest view's contour points inside the image.
+    """Level-0 pixels and unit normals of the nearest view's outline points inside the image
+    (:meth:`ContourModel.outline`: verification and the twin tests count the silhouette, whose
+    edges show against any background under any light; the interior edges a model adds for
+    refinement show where the lighting makes their faces differ, and the verification thresholds
+    were set on outlines).
 
     Kept on the view per model and pose (screening, verification and the choice within a place
     project the same poses again); the arrays returned are shared: read them, never write."""
+    model = model.outline()
     cache = view.__dict__.setdefault("_projected", {})
     key = (id(model), np.asarray(T_base_obj, float).tobytes(), np.asarray(view.T_cam_base, float).tobytes())
     hit = cache.get(key)

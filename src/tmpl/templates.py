@@ -1,6 +1,7 @@
 """The template database: one HDF5 file per part, self-describing and versioned.
 
-Layout (format 2; format 1 is the same without ``/contours`` and the ``contour`` attribute)::
+Layout (format 3; format 2 is the same without ``/contours/polar``, format 1 without ``/contours``
+and the ``contour`` attribute)::
 
     /                       attrs: format, tmpl_version, created, frame_convention, units_stored ("m"),
                                    model_name, model_file, model_sha256, model_units, diameter_m,
@@ -23,9 +24,12 @@ Layout (format 2; format 1 is the same without ``/contours`` and the ``contour``
     /contours/normals       (P, 3) float32, object frame: their unit edge normals (see
                             :func:`tmpl.features.extract_contour`)
     /contours/offsets       (N + 1,) int64: template i's points are points[offsets[i]:offsets[i+1]]
+    /contours/polar         (P,) uint8, format 3: 1 where the edge's polarity is known (an interior
+                            edge: the image is brighter along +normal), 0 on the silhouette
 
 Format 1 databases (tmpl before pose refinement) still load, with ``contour_points = None``: the
-detector then skips refinement and says so once.
+detector then skips refinement and says so once.  Format 2 databases load with
+``contour_polar = None`` (every edge polarity-free, as the refiner matched them before format 3).
 
 Writes go to a temporary file beside the target and are renamed into place only when complete.
 """
@@ -46,8 +50,8 @@ from .errors import InputError
 
 __all__ = ["TemplateDB", "FORMAT_VERSION", "save_db", "load_db"]
 
-FORMAT_VERSION = 2
-READABLE_FORMATS = (1, 2)
+FORMAT_VERSION = 3
+READABLE_FORMATS = (1, 2, 3)
 FRAME_CONVENTION = "T_a_b maps points from frame b into frame a; OpenCV camera (x right, y down, z forward)"
 
 
@@ -77,6 +81,9 @@ class TemplateDB:
     contour_points, contour_normals : list of ndarray, shape (P_i, 3), float32, or None
         Each template's contour model (object frame; points in metres, unit normals), None when read
         from a format-1 database.
+    contour_polar : list of ndarray, shape (P_i,), bool, or None
+        Per contour point, whether its edge's polarity is known (:func:`tmpl.features.extract_contour`);
+        None when read from a format-1 or format-2 database (all polarity-free).
     """
 
     name: str
@@ -97,6 +104,7 @@ class TemplateDB:
     path: Path | None = None
     contour_points: list | None = None
     contour_normals: list | None = None
+    contour_polar: list | None = None
 
     def __len__(self):
         return len(self.t_cam_obj)
@@ -133,7 +141,7 @@ def write_db_file(db, path):
 def _write(f, db):
     meta = db.meta
     f.attrs.update({
-        "format": FORMAT_VERSION if db.contour_points is not None else 1,
+        "format": 1 if db.contour_points is None else 2 if db.contour_polar is None else FORMAT_VERSION,
         "tmpl_version": __version__,
         "created": meta.get("created") or _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "frame_convention": FRAME_CONVENTION,
@@ -177,6 +185,9 @@ def _write(f, db):
     for key, arrays in (("points", db.contour_points), ("normals", db.contour_normals)):
         flat = np.concatenate(arrays).astype(np.float32) if len(arrays) else np.zeros((0, 3), np.float32)
         cg.create_dataset(key, data=flat.reshape(-1, 3), compression="gzip", compression_opts=4)
+    if db.contour_polar is not None:  # else a format-2 database read back: written as format 2
+        flat = np.concatenate(db.contour_polar).astype(np.uint8) if len(db.contour_polar) else np.zeros(0, np.uint8)
+        cg.create_dataset("polar", data=flat.reshape(-1), compression="gzip", compression_opts=4)
 
 
 def load_db(path):
@@ -309,20 +320,21 @@ def _read(f, path):
     meta["sampling"] = _sampling(_attr_json(f, "sampling", path), path)
     meta["features"] = fp
     meta["format"] = _attr_int(f, "format", path)
-    points = normals = None
+    points = normals = polar = None
     if meta["format"] >= 2:
         meta["contour"] = _attr_json(f, "contour", path)
-        points, normals = _contours(f["contours"], n, path)
+        points, normals, polar = _contours(f["contours"], n, path, meta["format"] >= 3)
     return TemplateDB(
         name=_attr_str(f, "model_name", path), camera=camera,
         R_cam_obj=R, t_cam_obj=tvec, bbox=bbox, centre_px=centre_px, **arrays,
         distance_m=distance_m, features=features,
         model_vertices=model["vertices"], model_centre=model["centre"], model_surface=model["surface"],
-        meta=meta, path=path, contour_points=points, contour_normals=normals)
+        meta=meta, path=path, contour_points=points, contour_normals=normals, contour_polar=polar)
 
 
-def _contours(g, n, path):
-    """Template i's contour points (object frame, m) and their normals, offsets and values checked."""
+def _contours(g, n, path, with_polar):
+    """Template i's contour points (object frame, m), their normals and (format 3, else None)
+    polarity flags, offsets and values checked."""
     from .checks import MAX_TRANSLATION_M
 
     off = _dataset(g, "offsets", (n + 1,), "i", path).astype(np.int64)
@@ -331,7 +343,14 @@ def _contours(g, n, path):
     _check_partition(off, len(points), "contours/offsets", path, min_count=0)
     if np.abs(points).max(initial=0.0) > MAX_TRANSLATION_M:
         raise _damaged(path, "contours/points holds points beyond 1 km of the part's origin")
-    return [points[off[i]:off[i + 1]] for i in range(n)], [normals[off[i]:off[i + 1]] for i in range(n)]
+    polar = None
+    if with_polar:
+        flags = _dataset(g, "polar", (len(points),), "i", path)
+        if flags.size and flags.max() > 1:
+            raise _damaged(path, "contours/polar holds values other than 0 and 1")
+        polar = [flags[off[i]:off[i + 1]].astype(bool) for i in range(n)]
+    return ([points[off[i]:off[i + 1]] for i in range(n)], [normals[off[i]:off[i + 1]] for i in range(n)],
+            polar)
 
 
 def _feature_params(d, levels, path):

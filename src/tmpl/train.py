@@ -157,9 +157,9 @@ def render_and_extract(renderer, T_cam_obj, camera, window, params, contour=Cont
         ``[x, y, w, h]`` of the part's mask in training-image pixels (all zeros if not visible).
     feats : list of ndarray
         Per level, ``(n, 3)`` int16 (x, y, bin) relative to ``bbox[:2] >> level``.
-    model : (ndarray, ndarray)
-        The view's contour points and edge normals, ``(P, 3)`` float32 each, object frame
-        (:func:`tmpl.features.extract_contour`).
+    model : (ndarray, ndarray, ndarray)
+        The view's contour points and edge normals, ``(P, 3)`` float32 each, object frame, and
+        their polarity flags ``(P,)`` bool (:func:`tmpl.features.extract_contour`).
     """
     import cv2
 
@@ -172,7 +172,8 @@ def render_and_extract(renderer, T_cam_obj, camera, window, params, contour=Cont
     ys, xs = np.nonzero(mask)
     if len(xs) == 0:
         empty = np.zeros((0, 3), np.float32)
-        return np.zeros(4, np.int32), [np.zeros((0, 3), np.int16)] * params.pyramid_levels, (empty, empty)
+        return (np.zeros(4, np.int32), [np.zeros((0, 3), np.int16)] * params.pyramid_levels,
+                (empty, empty, np.zeros(0, bool)))
     bbox = np.array([x0 + xs.min(), y0 + ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1], np.int32)
     # Features only need the part's box plus the filters' reach; keep the crop on the pyramid grid.
     a = 2 ** params.pyramid_levels
@@ -364,7 +365,7 @@ def _assemble(part, config, views, distances, centre, results):
         features=[[results[i][1][level] for i in keep] for level in range(params.pyramid_levels)],
         model_vertices=part.vertex_subsample(), model_centre=centre, model_surface=part.surface_samples(),
         meta=meta, contour_points=[results[i][2][0] for i in keep],
-        contour_normals=[results[i][2][1] for i in keep])
+        contour_normals=[results[i][2][1] for i in keep], contour_polar=[results[i][2][2] for i in keep])
     return db, len(views) - len(keep)
 
 
