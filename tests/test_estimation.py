@@ -204,9 +204,11 @@ def test_monte_carlo_nees_within_95_percent_bounds():
 
 
 def test_fused_std_below_both_estimators():
+    """White measurement noise (the stream's errors are new at every step, fixed cameras' too): the
+    fusion, told so (``persistent_share`` 0: no error persists), is steadier than either estimate."""
     ws = default_workspace()
     sim = simulate_approach(ws, 200, np.random.default_rng(3))
-    est, _, _ = run_estimation(sim.steps, ws)
+    est, _, _ = run_estimation(sim.steps, ws, EstimatorParams(persistent_share=0.0))
     T = sim.truth[-1]
     half = est[100:]
     std = {}
@@ -351,3 +353,106 @@ def test_reconciler_restarts_the_less_certain_estimator_from_the_other():
         assert rotation_angle(quat_to_matrix(got.q), T_hand_obj[:3, :3]) < 1e-6
         assert np.allclose(base.filter.estimate().t, T_base_obj[:3, 3])          # the sharper one stays
     assert np.allclose(got.P_v, T_base_hand[:3, :3].T @ (np.eye(3) * 0.01 ** 2) @ T_base_hand[:3, :3])
+
+
+def _biased_camera_stream(seed, bias_deg=9.0):
+    """Measurement steps of the simulated approach (the hand camera 1.0 m -> 0.3 m, fixed cameras
+    'torso' and 'side'), with noise drawn here and not by the estimators' law: every fixed camera
+    errs by a persistent offset (the 'side' camera by `bias_deg` about its x axis, the 'torso'
+    camera by 0.3 degrees) plus 0.3 degrees / 0.5 mm of white noise per axis; the hand camera
+    by white noise of 0.6 degrees / 1 mm per axis.  Returns the steps, the truth and each camera's
+    rotation errors (rad, per step)."""
+    ws = default_workspace(sigma_t=0.01, sigma_v=0.05)
+    sim = simulate_approach(ws, 200, np.random.default_rng(seed))
+    rng = np.random.default_rng(1000 + seed)
+    offset = {"side": exp_so3([np.deg2rad(bias_deg), 0.0, 0.0]), "torso": exp_so3(rng.normal(size=3) * np.deg2rad(0.3) / np.sqrt(3))}
+    steps, errors = [], {}
+    for s, T in zip(sim.steps, sim.truth):
+        dets = []
+        for name, spec in ws.cameras.items():
+            T_base_cam = s.T_base_hand if spec.mount == "eye_in_hand" else spec.T_base_cam
+            T_cam_obj = invert_T(T_base_cam) @ T
+            white_v, white_t = (0.6, 0.001) if spec.mount == "eye_in_hand" else (0.3, 0.0005)
+            R = exp_so3(rng.normal(size=3) * np.deg2rad(white_v)) @ offset.get(name, np.eye(3)) @ T_cam_obj[:3, :3]
+            t = T_cam_obj[:3, 3] + rng.normal(size=3) * white_t
+            dets.append(Measurement(name, "part", 90.0, R, t))
+            errors.setdefault(name, []).append(np.linalg.norm(log_so3(R @ T_cam_obj[:3, :3].T)))
+        steps.append(Step(s.k, s.stamp, s.T_base_hand, dets))
+    return ws, steps, sim.truth, errors
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_fusion_is_not_pulled_by_a_persistently_biased_fixed_camera(seed):
+    """One fixed camera's orientation is off by a constant 9 degrees (a refinement's false
+    minimum: it fits its image, and 9 degrees is within 3 of its sigmas): over the second half the
+    fused orientation stays closer to the truth than the best unbiased camera's measurements.  The
+    paper's fusion (``consensus_dof`` inf: estimator I stacks both fixed cameras as if each step's
+    error were new, and its confident average of the two wins the fusion) does not."""
+    ws, steps, truth, errors = _biased_camera_stream(seed)
+    best = min(np.median(errors[n][100:]) for n in ("torso", "hand"))
+
+    def fused_error(params):
+        est, _, _ = run_estimation(steps, ws, params)
+        return np.median([np.linalg.norm(log_so3(quat_to_matrix(e.fused.q) @ T[:3, :3].T))
+                          for e, T in zip(est[100:], truth[100:])])
+
+    assert fused_error(EstimatorParams()) < best
+    assert fused_error(EstimatorParams(consensus_dof=float("inf"))) > best
+
+
+def _pose_estimate(T, s_t, s_v):
+    return PoseEstimate(T[:3, 3].copy(), quat_from_matrix(T[:3, :3]), np.eye(3) * s_t ** 2, np.eye(3) * s_v ** 2)
+
+
+def test_robust_fuse_downweights_the_source_that_disagrees():
+    """Three estimates of one pose: two agree, the third is 10 sigma off in orientation and 10
+    sigma in position.  The paper's fusion (dof inf, which is `fuse` in turn) moves a third of the
+    way to it; the Student-t fusion stays within a tenth of it of the two, with a larger
+    covariance than the plain fusion's would claim for three agreeing sources only by the
+    t's efficiency factor; one source comes back as it is, none as None."""
+    from tmpl.estimation.fusion import robust_fuse
+
+    sd_t, sd_v = 0.002, 0.01
+    truth = make_T(exp_so3([0.3, -0.2, 2.9]), [0.5, 0.1, 0.0])
+    off = make_T(exp_so3([10 * sd_v, 0.0, 0.0]), [0.0, 10 * sd_t, 0.0]) @ truth
+    ests = [_pose_estimate(truth, sd_t, sd_v), _pose_estimate(truth, sd_t, sd_v), _pose_estimate(off, sd_t, sd_v)]
+    plain = robust_fuse(ests, float("inf"))
+    np.testing.assert_allclose(plain.t, fuse(fuse(ests[0], ests[1]), ests[2]).t)
+    robust = robust_fuse(ests, 3.0)
+    for e, lo, hi in ((plain, 0.3, 0.37), (robust, 0.0, 0.1)):
+        ang = np.linalg.norm(log_so3(e.T[:3, :3] @ truth[:3, :3].T)) / (10 * sd_v)
+        dist = np.linalg.norm(e.t - truth[:3, 3]) / (10 * sd_t)
+        assert lo <= ang <= hi and lo <= dist <= hi, (ang, dist)
+    # Agreeing sources: the t's fusion lands on the plain one.
+    same = robust_fuse(ests[:2], 3.0)
+    np.testing.assert_allclose(same.t, truth[:3, 3], atol=1e-12)
+    assert np.linalg.norm(log_so3(same.T[:3, :3] @ truth[:3, :3].T)) < 1e-9
+    assert robust_fuse(ests[:1], 3.0) is ests[0] and robust_fuse([None], 3.0) is None
+
+
+def test_turn_and_restart_reach_the_fixed_cameras_own_filters():
+    """A twin turn (`turn_estimators`) turns each fixed camera's own filter with the stacked one;
+    a restart of the stacked filter from outside (the reconciliation's reset) drops them, and they
+    restart from their cameras' next accepted measurements."""
+    from tmpl.estimation.run import turn_estimators
+
+    ws = default_workspace()
+    sim = simulate_approach(ws, 12, np.random.default_rng(4))
+    base, hand = BaseEstimator(ws), HandEstimator(ws)
+    for s in sim.steps[:10]:
+        base.step(s)
+        hand.step(s)
+    assert sorted(n for n in base.names if n in base.cams) == sorted(ws.fixed)
+    before = [e.T for e in base.camera_estimates()]
+    S = make_T(exp_so3([0.0, 0.0, np.pi]), [0.0, 0.0, 0.0])
+    turn_estimators(base, hand, S)
+    after = base.camera_estimates()
+    assert len(after) == len(before)
+    for T0, e in zip(before, after):
+        np.testing.assert_allclose(e.T, T0 @ S, atol=1e-9)
+    e = base.filter.estimate()
+    T = e.T @ S      # turned back (S is its own inverse), so that the next measurements gate in
+    base.filter.reset(PoseEstimate(T[:3, 3], quat_from_matrix(T[:3, :3]), e.P_t, e.P_v))
+    assert base.camera_estimates() == []
+    base.step(sim.steps[10])
+    assert len(base.camera_estimates()) == len(ws.fixed)

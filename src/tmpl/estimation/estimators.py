@@ -21,12 +21,22 @@ Each estimator tracks one pose with a position :class:`~.kalman.KalmanFilter` an
   the object).
 - Steps with no detection predict only; covariances are kept symmetric positive definite.
 - Estimates I and II that stay inconsistent (one locked onto a wrong template, e.g. a part's
-  near-symmetric flip) are reconciled: :func:`tmpl.estimation.run.reconcile`.
+  near-symmetric flip) are reconciled: :class:`tmpl.estimation.run.Reconciler`.
+- Persistent errors: a fixed camera looks at a part at rest from one place, so its error (a
+  template's quantisation, a refinement's false minimum that fits the image as well as the truth)
+  repeats at every step instead of averaging out.  Estimator I keeps, besides its stacked filter
+  (which gates, predicts and is reported as estimate I), a filter per fixed camera over that
+  camera's accepted measurements; each camera's estimate carries ``persistent_share`` of its
+  measurement covariance on top of its filter's (:meth:`BaseEstimator.camera_estimates`), and the
+  fusion weighs these estimates and estimate II as Student-t sources (``consensus_dof``;
+  :func:`tmpl.estimation.fusion.robust_fuse`), so that a camera that disagrees with the others
+  counts less the further it lies, where the stacked filter would average it in as confidently
+  as a good one.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -69,6 +79,19 @@ class EstimatorParams:
         UKF sigma-point spread.
     mean_tol, mean_max_iter :
         Intrinsic quaternion mean: convergence tolerance (rad) and iteration cap.
+    consensus_dof : float
+        The fused estimate is the robust fusion of every fixed camera's own estimate and estimate II,
+        each a Student-t source with this many degrees of freedom (> 2: its covariance is finite;
+        :func:`tmpl.estimation.fusion.robust_fuse`); the estimators' reconciliation compares
+        estimate II with the fixed cameras' robust fusion alone.  ``inf``: the paper's
+        inverse-covariance fusion of estimates I and II (and estimate I in the reconciliation).
+        3 chosen on two bracket cells (seeds 1, 2: one fixed camera 9-10 degrees off, fitting its
+        image); 2.5 and 4 gave alike.
+    persistent_share : float
+        The share of a fixed camera's measurement covariance that persists from step to step
+        (added to its own filter's covariance: :meth:`BaseEstimator.camera_estimates`): 1 counts
+        the workspace's sigmas as wholly persistent (their calibration counts a camera's bias in
+        full), 0 as white noise, the paper's model.  0.5 chosen with ``consensus_dof``.
     """
 
     gate_chi2: float = CHI2_6_999
@@ -82,6 +105,8 @@ class EstimatorParams:
     kappa: float = 1.0
     mean_tol: float = 1e-12
     mean_max_iter: int = 30
+    consensus_dof: float = 3.0
+    persistent_share: float = 0.5
 
     def __post_init__(self):
         # NaN fails every comparison, so each check is written to fail for it.
@@ -93,6 +118,10 @@ class EstimatorParams:
         if not (0.0 < self.significance_floor <= self.significance_ref < float("inf")):
             raise ValueError(f"significance_floor, significance_ref: expected 0 < floor <= ref < inf, "
                              f"got {self.significance_floor!r}, {self.significance_ref!r}")
+        if not self.consensus_dof > 2:
+            raise ValueError(f"consensus_dof: expected > 2 (inf: the paper's Gaussian fusion), got {self.consensus_dof!r}")
+        if not 0.0 <= self.persistent_share < float("inf"):
+            raise ValueError(f"persistent_share: expected a finite number >= 0, got {self.persistent_share!r}")
         if not (self.init_scale >= 1.0 and self.init_scale < float("inf")):
             raise ValueError(f"init_scale: expected a finite number >= 1, got {self.init_scale!r}")
 
@@ -106,6 +135,7 @@ class _PoseFilter:
         self.ukf = None
         self.rejected_steps = 0
         self.n_rejected = 0
+        self.generation = 0   # counts restarts (reset, and the (re)initialisations through it)
 
     @property
     def ready(self):
@@ -127,6 +157,7 @@ class _PoseFilter:
         self.kf = KalmanFilter(np.array(est.t, float), np.array(est.P_t, float))
         self.ukf = QuatUKF(np.array(est.q, float), np.array(est.P_v, float), p.kappa, p.mean_tol, p.mean_max_iter)
         self.rejected_steps = 0
+        self.generation += 1
 
     def predict(self, R_u, t_u, Q_t, Q_v):
         """Motion ``p -> R_u p + t_u``, ``R -> R_u R`` plus process noise (eq. 7, 8, 12)."""
@@ -280,6 +311,17 @@ def noise_factor(det, workspace, params):
     return scale
 
 
+def _turn(f, S):
+    """Turn the part a _PoseFilter holds by ``S = T_obj_obj`` (its own frame): ``T <- T @ S``,
+    covariances kept (a left perturbation is unchanged by a turn on the right)."""
+    from ..frames import quat_from_matrix
+
+    e = f.estimate()
+    if e is not None:
+        T = e.T @ S
+        f.reset(PoseEstimate(T[:3, 3], quat_from_matrix(T[:3, :3]), e.P_t, e.P_v))
+
+
 def _measurement(det, frame, workspace, params):
     """A detection mapped into the estimator's frame with its covariances ``(t, q, R_t, R_v)``."""
     scale = noise_factor(det, workspace, params)
@@ -322,6 +364,11 @@ class BaseEstimator:
         self.Q_v = np.diag(workspace.process_base_v ** 2)
         self.names = workspace.fixed
         self.frames = {n: _Frame(workspace.cameras[n], workspace.cameras[n].T_base_cam) for n in self.names}
+        # Per fixed camera, a filter of its own over the measurements of it that the gate accepted,
+        # and that camera's last accepted measurement covariances (camera_estimates).
+        self.cams, self._R = {}, {}
+        self._cam_params = replace(params, gate_chi2=float("inf"))
+        self._gen = self.filter.generation
 
     def step(self, step):
         """Predict, then update with this step's fixed-camera detections; returns PoseEstimate or None."""
@@ -332,13 +379,72 @@ class BaseEstimator:
     def predict(self, step=None):
         """The random walk's prediction (eq. 8, 12)."""
         self.filter.predict(None, None, self.Q_t, self.Q_v)
+        for f in self.cams.values():
+            f.predict(None, None, self.Q_t, self.Q_v)
 
     def update(self, detections):
         """Update with the best detection per fixed camera (list of Measurement); returns the
         cameras whose detection the gate accepted."""
         dets = _best_per_camera(detections, self.names, self.obj)
-        accepted = self.filter.update([self.measurement(d) for d in dets])
+        zs = [self.measurement(d) for d in dets]
+        accepted = self.filter.update(zs)
+        self._sync()
+        for d, z, a in zip(dets, zs, accepted):
+            if a:
+                f = self.cams.get(d.camera) or self.cams.setdefault(d.camera, _PoseFilter(self._cam_params))
+                f.update([z])
+                self._R[d.camera] = (z[2], z[3])
         return {d.camera for d, a in zip(dets, accepted) if a}
+
+    def _sync(self):
+        """Drop the per-camera filters once the stacked one restarted (reinitialised, or reset by
+        the reconciliation): they restart from their cameras' next accepted measurements."""
+        if self.filter.generation != self._gen:
+            self.cams.clear()
+            self._R.clear()
+            self._gen = self.filter.generation
+
+    def turn(self, S):
+        """Turn the part held by the stacked filter and every camera's filter by ``S = T_obj_obj``."""
+        for f in [self.filter, *self.cams.values()]:
+            _turn(f, S)
+        self._gen = self.filter.generation
+
+    def consensus(self):
+        """Estimate I with an honest covariance: the robust fusion of the fixed cameras' own
+        estimates (:meth:`camera_estimates`, :func:`tmpl.estimation.fusion.robust_fuse`), or the
+        stacked filter's estimate with ``consensus_dof`` inf or before any camera has one; None
+        before any estimate."""
+        from .fusion import robust_fuse
+
+        srcs = self.camera_estimates() if np.isfinite(self.params.consensus_dof) else []
+        return robust_fuse(srcs, self.params.consensus_dof) if srcs else self.filter.estimate()
+
+    def camera_estimates(self):
+        """Each fixed camera's own estimate of ``T_base_obj`` with its persistent error (the sources
+        of the fusion, :func:`tmpl.estimation.fusion.robust_fuse`).
+
+        A fixed camera looks at a part at rest from one place: its error (a template's
+        quantisation, a refinement's false minimum) repeats from step to step and does not
+        average out, which its filter, counting every step as new, cannot know.  So its
+        covariance gets ``persistent_share`` times its last accepted measurement's covariance
+        (the workspace's sigmas, which count a camera's bias in full) added: a fixed camera
+        never tells more than about one measurement's worth, however long it looks.
+
+        Returns
+        -------
+        list of PoseEstimate
+            In the base frame, in the workspace's camera order.
+        """
+        self._sync()
+        b = self.params.persistent_share
+        out = []
+        for n in self.names:
+            if n in self.cams and self.cams[n].ready:
+                e = self.cams[n].estimate()
+                R_t, R_v = self._R[n]
+                out.append(PoseEstimate(e.t, e.q, e.P_t + b * R_t, e.P_v + b * R_v))
+        return out
 
     def measurement(self, det):
         """A fixed camera's Measurement in the base frame with its covariances ``(t, q, R_t, R_v)``."""

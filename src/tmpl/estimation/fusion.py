@@ -5,6 +5,10 @@ in the tangent space at estimate 1, estimate 2 sits at ``d = log(q2 * q1^-1)`` (
 perturbation of CONVENTIONS.md); the fused tangent vector is ``P P2^-1 d`` and the fused orientation
 ``exp(P P2^-1 d) * q1``.  No rotation vector is ever taken about the identity, so estimates near a
 rotation of pi fuse as well as any other.
+
+:func:`robust_fuse` generalises it to several sources with Student-t errors (the maximum-likelihood
+pose by iteratively reweighted inverse-covariance fusion), which ``tmpl track`` and ``tmpl fuse``
+use for the fused estimate (:func:`tmpl.estimation.run.fused_estimate`).
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from ..frames import q_from_R_s, qcanon_s, qconj_s, qexp_s, qlog_s, qmul_s
 from .kalman import symmetrize
 from .types import PoseEstimate
 
-__all__ = ["to_base", "to_hand", "fuse", "kinematic_covariance"]
+__all__ = ["to_base", "to_hand", "fuse", "robust_fuse", "kinematic_covariance"]
 
 
 def kinematic_covariance(t_hand_obj, kinematics):
@@ -106,3 +110,64 @@ def fuse(a, b):
     d = qlog_s(qmul_s(b.q.tolist(), qconj_s(a.q.tolist())))     # b in the tangent space at a
     q = np.array(qcanon_s(qmul_s(qexp_s((K_v @ d).tolist()), a.q.tolist())))
     return PoseEstimate(t, q, symmetrize(a.P_t - K_t @ a.P_t), symmetrize(a.P_v - K_v @ a.P_v))
+
+
+def robust_fuse(estimates, dof, tol=1e-10, max_iter=50):
+    """The fusion of several independent estimates of one pose whose errors are Student-t: a
+    source may be off by far more than its covariance says (a camera held at a false minimum).
+
+    Each source k is an estimate with covariance ``C_k`` (the scale matrix of a multivariate t
+    with `dof` degrees of freedom, position and orientation together, 6 dof); the fused pose is
+    the maximum-likelihood estimate, found by iteratively reweighted inverse-covariance fusion (the
+    EM algorithm for the t): a source at squared Mahalanobis distance ``d2_k = dt^T C_t^-1 dt +
+    dv^T C_v^-1 dv`` from the current fused pose weighs ``w_k = (dof + 6) / (dof + d2_k)``,
+    the position is ``(sum w_k C_t,k^-1)^-1 sum w_k C_t,k^-1 t_k`` and the orientation the
+    weighted intrinsic mean (Gauss-Newton steps ``exp(sum w_k C_v,k^-1 dv_k / ...)`` on the left,
+    ``dv_k = log(q_k q^-1)``), from the plain fusion of them all until the step is below `tol`.
+    The fused covariances are ``(sum w_k C_k^-1)^-1`` with the final weights.  With all sources
+    agreeing within their covariances every weight is near 1 and the result is near the plain
+    fusion; a source that disagrees with the others counts less the further it lies.
+
+    Parameters
+    ----------
+    estimates : list of PoseEstimate or None
+        In one frame; None entries are skipped.
+    dof : float
+        Degrees of freedom of the t (> 0); ``inf``: the Gaussian, i.e. the plain fusion
+        (:func:`fuse`, in turn).
+
+    Returns
+    -------
+    PoseEstimate or None
+        None when no estimate is given; the estimate itself when one is.
+    """
+    ests = [e for e in estimates if e is not None]
+    if len(ests) <= 1:
+        return ests[0] if ests else None
+    x = ests[0]
+    for e in ests[1:]:
+        x = fuse(x, e)
+    if not np.isfinite(dof):
+        return x
+    c = dof / (dof - 2.0)       # covariance -> the t's scale matrix: C (dof - 2) / dof
+    I_t = c * np.linalg.inv(np.array([e.P_t for e in ests]))
+    I_v = c * np.linalg.inv(np.array([e.P_v for e in ests]))
+    T = np.array([e.t for e in ests])
+    t, q = x.t, x.q.tolist()
+    for _ in range(max_iter):
+        q_inv = qconj_s(q)
+        dv = np.array([qlog_s(qmul_s(e.q.tolist(), q_inv)) for e in ests])
+        dt = T - t
+        d2 = np.einsum("ki,kij,kj->k", dt, I_t, dt) + np.einsum("ki,kij,kj->k", dv, I_v, dv)
+        w = (dof + 6.0) / (dof + d2)
+        A_t, A_v = np.einsum("k,kij->ij", w, I_t), np.einsum("k,kij->ij", w, I_v)
+        t_new = np.linalg.solve(A_t, np.einsum("k,kij,kj->i", w, I_t, T))
+        step = np.linalg.solve(A_v, np.einsum("k,kij,kj->i", w, I_v, dv))
+        q = qcanon_s(qmul_s(qexp_s(step.tolist()), q))
+        moved = max(float(np.abs(t_new - t).max()), float(np.abs(step).max()))
+        t = t_new
+        if moved < tol:
+            break
+    # The t's Fisher information for its location is (dof + 6) / (dof + 8) times the scale's inverse.
+    f = (dof + 8.0) / (dof + 6.0)
+    return PoseEstimate(t, np.array(q), symmetrize(f * np.linalg.inv(A_t)), symmetrize(f * np.linalg.inv(A_v)))

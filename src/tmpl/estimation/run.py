@@ -2,23 +2,24 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 
 from ..frames import invert_T
-from .estimators import BaseEstimator, EstimatorParams, HandEstimator
-from .fusion import fuse, to_base, to_hand
+from .estimators import BaseEstimator, EstimatorParams, HandEstimator, _turn
+from .fusion import fuse, robust_fuse, to_base, to_hand
 from .types import StepEstimate
 
-__all__ = ["StepEstimate", "run_estimation", "Reconciler", "step_estimate", "kinematics", "turn_estimators"]
+__all__ = ["StepEstimate", "run_estimation", "Reconciler", "step_estimate", "kinematics", "turn_estimators", "fused_estimate"]
 
 
 class Reconciler:
     """Keeps estimates I and II consistent (``EstimatorParams.reconcile_after``).
 
-    After each step: the squared Mahalanobis distance between estimate I and estimate II mapped
-    into the base frame, with their covariances summed (6 dof); when it exceeds ``gate_chi2`` for
+    After each step: the squared Mahalanobis distance between estimate I (the fixed cameras'
+    robust fusion, :meth:`BaseEstimator.consensus`, whose covariance counts their persistent
+    errors: the stacked filter's, confident after a hundred steps of one camera's repeated error,
+    would call an estimate II a few degrees from a biased camera inconsistent) and estimate II
+    mapped into the base frame, with their covariances summed (6 dof); when it exceeds ``gate_chi2`` for
     ``reconcile_after`` consecutive steps, the estimator whose orientation covariance has the larger
     trace restarts from the other's estimate (mapped into its frame, with its covariances and the
     arm's kinematic error, :func:`kinematics`).  Without
@@ -34,7 +35,7 @@ class Reconciler:
         if not (p.reconcile_after and base and hand and base.filter.ready and hand.filter.ready):
             return
         kin = kinematics(hand.ws)
-        e1, e2 = base.filter.estimate(), to_base(hand.filter.estimate(), T_base_hand, kin)
+        e1, e2 = base.consensus(), to_base(hand.filter.estimate(), T_base_hand, kin)
         d2 = base.filter.distances_to(e1, [(e2.t, e2.q, e2.P_t, e2.P_v)])[0]
         self.disagree = self.disagree + 1 if d2 > p.gate_chi2 else 0
         if self.disagree < p.reconcile_after:
@@ -48,15 +49,13 @@ class Reconciler:
 
 
 def turn_estimators(base, hand, S):
-    """Turn the part held by both estimators by ``S = T_obj_obj`` (4, 4) in its own frame:
-    ``T <- T @ S``, covariances kept (a left perturbation is unchanged by a turn on the right)."""
-    from ..frames import quat_from_matrix
-
-    for est in (base, hand):
-        e = est.filter.estimate() if est else None
-        if e is not None:
-            T = e.T @ S
-            est.filter.reset(replace(e, t=T[:3, 3], q=quat_from_matrix(T[:3, :3])))
+    """Turn the part held by both estimators (and estimator I's per-camera filters) by ``S =
+    T_obj_obj`` (4, 4) in its own frame: ``T <- T @ S``, covariances kept (a left perturbation is
+    unchanged by a turn on the right)."""
+    if base is not None:
+        base.turn(S)
+    if hand is not None:
+        _turn(hand.filter, S)
 
 
 def kinematics(workspace):
@@ -72,7 +71,19 @@ def step_estimate(step, base, hand):
     e1 = base.filter.estimate() if base else None
     e2 = hand.filter.estimate() if hand else None
     e2b = to_base(e2, step.T_base_hand, kinematics(hand.ws)) if e2 is not None else None
-    return StepEstimate(step.k, step.stamp, e1, e2b, fuse(e1, e2b))
+    return StepEstimate(step.k, step.stamp, e1, e2b, fused_estimate(base, e1, e2b))
+
+
+def fused_estimate(base, e1, e2b):
+    """The fused ``T_base_obj``: with ``EstimatorParams.consensus_dof`` finite, the robust fusion
+    (:func:`tmpl.estimation.fusion.robust_fuse`) of each fixed camera's own estimate (with its
+    persistent error, :meth:`BaseEstimator.camera_estimates`) and estimate II; else, or before any
+    fixed camera has one, the paper's inverse-covariance fusion of estimates I and II."""
+    dof = base.params.consensus_dof if base is not None else float("inf")
+    sources = base.camera_estimates() if base is not None and np.isfinite(dof) else []
+    if not sources:
+        return fuse(e1, e2b)
+    return robust_fuse(sources + ([] if e2b is None else [e2b]), dof)
 
 
 def run_estimation(steps, workspace, params=EstimatorParams(), obj=None):

@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..estimation.estimators import BaseEstimator, EstimatorParams, HandEstimator
-from ..estimation.fusion import fuse, to_base
+from ..estimation.fusion import to_base
+from ..estimation.run import fused_estimate
 from ..estimation.kalman import chol3_s
 from ..formats import Measurement, Step
 from ..frames import exp_so3, make_T
@@ -176,7 +177,7 @@ def soak(n_steps, seed=0, workspace=None, params=EstimatorParams(), progress=Non
         e1, e2 = base.step(s), hand.step(s)
         e2b = to_base(e2, s.T_base_hand) if e2 is not None else None
         found = []
-        for label, e in (("base", e1), ("hand", e2), ("hand in base", e2b), ("fused", fuse(e1, e2b))):
+        for label, e in (("base", e1), ("hand", e2), ("hand in base", e2b), ("fused", fused_estimate(base, e1, e2b))):
             found += check_estimate(e, f"step {s.k}: {label}")
             if e is not None and not found:
                 rep.max_std_t_m = max(rep.max_std_t_m, float(np.sqrt(np.diag(e.P_t).max())))
