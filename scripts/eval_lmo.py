@@ -14,8 +14,13 @@ The same is available to any user without this script::
     tmpl detect --dataset ../shared/data/lmo-dev --db out/lmo/ape.h5 ... --obj-map ape=1 ... -o out/lmo/
     tmpl evaluate out/lmo/tmpl_lmo-test.csv --dataset ../shared/data/lmo-dev
 
+Both methods detect each target object of an image on its own (BOP19's targets name them; as
+``tmpl detect --dataset`` does), tmpl with the defaults of ``tmpl detect --dataset``
+(:class:`tmpl.dataset.run.DatasetDetectConfig`: unverified refined poses kept below the verified
+ones, 8 templates per coarse position), linemod with its top 50 after the same NMS.
+
 Usage: python scripts/eval_lmo.py [--data ../shared/data/lmo-dev] [--out out/lmo] [--threshold 70]
-       [--frames N] [--no-linemod] [--no-refine] [--objects ape,can,...]
+       [--frames N] [--no-linemod] [--no-refine] [--verified-only] [--all-at-once] [--objects ape,can,...]
 Databases are cached in --out; delete them to retrain.
 """
 
@@ -32,7 +37,7 @@ from tmpl.cad import load_part
 from tmpl.camera import load_camera
 from tmpl.dataset.bop import BopSplit, write_results
 from tmpl.dataset.evaluate import evaluate
-from tmpl.dataset.run import detect_dataset, results_path, target_images, write_bbox_json
+from tmpl.dataset.run import DatasetDetectConfig, detect_dataset, results_path, target_images, write_bbox_json
 from tmpl.detect import DetectParams, Detector, box_iou
 from tmpl.templates import load_db
 from tmpl.train import TrainConfig, train
@@ -85,10 +90,18 @@ def main():
     ap.add_argument("--frames", type=int, default=0, help="use only the first N target images (0: all)")
     ap.add_argument("--no-linemod", action="store_true", help="skip the cv2.linemod baseline (tmpl only)")
     ap.add_argument("--no-refine", action="store_true", help="tmpl: coarse poses only (no refinement)")
-    ap.add_argument("--refine-top", type=int, default=16, help="tmpl: finds refined and verified per frame")
-    ap.add_argument("--refine-keep", type=int, default=16,
-                    help="tmpl: places refined to the end and verified per frame (after screening)")
-    ap.add_argument("--keep-unverified", action="store_true", help="tmpl: keep finds failing verification")
+    ap.add_argument("--refine-top", type=int, default=DetectParams.refine_top,
+                    help="tmpl: places screened per object and frame")
+    ap.add_argument("--refine-keep", type=int, default=DetectParams.refine_keep,
+                    help="tmpl: places refined to the end and verified per object and frame (after screening)")
+    ap.add_argument("--verified-only", action="store_true", help="tmpl: drop the refined finds failing verification "
+                                                                  "(tmpl detect --dataset --verified-only)")
+    ap.add_argument("--candidates-per-position", type=int, default=DatasetDetectConfig.candidates_per_position,
+                    help="tmpl: coarse search's templates per grid position")
+    ap.add_argument("--max-candidates", type=int, default=DatasetDetectConfig.max_candidates,
+                    help="tmpl: coarse search's candidates refined to level 0")
+    ap.add_argument("--all-at-once", action="store_true", help="both methods: detect every object in one call "
+                                                                "(default: each target object on its own)")
     ap.add_argument("--objects", help="comma-separated object names (default all eight): targets of the others "
                                       "are left out")
     args = ap.parse_args()
@@ -110,9 +123,12 @@ def main():
         keep = set(target_images(targets)[: args.frames])
         targets = [t for t in targets if (t.scene_id, t.im_id) in keep]
     ids = {name: oid for oid, name in NAMES.items()}
-    methods = {"tmpl": Detector(dbs, DetectParams(threshold=args.threshold, top_k=50, nms_iou=0.7, refine=not args.no_refine,
-                                                 refine_top=args.refine_top, refine_keep=args.refine_keep,
-                                                 keep_unverified=args.keep_unverified)).warm_up()}
+    dcfg = DatasetDetectConfig(keep_unverified=not args.verified_only, per_object=not args.all_at_once,
+                               candidates_per_position=args.candidates_per_position, max_candidates=args.max_candidates)
+    # The defaults of tmpl detect --dataset (top 10), but for the places refined (--refine-top, --refine-keep).
+    methods = {"tmpl": Detector(dbs, dcfg.detect_params(threshold=args.threshold, refine=not args.no_refine,
+                                                        refine_top=args.refine_top,
+                                                        refine_keep=args.refine_keep)).warm_up()}
     if not args.no_linemod:
         t = time.perf_counter()
         methods["linemod"] = LinemodBaseline(parts)
@@ -120,9 +136,9 @@ def main():
     print(f"tmpl: {sum(len(d) for d in dbs)} templates; {len(target_images(targets))} images, {len(targets)} targets")
     scores, boxes_recall = {}, {}
     for name, m in methods.items():
-        fn = m.detect if name == "tmpl" else (lambda img, cam, m=m: m.detect(img, cam, args.threshold, top_k=50, nms_iou=0.7))
+        fn = m.detect if name == "tmpl" else (lambda img, cam, objects=None, m=m: m.detect(img, cam, args.threshold, top_k=50, nms_iou=0.7, objects=objects))
         ests, boxes = detect_dataset(split, fn, ids, targets, ranking="significance" if name == "tmpl" else "score",
-                                     progress=True)
+                                     progress=True, per_object=dcfg.per_object)
         path = write_results(ests, results_path(str(args.out) + "/", args.data, "test", method=name))
         write_bbox_json(boxes, path.with_suffix(".json"))
         scores[name] = evaluate(split, ests, targets).scores

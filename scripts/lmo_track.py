@@ -8,7 +8,13 @@ is the identity), plus the arm's error (a first-order Gauss-Markov process, 1 mm
 innovation, as `tmpl simulate` adds).  Then ``tmpl track`` on it, and as the baseline the error of
 the top-ranked detection of every frame (what the detector alone gives, no tracking).
 
+With ``--dataset-params`` the detector (the tracker's and the per-frame baseline's) has the
+settings of ``tmpl detect --dataset`` (:class:`tmpl.dataset.run.DatasetDetectConfig`: refined
+finds failing verification kept, after the verified ones, and 8 templates per coarse position);
+by default those of ``tmpl track`` (verified finds only).
+
 Usage: python scripts/lmo_track.py [--obj 8] [--data ../shared/data/lmo-dev] [--out out/lmo_track]
+       [--dataset-params]
 The database is cached in --out (delete it to retrain).
 """
 
@@ -21,7 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from tmpl.camera import load_camera
-from tmpl.detect import Detector
+from tmpl.dataset.run import DatasetDetectConfig
+from tmpl.detect import DetectParams, Detector
 from tmpl.frames import invert_T, make_T, rotation_angle
 from tmpl.images import read_image
 from tmpl.pipeline import track_command
@@ -68,7 +75,10 @@ def main():
     ap.add_argument("--obj", type=int, default=8, choices=sorted(NAMES))
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "lmo-dev")
     ap.add_argument("--out", type=Path, default=Path("out/lmo_track"))
+    ap.add_argument("--dataset-params", action="store_true",
+                    help="detect with tmpl detect --dataset's settings (unverified refined finds kept)")
     a = ap.parse_args()
+    dp = DatasetDetectConfig().detect_params() if a.dataset_params else DetectParams()
     name = NAMES[a.obj]
     rec = a.out / f"rec_{name}"
     make_recording(a.data, a.obj, rec, np.random.default_rng(0))
@@ -76,14 +86,14 @@ def main():
     if not db.exists():
         cfg = TrainConfig(distances=tuple(np.geomspace(0.5, 1.35, 6).round(3)), camera=load_camera(a.data / "camera.json"))
         train(a.data / "models" / f"obj_{a.obj:06d}.ply", cfg, db)
-    res = track_command(rec, [db], output=a.out / f"est_{name}.jsonl", truth=True)
+    res = track_command(rec, [db], output=a.out / f"est_{name}.jsonl", truth=True, detect_params=dp)
     print(res.summary)
     # Baseline: the top-ranked detection of each frame on its own, and how often the right pose is
     # among the candidates the tracker chooses from at all (the ceiling of any choice among them).
     from tmpl.recording import open_recording
 
     r = open_recording(rec)
-    det = Detector([db]).warm_up()
+    det = Detector([db], dp).warm_up()
     top, any_right, n_det = [], 0, 0
     for k in range(len(r)):
         img = r.image("hand", k)
@@ -95,7 +105,8 @@ def main():
         if errs:
             top.append(errs[0])
     e = np.array(top).reshape(-1, 2)
-    print(f"per-frame top-ranked detection (refined, verified): {n_det} of {len(r)} frames have one; over those, "
+    kind = "refined, verified or not" if a.dataset_params else "refined, verified"
+    print(f"per-frame top-ranked detection ({kind}): {n_det} of {len(r)} frames have one; over those, "
           f"median {1000 * np.median(e[:, 0]):.1f} mm, {np.rad2deg(np.median(e[:, 1])):.2f} deg; within 5 cm and "
           f"15 deg in {np.mean((e[:, 0] < 0.05) & (e[:, 1] < np.deg2rad(15))) * n_det / len(r):.0%} of all frames; "
           f"the right pose is among the top 5 in {any_right} of {len(r)} frames")

@@ -283,3 +283,87 @@ def test_evaluate_refuses_a_file_as_scores_folder_before_work_and_replaces_old_e
     assert not stale.exists()  # the older evaluation's errors went with it, not mixed into the new one
     assert (scores / "recall.png").is_file() and json.loads((scores / "scores_bop19.json").read_text())
     assert not [p for p in tmp_path.rglob("*") if ".tmp-" in p.name]
+
+
+def test_bop_score_tiers_keep_the_detectors_order():
+    from tmpl.dataset.run import bop_score
+    from tmpl.detect import Detection
+
+    def det(score, z, refined=False, verified=False, vz=float("nan")):
+        d = Detection("block", 0, score, np.zeros(4), np.eye(3), np.zeros(3), np.zeros(2), z)
+        if refined:
+            d.R_cam_obj_refined, d.t_cam_obj_refined = np.eye(3), np.zeros(3)
+            d.verification, d.verification_significance, d.verified = 0.5, vz, verified
+        return d
+
+    verified = [bop_score(det(70, 5, True, True, vz)) for vz in (40.0, 12.0, 3.0)]
+    failed = [bop_score(det(99, 50, True, False, vz)) for vz in (8.0, -2.0, float("nan"))]
+    coarse = [bop_score(det(s, 1e3), "score") for s in (99.0, 80.0)] + [bop_score(det(95, z), "significance")
+                                                                      for z in (30.0, -4.0)]
+    assert all(2 <= s < 3 for s in verified) and all(1 <= s < 2 for s in failed)
+    assert all(0 < s < 1 for s in coarse)
+    assert verified == sorted(verified, reverse=True) and failed == sorted(failed, reverse=True)
+    assert coarse[:2] == sorted(coarse[:2], reverse=True) and coarse[2] > coarse[3]
+
+
+def test_detect_dataset_detects_each_target_object_on_its_own(exported):
+    from tmpl.dataset.bop import Target
+    from tmpl.dataset.run import detect_dataset
+    from tmpl.detect import Detection
+
+    db, split, _ = exported
+    calls = []
+
+    def fn(img, cam, objects=None):
+        calls.append(objects)
+        names = objects or ("block", "other")
+        return [Detection(n, 0, 80.0, np.zeros(4), np.eye(3), np.zeros(3), np.zeros(2), 3.0) for n in names]
+
+    # Image 7 also lists object 9, which no database is of: it is not detected.
+    targets = [Target(1, 0, 3, 1), Target(1, 7, 3, 1), Target(1, 7, 9, 1)]
+    ests, boxes = detect_dataset(split, fn, {"block": 3, "other": 4}, targets)
+    assert calls == [("block",), ("block",)]
+    assert [(e.im_id, e.obj_id) for e in ests] == [(0, 3), (7, 3)] and len(boxes) == 2
+    calls.clear()
+    ests, _ = detect_dataset(split, fn, {"block": 3, "other": 4}, targets, per_object=False)
+    assert calls == [None, None] and [(e.im_id, e.obj_id) for e in ests] == [(0, 3), (0, 4), (7, 3), (7, 4)]
+
+
+def test_detector_subset_detects_one_part_alone(exported):
+    from tmpl.detect import Detector
+    from tmpl.errors import InputError
+    from tmpl.templates import load_db
+
+    db, split, _ = exported
+    other = load_db(db.path)
+    other.name = "other"
+    img = cv2_read(split.image_path(1, 7))
+    both = Detector([db, other])
+    alone = [d.to_dict() for d in Detector([db]).detect(img)]
+    assert alone and [d.to_dict() for d in both.detect(img, objects=("block",))] == alone
+    assert {d.object for d in both.detect(img, objects=("other",))} == {"other"}
+    with pytest.raises(InputError, match="no database of nothing"):
+        both.detect(img, objects=("nothing",))
+
+
+def cv2_read(path):
+    from tmpl.images import read_image
+
+    return read_image(path)
+
+
+def test_detect_dataset_writes_unverified_poses_below_verified_ones_unless_verified_only(exported, tmp_path):
+    db, split, out = exported
+    rows = {}
+    for flag in ((), ("--verified-only",)):
+        res = invoke("detect", "--dataset", out, "--split", "train_tmpl", "--targets", out / "targets5.json",
+                     "--db", db.path, "--obj-map", "block=3", "--top", 5, "-o", tmp_path / f"r{len(flag)}.csv", *flag)
+        assert res.exit_code == 0, res.output
+        rows[flag] = [r.split(",") for r in (tmp_path / f"r{len(flag)}.csv").read_text().splitlines()[1:]]
+    every, verified = rows[()], rows[("--verified-only",)]
+    assert verified and all(float(r[3]) >= 2 for r in verified)
+    assert any(1 <= float(r[3]) < 2 for r in every)  # the unverified refined poses, below
+    # Failed places spend the refinement budget too (refine_keep), so the verified rows are a subset.
+    assert {tuple(r[:6]) for r in every if float(r[3]) >= 2} <= {tuple(r[:6]) for r in verified}
+    res = invoke("detect", split.image_path(1, 7), "--db", db.path, "--verified-only")
+    assert res.exit_code == 2 and "only with --dataset" in res.output

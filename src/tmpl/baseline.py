@@ -59,15 +59,18 @@ class LinemodBaseline:
     def n_templates(self):
         return len(self.info)
 
-    def detect(self, image_rgb, camera, threshold=70.0, top_k=10, nms_iou=0.5):
+    def detect(self, image_rgb, camera, threshold=70.0, top_k=10, nms_iou=0.5, objects=None):
         """Match one RGB image; detections best first, after the same NMS as tmpl's.
 
         Parameters
         ----------
         image_rgb : ndarray, shape (H, W, 3), uint8
         camera : tmpl.camera.Camera
+        objects : collection of str, optional
+            Match only these parts' templates (their names), as :meth:`tmpl.detect.Detector.detect`.
         """
-        matches, _ = self.detector.match([np.ascontiguousarray(image_rgb[..., ::-1])], float(threshold))
+        ids = [] if objects is None else sorted(objects)
+        matches, _ = self.detector.match([np.ascontiguousarray(image_rgb[..., ::-1])], float(threshold), ids)
         if not matches:
             return []
         boxes = np.array([[m.x, m.y, *self.info[(m.class_id, m.template_id)][4]] for m in matches], float)

@@ -217,6 +217,10 @@ def detect(
     executor: ExecutorName = typer.Option(ExecutorName.local, help="With --dataset: " + _EXECUTOR_HELP
                                           + " 'ray': one task per image."),
     address: Optional[str] = typer.Option(None, help=_ADDRESS_HELP),
+    verified_only: bool = typer.Option(False, "--verified-only", help="With --dataset: write only the refined "
+                                       "poses that pass verification (default: the unverified refined poses too, "
+                                       "scored below every verified one: score >= 2 verified, 1-2 not; see "
+                                       "docs/formats.md)."),
 ):
     """Find trained parts in IMAGE: box, score, coarse and refined 6D pose per find (detection JSON)."""
     import json
@@ -227,9 +231,11 @@ def detect(
         except InputError as e:
             _fail(str(e))
         return _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank, refine,
-                               executor.value, address)
+                               executor.value, address, verified_only)
     if image is None:
         _fail("detect: give an IMAGE or --dataset")
+    if verified_only:
+        _fail("--verified-only: only with --dataset (a single image's detection JSON carries 'verified')")
     if executor is not ExecutorName.local or address is not None:
         _fail("--executor/--address: only with --dataset (one image is detected here)")
 
@@ -277,11 +283,13 @@ def _check_training_cameras(image, shape, detector):
 
 
 def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top, rank, refine, executor="local",
-                    address=None):
+                    address=None, verified_only=False):
     """`tmpl detect --dataset`: every target image of a BOP split into one results CSV."""
     from .dataset.bop import BopSplit, read_targets, write_results_file
-    from .dataset.run import detect_dataset, object_ids, parse_obj_map, results_path
-    from .detect import DetectParams, Detector
+    from dataclasses import replace
+
+    from .dataset.run import DatasetDetectConfig, detect_dataset, object_ids, parse_obj_map, results_path
+    from .detect import Detector
     from .formats import write_json
     from .outputs import OutputPlan
 
@@ -293,11 +301,12 @@ def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top
         plan.add("-o", path).add("-o (2D detections)", path.with_suffix(".json")).check()
         sp = BopSplit(dataset, split)
         tg = read_targets(targets) if targets else sp.targets()
-        detector = Detector(db, DetectParams(threshold=threshold, top_k=top, rank=rank, refine=refine))
+        cfg = replace(DatasetDetectConfig(), keep_unverified=not verified_only)
+        detector = Detector(db, cfg.detect_params(threshold=threshold, top_k=top, rank=rank, refine=refine))
         ids = object_ids([p.db.name for p in detector.parts], parse_obj_map(obj_map))
         with _dataset_executor(executor, address) as ex:
             ests, boxes = detect_dataset(sp, detector if ex else detector.warm_up().detect, ids, tg, ranking=rank,
-                                         progress=True, executor=ex)
+                                         progress=True, executor=ex, per_object=cfg.per_object)
         plan.write({path: lambda tmp: write_results_file(ests, tmp),
                     path.with_suffix(".json"): lambda tmp: write_json(boxes, tmp)})
     except InputError as e:

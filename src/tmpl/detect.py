@@ -361,7 +361,21 @@ class Detector:
         other.params = params
         return other
 
-    def detect(self, image, camera=None, threshold=None, top_k=None, params=None):
+    def subset(self, names):
+        """This detector restricted to the parts named `names` (their loaded databases shared);
+        InputError naming any name it has no database of."""
+        import copy
+
+        names = set(names)
+        unknown = names - {p.db.name for p in self.parts}
+        if unknown:
+            raise InputError(f"detect: no database of {', '.join(sorted(unknown))} "
+                             f"(have {', '.join(p.db.name for p in self.parts)})")
+        other = copy.copy(self)
+        other.parts = [p for p in self.parts if p.db.name in names]
+        return other
+
+    def detect(self, image, camera=None, threshold=None, top_k=None, params=None, objects=None):
         """Detect every part in one image.
 
         Parameters
@@ -378,6 +392,9 @@ class Detector:
         params : DetectParams, optional
             Overrides the detector's parameters for this image (e.g. a lighter refinement in a
             tracked region, :class:`tmpl.pipeline.TrackParams`).
+        objects : collection of str, optional
+            Detect only these parts (database names; :meth:`subset`): each gets the whole
+            refinement budget, and no other part's finds compete with its own in NMS.
 
         Returns
         -------
@@ -385,6 +402,8 @@ class Detector:
             Best first (by significance, or by score with ``params.rank == "score"``), after
             non-maximum suppression across positions, templates and parts.
         """
+        if objects is not None:
+            return self.subset(objects).detect(image, camera, threshold, top_k, params)
         if params is not None and params != self.params:
             return self.with_params(params).detect(image, camera, threshold, top_k)
         img = as_rgb(image)

@@ -868,7 +868,7 @@ class TrackResult:
 
 def track_command(recording, databases, workspace=None, output=None, measurements=None, truth=False, obj=None,
                   progress=False, on_warning=None, params=TrackParams(), plot=None, executor=None,
-                  calibrate=None):
+                  calibrate=None, detect_params=None):
     """``tmpl track``: open and check everything, track, write the estimates (and measurements).
 
     Parameters
@@ -886,6 +886,8 @@ def track_command(recording, databases, workspace=None, output=None, measurement
     calibrate : path-like, optional
         Write the workspace with each camera's sigmas calibrated on this run's measurements over
         its last half (:func:`calibrate_noise`; needs the truth, implies `truth`).
+    detect_params : tmpl.detect.DetectParams, optional
+        The detector's settings (default :class:`tmpl.detect.DetectParams`'s).
     executor : tmpl.cluster.LocalExecutor or RayExecutor, optional
         Detect each step's cameras in parallel on its workers (:class:`tmpl.cluster.DetectorPool`);
         default one after another, here.
@@ -918,7 +920,7 @@ def track_command(recording, databases, workspace=None, output=None, measurement
     ws = load_workspace(workspace)
     rec = open_recording(recording, ws)
     set_threads(params.threads)
-    detector = Detector(databases).warm_up()
+    detector = (Detector(databases) if detect_params is None else Detector(databases, detect_params)).warm_up()
     pool = None
     if executor is not None:
         from .cluster import DetectorPool

@@ -8,12 +8,36 @@ error rather than silently dropped.
 The results file is named as BOP requires, ``METHOD_DATASET-SPLIT.csv``; DATASET is the dataset
 folder's name up to its first ``-`` or ``_`` (BOP's parser reads the name that way: ``lmo-dev`` is
 ``lmo``).  Each image is detected independently (a scale-out may split the image list).
+
+Per target object.  BOP19's task gives, per image, which objects are there and how many instances
+(the targets file); it scores, per object and image, the estimates with the n highest scores
+(n the instance count), and an instance without an estimate counts as missed.  So each target
+object of an image is detected on its own (``per_object``, the default): the detector's whole
+refinement budget goes to that object, and no other part's finds compete with its finds (on the
+LM-O frames, with eight parts in one call, most parts had none of the places refined).
+
+The score column (:func:`bop_score`) keeps the detector's order and says what each estimate is:
+
+- ``2 <= score < 3``: a refined pose that passed verification (:attr:`Detection.verified`);
+- ``1 <= score < 2``: a refined pose that failed it (kept with ``DetectParams(keep_unverified=True)``,
+  which ``tmpl detect --dataset`` uses unless ``--verified-only``);
+- ``0 < score < 1``: a coarse pose (not refined: ``--no-refine``, a database without contour
+  models, or a place beyond the refinement budget).
+
+Within a tier the order is the detector's (the verification significance of refined poses, the
+ranking field of coarse ones), squashed into the tier monotonically, so the same score means the
+same evidence in every image (a 2D-detection AP over the images stays meaningful).  A consumer
+that wants verified finds only keeps ``score >= 2``.  An unverified refined pose is often the best
+estimate there is on real frames (verification rejects the true pose too where occlusion and
+texture cut its contour); written below every verified one it can only fill a place that would
+otherwise be missed.
 """
 
 from __future__ import annotations
 
 import re
 import time
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,8 +46,50 @@ from ..camera import Camera
 from ..errors import InputError
 from .bop import Estimate, results_filename
 
-__all__ = ["detect_dataset", "object_ids", "parse_obj_map", "results_path", "write_bbox_json",
+__all__ = ["DatasetDetectConfig", "bop_score", "detect_dataset", "object_ids", "parse_obj_map", "results_path", "write_bbox_json",
            "target_images"]
+
+
+@dataclass(frozen=True)
+class DatasetDetectConfig:
+    """The defaults of ``tmpl detect --dataset`` where they differ from a single image's detection.
+
+    Attributes
+    ----------
+    keep_unverified : bool
+        Write the refined poses that fail verification too, scored below every verified one
+        (:func:`bop_score`; ``--verified-only`` drops them).  BOP19 scores the top-n estimates per
+        object and image and counts a missing one as missed, so an unverified pose can only add
+        recall there; on the LM-O frames verification rejects the true pose itself (occlusion,
+        dense texture, a few pixels of error in the truth: it passed at none of the 239 truths of
+        ape, can, cat, duck and driller in the first 50 frames, ``scripts/lmo_losses.py``), and
+        with verified poses alone the results file was empty.
+    candidates_per_position, max_candidates : int
+        The coarse search's :class:`tmpl.match.MatchParams` (3 and 1000 for single images): on
+        real clutter the true view is often not among the best three templates of its grid
+        position at the coarsest level, and about 3000 positions pass the threshold there, so
+        the cap of 1000 cut candidates by a score that does not tell the views apart.  On the
+        first 50 LM-O frames (per object, unverified kept) 8 and 4000 took AR_MSPD of can 0.036
+        -> 0.152, cat 0.044 -> 0.056, duck 0.309 -> 0.396 and driller 0.038 -> 0.036 (ape 0.057 ->
+        0.009), for 4 % more CPU time per image (five objects, one thread: 2.87 -> 2.99 s).
+    per_object : bool
+        Detect each target object of an image on its own (see the module notes).
+    """
+
+    keep_unverified: bool = True
+    candidates_per_position: int = 8
+    max_candidates: int = 4000
+    per_object: bool = True
+
+    def detect_params(self, base=None, **fields):
+        """`base` (default :class:`tmpl.detect.DetectParams`'s defaults) with these settings and
+        `fields` (other DetectParams fields, e.g. ``threshold``, ``top_k``, ``rank``, ``refine``)."""
+        from ..detect import DetectParams
+
+        base = DetectParams() if base is None else base
+        match = replace(base.match, candidates_per_position=self.candidates_per_position,
+                        max_candidates=self.max_candidates)
+        return replace(base, keep_unverified=self.keep_unverified, match=match, **fields)
 
 
 def parse_obj_map(items):
@@ -67,32 +133,60 @@ def target_images(targets):
     return list(dict.fromkeys((t.scene_id, t.im_id) for t in targets))
 
 
-def detect_dataset(split, detect_fn, names_to_ids, targets=None, ranking="score", progress=False, executor=None):
+def _squash(x):
+    """A monotone map of the real line into (0, 1)."""
+    return 0.5 + 0.5 * x / (1.0 + abs(x))
+
+
+def bop_score(d, ranking="score"):
+    """The BOP score of detection `d`: its tier (2 verified, 1 refined and not verified, 0 coarse)
+    plus a value in (0, 1) that keeps the detector's order within the tier (see the module notes).
+
+    Parameters
+    ----------
+    d : tmpl.detect.Detection
+    ranking : {'score', 'significance'}
+        What orders coarse finds (the field the detector ranked them by).
+    """
+    if d.refined:
+        z = float(d.verification_significance)
+        return (2.0 if d.verified else 1.0) + _squash(z if np.isfinite(z) else -1e9)
+    z = float(d.significance)
+    return _squash(z if ranking == "significance" and np.isfinite(z) else float(d.score))
+
+
+def detect_dataset(split, detect_fn, names_to_ids, targets=None, ranking="score", progress=False, executor=None,
+                   per_object=True):
     """Run a detector over every target image of a split.
 
     Parameters
     ----------
     split : tmpl.dataset.bop.BopSplit
     detect_fn : callable or tmpl.detect.Detector
-        ``detect_fn(image (H, W, 3) uint8 RGB, camera) -> list of Detection`` (tmpl's Detector's
-        ``detect`` or the cv2.linemod baseline).  With an `executor`, a :class:`tmpl.detect.Detector`:
+        ``detect_fn(image (H, W, 3) uint8 RGB, camera[, objects=names]) -> list of Detection``
+        (tmpl's Detector's ``detect`` or the cv2.linemod baseline's).  With an `executor`, a :class:`tmpl.detect.Detector`:
         its databases and parameters go to each worker once, and each worker detects whole images.
     names_to_ids : dict
         Database name -> BOP obj_id (:func:`object_ids`).
     targets : list of Target, optional
         Default: the dataset's ``test_targets_bop19.json``.
     ranking : {'score', 'significance'}
-        Which detection field becomes the BOP score (the one the detector ranked by).
+        The detection field that orders coarse finds in the BOP score (:func:`bop_score`).
     progress : bool
     executor : tmpl.cluster.LocalExecutor or RayExecutor, optional
         One task per image (the images are read by the workers: on a cluster the dataset must be at
         the same path on every node).  The estimates are the same as without one; only each image's
         ``time`` differs.
+    per_object : bool
+        Detect each target object of an image on its own (``objects=(name,)``; see the module
+        notes); False: one call for every part at once.  Target objects without a database are
+        not detected.
 
     Returns
     -------
     estimates : list of Estimate
-        Per image in target order, best first; ``time`` = the image's detection wall time (s).
+        Per image in target order (per object in target order with `per_object`), best first;
+        ``time`` = the image's detection wall time (s), every object's together.
     boxes : list of dict
         BOP22 2D detections ``{"scene_id", "image_id", "category_id", "score", "bbox", "time"}``.
     """
@@ -100,6 +194,15 @@ def detect_dataset(split, detect_fn, names_to_ids, targets=None, ranking="score"
 
     targets = split.targets() if targets is None else targets
     images = target_images(targets)
+    ids_to_names = {v: k for k, v in names_to_ids.items()}
+    if per_object:
+        wanted = {}
+        for t in targets:
+            if t.obj_id in ids_to_names:
+                wanted.setdefault((t.scene_id, t.im_id), []).append(ids_to_names[t.obj_id])
+        images = [(s, i, tuple(dict.fromkeys(wanted.get((s, i), ())))) for s, i in images]
+    else:
+        images = [(s, i, None) for s, i in images]
     bar = tqdm(total=len(images), disable=not progress, unit="image", leave=False)
     try:
         if executor is None:
@@ -115,11 +218,11 @@ def detect_dataset(split, detect_fn, names_to_ids, targets=None, ranking="score"
     finally:
         bar.close()
     estimates, boxes = [], []
-    for (scene_id, im_id), (dets, seconds) in zip(images, found):
+    for (scene_id, im_id, _), (dets, seconds) in zip(images, found):
         for d in dets:
             if d.object not in names_to_ids:
                 raise InputError(f"detect: detection of '{d.object}', which has no BOP object id")
-            score = float(d.significance if ranking == "significance" and np.isfinite(d.significance) else d.score)
+            score = bop_score(d, ranking)
             obj = names_to_ids[d.object]
             R, t = d.pose  # the refined pose where there is one
             estimates.append(Estimate(scene_id, im_id, obj, score, np.asarray(R, float), np.asarray(t, float), seconds))
@@ -145,10 +248,11 @@ def _setup_detect(context):
 
 
 def _detect_image(state, image):
-    """One target image ``(scene_id, im_id)``: its detections and the detection's wall time (s)."""
+    """One target image ``(scene_id, im_id, objects)``: its detections (of each name in `objects`
+    on its own, or of every part when it is None) and the detection's wall time (s)."""
     from ..images import read_image
 
-    scene_id, im_id = image
+    scene_id, im_id, objects = image
     split = state.split
     cams = split.scene_camera(scene_id)
     if im_id not in cams:
@@ -156,7 +260,10 @@ def _detect_image(state, image):
     img = read_image(split.image_path(scene_id, im_id))
     cam = Camera.from_K(cams[im_id].K, img.shape[1], img.shape[0])
     t0 = time.perf_counter()
-    dets = state.detect_fn(img, cam)
+    if objects is None:
+        dets = state.detect_fn(img, cam)
+    else:
+        dets = [d for name in objects for d in state.detect_fn(img, cam, objects=(name,))]
     return dets, time.perf_counter() - t0
 
 

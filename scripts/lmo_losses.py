@@ -1,0 +1,185 @@
+#!/usr/bin/env python
+"""Where detection loses on real frames: per object of a BOP split, stage by stage against the truth.
+
+For every target instance (visible fraction >= 0.1) of the chosen objects, in the first N images:
+
+- ``cover``: the training view nearest to the truth (the rotation every template's coarse pose would
+  have placed at the truth's centre pixel, as :func:`tmpl.pose.coarse_pose` computes it): its angle
+  to the true rotation (deg) and its depth error (share of the true distance);
+- ``oracle``: that template's LINE-2D score at the truth (the best over a few pixels of the true
+  corner): below ``threshold - refine_margin`` the search cannot return it;
+- ``found``: the best search result of the object near the truth (centre within 10 % of the
+  part's projected size, rotation within 30 deg): its score and its rank among the object's finds
+  after NMS (by significance, as detection ranks), and among all objects' finds;
+- ``refined``: that find refined to the end (:func:`tmpl.refine.refine_pose`): its rotation and
+  translation error, and whether verification passes;
+- ``truth``: verification at the true pose itself: whether it passes and which check fails.
+
+Usage: python scripts/lmo_losses.py --db-dir /tmp/lmo/base --objects ape,can [--frames 20]
+The databases are ``DB_DIR/NAME.h5`` (scripts/eval_lmo.py trains and caches them).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from tmpl.camera import Camera
+from tmpl.dataset.bop import BopSplit
+from tmpl.detect import DetectParams, Detector, significance
+from tmpl.frames import make_T, rotation_angle
+from tmpl.images import read_image
+from tmpl.match import ImagePyramid, nms, search, similarity_bruteforce
+from tmpl.pose import coarse_pose
+from tmpl.refine import CameraView, refine_pose, verify
+
+ROOT = Path(__file__).resolve().parent.parent
+NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
+
+
+def rot_deg(Ra, Rb):
+    return float(np.degrees(rotation_angle(Ra, Rb)))
+
+
+def proper(R):
+    U, _, Vt = np.linalg.svd(np.asarray(R, float))
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
+def failing_checks(v, rp):
+    out = []
+    if v.confirmed < rp.min_confirmed:
+        out.append("confirmed")
+    if not v.significance >= rp.min_significance:
+        out.append("signif")
+    if v.coverage < rp.min_coverage:
+        out.append("coverage")
+    if v.confirmed - v.local < rp.min_margin:
+        out.append("margin")
+    if v.lift < rp.min_lift:
+        out.append("lift")
+    return "+".join(out) or "-"
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "lmo-dev")
+    ap.add_argument("--db-dir", type=Path, required=True)
+    ap.add_argument("--objects", default="ape,can")
+    ap.add_argument("--frames", type=int, default=20)
+    ap.add_argument("--threshold", type=float, default=70.0)
+    ap.add_argument("--oracle", action="store_true", help="also score the nearest template at the truth "
+                                                          "(slow: brute-force similarity)")
+    a = ap.parse_args()
+    split = BopSplit(a.data, "test")
+    objects = a.objects.split(",")
+    ids = {n: o for o, n in NAMES.items()}
+    params = DetectParams(threshold=a.threshold)
+    det = Detector([a.db_dir / f"{n}.h5" for n in objects], params)
+    rp = params.refinement
+    images = list(dict.fromkeys((t.scene_id, t.im_id) for t in split.targets()))[: a.frames]
+    rows = {n: [] for n in objects}
+    for scene_id, im_id in images:
+        img = read_image(split.image_path(scene_id, im_id))
+        cam = Camera.from_K(split.scene_camera(scene_id)[im_id].K, img.shape[1], img.shape[0])
+        gts = split.scene_gt(scene_id)[im_id]
+        infos = split.scene_gt_info(scene_id)[im_id]
+        view = CameraView.from_image(img, cam)
+        # Every object's search, for the rank among all objects.
+        finds = []
+        for pi, part in enumerate(det.parts):
+            pyr = ImagePyramid(img, len(part.levels), part.feature_params, params.match)
+            t, score, x, y = search(pyr, part.levels, a.threshold - params.refine_margin, params.coarse_margin,
+                                    params.match)
+            z = significance(score, part.hist[t], part.n_eff[t], pyr.background)
+            finds.append((pi, t, score, z, x, y, pyr))
+        all_boxes = np.concatenate([np.column_stack([f[4], f[5], det.parts[f[0]].db.bbox[f[1], 2:]]) for f in finds])
+        all_z = np.concatenate([f[3] for f in finds])
+        all_part = np.concatenate([np.full(len(f[1]), f[0]) for f in finds])
+        all_keep = nms(all_boxes, all_z, params.nms_iou, 200)
+        for pi, t, score, z, x, y, pyr in finds:
+            part = det.parts[pi]
+            db = part.db
+            name = objects[pi]
+            for g, info in zip(gts, infos):
+                if g.obj_id != ids[name] or info.visib_fract < 0.1:
+                    continue
+                R, tr = proper(g.R_cam_obj), g.t_cam_obj
+                T = make_T(R, tr)
+                c = R @ db.model_centre + tr
+                u, v = cam.project(c[None])[0] if hasattr(cam, "project") else (
+                    cam.fx * c[0] / c[2] + cam.cx, cam.fy * c[1] / c[2] + cam.cy)
+                # Coverage: every template's coarse pose at the true centre pixel.
+                errs = np.array([rot_deg(coarse_pose(db.R_cam_obj[i], db.model_centre, db.distance_m[i], u, v, cam,
+                                                     db.camera)[0], R) for i in range(len(db))])
+                near_rot = errs <= errs.min() + 1e-6
+                dist_sc = db.distance_m * 0.5 * (cam.fx + cam.fy) / (0.5 * (db.camera.fx + db.camera.fy))
+                depth_err = np.abs(dist_sc - np.linalg.norm(c)) / np.linalg.norm(c)
+                best_i = int(np.flatnonzero(near_rot)[np.argmin(depth_err[near_rot])])
+                oracle = float("nan")
+                if a.oracle:
+                    cx0 = u - part.offset_px[best_i, 0]
+                    cy0 = v - part.offset_px[best_i, 1]
+                    T0 = params.match.T_at(0)
+                    oracle = max(similarity_bruteforce(img, db.features[0][best_i], int(round(cx0)) + dx,
+                                                       int(round(cy0)) + dy, T0, part.feature_params)
+                                 for dx in range(-2, 3) for dy in range(-2, 3))
+                # Search finds near the truth.
+                size = float(np.hypot(*info.bbox_obj[2:]))
+                cu = x + part.offset_px[t, 0]
+                cv = y + part.offset_px[t, 1]
+                near = np.hypot(cu - u, cv - v) < 0.1 * size
+                rots = np.array([rot_deg(coarse_pose(db.R_cam_obj[i], db.model_centre, db.distance_m[i], cu[j], cv[j],
+                                                     cam, db.camera)[0], R) if near[j] else 999.0
+                                 for j, i in enumerate(t)])
+                good = np.flatnonzero(near & (rots < 30))
+                rec = dict(frame=im_id, visib=info.visib_fract, dist=float(np.linalg.norm(c)), cover_deg=errs.min(),
+                           cover_depth=float(depth_err[best_i]), oracle=oracle, n_good=len(good),
+                           good_score=np.nan, rank_obj=-1, rank_all=-1, ref_deg=np.nan, ref_mm=np.nan,
+                           ref_ok=False, truth_ok=False, truth_fail="")
+                vt = verify(part.contour, view, T, rp)
+                rec.update(truth_ok=vt.passed, truth_fail=failing_checks(vt, rp), truth_conf=vt.confirmed,
+                           truth_local=vt.local)
+                if len(good):
+                    boxes = np.column_stack([x, y, db.bbox[t, 2:]])
+                    keep = list(nms(boxes, z, params.nms_iou, 500))
+                    # rank: the first kept find within the "good" set, or the one that suppressed it
+                    gbest = good[np.argmax(z[good])]
+                    rec["good_score"] = float(score[gbest])
+                    ranks = [r for r, k in enumerate(keep) if k in set(good)]
+                    rec["rank_obj"] = ranks[0] if ranks else -2
+                    off = sum(len(f[1]) for f in finds if f[0] < pi)
+                    ranks_all = [r for r, k in enumerate(all_keep) if all_part[k] == pi and (k - off) in set(good)]
+                    rec["rank_all"] = ranks_all[0] if ranks_all else -2
+                    d = det._detection(part, int(t[gbest]), float(score[gbest]), float(z[gbest]), float(x[gbest]),
+                                       float(y[gbest]), cam)
+                    Tr = refine_pose(part.contour, [view], make_T(d.R_cam_obj, d.t_cam_obj), rp).T_base_obj
+                    vr = verify(part.contour, view, Tr, rp)
+                    rec.update(ref_deg=rot_deg(Tr[:3, :3], R), ref_mm=1000 * float(np.linalg.norm(Tr[:3, 3] - tr)),
+                               ref_ok=vr.passed, ref_fail=failing_checks(vr, rp), coarse_deg=rot_deg(d.R_cam_obj, R),
+                               coarse_mm=1000 * float(np.linalg.norm(d.t_cam_obj - tr)))
+                rows[name].append(rec)
+    for name, rs in rows.items():
+        print(f"\n== {name}: {len(rs)} instances")
+        print(f"{'frame':>5} {'visib':>5} {'dist':>5} {'cov_deg':>7} {'cov_dz':>6} {'oracle':>6} {'n_good':>6} "
+              f"{'score':>5} {'r_obj':>5} {'r_all':>5} {'c_deg':>6} {'c_mm':>6} {'r_deg':>6} {'r_mm':>6} "
+              f"{'r_ok':>4} {'r_fail':>18} {'t_ok':>4} {'t_conf':>6} {'t_loc':>5} {'t_fail':>18}")
+        for r in rs:
+            print(f"{r['frame']:>5} {r['visib']:>5.2f} {r['dist']:>5.2f} {r['cover_deg']:>7.1f} {r['cover_depth']:>6.2f} "
+                  f"{r['oracle']:>6.1f} {r['n_good']:>6} {r['good_score']:>5.1f} {r['rank_obj']:>5} {r['rank_all']:>5} "
+                  f"{r.get('coarse_deg', np.nan):>6.1f} {r.get('coarse_mm', np.nan):>6.0f} {r['ref_deg']:>6.1f} "
+                  f"{r['ref_mm']:>6.0f} {int(r['ref_ok']):>4} {r.get('ref_fail', ''):>18} {int(r['truth_ok']):>4} "
+                  f"{r['truth_conf']:>6.2f} {r['truth_local']:>5.2f} {r['truth_fail']:>18}")
+        n = len(rs)
+        f = lambda k: np.mean([bool(k(r)) for r in rs]) if n else np.nan
+        print(f"summary {name}: median cover {np.median([r['cover_deg'] for r in rs]):.1f} deg; "
+              f"some find near truth {f(lambda r: r['n_good'] > 0):.2f}; in top 8 of object {f(lambda r: 0 <= r['rank_obj'] < 8):.2f}; "
+              f"top 1 {f(lambda r: r['rank_obj'] == 0):.2f}; refined within 5cm/15deg "
+              f"{f(lambda r: r['ref_mm'] < 50 and r['ref_deg'] < 15):.2f}; refined verified {f(lambda r: r['ref_ok']):.2f}; "
+              f"truth verifies {f(lambda r: r['truth_ok']):.2f}")
+
+
+if __name__ == "__main__":
+    main()
