@@ -35,14 +35,17 @@ matching, so the search costs a few hundred bilinear samples per iteration.
 
 Solver.  Damped Gauss-Newton on SE(3) (iteratively reweighted least squares with Tukey's biweight,
 c = 3 robust standard deviations, scale from the MAD of the residuals; stricter than the textbook
-4.685 because a wrong edge along the normal is the common outlier, not heavy-tailed noise), the
-polarity-matched points' scale floored at first at ``start_scale`` of the part's projected
-diameter, halving every iteration to the others' (the rim and hub, symmetric about the flange's
+4.685 because a wrong edge along the normal is the common outlier, not heavy-tailed noise),
+optionally (``start_scale`` > 0; off by default) the polarity-matched points' scale floored at
+first at ``start_scale`` of the part's projected diameter, halving every iteration to the
+others' (the rim and hub, symmetric about the flange's
 axis, fit at any turn and set a MAD of a fraction of a pixel, which rejected the holes' true
 edges 10 pixels away as outliers; a polar edge cannot be the hole's other side, so it may pull
 from afar; on 4 planted flange scenes x 7 turns of -15..15 degrees 24 of 28 came back within 2
-degrees with both, 8 with polarity alone and 8 with neither; a wide floor for every point led the
-bracket astray in its far cameras), a trust region (``max_step_deg``), coarse to fine over the image pyramid (levels 1 and 0 by default,
+degrees with both (``start_scale`` 0.08), 8 with polarity alone and 8 with neither; but at 0.08
+the bracket refined from an exact template pose on black went 2.8 degrees astray and failed
+verification, and its s1 cell fused 2.6 mm against 1.3, hence off), a trust region
+(``max_step_deg``), coarse to fine over the image pyramid (levels 1 and 0 by default,
 searching +-8 pixels of each: +-16 at level 0 at first; level 2 blurs thin parts away and led
 converged poses astray; residuals in each level's pixels; the interior points join at level
 ``interior_max_level``, 0: at coarser levels the bracket's creases, seen from 1.2 m, blur into
@@ -60,7 +63,8 @@ equation (:func:`refine_pose`; one camera is the case ``T_cam_base = I``).
 
 Verification (:func:`verify`): at the refined pose, the share of the model's projected outline
 (its silhouette points: interior edges show only where the lighting makes their faces differ, and
-the thresholds below were set on outlines) points with an orientation-consistent *thin* edge within a pixel (Canny's non-maximum suppression
+the thresholds below were set on outlines) points with an orientation-consistent *thin* edge
+within a pixel (Canny's non-maximum suppression
 of the gradient magnitude, :meth:`GradientPyramid.edge_orientations`, in the matcher's 8 bins, the
 two nearest to the projected normal).  The matcher's own orientations mark a blurred edge over a
 band several pixels wide and, on real photographs, texture nearly everywhere; against them a
@@ -168,7 +172,8 @@ class RefineParams:
         The robust scale's floor for the polarity-matched points at a level's first iteration, as
         a share of the part's projected diameter (in the first camera); it halves every
         iteration down to `min_scale_px`, and a level ends by the tolerance only once it has
-        (0: the floor is `min_scale_px` throughout, as before).
+        (0, the default: the floor is `min_scale_px` throughout, as before; 0.08 brings the
+        flange back from 15 degrees about its axis but sends the bracket astray).
     interior_max_level : int
         The interior (polar) points join the refinement at this pyramid level and finer; coarser
         levels refine the outline alone.
@@ -197,7 +202,7 @@ class RefineParams:
     min_margin: float = 0.25
     min_lift: float = 0.6
     polarity: bool = True
-    start_scale: float = 0.08
+    start_scale: float = 0.0
     interior_max_level: int = 0
 
     def __post_init__(self):
@@ -799,7 +804,8 @@ def _refine_level_kernel(Pall, Qall, Wall, count, centre, vdirs, vdist, T_bo, T_
             T_co = _mm(T_cb[c], T_bo, 4)
             picked[c] = _nearest_kernel(T_co[:3, :3], T_co[:3, 3], centre, vdirs, vdist, picked[c], 0.003)
             m = count[picked[c]]
-            _correspond_kernel(Pall[picked[c], :m], Qall[picked[c], :m], Wall[picked[c], :m], T_bo[:3, :3], T_bo[:3, 3], T_cb[c, :3, :3],
+            _correspond_kernel(Pall[picked[c], :m], Qall[picked[c], :m], Wall[picked[c], :m], T_bo[:3, :3], T_bo[:3, 3],
+                               T_cb[c, :3, :3],
                                T_cb[c, :3, 3], c_b, K[c], gxs[c], gys[c], search, min_mag, cos_min, math.nan,
                                e1, J1, ok, pol)
             for k in range(m):
@@ -868,7 +874,8 @@ def contour_residuals(model, view, T_base_obj, level, params=RefineParams(), ind
     n = len(P)
     e, J, ok, polar = np.empty(n), np.empty((n, 6)), np.empty(n, np.bool_), np.empty(n, np.bool_)
     c_b = T_base_obj[:3, :3] @ model.centre + T_base_obj[:3, 3]
-    _correspond_kernel(P, Q, np.ascontiguousarray(W), T_base_obj[:3, :3], T_base_obj[:3, 3], T_cam_base[:3, :3], T_cam_base[:3, 3], c_b,
+    _correspond_kernel(P, Q, np.ascontiguousarray(W), T_base_obj[:3, :3], T_base_obj[:3, 3], T_cam_base[:3, :3],
+                       T_cam_base[:3, 3], c_b,
                        _level_K(view.camera, level), gx, gy, *_search_args(params), float(fixed_s), e, J, ok, polar)
     return e[ok], J[ok]
 
@@ -945,7 +952,6 @@ def _projected_contour(model, view, T_base_obj):
 
     Kept on the view per model and pose (screening, verification and the choice within a place
     project the same poses again); the arrays returned are shared: read them, never write."""
-    model = model.outline()
     cache = view.__dict__.setdefault("_projected", {})
     key = (id(model), np.asarray(T_base_obj, float).tobytes(), np.asarray(view.T_cam_base, float).tobytes())
     hit = cache.get(key)
@@ -960,6 +966,7 @@ def _projected_contour(model, view, T_base_obj):
 
 def _project_contour(model, view, T_base_obj):
     """:func:`_projected_contour`, computed."""
+    model = model.outline()
     T_cam_obj = view.T_cam_base @ T_base_obj
     R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
     P, Q = model.view(model.nearest(R, t))
