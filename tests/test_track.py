@@ -99,12 +99,13 @@ def test_recording_round_trip_png_jpeg_and_missing_images(tmp_path, rng):
     img = np.stack([4 * xx, 5 * yy, 120 + 0 * xx], -1).astype(np.uint8)
     T0 = make_T(exp_so3([0.1, -0.2, 0.3]), [0.1, 0.2, 0.9])
     Tobj = make_T(exp_so3([0.5, 0.1, -0.3]), [0.01, -0.02, 0.5])
+    K = Camera(fx=60.0, fy=60.0, cx=24.5, cy=19.5, width=50, height=40).K
     for suffix in (".png", ".jpg"):
         with RecordingWriter(tmp_path / f"r{suffix}", {"a": 1, "b": 7}, {"p": 3}, suffix) as w:
             for k in range(3):
                 w.add_step(0.5 * k)
-                w.add_image("a", k, img if k != 1 else None, SMALL.K, T0, truth=[(3, Tobj)])
-                w.add_image("b", k, img, SMALL.K, T0)
+                w.add_image("a", k, img if k != 1 else None, K, T0, truth=[(3, Tobj)])
+                w.add_image("b", k, img, K, T0)
             w.close()
         rec = open_recording(tmp_path / f"r{suffix}")
         assert np.allclose(rec.stamps, [0, 0.5, 1.0]) and rec.objects == {"p": 3}
