@@ -8,10 +8,11 @@ The other version's ``tmpl`` package (a source tree, e.g. ``git archive REV src 
 is copied into a temporary folder as package ``tmpl_ref`` (tmpl's modules import each other
 relatively), so both run in this process on the same images, the load on a shared machine
 touching both alike.  Each image is detected 3 times by each, interleaved; per image the least
-time, then the median over images.  Scenes: bench_detect.py's (same seed, same backgrounds).
+time, then the median over images.  Scenes: bench_detect.py's (same seed, same backgrounds; another
+``--seed`` gives held-out scenes).
 
 Usage: python scripts/bench_against.py REF_SRC [--model cad/bracket.stl] [--images 10] [--threads 1]
-       [--cache DIR]
+       [--cache DIR] [--seed 0]
   e.g. git archive 79c53bd src | tar -x -C /tmp/ref && python scripts/bench_against.py /tmp/ref/src
 """
 
@@ -47,6 +48,7 @@ def main():
     ap.add_argument("--threshold", type=float, default=80.0)
     ap.add_argument("--threads", type=int, default=1, help="numba and OpenCV threads (0: their defaults)")
     ap.add_argument("--cache", type=Path, help="keep the trained database in this folder")
+    ap.add_argument("--seed", type=int, default=0, help="scene generator seed (bench_detect.py's default: 0)")
     args = ap.parse_args()
     if args.threads:
         numba.set_num_threads(args.threads)
@@ -77,7 +79,7 @@ def main():
     dets = {"other": RD.Detector([RT.load_db(path)], RD.DetectParams(threshold=args.threshold, top_k=5)).warm_up(),
             "this": Detector([db], DetectParams(threshold=args.threshold, top_k=5)).warm_up()}
     renderer = Renderer(part.mesh)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(args.seed)
     print(f"{part.name}: {len(db)} templates, {args.images} images 640x480 per background, threshold "
           f"{args.threshold:g}, threads {args.threads or 'default'}; other = {args.ref_src}")
     for kind in ("synthetic", "real"):

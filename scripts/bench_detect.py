@@ -92,19 +92,27 @@ class Breakdown:
 
     Every image falls in the first that applies:
 
-    - ``ok``: the top detection overlaps the truth and its pose is correct;
+    - ``ok``: tmpl's top detection overlaps the truth and its pose is correct (recall@1);
     - ``no box``: no search hit at all (any template, any position, before NMS, down to the
       refinement's margin below the threshold) overlaps the truth;
       split by whether one does with the coarse level's cuts lifted (10 candidates per position,
       no limit: ``coarse cut``), or only 10 below the threshold, or not even there;
-    - ``not refined: place N``: hits overlap the truth, but no find tmpl returns does; N is the
-      rank of the truth's place among the places after NMS (tmpl screens ``refine_top`` of them
-      and verifies ``refine_keep``);
+    - ``not refined: place N``: hits overlap the truth, but no refined find does (every screened
+      place refined and kept, verified or not, down to the refinement's margin); N is the rank of
+      the truth's place among the places after NMS (tmpl screens ``refine_top`` of them);
     - ``wrong pose``: a refined find overlaps the truth, but no overlapping one is refined to a
       correct pose (split by whether its coarse pose was already correct: ``refined away``, or the
       pool held a correct coarse pose at all: ``pool had one``);
     - ``failed verification``: an overlapping find is refined correctly but fails verification;
-    - ``outranked``: it passes but another find ranks above it.
+    - ``outranked``: it passes but tmpl's top detection is another find.
+
+    Beside each lost image the report gives what refinement does from the true pose itself
+    (``from truth``), with the detector's refinement (its levels, coarse to fine) and at level 0
+    alone: ``kept`` where the refined pose is still correct, ``drifts`` where it is not (the
+    refiner leaves the truth for other edges), each with ``P`` where the result passes
+    verification and ``f`` where it fails.  A ``wrong pose`` whose truth drifts is the refiner's
+    to fix (no choice of starting poses recovers it), one whose truth is kept a matter of the
+    starting poses; a ``failed verification`` whose truth fails too is verification's.
     """
 
     def __init__(self, db, threshold, truth):
@@ -113,8 +121,11 @@ class Breakdown:
         threshold = threshold - DetectParams().refine_margin
         self.pool = Detector([db], DetectParams(threshold=threshold, top_k=100000, nms_iou=1.0, refine=False))
         self.places = Detector([db], DetectParams(threshold=threshold, top_k=100, refine=False))
-        self.refined = Detector([db], DetectParams(threshold=threshold + DetectParams().refine_margin, top_k=100,
-                                                   keep_unverified=True))
+        # Every screened place refined and kept, verified or not, down to the pool's floor (the
+        # detector stops refining at refine_keep verified places and drops failed finds scoring
+        # below its threshold: here those count as refined, so that "not refined" means not refined).
+        self.refined = Detector([db], DetectParams(threshold=threshold, refine_margin=0.0, top_k=100,
+                                                   keep_unverified=True, refine_keep=DetectParams().refine_top))
         wide = MatchParams(candidates_per_position=10, max_candidates=100000)
         self.wide = Detector([db], DetectParams(threshold=threshold, top_k=100000, nms_iou=1.0, refine=False,
                                                 match=wide))
@@ -127,14 +138,15 @@ class Breakdown:
         rot, _, add = pose_errors(*pose, T, pts, sym, centre)
         return add <= 0.1 * diameter, rot
 
-    def add(self, kind, img, T, box):
+    def add(self, kind, img, T, box, ok):
+        """One image; `ok`: tmpl's own top detection was correct (the benchmark's recall@1)."""
         pool = [d for d in self.pool.detect(img, DEFAULT_CAMERA) if box_iou(d.bbox, box) >= 0.5]
         pool_ok = any(self._correct((d.R_cam_obj, d.t_cam_obj), T)[0] for d in pool)
         best_rot = min((self._correct((d.R_cam_obj, d.t_cam_obj), T)[1] for d in pool), default=np.nan)
         found = self.refined.detect(img, DEFAULT_CAMERA)
         over = [(r, d) for r, d in enumerate(found) if box_iou(d.bbox, box) >= 0.5]
         good = [(r, d) for r, d in over if self._correct(d.pose, T)[0]]
-        if found and found[0].verified and good and good[0][0] == 0:
+        if ok:
             cat = "ok"
         elif not pool:
             if any(box_iou(d.bbox, box) >= 0.5 for d in self.wide.detect(img, DEFAULT_CAMERA)):
@@ -155,7 +167,24 @@ class Breakdown:
         else:
             cat = "outranked"
         ver = [round(float(d.verification), 2) for _, d in good]
-        self.rows.append((kind, cat, len(pool), best_rot, ver))
+        self.rows.append((kind, cat, len(pool), best_rot, ver, self._from_truth(img, T) if cat != "ok" else ""))
+
+    def _from_truth(self, img, T):
+        """Refined from the true pose with the detector's refinement, then at level 0 alone:
+        'kept' or 'drifts' (still correct?) and 'P' or 'f' (verified?) each, e.g. 'driftsf/0:keptP'."""
+        from dataclasses import replace
+
+        from tmpl.refine import CameraView, refine_pose, verify
+
+        part = self.refined.parts[0]
+        rp = self.refined.params.refinement
+        view = CameraView.from_image(img, DEFAULT_CAMERA, feature_params=part.feature_params)
+        out = []
+        for p in (rp, replace(rp, levels=(0,))):
+            Tr = refine_pose(part.contour, [view], T, p).T_base_obj
+            ok = self._correct((Tr[:3, :3], Tr[:3, 3]), T)[0]
+            out.append(("kept" if ok else "drifts") + ("P" if verify(part.contour, view, Tr, rp).passed else "f"))
+        return f"{out[0]}/0:{out[1]}"
 
     def report(self, kind):
         rows = [r for r in self.rows if r[0] == kind]
@@ -167,7 +196,8 @@ class Breakdown:
         for c, v in sorted(cats.items()):
             if c != "ok":
                 print(f"      {c:<26} hits on truth {[r[2] for r in v]}, best coarse rot deg "
-                      f"{[round(float(r[3]), 1) for r in v]}, verification of correct {[r[4] for r in v]}")
+                      f"{[round(float(r[3]), 1) for r in v]}, verification of correct {[r[4] for r in v]}, "
+                      f"from truth {[r[5] for r in v]}")
 
 
 def backgrounds(kind, rng, n):
@@ -234,7 +264,7 @@ def bench_part(model, args):
                 fp = sum(bool(getattr(d, "verified", False)) and box_iou(d.bbox, box) < 0.5 for d in found)
                 rows[name].append((ms, hit and ok, hit, rot, 100 * tr / dist, fp))
             if audit is not None:
-                audit.add(kind, img, T, box)
+                audit.add(kind, img, T, box, rows["tmpl"][-1][1])
         for name, r in rows.items():
             a = np.array(r, float)
             hit = a[:, 2] > 0
