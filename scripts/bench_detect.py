@@ -29,7 +29,7 @@ With ``--breakdown``, untimed extra passes say per image where tmpl's recall@1 i
 (:class:`Breakdown`).
 
 Usage: python scripts/bench_detect.py [--model M ...] [--images 30] [--threshold 80] [--threads 1]
-       [--breakdown] [--cache DIR]
+       [--breakdown] [--cache DIR] [--seed 0] [--no-linemod]
 """
 
 from __future__ import annotations
@@ -144,7 +144,8 @@ class Breakdown:
         pool_ok = any(self._correct((d.R_cam_obj, d.t_cam_obj), T)[0] for d in pool)
         best_rot = min((self._correct((d.R_cam_obj, d.t_cam_obj), T)[1] for d in pool), default=np.nan)
         found = self.refined.detect(img, DEFAULT_CAMERA)
-        over = [(r, d) for r, d in enumerate(found) if box_iou(d.bbox, box) >= 0.5]
+        # Refined finds only (keep_unverified adds the places left unrefined, with their coarse pose).
+        over = [(r, d) for r, d in enumerate(found) if d.refined and box_iou(d.bbox, box) >= 0.5]
         good = [(r, d) for r, d in over if self._correct(d.pose, T)[0]]
         if ok:
             cat = "ok"
@@ -225,9 +226,9 @@ def bench_part(model, args):
         db = train(model, cfg).db
     part = load_part(model)
     t0 = time.perf_counter()
-    lm = LinemodBaseline([(part.name, part, cfg)])
-    print(f"\n{part.name}: {len(db)} tmpl templates, {lm.n_templates} linemod templates "
-          f"(linemod trained in {time.perf_counter() - t0:.1f} s)")
+    lm = None if args.no_linemod else LinemodBaseline([(part.name, part, cfg)])
+    print(f"\n{part.name}: {len(db)} tmpl templates, " + ("no linemod" if lm is None else
+          f"{lm.n_templates} linemod templates (linemod trained in {time.perf_counter() - t0:.1f} s)"))
     pts = np.asarray(part.mesh.vertices)
     sym, centre = symmetries(pts, part.diameter)
     print(f"  symmetries found: {len(sym)}")
@@ -242,7 +243,7 @@ def bench_part(model, args):
     print(f"  {'background':<11}{'method':<18}{'ms/image':>9}{'p10 ms':>8}{'recall@1':>10}{'IoU>=.5':>9}"
           f"{'rot deg':>9}{'trans %':>9}{'FP':>6}")
     for kind in ("synthetic", "real"):
-        rows = {m: [] for m in (*methods, "cv2.linemod")}
+        rows = {m: [] for m in (*methods, *(("cv2.linemod",) if lm is not None else ()))}
         for bg in backgrounds(kind, rng, args.images):
             T = between_pose(db, rng, off_axis=0.15)
             img, mask = plant(renderer, T, DEFAULT_CAMERA, bg, rng, noise=3.0)
@@ -289,6 +290,8 @@ def main():
     ap.add_argument("--breakdown", action="store_true",
                     help="also say, per image, where tmpl's recall@1 is lost (untimed extra passes)")
     ap.add_argument("--cache", type=Path, help="keep the trained tmpl databases in this folder")
+    ap.add_argument("--no-linemod", action="store_true",
+                    help="leave cv2.linemod out (its training takes minutes), e.g. for a --breakdown run")
     args = ap.parse_args()
     if args.threads:
         import numba
