@@ -136,6 +136,18 @@ def test_track_end_to_end_and_fuse_reproduces_it(recording, small_db, tmp_path):
     truth = _truth(recording)
     last = json.loads(lines[-1])["fused"]
     assert np.linalg.norm(np.array(last["t"]) - truth[:3, 3]) < 0.05
+    # The eye-in-hand camera's measurements scored in the base frame, through the kinematics the
+    # measurements file records (the arm's error included), as the estimates are scored.
+    ts, rs = [], []
+    for r in recs[3:]:
+        for d in r["detections"]:
+            if d["camera"] == "hand":
+                T = np.array(r["T_base_hand"]) @ make_T(np.array(d["R_cam_obj"]), d["t_cam_obj"])
+                ts.append(1000 * np.linalg.norm(T[:3, 3] - truth[:3, 3]))
+                rs.append(np.rad2deg(rotation_angle(T[:3, :3], truth[:3, :3])))
+    row = next(ln for ln in res.stdout.splitlines() if ln.strip().startswith("hand in the base frame"))
+    assert ts and np.allclose([float(x) for x in row.split()[5:7]], [np.median(ts), np.median(rs)], atol=0.06)
+    assert not any(ln.strip().startswith(("left in the base", "torso in the base")) for ln in res.stdout.splitlines())
     # `tmpl fuse` on the measurements fed reproduces the estimates exactly.
     res = invoke("fuse", meas, "--workspace", recording / "workspace.json", "-o", tmp_path / "est2.jsonl")
     assert res.exit_code == 0, res.output

@@ -53,7 +53,7 @@ from .estimation.estimators import BaseEstimator, EstimatorParams, HandEstimator
 from .estimation.fusion import to_base, to_hand
 from .estimation.run import Reconciler, kinematics, step_estimate, turn_estimators
 from .estimation.types import Measurement, Step, StepEstimate
-from .frames import invert_T, rotation_angle
+from .frames import invert_T, make_T, rotation_angle
 
 __all__ = ["TrackParams", "Tracker", "TrackStep", "TrackRun", "TrackResult", "detection_pose", "to_measurement", "track_command",
            "track_recording", "set_threads", "measurement_errors", "camera_errors", "calibrate_noise",
@@ -980,6 +980,22 @@ def _error_summary(run, rec, obj, T_true, S=None, twins=()):
     for name, e in errs.items():
         lines.append(f"  {name + ' measurements':<24}{1000 * np.median(e[:, 0]):8.1f} {np.rad2deg(np.median(e[:, 1])):8.2f}"
                      f"   ({len(e)} fed)")
+    # A camera's own error is against its true T_cam_obj.  Mapped into the base frame, where every
+    # estimate is scored, the eye-in-hand camera's measurements also carry the arm's kinematic error.
+    for name, cam in rec.cameras.items():
+        if not cam.moves:
+            continue
+        ts, rs = [], []
+        for s, T in zip(run.steps[half:], T_true[half:]):
+            for m in s.detections:
+                if m.camera == name and m.object == obj and T is not None:
+                    T_meas = invert_T(rec.T_cam_base(name, s.k)) @ make_T(m.R_cam_obj, m.t_cam_obj)
+                    T = nearest_equivalent(T_meas[:3, :3], T, S)
+                    ts.append(np.linalg.norm(T_meas[:3, 3] - T[:3, 3]))
+                    rs.append(rotation_angle(T_meas[:3, :3], T[:3, :3]))
+        if ts:
+            lines.append(f"  {name + ' in the base frame':<24}{1000 * np.median(ts):8.1f} {np.rad2deg(np.median(rs)):8.2f}"
+                         f"   (through the reported kinematics)")
     for key, label in (("base", "estimate I (base)"), ("hand", "estimate II (hand)"), ("fused", "fused")):
         ts, rs = [], []
         for est, T in zip(run.estimates[half:], T_true[half:]):

@@ -72,6 +72,11 @@ class RecordingCamera:
                     return p
         return None
 
+    @property
+    def moves(self):
+        """True when this camera's ``T_cam_base`` changes over the run (an eye-in-hand camera)."""
+        return _varies(self.T_cam_base)
+
     def expected_image_path(self, k):
         """Where step k's image would be (for messages)."""
         return self.folder / "rgb" / f"{k:06d}.png"
