@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..frames import invert_T
 from .estimators import BaseEstimator, EstimatorParams, HandEstimator, _turn
 from .fusion import fuse, robust_fuse, to_base, to_hand
 from .types import StepEstimate
