@@ -969,53 +969,49 @@ def track_command(recording, databases, workspace=None, output=None, measurement
     return TrackResult(run, T_true, "\n".join(lines))
 
 
+def _pose_errors(pairs, S=None):
+    """Position (m) and rotation (rad) errors of ``(T_est, T_true)`` pairs (4, 4) each, every
+    estimate against the true pose equivalent under `S` nearest to it; ``(n,)`` arrays each."""
+    from .estimation.report import nearest_equivalent
+
+    ts, rs = [], []
+    for T_est, T in pairs:
+        T = nearest_equivalent(T_est[:3, :3], T, S)
+        ts.append(np.linalg.norm(T_est[:3, 3] - T[:3, 3]))
+        rs.append(rotation_angle(T_est[:3, :3], T[:3, :3]))
+    return np.array(ts), np.array(rs)
+
+
 def _error_summary(run, rec, obj, T_true, S=None, twins=()):
     """Median measurement error per camera beside the fused estimate's, over the last half; with
     near-symmetric twins, the fused error modulo them too (a diagnostic: a twin is not right)."""
-    from .estimation.report import nearest_equivalent
-
     half = len(run.steps) // 2
     errs = measurement_errors(run.steps, rec, obj, slice(half, None), S)
     lines = [f"last half (steps {half}-{len(run.steps) - 1}): median error position (mm), rotation (deg)"]
+
+    def line(label, ts, rs, note):
+        lines.append(f"  {label:<24}{1000 * np.median(ts):8.1f} {np.rad2deg(np.median(rs)):8.2f}   {note}")
+
     for name, e in errs.items():
-        lines.append(f"  {name + ' measurements':<24}{1000 * np.median(e[:, 0]):8.1f} {np.rad2deg(np.median(e[:, 1])):8.2f}"
-                     f"   ({len(e)} fed)")
+        line(name + " measurements", e[:, 0], e[:, 1], f"({len(e)} fed)")
     # A camera's own error is against its true T_cam_obj.  Mapped into the base frame, where every
     # estimate is scored, the eye-in-hand camera's measurements also carry the arm's kinematic error.
     for name, cam in rec.cameras.items():
-        if not cam.moves:
-            continue
-        ts, rs = [], []
-        for s, T in zip(run.steps[half:], T_true[half:]):
-            for m in s.detections:
-                if m.camera == name and m.object == obj and T is not None:
-                    T_meas = invert_T(rec.T_cam_base(name, s.k)) @ make_T(m.R_cam_obj, m.t_cam_obj)
-                    T = nearest_equivalent(T_meas[:3, :3], T, S)
-                    ts.append(np.linalg.norm(T_meas[:3, 3] - T[:3, 3]))
-                    rs.append(rotation_angle(T_meas[:3, :3], T[:3, :3]))
-        if ts:
-            lines.append(f"  {name + ' in the base frame':<24}{1000 * np.median(ts):8.1f} {np.rad2deg(np.median(rs)):8.2f}"
-                         f"   (through the reported kinematics)")
+        if cam.moves:
+            ts, rs = _pose_errors((invert_T(rec.T_cam_base(name, s.k)) @ make_T(m.R_cam_obj, m.t_cam_obj), T)
+                                  for s, T in zip(run.steps[half:], T_true[half:]) if T is not None
+                                  for m in s.detections if m.camera == name and m.object == obj)
+            if len(ts):
+                line(name + " in the base frame", ts, rs, "(through the reported kinematics)")
     for key, label in (("base", "estimate I (base)"), ("hand", "estimate II (hand)"), ("fused", "fused")):
-        ts, rs = [], []
-        for est, T in zip(run.estimates[half:], T_true[half:]):
-            e = getattr(est, key)
-            if e is not None:
-                T = nearest_equivalent(e.T[:3, :3], T, S)
-                ts.append(np.linalg.norm(e.t - T[:3, 3]))
-                rs.append(rotation_angle(e.T[:3, :3], T[:3, :3]))
-        if ts:
-            lines.append(f"  {label:<24}{1000 * np.median(ts):8.1f} {np.rad2deg(np.median(rs)):8.2f}"
-                         f"   (max {1000 * np.max(ts):.1f} mm, {np.rad2deg(np.max(rs)):.2f} deg)")
+        ts, rs = _pose_errors((getattr(est, key).T, T) for est, T in zip(run.estimates[half:], T_true[half:])
+                              if getattr(est, key) is not None)
+        if len(ts):
+            line(label, ts, rs, f"(max {1000 * np.max(ts):.1f} mm, {np.rad2deg(np.max(rs)):.2f} deg)")
     if len(twins):
         near = np.concatenate([np.eye(4)[None] if S is None else S, twins])
-        ts, rs = [], []
-        for est, T in zip(run.estimates[half:], T_true[half:]):
-            if est.fused is not None:
-                T = nearest_equivalent(est.fused.T[:3, :3], T, near)
-                ts.append(np.linalg.norm(est.fused.t - T[:3, 3]))
-                rs.append(rotation_angle(est.fused.T[:3, :3], T[:3, :3]))
-        if ts:
-            lines.append(f"  {'fused modulo twins':<24}{1000 * np.median(ts):8.1f} {np.rad2deg(np.median(rs)):8.2f}"
-                         f"   (a diagnostic: the {len(twins)} near-symmetric twins forgiven)")
+        ts, rs = _pose_errors(((est.fused.T, T) for est, T in zip(run.estimates[half:], T_true[half:])
+                               if est.fused is not None), near)
+        if len(ts):
+            line("fused modulo twins", ts, rs, f"(a diagnostic: the {len(twins)} near-symmetric twins forgiven)")
     return "\n".join(lines)

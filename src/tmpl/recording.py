@@ -15,6 +15,7 @@ by a run that fails).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -72,10 +73,11 @@ class RecordingCamera:
                     return p
         return None
 
-    @property
+    @cached_property
     def moves(self):
         """True when this camera's ``T_cam_base`` changes over the run (an eye-in-hand camera)."""
-        return _varies(self.T_cam_base)
+        Ts = list(self.T_cam_base.values())
+        return any(not np.allclose(T, Ts[0], atol=1e-9) for T in Ts[1:])
 
     def expected_image_path(self, k):
         """Where step k's image would be (for messages)."""
@@ -150,7 +152,7 @@ class Recording:
         else from the eye-in-hand camera's (whose ``T_cam_base`` is the arm's kinematics and may
         carry the arm's error).
         """
-        order = sorted(self.cameras.values(), key=lambda c: _varies(c.T_cam_base))
+        order = sorted(self.cameras.values(), key=lambda c: c.moves)
         for cam in order:
             for oid, T_cam_obj in cam.gt.get(k, []):
                 if oid == obj_id:
@@ -164,12 +166,6 @@ class Recording:
     def T_base_hand(self, name, k):
         """``T_base_cam`` of camera `name` at step k: for the eye-in-hand camera, ``T_base_hand``."""
         return invert_T(self.cameras[name].T_cam_base[k])
-
-
-def _varies(T_by_k):
-    """True when a camera's extrinsics change over the steps (an eye-in-hand camera)."""
-    Ts = list(T_by_k.values())
-    return any(not np.allclose(T, Ts[0], atol=1e-9) for T in Ts[1:])
 
 
 def _nearest_rigid(R, t):

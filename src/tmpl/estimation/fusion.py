@@ -133,8 +133,8 @@ def robust_fuse(estimates, dof, tol=1e-10, max_iter=50):
     estimates : list of PoseEstimate or None
         In one frame; None entries are skipped.
     dof : float
-        Degrees of freedom of the t (> 0); ``inf``: the Gaussian, i.e. the plain fusion
-        (:func:`fuse`, in turn).
+        Degrees of freedom of the t (> 2: a covariance ``C`` is the scale matrix times
+        ``dof / (dof - 2)``); ``inf``: the Gaussian, i.e. the plain fusion (:func:`fuse`, in turn).
 
     Returns
     -------
