@@ -1120,6 +1120,14 @@ def test_files_from_windows_editors_are_read(world, tmp_path):
     ("tmpl.estimation.estimators:EstimatorParams", {"gate_chi2": NAN}),
     ("tmpl.estimation.estimators:EstimatorParams", {"score_exponent": NAN}),
     ("tmpl.estimation.estimators:EstimatorParams", {"init_scale": INF}),
+    ("tmpl.estimation.estimators:EstimatorParams", {"consensus_dof": 2.0}),
+    ("tmpl.estimation.estimators:EstimatorParams", {"persistent_share": NAN}),
+    ("tmpl.refine:RefineParams", {"start_scale": NAN}),
+    ("tmpl.refine:RefineParams", {"start_scale": -0.1}),
+    ("tmpl.refine:RefineParams", {"interior_max_level": -1}),
+    ("tmpl.refine:RefineParams", {"interior_max_level": 0.5}),
+    ("tmpl.refine:RefineParams", {"polarity": "yes"}),
+    ("tmpl.pipeline:TrackParams", {"weak_min_confirmed": NAN}),
 ])
 def test_library_parameters_refuse_nan_and_out_of_range(cls, kwargs):
     """The library's parameter dataclasses validate too (a negative gate is not "off")."""

@@ -206,10 +206,15 @@ class RefineParams:
     interior_max_level: int = 0
 
     def __post_init__(self):
-        from .checks import number
+        from .checks import integer, number
+        from .errors import InputError
 
         for name in ("min_confirmed", "min_coverage", "min_margin", "min_lift"):  # shares of a contour
             number(getattr(self, name), name, 0.0, 1.0)
+        number(self.start_scale, "start_scale", 0.0, 1.0)  # a share of the projected diameter
+        integer(self.interior_max_level, "interior_max_level", 0)
+        if not isinstance(self.polarity, (bool, np.bool_)):
+            raise InputError(f"polarity: expected true or false, got {self.polarity!r}")
 
 
 class ContourModel:
