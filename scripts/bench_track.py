@@ -3,7 +3,9 @@
 bare detection time of the same frames (every camera's whole image, no region search).
 
 The two run interleaved in one process (track, then bare detection of the same frames, per round),
-so that their ratio holds on a loaded machine; absolute numbers depend on the load.
+so that their ratio holds on a loaded machine; absolute numbers depend on the load.  With the
+fixed cameras' joint measurement on (``TrackParams.joint``, the default) each round tracks twice,
+with it and without it, one after the other: its cost per step is the 'joint' stage.
 
 Usage: python scripts/bench_track.py REC --db DB [--steps 60] [--rounds 2]
   e.g. tmpl simulate cad/bracket.stl -o out/rec --steps 60 && tmpl train cad/bracket.stl
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from dataclasses import replace
 
 import numba
 import numpy as np
@@ -67,18 +70,21 @@ def main():
     steps = min(a.steps, len(rec))
     detector = Detector(a.db).warm_up()
     params = TrackParams()
+    runs = [("joint on", params), ("joint off", replace(params, joint=False))] if params.joint else [("", params)]
     img = rec.image(ws.hand or ws.fixed[0], 0)
     print(f"{a.recording}: {len(ws.cameras)} cameras at {img.shape[1]}x{img.shape[0]}, {steps} steps, "
           f"{detector.n_templates} templates, detection on {numba.get_num_threads()} thread(s)")
     for r in range(a.rounds):
-        run = track_recording(_Head(rec, steps), Tracker(detector, ws, params))
-        total = sum(run.seconds.values())
-        cropped = sum(1 for reg in run.regions for v in reg.values() if v is not None)
+        for label, p in runs:  # the joint measurement on and off, interleaved
+            run = track_recording(_Head(rec, steps), Tracker(detector, ws, p))
+            total = sum(run.seconds.values())
+            cropped = sum(1 for reg in run.regions for v in reg.values() if v is not None)
+            print(f"round {r} {label}: track {steps / total:6.1f} steps/s  (per step: read "
+                  f"{1000 * run.seconds['read'] / steps:5.1f} ms, detect {1000 * run.seconds['detect'] / steps:6.1f} ms, "
+                  f"estimate {1000 * run.seconds['estimate'] / steps:4.1f} ms, joint {1000 * run.seconds['joint'] / steps:4.1f} ms, "
+                  f"twins {1000 * run.seconds['twins'] / steps:4.1f} ms; "
+                  f"{cropped}/{steps * len(ws.cameras)} frames searched in a region)")
         bare = bare_detection(rec, detector, list(ws.cameras), steps, params.candidates)
-        print(f"round {r}: track {steps / total:6.1f} steps/s  (per step: read {1000 * run.seconds['read'] / steps:5.1f} ms, "
-              f"detect {1000 * run.seconds['detect'] / steps:6.1f} ms, estimate {1000 * run.seconds['estimate'] / steps:4.1f} ms, "
-              f"twins {1000 * run.seconds['twins'] / steps:4.1f} ms; "
-              f"{cropped}/{steps * len(ws.cameras)} frames searched in a region)")
         print(f"         bare whole-image detection of the same frames: {1000 * bare / steps:6.1f} ms per step "
               f"= {steps / bare:6.1f} steps/s (detection only, images preloaded)")
     print(f"fused error at the last step: {np.linalg.norm(run.estimates[-1].fused.t - rec.truth(steps - 1, 1)[:3, 3]) * 1000:.1f} mm"

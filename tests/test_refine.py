@@ -509,3 +509,71 @@ def test_oblique_flange_contour_keeps_its_bolt_holes_polar(flange):
         assert near.sum() >= 12 and W[near].sum() >= 8, (i, near.sum(), W[near].sum())
         rim = np.hypot(P[:, 0], P[:, 1]) > 0.0395  # the disc's outer rim (half of it the silhouette)
         assert (~W[rim]).sum() >= 30
+
+
+# --- several cameras: the joint measurement of tmpl track ------------------------------------------
+
+def _two_cameras(db, renderer, T_base_obj, rng, noise=3.0):
+    """Two cameras about 70 degrees apart viewing the part from trained directions (5 degrees
+    in-plane between templates), each a CameraView with its T_cam_base; and their optical axes
+    in the base frame."""
+    dirs = -db.R_cam_obj[:, 2, :]
+    i = int(np.argmax(dirs[:, 2]))
+    j = int(np.argmin(np.abs(dirs @ dirs[i] - np.cos(np.radians(70)))))
+    views, axes = [], []
+    for k in (i, j):
+        T_cam_obj = make_T(exp_so3([0, 0, np.radians(5)]) @ db.R_cam_obj[k], db.t_cam_obj[k])
+        T_cam_base = T_cam_obj @ invert_T(T_base_obj)
+        img, _ = plant(renderer, T_cam_obj, DEFAULT_CAMERA, clutter(rng), rng, noise=noise)
+        views.append(CameraView.from_image(img, DEFAULT_CAMERA, T_cam_base))
+        axes.append(invert_T(T_cam_base)[:3, 2])
+    return views, axes
+
+
+def test_joint_refinement_recovers_what_each_camera_gets_wrong_along_its_line_of_sight(block):
+    """Each camera's pose 8 mm off along its own line of sight (a single view's poorly constrained
+    direction: its depth): refined against both images together from either, the pose comes back
+    to within 1 mm and 0.5 degrees.  The covariance says why: one camera alone knows its depth
+    worst (the largest position std lies along its line of sight), the two together know every
+    direction better than that."""
+    from tmpl.pipeline import joint_refine
+    from tmpl.refine import pose_covariance
+
+    db, model, renderer = block
+    rng = np.random.default_rng(11)
+    T_base_obj = make_T(exp_so3([0.3, 0.2, -0.4]), [0.05, 0.02, -0.01])
+    views, axes = _two_cameras(db, renderer, T_base_obj, rng)
+    for axis in axes:
+        start = T_base_obj.copy()
+        start[:3, 3] += 0.008 * axis  # this camera's measurement: off along its line of sight
+        T, P_t, P_v = joint_refine(model, views, start, RefineParams(levels=(1, 0)))
+        rot, mm = pose_errors(T, T_base_obj)
+        assert rot < 0.5 and mm < 1.0, (rot, mm)
+    for v, axis in zip(views, axes):
+        C, n = pose_covariance(model, [v], T_base_obj)
+        w, V = np.linalg.eigh(C[3:, 3:])  # the centre's position
+        assert abs(V[:, -1] @ axis) > 0.95, (V[:, -1], axis)
+        assert w[-1] > 1.5 * w[-2], w
+        C2, _ = pose_covariance(model, views, T_base_obj)
+        print(w, np.linalg.eigvalsh(C2[3:, 3:]))
+        assert np.linalg.eigvalsh(C2[3:, 3:])[-1] < 0.25 * w[-1]
+
+
+def test_joint_covariance_follows_the_origin_and_has_floors(block):
+    """joint_refine's P_t is the covariance of the object's origin (the centre's plus the turn
+    about it: v - [t - c]x omega), inflated by the factor squared and floored per principal axis."""
+    from tmpl.frames import skew
+    from tmpl.pipeline import joint_refine
+    from tmpl.refine import pose_covariance
+
+    db, model, renderer = block
+    rng = np.random.default_rng(12)
+    T_base_obj = make_T(exp_so3([0.3, 0.2, -0.4]), [0.05, 0.02, -0.01])
+    views, _ = _two_cameras(db, renderer, T_base_obj, rng)
+    T, P_t, P_v = joint_refine(model, views, T_base_obj, RefineParams(levels=(0,), max_iter=1), inflation=2.0)
+    C, _ = pose_covariance(model, views, T, RefineParams(levels=(0,), max_iter=1))
+    c = T[:3, :3] @ model.centre + T[:3, 3]
+    A = np.hstack([-skew(T[:3, 3] - c), np.eye(3)])
+    assert np.allclose(P_t, 4.0 * A @ C @ A.T, rtol=1e-6) and np.allclose(P_v, 4.0 * C[:3, :3], rtol=1e-6)
+    _, P_t, P_v = joint_refine(model, views, T_base_obj, RefineParams(levels=(0,), max_iter=1), 1.0, 0.01, 0.1)
+    assert np.allclose(np.linalg.eigvalsh(P_t), 1e-4) and np.allclose(np.linalg.eigvalsh(P_v), 1e-2)

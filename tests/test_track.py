@@ -132,6 +132,9 @@ def test_track_end_to_end_and_fuse_reproduces_it(recording, small_db, tmp_path):
     recs = [json.loads(x) for x in meas.read_text().splitlines()]
     assert len(recs) == 6 and all("significance" in d for r in recs for d in r["detections"])
     assert max(len({d["camera"] for d in r["detections"]}) for r in recs) >= 2
+    # The fixed cameras' joint measurements (TrackParams.joint, format-2 lines) are among what
+    # `tmpl fuse` reproduces below.
+    assert sum(r.get("format") == 2 and "joint" in r for r in recs) >= 3
     # The fused estimate lies near the truth (a coarse template pose: centimetres, degrees).
     truth = _truth(recording)
     last = json.loads(lines[-1])["fused"]
@@ -674,3 +677,73 @@ def test_an_image_that_does_not_fit_its_camera_is_skipped_and_shared_scene_ids_a
     (rec / "recording.json").write_text(json.dumps(meta))
     with pytest.raises(InputError, match="cameras 'hand' and 'left' share BOP scene id 1"):
         open_recording(rec)
+
+
+def test_joint_measurement_through_the_tracker(recording, small_db):
+    """With ``joint`` (the default) every step after the first, where both fixed cameras gave a
+    measurement, carries their joint measurement (refined against both images together; their
+    own measurements stay in the step, not fed), estimator I follows it, `run_estimation` on the
+    steps reproduces the tracker's estimates exactly, and the joint pose lies nearer the truth
+    than the fixed cameras' own; without it no step carries one."""
+    from tmpl.detect import Detector
+    from tmpl.estimation.run import run_estimation
+    from tmpl.pipeline import TrackParams, Tracker, track_recording
+    from tmpl.recording import open_recording
+    from tmpl.workspace import load_workspace
+
+    ws = load_workspace(recording / "workspace.json")
+    rec = open_recording(recording, ws)
+    det = Detector([small_db])
+    truth = _truth(recording)
+    runs = {on: track_recording(rec, Tracker(det, ws, TrackParams(joint=on))) for on in (True, False)}
+    assert all(s.joint is None for s in runs[False].steps)
+    steps = runs[True].steps
+    both = [s for s in steps[1:] if {"left", "torso"} <= {m.camera for m in s.detections}]
+    assert len(both) >= 3 and all(s.joint is not None and set(s.joint.cameras) == {"left", "torso"} for s in both)
+    again, _, _ = run_estimation(steps, ws, TrackParams().estimator, "block")
+    for a, b in zip(again, runs[True].estimates):
+        assert np.array_equal(a.base.t, b.base.t) and np.array_equal(a.fused.q, b.fused.q)
+    own, joint = [], []
+    for s in both:
+        joint.append(np.linalg.norm(s.joint.t_base_obj - truth[:3, 3]))
+        for m in s.detections:
+            if m.camera in ("left", "torso"):
+                T = ws.cameras[m.camera].T_base_cam @ make_T(m.R_cam_obj, m.t_cam_obj)
+                own.append(np.linalg.norm(T[:3, 3] - truth[:3, 3]))
+    print(1000 * np.array(joint), 1000 * np.array(own))
+    assert np.median(joint) < 0.5 * np.median(own)
+
+
+def test_joint_measurement_only_from_cameras_the_gate_accepts(recording, small_db):
+    """The joint refinement starts from estimator I's prediction and fits whatever lies there in
+    every image: from a wrong prediction (a track started on a distractor) it would hold the
+    track on it (T-LESS seed 1).  So it is made only from the fixed cameras whose own measurement
+    the gate accepts: with the cameras' measurements 5 cm away from the prediction there is none
+    (their own go in, are rejected, and the track restarts from them), with their own
+    measurements there is one."""
+    from tmpl.detect import Detector
+    from tmpl.pipeline import TrackParams, Tracker
+    from tmpl.recording import open_recording
+    from tmpl.workspace import load_workspace
+
+    ws = load_workspace(recording / "workspace.json")
+    rec = open_recording(recording, ws)
+    # sigmas that the cameras' measurements here meet (the recording's own allow 10 cm in depth)
+    ws = replace(ws, cameras={n: replace(c, sigma_t=np.array([0.003, 0.003, 0.01]), sigma_v=np.full(3, 0.03))
+                              for n, c in ws.cameras.items()})
+    tracker = Tracker(Detector([small_db]), ws, TrackParams())
+    cams = {n: rec.camera(n, 0, rec.image(n, 0).shape) for n in ws.cameras}
+    for k in range(4):
+        frames = {n: rec.image(n, k) for n in ws.cameras}
+        res = tracker.step(frames, rec.T_base_hand("hand", k), float(k), cams)
+    assert res.step.joint is not None
+    picks = [m for m in res.step.detections if m.camera in ws.fixed]
+    tracker.base.predict()
+    assert tracker._joint(picks, frames, cams, res.regions) is not None
+    away = []
+    for m in picks:
+        T = ws.cameras[m.camera].T_base_cam @ make_T(m.R_cam_obj, m.t_cam_obj)
+        T[:3, 3] += [0.05, 0.0, 0.0]
+        T = invert_T(ws.cameras[m.camera].T_base_cam) @ T
+        away.append(replace(m, R_cam_obj=T[:3, :3], t_cam_obj=T[:3, 3]))
+    assert tracker._joint(away, frames, cams, res.regions) is None

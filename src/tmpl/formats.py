@@ -5,8 +5,10 @@ data types, :class:`~tmpl.estimation.types.Measurement` and :class:`~tmpl.estima
 belong to estimation).
 
 Measurements JSONL: CONVENTIONS.md's format, plus one optional field per detection,
-``"significance"`` (the detector's, :func:`tmpl.detect.significance`; absent or null: unknown).  Old
-files read as before.
+``"significance"`` (the detector's, :func:`tmpl.detect.significance`; absent or null: unknown), and
+per step an optional ``"twin"`` and (format 2, ``"format": 2`` on that line) ``"joint"``, the fixed
+cameras' joint measurement (:class:`~tmpl.estimation.types.JointMeasurement`).  Old files read as
+before.
 
 Detection JSON formats (readers accept all three; each only adds fields, never changes one):
 
@@ -108,16 +110,17 @@ def write_json(obj, path):
 # --- measurements and estimates (tmpl fuse) --------------------------------------------------------
 
 from .errors import InputError, parse_json, read_text  # noqa: E402
-from .estimation.types import Measurement, Step  # noqa: E402
+from .estimation.types import JointMeasurement, Measurement, Step  # noqa: E402
 from .frames import check_rotation  # noqa: E402
 
 __all__ += ["read_measurements", "measurement_records", "estimate_record", "write_jsonl_atomic"]
 
 _ROT_TOL = 1e-4  # JSON files carry rounded matrices
+MEASUREMENTS_FORMAT = 2  # the newest a line may carry: 2 adds "joint"; a line without "format" is 1
 
 
 def _parse_step(rec, where, cameras, require_hand=False):
-    from .checks import finite_array, integer, mapping, number, rigid, translation
+    from .checks import integer, mapping, number, rigid
 
     mapping(rec, where)
     for key in ("k", "detections"):
@@ -139,26 +142,65 @@ def _parse_step(rec, where, cameras, require_hand=False):
         cam = d.get("camera")
         if not isinstance(cam, str) or (cameras is not None and cam not in cameras):
             raise InputError(f"{w}: unknown camera {cam!r} (the workspace has {', '.join(cameras or ())})")
-        obj = d.get("object", "")
-        if not isinstance(obj, str):
-            raise InputError(f"{w}: 'object' must be a string, got {obj!r}")
         score = number(d.get("score", 100.0), f"{w}: 'score'", 0.0, 100.0)
-        for key in ("R_cam_obj", "t_cam_obj"):
-            if key not in d:
-                raise InputError(f"{w}: missing '{key}'")
-        R = finite_array(d["R_cam_obj"], (3, 3), f"{w}.R_cam_obj")
-        try:
-            check_rotation(R, f"{w}.R_cam_obj", _ROT_TOL)
-        except ValueError as e:
-            raise InputError(str(e)) from None
-        t = translation(finite_array(d["t_cam_obj"], (3,), f"{w}.t_cam_obj"), f"{w}.t_cam_obj")
+        obj, R, t = _object_pose(d, w, "cam")
         if t[2] <= 0:
             raise InputError(f"{w}.t_cam_obj: the object must be in front of the camera (z > 0), got z = {t[2]:g}")
         sig = d.get("significance")
         sig = float("nan") if sig is None else number(sig, f"{w}: 'significance'", -1e6, 1e6)
         dets.append(Measurement(cam, obj, score, R, t, sig))
     twin = None if rec.get("twin") is None else rigid(rec["twin"], f"{where}: twin", _ROT_TOL)
-    return Step(k, stamp, T, dets, twin)
+    fmt = integer(rec.get("format", 1), f"{where}: 'format'", 1, 2 ** 31)
+    if fmt > MEASUREMENTS_FORMAT:
+        raise InputError(f"{where}: measurements format {fmt} is newer than this tmpl reads (1-{MEASUREMENTS_FORMAT})")
+    joint = None
+    if rec.get("joint") is not None:
+        if fmt < 2:
+            raise InputError(f"{where}: 'joint' needs \"format\": 2 on its line")
+        joint = _parse_joint(rec["joint"], f"{where}: joint", cameras)
+    return Step(k, stamp, T, dets, twin, joint)
+
+
+def _object_pose(d, w, frame):
+    """A record's ``"object"`` (default "") and its pose ``R_<frame>_obj``, ``t_<frame>_obj``."""
+    from .checks import finite_array, translation
+
+    obj = d.get("object", "")
+    if not isinstance(obj, str):
+        raise InputError(f"{w}: 'object' must be a string, got {obj!r}")
+    keys = (f"R_{frame}_obj", f"t_{frame}_obj")
+    for key in keys:
+        if key not in d:
+            raise InputError(f"{w}: missing '{key}'")
+    R = finite_array(d[keys[0]], (3, 3), f"{w}.{keys[0]}")
+    try:
+        check_rotation(R, f"{w}.{keys[0]}", _ROT_TOL)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    return obj, R, translation(finite_array(d[keys[1]], (3,), f"{w}.{keys[1]}"), f"{w}.{keys[1]}")
+
+
+def _parse_joint(d, w, cameras):
+    """A joint measurement's record (format 2) as a JointMeasurement."""
+    from .checks import finite_array, mapping
+
+    mapping(d, w)
+    cams = d.get("cameras")
+    if not isinstance(cams, list) or not cams or not all(isinstance(c, str) for c in cams):
+        raise InputError(f"{w}: 'cameras' must be a non-empty list of camera names, got {cams!r}")
+    bad = [c for c in cams if cameras is not None and c not in cameras]
+    if bad:
+        raise InputError(f"{w}: unknown camera {bad[0]!r} (the workspace has {', '.join(cameras)})")
+    obj, R, t = _object_pose(d, w, "base")
+    P = []
+    for key in ("P_t", "P_v"):
+        if key not in d:
+            raise InputError(f"{w}: missing '{key}'")
+        M = finite_array(d[key], (3, 3), f"{w}.{key}")
+        if not np.allclose(M, M.T, rtol=1e-9, atol=1e-300) or np.linalg.eigvalsh(0.5 * (M + M.T))[0] <= 0:
+            raise InputError(f"{w}.{key}: expected a symmetric positive definite covariance")
+        P.append(M)
+    return JointMeasurement(tuple(cams), obj, R, t, P[0], P[1])
 
 
 def read_measurements(path, cameras=None, require_hand=False):
@@ -206,7 +248,9 @@ def measurement_records(steps):
     A detection with a known significance carries it as ``"significance"`` (an optional field:
     files without it read as before, and the estimators then weigh by score).  A step at which the
     tracker turned its estimators to a near-symmetric twin carries the turn as ``"twin"``
-    (``T_obj_obj``, 4x4, metres; optional: files without it read as before).
+    (``T_obj_obj``, 4x4, metres; optional: files without it read as before).  A step with a joint
+    measurement carries it as ``"joint"`` (``cameras``, ``object``, ``R_base_obj``, ``t_base_obj``,
+    ``P_t`` m^2, ``P_v`` rad^2) and ``"format": 2``; every other line stays as before (format 1).
 
     Parameters
     ----------
@@ -226,6 +270,12 @@ def measurement_records(steps):
                "detections": dets}
         if s.twin is not None:
             rec["twin"] = np.asarray(s.twin).tolist()
+        if s.joint is not None:
+            j = s.joint
+            rec["format"] = 2
+            rec["joint"] = {"cameras": list(j.cameras), "object": j.object,
+                            "R_base_obj": np.asarray(j.R_base_obj).tolist(), "t_base_obj": np.asarray(j.t_base_obj).tolist(),
+                            "P_t": np.asarray(j.P_t).tolist(), "P_v": np.asarray(j.P_v).tolist()}
         out.append(rec)
     return out
 

@@ -22,11 +22,23 @@ A :class:`Tracker` holds the detector (databases loaded once) and the two estima
    ``init_agree_m`` the first estimate waits for cameras that agree in the base frame; with
    ``corroborate_unverified`` finds that failed verification come too, and count only where
    another camera corroborates them (:class:`TrackParams`).
-4. Update, reconciliation of inconsistent estimates and fusion with the same code as ``tmpl fuse``
+4. Joint measurement (``joint``): once estimator I has a pose, the fixed cameras that gave a
+   measurement this step (two at least) are refined together: one ``T_base_obj``, from estimator
+   I's prediction, against their images at once (:func:`tmpl.refine.refine_pose`, stacked
+   residuals, level 0: :func:`joint_refine`).  A camera's poorly constrained directions (its depth,
+   the turn about its line of sight) are well constrained in another's image, which fusing the
+   cameras' separate poses cannot use.  Its covariance comes from the Gauss-Newton information
+   matrix at the refined pose, inflated (``joint_inflation``).  When the gate of estimator I
+   accepts it, the step carries it (:attr:`tmpl.estimation.types.Step.joint`) and estimator I
+   takes it in place of the fixed cameras' own measurements (recorded beside it, not fed: the
+   same images counted twice would be over-confident); the eye-in-hand camera stays out (its
+   ``T_base_hand`` carries the arm's kinematic error, a few mm in the base frame) and feeds
+   estimator II, an independent source for the fusion.
+5. Update, reconciliation of inconsistent estimates and fusion with the same code as ``tmpl fuse``
    (:mod:`tmpl.estimation.run`): the measurements returned, written as measurements JSONL, make
    ``tmpl fuse`` reproduce the estimates exactly.
 
-5. Near-symmetric parts (``near_symmetries``: turns that map the part's surface within a few
+6. Near-symmetric parts (``near_symmetries``: turns that map the part's surface within a few
    per cent of its diameter onto itself, such as the flange's six bolt positions or a T-LESS part's
    half-turn): a detection cannot be trusted to tell a pose from its twins, so once an estimator
    has a pose each candidate stands for itself and its twins, and the one nearest to the
@@ -52,10 +64,10 @@ from .errors import InputError
 from .estimation.estimators import BaseEstimator, EstimatorParams, HandEstimator
 from .estimation.fusion import to_base, to_hand
 from .estimation.run import Reconciler, kinematics, step_estimate, turn_estimators
-from .estimation.types import Measurement, Step, StepEstimate
+from .estimation.types import JointMeasurement, Measurement, Step, StepEstimate
 from .frames import invert_T, make_T, rotation_angle
 
-__all__ = ["TrackParams", "Tracker", "TrackStep", "TrackRun", "TrackResult", "detection_pose", "to_measurement", "track_command",
+__all__ = ["TrackParams", "Tracker", "joint_refine", "joint_refine_params", "TrackStep", "TrackRun", "TrackResult", "detection_pose", "to_measurement", "track_command",
            "track_recording", "set_threads", "measurement_errors", "camera_errors", "calibrate_noise",
            "part_symmetries", "truth_poses", "twin_gains"]
 
@@ -144,6 +156,31 @@ class TrackParams:
         cores).  One by default: the crops are small, and on a loaded 2-core machine the parallel
         kernels cost more than they give (a 200x200 crop: 17 ms on one thread, 127 ms on two
         threads beside other work).
+    joint : bool
+        Refine one ``T_base_obj`` against the fixed cameras' images together each step and feed
+        that to estimator I in place of their own measurements (module notes, 4).  On by
+        default: on the cells it was tuned on (bracket seeds 0-2, T-LESS obj 05, flange seed 1;
+        ``/tmp/lead/track_v3.sh``) the fused estimate came within 0.2-0.9 mm and 0.18-0.52 degrees,
+        closer than every camera in all five (without it: two of five).
+    joint_refine : tmpl.refine.RefineParams or None
+        The joint refinement's settings; None: :func:`joint_refine_params` (level 0 only, a few
+        iterations: it starts from the prediction).
+    joint_inflation : float
+        The joint measurement's covariance is the Gauss-Newton one (residual scale squared times
+        the inverse information matrix) times this squared, plus the scatter of its samplings
+        (:func:`joint_refine`): the contour points' errors are not independent (neighbours share
+        an edge, and the model's sampling errs alike at every step).  With 3 the median NEES of
+        the joint measurements against the truth (6 if consistent) was 1.0-8.5 on the bracket and
+        flange cells and 14 on T-LESS obj 05, whose remaining error (a 1 mm offset that both
+        cameras' images agree on) no image-based covariance sees.
+    joint_min_sigma_m, joint_min_sigma_rad : float
+        Floors of the joint measurement's standard deviations (per axis of its covariance).
+    joint_samplings : int
+        The joint refinement is averaged over this many samplings of the contour (the nearest
+        training views, then the next nearest: :func:`joint_refine`).  5 chosen over 1 and 3 on
+        the tuning cells: with 1 the bracket's seed 0 fused 0.51 degrees (its left camera alone
+        0.28) and T-LESS obj 05 1.2 mm (left 1.0); with 3, 0.27 degrees and 1.1 mm; with 5, 0.18
+        and 0.9.
     estimator : EstimatorParams
     """
 
@@ -170,14 +207,129 @@ class TrackParams:
     init_agree_m: float | None = None
     corroborate_unverified: bool = False
     weak_min_confirmed: float = 0.6
+    joint: bool = True
+    joint_refine: object = None
+    joint_inflation: float = 3.0
+    joint_min_sigma_m: float = 2e-4
+    joint_min_sigma_rad: float = 1e-3
+    joint_samplings: int = 5
 
     def __post_init__(self):
+        if not isinstance(self.joint, bool):
+            raise InputError(f"joint: expected true or false, got {self.joint!r}")
+        if not 1.0 <= self.joint_inflation < float("inf"):  # also refuses NaN
+            raise InputError(f"joint_inflation: expected a finite factor >= 1, got {self.joint_inflation!r}")
+        if not (isinstance(self.joint_samplings, (int, np.integer)) and 1 <= self.joint_samplings <= 16):
+            raise InputError(f"joint_samplings: expected an integer 1..16, got {self.joint_samplings!r}")
+        for name in ("joint_min_sigma_m", "joint_min_sigma_rad"):
+            if not 0.0 < getattr(self, name) < 1.0:
+                raise InputError(f"{name}: expected a standard deviation in (0, 1), got {getattr(self, name)!r}")
         if not isinstance(self.corroborate_unverified, bool):
             raise InputError(f"corroborate_unverified: expected true or false, got {self.corroborate_unverified!r}")
         if self.init_agree_m is not None and not self.init_agree_m > 0.0:  # also refuses NaN
             raise InputError(f"init_agree_m: expected a distance > 0 (m) or None, got {self.init_agree_m!r}")
         if not 0.0 <= self.weak_min_confirmed <= 1.0:  # also refuses NaN
             raise InputError(f"weak_min_confirmed: expected a share in 0..1, got {self.weak_min_confirmed!r}")
+
+
+JOINT_RESAMPLE_ITER = 2  # iterations of each further sampling of joint_refine (it starts converged)
+
+
+def joint_refine_params():
+    """The joint refinement's default settings (:attr:`TrackParams.joint_refine`): level 0 only, at
+    most 4 iterations (it starts from estimator I's prediction, within a few pixels), the
+    refiner's other defaults."""
+    from .refine import RefineParams
+
+    return RefineParams(levels=(0,), max_iter=4)
+
+
+def joint_refine(model, views, T_base_obj, params=None, inflation=1.0, min_sigma_m=0.0, min_sigma_rad=0.0,
+                 samplings=1):
+    """One ``T_base_obj`` refined against several cameras' images together, with its covariance.
+
+    The refiner fits each camera's image with the contour of the training view nearest to the
+    pose (:meth:`tmpl.refine.ContourModel.nearest`), a view up to half the viewpoint spacing away
+    whose silhouette is not quite the one the camera sees: a bias of a few tenths of a degree
+    that repeats at every step.  With `samplings` > 1 the pose is refined again that many times
+    in all, each time with the views used so far excluded (the next nearest: another sampling of
+    the same contour, :meth:`tmpl.refine.ContourModel.excluding`), and the poses are averaged;
+    their scatter (divided by their number) joins the covariance.  On the bracket's main cell
+    (steps 120, 150, 180, refined from the truth) the nearest views alone erred 0.35-0.59
+    degrees, the mean of 3 samplings 0.23-0.31, of 5 0.19-0.23.
+
+    Parameters
+    ----------
+    model : tmpl.refine.ContourModel
+    views : sequence of tmpl.refine.CameraView
+        Each with its ``T_cam_base``.
+    T_base_obj : ndarray, shape (4, 4)
+        The start (e.g. estimator I's prediction).
+    params : tmpl.refine.RefineParams, optional
+        Default :func:`joint_refine_params`.
+    inflation : float
+        The Gauss-Newton covariance (:func:`tmpl.refine.pose_covariance`) is scaled by its square.
+    min_sigma_m, min_sigma_rad : float
+        Floors of the standard deviations along the covariance's principal axes (m, rad).
+    samplings : int
+        Refinements averaged, each with other training views (1: the nearest only).
+
+    Returns
+    -------
+    (T_base_obj (4, 4), P_t (3, 3), P_v (3, 3)) or None
+        The refined pose; the covariance of its origin's position (m^2) and of its orientation
+        (rad^2, left perturbation in the base frame); None when the refinement ran out of
+        correspondences or the covariance is undefined.
+    """
+    from .frames import exp_so3, log_so3, skew
+    from .refine import pose_covariance, refine_pose
+
+    params = params or joint_refine_params()
+    res = refine_pose(model, views, T_base_obj, params)
+    if res.n_inliers < params.min_points:
+        return None
+    T = res.T_base_obj
+    C, _ = pose_covariance(model, views, T, params, level=min(params.levels))
+    if C is None:
+        return None
+    C = C * inflation ** 2
+    if samplings > 1:
+        # xi of each sampling's pose from the first, about the part's centre (apply_increment's)
+        c0 = T[:3, :3] @ model.centre + T[:3, 3]
+        xis, used, m = [np.zeros(6)], set(), model
+        again = replace(params, max_iter=min(params.max_iter, JOINT_RESAMPLE_ITER))  # from T: a few tenths of a degree
+        for _ in range(samplings - 1):
+            used |= {m.nearest(*_rt(v.T_cam_base @ res.T_base_obj)) for v in views}
+            m = model.excluding(used)
+            res = refine_pose(m, views, T, again)
+            if res.n_inliers < params.min_points:
+                continue
+            Ti = res.T_base_obj
+            xis.append(np.r_[log_so3(Ti[:3, :3] @ T[:3, :3].T), Ti[:3, :3] @ model.centre + Ti[:3, 3] - c0])
+        xis = np.array(xis)
+        mean = xis.mean(0)
+        if len(xis) > 1:
+            C = C + np.cov(xis.T) / len(xis)
+        T_new = np.eye(4)
+        T_new[:3, :3] = exp_so3(mean[:3]) @ T[:3, :3]
+        T_new[:3, 3] = c0 + mean[3:] - T_new[:3, :3] @ model.centre
+        T = T_new
+    # xi = (omega, v) turns about the centre c and moves it: the origin moves by v - [t - c]x omega.
+    c = T[:3, :3] @ model.centre + T[:3, 3]
+    A = np.hstack([-skew(T[:3, 3] - c), np.eye(3)])
+    P_t, P_v = A @ C @ A.T, C[:3, :3]
+    return T, _floored(P_t, min_sigma_m), _floored(P_v, min_sigma_rad)
+
+
+def _rt(T):
+    return T[:3, :3], T[:3, 3]
+
+
+def _floored(P, sigma):
+    """A symmetric covariance whose principal standard deviations are at least `sigma`."""
+    w, V = np.linalg.eigh(0.5 * (P + P.T))
+    P = (V * np.maximum(w, sigma * sigma)) @ V.T
+    return 0.5 * (P + P.T)
 
 
 def detection_pose(det):
@@ -333,6 +485,7 @@ class Tracker:
             agreed = self._agreeing({n: ms[n] for n in ms if ms[n]}, step.T_base_hand, strong)
         # Fixed cameras first: their estimate (this step's) judges the eye-in-hand camera's
         # candidates until estimator II has a pose of its own.
+        t_joint = 0.0
         for est, names in ((self.base, self.ws.fixed), (self.hand, [self.ws.hand])):
             if est is None:
                 continue
@@ -342,7 +495,11 @@ class Tracker:
                 picks = [self._choose(n, ms[n], step.T_base_hand, strong[n]) for n in names if n in found]
             picks = [m for m in picks if m is not None]
             step.detections += picks
-            accepted |= est.update(picks)
+            if est is self.base and self.params.joint:
+                tj = time.perf_counter()
+                step.joint = self._joint(picks, frames, cameras, regions)
+                t_joint = time.perf_counter() - tj
+            accepted |= est.update(picks, step.joint) if est is self.base else est.update(picks)
         for name in found:
             self.misses[name] = 0 if name in accepted else self.misses[name] + 1
         self.reconcile(self.base, self.hand, step.T_base_hand)
@@ -353,7 +510,61 @@ class Tracker:
         t4 = time.perf_counter()
         estimate = step_estimate(step, self.base, self.hand)
         return TrackStep(estimate, step, found, regions, accepted,
-                         {"detect": t2 - t1, "estimate": (t1 - t0) + (t3 - t2), "twins": t4 - t3})
+                         {"detect": t2 - t1, "estimate": (t1 - t0) + (t3 - t2) - t_joint, "joint": t_joint,
+                          "twins": t4 - t3})
+
+    def _contour_model(self):
+        """The tracked part's contour model (:class:`tmpl.refine.ContourModel`), or None without one."""
+        if self._model is None:
+            from .refine import ContourModel
+
+            db = next(p.db for p in self.detector.parts if p.db.name == self.obj)
+            self._model = ContourModel.from_db(db) or False
+        return self._model or None
+
+    def _joint(self, picks, frames, cameras, regions):
+        """This step's joint measurement of the fixed cameras whose own measurement estimator I's
+        gate accepts (module notes, 4), or None: fewer than two of them, no pose or contour model
+        yet, the refinement failed, or the joint pose contradicts the prediction or one of those
+        cameras' own measurements (beyond the gate, their covariances summed).  Their own
+        measurements then go in as without it, so a track that started on a wrong part restarts
+        from them as before (the gate rejects them; ``reinit_after``): refined from a wrong
+        prediction, the joint pose fits the wrong part in every image and would hold it there
+        (T-LESS seed 1: a distractor 235 mm away that the left camera saw first)."""
+        from .estimation.estimators import _PoseFilter
+        from .estimation.types import PoseEstimate
+        from .refine import CameraView
+
+        if not self.base.filter.ready:
+            return None
+        gate = self.params.estimator.gate_chi2
+        own = [m for m in picks if m.object == self.obj and self.base.distances([m])[0] <= gate]
+        names = [m.camera for m in own]
+        if len(names) < 2:
+            return None
+        model = self._contour_model()
+        if model is None:
+            return None
+        views = []
+        for name in names:
+            cam = (cameras or {}).get(name) or self.ws.camera(name, self.detector.parts[0].db.camera)
+            img, region = frames[name], regions.get(name)
+            if region is not None:  # the searched crop holds the part: its gradients are all the refiner needs
+                x0, y0, w, h = region
+                img, cam = np.ascontiguousarray(img[y0:y0 + h, x0:x0 + w]), cam.shifted(x0, y0, w, h)
+            views.append(CameraView.from_image(img, cam, invert_T(self.ws.cameras[name].T_base_cam)))
+        p = self.params
+        out = joint_refine(model, views, self.base.filter.estimate().T, p.joint_refine, p.joint_inflation,
+                           p.joint_min_sigma_m, p.joint_min_sigma_rad, p.joint_samplings)
+        if out is None:
+            return None
+        T, P_t, P_v = out
+        j = JointMeasurement(tuple(names), self.obj, T[:3, :3].copy(), T[:3, 3].copy(), P_t, P_v)
+        z = self.base.joint_measurement(j)
+        if self.base.filter.distances([z])[0] > gate:
+            return None
+        d2 = _PoseFilter.distances_to(PoseEstimate(*z), [self.base.measurement(m) for m in own])
+        return j if np.all(d2 <= gate) else None
 
     def _T_base_cam(self, name, T_base_hand):
         """Camera `name`'s pose in the base frame at a step: the forward kinematics `T_base_hand`
@@ -537,14 +748,12 @@ class Tracker:
 
     def _test_twins(self, frames, cameras, step):
         """The held pose against its near-symmetric twins on this step's images (module notes, 5)."""
-        from .refine import ContourModel, refine_pose
+        from .refine import refine_pose
 
         held = step_estimate(step, self.base, self.hand).fused
         if held is None:
             return
-        if self._model is None:
-            db = next(p.db for p in self.detector.parts if p.db.name == self.obj)
-            self._model = ContourModel.from_db(db) or False
+        self._contour_model()
         views = self._views(frames, cameras, step.T_base_hand)
         if not self._model or not views:
             return
@@ -680,7 +889,7 @@ def track_recording(recording, tracker, progress=False, on_warning=None):
     from .recording import ImageUnavailable
 
     hand = tracker.ws.hand
-    run = TrackRun([], [], [], {"read": 0.0, "detect": 0.0, "estimate": 0.0, "twins": 0.0})
+    run = TrackRun([], [], [], {"read": 0.0, "detect": 0.0, "estimate": 0.0, "joint": 0.0, "twins": 0.0})
     for k in _progress(range(len(recording)), progress):
         t0 = time.perf_counter()
         frames, cams = {}, {}
@@ -951,7 +1160,8 @@ def track_command(recording, databases, workspace=None, output=None, measurement
              + f"; {sum(e.filter.n_rejected for e in (tracker.base, tracker.hand) if e)} rejected by the gate; "
              + (f"{len(tracker.twins)} near-symmetric twins tested, {tracker.n_switches} switches; " if len(tracker.twins) else "")
              + f"{n / total:.1f} steps/s (read {1000 * run.seconds['read'] / n:.1f}, detect "
-             f"{1000 * run.seconds['detect'] / n:.1f}, estimate {1000 * run.seconds['estimate'] / n:.1f}, twins "
+             f"{1000 * run.seconds['detect'] / n:.1f}, estimate {1000 * run.seconds['estimate'] / n:.1f}, joint "
+             f"{1000 * run.seconds['joint'] / n:.1f}, twins "
              f"{1000 * run.seconds['twins'] / n:.1f} ms per step)"]
     if output is not None:
         lines.append(f"wrote {output}" + (f" and {measurements}" if measurements is not None else ""))
@@ -996,6 +1206,19 @@ def _error_summary(run, rec, obj, T_true, S=None, twins=()):
         line(name + " measurements", e[:, 0], e[:, 1], f"({len(e)} fed)")
     # A camera's own error is against its true T_cam_obj.  Mapped into the base frame, where every
     # estimate is scored, the eye-in-hand camera's measurements also carry the arm's kinematic error.
+    joint = [(s.joint, T) for s, T in zip(run.steps[half:], T_true[half:]) if s.joint is not None and T is not None]
+    if joint:
+        from .estimation.report import nearest_equivalent
+        from .frames import log_so3
+
+        ts, rs = _pose_errors(((make_T(j.R_base_obj, j.t_base_obj), T) for j, T in joint), S)
+        nees = []
+        for j, T in joint:
+            T = nearest_equivalent(j.R_base_obj, T, S)
+            dt, dv = j.t_base_obj - T[:3, 3], log_so3(j.R_base_obj @ T[:3, :3].T)
+            nees.append(dt @ np.linalg.solve(j.P_t, dt) + dv @ np.linalg.solve(j.P_v, dv))
+        line("joint measurements", ts, rs, f"({len(joint)} fed, {'+'.join(joint[0][0].cameras)}; "
+             f"NEES median {np.median(nees):.1f}, 6 if consistent)")
     for name, cam in rec.cameras.items():
         if cam.moves:
             ts, rs = _pose_errors((invert_T(rec.T_cam_base(name, s.k)) @ make_T(m.R_cam_obj, m.t_cam_obj), T)

@@ -108,7 +108,7 @@ from .frames import exp_so3
 
 __all__ = ["RefineParams", "ContourModel", "GradientPyramid", "CameraView", "RefineResult", "Verification",
            "refine_pose", "verify", "confirmed_share", "lift_over_chance", "distinctive_shares",
-           "projected_box", "contour_residuals", "apply_increment"]
+           "projected_box", "contour_residuals", "apply_increment", "pose_covariance"]
 
 
 @dataclass(frozen=True)
@@ -337,6 +337,16 @@ class ContourModel:
             m.count = -(-self.count // step)
             cache[step] = m
         return cache[step]
+
+    def excluding(self, views):
+        """This model with the training views `views` (indices) never the nearest to a pose (their
+        viewing directions turned away; the points, poses and centre shared): the refiner then
+        takes the next nearest, a different sampling of the same contour."""
+        m = object.__new__(ContourModel)
+        m.__dict__.update({k: v for k, v in self.__dict__.items() if k not in ("_thinned", "_outline", "_symmetries")})
+        m.view_dirs = self.view_dirs.copy()
+        m.view_dirs[np.asarray(list(views), np.int64)] *= -1.0
+        return m
 
     def outline(self):
         """This model with each view's silhouette points only (those not polar; the views, their
@@ -1201,3 +1211,56 @@ def distinctive_shares(model, view, T_a, T_b, params=RefineParams(), radius_px=2
         _contour_hits(near, u, v, nu, nv, 1.0, 0.0, float(u.mean()), float(v.mean()), hits)
         out.append(float(hits[only].mean()))
     return out[0], out[1]
+
+
+def pose_covariance(model, views, T_base_obj, params=RefineParams(), level=0):
+    """The Gauss-Newton covariance of a refined pose, from the moving-edge residuals of every view.
+
+    At `T_base_obj` each view's residuals and Jacobian (:func:`contour_residuals`) are weighted as
+    the refiner weighs them (Tukey's biweight, ``tukey_c`` robust standard deviations, the scale
+    from the MAD of all residuals, at least ``min_scale_px``); the covariance of the increment
+    ``xi = (omega, v)`` (:func:`apply_increment`) is ``s^2 (J^T W J)^-1`` with ``s^2 = sum w e^2 /
+    (sum w - 6)`` (level pixels squared).  It treats the residuals as independent, which they are
+    not (neighbouring points share an edge, and the model's sampling errs alike at every step):
+    a consumer inflates it.
+
+    Parameters
+    ----------
+    model : ContourModel
+    views : sequence of CameraView
+    T_base_obj : ndarray, shape (4, 4)
+    params : RefineParams
+    level : int
+        Pyramid level of the residuals.
+
+    Returns
+    -------
+    C : ndarray, shape (6, 6) or None
+        Rows and columns ``(omega (rad, base frame), v (m))``: the rotation about the part's
+        centre and the centre's translation; None with fewer than ``min_points`` inliers or a
+        singular information matrix.
+    n_inliers : int
+    """
+    es, Js = [], []
+    for v in views:
+        e, J = contour_residuals(model, v, T_base_obj, level, params)
+        es.append(e)
+        Js.append(J)
+    e, J = np.concatenate(es), np.concatenate(Js)
+    if len(e) < params.min_points:
+        return None, int(len(e))
+    scale = max(1.4826 * float(np.median(np.abs(e - np.median(e)))), params.min_scale_px)
+    r = e / (params.tukey_c * scale)
+    w = np.where(np.abs(r) < 1.0, (1.0 - r * r) ** 2, 0.0)
+    n = int(np.count_nonzero(w))
+    if n < max(params.min_points, 7):
+        return None, n
+    H = (J * w[:, None]).T @ J
+    s2 = max(float(np.sum(w * e * e) / (np.sum(w) - 6.0)), params.min_scale_px ** 2)
+    try:
+        C = s2 * np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return None, n
+    if not np.all(np.isfinite(C)) or np.linalg.eigvalsh(0.5 * (C + C.T))[0] <= 0:
+        return None, n
+    return 0.5 * (C + C.T), n

@@ -32,6 +32,12 @@ Each estimator tracks one pose with a position :class:`~.kalman.KalmanFilter` an
   :func:`tmpl.estimation.fusion.robust_fuse`), so that a camera that disagrees with the others
   counts less the further it lies, where the stacked filter would average it in as confidently
   as a good one.
+- Joint measurements (:class:`tmpl.estimation.types.JointMeasurement`): a pose refined against
+  several fixed cameras' images at once, with its own covariance in the base frame.  At a step
+  that carries one, estimator I takes it in place of the fixed cameras' own measurements (the same
+  images: both would count them twice), gated as any; its own filter then stands for the cameras
+  it covers in :meth:`BaseEstimator.camera_estimates` while it was updated within the last
+  ``joint_stale_after`` steps.
 """
 
 from __future__ import annotations
@@ -92,6 +98,10 @@ class EstimatorParams:
         (added to its own filter's covariance: :meth:`BaseEstimator.camera_estimates`): 1 counts
         the workspace's sigmas as wholly persistent (their calibration counts a camera's bias in
         full), 0 as white noise, the paper's model.  0.5 chosen with ``consensus_dof``.
+    joint_stale_after : int
+        A joint measurement's filter stands for the cameras it covers (in the fusion's sources,
+        :meth:`BaseEstimator.camera_estimates`) until this many steps passed without one accepted;
+        then those cameras' own filters do again.
     """
 
     gate_chi2: float = CHI2_6_999
@@ -107,6 +117,7 @@ class EstimatorParams:
     mean_max_iter: int = 30
     consensus_dof: float = 3.0
     persistent_share: float = 0.5
+    joint_stale_after: int = 10
 
     def __post_init__(self):
         # NaN fails every comparison, so each check is written to fail for it.
@@ -122,6 +133,8 @@ class EstimatorParams:
             raise ValueError(f"consensus_dof: expected > 2 (inf: the paper's Gaussian fusion), got {self.consensus_dof!r}")
         if not 0.0 <= self.persistent_share < float("inf"):
             raise ValueError(f"persistent_share: expected a finite number >= 0, got {self.persistent_share!r}")
+        if not (isinstance(self.joint_stale_after, (int, np.integer)) and self.joint_stale_after >= 0):
+            raise ValueError(f"joint_stale_after: expected an integer >= 0, got {self.joint_stale_after!r}")
         if not (self.init_scale >= 1.0 and self.init_scale < float("inf")):
             raise ValueError(f"init_scale: expected a finite number >= 1, got {self.init_scale!r}")
 
@@ -367,13 +380,17 @@ class BaseEstimator:
         # Per fixed camera, a filter of its own over the measurements of it that the gate accepted,
         # and that camera's last accepted measurement covariances (camera_estimates).
         self.cams, self._R = {}, {}
+        # The joint measurements' own filter: [cameras covered, filter, last accepted covariances
+        # (R_t, R_v), steps since one was accepted], or None.
+        self.joint = None
         self._cam_params = replace(params, gate_chi2=float("inf"))
         self._gen = self.filter.generation
 
     def step(self, step):
-        """Predict, then update with this step's fixed-camera detections; returns PoseEstimate or None."""
+        """Predict, then update with this step's fixed-camera detections (or its joint
+        measurement); returns PoseEstimate or None."""
         self.predict(step)
-        self.update(step.detections)
+        self.update(step.detections, step.joint)
         return self.filter.estimate()
 
     def predict(self, step=None):
@@ -381,10 +398,16 @@ class BaseEstimator:
         self.filter.predict(None, None, self.Q_t, self.Q_v)
         for f in self.cams.values():
             f.predict(None, None, self.Q_t, self.Q_v)
+        if self.joint is not None:
+            self.joint[1].predict(None, None, self.Q_t, self.Q_v)
+            self.joint[3] += 1
 
-    def update(self, detections):
-        """Update with the best detection per fixed camera (list of Measurement); returns the
-        cameras whose detection the gate accepted."""
+    def update(self, detections, joint=None):
+        """Update with the best detection per fixed camera (list of Measurement), or with `joint`
+        (a :class:`~.types.JointMeasurement` of the tracked object: in their place); returns the
+        cameras whose detection the gate accepted (with `joint`: the cameras it covers, or none)."""
+        if joint is not None and (self.obj is None or joint.object == self.obj):
+            return self._update_joint(joint)
         dets = _best_per_camera(detections, self.names, self.obj)
         zs = [self.measurement(d) for d in dets]
         accepted = self.filter.update(zs)
@@ -396,17 +419,39 @@ class BaseEstimator:
                 self._R[d.camera] = (z[2], z[3])
         return {d.camera for d, a in zip(dets, accepted) if a}
 
+    @staticmethod
+    def joint_measurement(joint):
+        """A JointMeasurement as the filters' measurement ``(t, q, R_t, R_v)`` (base frame)."""
+        return (np.asarray(joint.t_base_obj, float), np.array(q_from_R_s(np.asarray(joint.R_base_obj, float).ravel().tolist())),
+                np.asarray(joint.P_t, float), np.asarray(joint.P_v, float))
+
+    def _update_joint(self, joint):
+        """The stacked filter and the joint filter updated with a joint measurement (gated)."""
+        z = self.joint_measurement(joint)
+        accepted = self.filter.update([z])
+        self._sync()
+        if not accepted[0]:
+            return set()
+        cams = tuple(joint.cameras)
+        if self.joint is None or self.joint[0] != cams:
+            self.joint = [cams, _PoseFilter(self._cam_params), None, 0]
+        self.joint[1].update([z])
+        self.joint[2], self.joint[3] = (z[2], z[3]), 0
+        return set(cams)
+
     def _sync(self):
-        """Drop the per-camera filters once the stacked one restarted (reinitialised, or reset by
-        the reconciliation): they restart from their cameras' next accepted measurements."""
+        """Drop the per-camera filters (and the joint one) once the stacked one restarted
+        (reinitialised, or reset by the reconciliation): they restart from their next accepted
+        measurements."""
         if self.filter.generation != self._gen:
             self.cams.clear()
             self._R.clear()
+            self.joint = None
             self._gen = self.filter.generation
 
     def turn(self, S):
         """Turn the part held by the stacked filter and every camera's filter by ``S = T_obj_obj``."""
-        for f in [self.filter, *self.cams.values()]:
+        for f in [self.filter, *self.cams.values(), *([self.joint[1]] if self.joint else [])]:
             _turn(f, S)
         self._gen = self.filter.generation
 
@@ -429,18 +474,25 @@ class BaseEstimator:
         average out, which its filter, counting every step as new, cannot know.  So its
         covariance gets ``persistent_share`` times its last accepted measurement's covariance
         (the workspace's sigmas, which count a camera's bias in full) added: a fixed camera
-        never tells more than about one measurement's worth, however long it looks.
+        never tells more than about one measurement's worth, however long it looks.  A joint
+        measurement's filter, while fresh (``joint_stale_after``), stands for the cameras it
+        covers, with its last measurement's covariance as the persistent part, first.
 
         Returns
         -------
         list of PoseEstimate
-            In the base frame, in the workspace's camera order.
+            In the base frame: the joint filter's first, then the workspace's camera order.
         """
         self._sync()
         b = self.params.persistent_share
-        out = []
+        out, covered = [], ()
+        j = self.joint
+        if j is not None and j[1].ready and j[3] <= self.params.joint_stale_after:
+            e = j[1].estimate()
+            out.append(PoseEstimate(e.t, e.q, e.P_t + b * j[2][0], e.P_v + b * j[2][1]))
+            covered = j[0]
         for n in self.names:
-            if n in self.cams and self.cams[n].ready:
+            if n not in covered and n in self.cams and self.cams[n].ready:
                 e = self.cams[n].estimate()
                 R_t, R_v = self._R[n]
                 out.append(PoseEstimate(e.t, e.q, e.P_t + b * R_t, e.P_v + b * R_v))

@@ -2,6 +2,8 @@
 
 - :class:`Measurement`   one detection of the tracked object by one camera (``T_<camera>_obj``, its
                          score and significance)
+- :class:`JointMeasurement` one pose of the tracked object in the base frame refined against several
+                         fixed cameras' images at once, with its covariance
 - :class:`Step`          one time step: the arm's ``T_base_hand`` and every camera's measurements
 - :class:`PoseEstimate`  a pose with its covariances, in one frame
 - :class:`StepEstimate`  the three estimates of ``T_base_obj`` at one step (I, II, fused)
@@ -18,7 +20,7 @@ import numpy as np
 
 from ..frames import quat_to_matrix
 
-__all__ = ["Measurement", "Step", "PoseEstimate", "StepEstimate"]
+__all__ = ["Measurement", "JointMeasurement", "Step", "PoseEstimate", "StepEstimate"]
 
 
 @dataclass
@@ -48,6 +50,36 @@ class Measurement:
 
 
 @dataclass
+class JointMeasurement:
+    """One pose of the tracked object refined against several fixed cameras' images together.
+
+    The cameras' own measurements of that step stay beside it (what each camera alone saw), but
+    estimator I takes this one in their place (:meth:`tmpl.estimation.estimators.BaseEstimator.update`):
+    it comes from the same images, and counting both would count them twice.
+
+    Attributes
+    ----------
+    cameras : tuple of str
+        The fixed cameras whose images it was refined against.
+    object : str
+    R_base_obj : ndarray, shape (3, 3)
+    t_base_obj : ndarray, shape (3,)
+        ``T_base_obj``; metres.
+    P_t : ndarray, shape (3, 3)
+        Position covariance (m^2, base frame).
+    P_v : ndarray, shape (3, 3)
+        Orientation covariance (rad^2, left-perturbation rotation vector in the base frame).
+    """
+
+    cameras: tuple
+    object: str
+    R_base_obj: np.ndarray
+    t_base_obj: np.ndarray
+    P_t: np.ndarray
+    P_v: np.ndarray
+
+
+@dataclass
 class Step:
     """One time step of a measurements file.
 
@@ -63,6 +95,9 @@ class Step:
         ``T_obj_obj``: after this step's update both estimators hold the part turned by it (the
         tracker found, on the images, that a near-symmetric twin of the held pose is the right one;
         :func:`tmpl.estimation.run.turn_estimators`).  None: no turn.
+    joint : JointMeasurement or None
+        The fixed cameras' joint measurement of this step (estimator I takes it in place of their
+        own measurements); None: none.
     """
 
     k: int
@@ -70,6 +105,7 @@ class Step:
     T_base_hand: np.ndarray | None
     detections: list = field(default_factory=list)
     twin: np.ndarray | None = None
+    joint: JointMeasurement | None = None
 
 
 @dataclass

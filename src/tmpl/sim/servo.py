@@ -542,8 +542,12 @@ def run_trial(cell, detector, grasp, part, part_path, config=ServoConfig(), rng=
     bias = _fk_bias(config, rng)
     prior = TablePrior(T_rest, cell.config.work_xy, config.spread_m + config.push_m + 0.04)
     ws = servo_workspace(cell, sigma_v=np.pi if grasp.yaw_free else 0.25)
+    # The fixed cameras' joint measurement (TrackParams.joint) stays off here: it was chosen on
+    # tmpl track's cells (pyrender images, a part at rest); the servo trials (TinyRenderer
+    # images, a part that is pushed and grasped) have not been run with it.
     tracker = Tracker(detector, ws, track_params or TrackParams(
-        init_agree_m=config.init_agree_m, corroborate_unverified=config.corroborate_unverified), prior=prior)
+        init_agree_m=config.init_agree_m, corroborate_unverified=config.corroborate_unverified, joint=False),
+        prior=prior)
     T_tcp_cam = invert_T(_T_GRIPPER_TCP) @ cell.T_gripper_cam
     dt = 1.0 / config.rate_hz
     hist, frames = [], []

@@ -1,0 +1,147 @@
+"""The fixed cameras' joint measurement (one T_base_obj refined against their images together):
+its place in estimator I, its measurements JSONL lines (format 2) and `tmpl fuse` on them."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from tmpl.cli import app
+from tmpl.estimation.estimators import BaseEstimator, EstimatorParams
+from tmpl.estimation.run import run_estimation
+from tmpl.estimation.types import JointMeasurement, Measurement, Step
+from tmpl.formats import measurement_records, read_measurements, write_json_atomic, write_jsonl_atomic
+from tmpl.frames import exp_so3, invert_T, rotation_angle
+from tmpl.sim.cell import default_workspace, simulate_approach
+
+from test_cli_fuse import refused
+
+
+def invoke(*args):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def _joint(T, rng, sigma_m=3e-4, sigma_rad=2e-3, cameras=("torso", "side")):
+    """A joint measurement of the true pose `T` with drawn noise and its covariance."""
+    R = exp_so3(rng.normal(0, sigma_rad, 3)) @ T[:3, :3]
+    return JointMeasurement(tuple(cameras), "", R, T[:3, 3] + rng.normal(0, sigma_m, 3),
+                            np.eye(3) * sigma_m ** 2, np.eye(3) * sigma_rad ** 2)
+
+
+def _biased(ws, T, depth_m):
+    """Each fixed camera's measurement of `T`, off by `depth_m` along its own line of sight (what
+    a single view gets wrong: its depth), the same at every step."""
+    out = []
+    for n in ws.fixed:
+        T_cam_obj = invert_T(ws.cameras[n].T_base_cam) @ T
+        t = T_cam_obj[:3, 3] * (1 + depth_m / np.linalg.norm(T_cam_obj[:3, 3]))
+        out.append(Measurement(n, "", 90.0, T_cam_obj[:3, :3], t, 20.0))
+    return out
+
+
+@pytest.fixture(scope="module")
+def cell():
+    ws = default_workspace()
+    sim = simulate_approach(ws, 40, np.random.default_rng(5))
+    return ws, sim
+
+
+def test_joint_measurement_replaces_the_fixed_cameras_own_in_estimator_i(cell):
+    """At a step with a joint measurement estimator I takes it in place of the fixed cameras'
+    own (they stay in the step, not fed): the estimates equal those of the steps without the
+    fixed cameras' measurements; the fused estimate's fixed source is the joint filter alone."""
+    ws, sim = cell
+    rng = np.random.default_rng(1)
+    joint = [s if k == 0 else replace(s, joint=_joint(T, rng)) for k, (s, T) in enumerate(zip(sim.steps, sim.truth))]
+    alone = [s if k == 0 else replace(s, detections=[d for d in s.detections if d.camera == ws.hand])
+             for k, s in enumerate(joint)]
+    a, base, _ = run_estimation(joint, ws)
+    b, _, _ = run_estimation(alone, ws)
+    for ea, eb in zip(a, b):
+        assert np.array_equal(ea.base.t, eb.base.t) and np.array_equal(ea.fused.q, eb.fused.q)
+    plain, _, _ = run_estimation(sim.steps, ws)
+    assert not np.allclose(a[-1].base.t, plain[-1].base.t, atol=1e-7)
+    assert len(base.camera_estimates()) == 1 and base.joint[0] == ("torso", "side")
+
+
+def test_joint_filter_goes_stale_and_the_cameras_own_come_back(cell):
+    """joint_stale_after steps without a joint measurement accepted: the cameras it covered are
+    the fusion's sources again (their own filters, fed at the steps without one)."""
+    ws, sim = cell
+    rng = np.random.default_rng(2)
+    est = BaseEstimator(ws, replace(EstimatorParams(), joint_stale_after=3))
+    for k, (s, T) in enumerate(zip(sim.steps[:12], sim.truth)):
+        est.step(replace(s, joint=_joint(T, rng)) if k < 6 else s)
+        n = len(est.camera_estimates())
+        assert n == (1 if k < 6 + 3 else 2), (k, n)
+
+
+def test_joint_measurement_beats_cameras_off_along_their_lines_of_sight(cell):
+    """Both fixed cameras 15 mm off along their own lines of sight at every step (a persistent
+    error no fusion of their poses removes): fed a joint measurement (unbiased, 0.3 mm), estimate
+    I and the fused estimate are within 1 mm; fed the cameras' own, several mm off."""
+    ws, sim = cell
+    rng = np.random.default_rng(3)
+    own, joint = [], []
+    for s, T in zip(sim.steps, sim.truth):
+        dets = _biased(ws, T, 0.015)
+        own.append(Step(s.k, s.stamp, s.T_base_hand, dets))
+        joint.append(Step(s.k, s.stamp, s.T_base_hand, dets, joint=_joint(T, rng)))
+    T = sim.truth[-1]
+    e_own, _, _ = run_estimation(own, ws)
+    e_joint, _, _ = run_estimation(joint, ws)
+    assert np.linalg.norm(e_own[-1].base.t - T[:3, 3]) > 0.005
+    for e in (e_joint[-1].base, e_joint[-1].fused):
+        assert np.linalg.norm(e.t - T[:3, 3]) < 0.001
+        assert rotation_angle(e.T[:3, :3], T[:3, :3]) < np.radians(0.5)
+
+
+def test_measurements_jsonl_format_2_round_trip_and_fuse(cell, tmp_path):
+    """A joint measurement is written as "joint" on a line marked "format": 2 (lines without one
+    stay as before), read back to the same numbers, and `tmpl fuse` runs on it as estimation does."""
+    ws, sim = cell
+    rng = np.random.default_rng(4)
+    steps = [replace(s, joint=_joint(T, rng)) if k % 2 else s for k, (s, T) in enumerate(zip(sim.steps, sim.truth))]
+    recs = measurement_records(steps)
+    assert all(("format" in r) == (k % 2 == 1) for k, r in enumerate(recs))
+    assert all(r["format"] == 2 and set(r["joint"]) == {"cameras", "object", "R_base_obj", "t_base_obj", "P_t", "P_v"}
+               for r in recs[1::2])
+    write_jsonl_atomic(recs, tmp_path / "m.jsonl")
+    back = read_measurements(tmp_path / "m.jsonl", ws.cameras)
+    for s, r in zip(steps, back):
+        assert (s.joint is None) == (r.joint is None)
+        if s.joint is not None:
+            for key in ("R_base_obj", "t_base_obj", "P_t", "P_v"):
+                assert np.array_equal(getattr(s.joint, key), getattr(r.joint, key))
+            assert r.joint.cameras == s.joint.cameras
+    write_json_atomic(ws.to_dict(), tmp_path / "ws.json")
+    res = invoke("fuse", tmp_path / "m.jsonl", "--workspace", tmp_path / "ws.json", "-o", tmp_path / "e.jsonl")
+    assert res.exit_code == 0, res.output
+    mine, _, _ = run_estimation(back, ws)
+    last = json.loads((tmp_path / "e.jsonl").read_text().splitlines()[-1])
+    assert np.allclose(last["base"]["t"], mine[-1].base.t, rtol=0, atol=1e-12)
+
+
+def test_bad_joint_lines_are_refused_in_one_line(cell, tmp_path):
+    ws, sim = cell
+    rng = np.random.default_rng(6)
+    recs = measurement_records([replace(s, joint=_joint(T, rng)) for s, T in zip(sim.steps[:4], sim.truth)])
+    write_json_atomic(ws.to_dict(), tmp_path / "ws.json")
+
+    def fuse(mutate, name):
+        rs = json.loads(json.dumps(recs))
+        mutate(rs[2])
+        p = tmp_path / f"{name}.jsonl"
+        p.write_text("".join(json.dumps(r) + "\n" for r in rs))
+        return invoke("fuse", p, "--workspace", tmp_path / "ws.json", "-o", tmp_path / "never.jsonl")
+
+    refused(fuse(lambda r: r.pop("format"), "noformat"), "noformat.jsonl:3", "'joint' needs", "format")
+    refused(fuse(lambda r: r.update(format=3), "newer"), "newer.jsonl:3", "format 3 is newer")
+    refused(fuse(lambda r: r["joint"].update(cameras=["torso", "ceiling"]), "cam"), "cam.jsonl:3",
+            "unknown camera 'ceiling'")
+    refused(fuse(lambda r: r["joint"].update(P_t=[[1e-6, 0, 0], [0, -1e-6, 0], [0, 0, 1e-6]]), "cov"), "cov.jsonl:3",
+            "P_t", "positive definite")
+    refused(fuse(lambda r: r["joint"].pop("R_base_obj"), "miss"), "miss.jsonl:3", "missing 'R_base_obj'")
+    assert not (tmp_path / "never.jsonl").exists()
