@@ -29,7 +29,7 @@ With ``--breakdown``, untimed extra passes say per image where tmpl's recall@1 i
 (:class:`Breakdown`).
 
 Usage: python scripts/bench_detect.py [--model M ...] [--images 30] [--threshold 80] [--threads 1]
-       [--breakdown] [--cache DIR] [--seed 0] [--no-linemod]
+       [--breakdown] [--cache DIR] [--seed 0] [--no-linemod] [--chamfer-iter N]
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ from tmpl.cad import load_part
 from tmpl.camera import DEFAULT_CAMERA
 from tmpl.detect import DetectParams, Detector, box_iou
 from tmpl.match import MatchParams
+from tmpl.refine import RefineParams
 from tmpl.frames import exp_so3, rotation_angle
 from tmpl.render import Renderer
 from tmpl.sim.scenes import between_pose, clutter, mask_bbox, plant
@@ -115,7 +116,7 @@ class Breakdown:
     starting poses; a ``failed verification`` whose truth fails too is verification's.
     """
 
-    def __init__(self, db, threshold, truth):
+    def __init__(self, db, threshold, truth, refinement=RefineParams()):
         self.truth = truth
         # The pool refinement draws from: finds down to refine_margin below the threshold.
         threshold = threshold - DetectParams().refine_margin
@@ -125,7 +126,8 @@ class Breakdown:
         # detector stops refining at refine_keep verified places and drops failed finds scoring
         # below its threshold: here those count as refined, so that "not refined" means not refined).
         self.refined = Detector([db], DetectParams(threshold=threshold, refine_margin=0.0, top_k=100,
-                                                   keep_unverified=True, refine_keep=DetectParams().refine_top))
+                                                   keep_unverified=True, refine_keep=DetectParams().refine_top,
+                                                   refinement=refinement))
         wide = MatchParams(candidates_per_position=10, max_candidates=100000)
         self.wide = Detector([db], DetectParams(threshold=threshold, top_k=100000, nms_iou=1.0, refine=False,
                                                 match=wide))
@@ -232,14 +234,15 @@ def bench_part(model, args):
     pts = np.asarray(part.mesh.vertices)
     sym, centre = symmetries(pts, part.diameter)
     print(f"  symmetries found: {len(sym)}")
+    refinement = RefineParams() if args.chamfer_iter is None else RefineParams(chamfer_iter=args.chamfer_iter)
     methods = {
-        "tmpl": Detector([db], DetectParams(threshold=args.threshold, top_k=5)).warm_up(),
+        "tmpl": Detector([db], DetectParams(threshold=args.threshold, top_k=5, refinement=refinement)).warm_up(),
         "tmpl --no-refine": Detector([db], DetectParams(threshold=args.threshold, top_k=5, refine=False)).warm_up(),
     }
     renderer = Renderer(part.mesh)
     rng = np.random.default_rng(args.seed)
     truth = (pts, sym, centre, part.diameter)
-    audit = Breakdown(db, args.threshold, truth) if args.breakdown else None
+    audit = Breakdown(db, args.threshold, truth, refinement) if args.breakdown else None
     print(f"  {'background':<11}{'method':<18}{'ms/image':>9}{'p10 ms':>8}{'recall@1':>10}{'IoU>=.5':>9}"
           f"{'rot deg':>9}{'trans %':>9}{'FP':>6}")
     for kind in ("synthetic", "real"):
@@ -292,6 +295,8 @@ def main():
     ap.add_argument("--cache", type=Path, help="keep the trained tmpl databases in this folder")
     ap.add_argument("--no-linemod", action="store_true",
                     help="leave cv2.linemod out (its training takes minutes), e.g. for a --breakdown run")
+    ap.add_argument("--chamfer-iter", type=int, help="tmpl's directional chamfer stage's iterations "
+                    "(RefineParams.chamfer_iter; 0: no such stage; default: the library's)")
     args = ap.parse_args()
     if args.threads:
         import numba

@@ -509,3 +509,117 @@ def test_oblique_flange_contour_keeps_its_bolt_holes_polar(flange):
         assert near.sum() >= 12 and W[near].sum() >= 8, (i, near.sum(), W[near].sum())
         rim = np.hypot(P[:, 0], P[:, 1]) > 0.0395  # the disc's outer rim (half of it the silhouette)
         assert (~W[rim]).sum() >= 30
+
+
+# --- the directional chamfer stage (tmpl.chamfer) ----------------------------------------------------
+
+def test_chamfer_jacobian_matches_finite_differences(block, rng):
+    """d r / d xi of the chamfer kernel against central differences of its residual through
+    `apply_increment`, for a camera that is not the base frame, on a tensor that bilinear
+    sampling and one-pixel central differences reproduce exactly (bilinear in x and y, the same
+    in every bin: the orientation, which the Jacobian holds fixed, then changes nothing)."""
+    from tmpl.chamfer import chamfer_residuals
+
+    db, model, _ = block
+    T_cam_base = make_T(exp_so3([0.3, -0.2, 0.5]), [0.05, -0.02, 0.1])
+    view = CameraView.from_image(clutter(rng), DEFAULT_CAMERA, T_cam_base)
+    params = RefineParams(chamfer_iter=5, chamfer_level=1)
+    y, x = np.mgrid[:240, :320].astype(np.float64)
+    D = np.broadcast_to(3.0 + 0.05 * x - 0.03 * y + 2e-4 * x * y, (params.chamfer_bins, 240, 320))
+    D = np.ascontiguousarray(D, np.float32)
+    T_base_obj = invert_T(T_cam_base) @ make_T(db.R_cam_obj[40], db.t_cam_obj[40])
+    i = model.outline().nearest(*_rt(T_cam_base @ T_base_obj))
+    r, J = chamfer_residuals(model, view, T_base_obj, params, index=i, D=D)
+    cam = DEFAULT_CAMERA
+    uv = _project(T_cam_base @ T_base_obj, model.outline().view(i)[0], cam) / 2
+    np.testing.assert_allclose(r, 3.0 + 0.05 * uv[:, 0] - 0.03 * uv[:, 1] + 2e-4 * uv[:, 0] * uv[:, 1], rtol=1e-4)
+    J_fd = np.empty_like(J)
+    for k in range(6):
+        h = 1e-5 if k < 3 else 1e-6
+        xi = np.zeros(6)
+        xi[k] = h
+        up = chamfer_residuals(model, view, apply_increment(T_base_obj, xi, model.centre), params, index=i, D=D)[0]
+        dn = chamfer_residuals(model, view, apply_increment(T_base_obj, -xi, model.centre), params, index=i, D=D)[0]
+        J_fd[:, k] = (up.astype(float) - dn) / (2 * h)
+    np.testing.assert_allclose(J, J_fd, rtol=2e-3, atol=2e-3 * np.abs(J_fd).max())
+
+
+def test_directional_distance_of_a_line():
+    """One vertical dark-to-bright step: in the bin of its orientation (gradient along x, 0
+    degrees) the distance grows by a pixel per pixel away from it; in the bin at 90 degrees it is
+    the distance plus the orientation cost of the bins between; truncated."""
+    from tmpl.chamfer import directional_distance
+
+    img = np.full((120, 160), 40, np.uint8)
+    img[:, 80:] = 200
+    params = RefineParams(chamfer_level=0, chamfer_bins=8, chamfer_orient_px=1.5, chamfer_trunc_px=10.0)
+    D = directional_distance(CameraView.from_image(np.dstack([img] * 3), DEFAULT_CAMERA).grads, 0, params)
+    assert D.shape == (8, 120, 160)
+    row = D[0, 60]
+    edge = int(np.argmin(row))
+    assert abs(edge - 79.5) <= 1 and row[edge] == 0
+    np.testing.assert_allclose(row[edge - 6:edge], np.arange(6, 0, -1), atol=0.1)
+    np.testing.assert_allclose(D[4, 60, edge - 3], 3 + 4 * 1.5, atol=0.1)  # four bins apart
+    assert D.max() == pytest.approx(10.0) and D[0, 60, 20] == pytest.approx(10.0)
+
+
+@pytest.mark.parametrize("name, value", [("chamfer_iter", -1), ("chamfer_iter", 2.5), ("chamfer_bins", 1),
+                                         ("chamfer_trunc_px", 0.0), ("chamfer_orient_px", float("nan"))])
+def test_chamfer_parameters_are_checked(name, value):
+    from tmpl.errors import InputError
+
+    with pytest.raises(InputError, match=f"^{name}: expected"):
+        RefineParams(**{name: value})
+
+
+@pytest.fixture(scope="module")
+def bracket():
+    """The bracket of cad/ (metres, thin plates: the part whose moving-edges basin is narrowest),
+    its renderer, a contour model of 9 views around 40 degrees of tilt at 0.4 m (8 degrees apart)
+    built as training builds it, and a pose between the views."""
+    import trimesh
+
+    from tmpl.features import extract_contour
+    from tmpl.render import Renderer
+    from tmpl.viewsphere import look_at_pose
+
+    mesh = trimesh.load(Path(__file__).resolve().parents[1] / "cad" / "bracket.stl")
+    mesh.apply_scale(0.001)
+    renderer = Renderer(mesh)
+    centre = np.asarray(mesh.bounding_box.centroid)
+    pts, nrm, pol, Rs, ts = [], [], [], [], []
+
+    def pose(tilt_deg, az_deg, inplane=0.0):
+        tilt, az = np.radians(tilt_deg), np.radians(az_deg)
+        return look_at_pose([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], 0.4, inplane, centre)
+
+    for dt in (-8, 0, 8):
+        for da in (-8, 0, 8):
+            R, t = pose(40 + dt, 20 + da)
+            r = renderer.render(make_T(R, t), DEFAULT_CAMERA)
+            p, q, w = extract_contour(r.colour, r.depth, DEFAULT_CAMERA, make_T(R, t))
+            pts.append(p), nrm.append(q), pol.append(w), Rs.append(R), ts.append(t)
+    return renderer, ContourModel(pts, nrm, np.array(Rs), np.array(ts), centre, pol), make_T(*pose(44, 24, 0.1))
+
+
+def test_chamfer_stage_brings_the_bracket_back_from_13_degrees(bracket):
+    """The bracket over clutter, started 13 degrees (about random axes) and 3 mm off: with the
+    directional chamfer stage first every start refines to within 1 degree and 2 mm of where the
+    refinement from the truth ends (the same minimum); the moving edges alone leave at least half
+    of them more than 5 degrees off (seen: 6 of 8; with the stage 8 of 8; two scenes, seeds 0
+    and 4 of clutter, chosen as ones where the moving edges fail)."""
+    renderer, model, T = bracket
+    with_stage = RefineParams(chamfer_iter=10)
+    alone = RefineParams(chamfer_iter=0)
+    far = []
+    for seed in (0, 4):
+        rng = np.random.default_rng(seed)
+        img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+        view = CameraView.from_image(img, DEFAULT_CAMERA)
+        home = refine_pose(model, [view], T, alone).T_base_obj
+        for _ in range(4):
+            T0 = _perturb(T, rng, 13.0, 3.0, model.centre)
+            rot, mm = pose_errors(refine_pose(model, [view], T0, with_stage).T_base_obj, home)
+            assert rot < 1.0 and mm < 2.0, (seed, rot, mm)
+            far.append(pose_errors(refine_pose(model, [view], T0, alone).T_base_obj, home)[0] > 5.0)
+    assert sum(far) >= 4, far

@@ -504,7 +504,7 @@ class Detector:
         """
         rp = self.params.refinement
         first = replace(rp, levels=tuple(rp.levels[:1]), max_iter=self.params.screen_iter)
-        rest = replace(rp, levels=tuple(rp.levels[1:]))
+        rest = replace(rp, levels=tuple(rp.levels[1:]), chamfer_iter=0)  # the chamfer stage: screening's
         views = {}
         screened, unrefined = [], []  # screened: [share, detection, part, view, pose, box]
         for group, part in zip(groups, parts):

@@ -177,6 +177,20 @@ class RefineParams:
     interior_max_level : int
         The interior (polar) points join the refinement at this pyramid level and finer; coarser
         levels refine the outline alone.
+    chamfer_iter : int
+        Levenberg-Marquardt iterations of the directional chamfer stage that runs before the
+        levels (:mod:`tmpl.chamfer`: a wider basin than the moving edges'); 0: no such stage.
+    chamfer_level : int
+        The pyramid level it aligns at.
+    chamfer_bins : int
+        Orientation bins of its distance tensor over 180 degrees.
+    chamfer_orient_px : float
+        Its cost of one bin of orientation difference, in level pixels.
+    chamfer_trunc_px : float
+        Its distances are truncated here (level pixels): a point with no edge of its
+        orientation nearer pulls nothing.
+    chamfer_min_magnitude : float
+        Gradient magnitude (Sobel units) of the thin edges it aligns to.
     """
 
     levels: tuple = (1, 0)
@@ -204,6 +218,12 @@ class RefineParams:
     polarity: bool = True
     start_scale: float = 0.0
     interior_max_level: int = 0
+    chamfer_iter: int = 0
+    chamfer_level: int = 1
+    chamfer_bins: int = 16
+    chamfer_orient_px: float = 2.0
+    chamfer_trunc_px: float = 15.0
+    chamfer_min_magnitude: float = 10.0
 
     def __post_init__(self):
         from .checks import integer, number
@@ -213,6 +233,10 @@ class RefineParams:
             number(getattr(self, name), name, 0.0, 1.0)
         number(self.start_scale, "start_scale", 0.0, 1.0)  # a share of the projected diameter
         integer(self.interior_max_level, "interior_max_level", 0)
+        for name, lo in (("chamfer_iter", 0), ("chamfer_level", 0), ("chamfer_bins", 2)):
+            integer(getattr(self, name), name, lo)
+        for name in ("chamfer_orient_px", "chamfer_trunc_px", "chamfer_min_magnitude"):
+            number(getattr(self, name), name, 0.0, lo_open=name == "chamfer_trunc_px")
         if not isinstance(self.polarity, (bool, np.bool_)):
             raise InputError(f"polarity: expected true or false, got {self.polarity!r}")
 
@@ -619,6 +643,26 @@ def _project(p, q, R_bo, t_bo, R_cb, t_cb, K):
     return b0, b1, b2, X, Y, Z, u, v, du / nn, dv / nn, True
 
 
+@njit(cache=True, inline="always")
+def _pose_row(gu, gv, X, Y, Z, K, R_cb, q0, q1, q2, out):
+    """Into `out` (6,): ``d r / d xi`` of a residual whose derivative along the pixel is (gu, gv),
+    at camera point (X, Y, Z), base-frame point ``c + q`` (``c`` the centre the increment turns
+    about): ``d r / d p_cam = (gu, gv) d pi / d p_cam`` =: a, ``b = a R_cam_base``, then
+    ``d r / d omega = q x b`` and ``d r / d v = b``."""
+    a0 = gu * K[0] / Z
+    a1 = gv * K[1] / Z
+    a2 = -(gu * K[0] * X + gv * K[1] * Y) / (Z * Z)
+    b0 = a0 * R_cb[0, 0] + a1 * R_cb[1, 0] + a2 * R_cb[2, 0]
+    b1 = a0 * R_cb[0, 1] + a1 * R_cb[1, 1] + a2 * R_cb[2, 1]
+    b2 = a0 * R_cb[0, 2] + a1 * R_cb[1, 2] + a2 * R_cb[2, 2]
+    out[0] = q1 * b2 - q2 * b1
+    out[1] = q2 * b0 - q0 * b2
+    out[2] = q0 * b1 - q1 * b0
+    out[3] = b0
+    out[4] = b1
+    out[5] = b2
+
+
 @njit(cache=True)
 def _polarity_sign(P, Q, W, R_bo, t_bo, R_cb, t_cb, K, gx, gy, search, min_mag, cos_min):
     """The image's polarity of the polar points relative to the render's: +1 (as rendered), -1
@@ -685,19 +729,7 @@ def _correspond_kernel(P, Q, W, R_bo, t_bo, R_cb, t_cb, c_b, K, gx, gy, search, 
             den = r_lo - 2.0 * best + r_hi
             s_best = i_best + (min(max(0.5 * (r_lo - r_hi) / den, -0.5), 0.5) if den < 0.0 else 0.0)
         # e = n . (x_edge - pi(p)); de/dp_cam = -(nu dpi_u/dp + nv dpi_v/dp)
-        a0 = -nu * K[0] / Z
-        a1 = -nv * K[1] / Z
-        a2 = (nu * K[0] * X + nv * K[1] * Y) / (Z * Z)
-        b0 = a0 * R_cb[0, 0] + a1 * R_cb[1, 0] + a2 * R_cb[2, 0]  # b = a @ R_cam_base
-        b1 = a0 * R_cb[0, 1] + a1 * R_cb[1, 1] + a2 * R_cb[2, 1]
-        b2 = a0 * R_cb[0, 2] + a1 * R_cb[1, 2] + a2 * R_cb[2, 2]
-        q0, q1, q2 = pb0 - c_b[0], pb1 - c_b[1], pb2 - c_b[2]
-        out_J[k, 0] = q1 * b2 - q2 * b1  # d e / d omega = q x b
-        out_J[k, 1] = q2 * b0 - q0 * b2
-        out_J[k, 2] = q0 * b1 - q1 * b0
-        out_J[k, 3] = b0  # d e / d v = b
-        out_J[k, 4] = b1
-        out_J[k, 5] = b2
+        _pose_row(-nu, -nv, X, Y, Z, K, R_cb, pb0 - c_b[0], pb1 - c_b[1], pb2 - c_b[2], out_J[k])
         out_e[k] = s_best
         out_ok[k] = True
 
@@ -922,6 +954,10 @@ def refine_pose(model, views, T_base_obj, params=RefineParams()):
     RefineResult
     """
     T = np.array(T_base_obj, dtype=np.float64)
+    if params.chamfer_iter:
+        from .chamfer import chamfer_align  # (its kernels import this module's)
+
+        T = chamfer_align(model, views, T, params)
     T_cb = np.ascontiguousarray(np.stack([v.T_cam_base for v in views]), dtype=np.float64)
     picked = np.full(len(views), -1, np.int64)
     search = _search_args(params)
