@@ -13,7 +13,8 @@ noise) at poses between the templates over two kinds of background, 640x480:
 On every image, in one process and interleaved: tmpl (matching, coarse pose, screening, refinement
 and verification at its defaults: what ``tmpl detect`` does; with refinement tmpl also searches
 ``DetectParams.refine_margin`` below the threshold and keeps what verification confirms there),
-tmpl without refinement, and cv2.linemod's match() with the same NMS and coarse-pose code, all at
+tmpl without refinement (and with --chamfer-iter or --chamfer-retry, "tmpl" has those settings and "tmpl
+defaults" is tmpl at its defaults), and cv2.linemod's match() with the same NMS and coarse-pose code, all at
 the same threshold (default 80).  Printed per part and background:
 
 - ms/image: median and 10th percentile of the wall time of detect() (the percentile is the
@@ -30,6 +31,7 @@ With ``--breakdown``, untimed extra passes say per image where tmpl's recall@1 i
 
 Usage: python scripts/bench_detect.py [--model M ...] [--images 30] [--threshold 80] [--threads 1]
        [--breakdown] [--cache DIR] [--seed 0] [--no-linemod] [--chamfer-iter N]
+       [--chamfer-retry N]
 """
 
 from __future__ import annotations
@@ -116,7 +118,7 @@ class Breakdown:
     starting poses; a ``failed verification`` whose truth fails too is verification's.
     """
 
-    def __init__(self, db, threshold, truth, refinement=RefineParams()):
+    def __init__(self, db, threshold, truth, refinement=RefineParams(), chamfer_retry=0, retry_lift=0.2):
         self.truth = truth
         # The pool refinement draws from: finds down to refine_margin below the threshold.
         threshold = threshold - DetectParams().refine_margin
@@ -127,7 +129,8 @@ class Breakdown:
         # below its threshold: here those count as refined, so that "not refined" means not refined).
         self.refined = Detector([db], DetectParams(threshold=threshold, refine_margin=0.0, top_k=100,
                                                    keep_unverified=True, refine_keep=DetectParams().refine_top,
-                                                   refinement=refinement))
+                                                   refinement=refinement, chamfer_retry=chamfer_retry,
+                                                   retry_lift=retry_lift))
         wide = MatchParams(candidates_per_position=10, max_candidates=100000)
         self.wide = Detector([db], DetectParams(threshold=threshold, top_k=100000, nms_iou=1.0, refine=False,
                                                 match=wide))
@@ -235,14 +238,18 @@ def bench_part(model, args):
     sym, centre = symmetries(pts, part.diameter)
     print(f"  symmetries found: {len(sym)}")
     refinement = RefineParams() if args.chamfer_iter is None else RefineParams(chamfer_iter=args.chamfer_iter)
+    retry = DetectParams().chamfer_retry if args.chamfer_retry is None else args.chamfer_retry
     methods = {
-        "tmpl": Detector([db], DetectParams(threshold=args.threshold, top_k=5, refinement=refinement)).warm_up(),
+        "tmpl": Detector([db], DetectParams(threshold=args.threshold, top_k=5, refinement=refinement,
+                                            chamfer_retry=retry, retry_lift=args.retry_lift)).warm_up(),
         "tmpl --no-refine": Detector([db], DetectParams(threshold=args.threshold, top_k=5, refine=False)).warm_up(),
     }
+    if args.chamfer_iter is not None or args.chamfer_retry is not None:  # "tmpl" is not the defaults: beside them
+        methods["tmpl defaults"] = Detector([db], DetectParams(threshold=args.threshold, top_k=5)).warm_up()
     renderer = Renderer(part.mesh)
     rng = np.random.default_rng(args.seed)
     truth = (pts, sym, centre, part.diameter)
-    audit = Breakdown(db, args.threshold, truth, refinement) if args.breakdown else None
+    audit = Breakdown(db, args.threshold, truth, refinement, retry, args.retry_lift) if args.breakdown else None
     print(f"  {'background':<11}{'method':<18}{'ms/image':>9}{'p10 ms':>8}{'recall@1':>10}{'IoU>=.5':>9}"
           f"{'rot deg':>9}{'trans %':>9}{'FP':>6}")
     for kind in ("synthetic", "real"):
@@ -297,6 +304,8 @@ def main():
                     help="leave cv2.linemod out (its training takes minutes), e.g. for a --breakdown run")
     ap.add_argument("--chamfer-iter", type=int, help="tmpl's directional chamfer stage's iterations "
                     "(RefineParams.chamfer_iter; 0: no such stage; default: the library's)")
+    ap.add_argument("--chamfer-retry", type=int, help="DetectParams.chamfer_retry (0: none; default: the library's)")
+    ap.add_argument("--retry-lift", type=float, default=DetectParams().retry_lift, help="DetectParams.retry_lift")
     args = ap.parse_args()
     if args.threads:
         import numba

@@ -623,3 +623,25 @@ def test_chamfer_stage_brings_the_bracket_back_from_13_degrees(bracket):
             assert rot < 1.0 and mm < 2.0, (seed, rot, mm)
             far.append(pose_errors(refine_pose(model, [view], T0, alone).T_base_obj, home)[0] > 5.0)
     assert sum(far) >= 4, far
+
+
+def test_chamfer_retry_changes_only_finds_that_failed_verification(block):
+    """With ``chamfer_retry`` a detector returns every find the one without it verifies, at the
+    same pose (the retry runs only where verification failed); on clutter alone it verifies
+    nothing more."""
+    db, _, renderer = block
+    plain = Detector([db], DetectParams(threshold=70, top_k=3))
+    retry = Detector([db], DetectParams(threshold=70, top_k=3, chamfer_retry=10))
+    rng = np.random.default_rng(11)
+    for _ in range(2):
+        T = between_pose(db, rng, off_axis=0.1)
+        img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+        a, b = plain.detect(img), retry.detect(img)
+        assert a and a[0].verified
+        for d in a:
+            assert any(e.verified and np.allclose(e.T_cam_obj, d.T_cam_obj) for e in b)
+    assert not any(d.verified for d in retry.detect(clutter(rng)))
+    with pytest.raises(ValueError, match="^chamfer_retry: expected"):
+        DetectParams(chamfer_retry=-1)
+    with pytest.raises(ValueError, match="^retry_lift: expected"):
+        DetectParams(retry_lift=float("nan"))

@@ -34,6 +34,17 @@ pull toward its nearest edge of its orientation from anywhere within the truncat
 dimensions (not only along the normal), and the orientation term keeps the rim off the clutter's
 edges crossing it; the tensor is computed once per image, so each hypothesis costs only a few
 hundred samples per iteration.
+
+Measured (``scripts/bench_basin.py --images 12 --seed 0``: planted parts, starts turned by 5, 10,
+15, 20 degrees and 3 mm off; share within 2 degrees and 2 mm, 10 iterations, 16 bins): the
+bracket over real photographs 0.83 / 0.67 / 0.50 / 0.50 with the moving edges alone, 0.92 / 0.83
+/ 0.83 / 0.75 with this stage first (synthetic clutter 0.92 / 0.83 / 0.67 / 0.67 and 0.92 / 0.83
+/ 0.75 / 0.92); T-LESS obj 05, whose moving-edges basin is already wide (correct by ADD from 20
+degrees on synthetic clutter), gains nothing and loses precision on real photographs (0.58 / 0.42
+/ 0.58 / 0.25 and 0.42 / 0.42 / 0.33 / 0.42): the distance pulls the outline onto the texture
+beside it.  8 bins (half the tensor's cost) widened the bracket's basin less at 15-20 degrees,
+level 2 no better than level 1.  The detector therefore uses the stage only to retry a find that
+failed verification (:attr:`tmpl.detect.DetectParams.chamfer_retry`, off by default).
 """
 
 from __future__ import annotations

@@ -106,6 +106,20 @@ class DetectParams:
         nearly symmetric is found by templates of either turn alike, and the matcher's best is
         often the wrong one (T-LESS obj 05 turned by 180 degrees about its axis was the top find
         on 5 of 24 analysis scenes, seed 100 of the benchmark's scene generator).
+    chamfer_retry : int
+        A place's refined find that fails verification is refined again from its coarse pose with
+        the directional chamfer stage first (:mod:`tmpl.chamfer`, this many iterations; the
+        refinement's other settings) and takes the new pose where it verifies with a lift at least
+        `retry_lift` above ``min_lift`` (a second start fits clutter too); 0: no retry.  Only
+        the place's best screened find is retried.  Off by default: on ``scripts/bench_detect.py``'s
+        scenes (seeds 0 and 7, 12 images per part and background, 96 in all) 10 iterations (and
+        `retry_lift` 0.2) gained
+        the bracket over real photos one image per seed (0.58 -> 0.67) and lost T-LESS obj 05 over
+        real photos one (seed 0), let two more false finds through and cost 1-46 % more time per image
+        (interleaved; the distance tensor is most of it).  With the stage in every screening
+        instead, recall fell (bracket 0.83 -> 0.75 synthetic, 0.58 -> 0.50 real, seed 0).
+    retry_lift : float
+        See `chamfer_retry` (a share, 0..1; 0.1 let 6 more false finds through on the 96 images).
     keep_unverified : bool
         Keep the refined finds that fail verification, after the verified ones (``verified``
         False), instead of dropping them, and after them the places refinement did not finish
@@ -132,6 +146,8 @@ class DetectParams:
     screen_step: int = 2
     screen_iter: int = 4
     turn_tol: float = 0.03
+    chamfer_retry: int = 0
+    retry_lift: float = 0.2
 
     def __post_init__(self):
         if self.rank not in ("significance", "score"):
@@ -140,6 +156,10 @@ class DetectParams:
             raise ValueError(f"threshold: expected 0..100, got {self.threshold!r}")
         if not (isinstance(self.top_k, int) and self.top_k >= 1):
             raise ValueError(f"top_k: expected an integer >= 1, got {self.top_k!r}")
+        if not (isinstance(self.chamfer_retry, int) and self.chamfer_retry >= 0):
+            raise ValueError(f"chamfer_retry: expected an integer >= 0, got {self.chamfer_retry!r}")
+        if not 0.0 <= self.retry_lift <= 1.0:  # also refuses NaN
+            raise ValueError(f"retry_lift: expected 0..1, got {self.retry_lift!r}")
         for name in ("refine_top", "refine_alternatives", "refine_keep", "screen_step", "screen_iter"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
@@ -535,7 +555,8 @@ class Detector:
             taken[same] = True
             chosen = [same[0]] + [j for j in same[1:] if (np.sum(screened[j][4][:3, :3] * screened[i][4][:3, :3]) - 1) / 2
                                   < cos_min][:1]
-            place = [self._finish(screened[j][1], screened[j][4], part, view, rest) for j in chosen]
+            place = [self._finish(screened[j][1], screened[j][4], part, view, rest, retry=j == chosen[0])
+                     for j in chosen]
             turns = part.contour.near_symmetries(self.params.turn_tol) if self.params.turn_tol > 0 else ()
             lead = min(place, key=lambda d: (not d.verified, -d.verification))
             # A turn of a find the image hardly confirms confirms about as little: tried where the
@@ -549,10 +570,19 @@ class Detector:
         failed.sort(key=lambda d: -d.verification_significance)
         return verified + failed + unrefined
 
-    def _finish(self, d, T, part, view, rest):
-        """Refine `d` from `T` at the remaining levels (`rest`), verify it, record both in `d`."""
+    def _finish(self, d, T, part, view, rest, retry=False):
+        """Refine `d` from `T` at the remaining levels (`rest`), verify it, record both in `d`; with
+        `retry` and ``chamfer_retry``, a find failing verification is refined again from its coarse
+        pose with the directional chamfer stage first and takes that pose where it verifies (with
+        ``retry_lift`` more lift)."""
         T = refine_pose(part.contour, [view], T, rest).T_base_obj if rest.levels else T
         ver = verify(part.contour, view, T, self.params.refinement)
+        if retry and not ver.passed and self.params.chamfer_retry:
+            wide = replace(self.params.refinement, chamfer_iter=self.params.chamfer_retry)
+            T2 = refine_pose(part.contour, [view], make_T(d.R_cam_obj, d.t_cam_obj), wide).T_base_obj
+            ver2 = verify(part.contour, view, T2, self.params.refinement)
+            if ver2.passed and ver2.lift >= self.params.refinement.min_lift + self.params.retry_lift:
+                T, ver = T2, ver2
         d.R_cam_obj_refined, d.t_cam_obj_refined = T[:3, :3].copy(), T[:3, 3].copy()
         d.verification, d.verification_significance = ver.confirmed, ver.significance
         d.verified = ver.passed

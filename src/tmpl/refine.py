@@ -61,6 +61,12 @@ which keeps rotation and translation decoupled whatever the object origin, and s
 cameras at once: camera i sees ``T_cam_i_base @ T_base_obj`` and contributes its rows to one normal
 equation (:func:`refine_pose`; one camera is the case ``T_cam_base = I``).
 
+A wider basin (``chamfer_iter`` > 0; off by default): a directional chamfer stage
+(:mod:`tmpl.chamfer`, D2CO) aligns the pose first, Levenberg-Marquardt on the truncated distance
+of the projected outline to the image's thin edges of its orientation, a tensor computed once per
+image and shared by every hypothesis; the moving edges then refine it.  The detector uses it only
+to retry a find that failed verification (:attr:`tmpl.detect.DetectParams.chamfer_retry`).
+
 Verification (:func:`verify`): at the refined pose, the share of the model's projected outline
 (its silhouette points: interior edges show only where the lighting makes their faces differ, and
 the thresholds below were set on outlines) points with an orientation-consistent *thin* edge
@@ -179,7 +185,9 @@ class RefineParams:
         levels refine the outline alone.
     chamfer_iter : int
         Levenberg-Marquardt iterations of the directional chamfer stage that runs before the
-        levels (:mod:`tmpl.chamfer`: a wider basin than the moving edges'); 0: no such stage.
+        levels (:mod:`tmpl.chamfer`: a wider basin than the moving edges'); 0 (the default): no
+        such stage (it widens the bracket's basin on real photographs and costs T-LESS obj 05
+        precision there: the module's notes).
     chamfer_level : int
         The pyramid level it aligns at.
     chamfer_bins : int
