@@ -112,12 +112,12 @@ class DetectParams:
         refinement's other settings) and takes the new pose where it verifies with a lift at least
         `retry_lift` above ``min_lift`` (a second start fits clutter too); 0: no retry.  Only
         the place's best screened find is retried.  Off by default: on ``scripts/bench_detect.py``'s
-        scenes (seeds 0 and 7, 12 images per part and background, 96 in all) 10 iterations (and
-        `retry_lift` 0.2) gained
-        the bracket over real photos one image per seed (0.58 -> 0.67) and lost T-LESS obj 05 over
-        real photos one (seed 0), let two more false finds through and cost 1-46 % more time per image
-        (interleaved; the distance tensor is most of it).  With the stage in every screening
-        instead, recall fell (bracket 0.83 -> 0.75 synthetic, 0.58 -> 0.50 real, seed 0).
+        scenes (seeds 0 and 7, 12 images per part and background, 96 in all) 10 iterations and
+        `retry_lift` 0.2 gained the bracket over real photos one image per seed (0.58 -> 0.67),
+        lost T-LESS obj 05 over real photos one (seed 0), let two more false finds through and
+        cost 1-46 % more time per image (interleaved; the distance tensor is most of it).  With
+        the stage in every screening instead, recall fell (bracket 0.83 -> 0.75 synthetic,
+        0.58 -> 0.50 real, seed 0).
     retry_lift : float
         See `chamfer_retry` (a share, 0..1; 0.1 let 6 more false finds through on the 96 images).
     keep_unverified : bool
