@@ -645,3 +645,32 @@ def test_chamfer_retry_changes_only_finds_that_failed_verification(block):
         DetectParams(chamfer_retry=-1)
     with pytest.raises(ValueError, match="^retry_lift: expected"):
         DetectParams(retry_lift=float("nan"))
+
+
+def test_chamfer_stage_stacks_two_cameras(bracket):
+    """The chamfer stage alone (no moving edges) with two cameras of known extrinsics, 20 degrees
+    apart, refines one base pose: from starts 12 degrees and 3 mm off it places the bracket within
+    5 mm in all of them (the second view fixes the depth one camera's outline hardly tells; seen
+    at most 3.9 mm, one camera alone a median of 17 mm) and turns it to within 8 degrees (seen 0.4-1.7)."""
+    from tmpl.chamfer import chamfer_align
+    from tmpl.viewsphere import look_at_pose
+
+    renderer, model, T = bracket
+    tilt, az = np.radians(36), np.radians(14)
+    T2 = make_T(*look_at_pose([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], 0.45, -0.2,
+                              model.centre))
+    params = RefineParams(chamfer_iter=15)
+    one, both = [], []
+    for seed in (0, 1):
+        rng = np.random.default_rng(seed)
+        views = []
+        for T_cam_obj in (T, T2):  # the base frame is the first camera's
+            img, _ = plant(renderer, T_cam_obj, DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+            views.append(CameraView.from_image(img, DEFAULT_CAMERA, T_cam_obj @ invert_T(T)))
+        for _ in range(3):
+            T0 = _perturb(T, rng, 12.0, 3.0, model.centre)
+            one.append(pose_errors(chamfer_align(model, views[:1], T0, params), T))
+            both.append(pose_errors(chamfer_align(model, views, T0, params), T))
+    one, both = np.array(one), np.array(both)
+    assert both[:, 1].max() < 5.0 and both[:, 0].max() < 8.0, both.round(2).tolist()
+    assert np.median(both[:, 1]) < 0.5 * np.median(one[:, 1]), (both.round(2).tolist(), one.round(2).tolist())
