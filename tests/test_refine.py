@@ -577,6 +577,8 @@ def test_joint_covariance_follows_the_origin_and_has_floors(block):
     assert np.allclose(P_t, 4.0 * A @ C @ A.T, rtol=1e-6) and np.allclose(P_v, 4.0 * C[:3, :3], rtol=1e-6)
     _, P_t, P_v = joint_refine(model, views, T_base_obj, RefineParams(levels=(0,), max_iter=1), 1.0, 0.01, 0.1)
     assert np.allclose(np.linalg.eigvalsh(P_t), 1e-4) and np.allclose(np.linalg.eigvalsh(P_v), 1e-2)
+
+
 # --- the directional chamfer stage (tmpl.chamfer) ----------------------------------------------------
 
 def test_chamfer_jacobian_matches_finite_differences(block, rng):
