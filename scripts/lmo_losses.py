@@ -60,6 +60,9 @@ def failing_checks(v, rp):
         out.append("margin")
     if v.lift < rp.min_lift:
         out.append("lift")
+    if rp.min_interior_lift > 0 and v.interior_lift < rp.min_interior_lift \
+            and not v.interior_free_lift >= rp.min_interior_free_lift:
+        out.append("interior")
     return "+".join(out) or "-"
 
 

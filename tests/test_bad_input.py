@@ -1116,6 +1116,8 @@ def test_files_from_windows_editors_are_read(world, tmp_path):
     ("tmpl.detect:DetectParams", {"top_k": 0}),
     ("tmpl.detect:DetectParams", {"turn_tol": NAN}),
     ("tmpl.detect:DetectParams", {"turn_tol": -0.01}),
+    ("tmpl.detect:DetectParams", {"interior_retry_scale": NAN}),
+    ("tmpl.detect:DetectParams", {"interior_retry_scale": 1.5}),
     ("tmpl.estimation.estimators:EstimatorParams", {"gate_chi2": -5.0}),
     ("tmpl.estimation.estimators:EstimatorParams", {"gate_chi2": NAN}),
     ("tmpl.estimation.estimators:EstimatorParams", {"score_exponent": NAN}),
@@ -1127,6 +1129,8 @@ def test_files_from_windows_editors_are_read(world, tmp_path):
     ("tmpl.refine:RefineParams", {"interior_max_level": -1}),
     ("tmpl.refine:RefineParams", {"interior_max_level": 0.5}),
     ("tmpl.refine:RefineParams", {"polarity": "yes"}),
+    ("tmpl.refine:RefineParams", {"min_interior_free_lift": NAN}),
+    ("tmpl.refine:RefineParams", {"min_interior_points": -1}),
     ("tmpl.pipeline:TrackParams", {"weak_min_confirmed": NAN}),
 ])
 def test_library_parameters_refuse_nan_and_out_of_range(cls, kwargs):

@@ -324,7 +324,8 @@ def test_demo_scene_clutter_triangle_fails_verification_and_the_bracket_passes(b
     assert clutter_find.lift < RefineParams().min_lift  # the lift over the local chance model rejects it too
     # What the previous verification (the matcher's orientation bands, no coverage, no local chance
     # model) decided: the triangle passed.  Kept so that this test shows what it guards against.
-    old = RefineParams(thin_edges=False, min_confirmed=0.7, min_coverage=0.0, min_margin=0.0, min_lift=0.0)
+    old = RefineParams(thin_edges=False, min_confirmed=0.7, min_coverage=0.0, min_margin=0.0, min_lift=0.0,
+                       min_interior_lift=0.0)
     assert verify(part.contour, view, _DEMO_CLUTTER_POSE, old).passed
     found = det.detect(img)
     assert found and found[0].verified and len(found) == 1, [(d.template_id, d.verification) for d in found]

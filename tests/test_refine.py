@@ -225,6 +225,89 @@ def test_hypotheses_on_clutter_fail_verification(block):
     assert not any(passed)
 
 
+def test_a_flat_patch_of_the_outline_on_clutter_fails_where_the_part_passes(block):
+    """The outline alone cannot tell the part from a flat patch of its silhouette's shape: the part
+    planted over clutter with everything inside its silhouette (2 px in from it) painted over in
+    one flat shade, its outline's edges kept and no crease or hole rim left inside, passes the
+    outline's checks at the true pose but fails on its interior points, which find no edge of
+    theirs; the part itself, planted at the same pose over the same clutter, passes both."""
+    import cv2
+
+    db, model, renderer = block
+    rng = np.random.default_rng(3)
+    outline_only = RefineParams(min_interior_lift=0.0)
+    tried = skipped = 0
+    while tried < 4:
+        bg = clutter(rng)
+        T = between_pose(db, rng, off_axis=0.2)
+        img, mask = plant(renderer, T, DEFAULT_CAMERA, bg, rng, noise=3.0)
+        view = CameraView.from_image(img, DEFAULT_CAMERA)
+        if verify(model, view, T).n_interior < RefineParams().min_interior_points:
+            continue  # a view with (almost) no interior edges: the outline is all there is
+        v = verify(model, view, T)
+        assert v.passed and v.interior_lift > RefineParams().min_interior_lift + 0.2, v
+        inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        flat = img.copy()
+        flat[inner] = np.median(img[inner], axis=0).astype(np.uint8)
+        patch = CameraView.from_image(flat, DEFAULT_CAMERA)
+        if not verify(model, patch, T, outline_only).passed:
+            # a face seen edge-on, a strip along the silhouette: the patch paints over part of
+            # the outline's own edges too
+            skipped += 1
+            assert skipped <= 2
+            continue
+        tried += 1
+        v = verify(model, patch, T)
+        assert not v.passed and v.interior_lift < RefineParams().min_interior_lift, v
+
+
+def _box_model(stripe_normals):
+    """A 240 x 200 px rectangle of DEFAULT_CAMERA's image (identity pose, depth 0.5 m): its outline
+    (120 points, normals inward, polarity free) and three vertical interior lines at u = 280, 320
+    and 360 (20 points each, polar) with the given normals' x components."""
+    cam, z = DEFAULT_CAMERA, 0.5
+    t = np.linspace(0.0, 1.0, 30, endpoint=False)
+    sides = [(200 + 240 * t, np.full(30, 140.0), 0.0, 1.0), (200 + 240 * t, np.full(30, 340.0), 0.0, -1.0),
+             (np.full(30, 200.0), 140 + 200 * t, 1.0, 0.0), (np.full(30, 440.0), 140 + 200 * t, -1.0, 0.0)]
+    lines = [(np.full(20, u), np.linspace(170, 310, 20), nx, 0.0) for u, nx in zip((280.0, 320.0, 360.0), stripe_normals)]
+    P, Q, W = [], [], []
+    for polar, group in ((False, sides), (True, lines)):
+        for u, v, nx, ny in group:
+            P.append(np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, np.full(len(u), z)], 1))
+            Q.append(np.tile([nx, ny, 0.0], (len(u), 1)))
+            W.append(np.full(len(u), polar))
+    return ContourModel([np.concatenate(P)], [np.concatenate(Q)], np.eye(3)[None], np.zeros((1, 3)),
+                        np.array([0.0, 0.0, z]), [np.concatenate(W)])
+
+
+def test_interior_points_confirm_only_edges_of_their_polarity_up_to_one_sign():
+    """A grey rectangle holding a bright stripe between u = 280 and 360: the model's interior
+    lines at its edges say so (their normals point into the stripe), a third line between them
+    finds no edge.  Verification confirms the two, and the two again with the image reversed
+    (other lighting: one sign per pose); where the stripe is a step of a staircase instead (both
+    of its edges brighter to the right) only one of them has its polarity, whichever the sign,
+    while polarity-free verification confirms both, so that an interior lift that the stripe
+    passes the staircase fails (the polarity-free lift's bar, which lets a pose whose creases the
+    lighting reversed one by one pass, set out of reach)."""
+    cam = DEFAULT_CAMERA
+    model = _box_model((1.0, 1.0, -1.0))
+    base = np.full((cam.height, cam.width), 30, np.uint8)
+    base[140:340, 200:440] = 120
+    stripe, stairs = base.copy(), base.copy()
+    stripe[140:340, 280:360] = 220
+    stairs[140:340, 280:360] = 170
+    stairs[140:340, 360:440] = 220
+    strict = RefineParams(min_interior_lift=0.4, min_interior_free_lift=0.95)
+    free = RefineParams(min_interior_lift=0.4, min_interior_free_lift=0.95, polarity=False)
+    for img, share in ((stripe, 2 / 3), (255 - stripe, 2 / 3), (stairs, 1 / 3), (255 - stairs, 1 / 3)):
+        view = CameraView.from_image(np.dstack([img] * 3), cam)
+        v = verify(model, view, np.eye(4), strict)
+        assert v.n_interior == 60 and v.confirmed > 0.9 and v.interior == pytest.approx(share), v
+        assert v.passed == (share > 0.5) and v.interior_free_lift < 0.95, v
+        loose = verify(model, view, np.eye(4), free)
+        assert loose.interior == pytest.approx(2 / 3) and loose.passed, loose
+
+
 def test_detector_on_clutter_alone_returns_nothing_verified(block):
     db, _, _ = block
     det = Detector([db], DetectParams(threshold=60, top_k=5))
@@ -381,7 +464,8 @@ def test_a_find_of_the_turned_view_is_turned_back(block):
 
 
 @pytest.mark.parametrize("name, value", [("min_lift", float("nan")), ("min_lift", 2.0), ("min_confirmed", -0.1),
-                                         ("min_coverage", ""), ("min_margin", float("inf"))])
+                                         ("min_coverage", ""), ("min_margin", float("inf")),
+                                         ("min_interior_lift", 1.5), ("min_interior_points", 2.5)])
 def test_verification_thresholds_are_shares_of_the_contour(name, value):
     from tmpl.errors import InputError
 

@@ -106,6 +106,17 @@ class DetectParams:
         nearly symmetric is found by templates of either turn alike, and the matcher's best is
         often the wrong one (T-LESS obj 05 turned by 180 degrees about its axis was the top find
         on 5 of 24 analysis scenes, seed 100 of the benchmark's scene generator).
+    interior_retry_scale : float
+        A refined find whose outline passes verification and whose interior points fail it
+        (:attr:`tmpl.refine.RefineParams.min_interior_lift`) is refined once more at level 0 with
+        this `start_scale` (:class:`tmpl.refine.RefineParams`: the polar points' robust scale wide
+        at first, so that they pull from afar) and kept so where it then passes; 0: never.  Such
+        finds were 8-12 degrees off (the outline fitted, the creases not): on seed 0 of
+        ``scripts/bench_detect.py``'s scenes 2 of the 3 that the interior check refused came back
+        within a degree.
+    twin_interior : bool
+        The choice between a place's find and its near-symmetric turn
+        (:func:`tmpl.refine.distinctive_shares`) counts the interior points too.
     keep_unverified : bool
         Keep the refined finds that fail verification, after the verified ones (``verified``
         False), instead of dropping them, and after them the places refinement did not finish
@@ -132,6 +143,8 @@ class DetectParams:
     screen_step: int = 2
     screen_iter: int = 4
     turn_tol: float = 0.03
+    interior_retry_scale: float = 0.04
+    twin_interior: bool = True
 
     def __post_init__(self):
         if self.rank not in ("significance", "score"):
@@ -144,6 +157,8 @@ class DetectParams:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+        if not 0.0 <= self.interior_retry_scale <= 1.0:  # also refuses NaN
+            raise ValueError(f"interior_retry_scale: expected 0..1, got {self.interior_retry_scale!r}")
         if not self.turn_tol >= 0.0:  # also refuses NaN
             raise ValueError(f"turn_tol: expected >= 0, got {self.turn_tol!r}")
         if not self.refine_margin >= 0.0:  # also refuses NaN
@@ -553,6 +568,14 @@ class Detector:
         """Refine `d` from `T` at the remaining levels (`rest`), verify it, record both in `d`."""
         T = refine_pose(part.contour, [view], T, rest).T_base_obj if rest.levels else T
         ver = verify(part.contour, view, T, self.params.refinement)
+        if not ver.passed and ver.outline_passed and self.params.interior_retry_scale > 0:
+            # The outline fits and the interior points do not: refined again at level 0, the
+            # polarity-matched points' robust scale wide at first (they may pull from afar).
+            wide = replace(self.params.refinement, levels=(0,), start_scale=self.params.interior_retry_scale)
+            T2 = refine_pose(part.contour, [view], T, wide).T_base_obj
+            ver2 = verify(part.contour, view, T2, self.params.refinement)
+            if ver2.passed:
+                T, ver = T2, ver2
         d.R_cam_obj_refined, d.t_cam_obj_refined = T[:3, :3].copy(), T[:3, 3].copy()
         d.verification, d.verification_significance = ver.confirmed, ver.significance
         d.verified = ver.passed
@@ -571,7 +594,8 @@ class Detector:
         for d in ranked[1:]:
             if not (best.verified and d.verified) or (np.sum(best.R_cam_obj_refined * d.R_cam_obj_refined) - 1) / 2 > cos_min:
                 continue
-            a, b = distinctive_shares(part.contour, view, best.T_cam_obj, d.T_cam_obj, self.params.refinement)
+            a, b = distinctive_shares(part.contour, view, best.T_cam_obj, d.T_cam_obj, self.params.refinement,
+                                      interior=self.params.twin_interior)
             if b > a:
                 best = d
         # Finds refined to the same pose (within 2 degrees and 1 % of the distance) are one: the

@@ -87,6 +87,31 @@ hypotheses fitted by the refiner confirmed 0.75-0.85.  With it ``min_confirmed``
 rather than the deciding check: on analysis scenes (seed 100 of ``scripts/bench_detect.py``'s
 generator, not the benchmark's seed), true poses on plain backgrounds confirming 0.70-0.73 pass,
 and T-LESS obj 05 hypotheses on LM-O clutter confirming 0.76-0.79 (lift 0.54-0.59) fail.
+(5) The *interior* points (creases, hole rims: database format 3) must be confirmed too.  A
+pure silhouette is easy to confirm on clutter: the refiner fits it to whatever edges lie near,
+and on T-LESS obj 05 (a near-rectangular outline) over the LM-O photographs false finds
+confirmed 0.77-0.94 of their outline with lifts of 0.62-0.87, as much as true poses.  Their
+interior points, which land on the clutter unfitted, hardly beat their own chance nearby: with
+their polarity (:meth:`GradientPyramid.signed_edge_orientations`, the better of the image's two
+signs, as :func:`_polarity_sign` lets the lighting decide; each of the local chance model's
+placements, shifted and turned with the outline, takes its own better sign) their lift was
+0.01-0.16 on every false find over the photographs and 0.32 at most on synthetic clutter, against
+0.35-0.98 for most true poses.  The check is one-sided and local, as the outline's lift: a
+hypothesis' own interior points against the same points placed nearby, Moisan and Desolneux's
+a-contrario idea of a chance model made from the observation itself (a share rather than their
+binomial tail: neighbouring contour points see the same edge, and are not independent).  A
+pose passes with an interior lift of ``min_interior_lift`` (0.2), or else a polarity-free one of
+``min_interior_free_lift`` (0.45; the bracket planted on synthetic clutter had true poses whose
+creases the lighting reversed one by one: 0.18 with polarity, 0.64 without).  Chosen over pooling
+the interior points with the outline's (an outline of 128 points confirmed at 0.9 outweighs 64
+interior points at chance) and over per-sector coverage of the interior (too few points per
+sector).  Poses whose interior points are too few (``min_interior_points``) keep the outline's
+decision.  A true pose 8-12 degrees off in rotation (the refiner stopped on the outline, the
+interior points wrong) fails here where it passed before; :class:`tmpl.detect.DetectParams`'s
+``interior_retry_scale`` refines such a pose once more with the polar points' wide start scale.
+On real textured frames (LM-O) the interior points of vertex-coloured models, shading and texture
+edges of the renders, are confirmed at chance even at the true pose, so there the check refuses
+what the outline alone passed.
 A symmetric part's equivalent poses
 project the same contour, so they verify alike; a part whose outline is nearly symmetric (a flip
 about an axis of its outline) verifies alike too, and :func:`distinctive_shares` decides between
@@ -165,6 +190,14 @@ class RefineParams:
         On dense texture chance nearby confirms much (``local`` 0.4-0.5 on the LM-O photographs),
         and a pose fitted to it can clear `min_margin` with a high share; the lift asks the same
         of every background: that the pose confirm most of what chance nearby does not.
+    min_interior_lift, min_interior_free_lift : float
+        The interior (polar) points' own lift over their local chance share that a verified pose
+        reaches besides the outline's checks, with their polarity (`min_interior_lift`; 0: no
+        interior check) or else in either polarity (`min_interior_free_lift`, the higher bar: the
+        lighting can reverse one crease and not another, where one sign per image fits neither).
+        See the module notes.
+    min_interior_points : int
+        A view with fewer interior points inside the image is verified on its outline alone.
     polarity : bool
         Match the model's polar (interior) edges only to image edges of their polarity (False:
         every edge polarity-free, as before database format 3; for comparison).
@@ -201,6 +234,9 @@ class RefineParams:
     perturb_deg: float = 4.0
     min_margin: float = 0.25
     min_lift: float = 0.6
+    min_interior_lift: float = 0.2
+    min_interior_free_lift: float = 0.45
+    min_interior_points: int = 8
     polarity: bool = True
     start_scale: float = 0.0
     interior_max_level: int = 0
@@ -209,8 +245,10 @@ class RefineParams:
         from .checks import integer, number
         from .errors import InputError
 
-        for name in ("min_confirmed", "min_coverage", "min_margin", "min_lift"):  # shares of a contour
+        for name in ("min_confirmed", "min_coverage", "min_margin", "min_lift", "min_interior_lift",
+                     "min_interior_free_lift"):  # shares of a contour
             number(getattr(self, name), name, 0.0, 1.0)
+        integer(self.min_interior_points, "min_interior_points", 0)
         number(self.start_scale, "start_scale", 0.0, 1.0)  # a share of the projected diameter
         integer(self.interior_max_level, "interior_max_level", 0)
         if not isinstance(self.polarity, (bool, np.bool_)):
@@ -387,6 +425,7 @@ class GradientPyramid:
         self._bits0 = bits[0] if bits else None
         self._near = None
         self._edges = None
+        self._signed = None
 
     @classmethod
     def from_matcher(cls, pyr, feature_params):
@@ -414,8 +453,23 @@ class GradientPyramid:
             gx, gy, mag = self.grads[0][:3]
             thin = np.empty(gx.shape, np.uint8)
             _thin_edges(gx, gy, mag, key, thin)
-            self._edges = (key, _centred_3x3(spread(thin, 3)))
+            self._edges = (key, _centred_3x3(spread(thin, 3)), thin)
         return self._edges[1]
+
+    def signed_edge_orientations(self, min_magnitude):
+        """Level 0, ``(H, W)`` uint16: :meth:`edge_orientations` with the polarity kept, bit b of 16
+        set where a thin edge whose gradient points into ``[b, b + 1) * 22.5`` degrees (over 360,
+        so that an edge and its reverse differ) lies within one pixel.  Bin b of the folded map is
+        bin b or b + 8 here (b + 8 where the gradient points into the lower half-plane)."""
+        key = float(min_magnitude)
+        if self._signed is None or self._signed[0] != key:
+            self.edge_orientations(key)
+            gx, gy = self.grads[0][:2]
+            thin = self._edges[2].astype(np.uint16)
+            flip = (gy < 0) | ((gy == 0) & (gx < 0))  # the fold of _thin_edges
+            thin[flip] <<= np.uint16(8)
+            self._signed = (key, _centred_3x3(spread(thin, 3)))
+        return self._signed[1]
 
     def near_orientations(self):
         """Level 0, ``(H, W)`` uint8: bit b set where orientation bin b occurs within one pixel
@@ -542,6 +596,17 @@ class Verification:
         (``confirmed - local`` is the margin).
     lift : float
         ``(confirmed - local) / (1 - local)`` (:attr:`RefineParams.min_lift`).
+    n_interior : int
+        Interior (polar) contour points inside the image.
+    interior, interior_local, interior_lift : float
+        Their share confirmed with their polarity, its local chance share, and the lift of the one
+        over the other (:attr:`RefineParams.min_interior_lift`); NaN where fewer than
+        ``min_interior_points`` are inside.
+    interior_free_lift : float
+        The lift of their share confirmed in either polarity over its local chance share
+        (:attr:`RefineParams.min_interior_free_lift`).
+    outline_passed : bool
+        The outline's checks passed (`passed` but for the interior points' lift).
     """
 
     confirmed: float
@@ -553,6 +618,12 @@ class Verification:
     balanced: float = float("nan")
     local: float = float("nan")
     lift: float = float("nan")
+    n_interior: int = 0
+    interior: float = float("nan")
+    interior_local: float = float("nan")
+    interior_lift: float = float("nan")
+    interior_free_lift: float = float("nan")
+    outline_passed: bool = False
 
 
 def lift_over_chance(confirmed, local):
@@ -948,33 +1019,38 @@ def refine_pose(model, views, T_base_obj, params=RefineParams()):
 
 # --- verification ---------------------------------------------------------------------------------
 
-def _projected_contour(model, view, T_base_obj):
+def _projected_contour(model, view, T_base_obj, interior=False):
     """Level-0 pixels and unit normals of the nearest view's outline points inside the image
     (:meth:`ContourModel.outline`: verification and the twin tests count the silhouette, whose
     edges show against any background under any light; the interior edges a model adds for
     refinement show where the lighting makes their faces differ, and the verification thresholds
-    were set on outlines).
+    were set on outlines); with `interior`, of its interior (polar) points instead.
 
     Kept on the view per model and pose (screening, verification and the choice within a place
     project the same poses again); the arrays returned are shared: read them, never write."""
     cache = view.__dict__.setdefault("_projected", {})
-    key = (id(model), np.asarray(T_base_obj, float).tobytes(), np.asarray(view.T_cam_base, float).tobytes())
+    key = (id(model), bool(interior), np.asarray(T_base_obj, float).tobytes(),
+           np.asarray(view.T_cam_base, float).tobytes())
     hit = cache.get(key)
     if hit is not None and hit[0] is model:
         return hit[1]
-    out = _project_contour(model, view, T_base_obj)
+    out = _project_contour(model, view, T_base_obj, interior)
     if len(cache) >= 256:  # a view kept for long (many poses): bounded
         cache.clear()
     cache[key] = (model, out)
     return out
 
 
-def _project_contour(model, view, T_base_obj):
+def _project_contour(model, view, T_base_obj, interior=False):
     """:func:`_projected_contour`, computed."""
-    model = model.outline()
     T_cam_obj = view.T_cam_base @ T_base_obj
     R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
-    P, Q = model.view(model.nearest(R, t))
+    i = model.nearest(R, t)  # the outline's views are the model's
+    if interior:
+        P, Q = model.view(i)
+        P, Q = P[model.polarity(i)], Q[model.polarity(i)]
+    else:
+        P, Q = model.outline().view(i)
     pc = P @ R.T + t
     nc = Q @ R.T
     cam = view.camera
@@ -995,15 +1071,41 @@ def _confirming_edges(view, params):
     return view.grads.near_orientations()
 
 
+def _local_placements(cu, cv, params):
+    """The local chance model's placements of a contour whose mean is (cu, cv): that mean shifted
+    by ``perturb_px`` in 8 directions, then turned by ``+-perturb_deg`` about it in place;
+    ``(theta, ou, ov)``, (10,) each."""
+    a = np.arange(8) * np.pi / 4
+    r = params.perturb_px
+    ou = np.r_[cu + r * np.cos(a), cu, cu]
+    ov = np.r_[cv + r * np.sin(a), cv, cv]
+    th = np.r_[np.zeros(8), np.radians([-params.perturb_deg, params.perturb_deg])]
+    return th, ou, ov
+
+
 def _local_share(near, u, v, nu, nv, params):
     """Chance nearby: the mean share of the contour shifted by ``perturb_px`` in 8 directions and
     turned by ``+-perturb_deg`` about its mean."""
-    a = np.arange(8) * np.pi / 4
-    r = params.perturb_px
-    ou = np.r_[u.mean() + r * np.cos(a), u.mean(), u.mean()]
-    ov = np.r_[v.mean() + r * np.sin(a), v.mean(), v.mean()]
-    th = np.r_[np.zeros(8), np.radians([-params.perturb_deg, params.perturb_deg])]
+    th, ou, ov = _local_placements(u.mean(), v.mean(), params)
     return float(_placement_shares(near, u, v, nu, nv, th, ou, ov, ou, ov).mean())
+
+
+def _interior_evidence(model, view, T_base_obj, cu, cv, params):
+    """The pose's interior (polar) points inside the image, ``(n, confirmed, local, confirmed_free,
+    local_free)``: how many; the share confirmed with their polarity (the better of the image's two
+    signs; of either polarity with ``params.polarity`` False) and the mean of that share over the
+    local chance model's placements (:func:`_local_placements` of the whole pose, turned about the
+    outline's mean (cu, cv)); the same two of either polarity.  NaN shares where fewer than
+    ``min_interior_points`` are inside."""
+    ui, vi, nui, nvi = _projected_contour(model, view, T_base_obj, interior=True)
+    if len(ui) < max(params.min_interior_points, 1):
+        return (len(ui),) + (float("nan"),) * 4
+    th, ou, ov = _local_placements(cu, cv, params)
+    th, ou, ov = np.r_[0.0, th], np.r_[cu, ou], np.r_[cv, ov]
+    signed = view.grads.signed_edge_orientations(params.min_magnitude)
+    free = _interior_shares(signed, ui, vi, nui, nvi, cu, cv, th, ou, ov, False)
+    polar = _interior_shares(signed, ui, vi, nui, nvi, cu, cv, th, ou, ov, True) if params.polarity else free
+    return len(ui), float(polar[0]), float(polar[1:].mean()), float(free[0]), float(free[1:].mean())
 
 
 def confirmed_share(model, view, T_base_obj, params=RefineParams()):
@@ -1098,6 +1200,49 @@ def _placement_shares(near, u, v, nu, nv, theta, ou, ov, fu, fv):
     return out
 
 
+@njit(cache=True)
+def _polar_hits(signed, u, v, nu, nv, sign, cos_t, sin_t, cu, cv, ou, ov, out):
+    """Per interior point (in `out`): confirmed by a thin edge of its polarity, ``sign`` (+-1)
+    times its normal's direction within the two nearest of the 16 signed bins
+    (:meth:`GradientPyramid.signed_edge_orientations`; `sign` 0: either polarity, as
+    :func:`_contour_hits` confirms), the points turned by (cos_t, sin_t) about (cu, cv) and that
+    centre moved to (ou, ov).  Returns the share confirmed."""
+    h, w = signed.shape
+    hits = 0
+    for k in range(len(u)):
+        x = min(max(int(round(cos_t * (u[k] - cu) - sin_t * (v[k] - cv) + ou)), 0), w - 1)
+        y = min(max(int(round(sin_t * (u[k] - cu) + cos_t * (v[k] - cv) + ov)), 0), h - 1)
+        ny, nx = sin_t * nu[k] + cos_t * nv[k], cos_t * nu[k] - sin_t * nv[k]
+        lo = _bin_pair(ny, nx, _PAIR_COS, _PAIR_SIN)  # of the folded direction
+        fx, fy = sign * nx, sign * ny
+        if fy < 0 or (fy == 0 and fx < 0):  # the signed direction lies in the lower half-plane
+            lo += 8
+        bits = (1 << (lo % 16)) | (1 << ((lo + 1) % 16))
+        if sign == 0:
+            bits |= (1 << ((lo + 8) % 16)) | (1 << ((lo + 9) % 16))
+        out[k] = (signed[y, x] & bits) != 0
+        hits += out[k]
+    return hits / max(len(u), 1)
+
+
+@njit(cache=True)
+def _interior_shares(signed, u, v, nu, nv, cu, cv, theta, ou, ov, polarity):
+    """Per placement (the points turned by `theta` about (cu, cv), that centre moved to (ou, ov)):
+    the share of the interior points confirmed with their polarity, the better of the two signs
+    (the image's lighting decides the sign, :func:`_polarity_sign`; each placement gets its best,
+    so that chance gets the same choice as the pose); `polarity` False: of either polarity."""
+    scratch = np.empty(len(u), np.bool_)
+    out = np.empty(len(theta))
+    for i in range(len(theta)):
+        c, s = math.cos(theta[i]), math.sin(theta[i])
+        if polarity:
+            out[i] = max(_polar_hits(signed, u, v, nu, nv, 1.0, c, s, cu, cv, ou[i], ov[i], scratch),
+                         _polar_hits(signed, u, v, nu, nv, -1.0, c, s, cu, cv, ou[i], ov[i], scratch))
+        else:
+            out[i] = _polar_hits(signed, u, v, nu, nv, 0.0, c, s, cu, cv, ou[i], ov[i], scratch)
+    return out
+
+
 def _sector_shares(u, v, hits, sectors, min_points=3):
     """Confirmed share per angular sector about the contour's mean (sectors with at least
     `min_points` points), ``(S,)``."""
@@ -1155,10 +1300,20 @@ def verify(model, view, T_base_obj, params=RefineParams()):
     lift = lift_over_chance(confirmed, local)
     ok = (confirmed >= params.min_confirmed and z >= params.min_significance and coverage >= params.min_coverage
           and confirmed - local >= params.min_margin and lift >= params.min_lift)
-    return Verification(confirmed, chance, float(z), len(u), bool(ok), coverage, float(np.mean(sector)), local, lift)
+    n_in, c_in, l_in, c_free, l_free = _interior_evidence(model, view, T_base_obj, float(u.mean()), float(v.mean()),
+                                                          params)
+    lift_in = lift_over_chance(c_in, l_in) if math.isfinite(c_in) else float("nan")
+    lift_free = lift_over_chance(c_free, l_free) if math.isfinite(c_free) else float("nan")
+    outline_ok = ok
+    if params.min_interior_lift > 0 and math.isfinite(lift_in) and lift_in < params.min_interior_lift \
+            and not lift_free >= params.min_interior_free_lift:
+        ok = False
+    return Verification(confirmed, chance, float(z), len(u), bool(ok), coverage, float(np.mean(sector)), local, lift,
+                        n_in, c_in, l_in, lift_in, lift_free, bool(outline_ok))
 
 
-def distinctive_shares(model, view, T_a, T_b, params=RefineParams(), radius_px=2.0, min_distinct=5):
+def distinctive_shares(model, view, T_a, T_b, params=RefineParams(), radius_px=2.0, min_distinct=5,
+                       interior=False):
     """Which of two poses the image prefers where their projected contours differ.
 
     Two poses can project nearly the same contour (a part turned by 180 degrees about an axis of
@@ -1178,6 +1333,9 @@ def distinctive_shares(model, view, T_a, T_b, params=RefineParams(), radius_px=2
         Level-0 pixels (verification confirms within one).
     min_distinct : int
         Fewer distinctive points than this on either side: no preference (NaN shares).
+    interior : bool
+        Count the interior (polar) points too, each pose's with their polarity (its better sign,
+        as :func:`verify` counts them; the outline alone before).
 
     Returns
     -------
@@ -1186,7 +1344,13 @@ def distinctive_shares(model, view, T_a, T_b, params=RefineParams(), radius_px=2
     """
     ua, va, nua, nva = _projected_contour(model, view, T_a)
     ub, vb, nub, nvb = _projected_contour(model, view, T_b)
-    if min(len(ua), len(ub)) == 0:
+    na, nb = len(ua), len(ub)  # the outline's points; the interior ones follow
+    if interior:
+        ua, va, nua, nva = (np.r_[x, y] for x, y in zip((ua, va, nua, nva),
+                                                         _projected_contour(model, view, T_a, interior=True)))
+        ub, vb, nub, nvb = (np.r_[x, y] for x, y in zip((ub, vb, nub, nvb),
+                                                         _projected_contour(model, view, T_b, interior=True)))
+    if min(na, nb) == 0:
         return float("nan"), float("nan")
     d2 = (ua[:, None] - ub[None]) ** 2 + (va[:, None] - vb[None]) ** 2
     same = (d2 <= radius_px ** 2) & \
@@ -1195,9 +1359,18 @@ def distinctive_shares(model, view, T_a, T_b, params=RefineParams(), radius_px=2
     if min(only_a.sum(), only_b.sum()) < min_distinct:
         return float("nan"), float("nan")
     near = _confirming_edges(view, params)
+    signed = view.grads.signed_edge_orientations(params.min_magnitude) if interior else None
     out = []
-    for u, v, nu, nv, only in ((ua, va, nua, nva, only_a), (ub, vb, nub, nvb, only_b)):
+    for u, v, nu, nv, only, n in ((ua, va, nua, nva, only_a, na), (ub, vb, nub, nvb, only_b, nb)):
         hits = np.empty(len(u), np.bool_)
-        _contour_hits(near, u, v, nu, nv, 1.0, 0.0, float(u.mean()), float(v.mean()), hits)
+        _contour_hits(near, u[:n], v[:n], nu[:n], nv[:n], 1.0, 0.0, float(u[:n].mean()), float(v[:n].mean()), hits[:n])
+        if len(u) > n:  # the interior points with their polarity, the pose's better sign
+            cu = cv = 0.0  # no turn, no shift
+            best = -1.0
+            for sign in ((1.0, -1.0) if params.polarity else (0.0,)):
+                h = np.empty(len(u) - n, np.bool_)
+                share = _polar_hits(signed, u[n:], v[n:], nu[n:], nv[n:], sign, 1.0, 0.0, cu, cv, cu, cv, h)
+                if share > best:
+                    best, hits[n:] = share, h
         out.append(float(hits[only].mean()))
     return out[0], out[1]

@@ -74,12 +74,22 @@ class DatasetDetectConfig:
         0.009), for 4 % more CPU time per image (five objects, one thread: 2.87 -> 2.99 s).
     per_object : bool
         Detect each target object of an image on its own (see the module notes).
+    interior_check : bool
+        Verify the interior points too (:attr:`tmpl.refine.RefineParams.min_interior_lift`, and
+        with it :class:`tmpl.detect.DetectParams`' ``interior_retry_scale`` and ``twin_interior``);
+        False: the outline alone, as before.  The BOP datasets' models carry texture, and their
+        interior points are the renders' texture and shading edges, which the photographs show
+        otherwise: on the first 30 LM-O frames their lift was near 0 at the truths themselves,
+        and with the check the refined find near the truth verified for 0 of duck's 28 instances
+        (9 without; ``scripts/lmo_losses.py``), AR_MSSD / AR_MSPD 0.271 / 0.457 -> 0.250 / 0.429
+        (ape and can unchanged).
     """
 
     keep_unverified: bool = True
     candidates_per_position: int = 8
     max_candidates: int = 4000
     per_object: bool = True
+    interior_check: bool = False
 
     def detect_params(self, base=None, **fields):
         """`base` (default :class:`tmpl.detect.DetectParams`'s defaults) with these settings and
@@ -89,6 +99,9 @@ class DatasetDetectConfig:
         base = DetectParams() if base is None else base
         match = replace(base.match, candidates_per_position=self.candidates_per_position,
                         max_candidates=self.max_candidates)
+        if not self.interior_check:
+            base = replace(base, refinement=replace(base.refinement, min_interior_lift=0.0), interior_retry_scale=0.0,
+                           twin_interior=False)
         return replace(base, keep_unverified=self.keep_unverified, match=match, **fields)
 
 
