@@ -181,7 +181,11 @@ def test_several_cameras_refine_one_base_pose(block):
 
 def test_symmetric_box_converges_to_an_equivalent_pose(tmp_path_factory):
     """A 60 x 40 x 25 mm box: started near a pose turned 180 degrees about its z axis (the same
-    box), the refiner lands on that equivalent, which verifies as well as the truth."""
+    box), the refiner lands on that equivalent, which verifies as well as the truth.  Its outline
+    verifies at once; its creases (interior points) may not, 1.3 degrees off, until the second
+    refinement the detector gives such a pose (``DetectParams.interior_retry_scale``), after which
+    it lies within 0.5 degrees (before the interior points counted in verification: the first
+    refinement, within 2 degrees, verified)."""
     import trimesh
 
     from tmpl.render import Renderer
@@ -201,7 +205,13 @@ def test_symmetric_box_converges_to_an_equivalent_pose(tmp_path_factory):
         errs = [pose_errors(res.T_base_obj, T @ f) for f in flips]
         best = min(errs)
         assert best[0] < 2.0 and best[1] < 2.0, errs
-        assert verify(model, view, res.T_base_obj).passed
+        v = verify(model, view, res.T_base_obj)
+        assert v.outline_passed, v
+        if not v.passed:
+            wide = RefineParams(levels=(0,), start_scale=DetectParams().interior_retry_scale)
+            again = refine_pose(model, [view], res.T_base_obj, wide).T_base_obj
+            assert verify(model, view, again).passed
+            assert min(pose_errors(again, T @ f) for f in flips)[0] < 0.5
 
 
 # --- verification -----------------------------------------------------------------------------------

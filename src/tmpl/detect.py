@@ -164,6 +164,13 @@ class DetectParams:
         if not self.refine_margin >= 0.0:  # also refuses NaN
             raise ValueError(f"refine_margin: expected >= 0, got {self.refine_margin!r}")
 
+    def outline_only(self):
+        """These parameters with verification on the outline alone, as before the interior points
+        counted (``refinement.min_interior_lift`` 0, no `interior_retry_scale`, no
+        `twin_interior`)."""
+        return replace(self, refinement=replace(self.refinement, min_interior_lift=0.0), interior_retry_scale=0.0,
+                       twin_interior=False)
+
     @property
     def cell_px(self):
         """The evidence cell size in use (level-0 pixels)."""

@@ -56,6 +56,7 @@ from .estimation.types import Measurement, Step, StepEstimate
 from .frames import invert_T, make_T, rotation_angle
 
 __all__ = ["TrackParams", "Tracker", "TrackStep", "TrackRun", "TrackResult", "detection_pose", "to_measurement", "track_command",
+           "tracking_detect_params",
            "track_recording", "set_threads", "measurement_errors", "camera_errors", "calibrate_noise",
            "part_symmetries", "truth_poses", "twin_gains"]
 
@@ -866,6 +867,21 @@ class TrackResult:
     summary: str
 
 
+def tracking_detect_params(base=None):
+    """`base` (default :class:`tmpl.detect.DetectParams`'s defaults) with verification on the
+    outline alone, as before the interior points counted (``RefineParams.min_interior_lift`` 0,
+    no ``interior_retry_scale``, no ``twin_interior``): ``tmpl track``'s detector.  The cells'
+    fixed lights shade the part otherwise than the renders' (which move with their camera), and
+    its creases' polarity and contrast with them, crease by crease; the filters' gate stands
+    guard against clutter there.  With the interior check the T-LESS cell's eye-in-hand camera
+    fed 118 measurements of 200 (192 without), the bracket's main cell 132 (159), for fused
+    errors about the same (0.5 mm / 0.34 deg against 0.5 / 0.25; T-LESS 1.1 / 0.52 against
+    1.1 / 0.39; the flange 0.3 / 0.37 against 0.4 / 0.66)."""
+    from .detect import DetectParams
+
+    return (DetectParams() if base is None else base).outline_only()
+
+
 def track_command(recording, databases, workspace=None, output=None, measurements=None, truth=False, obj=None,
                   progress=False, on_warning=None, params=TrackParams(), plot=None, executor=None,
                   calibrate=None, detect_params=None):
@@ -887,7 +903,7 @@ def track_command(recording, databases, workspace=None, output=None, measurement
         Write the workspace with each camera's sigmas calibrated on this run's measurements over
         its last half (:func:`calibrate_noise`; needs the truth, implies `truth`).
     detect_params : tmpl.detect.DetectParams, optional
-        The detector's settings (default :class:`tmpl.detect.DetectParams`'s).
+        The detector's settings (default :func:`tracking_detect_params`).
     executor : tmpl.cluster.LocalExecutor or RayExecutor, optional
         Detect each step's cameras in parallel on its workers (:class:`tmpl.cluster.DetectorPool`);
         default one after another, here.
@@ -920,7 +936,7 @@ def track_command(recording, databases, workspace=None, output=None, measurement
     ws = load_workspace(workspace)
     rec = open_recording(recording, ws)
     set_threads(params.threads)
-    detector = (Detector(databases) if detect_params is None else Detector(databases, detect_params)).warm_up()
+    detector = Detector(databases, tracking_detect_params() if detect_params is None else detect_params).warm_up()
     pool = None
     if executor is not None:
         from .cluster import DetectorPool

@@ -100,8 +100,7 @@ class DatasetDetectConfig:
         match = replace(base.match, candidates_per_position=self.candidates_per_position,
                         max_candidates=self.max_candidates)
         if not self.interior_check:
-            base = replace(base, refinement=replace(base.refinement, min_interior_lift=0.0), interior_retry_scale=0.0,
-                           twin_interior=False)
+            base = base.outline_only()
         return replace(base, keep_unverified=self.keep_unverified, match=match, **fields)
 
 
