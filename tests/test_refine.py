@@ -318,6 +318,26 @@ def test_interior_points_confirm_only_edges_of_their_polarity_up_to_one_sign():
         assert loose.interior == pytest.approx(2 / 3) and loose.passed, loose
 
 
+def test_track_and_dataset_detection_verify_on_the_outline_alone():
+    """``tmpl track`` and ``tmpl detect --dataset`` keep the outline's verification (the cells'
+    lights and the BOP photographs show the renders' creases otherwise): the grey rectangle
+    without its stripe, whose interior lines find no edge, fails with the detector's defaults and
+    passes with theirs, which retry and choose twins on the outline alone too."""
+    from tmpl.dataset.run import DatasetDetectConfig
+    from tmpl.pipeline import tracking_detect_params
+
+    cam = DEFAULT_CAMERA
+    model = _box_model((1.0, 1.0, -1.0))
+    img = np.full((cam.height, cam.width), 30, np.uint8)
+    img[140:340, 200:440] = 120
+    view = CameraView.from_image(np.dstack([img] * 3), cam)
+    v = verify(model, view, np.eye(4), DetectParams().refinement)
+    assert v.outline_passed and not v.passed and v.interior == 0.0, v
+    for params in (tracking_detect_params(), DatasetDetectConfig().detect_params()):
+        assert verify(model, view, np.eye(4), params.refinement).passed
+        assert params.interior_retry_scale == 0.0 and not params.twin_interior
+
+
 def test_detector_on_clutter_alone_returns_nothing_verified(block):
     db, _, _ = block
     det = Detector([db], DetectParams(threshold=60, top_k=5))
