@@ -469,6 +469,53 @@ def test_tracker_leaves_a_near_symmetric_twin_for_the_pose_the_images_confirm(re
     """Both estimators put on the block's half-turned twin after the first step (as a flipped first
     detection would): the candidates then stand for their twins, so the measurements alone would keep
     the twin; the multi-camera test of the held pose against its twin finds the truth and switches."""
+    errs, steps, tracker, S = _track_from_the_twin(recording, small_db)
+    assert errs[0] > 150, errs               # held on the twin at first
+    assert tracker.n_switches == 1 and errs[-1] < 10, errs
+    # The turn is part of the measurements written, so that tmpl fuse turns its estimators too.
+    from tmpl.formats import _parse_step, measurement_records
+
+    turned = [s for s in steps if s.twin is not None]
+    assert len(turned) == 1 and np.allclose(turned[0].twin, S)
+    back = [_parse_step(r, "test", None) for r in measurement_records(steps)]
+    assert [b.twin is not None for b in back] == [s.twin is not None for s in steps]
+    assert np.allclose(next(b.twin for b in back if b.twin is not None), S)
+
+
+def test_tracker_leaves_a_twin_no_camera_has_distinctive_points_for(recording, small_db):
+    """As above, with no camera voting on distinctive points (``hypothesis_min_distinct`` beyond any
+    view's points: T-LESS obj 05's half-turn, whose outline moves by less than a pixel): the twins
+    refined on their own and compared on their whole outlines (:func:`refit_gains`) find the truth
+    within 4 steps; without that test (a margin no share can reach) the tracker stays on the twin."""
+    kw = dict(hypothesis_min_distinct=10 ** 6)
+    errs, steps, tracker, _ = _track_from_the_twin(recording, small_db, **kw)
+    assert errs[0] > 150, errs
+    assert tracker.n_switches == 1 and errs[-1] < 10, errs
+    assert next(i for i, s in enumerate(steps) if s.twin is not None) < 4
+    errs, _, tracker, _ = _track_from_the_twin(recording, small_db, hypothesis_refit_margin=2.0, **kw)
+    assert tracker.n_switches == 0 and min(errs) > 150, errs
+
+
+def test_refit_gains_need_the_twin_preferred_by_several_cameras(monkeypatch):
+    """A twin's gain is its confirmed share less the held pose's, mean over the cameras, counted only
+    where `min_cameras` prefer it (one camera that prefers it by much does not switch)."""
+    import tmpl.refine
+    from tmpl.pipeline import refit_gains
+
+    shares = {0: [0.5, 0.5, 0.5], 1: [0.9, 0.4, 0.45], 2: [0.55, 0.52, 0.45]}   # pose x -> per view
+
+    monkeypatch.setattr(tmpl.refine, "confirmed_share", lambda model, view, T, *a: shares[round(T[0, 3])][view])
+    monkeypatch.setattr(tmpl.refine, "refine_pose", lambda model, views, T, *a: type("R", (), {"T_base_obj": T}))
+    twins = np.array([make_T(np.eye(3), [1.0, 0, 0]), make_T(np.eye(3), [2.0, 0, 0])])
+    gains = refit_gains(None, [0, 1, 2], np.eye(4), twins)
+    assert np.isnan(gains[0]), gains
+    np.testing.assert_allclose(gains[1], 0.02 / 3)
+    assert np.isfinite(refit_gains(None, [0, 1, 2], np.eye(4), twins, min_cameras=1)).all()
+
+
+def _track_from_the_twin(recording, small_db, **params):
+    """Five steps of the short recording from estimators put on the block's half-turned twin after
+    the first step, the twins tested at every step: (fused errors in degrees, steps, tracker, S)."""
     from tmpl.detect import Detector
     from tmpl.estimation.types import PoseEstimate
     from tmpl.frames import quat_from_matrix
@@ -479,8 +526,8 @@ def test_tracker_leaves_a_near_symmetric_twin_for_the_pose_the_images_confirm(re
     ws = load_workspace(recording / "workspace.json")
     rec = open_recording(recording, ws)
     S = _half_turn_about_centre(small_db)
-    tracker = Tracker(Detector([small_db]).warm_up(), ws, TrackParams(hypothesis_every=1, hypothesis_votes=2),
-                      near_symmetries=S[None])
+    tracker = Tracker(Detector([small_db]).warm_up(), ws,
+                      TrackParams(hypothesis_every=1, hypothesis_votes=2, **params), near_symmetries=S[None])
 
     def frames(k):
         return {n: rec.image(n, k) for n in ws.cameras}, {n: rec.camera(n, k, rec.image(n, k).shape) for n in ws.cameras}
@@ -502,16 +549,7 @@ def test_tracker_leaves_a_near_symmetric_twin_for_the_pose_the_images_confirm(re
         out = tracker.step(imgs, rec.T_base_hand("hand", k), float(k), cams)
         errs.append(fused_error_deg(out, k))
         steps.append(out.step)
-    assert errs[0] > 150, errs               # held on the twin at first
-    assert tracker.n_switches == 1 and errs[-1] < 10, errs
-    # The turn is part of the measurements written, so that tmpl fuse turns its estimators too.
-    from tmpl.formats import _parse_step, measurement_records
-
-    turned = [s for s in steps if s.twin is not None]
-    assert len(turned) == 1 and np.allclose(turned[0].twin, S)
-    back = [_parse_step(r, "test", None) for r in measurement_records(steps)]
-    assert [b.twin is not None for b in back] == [s.twin is not None for s in steps]
-    assert np.allclose(next(b.twin for b in back if b.twin is not None), S)
+    return errs, steps, tracker, S
 
 
 def _paper_cell_steps(ws, sigmas, rng, n=200):

@@ -69,7 +69,7 @@ from .frames import invert_T, make_T, rotation_angle
 
 __all__ = ["TrackParams", "Tracker", "joint_refine", "joint_refine_params", "TrackStep", "TrackRun", "TrackResult", "detection_pose", "to_measurement", "track_command",
            "track_recording", "set_threads", "measurement_errors", "camera_errors", "calibrate_noise",
-           "part_symmetries", "truth_poses", "twin_gains"]
+           "part_symmetries", "refit_gains", "truth_poses", "twin_gains"]
 
 
 @dataclass(frozen=True)
@@ -122,6 +122,12 @@ class TrackParams:
         A contour point is distinctive when no point of the other pose lies within this many
         pixels (with a like normal); a camera with fewer distinctive points on either side does
         not vote (:func:`tmpl.refine.distinctive_shares`).
+    hypothesis_refit_margin, hypothesis_refit_cameras :
+        Where no camera has distinctive points for any twin (a twin within a pixel of the pose
+        all round its outline, as T-LESS obj 05's half-turn: the points it moves lie inside the
+        outline), each twin is refined on its own and scores the share of its whole outline the
+        images confirm less the held pose's, mean over the cameras (:func:`refit_gains`); it
+        votes where that exceeds this margin and at least this many cameras prefer it.
     init_agree_m : float or None
         Before either estimator has a pose: start them only from the candidates of two cameras
         whose parts lie within this distance of each other in the base frame (such a pair plus
@@ -202,6 +208,8 @@ class TrackParams:
     hypothesis_votes: int = 2
     hypothesis_radius_px: float = 2.5
     hypothesis_min_distinct: int = 3
+    hypothesis_refit_margin: float = 0.005
+    hypothesis_refit_cameras: int = 2
     threads: int | None = 1
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
     init_agree_m: float | None = None
@@ -758,10 +766,14 @@ class Tracker:
         if not self._model or not views:
             return
         T = refine_pose(self._model, views, held.T).T_base_obj
-        gains = twin_gains(self._model, views, T, self.twins, self.params.hypothesis_radius_px,
-                           self.params.hypothesis_min_distinct)
+        p = self.params
+        gains = twin_gains(self._model, views, T, self.twins, p.hypothesis_radius_px, p.hypothesis_min_distinct)
+        margin = p.hypothesis_margin
+        if not np.isfinite(gains).any():   # no camera tells them apart where they differ
+            gains = refit_gains(self._model, views, T, self.twins, p.hypothesis_refit_cameras)
+            margin = p.hypothesis_refit_margin
         best = int(np.nanargmax(gains)) if np.isfinite(gains).any() else -1
-        if best < 0 or gains[best] < self.params.hypothesis_margin:
+        if best < 0 or gains[best] < margin:
             self._votes = (None, 0)
             return
         best += 1
@@ -839,6 +851,49 @@ def twin_gains(model, views, T_base_obj, twins, radius_px=2.5, min_distinct=3):
                     diff[j].append(b - a)
     score = np.array([np.mean(d) if d else np.nan for d in diff])
     return 0.5 * (score[1:] - (score[0] if score[0] == score[0] else 0.0))
+
+
+def refit_gains(model, views, T_base_obj, twins, min_cameras=2):
+    """How much better the images confirm each near-symmetric twin of a pose than the pose itself,
+    each refined on its own, over their whole outlines: the test of :meth:`Tracker._test_twins`
+    where :func:`twin_gains` finds no distinctive points.
+
+    T-LESS obj 05's half-turn moves its surface by 0.3 mm on average and 6 mm at most, the
+    points that move most lying inside the outline: projected, the pose and its twin differ by
+    less than a pixel all round the outline, so no camera has distinctive points, and the
+    interior (polar) points mislead (T-LESS seed 1, every 10th step, the whole model's distinctive
+    points: the torso camera preferred the twin at 19 of 20 steps, the left the truth at 20).  Each
+    hypothesis refined against every view converges to its own fit, and the share of the
+    outline each confirms there is higher for the truth in most cameras (seed 1, the truth
+    against its twin at every 10th step: the left camera 20 of 20 steps, the torso 18, the hand
+    8; never two cameras for the twin); a twin's gain counts only where `min_cameras` prefer it.
+
+    Parameters
+    ----------
+    model : tmpl.refine.ContourModel
+    views : list of tmpl.refine.CameraView
+    T_base_obj : ndarray, shape (4, 4)
+        The held pose (refined against `views`).
+    twins : ndarray, shape (n, 4, 4)
+        ``T_obj_obj``.
+    min_cameras : int
+
+    Returns
+    -------
+    gains : ndarray, shape (n,)
+        Mean over the views of the twin's confirmed share less the pose's; NaN where fewer than
+        `min_cameras` views prefer the twin.
+    """
+    from .refine import confirmed_share, refine_pose
+
+    held = np.array([confirmed_share(model, v, T_base_obj) for v in views])
+    out = np.full(len(twins), np.nan)
+    for i, S in enumerate(twins):
+        T = refine_pose(model, views, T_base_obj @ S).T_base_obj
+        d = np.array([confirmed_share(model, v, T) for v in views]) - held
+        if (d > 0).sum() >= min_cameras:
+            out[i] = float(d.mean())
+    return out
 
 
 @dataclass
