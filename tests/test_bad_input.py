@@ -1128,6 +1128,9 @@ def test_files_from_windows_editors_are_read(world, tmp_path):
     ("tmpl.refine:RefineParams", {"interior_max_level": 0.5}),
     ("tmpl.refine:RefineParams", {"polarity": "yes"}),
     ("tmpl.pipeline:TrackParams", {"weak_min_confirmed": NAN}),
+    ("tmpl.pipeline:TrackParams", {"hypothesis_refit_margin": NAN}),
+    ("tmpl.pipeline:TrackParams", {"hypothesis_refit_cameras": 0}),
+    ("tmpl.pipeline:TrackParams", {"hypothesis_refit_cameras": 1.5}),
 ])
 def test_library_parameters_refuse_nan_and_out_of_range(cls, kwargs):
     """The library's parameter dataclasses validate too (a negative gate is not "off")."""

@@ -45,7 +45,8 @@ A :class:`Tracker` holds the detector (databases loaded once) and the two estima
    prediction is fed; which twin the estimators hold is decided on the images.  Every
    ``hypothesis_every`` steps the held pose is refined against every camera's image at once (one
    ``T_base_obj``, :func:`tmpl.refine.refine_pose`) and compared with each twin on the contour
-   points that tell the two apart (:func:`twin_gains`); a twin that wins by
+   points that tell the two apart (:func:`twin_gains`; where no camera has such points, each twin
+   refined on its own and compared on its whole outline, :func:`refit_gains`); a twin that wins by
    ``hypothesis_margin`` in ``hypothesis_votes`` consecutive tests replaces the held pose in both
    estimators; the step records the turn (:attr:`tmpl.estimation.types.Step.twin`, written as
    ``"twin"`` in the measurements JSONL), so that ``tmpl fuse`` turns its estimators there too.
@@ -236,6 +237,11 @@ class TrackParams:
             raise InputError(f"corroborate_unverified: expected true or false, got {self.corroborate_unverified!r}")
         if self.init_agree_m is not None and not self.init_agree_m > 0.0:  # also refuses NaN
             raise InputError(f"init_agree_m: expected a distance > 0 (m) or None, got {self.init_agree_m!r}")
+        if not np.isfinite(self.hypothesis_refit_margin):
+            raise InputError(f"hypothesis_refit_margin: expected a finite share difference, got "
+                             f"{self.hypothesis_refit_margin!r}")
+        if not (isinstance(self.hypothesis_refit_cameras, (int, np.integer)) and self.hypothesis_refit_cameras >= 1):
+            raise InputError(f"hypothesis_refit_cameras: expected an integer >= 1, got {self.hypothesis_refit_cameras!r}")
         if not 0.0 <= self.weak_min_confirmed <= 1.0:  # also refuses NaN
             raise InputError(f"weak_min_confirmed: expected a share in 0..1, got {self.weak_min_confirmed!r}")
 
