@@ -1132,6 +1132,9 @@ def test_files_from_windows_editors_are_read(world, tmp_path):
     ("tmpl.refine:RefineParams", {"min_interior_free_lift": NAN}),
     ("tmpl.refine:RefineParams", {"min_interior_points": -1}),
     ("tmpl.pipeline:TrackParams", {"weak_min_confirmed": NAN}),
+    ("tmpl.pipeline:TrackParams", {"hypothesis_refit_margin": NAN}),
+    ("tmpl.pipeline:TrackParams", {"hypothesis_refit_cameras": 0}),
+    ("tmpl.pipeline:TrackParams", {"hypothesis_refit_cameras": 1.5}),
 ])
 def test_library_parameters_refuse_nan_and_out_of_range(cls, kwargs):
     """The library's parameter dataclasses validate too (a negative gate is not "off")."""

@@ -45,7 +45,8 @@ A :class:`Tracker` holds the detector (databases loaded once) and the two estima
    prediction is fed; which twin the estimators hold is decided on the images.  Every
    ``hypothesis_every`` steps the held pose is refined against every camera's image at once (one
    ``T_base_obj``, :func:`tmpl.refine.refine_pose`) and compared with each twin on the contour
-   points that tell the two apart (:func:`twin_gains`); a twin that wins by
+   points that tell the two apart (:func:`twin_gains`; where no camera has such points, each twin
+   refined on its own and compared on its whole outline, :func:`refit_gains`); a twin that wins by
    ``hypothesis_margin`` in ``hypothesis_votes`` consecutive tests replaces the held pose in both
    estimators; the step records the turn (:attr:`tmpl.estimation.types.Step.twin`, written as
    ``"twin"`` in the measurements JSONL), so that ``tmpl fuse`` turns its estimators there too.
@@ -70,7 +71,7 @@ from .frames import invert_T, make_T, rotation_angle
 __all__ = ["TrackParams", "Tracker", "joint_refine", "joint_refine_params", "TrackStep", "TrackRun", "TrackResult", "detection_pose", "to_measurement", "track_command",
            "tracking_detect_params",
            "track_recording", "set_threads", "measurement_errors", "camera_errors", "calibrate_noise",
-           "part_symmetries", "truth_poses", "twin_gains"]
+           "part_symmetries", "refit_gains", "truth_poses", "twin_gains"]
 
 
 @dataclass(frozen=True)
@@ -123,6 +124,12 @@ class TrackParams:
         A contour point is distinctive when no point of the other pose lies within this many
         pixels (with a like normal); a camera with fewer distinctive points on either side does
         not vote (:func:`tmpl.refine.distinctive_shares`).
+    hypothesis_refit_margin, hypothesis_refit_cameras :
+        Where no camera has distinctive points for any twin (a twin within a pixel of the pose
+        all round its outline, as T-LESS obj 05's half-turn: the points it moves lie inside the
+        outline), each twin is refined on its own and scores the share of its whole outline the
+        images confirm less the held pose's, mean over the cameras (:func:`refit_gains`); it
+        votes where that exceeds this margin and at least this many cameras prefer it.
     init_agree_m : float or None
         Before either estimator has a pose: start them only from the candidates of two cameras
         whose parts lie within this distance of each other in the base frame (such a pair plus
@@ -203,6 +210,8 @@ class TrackParams:
     hypothesis_votes: int = 2
     hypothesis_radius_px: float = 2.5
     hypothesis_min_distinct: int = 3
+    hypothesis_refit_margin: float = 0.005
+    hypothesis_refit_cameras: int = 2
     threads: int | None = 1
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
     init_agree_m: float | None = None
@@ -229,6 +238,11 @@ class TrackParams:
             raise InputError(f"corroborate_unverified: expected true or false, got {self.corroborate_unverified!r}")
         if self.init_agree_m is not None and not self.init_agree_m > 0.0:  # also refuses NaN
             raise InputError(f"init_agree_m: expected a distance > 0 (m) or None, got {self.init_agree_m!r}")
+        if not np.isfinite(self.hypothesis_refit_margin):
+            raise InputError(f"hypothesis_refit_margin: expected a finite share difference, got "
+                             f"{self.hypothesis_refit_margin!r}")
+        if not (isinstance(self.hypothesis_refit_cameras, (int, np.integer)) and self.hypothesis_refit_cameras >= 1):
+            raise InputError(f"hypothesis_refit_cameras: expected an integer >= 1, got {self.hypothesis_refit_cameras!r}")
         if not 0.0 <= self.weak_min_confirmed <= 1.0:  # also refuses NaN
             raise InputError(f"weak_min_confirmed: expected a share in 0..1, got {self.weak_min_confirmed!r}")
 
@@ -759,10 +773,14 @@ class Tracker:
         if not self._model or not views:
             return
         T = refine_pose(self._model, views, held.T).T_base_obj
-        gains = twin_gains(self._model, views, T, self.twins, self.params.hypothesis_radius_px,
-                           self.params.hypothesis_min_distinct)
+        p = self.params
+        gains = twin_gains(self._model, views, T, self.twins, p.hypothesis_radius_px, p.hypothesis_min_distinct)
+        margin = p.hypothesis_margin
+        if not np.isfinite(gains).any():   # no camera tells them apart where they differ
+            gains = refit_gains(self._model, views, T, self.twins, p.hypothesis_refit_cameras)
+            margin = p.hypothesis_refit_margin
         best = int(np.nanargmax(gains)) if np.isfinite(gains).any() else -1
-        if best < 0 or gains[best] < self.params.hypothesis_margin:
+        if best < 0 or gains[best] < margin:
             self._votes = (None, 0)
             return
         best += 1
@@ -840,6 +858,49 @@ def twin_gains(model, views, T_base_obj, twins, radius_px=2.5, min_distinct=3):
                     diff[j].append(b - a)
     score = np.array([np.mean(d) if d else np.nan for d in diff])
     return 0.5 * (score[1:] - (score[0] if score[0] == score[0] else 0.0))
+
+
+def refit_gains(model, views, T_base_obj, twins, min_cameras=2):
+    """How much better the images confirm each near-symmetric twin of a pose than the pose itself,
+    each refined on its own, over their whole outlines: the test of :meth:`Tracker._test_twins`
+    where :func:`twin_gains` finds no distinctive points.
+
+    T-LESS obj 05's half-turn moves its surface by 0.3 mm on average and 6 mm at most, the
+    points that move most lying inside the outline: projected, the pose and its twin differ by
+    less than a pixel all round the outline, so no camera has distinctive points, and the
+    interior (polar) points mislead (T-LESS seed 1, every 10th step, the whole model's distinctive
+    points: the torso camera preferred the twin at 19 of 20 steps, the left the truth at 20).  Each
+    hypothesis refined against every view converges to its own fit, and the share of the
+    outline each confirms there is higher for the truth in most cameras (seed 1, the truth
+    against its twin at every 10th step: the left camera 20 of 20 steps, the torso 18, the hand
+    8; never two cameras for the twin); a twin's gain counts only where `min_cameras` prefer it.
+
+    Parameters
+    ----------
+    model : tmpl.refine.ContourModel
+    views : list of tmpl.refine.CameraView
+    T_base_obj : ndarray, shape (4, 4)
+        The held pose (refined against `views`).
+    twins : ndarray, shape (n, 4, 4)
+        ``T_obj_obj``.
+    min_cameras : int
+
+    Returns
+    -------
+    gains : ndarray, shape (n,)
+        Mean over the views of the twin's confirmed share less the pose's; NaN where fewer than
+        `min_cameras` views prefer the twin.
+    """
+    from .refine import confirmed_share, refine_pose
+
+    held = np.array([confirmed_share(model, v, T_base_obj) for v in views])
+    out = np.full(len(twins), np.nan)
+    for i, S in enumerate(twins):
+        T = refine_pose(model, views, T_base_obj @ S).T_base_obj
+        d = np.array([confirmed_share(model, v, T) for v in views]) - held
+        if (d > 0).sum() >= min_cameras:
+            out[i] = float(d.mean())
+    return out
 
 
 @dataclass
