@@ -3,7 +3,11 @@
 bare detection time of the same frames (every camera's whole image, no region search).
 
 The two run interleaved in one process (track, then bare detection of the same frames, per round),
-so that their ratio holds on a loaded machine; absolute numbers depend on the load.
+so that their ratio holds on a loaded machine; absolute numbers depend on the load.  Beside the wall
+clock each prints the CPU time this process spent (``time.process_time``), which another process's
+load stretches far less: on a shared machine that is the figure to compare across runs.  The
+Tracker is the one ``tmpl track`` builds: with the part's near-symmetric twins from the recording's
+model (their image tests are the 'twins' stage).
 
 Usage: python scripts/bench_track.py REC --db DB [--steps 60] [--rounds 2]
   e.g. tmpl simulate cad/bracket.stl -o out/rec --steps 60 && tmpl train cad/bracket.stl
@@ -20,22 +24,24 @@ import numba
 import numpy as np
 
 from tmpl.detect import Detector
-from tmpl.pipeline import TrackParams, Tracker, set_threads, track_recording
+from tmpl.pipeline import TrackParams, Tracker, near_symmetries, set_threads, track_recording
 from tmpl.recording import open_recording
 from tmpl.workspace import load_workspace
 
 
 def bare_detection(rec, detector, names, steps, top_k):
-    """Seconds spent detecting every camera's whole image of `steps` (images read beforehand)."""
-    total = 0.0
+    """Wall and CPU seconds spent detecting every camera's whole image of `steps` (images read
+    beforehand)."""
+    wall = cpu = 0.0
     for k in range(steps):
         for n in names:
             img = rec.image(n, k)
             cam = rec.camera(n, k, img.shape)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             detector.detect(img, cam, top_k=top_k)
-            total += time.perf_counter() - t0
-    return total
+            wall += time.perf_counter() - t0
+            cpu += time.process_time() - c0
+    return wall, cpu
 
 
 class _Head:
@@ -70,17 +76,21 @@ def main():
     img = rec.image(ws.hand or ws.fixed[0], 0)
     print(f"{a.recording}: {len(ws.cameras)} cameras at {img.shape[1]}x{img.shape[0]}, {steps} steps, "
           f"{detector.n_templates} templates, detection on {numba.get_num_threads()} thread(s)")
+    name = detector.parts[0].db.name
+    twins = near_symmetries(rec, name, params.near_symmetry_tol) if name in rec.objects else None
     for r in range(a.rounds):
-        run = track_recording(_Head(rec, steps), Tracker(detector, ws, params))
+        c0 = time.process_time()
+        run = track_recording(_Head(rec, steps), Tracker(detector, ws, params, near_symmetries=twins))
+        cpu = time.process_time() - c0
         total = sum(run.seconds.values())
         cropped = sum(1 for reg in run.regions for v in reg.values() if v is not None)
-        bare = bare_detection(rec, detector, list(ws.cameras), steps, params.candidates)
-        print(f"round {r}: track {steps / total:6.1f} steps/s  (per step: read {1000 * run.seconds['read'] / steps:5.1f} ms, "
+        bare, bare_cpu = bare_detection(rec, detector, list(ws.cameras), steps, params.candidates)
+        print(f"round {r}: track {steps / total:6.1f} steps/s, CPU {steps / cpu:6.1f} steps/s  (per step: read {1000 * run.seconds['read'] / steps:5.1f} ms, "
               f"detect {1000 * run.seconds['detect'] / steps:6.1f} ms, estimate {1000 * run.seconds['estimate'] / steps:4.1f} ms, "
               f"twins {1000 * run.seconds['twins'] / steps:4.1f} ms; "
               f"{cropped}/{steps * len(ws.cameras)} frames searched in a region)")
         print(f"         bare whole-image detection of the same frames: {1000 * bare / steps:6.1f} ms per step "
-              f"= {steps / bare:6.1f} steps/s (detection only, images preloaded)")
+              f"= {steps / bare:6.1f} steps/s, CPU {steps / bare_cpu:6.1f} steps/s (detection only, images preloaded)")
     print(f"fused error at the last step: {np.linalg.norm(run.estimates[-1].fused.t - rec.truth(steps - 1, 1)[:3, 3]) * 1000:.1f} mm"
           if rec.has_truth and run.estimates[-1].fused is not None else "")
 

@@ -288,6 +288,46 @@ def test_tracker_chooses_the_candidate_the_gate_accepts_best():
                (p.region_refine_top, p.region_refine_alternatives, p.region_refine_keep) for q in det.params_seen[1:])
 
 
+def test_a_fixed_camera_whose_finds_the_gate_rejects_keeps_its_region_while_another_holds_the_pose():
+    """Two fixed cameras: the torso camera's only find is off by 5 cm from step 1 on, so the gate
+    rejects it at every step, while the left camera's true finds keep estimator I's pose.  The
+    torso camera keeps searching a region about the prediction (its whole image found the same at
+    several times the cost); once the left camera's finds are rejected too, both search their
+    whole images again after ``lost_after`` steps."""
+    from tmpl.pipeline import TrackParams, Tracker
+
+    T_base_obj = make_T(np.eye(3), TARGET)
+    T_base_cam = {"left": camera_looking_at(TARGET + 0.3 * np.array([0.16, 0.61, 0.77]), TARGET),
+                  "torso": camera_looking_at(TARGET + 0.3 * np.array([-0.7, -0.1, 0.7]), TARGET)}
+    ws = isotropic_workspace(T_base_cam, 0.01, 0.02, 0.001, 0.001, SMALL.to_dict())
+
+    def seen(name, shift=0.0):
+        T = invert_T(T_base_cam[name]) @ T_base_obj
+        return [(T[:3, :3], T[:3, 3] + [shift, 0.0, 0.0], 20.0)]
+
+    p = TrackParams(region_max_fraction=1.0)
+    lost = 7 + p.lost_after  # the first step after lost_after steps in which estimator I accepted nothing
+    steps = lost + 1
+    plan = []
+    for k in range(steps):
+        plan.append(seen("left", 0.0 if k < 7 else 0.05))  # the left camera's finds go wrong at step 7
+        plan.append(seen("torso", 0.0 if k == 0 else 0.05))
+    det = _PlantedDetector(plan)
+    tracker = Tracker(det, ws, p)
+    img = np.zeros((240, 320, 3), np.uint8)
+    searched = []
+    for k in range(steps):
+        out = tracker.step({"left": img, "torso": img}, None, 0.1 * k)
+        searched.append(out.regions)
+        if k < lost:
+            assert ("torso" in out.accepted) == (k == 0), k
+            assert ("left" in out.accepted) == (k < 7), k
+    # the torso camera: a region at every step while the left camera holds the pose, ...
+    assert all(searched[k]["torso"] is not None for k in range(1, lost))
+    # ... and both whole images once estimator I has accepted nothing for lost_after steps
+    assert searched[lost]["torso"] is None and searched[lost]["left"] is None
+
+
 def test_noise_law_against_the_conventions_text():
     """CONVENTIONS.md: a camera's sigmas hold at reference_m and scale as (z / reference_m) **
     exponent (z the measured depth); the estimators' notes: times (significance_ref / significance)

@@ -5,8 +5,8 @@ A :class:`Tracker` holds the detector (databases loaded once) and the two estima
 ``T_base_hand``, and returns the step's estimates with the measurements it fed the filters:
 
 1. Prediction: estimator I's random walk, estimator II's arm displacement (eq. 7-8, 12).
-2. Detection per camera.  Once a camera's estimator has a pose and the camera saw the part at one
-   of the last ``lost_after`` steps, only a region around the predicted projection of the part is
+2. Detection per camera.  Once a camera's estimator has a pose and the camera (or, for a fixed
+   camera, another fixed one) saw the part at one of the last ``lost_after`` steps, only a region around the predicted projection of the part is
    searched (a crop of side ``region_scale`` times the part's projected diameter plus a margin,
    detected with the camera shifted to the crop, the boxes shifted back); otherwise the whole image.
 3. Choosing the measurement, one per camera: among the ``candidates`` most significant detections
@@ -83,7 +83,8 @@ class TrackParams:
         crop holds the part and little else, and the filters' gate chooses among the finds.  The
         whole-image search keeps the detector's own settings.
     lost_after : int
-        Steps without an accepted measurement after which a camera searches its whole image again.
+        Steps without an accepted measurement after which a camera searches its whole image
+        again, once its estimator has accepted no other camera's either.
     prior_patience : int
         Steps a camera without a pose of its own waits for a candidate that agrees with the other
         estimator's pose, before its most significant detection starts its estimator anyway.
@@ -277,6 +278,7 @@ class Tracker:
         self.reconcile = Reconciler(params.estimator)
         self.k = 0
         self.misses = {n: params.lost_after for n in workspace.cameras}
+        self._est_misses = {"base": params.lost_after, "hand": params.lost_after}  # per estimator, any camera
         self.twins = np.zeros((0, 4, 4)) if near_symmetries is None else np.asarray(near_symmetries, float).reshape(-1, 4, 4)
         self._model = None
         self._votes = (None, 0)    # (twin index, consecutive tests it won)
@@ -342,7 +344,10 @@ class Tracker:
                 picks = [self._choose(n, ms[n], step.T_base_hand, strong[n]) for n in names if n in found]
             picks = [m for m in picks if m is not None]
             step.detections += picks
-            accepted |= est.update(picks)
+            took = est.update(picks)
+            accepted |= took
+            key = "hand" if est is self.hand else "base"
+            self._est_misses[key] = 0 if took else self._est_misses[key] + 1
         for name in found:
             self.misses[name] = 0 if name in accepted else self.misses[name] + 1
         self.reconcile(self.base, self.hand, step.T_base_hand)
@@ -437,8 +442,15 @@ class Tracker:
         return invert_T(self.ws.cameras[name].T_base_cam) @ est.T
 
     def _region(self, name, cam):
-        """The crop ``(x0, y0, w, h)`` to search, or None for the whole image."""
-        if self.misses[name] >= self.params.lost_after:
+        """The crop ``(x0, y0, w, h)`` to search, or None for the whole image.
+
+        A camera whose own measurements the gate has not accepted for ``lost_after`` steps still
+        searches a region while its estimator has accepted another camera's within them: the
+        prediction is held there, and a camera whose finds the gate keeps rejecting (a fixed camera
+        that sees the flange only at a wrong turn) found the same finds on its whole image at three
+        times the cost (flange seed 1, torso camera: 36 of 60 steps)."""
+        key = "hand" if name == self.ws.hand else "base"
+        if self.misses[name] >= self.params.lost_after and self._est_misses[key] >= self.params.lost_after:
             return None
         T = self.predicted_T_cam_obj(name)
         if T is None:
