@@ -112,6 +112,22 @@ def ref_placement_shares(near, u, v, nu, nv, theta, ou, ov, fu, fv):
     return out
 
 
+def ref_local_share(near, u, v, nu, nv, params):
+    """The local chance model as first written: shifts and turns built per call."""
+    a = np.arange(8) * np.pi / 4
+    r = params.perturb_px
+    ou = np.r_[u.mean() + r * np.cos(a), u.mean(), u.mean()]
+    ov = np.r_[v.mean() + r * np.sin(a), v.mean(), v.mean()]
+    th = np.r_[np.zeros(8), np.radians([-params.perturb_deg, params.perturb_deg])]
+    return float(RF._placement_shares(near, u, v, nu, nv, th, ou, ov, ou, ov).mean())
+
+
+def ref_placement_draws(m):
+    """The far chance model's placements drawn afresh at every call, as first written."""
+    rng = np.random.default_rng(0)
+    return rng.uniform(0, 2 * np.pi, m), rng.random(m), rng.random(m)
+
+
 def _image(rng, shape=(157, 203)):
     img = clutter(rng)[: shape[0], : shape[1]]
     return np.ascontiguousarray(img)
@@ -199,9 +215,32 @@ def test_detections_equal_those_of_the_reference_kernels(trained, part_stl, monk
     monkeypatch.setattr(RF, "_contour_hits", ref_contour_hits)
     monkeypatch.setattr(RF, "_placement_shares", ref_placement_shares)
     monkeypatch.setattr(RF, "_projected_contour", RF._project_contour)  # no cache
+    monkeypatch.setattr(RF, "_local_share", ref_local_share)
+    monkeypatch.setattr(RF, "_placement_draws", ref_placement_draws)
     slow = _records(Detector([db], params).detect(img, DEFAULT_CAMERA))
     assert fast and any(r[-1] for r in fast)  # something refined and verified to compare
     assert fast == slow
+
+
+def test_verification_equals_that_of_the_chance_models_as_first_written(trained, monkeypatch):
+    """Every field of :func:`tmpl.refine.verify` (the chance shares, the local model, the lift)
+    with the placements drawn once per count and the local shifts precomputed, against the same
+    built afresh per call, at several template poses over a random image."""
+    db = trained.db
+    model = RF.ContourModel.from_db(db)
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 256, (DEFAULT_CAMERA.height, DEFAULT_CAMERA.width, 3), dtype=np.uint8)
+    img[100:300, 200:420] = 200  # a bright block: edges to confirm
+    view = RF.CameraView.from_image(img, DEFAULT_CAMERA)
+    poses = [np.r_[np.c_[db.R_cam_obj[i], db.t_cam_obj[i]], [[0, 0, 0, 1]]] for i in range(0, len(db), max(1, len(db) // 6))]
+    params = [RF.RefineParams(), RF.RefineParams(verify_placements=9, perturb_px=2.0, perturb_deg=6.0)]
+    fast = [RF.verify(model, view, T, p) for T in poses for p in params]
+    monkeypatch.setattr(RF, "_local_share", ref_local_share)
+    monkeypatch.setattr(RF, "_placement_draws", ref_placement_draws)
+    slow = [RF.verify(model, view, T, p) for T in poses for p in params]
+    assert any(np.isfinite(f.local) for f in fast)
+    for f, g in zip(fast, slow):
+        assert repr(f) == repr(g)
 
 
 @pytest.mark.parametrize("shape", [(1, 9, 3), (9, 1, 3), (2, 2, 3), (3, 5), (480, 640, 3)])

@@ -676,6 +676,11 @@ def set_threads(n):
 def track_recording(recording, tracker, progress=False, on_warning=None):
     """Run a Tracker over every step of a recording.
 
+    The images of step k + 1 are read (and decoded) in a thread while step k is tracked: the
+    decoders release the GIL, so on a machine with a core to spare reading costs no step time
+    (three 640x480 JPEGs: about 10 ms of a flange step's 75).  The frames, the warnings and their
+    order are those of reading each step when it comes.
+
     Parameters
     ----------
     recording : tmpl.recording.Recording
@@ -688,33 +693,50 @@ def track_recording(recording, tracker, progress=False, on_warning=None):
     Returns
     -------
     TrackRun
+        Its 'read' seconds are the time spent waiting for each step's images.
     """
-    from .recording import ImageUnavailable
+    from concurrent.futures import ThreadPoolExecutor
 
     hand = tracker.ws.hand
+    names = list(tracker.ws.cameras)
+    n = len(recording)
     run = TrackRun([], [], [], {"read": 0.0, "detect": 0.0, "estimate": 0.0, "twins": 0.0})
-    for k in _progress(range(len(recording)), progress):
-        t0 = time.perf_counter()
-        frames, cams = {}, {}
-        for name in tracker.ws.cameras:
-            try:
-                img = recording.image(name, k)
-            except ImageUnavailable as e:
-                msg = f"{e}; camera {name!r} skips step {k}"
+    with ThreadPoolExecutor(1, thread_name_prefix="tmpl-read") as reader:
+        ahead = reader.submit(_read_step, recording, names, 0) if n else None
+        for k in _progress(range(n), progress):
+            t0 = time.perf_counter()
+            frames, cams, skipped = ahead.result()
+            if k + 1 < n:
+                ahead = reader.submit(_read_step, recording, names, k + 1)
+            run.seconds["read"] += time.perf_counter() - t0
+            for msg in skipped:
                 run.skipped.append(msg)
                 if on_warning:
                     on_warning(msg)
-                continue
-            frames[name], cams[name] = img, recording.camera(name, k, img.shape)
-        run.seconds["read"] += time.perf_counter() - t0
-        T_base_hand = recording.T_base_hand(hand, k) if hand else None
-        res = tracker.step(frames, T_base_hand, float(recording.stamps[k]), cams)
-        for key, v in res.seconds.items():
-            run.seconds[key] += v
-        run.estimates.append(res.estimate)
-        run.steps.append(res.step)
-        run.regions.append(res.regions)
+            T_base_hand = recording.T_base_hand(hand, k) if hand else None
+            res = tracker.step(frames, T_base_hand, float(recording.stamps[k]), cams)
+            for key, v in res.seconds.items():
+                run.seconds[key] += v
+            run.estimates.append(res.estimate)
+            run.steps.append(res.step)
+            run.regions.append(res.regions)
     return run
+
+
+def _read_step(recording, names, k):
+    """Step k's images and cameras of the cameras `names` (those readable), and one warning line
+    per image missing or unreadable: ``(frames, cameras, lines)``."""
+    from .recording import ImageUnavailable
+
+    frames, cams, skipped = {}, {}, []
+    for name in names:
+        try:
+            img = recording.image(name, k)
+        except ImageUnavailable as e:
+            skipped.append(f"{e}; camera {name!r} skips step {k}")
+            continue
+        frames[name], cams[name] = img, recording.camera(name, k, img.shape)
+    return frames, cams, skipped
 
 
 def _progress(it, show):

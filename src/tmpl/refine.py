@@ -98,6 +98,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -998,12 +999,29 @@ def _confirming_edges(view, params):
 def _local_share(near, u, v, nu, nv, params):
     """Chance nearby: the mean share of the contour shifted by ``perturb_px`` in 8 directions and
     turned by ``+-perturb_deg`` about its mean."""
-    a = np.arange(8) * np.pi / 4
     r = params.perturb_px
-    ou = np.r_[u.mean() + r * np.cos(a), u.mean(), u.mean()]
-    ov = np.r_[v.mean() + r * np.sin(a), v.mean(), v.mean()]
-    th = np.r_[np.zeros(8), np.radians([-params.perturb_deg, params.perturb_deg])]
+    mu, mv = u.mean(), v.mean()
+    ou = np.concatenate((mu + r * _SHIFT_COS, (mu, mu)))
+    ov = np.concatenate((mv + r * _SHIFT_SIN, (mv, mv)))
+    th = np.concatenate((np.zeros(8), np.radians([-params.perturb_deg, params.perturb_deg])))
     return float(_placement_shares(near, u, v, nu, nv, th, ou, ov, ou, ov).mean())
+
+
+# The local chance model's 8 shift directions (multiples of 45 degrees).
+_SHIFT_COS = np.cos(np.arange(8) * np.pi / 4)
+_SHIFT_SIN = np.sin(np.arange(8) * np.pi / 4)
+
+
+@lru_cache(maxsize=8)
+def _placement_draws(m):
+    """The far chance model's `m` in-plane turns and place fractions, ``(theta, fu, fv)``: the
+    draws of ``np.random.default_rng(0)`` (the same placements every call), made once per `m`
+    (read-only arrays)."""
+    rng = np.random.default_rng(0)
+    out = (rng.uniform(0, 2 * np.pi, m), rng.random(m), rng.random(m))
+    for a in out:
+        a.flags.writeable = False
+    return out
 
 
 def confirmed_share(model, view, T_base_obj, params=RefineParams()):
@@ -1141,11 +1159,10 @@ def verify(model, view, T_base_obj, params=RefineParams()):
     hits = np.empty(len(u), np.bool_)
     confirmed = _contour_hits(near, u, v, nu, nv, 1.0, 0.0, float(u.mean()), float(v.mean()), hits)
     # Chance far away: random places and in-plane turns of the image (seeded).
-    rng = np.random.default_rng(0)
     m = params.verify_placements
     nan = np.full(m, np.nan)
-    shares = _placement_shares(near, u, v, nu, nv, rng.uniform(0, 2 * np.pi, m), nan, nan, rng.random(m),
-                               rng.random(m))
+    theta, fu, fv = _placement_draws(m)
+    shares = _placement_shares(near, u, v, nu, nv, theta, nan, nan, fu, fv)
     chance = float(shares.mean())
     floor = math.sqrt(max(chance * (1 - chance), 1e-4) / len(u))  # never below a binomial spread
     z = (confirmed - chance) / max(float(shares.std(ddof=1)), floor)
