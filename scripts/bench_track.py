@@ -7,7 +7,9 @@ so that their ratio holds on a loaded machine; absolute numbers depend on the lo
 clock each prints the CPU time this process spent (``time.process_time``), which another process's
 load stretches far less: on a shared machine that is the figure to compare across runs.  The
 Tracker is the one ``tmpl track`` builds: with the part's near-symmetric twins from the recording's
-model (their image tests are the 'twins' stage).
+model (their image tests are the 'twins' stage).  A line per round gives each camera's frames
+searched in a region and on its whole image, with the mean detection time of each (a camera that
+keeps falling back to its whole image shows there).
 
 Usage: python scripts/bench_track.py REC --db DB [--steps 60] [--rounds 2]
   e.g. tmpl simulate cad/bracket.stl -o out/rec --steps 60 && tmpl train cad/bracket.stl
@@ -42,6 +44,34 @@ def bare_detection(rec, detector, names, steps, top_k):
             wall += time.perf_counter() - t0
             cpu += time.process_time() - c0
     return wall, cpu
+
+
+class _TimedDetect:
+    """``detect_many`` for the Tracker that times each camera's detection (wall seconds, per step
+    a list in the order of the step's requests: the order of the Tracker's ``regions``)."""
+
+    def __init__(self, detector):
+        self.detector, self.calls = detector, []
+
+    def __call__(self, requests):
+        out, spent = [], []
+        for img, cam, kw in requests:
+            t0 = time.perf_counter()
+            out.append(self.detector.detect(img, cam, **kw))
+            spent.append(time.perf_counter() - t0)
+        self.calls.append(spent)
+        return out
+
+
+def per_camera(run, calls):
+    """One line: each camera's frames searched in a region and on its whole image, and the mean
+    detection ms of each kind."""
+    seen = {}
+    for regions, spent in zip(run.regions, calls):
+        for (name, region), dt in zip(regions.items(), spent):
+            seen.setdefault(name, {"region": [], "whole": []})["whole" if region is None else "region"].append(dt)
+    return "; ".join(f"{n}: " + ", ".join(f"{len(v)} {kind}" + (f" {1000 * np.mean(v):.1f} ms" if v else "")
+                                          for kind, v in kinds.items()) for n, kinds in seen.items())
 
 
 class _Head:
@@ -79,8 +109,9 @@ def main():
     name = detector.parts[0].db.name
     twins = near_symmetries(rec, name, params.near_symmetry_tol) if name in rec.objects else None
     for r in range(a.rounds):
+        timed = _TimedDetect(detector)
         c0 = time.process_time()
-        run = track_recording(_Head(rec, steps), Tracker(detector, ws, params, near_symmetries=twins))
+        run = track_recording(_Head(rec, steps), Tracker(detector, ws, params, near_symmetries=twins, detect_many=timed))
         cpu = time.process_time() - c0
         total = sum(run.seconds.values())
         cropped = sum(1 for reg in run.regions for v in reg.values() if v is not None)
@@ -89,6 +120,7 @@ def main():
               f"detect {1000 * run.seconds['detect'] / steps:6.1f} ms, estimate {1000 * run.seconds['estimate'] / steps:4.1f} ms, "
               f"twins {1000 * run.seconds['twins'] / steps:4.1f} ms; "
               f"{cropped}/{steps * len(ws.cameras)} frames searched in a region)")
+        print(f"         detection per camera: {per_camera(run, timed.calls)}")
         print(f"         bare whole-image detection of the same frames: {1000 * bare / steps:6.1f} ms per step "
               f"= {steps / bare:6.1f} steps/s, CPU {steps / bare_cpu:6.1f} steps/s (detection only, images preloaded)")
     print(f"fused error at the last step: {np.linalg.norm(run.estimates[-1].fused.t - rec.truth(steps - 1, 1)[:3, 3]) * 1000:.1f} mm"

@@ -328,6 +328,40 @@ def test_a_fixed_camera_whose_finds_the_gate_rejects_keeps_its_region_while_anot
     assert searched[lost]["torso"] is None and searched[lost]["left"] is None
 
 
+def test_a_camera_without_a_pose_of_its_own_searches_about_the_other_estimators_confident_pose():
+    """The eye-in-hand camera finds nothing at first while the fixed camera's finds give
+    estimator I a pose: once that pose is confident the hand camera searches a region about it
+    (mapped through the kinematics), not its whole image; with the fixed camera's finds gone for
+    ``lost_after`` steps, its whole image again."""
+    from tmpl.pipeline import TrackParams, Tracker
+
+    T_base_obj = make_T(np.eye(3), TARGET)
+    T_base_left = camera_looking_at(TARGET + 0.3 * np.array([0.16, 0.61, 0.77]), TARGET)
+    T_base_hand = camera_looking_at(TARGET + 0.3 * np.array([-0.7, -0.1, 0.7]), TARGET)
+    ws = isotropic_workspace({"hand": None, "left": T_base_left}, 0.01, 0.02, 0.001, 0.001, SMALL.to_dict())
+    T = invert_T(T_base_left) @ T_base_obj
+    p = TrackParams(region_max_fraction=1.0)
+    found = 8  # the left camera's finds stop at this step
+    steps = found + p.lost_after + 1
+    plan = []
+    for k in range(steps):
+        plan.append([])  # the hand camera (first in the workspace) finds nothing
+        plan.append([(T[:3, :3], T[:3, 3], 20.0)] if k < found else [])
+    det = _PlantedDetector(plan)
+    tracker = Tracker(det, ws, p)
+    img = np.zeros((240, 320, 3), np.uint8)
+    searched = [tracker.step({"hand": img, "left": img}, T_base_hand, 0.1 * k).regions for k in range(steps)]
+    assert tracker.hand.filter.estimate() is None  # the hand camera never had a pose of its own
+    assert searched[0]["hand"] is None  # no pose anywhere yet
+    confident = [k for k in range(1, found) if searched[k]["hand"] is not None]
+    assert confident and confident == list(range(confident[0], found)), confident
+    # the region holds the part's projection into the hand camera
+    x0, y0, w, h = searched[found - 1]["hand"]
+    u, v = SMALL.project((invert_T(T_base_hand) @ T_base_obj)[:3, 3][None])[0]
+    assert x0 <= u <= x0 + w and y0 <= v <= y0 + h
+    assert searched[found + p.lost_after]["hand"] is None
+
+
 def test_noise_law_against_the_conventions_text():
     """CONVENTIONS.md: a camera's sigmas hold at reference_m and scale as (z / reference_m) **
     exponent (z the measured depth); the estimators' notes: times (significance_ref / significance)

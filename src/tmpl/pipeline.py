@@ -319,7 +319,7 @@ class Tracker:
             if img is None:
                 continue
             cam = (cameras or {}).get(name) or self.ws.camera(name, self.detector.parts[0].db.camera)
-            regions[name] = self._region(name, cam)
+            regions[name] = self._region(name, cam, step.T_base_hand)
             requests[name] = self._request(img, cam, regions[name])
         found = {name: self._own(dets, regions[name])
                  for name, dets in zip(requests, self.detect_many(list(requests.values())))}
@@ -441,20 +441,28 @@ class Tracker:
             return est.T
         return invert_T(self.ws.cameras[name].T_base_cam) @ est.T
 
-    def _region(self, name, cam):
+    def _region(self, name, cam, T_base_hand=None):
         """The crop ``(x0, y0, w, h)`` to search, or None for the whole image.
 
         A camera whose own measurements the gate has not accepted for ``lost_after`` steps still
         searches a region while its estimator has accepted another camera's within them: the
         prediction is held there, and a camera whose finds the gate keeps rejecting (a fixed camera
         that sees the flange only at a wrong turn) found the same finds on its whole image at three
-        times the cost (flange seed 1, torso camera: 36 of 60 steps)."""
-        key = "hand" if name == self.ws.hand else "base"
-        if self.misses[name] >= self.params.lost_after and self._est_misses[key] >= self.params.lost_after:
-            return None
+        times the cost (flange seed 1, torso camera: 36 of 60 steps).  Before its estimator has a
+        pose, a camera searches about the other estimator's (as that pose judges its candidates
+        then, module notes 3) where that is confident (``prior_max_std_m``/``_rad``) and has
+        accepted a measurement within ``lost_after`` steps: the bracket's eye-in-hand camera,
+        which finds nothing verified from afar, searched its whole image at the first 21 steps."""
+        key, other = ("hand", "base") if name == self.ws.hand else ("base", "hand")
         T = self.predicted_T_cam_obj(name)
-        if T is None:
-            return None
+        if T is not None:
+            if self.misses[name] >= self.params.lost_after and self._est_misses[key] >= self.params.lost_after:
+                return None
+        else:
+            prior = self._prior(name, T_base_hand) if self._est_misses[other] < self.params.lost_after else None
+            if prior is None or not self._confident(prior):
+                return None
+            T = prior.T if name == self.ws.hand else invert_T(self.ws.cameras[name].T_base_cam) @ prior.T
         c = T[:3, :3] @ self._centre + T[:3, 3]
         if c[2] <= self._radius:
             return None
