@@ -312,6 +312,7 @@ def test_a_fixed_camera_whose_finds_the_gate_rejects_keeps_its_region_while_anot
     for k in range(steps):
         plan.append(seen("left", 0.0 if k < 7 else 0.05))  # the left camera's finds go wrong at step 7
         plan.append(seen("torso", 0.0 if k == 0 else 0.05))
+    plan_copy = [list(x) for x in plan]
     det = _PlantedDetector(plan)
     tracker = Tracker(det, ws, p)
     img = np.zeros((240, 320, 3), np.uint8)
@@ -326,6 +327,13 @@ def test_a_fixed_camera_whose_finds_the_gate_rejects_keeps_its_region_while_anot
     assert all(searched[k]["torso"] is not None for k in range(1, lost))
     # ... and both whole images once estimator I has accepted nothing for lost_after steps
     assert searched[lost]["torso"] is None and searched[lost]["left"] is None
+    # the torso camera searched its region with the detector's whole refinement, as its whole image
+    assert det.params_seen[2 * (1 + p.lost_after) + 1] is None
+    # held_region=False: the whole image once the torso camera's own finds were rejected lost_after times
+    det = _PlantedDetector([list(x) for x in plan_copy])
+    tracker = Tracker(det, ws, replace(p, held_region=False))
+    searched = [tracker.step({"left": img, "torso": img}, None, 0.1 * k).regions for k in range(lost)]
+    assert searched[1 + p.lost_after]["torso"] is None and searched[1 + p.lost_after]["left"] is not None
 
 
 def test_a_camera_without_a_pose_of_its_own_searches_about_the_other_estimators_confident_pose():

@@ -84,7 +84,14 @@ class TrackParams:
         whole-image search keeps the detector's own settings.
     lost_after : int
         Steps without an accepted measurement after which a camera searches its whole image
-        again, once its estimator has accepted no other camera's either.
+        again, once its estimator has accepted no other camera's either (with `held_region`).
+    held_region : bool
+        A camera whose finds the gate has rejected for ``lost_after`` steps goes on searching a
+        region (with the detector's whole refinement there) while its estimator has accepted
+        another camera's measurement within them (:meth:`Tracker._region`).  False: its whole
+        image, as before (flange seed 1: the torso camera at 36 of 60 steps, three times the
+        cost of a region; bracket seed 2's torso camera measured 15.9 mm / 15.2 deg against
+        15.6 / 14.2 on its whole image, the fused pose 0.9 mm / 1.05 deg against 0.9 / 1.00).
     prior_patience : int
         Steps a camera without a pose of its own waits for a candidate that agrees with the other
         estimator's pose, before its most significant detection starts its estimator anyway.
@@ -157,6 +164,7 @@ class TrackParams:
     region_refine_alternatives: int = 2
     region_refine_keep: int = 2
     lost_after: int = 3
+    held_region: bool = True
     prior_patience: int = 30
     prior_max_std_m: float = 0.02
     prior_max_std_rad: float = 0.1
@@ -320,7 +328,7 @@ class Tracker:
                 continue
             cam = (cameras or {}).get(name) or self.ws.camera(name, self.detector.parts[0].db.camera)
             regions[name] = self._region(name, cam, step.T_base_hand)
-            requests[name] = self._request(img, cam, regions[name])
+            requests[name] = self._request(img, cam, regions[name], self.misses[name] >= self.params.lost_after)
         found = {name: self._own(dets, regions[name])
                  for name, dets in zip(requests, self.detect_many(list(requests.values())))}
         if self.prior is not None:
@@ -456,7 +464,8 @@ class Tracker:
         key, other = ("hand", "base") if name == self.ws.hand else ("base", "hand")
         T = self.predicted_T_cam_obj(name)
         if T is not None:
-            if self.misses[name] >= self.params.lost_after and self._est_misses[key] >= self.params.lost_after:
+            if self.misses[name] >= self.params.lost_after and (
+                    self._est_misses[key] >= self.params.lost_after or not self.params.held_region):
                 return None
         else:
             prior = self._prior(name, T_base_hand) if self._est_misses[other] < self.params.lost_after else None
@@ -479,16 +488,21 @@ class Tracker:
             return None
         return (x0, y0, w, h)
 
-    def _request(self, img, cam, region):
-        """What to detect for one camera: ``(image or its crop, camera, detect kwargs)``."""
+    def _request(self, img, cam, region, lost=False):
+        """What to detect for one camera: ``(image or its crop, camera, detect kwargs)``.
+
+        A camera without an accepted measurement for ``lost_after`` steps (`lost`) that searches
+        a region (:meth:`_region`) gets the detector's whole refinement there, as on its whole
+        image, not the lighter one of a tracked region."""
         kw = {"top_k": self.params.candidates}
         if self.params.threshold is not None:
             kw["threshold"] = self.params.threshold
-        if region is None:
+        if region is None or lost:
             if self._full_params is not None:
                 kw["params"] = self._full_params
-            return img, cam, kw
-        if self._region_params is not None:
+            if region is None:
+                return img, cam, kw
+        elif self._region_params is not None:
             kw["params"] = self._region_params
         x0, y0, w, h = region
         return np.ascontiguousarray(img[y0:y0 + h, x0:x0 + w]), cam.shifted(x0, y0, w, h), kw
