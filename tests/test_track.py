@@ -327,8 +327,6 @@ def test_a_fixed_camera_whose_finds_the_gate_rejects_keeps_its_region_while_anot
     assert all(searched[k]["torso"] is not None for k in range(1, lost))
     # ... and both whole images once estimator I has accepted nothing for lost_after steps
     assert searched[lost]["torso"] is None and searched[lost]["left"] is None
-    # the torso camera searched its region with the detector's whole refinement, as its whole image
-    assert det.params_seen[2 * (1 + p.lost_after) + 1] is None
     # held_region=False: the whole image once the torso camera's own finds were rejected lost_after times
     det = _PlantedDetector([list(x) for x in plan_copy])
     tracker = Tracker(det, ws, replace(p, held_region=False))

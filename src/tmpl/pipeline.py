@@ -87,11 +87,14 @@ class TrackParams:
         again, once its estimator has accepted no other camera's either (with `held_region`).
     held_region : bool
         A camera whose finds the gate has rejected for ``lost_after`` steps goes on searching a
-        region (with the detector's whole refinement there) while its estimator has accepted
-        another camera's measurement within them (:meth:`Tracker._region`).  False: its whole
-        image, as before (flange seed 1: the torso camera at 36 of 60 steps, three times the
-        cost of a region; bracket seed 2's torso camera measured 15.9 mm / 15.2 deg against
-        15.6 / 14.2 on its whole image, the fused pose 0.9 mm / 1.05 deg against 0.9 / 1.00).
+        region while its estimator has accepted another camera's measurement within them
+        (:meth:`Tracker._region`).  False: its whole image, as before.  Flange seed 1: the torso
+        camera searched its whole image at 36 of 60 steps, three times the cost of a region
+        (fused, last half: 0.8 mm / 1.14 deg with, 0.9 / 1.06 without); bracket seed 2's torso
+        camera measures 19.6 mm / 18.9 deg in its region against 15.6 / 14.2 on its whole image
+        (fused 1.0 / 1.05 against 0.9 / 1.00).  The detector's whole refinement in such a region
+        (tried) cost the flange most of the gain and put the bracket's first hand-camera finds
+        astray (estimate II 1.70 deg against 1.21).
     prior_patience : int
         Steps a camera without a pose of its own waits for a candidate that agrees with the other
         estimator's pose, before its most significant detection starts its estimator anyway.
@@ -328,7 +331,7 @@ class Tracker:
                 continue
             cam = (cameras or {}).get(name) or self.ws.camera(name, self.detector.parts[0].db.camera)
             regions[name] = self._region(name, cam, step.T_base_hand)
-            requests[name] = self._request(img, cam, regions[name], self.misses[name] >= self.params.lost_after)
+            requests[name] = self._request(img, cam, regions[name])
         found = {name: self._own(dets, regions[name])
                  for name, dets in zip(requests, self.detect_many(list(requests.values())))}
         if self.prior is not None:
@@ -488,21 +491,16 @@ class Tracker:
             return None
         return (x0, y0, w, h)
 
-    def _request(self, img, cam, region, lost=False):
-        """What to detect for one camera: ``(image or its crop, camera, detect kwargs)``.
-
-        A camera without an accepted measurement for ``lost_after`` steps (`lost`) that searches
-        a region (:meth:`_region`) gets the detector's whole refinement there, as on its whole
-        image, not the lighter one of a tracked region."""
+    def _request(self, img, cam, region):
+        """What to detect for one camera: ``(image or its crop, camera, detect kwargs)``."""
         kw = {"top_k": self.params.candidates}
         if self.params.threshold is not None:
             kw["threshold"] = self.params.threshold
-        if region is None or lost:
+        if region is None:
             if self._full_params is not None:
                 kw["params"] = self._full_params
-            if region is None:
-                return img, cam, kw
-        elif self._region_params is not None:
+            return img, cam, kw
+        if self._region_params is not None:
             kw["params"] = self._region_params
         x0, y0, w, h = region
         return np.ascontiguousarray(img[y0:y0 + h, x0:x0 + w]), cam.shifted(x0, y0, w, h), kw
