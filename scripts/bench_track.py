@@ -3,7 +3,13 @@
 bare detection time of the same frames (every camera's whole image, no region search).
 
 The two run interleaved in one process (track, then bare detection of the same frames, per round),
-so that their ratio holds on a loaded machine; absolute numbers depend on the load.  With the
+so that their ratio holds on a loaded machine; absolute numbers depend on the load.  Beside the wall
+clock each prints the CPU time this process spent (``time.process_time``), which another process's
+load stretches far less: on a shared machine that is the figure to compare across runs.  The
+Tracker is the one ``tmpl track`` builds: with the part's near-symmetric twins from the recording's
+model (their image tests are the 'twins' stage).  A line per round gives each camera's frames
+searched in a region and on its whole image, with the mean detection time of each (a camera that
+keeps falling back to its whole image shows there).  With the
 fixed cameras' joint measurement on (``TrackParams.joint``, the default) each round tracks twice,
 with it and without it, one after the other: its cost per step is the 'joint' stage.
 
@@ -23,22 +29,52 @@ import numba
 import numpy as np
 
 from tmpl.detect import Detector
-from tmpl.pipeline import TrackParams, Tracker, set_threads, track_recording
+from tmpl.pipeline import TrackParams, Tracker, near_symmetries, set_threads, track_recording
 from tmpl.recording import open_recording
 from tmpl.workspace import load_workspace
 
 
 def bare_detection(rec, detector, names, steps, top_k):
-    """Seconds spent detecting every camera's whole image of `steps` (images read beforehand)."""
-    total = 0.0
+    """Wall and CPU seconds spent detecting every camera's whole image of `steps` (images read
+    beforehand)."""
+    wall = cpu = 0.0
     for k in range(steps):
         for n in names:
             img = rec.image(n, k)
             cam = rec.camera(n, k, img.shape)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             detector.detect(img, cam, top_k=top_k)
-            total += time.perf_counter() - t0
-    return total
+            wall += time.perf_counter() - t0
+            cpu += time.process_time() - c0
+    return wall, cpu
+
+
+class _TimedDetect:
+    """``detect_many`` for the Tracker that times each camera's detection (wall seconds, per step
+    a list in the order of the step's requests: the order of the Tracker's ``regions``)."""
+
+    def __init__(self, detector):
+        self.detector, self.calls = detector, []
+
+    def __call__(self, requests):
+        out, spent = [], []
+        for img, cam, kw in requests:
+            t0 = time.perf_counter()
+            out.append(self.detector.detect(img, cam, **kw))
+            spent.append(time.perf_counter() - t0)
+        self.calls.append(spent)
+        return out
+
+
+def per_camera(run, calls):
+    """One line: each camera's frames searched in a region and on its whole image, and the mean
+    detection ms of each kind."""
+    seen = {}
+    for regions, spent in zip(run.regions, calls):
+        for (name, region), dt in zip(regions.items(), spent):
+            seen.setdefault(name, {"region": [], "whole": []})["whole" if region is None else "region"].append(dt)
+    return "; ".join(f"{n}: " + ", ".join(f"{len(v)} {kind}" + (f" {1000 * np.mean(v):.1f} ms" if v else "")
+                                          for kind, v in kinds.items()) for n, kinds in seen.items())
 
 
 class _Head:
@@ -74,19 +110,25 @@ def main():
     img = rec.image(ws.hand or ws.fixed[0], 0)
     print(f"{a.recording}: {len(ws.cameras)} cameras at {img.shape[1]}x{img.shape[0]}, {steps} steps, "
           f"{detector.n_templates} templates, detection on {numba.get_num_threads()} thread(s)")
+    name = detector.parts[0].db.name
+    twins = near_symmetries(rec, name, params.near_symmetry_tol) if name in rec.objects else None
     for r in range(a.rounds):
         for label, p in runs:  # the joint measurement on and off, interleaved
-            run = track_recording(_Head(rec, steps), Tracker(detector, ws, p))
+            timed = _TimedDetect(detector)
+            c0 = time.process_time()
+            run = track_recording(_Head(rec, steps), Tracker(detector, ws, p, near_symmetries=twins, detect_many=timed))
+            cpu = time.process_time() - c0
             total = sum(run.seconds.values())
             cropped = sum(1 for reg in run.regions for v in reg.values() if v is not None)
-            print(f"round {r} {label}: track {steps / total:6.1f} steps/s  (per step: read "
-                  f"{1000 * run.seconds['read'] / steps:5.1f} ms, detect {1000 * run.seconds['detect'] / steps:6.1f} ms, "
+            print(f"round {r} {label}: track {steps / total:6.1f} steps/s, CPU {steps / cpu:6.1f} steps/s  (per step: "
+                  f"read {1000 * run.seconds['read'] / steps:5.1f} ms, detect {1000 * run.seconds['detect'] / steps:6.1f} ms, "
                   f"estimate {1000 * run.seconds['estimate'] / steps:4.1f} ms, joint {1000 * run.seconds['joint'] / steps:4.1f} ms, "
                   f"twins {1000 * run.seconds['twins'] / steps:4.1f} ms; "
                   f"{cropped}/{steps * len(ws.cameras)} frames searched in a region)")
-        bare = bare_detection(rec, detector, list(ws.cameras), steps, params.candidates)
+            print(f"         detection per camera: {per_camera(run, timed.calls)}")
+        bare, bare_cpu = bare_detection(rec, detector, list(ws.cameras), steps, params.candidates)
         print(f"         bare whole-image detection of the same frames: {1000 * bare / steps:6.1f} ms per step "
-              f"= {steps / bare:6.1f} steps/s (detection only, images preloaded)")
+              f"= {steps / bare:6.1f} steps/s, CPU {steps / bare_cpu:6.1f} steps/s (detection only, images preloaded)")
     print(f"fused error at the last step: {np.linalg.norm(run.estimates[-1].fused.t - rec.truth(steps - 1, 1)[:3, 3]) * 1000:.1f} mm"
           if rec.has_truth and run.estimates[-1].fused is not None else "")
 

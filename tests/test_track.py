@@ -291,6 +291,86 @@ def test_tracker_chooses_the_candidate_the_gate_accepts_best():
                (p.region_refine_top, p.region_refine_alternatives, p.region_refine_keep) for q in det.params_seen[1:])
 
 
+def test_a_fixed_camera_whose_finds_the_gate_rejects_keeps_its_region_while_another_holds_the_pose():
+    """Two fixed cameras: the torso camera's only find is off by 5 cm from step 1 on, so the gate
+    rejects it at every step, while the left camera's true finds keep estimator I's pose.  The
+    torso camera keeps searching a region about the prediction (its whole image found the same at
+    several times the cost); once the left camera's finds are rejected too, both search their
+    whole images again after ``lost_after`` steps."""
+    from tmpl.pipeline import TrackParams, Tracker
+
+    T_base_obj = make_T(np.eye(3), TARGET)
+    T_base_cam = {"left": camera_looking_at(TARGET + 0.3 * np.array([0.16, 0.61, 0.77]), TARGET),
+                  "torso": camera_looking_at(TARGET + 0.3 * np.array([-0.7, -0.1, 0.7]), TARGET)}
+    ws = isotropic_workspace(T_base_cam, 0.01, 0.02, 0.001, 0.001, SMALL.to_dict())
+
+    def seen(name, shift=0.0):
+        T = invert_T(T_base_cam[name]) @ T_base_obj
+        return [(T[:3, :3], T[:3, 3] + [shift, 0.0, 0.0], 20.0)]
+
+    p = TrackParams(region_max_fraction=1.0)
+    lost = 7 + p.lost_after  # the first step after lost_after steps in which estimator I accepted nothing
+    steps = lost + 1
+    plan = []
+    for k in range(steps):
+        plan.append(seen("left", 0.0 if k < 7 else 0.05))  # the left camera's finds go wrong at step 7
+        plan.append(seen("torso", 0.0 if k == 0 else 0.05))
+    plan_copy = [list(x) for x in plan]
+    det = _PlantedDetector(plan)
+    tracker = Tracker(det, ws, p)
+    img = np.zeros((240, 320, 3), np.uint8)
+    searched = []
+    for k in range(steps):
+        out = tracker.step({"left": img, "torso": img}, None, 0.1 * k)
+        searched.append(out.regions)
+        if k < lost:
+            assert ("torso" in out.accepted) == (k == 0), k
+            assert ("left" in out.accepted) == (k < 7), k
+    # the torso camera: a region at every step while the left camera holds the pose, ...
+    assert all(searched[k]["torso"] is not None for k in range(1, lost))
+    # ... and both whole images once estimator I has accepted nothing for lost_after steps
+    assert searched[lost]["torso"] is None and searched[lost]["left"] is None
+    # held_region=False: the whole image once the torso camera's own finds were rejected lost_after times
+    det = _PlantedDetector([list(x) for x in plan_copy])
+    tracker = Tracker(det, ws, replace(p, held_region=False))
+    searched = [tracker.step({"left": img, "torso": img}, None, 0.1 * k).regions for k in range(lost)]
+    assert searched[1 + p.lost_after]["torso"] is None and searched[1 + p.lost_after]["left"] is not None
+
+
+def test_a_camera_without_a_pose_of_its_own_searches_about_the_other_estimators_confident_pose():
+    """The eye-in-hand camera finds nothing at first while the fixed camera's finds give
+    estimator I a pose: once that pose is confident the hand camera searches a region about it
+    (mapped through the kinematics), not its whole image; with the fixed camera's finds gone for
+    ``lost_after`` steps, its whole image again."""
+    from tmpl.pipeline import TrackParams, Tracker
+
+    T_base_obj = make_T(np.eye(3), TARGET)
+    T_base_left = camera_looking_at(TARGET + 0.3 * np.array([0.16, 0.61, 0.77]), TARGET)
+    T_base_hand = camera_looking_at(TARGET + 0.3 * np.array([-0.7, -0.1, 0.7]), TARGET)
+    ws = isotropic_workspace({"hand": None, "left": T_base_left}, 0.01, 0.02, 0.001, 0.001, SMALL.to_dict())
+    T = invert_T(T_base_left) @ T_base_obj
+    p = TrackParams(region_max_fraction=1.0)
+    found = 8  # the left camera's finds stop at this step
+    steps = found + p.lost_after + 1
+    plan = []
+    for k in range(steps):
+        plan.append([])  # the hand camera (first in the workspace) finds nothing
+        plan.append([(T[:3, :3], T[:3, 3], 20.0)] if k < found else [])
+    det = _PlantedDetector(plan)
+    tracker = Tracker(det, ws, p)
+    img = np.zeros((240, 320, 3), np.uint8)
+    searched = [tracker.step({"hand": img, "left": img}, T_base_hand, 0.1 * k).regions for k in range(steps)]
+    assert tracker.hand.filter.estimate() is None  # the hand camera never had a pose of its own
+    assert searched[0]["hand"] is None  # no pose anywhere yet
+    confident = [k for k in range(1, found) if searched[k]["hand"] is not None]
+    assert confident and confident == list(range(confident[0], found)), confident
+    # the region holds the part's projection into the hand camera
+    x0, y0, w, h = searched[found - 1]["hand"]
+    u, v = SMALL.project((invert_T(T_base_hand) @ T_base_obj)[:3, 3][None])[0]
+    assert x0 <= u <= x0 + w and y0 <= v <= y0 + h
+    assert searched[found + p.lost_after]["hand"] is None
+
+
 def test_noise_law_against_the_conventions_text():
     """CONVENTIONS.md: a camera's sigmas hold at reference_m and scale as (z / reference_m) **
     exponent (z the measured depth); the estimators' notes: times (significance_ref / significance)

@@ -5,8 +5,8 @@ A :class:`Tracker` holds the detector (databases loaded once) and the two estima
 ``T_base_hand``, and returns the step's estimates with the measurements it fed the filters:
 
 1. Prediction: estimator I's random walk, estimator II's arm displacement (eq. 7-8, 12).
-2. Detection per camera.  Once a camera's estimator has a pose and the camera saw the part at one
-   of the last ``lost_after`` steps, only a region around the predicted projection of the part is
+2. Detection per camera.  Once a camera's estimator has a pose and the camera (or, for a fixed
+   camera, another fixed one) saw the part at one of the last ``lost_after`` steps, only a region around the predicted projection of the part is
    searched (a crop of side ``region_scale`` times the part's projected diameter plus a margin,
    detected with the camera shifted to the crop, the boxes shifted back); otherwise the whole image.
 3. Choosing the measurement, one per camera: among the ``candidates`` most significant detections
@@ -97,7 +97,18 @@ class TrackParams:
         crop holds the part and little else, and the filters' gate chooses among the finds.  The
         whole-image search keeps the detector's own settings.
     lost_after : int
-        Steps without an accepted measurement after which a camera searches its whole image again.
+        Steps without an accepted measurement after which a camera searches its whole image
+        again, once its estimator has accepted no other camera's either (with `held_region`).
+    held_region : bool
+        A camera whose finds the gate has rejected for ``lost_after`` steps goes on searching a
+        region while its estimator has accepted another camera's measurement within them
+        (:meth:`Tracker._region`).  False: its whole image, as before.  Flange seed 1: the torso
+        camera searched its whole image at 36 of 60 steps, three times the cost of a region
+        (fused, last half: 0.8 mm / 1.14 deg with, 0.9 / 1.06 without); bracket seed 2's torso
+        camera measures 19.6 mm / 18.9 deg in its region against 15.6 / 14.2 on its whole image
+        (fused 1.0 / 1.05 against 0.9 / 1.00).  The detector's whole refinement in such a region
+        (tried) cost the flange most of the gain and put the bracket's first hand-camera finds
+        astray (estimate II 1.70 deg against 1.21).
     prior_patience : int
         Steps a camera without a pose of its own waits for a candidate that agrees with the other
         estimator's pose, before its most significant detection starts its estimator anyway.
@@ -201,6 +212,7 @@ class TrackParams:
     region_refine_alternatives: int = 2
     region_refine_keep: int = 2
     lost_after: int = 3
+    held_region: bool = True
     prior_patience: int = 30
     prior_max_std_m: float = 0.02
     prior_max_std_rad: float = 0.1
@@ -444,6 +456,7 @@ class Tracker:
         self.reconcile = Reconciler(params.estimator)
         self.k = 0
         self.misses = {n: params.lost_after for n in workspace.cameras}
+        self._est_misses = {"base": params.lost_after, "hand": params.lost_after}  # per estimator, any camera
         self.twins = np.zeros((0, 4, 4)) if near_symmetries is None else np.asarray(near_symmetries, float).reshape(-1, 4, 4)
         self._model = None
         self._votes = (None, 0)    # (twin index, consecutive tests it won)
@@ -484,7 +497,7 @@ class Tracker:
             if img is None:
                 continue
             cam = (cameras or {}).get(name) or self.ws.camera(name, self.detector.parts[0].db.camera)
-            regions[name] = self._region(name, cam)
+            regions[name] = self._region(name, cam, step.T_base_hand)
             requests[name] = self._request(img, cam, regions[name])
         found = {name: self._own(dets, regions[name])
                  for name, dets in zip(requests, self.detect_many(list(requests.values())))}
@@ -514,7 +527,10 @@ class Tracker:
                 tj = time.perf_counter()
                 step.joint = self._joint(picks, frames, cameras, regions)
                 t_joint = time.perf_counter() - tj
-            accepted |= est.update(picks, step.joint) if est is self.base else est.update(picks)
+            took = est.update(picks, step.joint) if est is self.base else est.update(picks)
+            accepted |= took
+            key = "hand" if est is self.hand else "base"
+            self._est_misses[key] = 0 if took else self._est_misses[key] + 1
         for name in found:
             self.misses[name] = 0 if name in accepted else self.misses[name] + 1
         self.reconcile(self.base, self.hand, step.T_base_hand)
@@ -662,13 +678,29 @@ class Tracker:
             return est.T
         return invert_T(self.ws.cameras[name].T_base_cam) @ est.T
 
-    def _region(self, name, cam):
-        """The crop ``(x0, y0, w, h)`` to search, or None for the whole image."""
-        if self.misses[name] >= self.params.lost_after:
-            return None
+    def _region(self, name, cam, T_base_hand=None):
+        """The crop ``(x0, y0, w, h)`` to search, or None for the whole image.
+
+        A camera whose own measurements the gate has not accepted for ``lost_after`` steps still
+        searches a region while its estimator has accepted another camera's within them: the
+        prediction is held there, and a camera whose finds the gate keeps rejecting (a fixed camera
+        that sees the flange only at a wrong turn) found the same finds on its whole image at three
+        times the cost (flange seed 1, torso camera: 36 of 60 steps).  Before its estimator has a
+        pose, a camera searches about the other estimator's (as that pose judges its candidates
+        then, module notes 3) where that is confident (``prior_max_std_m``/``_rad``) and has
+        accepted a measurement within ``lost_after`` steps: the bracket's eye-in-hand camera,
+        which finds nothing verified from afar, searched its whole image at the first 21 steps."""
+        key, other = ("hand", "base") if name == self.ws.hand else ("base", "hand")
         T = self.predicted_T_cam_obj(name)
-        if T is None:
-            return None
+        if T is not None:
+            if self.misses[name] >= self.params.lost_after and (
+                    self._est_misses[key] >= self.params.lost_after or not self.params.held_region):
+                return None
+        else:
+            prior = self._prior(name, T_base_hand) if self._est_misses[other] < self.params.lost_after else None
+            if prior is None or not self._confident(prior):
+                return None
+            T = prior.T if name == self.ws.hand else invert_T(self.ws.cameras[name].T_base_cam) @ prior.T
         c = T[:3, :3] @ self._centre + T[:3, 3]
         if c[2] <= self._radius:
             return None
@@ -935,6 +967,11 @@ def set_threads(n):
 def track_recording(recording, tracker, progress=False, on_warning=None):
     """Run a Tracker over every step of a recording.
 
+    The images of step k + 1 are read (and decoded) in a thread while step k is tracked: the
+    decoders release the GIL, so on a machine with a core to spare reading costs no step time
+    (three 640x480 JPEGs: about 10 ms of a flange step's 75).  The frames, the warnings and their
+    order are those of reading each step when it comes.
+
     Parameters
     ----------
     recording : tmpl.recording.Recording
@@ -947,33 +984,50 @@ def track_recording(recording, tracker, progress=False, on_warning=None):
     Returns
     -------
     TrackRun
+        Its 'read' seconds are the time spent waiting for each step's images.
     """
-    from .recording import ImageUnavailable
+    from concurrent.futures import ThreadPoolExecutor
 
     hand = tracker.ws.hand
+    names = list(tracker.ws.cameras)
+    n = len(recording)
     run = TrackRun([], [], [], {"read": 0.0, "detect": 0.0, "estimate": 0.0, "joint": 0.0, "twins": 0.0})
-    for k in _progress(range(len(recording)), progress):
-        t0 = time.perf_counter()
-        frames, cams = {}, {}
-        for name in tracker.ws.cameras:
-            try:
-                img = recording.image(name, k)
-            except ImageUnavailable as e:
-                msg = f"{e}; camera {name!r} skips step {k}"
+    with ThreadPoolExecutor(1, thread_name_prefix="tmpl-read") as reader:
+        ahead = reader.submit(_read_step, recording, names, 0) if n else None
+        for k in _progress(range(n), progress):
+            t0 = time.perf_counter()
+            frames, cams, skipped = ahead.result()
+            if k + 1 < n:
+                ahead = reader.submit(_read_step, recording, names, k + 1)
+            run.seconds["read"] += time.perf_counter() - t0
+            for msg in skipped:
                 run.skipped.append(msg)
                 if on_warning:
                     on_warning(msg)
-                continue
-            frames[name], cams[name] = img, recording.camera(name, k, img.shape)
-        run.seconds["read"] += time.perf_counter() - t0
-        T_base_hand = recording.T_base_hand(hand, k) if hand else None
-        res = tracker.step(frames, T_base_hand, float(recording.stamps[k]), cams)
-        for key, v in res.seconds.items():
-            run.seconds[key] += v
-        run.estimates.append(res.estimate)
-        run.steps.append(res.step)
-        run.regions.append(res.regions)
+            T_base_hand = recording.T_base_hand(hand, k) if hand else None
+            res = tracker.step(frames, T_base_hand, float(recording.stamps[k]), cams)
+            for key, v in res.seconds.items():
+                run.seconds[key] += v
+            run.estimates.append(res.estimate)
+            run.steps.append(res.step)
+            run.regions.append(res.regions)
     return run
+
+
+def _read_step(recording, names, k):
+    """Step k's images and cameras of the cameras `names` (those readable), and one warning line
+    per image missing or unreadable: ``(frames, cameras, lines)``."""
+    from .recording import ImageUnavailable
+
+    frames, cams, skipped = {}, {}, []
+    for name in names:
+        try:
+            img = recording.image(name, k)
+        except ImageUnavailable as e:
+            skipped.append(f"{e}; camera {name!r} skips step {k}")
+            continue
+        frames[name], cams[name] = img, recording.camera(name, k, img.shape)
+    return frames, cams, skipped
 
 
 def _progress(it, show):

@@ -129,6 +129,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -1125,14 +1126,18 @@ def _confirming_edges(view, params):
     return view.grads.near_orientations()
 
 
+# The local chance model's 8 shift directions (multiples of 45 degrees).
+_SHIFT_COS = np.cos(np.arange(8) * np.pi / 4)
+_SHIFT_SIN = np.sin(np.arange(8) * np.pi / 4)
+
+
 def _local_placements(cu, cv, params):
     """The local chance model's placements of a contour whose mean is (cu, cv): that mean shifted
     by ``perturb_px`` in 8 directions, then turned by ``+-perturb_deg`` about it in place;
     ``(theta, ou, ov)``, (10,) each."""
-    a = np.arange(8) * np.pi / 4
     r = params.perturb_px
-    ou = np.r_[cu + r * np.cos(a), cu, cu]
-    ov = np.r_[cv + r * np.sin(a), cv, cv]
+    ou = np.r_[cu + r * _SHIFT_COS, cu, cu]
+    ov = np.r_[cv + r * _SHIFT_SIN, cv, cv]
     th = np.r_[np.zeros(8), np.radians([-params.perturb_deg, params.perturb_deg])]
     return th, ou, ov
 
@@ -1160,6 +1165,18 @@ def _interior_evidence(model, view, T_base_obj, cu, cv, params):
     free = _interior_shares(signed, ui, vi, nui, nvi, cu, cv, th, ou, ov, False)
     polar = _interior_shares(signed, ui, vi, nui, nvi, cu, cv, th, ou, ov, True) if params.polarity else free
     return len(ui), float(polar[0]), float(polar[1:].mean()), float(free[0]), float(free[1:].mean())
+
+
+@lru_cache(maxsize=8)
+def _placement_draws(m):
+    """The far chance model's `m` in-plane turns and place fractions, ``(theta, fu, fv)``: the
+    draws of ``np.random.default_rng(0)`` (the same placements every call), made once per `m`
+    (read-only arrays)."""
+    rng = np.random.default_rng(0)
+    out = (rng.uniform(0, 2 * np.pi, m), rng.random(m), rng.random(m))
+    for a in out:
+        a.flags.writeable = False
+    return out
 
 
 def confirmed_share(model, view, T_base_obj, params=RefineParams()):
@@ -1340,11 +1357,10 @@ def verify(model, view, T_base_obj, params=RefineParams()):
     hits = np.empty(len(u), np.bool_)
     confirmed = _contour_hits(near, u, v, nu, nv, 1.0, 0.0, float(u.mean()), float(v.mean()), hits)
     # Chance far away: random places and in-plane turns of the image (seeded).
-    rng = np.random.default_rng(0)
     m = params.verify_placements
     nan = np.full(m, np.nan)
-    shares = _placement_shares(near, u, v, nu, nv, rng.uniform(0, 2 * np.pi, m), nan, nan, rng.random(m),
-                               rng.random(m))
+    theta, fu, fv = _placement_draws(m)
+    shares = _placement_shares(near, u, v, nu, nv, theta, nan, nan, fu, fv)
     chance = float(shares.mean())
     floor = math.sqrt(max(chance * (1 - chance), 1e-4) / len(u))  # never below a binomial spread
     z = (confirmed - chance) / max(float(shares.std(ddof=1)), floor)
