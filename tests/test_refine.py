@@ -334,8 +334,12 @@ def test_track_and_dataset_detection_verify_on_the_outline_alone():
     v = verify(model, view, np.eye(4), DetectParams().refinement)
     assert v.outline_passed and not v.passed and v.interior == 0.0, v
     for params in (tracking_detect_params(), DatasetDetectConfig().detect_params()):
-        assert verify(model, view, np.eye(4), params.refinement).passed
-        assert params.interior_retry_scale == 0.0 and not params.twin_interior
+        w = verify(model, view, np.eye(4), params.refinement)
+        assert w.passed and params.interior_retry_scale == 0.0 and not params.twin_interior
+        # the interior points are not measured with the check off (a cost per hypothesis), and the
+        # outline's figures are those of the full check
+        assert w.n_interior == 0 and np.isnan(w.interior) and np.isnan(w.interior_lift), w
+        assert (w.confirmed, w.lift, w.local) == (v.confirmed, v.lift, v.local)
 
 
 def test_detector_on_clutter_alone_returns_nothing_verified(block):

@@ -644,7 +644,8 @@ class Verification:
     interior, interior_local, interior_lift : float
         Their share confirmed with their polarity, its local chance share, and the lift of the one
         over the other (:attr:`RefineParams.min_interior_lift`); NaN where fewer than
-        ``min_interior_points`` are inside.
+        ``min_interior_points`` are inside.  With ``min_interior_lift`` 0 (the check off) they are
+        not measured: ``n_interior`` 0 and NaN shares.
     interior_free_lift : float
         The lift of their share confirmed in either polarity over its local chance share
         (:attr:`RefineParams.min_interior_free_lift`).
@@ -1370,8 +1371,11 @@ def verify(model, view, T_base_obj, params=RefineParams()):
     lift = lift_over_chance(confirmed, local)
     ok = (confirmed >= params.min_confirmed and z >= params.min_significance and coverage >= params.min_coverage
           and confirmed - local >= params.min_margin and lift >= params.min_lift)
-    n_in, c_in, l_in, c_free, l_free = _interior_evidence(model, view, T_base_obj, float(u.mean()), float(v.mean()),
-                                                          params)
+    if params.min_interior_lift > 0:
+        n_in, c_in, l_in, c_free, l_free = _interior_evidence(model, view, T_base_obj, float(u.mean()),
+                                                              float(v.mean()), params)
+    else:  # the interior check is off (outline only: tmpl track, tmpl detect --dataset): not measured
+        n_in, c_in, l_in, c_free, l_free = 0, *(float("nan"),) * 4
     lift_in = lift_over_chance(c_in, l_in) if math.isfinite(c_in) else float("nan")
     lift_free = lift_over_chance(c_free, l_free) if math.isfinite(c_free) else float("nan")
     outline_ok = ok
