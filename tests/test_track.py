@@ -857,11 +857,12 @@ def test_joint_measurement_only_from_cameras_the_gate_accepts(recording, small_d
     assert res.step.joint is not None
     picks = [m for m in res.step.detections if m.camera in ws.fixed]
     tracker.base.predict()
-    assert tracker._joint(picks, frames, cams, res.regions) is not None
+    requests = {n: tracker._request(frames[n], cams[n], res.regions.get(n)) for n in ws.cameras}
+    assert tracker._joint(picks, requests) is not None
     away = []
     for m in picks:
         T = ws.cameras[m.camera].T_base_cam @ make_T(m.R_cam_obj, m.t_cam_obj)
         T[:3, 3] += [0.05, 0.0, 0.0]
         T = invert_T(ws.cameras[m.camera].T_base_cam) @ T
         away.append(replace(m, R_cam_obj=T[:3, :3], t_cam_obj=T[:3, 3]))
-    assert tracker._joint(away, frames, cams, res.regions) is None
+    assert tracker._joint(away, requests) is None

@@ -496,7 +496,7 @@ class Tracker:
             img = frames.get(name)
             if img is None:
                 continue
-            cam = (cameras or {}).get(name) or self.ws.camera(name, self.detector.parts[0].db.camera)
+            cam = self._camera(name, cameras)
             regions[name] = self._region(name, cam, step.T_base_hand)
             requests[name] = self._request(img, cam, regions[name])
         found = {name: self._own(dets, regions[name])
@@ -525,7 +525,7 @@ class Tracker:
             step.detections += picks
             if est is self.base and self.params.joint:
                 tj = time.perf_counter()
-                step.joint = self._joint(picks, frames, cameras, regions)
+                step.joint = self._joint(picks, requests)
                 t_joint = time.perf_counter() - tj
             took = est.update(picks, step.joint) if est is self.base else est.update(picks)
             accepted |= took
@@ -553,7 +553,7 @@ class Tracker:
             self._model = ContourModel.from_db(db) or False
         return self._model or None
 
-    def _joint(self, picks, frames, cameras, regions):
+    def _joint(self, picks, requests):
         """This step's joint measurement of the fixed cameras whose own measurement estimator I's
         gate accepts (module notes, 4), or None: fewer than two of them, no pose or contour model
         yet, the refinement failed, or the joint pose contradicts the prediction or one of those
@@ -576,14 +576,10 @@ class Tracker:
         model = self._contour_model()
         if model is None:
             return None
-        views = []
-        for name in names:
-            cam = (cameras or {}).get(name) or self.ws.camera(name, self.detector.parts[0].db.camera)
-            img, region = frames[name], regions.get(name)
-            if region is not None:  # the searched crop holds the part: its gradients are all the refiner needs
-                x0, y0, w, h = region
-                img, cam = np.ascontiguousarray(img[y0:y0 + h, x0:x0 + w]), cam.shifted(x0, y0, w, h)
-            views.append(CameraView.from_image(img, cam, invert_T(self.ws.cameras[name].T_base_cam)))
+        # each camera's image as detected this step (`requests`): the searched crop, which holds the
+        # part, where a region was searched (its gradients are all the refiner needs)
+        views = [CameraView.from_image(requests[n][0], requests[n][1], invert_T(self.ws.cameras[n].T_base_cam))
+                 for n in names]
         p = self.params
         out = joint_refine(model, views, self.base.filter.estimate().T, p.joint_refine, p.joint_inflation,
                            p.joint_min_sigma_m, p.joint_min_sigma_rad, p.joint_samplings)
@@ -596,6 +592,10 @@ class Tracker:
             return None
         d2 = _PoseFilter.distances_to(PoseEstimate(*z), [self.base.measurement(m) for m in own])
         return j if np.all(d2 <= gate) else None
+
+    def _camera(self, name, cameras):
+        """Camera `name`'s intrinsics at this step: the recording's (`cameras`), else the workspace's."""
+        return (cameras or {}).get(name) or self.ws.camera(name, self.detector.parts[0].db.camera)
 
     def _T_base_cam(self, name, T_base_hand):
         """Camera `name`'s pose in the base frame at a step: the forward kinematics `T_base_hand`
@@ -789,7 +789,7 @@ class Tracker:
         for name, img in frames.items():
             if img is None:
                 continue
-            cam = (cameras or {}).get(name) or self.ws.camera(name, self.detector.parts[0].db.camera)
+            cam = self._camera(name, cameras)
             views.append(CameraView.from_image(img, cam, invert_T(self._T_base_cam(name, T_base_hand))))
         return views
 
@@ -800,16 +800,16 @@ class Tracker:
         held = step_estimate(step, self.base, self.hand).fused
         if held is None:
             return
-        self._contour_model()
+        model = self._contour_model()
         views = self._views(frames, cameras, step.T_base_hand)
-        if not self._model or not views:
+        if model is None or not views:
             return
-        T = refine_pose(self._model, views, held.T).T_base_obj
+        T = refine_pose(model, views, held.T).T_base_obj
         p = self.params
-        gains = twin_gains(self._model, views, T, self.twins, p.hypothesis_radius_px, p.hypothesis_min_distinct)
+        gains = twin_gains(model, views, T, self.twins, p.hypothesis_radius_px, p.hypothesis_min_distinct)
         margin = p.hypothesis_margin
         if not np.isfinite(gains).any():   # no camera tells them apart where they differ
-            gains = refit_gains(self._model, views, T, self.twins, p.hypothesis_refit_cameras)
+            gains = refit_gains(model, views, T, self.twins, p.hypothesis_refit_cameras)
             margin = p.hypothesis_refit_margin
         best = int(np.nanargmax(gains)) if np.isfinite(gains).any() else -1
         if best < 0 or gains[best] < margin:
