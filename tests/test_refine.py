@@ -1,6 +1,7 @@
 """Pose refinement and verification (tmpl.refine): Jacobian, planted parts, symmetry, clutter,
 several cameras."""
 
+import copy
 import math
 from pathlib import Path
 
@@ -680,19 +681,28 @@ def test_joint_refinement_recovers_what_each_camera_gets_wrong_along_its_line_of
 def test_joint_covariance_follows_the_origin_and_has_floors(block):
     """joint_refine's P_t is the covariance of the object's origin (the centre's plus the turn
     about it: v - [t - c]x omega), inflated by the factor squared and floored per principal axis."""
-    from tmpl.frames import skew
     from tmpl.pipeline import joint_refine
-    from tmpl.refine import pose_covariance
+    from tmpl.refine import apply_increment, pose_covariance
 
-    db, model, renderer = block
+    db, block_model, renderer = block
+    # the block's centre is its origin, where the turn moves nothing: a centre off it (the same
+    # views and points) makes the mapping matter
+    model = copy.copy(block_model)
+    model.centre = block_model.centre + np.array([0.02, -0.015, 0.01])
     rng = np.random.default_rng(12)
     T_base_obj = make_T(exp_so3([0.3, 0.2, -0.4]), [0.05, 0.02, -0.01])
     views, _ = _two_cameras(db, renderer, T_base_obj, rng)
     T, P_t, P_v = joint_refine(model, views, T_base_obj, RefineParams(levels=(0,), max_iter=1), inflation=2.0)
     C, _ = pose_covariance(model, views, T, RefineParams(levels=(0,), max_iter=1))
-    c = T[:3, :3] @ model.centre + T[:3, 3]
-    A = np.hstack([-skew(T[:3, 3] - c), np.eye(3)])
-    assert np.allclose(P_t, 4.0 * A @ C @ A.T, rtol=1e-6) and np.allclose(P_v, 4.0 * C[:3, :3], rtol=1e-6)
+    # d origin / d xi by central differences of the refiner's own increment (not the formula);
+    # atol 0: the variances here are ~1e-9 m^2, below allclose's default absolute tolerance
+    A = np.zeros((3, 6))
+    for i in range(6):
+        dx = np.zeros(6)
+        dx[i] = 1e-6
+        A[:, i] = (apply_increment(T, dx, model.centre)[:3, 3] - apply_increment(T, -dx, model.centre)[:3, 3]) / 2e-6
+    assert np.abs(A[:, :3]).max() > 1e-3  # the origin is off the centre: the turn moves it
+    assert np.allclose(P_t, 4.0 * A @ C @ A.T, rtol=1e-5, atol=0) and np.allclose(P_v, 4.0 * C[:3, :3], rtol=1e-6, atol=0)
     _, P_t, P_v = joint_refine(model, views, T_base_obj, RefineParams(levels=(0,), max_iter=1), 1.0, 0.01, 0.1)
     assert np.allclose(np.linalg.eigvalsh(P_t), 1e-4) and np.allclose(np.linalg.eigvalsh(P_v), 1e-2)
 
