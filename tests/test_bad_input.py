@@ -250,6 +250,10 @@ def test_bad_option_values(world, data):
     (["fuse", "m.jsonl", "--workspace"], ["--workspace", "requires an argument"]),
     (["info"], ["Missing argument"]),
     (["trian"], ["No such command"]),
+    # an empty word is never a value: as a path it would read as the current folder
+    (["detect", "--dataset", "", "--db", "x.h5"], ["--dataset: empty value"]),
+    (["evaluate", "r.csv", "--dataset="], ["--dataset: empty value"]),
+    (["detect", "", "--db", "x.h5"], ["empty argument after 'detect'"]),
 ])
 def test_usage_errors_are_one_line(world, args, words):
     refused(world, world.case_dir(), args, *words)

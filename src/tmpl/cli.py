@@ -39,6 +39,12 @@ class OneLineErrors(TyperGroup):
         except ImportError:  # pragma: no cover - older typer on click
             from click import exceptions as cx
 
+        empty = _empty_argument(sys.argv[1:] if args is None else list(args))
+        if empty is not None:
+            if not standalone_mode:
+                raise cx.UsageError(empty)
+            typer.echo(f"tmpl: error: {empty}", err=True)
+            sys.exit(2)
         try:
             rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except getattr(cx, "NoArgsIsHelpError", ()) as e:
@@ -65,6 +71,24 @@ class OneLineErrors(TyperGroup):
         if not standalone_mode:
             return rv
         sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def _empty_argument(args):
+    """The message for the first empty command-line word, or None.
+
+    No tmpl argument or option takes an empty value, and a path given as ``''`` would otherwise read
+    as the current folder (``Path('')`` is ``.``), so that ``--dataset ''`` reported a missing split
+    in ``.`` instead of the empty name.
+    """
+    for i, a in enumerate(args):
+        if a == "--":
+            return None
+        if a.startswith("--") and a.endswith("=") and len(a) > 3:
+            return f"{a[:-1]}: empty value"
+        if a == "":
+            prev = args[i - 1] if i else ""
+            return f"{prev}: empty value" if prev.startswith("-") else f"empty argument after '{prev}'"
+    return None
 
 
 app = typer.Typer(cls=OneLineErrors, add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
