@@ -20,13 +20,15 @@ Both methods detect each target object of an image on its own (BOP19's targets n
 ones, 8 templates per coarse position), linemod with its top 50 after the same NMS.
 
 Usage: python scripts/eval_lmo.py [--data ../shared/data/lmo-dev] [--out out/lmo] [--threshold 70]
-       [--frames N] [--no-linemod] [--no-refine] [--verified-only] [--all-at-once] [--objects ape,can,...]
+       [--frames N] [--no-linemod] [--reuse-linemod] [--no-refine] [--verified-only] [--all-at-once]
+       [--objects ape,can,...]
 Databases are cached in --out; delete them to retrain.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 
@@ -35,7 +37,7 @@ import numpy as np
 from tmpl.baseline import LinemodBaseline
 from tmpl.cad import load_part
 from tmpl.camera import load_camera
-from tmpl.dataset.bop import BopSplit, write_results
+from tmpl.dataset.bop import BopSplit, read_results, write_results
 from tmpl.dataset.evaluate import evaluate
 from tmpl.dataset.run import DatasetDetectConfig, detect_dataset, results_path, target_images, write_bbox_json
 from tmpl.detect import DetectParams, Detector, box_iou
@@ -87,7 +89,8 @@ def main():
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "lmo")
     ap.add_argument("--threshold", type=float, default=70.0)
     ap.add_argument("--level", type=int, default=2)
-    ap.add_argument("--frames", type=int, default=0, help="use only the first N target images (0: all)")
+    ap.add_argument("--frames", type=int, default=0, help="use only the first N target images of the split, before "
+                    "--objects leaves objects out (0: all)")
     ap.add_argument("--no-linemod", action="store_true", help="skip the cv2.linemod baseline (tmpl only)")
     ap.add_argument("--no-refine", action="store_true", help="tmpl: coarse poses only (no refinement)")
     ap.add_argument("--refine-top", type=int, default=DetectParams.refine_top,
@@ -102,6 +105,10 @@ def main():
                     help="tmpl: coarse search's candidates refined to level 0")
     ap.add_argument("--all-at-once", action="store_true", help="both methods: detect every object in one call "
                                                                 "(default: each target object on its own)")
+    ap.add_argument("--reuse-linemod", action="store_true",
+                    help="score cv2.linemod's results already in --out (its CSV and boxes JSON, from an earlier run "
+                         "on at least these frames and objects) instead of running it again (it takes ~7 s per "
+                         "object and image)")
     ap.add_argument("--objects", help="comma-separated object names (default all eight): targets of the others "
                                       "are left out")
     args = ap.parse_args()
@@ -116,12 +123,12 @@ def main():
     dbs, parts = train_all(args.data, args.out, cfg, objects)
     split = BopSplit(args.data, "test")
     targets = split.targets()
+    if args.frames:  # the first N target images of the split, whichever objects are kept: the same frames always
+        keep = set(target_images(targets)[: args.frames])
+        targets = [t for t in targets if (t.scene_id, t.im_id) in keep]
     if objects:
         keep_ids = {oid for oid, name in NAMES.items() if name in objects}
         targets = [t for t in targets if t.obj_id in keep_ids]
-    if args.frames:
-        keep = set(target_images(targets)[: args.frames])
-        targets = [t for t in targets if (t.scene_id, t.im_id) in keep]
     ids = {name: oid for oid, name in NAMES.items()}
     dcfg = DatasetDetectConfig(keep_unverified=not args.verified_only, per_object=not args.all_at_once,
                                candidates_per_position=args.candidates_per_position, max_candidates=args.max_candidates)
@@ -129,7 +136,14 @@ def main():
     methods = {"tmpl": Detector(dbs, dcfg.detect_params(threshold=args.threshold, refine=not args.no_refine,
                                                         refine_top=args.refine_top,
                                                         refine_keep=args.refine_keep)).warm_up()}
-    if not args.no_linemod:
+    reused = {}
+    if args.reuse_linemod and not args.no_linemod:
+        path = results_path(str(args.out) + "/", args.data, "test", method="linemod")
+        if path.is_file() and path.with_suffix(".json").is_file():
+            reused["linemod"] = path
+        else:
+            print(f"--reuse-linemod: no {path} (or its .json) yet: running cv2.linemod")
+    if not args.no_linemod and "linemod" not in reused:
         t = time.perf_counter()
         methods["linemod"] = LinemodBaseline(parts)
         print(f"cv2.linemod: {methods['linemod'].n_templates} templates (trained in {time.perf_counter() - t:.0f} s)")
@@ -144,6 +158,16 @@ def main():
         scores[name] = evaluate(split, ests, targets).scores
         boxes_recall[name] = box_recall(split, boxes, targets)
         print(f"{name}: {len(ests)} estimates -> {path}")
+    for name, path in reused.items():  # scored on this run's targets: the same frames and objects
+        wanted = {(t.scene_id, t.im_id, t.obj_id) for t in targets}
+        ests = [e for e in read_results(path) if (e.scene_id, e.im_id, e.obj_id) in wanted]
+        boxes = [b for b in json.loads(path.with_suffix(".json").read_text())
+                 if (b["scene_id"], b["image_id"], b["category_id"]) in wanted]
+        if {(t.scene_id, t.im_id) for t in targets} - {(e.scene_id, e.im_id) for e in ests}:
+            print(f"warning: {path} has no estimate in some of this run's images (made on fewer frames?)")
+        scores[name] = evaluate(split, ests, targets).scores
+        boxes_recall[name] = box_recall(split, boxes, targets)
+        print(f"{name}: {len(ests)} estimates reused from {path}")
     print_table(scores, boxes_recall)
 
 

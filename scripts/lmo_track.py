@@ -14,8 +14,10 @@ finds failing verification kept, after the verified ones, and 8 templates per co
 by default those of ``tmpl track`` (verified finds only).
 
 Usage: python scripts/lmo_track.py [--obj 8] [--data ../shared/data/lmo-dev] [--out out/lmo_track]
-       [--dataset-params]
-The database is cached in --out (delete it to retrain).
+       [--dataset-params] [--db DB.h5]
+The database is cached in --out (delete it to retrain); ``--db`` takes one trained elsewhere (e.g.
+scripts/eval_lmo.py's, same training settings), and the recording then names the part as that
+database does.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from tmpl.pipeline import track_command
 from tmpl.recording import RecordingWriter
 from tmpl.sim.cell import isotropic_workspace
 from tmpl.sim.cell3d import arm_errors, with_arm_error
+from tmpl.templates import load_db
 from tmpl.train import TrainConfig, train
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -48,7 +51,7 @@ def bop_T(R, t):
     return make_T(U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt, np.asarray(t, float) * 1e-3)
 
 
-def make_recording(data, obj, out, rng):
+def make_recording(data, obj, out, rng, name=None):
     scene = data / "test" / "000002"
     gt = json.loads((scene / "scene_gt.json").read_text())
     cam_json = json.loads((scene / "scene_camera.json").read_text())
@@ -57,7 +60,8 @@ def make_recording(data, obj, out, rng):
                              load_camera(data / "camera.json").to_dict(), "LM-O eye-in-hand workspace")
     ws = with_arm_error(ws, 0.9)
     err = arm_errors(len(ids), ws.process_hand_t, ws.process_hand_v, 0.9, rng)
-    with RecordingWriter(out, {"hand": 1}, {f"obj_{obj:06d}": 1}, ".png") as w:  # the database names the part by its file
+    name = name or f"obj_{obj:06d}"  # the database names the part by its file
+    with RecordingWriter(out, {"hand": 1}, {name: 1}, ".png") as w:
         for k, im in enumerate(ids):
             T_cam_obj = next(bop_T(it["cam_R_m2c"], it["cam_t_m2c"]) for it in gt[str(im)] if it["obj_id"] == obj)
             T_base_hand_true = invert_T(T_cam_obj)              # base = the part's frame
@@ -77,12 +81,13 @@ def main():
     ap.add_argument("--out", type=Path, default=Path("out/lmo_track"))
     ap.add_argument("--dataset-params", action="store_true",
                     help="detect with tmpl detect --dataset's settings (unverified refined finds kept)")
+    ap.add_argument("--db", type=Path, help="the part's database (default: trained into and cached in --out)")
     a = ap.parse_args()
     dp = DatasetDetectConfig().detect_params() if a.dataset_params else DetectParams()
     name = NAMES[a.obj]
     rec = a.out / f"rec_{name}"
-    make_recording(a.data, a.obj, rec, np.random.default_rng(0))
-    db = a.out / f"{name}.h5"
+    db = a.db or a.out / f"{name}.h5"
+    make_recording(a.data, a.obj, rec, np.random.default_rng(0), load_db(a.db).name if a.db else None)
     if not db.exists():
         cfg = TrainConfig(distances=tuple(np.geomspace(0.5, 1.35, 6).round(3)), camera=load_camera(a.data / "camera.json"))
         train(a.data / "models" / f"obj_{a.obj:06d}.ply", cfg, db)
@@ -94,7 +99,7 @@ def main():
 
     r = open_recording(rec)
     det = Detector([db], dp).warm_up()
-    top, any_right, n_det = [], 0, 0
+    top, any_right, n_det, half = [], 0, 0, []
     for k in range(len(r)):
         img = r.image("hand", k)
         T = r.truth_cam("hand", k, 1)
@@ -104,12 +109,17 @@ def main():
         any_right += any(e[0] < 0.05 and e[1] < np.deg2rad(15) for e in errs)
         if errs:
             top.append(errs[0])
+            if k >= len(r) // 2:  # the steps the tracker's summary covers
+                half.append(errs[0])
     e = np.array(top).reshape(-1, 2)
     kind = "refined, verified or not" if a.dataset_params else "refined, verified"
     print(f"per-frame top-ranked detection ({kind}): {n_det} of {len(r)} frames have one; over those, "
           f"median {1000 * np.median(e[:, 0]):.1f} mm, {np.rad2deg(np.median(e[:, 1])):.2f} deg; within 5 cm and "
           f"15 deg in {np.mean((e[:, 0] < 0.05) & (e[:, 1] < np.deg2rad(15))) * n_det / len(r):.0%} of all frames; "
           f"the right pose is among the top 5 in {any_right} of {len(r)} frames")
+    h = np.array(half).reshape(-1, 2)
+    print(f"  the same over the last half (steps {len(r) // 2}-{len(r) - 1}, as the tracker's summary): {len(h)} frames "
+          f"with one, median {1000 * np.median(h[:, 0]):.1f} mm, {np.rad2deg(np.median(h[:, 1])):.2f} deg")
 
 
 if __name__ == "__main__":

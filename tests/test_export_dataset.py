@@ -289,15 +289,17 @@ def test_bop_score_tiers_keep_the_detectors_order():
     from tmpl.dataset.run import bop_score
     from tmpl.detect import Detection
 
-    def det(score, z, refined=False, verified=False, vz=float("nan")):
+    def det(score, z, refined=False, verified=False, vz=float("nan"), share=0.5):
         d = Detection("block", 0, score, np.zeros(4), np.eye(3), np.zeros(3), np.zeros(2), z)
         if refined:
             d.R_cam_obj_refined, d.t_cam_obj_refined = np.eye(3), np.zeros(3)
-            d.verification, d.verification_significance, d.verified = 0.5, vz, verified
+            d.verification, d.verification_significance, d.verified = share, vz, verified
         return d
 
     verified = [bop_score(det(70, 5, True, True, vz)) for vz in (40.0, 12.0, 3.0)]
-    failed = [bop_score(det(99, 50, True, False, vz)) for vz in (8.0, -2.0, float("nan"))]
+    # The unverified by their confirmed share, whatever their significance says.
+    failed = [bop_score(det(99, 50, True, False, vz, share)) for vz, share in
+              ((-2.0, 1.0), (8.0, 0.7), (40.0, 0.0), (8.0, float("nan")))]
     coarse = [bop_score(det(s, 1e3), "score") for s in (99.0, 80.0)] + [bop_score(det(95, z), "significance")
                                                                       for z in (30.0, -4.0)]
     assert all(2 <= s < 3 for s in verified) and all(1 <= s < 2 for s in failed)
