@@ -14,7 +14,7 @@ finds failing verification kept, after the verified ones, and 8 templates per co
 by default those of ``tmpl track`` (verified finds only).
 
 Usage: python scripts/lmo_track.py [--obj 8] [--data ../shared/data/lmo-dev] [--out out/lmo_track]
-       [--dataset-params] [--db DB.h5]
+       [--dataset-params] [--db DB.h5] [--sigma-t 0.02,0.02,0.1] [--sigma-v 0.25] [--no-baseline]
 The database is cached in --out (delete it to retrain); ``--db`` takes one trained elsewhere (e.g.
 scripts/eval_lmo.py's, same training settings), and the recording then names the part as that
 database does.
@@ -51,12 +51,12 @@ def bop_T(R, t):
     return make_T(U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt, np.asarray(t, float) * 1e-3)
 
 
-def make_recording(data, obj, out, rng, name=None):
+def make_recording(data, obj, out, rng, name=None, sigma_t=(0.02, 0.02, 0.1), sigma_v=0.25):
     scene = data / "test" / "000002"
     gt = json.loads((scene / "scene_gt.json").read_text())
     cam_json = json.loads((scene / "scene_camera.json").read_text())
     ids = sorted((int(k) for k in gt if any(it["obj_id"] == obj for it in gt[k])))
-    ws = isotropic_workspace({"hand": None}, (0.02, 0.02, 0.1), 0.25, 0.001, 0.001,
+    ws = isotropic_workspace({"hand": None}, sigma_t, sigma_v, 0.001, 0.001,
                              load_camera(data / "camera.json").to_dict(), "LM-O eye-in-hand workspace")
     ws = with_arm_error(ws, 0.9)
     err = arm_errors(len(ids), ws.process_hand_t, ws.process_hand_v, 0.9, rng)
@@ -82,17 +82,24 @@ def main():
     ap.add_argument("--dataset-params", action="store_true",
                     help="detect with tmpl detect --dataset's settings (unverified refined finds kept)")
     ap.add_argument("--db", type=Path, help="the part's database (default: trained into and cached in --out)")
+    ap.add_argument("--sigma-t", default="0.02,0.02,0.1",
+                    help="the hand camera's measurement sigmas along its x, y, z (m at 1 m) in the workspace")
+    ap.add_argument("--sigma-v", type=float, default=0.25, help="... and of its rotation (rad at 1 m)")
+    ap.add_argument("--no-baseline", action="store_true", help="track only (no per-frame detection baseline)")
     a = ap.parse_args()
     dp = DatasetDetectConfig().detect_params() if a.dataset_params else DetectParams()
     name = NAMES[a.obj]
     rec = a.out / f"rec_{name}"
     db = a.db or a.out / f"{name}.h5"
-    make_recording(a.data, a.obj, rec, np.random.default_rng(0), load_db(a.db).name if a.db else None)
+    make_recording(a.data, a.obj, rec, np.random.default_rng(0), load_db(a.db).name if a.db else None,
+                   [float(v) for v in a.sigma_t.split(",")], a.sigma_v)
     if not db.exists():
         cfg = TrainConfig(distances=tuple(np.geomspace(0.5, 1.35, 6).round(3)), camera=load_camera(a.data / "camera.json"))
         train(a.data / "models" / f"obj_{a.obj:06d}.ply", cfg, db)
     res = track_command(rec, [db], output=a.out / f"est_{name}.jsonl", truth=True, detect_params=dp)
     print(res.summary)
+    if a.no_baseline:
+        return
     # Baseline: the top-ranked detection of each frame on its own, and how often the right pose is
     # among the candidates the tracker chooses from at all (the ceiling of any choice among them).
     from tmpl.recording import open_recording
