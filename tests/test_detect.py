@@ -1,6 +1,7 @@
 """Detection: planted targets at poses between templates, the fast matcher against brute force,
 odd image sizes, and the CLI's bad inputs."""
 
+import dataclasses
 import json
 
 import cv2
@@ -385,3 +386,24 @@ def test_params_given_per_image_equal_a_detector_built_with_them(bracket_db, ren
     assert det.params is own and summary(det.detect(img)) == summary(Detector([bracket_db], own).detect(img))
     with pytest.raises(TypeError):
         det.with_params({"refine_top": 1})
+
+
+@pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(DetectParams)
+                                  if f.name not in ("match", "refinement")])
+def test_detect_params_refuse_a_string_in_any_field_with_one_value_error(name):
+    """Every scalar field of DetectParams given a string (or NaN, or a bool where a number
+    belongs) raises the same one-line ValueError (tmpl.errors.InputError) naming the field, never
+    a TypeError from a comparison deep in the check."""
+    from tmpl.errors import InputError
+
+    for bad in ("0.04", float("nan"), [1]):
+        with pytest.raises(InputError, match=f"^{name}: expected"):
+            DetectParams(**{name: bad})
+    default = getattr(DetectParams(), name)
+    if isinstance(default, bool):
+        with pytest.raises(InputError, match=f"^{name}: expected true or false"):
+            DetectParams(**{name: 1})
+    elif isinstance(default, int):
+        with pytest.raises(InputError, match=f"^{name}: expected an integer"):
+            DetectParams(**{name: float(default)})
+    assert DetectParams(**{name: default}) == DetectParams()

@@ -319,6 +319,32 @@ def test_interior_points_confirm_only_edges_of_their_polarity_up_to_one_sign():
         assert loose.interior == pytest.approx(2 / 3) and loose.passed, loose
 
 
+def test_interior_local_chance_counts_only_edges_of_the_points_polarity():
+    """The interior points' local chance share is measured with their polarity, as their own share
+    is: the grey rectangle's three interior lines (normals +x, -x, +x) each on a step of their
+    polarity, with steps 3 px (the local model's shift) to either side, those beside the outer two
+    lines of the opposite polarity and those beside the middle one of its own.  Shifted sideways, the
+    lines land on two edges of one polarity and one of the other: polarity-free chance confirms all
+    three, chance with polarity (the better sign) two.  The pose's own share is the same either way
+    (every line on its edge), so a local share taken polarity-free would lower the interior lift
+    of every pose whose interior lies beside edges of the other polarity."""
+    cam = DEFAULT_CAMERA
+    model = _box_model((1.0, -1.0, 1.0))
+    img = np.full((cam.height, cam.width), 30, np.uint8)
+    # from each u on, the brightness b (to u = 440, the rectangle's right side)
+    for u, b in ((200, 90), (277, 60), (280, 200), (283, 160), (317, 140), (320, 110), (323, 80), (357, 50),
+                 (360, 180), (363, 140)):
+        img[140:340, u:440] = b
+    for im in (img, 255 - img):
+        view = CameraView.from_image(np.dstack([im] * 3), cam)
+        v = verify(model, view, np.eye(4), RefineParams())
+        free = verify(model, view, np.eye(4), RefineParams(polarity=False))
+        assert v.passed and v.n_interior == 60 and v.interior == 1.0 and free.interior == 1.0, v
+        # one placement in 11 is the pose itself; the two sideways shifts and the turns differ
+        assert v.interior_local < free.interior_local - 0.1, (v, free)
+        assert v.interior_lift == 1.0 and free.interior_lift == 1.0
+
+
 def test_track_and_dataset_detection_verify_on_the_outline_alone():
     """``tmpl track`` and ``tmpl detect --dataset`` keep the outline's verification (the cells'
     lights and the BOP photographs show the renders' creases otherwise): the grey rectangle

@@ -29,6 +29,7 @@ is the best available, the one consumers use.  Parts whose database predates con
 
 from __future__ import annotations
 
+import math
 import time
 import warnings
 from dataclasses import dataclass, field, replace
@@ -163,26 +164,26 @@ class DetectParams:
     twin_interior: bool = True
 
     def __post_init__(self):
+        # One check per kind of field (tmpl.checks): each bad value, a string included, raises
+        # InputError (a ValueError) naming the field.
+        from .checks import integer, number
+
         if self.rank not in ("significance", "score"):
-            raise ValueError(f"rank: expected 'significance' or 'score', got {self.rank!r}")
-        if not 0.0 <= self.threshold <= 100.0:  # also refuses NaN
-            raise ValueError(f"threshold: expected 0..100, got {self.threshold!r}")
-        if not (isinstance(self.top_k, int) and self.top_k >= 1):
-            raise ValueError(f"top_k: expected an integer >= 1, got {self.top_k!r}")
-        if not (isinstance(self.chamfer_retry, int) and self.chamfer_retry >= 0):
-            raise ValueError(f"chamfer_retry: expected an integer >= 0, got {self.chamfer_retry!r}")
-        if not 0.0 <= self.retry_lift <= 1.0:  # also refuses NaN
-            raise ValueError(f"retry_lift: expected 0..1, got {self.retry_lift!r}")
-        for name in ("refine_top", "refine_alternatives", "refine_keep", "screen_step", "screen_iter"):
+            raise InputError(f"rank: expected 'significance' or 'score', got {self.rank!r}")
+        ints = [("top_k", 1), ("chamfer_retry", 0), ("refine_top", 1), ("refine_alternatives", 1), ("refine_keep", 1),
+                ("screen_step", 1), ("screen_iter", 1)] + [("evidence_cell_px", 1)] * (self.evidence_cell_px is not None)
+        for name, lo in ints:
             v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 1):
-                raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
-        if not 0.0 <= self.interior_retry_scale <= 1.0:  # also refuses NaN
-            raise ValueError(f"interior_retry_scale: expected 0..1, got {self.interior_retry_scale!r}")
-        if not self.turn_tol >= 0.0:  # also refuses NaN
-            raise ValueError(f"turn_tol: expected >= 0, got {self.turn_tol!r}")
-        if not self.refine_margin >= 0.0:  # also refuses NaN
-            raise ValueError(f"refine_margin: expected >= 0, got {self.refine_margin!r}")
+            if isinstance(v, float):  # a count, used as one: 5.0 is refused as "5" is
+                raise InputError(f"{name}: expected an integer, got {v!r}")
+            integer(v, name, lo)
+        for name, lo, hi in (("threshold", 0.0, 100.0), ("coarse_margin", 0.0, 100.0), ("nms_iou", 0.0, 1.0),
+                             ("alternative_min_deg", 0.0, 180.0), ("refine_margin", 0.0, math.inf),
+                             ("turn_tol", 0.0, math.inf), ("retry_lift", 0.0, 1.0), ("interior_retry_scale", 0.0, 1.0)):
+            number(getattr(self, name), name, lo, hi)
+        for name in ("refine", "keep_unverified", "twin_interior"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise InputError(f"{name}: expected true or false, got {getattr(self, name)!r}")
 
     def outline_only(self):
         """These parameters with verification on the outline alone, as before the interior points
