@@ -407,3 +407,33 @@ def test_detect_params_refuse_a_string_in_any_field_with_one_value_error(name):
         with pytest.raises(InputError, match=f"^{name}: expected an integer"):
             DetectParams(**{name: float(default)})
     assert DetectParams(**{name: default}) == DetectParams()
+
+
+def test_a_place_whose_interior_refuses_its_outline_finishes_its_other_screened_finds(bracket_db, renderer,
+                                                                                      monkeypatch):
+    """``DetectParams.finish_on_outline``: where a place's finished finds pass the outline's checks
+    and fail on their interior points, every screened find of the place is finished (the true turn
+    may have been screened lower: the screening ranks by the outline); off, or where the finds fail
+    the outline too, two per place at most (as many calls either way).  The finishing is stubbed to
+    count."""
+    T = between_pose(bracket_db, np.random.default_rng(5))
+    img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(np.random.default_rng(6)), np.random.default_rng(7), noise=3.0)
+    calls = []
+
+    def finish(self, d, T, part, view, rest, retry=False):
+        calls.append(id(d))
+        d.R_cam_obj_refined, d.t_cam_obj_refined = T[:3, :3].copy(), T[:3, 3].copy()
+        d.verification, d.verification_significance, d.verified = 0.0, 0.0, False
+        d.outline_verified = outline
+        return d
+
+    monkeypatch.setattr(Detector, "_finish", finish)
+    counts = {}
+    for outline in (True, False):
+        for on in (True, False):
+            calls.clear()
+            params = DetectParams(threshold=60, finish_on_outline=on, refine_alternatives=3)
+            Detector([bracket_db], params).detect(img)
+            counts[outline, on] = len(calls)
+    assert counts[False, True] == counts[False, False] == counts[True, False], counts
+    assert counts[True, True] > counts[True, False], counts

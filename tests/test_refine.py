@@ -345,6 +345,81 @@ def test_interior_local_chance_counts_only_edges_of_the_points_polarity():
         assert v.interior_lift == 1.0 and free.interior_lift == 1.0
 
 
+@pytest.mark.parametrize("interior_at", [0, 10])
+def test_strong_interior_evidence_lowers_the_outline_lift_bar(interior_at):
+    """The grey rectangle with gaps in its outline (6 px of every 20 as bright as the part: an
+    outline lift of about 0.55, under ``min_lift``) and its three interior lines on steps of their
+    polarity: the interior's lift (1.0) over ``strong_interior_lift`` lets it pass at
+    ``strong_min_lift``, without that relief it fails; with the steps 10 px off the lines (the same
+    outline) the interior refuses it."""
+    cam = DEFAULT_CAMERA
+    model = _box_model((1.0, -1.0, 1.0))
+    img = np.full((cam.height, cam.width), 30, np.uint8)
+    img[140:340, 200:440] = 120
+    for u, b in ((280, 200), (320, 90), (360, 170)):
+        img[140:340, u + interior_at:440] = b
+    gaps = np.zeros(img.shape, bool)
+    for k in range(0, 640, 20):
+        gaps[130:150, k:k + 6] = gaps[330:350, k:k + 6] = gaps[k:k + 6, 190:210] = gaps[k:k + 6, 430:450] = True
+    img[gaps & (img == 30)] = 120
+    view = CameraView.from_image(np.dstack([img] * 3), cam)
+    p = RefineParams()
+    v = verify(model, view, np.eye(4), p)
+    assert p.strong_min_lift + 0.05 < v.lift < p.min_lift and not v.outline_passed, v
+    assert v.coverage == 1.0 and v.confirmed - v.local > p.min_margin, v
+    if interior_at == 0:
+        assert v.interior_lift >= p.strong_interior_lift and v.passed, v
+        assert not verify(model, view, np.eye(4), RefineParams(strong_min_lift=p.min_lift)).passed
+    else:
+        assert v.interior_lift < p.min_interior_lift and not v.passed, v
+
+
+def _two_distance_model(with_sibling=True):
+    """The grey rectangle's outline (:func:`_box_model`) seen from 0.5 m (view 0, no interior
+    points) and, along the same direction from 0.6 m, the same outline with one polar line at
+    u = 250 (view 1, normal +x; left out without `with_sibling`)."""
+    cam, z = DEFAULT_CAMERA, 0.5
+    t = np.linspace(0.0, 1.0, 30, endpoint=False)
+    sides = [(200 + 240 * t, np.full(30, 140.0), 0.0, 1.0), (200 + 240 * t, np.full(30, 340.0), 0.0, -1.0),
+             (np.full(30, 200.0), 140 + 200 * t, 1.0, 0.0), (np.full(30, 440.0), 140 + 200 * t, -1.0, 0.0)]
+    line = [(np.full(20, 250.0), np.linspace(170, 310, 20), 1.0, 0.0)]
+
+    def points(groups):
+        P = [np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, np.full(len(u), z)], 1)
+             for u, v, _, _ in groups]
+        return np.concatenate(P), np.concatenate([np.tile([nx, ny, 0.0], (len(u), 1)) for u, _, nx, ny in groups])
+
+    P0, Q0 = points(sides)
+    P1, Q1 = points(sides + line)
+    views = [(P0, Q0, np.zeros(len(P0), bool), 0.0)]
+    if with_sibling:
+        views.append((P1, Q1, np.r_[np.zeros(len(P0), bool), np.ones(20, bool)], 0.1))  # camera 0.1 m farther
+    return ContourModel([v[0] for v in views], [v[1] for v in views], np.tile(np.eye(3), (len(views), 1, 1)),
+                        np.array([[0.0, 0.0, v[3]] for v in views]), np.array([0.0, 0.0, z]), [v[2] for v in views])
+
+
+def test_twin_choice_counts_the_interior_points_of_every_distance_along_the_view():
+    """A pose and its half turn about the optical axis project the same rectangle; only the line
+    that view 1 (the same direction, 0.1 m farther) samples tells them apart, and the image has its
+    edge where the pose puts it.  The nearest view (0) has no interior points: with its points alone
+    the two are undecided, with its siblings' the pose wins."""
+    from tmpl.refine import distinctive_shares
+
+    cam = DEFAULT_CAMERA
+    img = np.full((cam.height, cam.width), 30, np.uint8)
+    img[140:340, 200:440] = 100
+    img[140:340, 250:440] = 180
+    view = CameraView.from_image(np.dstack([img] * 3), cam)
+    turn = np.diag([-1.0, -1.0, 1.0, 1.0])  # half a turn about the optical axis through the centre
+    model = _two_distance_model()
+    assert model.nearest(np.eye(3), np.zeros(3)) == 0 and list(model.siblings(0)) == [0, 1]
+    a, b = distinctive_shares(model, view, np.eye(4), turn, interior=True)
+    assert a > 0.8 and b == 0.0, (a, b)
+    assert np.isnan(distinctive_shares(model, view, np.eye(4), turn, interior=False)).all()
+    assert np.isnan(distinctive_shares(_two_distance_model(False), view, np.eye(4), turn, interior=True)).all()
+    assert list(model.excluding([1]).siblings(0)) == [0]  # an excluded view is nobody's sibling
+
+
 def test_track_and_dataset_detection_verify_on_the_outline_alone():
     """``tmpl track`` and ``tmpl detect --dataset`` keep the outline's verification (the cells'
     lights and the BOP photographs show the renders' creases otherwise): the grey rectangle

@@ -18,7 +18,9 @@ to ``refine_alternatives`` templates of different viewpoints, are screened by a 
 the places, best screened first, are refined against the image's edges to the end and verified
 (:mod:`tmpl.refine`, :meth:`Detector._refine`) until ``refine_keep`` are kept; those that fail
 verification are dropped (so they do not count towards ``refine_keep``, and on a cluttered image
-every screened place may be refined) and the rest ranked by their verification significance.  Each place's verified best is refined once
+every screened place may be refined; where a place's finished finds fit the outline and the
+interior points refuse them, its other screened finds are finished too, ``finish_on_outline``)
+and the rest ranked by their verification significance.  Each place's verified best is refined once
 more turned by each near-symmetry of its part (``turn_tol``), and the image decides between the
 two where their contours differ.  Where the recall is lost and why these stages
 exist: ``scripts/bench_detect.py --breakdown``.  A Detection keeps its coarse pose in ``R_cam_obj``/``t_cam_obj`` (their
@@ -129,6 +131,13 @@ class DetectParams:
         finds were 8-12 degrees off (the outline fitted, the creases not): on seed 0 of
         ``scripts/bench_detect.py``'s scenes 2 of the 3 that the interior check refused came back
         within a degree.
+    finish_on_outline : bool
+        Where none of a place's finished finds verifies but one passes the outline's checks (its
+        interior points refuse it: the part turned so that its outline stays, T-LESS obj 05 by 38
+        degrees about its axis, say), the place's other screened finds are finished too (the
+        screening ranks by the outline, which cannot tell such turns apart): on seed 0 of
+        ``scripts/bench_detect.py``'s scenes a find 20 degrees off, screened third, came back.
+        With the interior check off (:meth:`outline_only`) it never applies.
     twin_interior : bool
         The choice between a place's find and its near-symmetric turn
         (:func:`tmpl.refine.distinctive_shares`) counts the interior points too.
@@ -162,6 +171,7 @@ class DetectParams:
     retry_lift: float = 0.2
     interior_retry_scale: float = 0.04
     twin_interior: bool = True
+    finish_on_outline: bool = True
 
     def __post_init__(self):
         # One check per kind of field (tmpl.checks): each bad value, a string included, raises
@@ -171,7 +181,9 @@ class DetectParams:
         if self.rank not in ("significance", "score"):
             raise InputError(f"rank: expected 'significance' or 'score', got {self.rank!r}")
         ints = [("top_k", 1), ("chamfer_retry", 0), ("refine_top", 1), ("refine_alternatives", 1), ("refine_keep", 1),
-                ("screen_step", 1), ("screen_iter", 1)] + [("evidence_cell_px", 1)] * (self.evidence_cell_px is not None)
+                ("screen_step", 1), ("screen_iter", 1)]
+        if self.evidence_cell_px is not None:
+            ints.append(("evidence_cell_px", 1))
         for name, lo in ints:
             v = getattr(self, name)
             if isinstance(v, float):  # a count, used as one: 5.0 is refused as "5" is
@@ -181,7 +193,7 @@ class DetectParams:
                              ("alternative_min_deg", 0.0, 180.0), ("refine_margin", 0.0, math.inf),
                              ("turn_tol", 0.0, math.inf), ("retry_lift", 0.0, 1.0), ("interior_retry_scale", 0.0, 1.0)):
             number(getattr(self, name), name, lo, hi)
-        for name in ("refine", "keep_unverified", "twin_interior"):
+        for name in ("refine", "keep_unverified", "twin_interior", "finish_on_outline"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise InputError(f"{name}: expected true or false, got {getattr(self, name)!r}")
 
@@ -230,6 +242,9 @@ class Detection:
         Standard deviations of that share above its share at random places of the image.
     verified : bool
         The refined pose passed verification.
+    outline_verified : bool
+        It passed the outline's checks (``verified`` but for the interior points:
+        :attr:`tmpl.refine.Verification.outline_passed`).
     """
 
     object: str
@@ -246,6 +261,7 @@ class Detection:
     verification: float = float("nan")
     verification_significance: float = float("nan")
     verified: bool = False
+    outline_verified: bool = False
 
     @property
     def refined(self):
@@ -580,6 +596,12 @@ class Detector:
                                   < cos_min][:1]
             place = [self._finish(screened[j][1], screened[j][4], part, view, rest, retry=j == chosen[0])
                      for j in chosen]
+            if self.params.finish_on_outline and not any(d.verified for d in place) \
+                    and any(d.outline_verified for d in place):
+                # The outline fits and the interior refuses it: a turn of the part with the same
+                # outline.  The place's other screened finds may hold the true turn.
+                place += [self._finish(screened[j][1], screened[j][4], part, view, rest)
+                          for j in same if j not in chosen]
             turns = part.contour.near_symmetries(self.params.turn_tol) if self.params.turn_tol > 0 else ()
             lead = min(place, key=lambda d: (not d.verified, -d.verification))
             # A turn of a find the image hardly confirms confirms about as little: tried where the
@@ -617,6 +639,7 @@ class Detector:
         d.R_cam_obj_refined, d.t_cam_obj_refined = T[:3, :3].copy(), T[:3, 3].copy()
         d.verification, d.verification_significance = ver.confirmed, ver.significance
         d.verified = ver.passed
+        d.outline_verified = ver.outline_passed
         return d
 
     def _best_of_place(self, group, part, view):

@@ -112,9 +112,18 @@ creases the lighting reversed one by one: 0.18 with polarity, 0.64 without).  Ch
 the interior points with the outline's (an outline of 128 points confirmed at 0.9 outweighs 64
 interior points at chance) and over per-sector coverage of the interior (too few points per
 sector).  Poses whose interior points are too few (``min_interior_points``) keep the outline's
-decision.  A true pose 8-12 degrees off in rotation (the refiner stopped on the outline, the
-interior points wrong) fails here where it passed before; :class:`tmpl.detect.DetectParams`'s
-``interior_retry_scale`` refines such a pose once more with the polar points' wide start scale.
+decision.  The interior also relieves the outline: a pose whose interior points (32 or more)
+reach a lift of ``strong_interior_lift`` (0.6) passes with an outline lift of ``strong_min_lift``
+(0.45) instead of ``min_lift`` (0.6), its other checks unchanged.  The outline's bar was set on
+outlines alone; true T-LESS obj 05 poses over the LM-O photographs confirmed 0.70-0.75 of their
+outline against a local chance of 0.44-0.51 (lifts 0.46-0.49) with interior lifts of 0.52-0.68.
+Of the 1212 wrong hypotheses refined on ``scripts/bench_detect.py``'s seeds 0 and 1, those with
+such an interior lift were half turns of the part on the part itself (the twin choice's to
+decide) but one with 12 interior points (hence the count); with 0.5 instead of 0.6, a half-turned
+bracket overlapping the true one by IoU 0.34 passed at 0.53, a false find.  A true pose 8-12
+degrees off in rotation (the refiner stopped on the outline, the interior points wrong) fails
+here where it passed before; :class:`tmpl.detect.DetectParams`'s ``interior_retry_scale`` refines
+such a pose once more with the polar points' wide start scale.
 On real textured frames (LM-O) the interior points of vertex-coloured models, shading and texture
 edges of the renders, are confirmed at chance even at the true pose, so there the check refuses
 what the outline alone passed.
@@ -205,6 +214,15 @@ class RefineParams:
         See the module notes.
     min_interior_points : int
         A view with fewer interior points inside the image is verified on its outline alone.
+    strong_interior_lift, strong_min_lift : float
+    strong_interior_points : int
+        A pose whose interior points, `strong_interior_points` of them at least inside the image,
+        reach a lift (with their polarity) of `strong_interior_lift` needs an outline lift of
+        `strong_min_lift` only, instead of `min_lift`, its other checks unchanged
+        (`strong_min_lift` at `min_lift` or above: no such relief; the interior check off: none
+        either).  The outline's lift bar was set on outlines alone, before the interior points
+        were measured; two independent pieces of evidence, each well above its chance nearby,
+        are together as unlikely on clutter as the outline's bar alone.  See the module notes.
     polarity : bool
         Match the model's polar (interior) edges only to image edges of their polarity (False:
         every edge polarity-free, as before database format 3; for comparison).
@@ -260,6 +278,9 @@ class RefineParams:
     min_interior_lift: float = 0.2
     min_interior_free_lift: float = 0.45
     min_interior_points: int = 8
+    strong_interior_lift: float = 0.6
+    strong_min_lift: float = 0.45
+    strong_interior_points: int = 32
     polarity: bool = True
     start_scale: float = 0.0
     interior_max_level: int = 0
@@ -275,9 +296,10 @@ class RefineParams:
         from .errors import InputError
 
         for name in ("min_confirmed", "min_coverage", "min_margin", "min_lift", "min_interior_lift",
-                     "min_interior_free_lift"):  # shares of a contour
+                     "min_interior_free_lift", "strong_interior_lift", "strong_min_lift"):  # shares of a contour
             number(getattr(self, name), name, 0.0, 1.0)
         integer(self.min_interior_points, "min_interior_points", 0)
+        integer(self.strong_interior_points, "strong_interior_points", 0)
         number(self.start_scale, "start_scale", 0.0, 1.0)  # a share of the projected diameter
         integer(self.interior_max_level, "interior_max_level", 0)
         for name, lo in (("chamfer_iter", 0), ("chamfer_level", 0), ("chamfer_bins", 2)):
@@ -414,7 +436,8 @@ class ContourModel:
         viewing directions turned away; the points, poses and centre shared): the refiner then
         takes the next nearest, a different sampling of the same contour."""
         m = object.__new__(ContourModel)
-        m.__dict__.update({k: v for k, v in self.__dict__.items() if k not in ("_thinned", "_outline", "_symmetries")})
+        m.__dict__.update({k: v for k, v in self.__dict__.items()
+                           if k not in ("_thinned", "_outline", "_symmetries", "_siblings")})
         m.view_dirs = self.view_dirs.copy()
         m.view_dirs[np.asarray(list(views), np.int64)] *= -1.0
         return m
@@ -437,6 +460,14 @@ class ContourModel:
                 m.points[i, : len(k)], m.normals[i, : len(k)] = self.points[i, k], self.normals[i, k]
             self.__dict__["_outline"] = m
         return self.__dict__["_outline"]
+
+    def siblings(self, i):
+        """Indices of the views along view i's viewing direction (i among them: the other
+        distances of its viewpoint, each a sampling of its own of nearly the same edges)."""
+        cache = self.__dict__.setdefault("_siblings", {})
+        if i not in cache:
+            cache[i] = np.flatnonzero(self.view_dirs @ self.view_dirs[i] > 1.0 - 1e-9)
+        return cache[i]
 
     def view(self, i):
         """``(points, normals)`` of view i, ``(P_i, 3)`` each."""
@@ -1085,7 +1116,7 @@ def _projected_contour(model, view, T_base_obj, interior=False):
     Kept on the view per model and pose (screening, verification and the choice within a place
     project the same poses again); the arrays returned are shared: read them, never write."""
     cache = view.__dict__.setdefault("_projected", {})
-    key = (id(model), bool(interior), np.asarray(T_base_obj, float).tobytes(),
+    key = (id(model), interior if interior == "all" else bool(interior), np.asarray(T_base_obj, float).tobytes(),
            np.asarray(view.T_cam_base, float).tobytes())
     hit = cache.get(key)
     if hit is not None and hit[0] is model:
@@ -1098,11 +1129,15 @@ def _projected_contour(model, view, T_base_obj, interior=False):
 
 
 def _project_contour(model, view, T_base_obj, interior=False):
-    """:func:`_projected_contour`, computed."""
+    """:func:`_projected_contour`, computed (`interior` "all": the interior points of every view
+    along the nearest one's viewing direction, :meth:`ContourModel.siblings`)."""
     T_cam_obj = view.T_cam_base @ T_base_obj
     R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
     i = model.nearest(R, t)  # the outline's views are the model's
-    if interior:
+    if interior == "all":
+        P = np.concatenate([model.view(j)[0][model.polarity(j)] for j in model.siblings(i)])
+        Q = np.concatenate([model.view(j)[1][model.polarity(j)] for j in model.siblings(i)])
+    elif interior:
         P, Q = model.view(i)
         P, Q = P[model.polarity(i)], Q[model.polarity(i)]
     else:
@@ -1369,8 +1404,9 @@ def verify(model, view, T_base_obj, params=RefineParams()):
     sector = _sector_shares(u, v, hits.astype(float), params.verify_sectors)
     coverage = float(np.mean(sector >= 0.5)) if len(sector) else 0.0
     lift = lift_over_chance(confirmed, local)
-    ok = (confirmed >= params.min_confirmed and z >= params.min_significance and coverage >= params.min_coverage
-          and confirmed - local >= params.min_margin and lift >= params.min_lift)
+    rest_ok = (confirmed >= params.min_confirmed and z >= params.min_significance and coverage >= params.min_coverage
+               and confirmed - local >= params.min_margin)
+    ok = rest_ok and lift >= params.min_lift
     if params.min_interior_lift > 0:
         n_in, c_in, l_in, c_free, l_free = _interior_evidence(model, view, T_base_obj, float(u.mean()),
                                                               float(v.mean()), params)
@@ -1382,6 +1418,9 @@ def verify(model, view, T_base_obj, params=RefineParams()):
     if params.min_interior_lift > 0 and math.isfinite(lift_in) and lift_in < params.min_interior_lift \
             and not lift_free >= params.min_interior_free_lift:
         ok = False
+    elif (params.min_interior_lift > 0 and n_in >= params.strong_interior_points
+          and lift_in >= params.strong_interior_lift and lift >= params.strong_min_lift):
+        ok = rest_ok  # the interior's strong evidence lowers the outline's lift bar
     return Verification(confirmed, chance, float(z), len(u), bool(ok), coverage, float(np.mean(sector)), local, lift,
                         n_in, c_in, l_in, lift_in, lift_free, bool(outline_ok))
 
@@ -1409,7 +1448,13 @@ def distinctive_shares(model, view, T_a, T_b, params=RefineParams(), radius_px=2
         Fewer distinctive points than this on either side: no preference (NaN shares).
     interior : bool
         Count the interior (polar) points too, each pose's with their polarity (its better sign,
-        as :func:`verify` counts them; the outline alone before).
+        as :func:`verify` counts them; the outline alone before), those of every view along the
+        nearest one's viewing direction (:meth:`ContourModel.siblings`: the other distances'
+        samplings of the same creases; a near-symmetric turn differs in details that one view's
+        64 interior points hardly sample).  On the half-turn pairs of T-LESS obj 05 that verify
+        alike (both refined from the truth, seeds 0-2 of ``scripts/bench_detect.py``'s scenes,
+        55 pairs) the true pose won 49 with the siblings' points, 43 with the nearest view's alone
+        (3 undecided).
 
     Returns
     -------
@@ -1421,9 +1466,9 @@ def distinctive_shares(model, view, T_a, T_b, params=RefineParams(), radius_px=2
     na, nb = len(ua), len(ub)  # the outline's points; the interior ones follow
     if interior:
         ua, va, nua, nva = (np.r_[x, y] for x, y in zip((ua, va, nua, nva),
-                                                         _projected_contour(model, view, T_a, interior=True)))
+                                                         _projected_contour(model, view, T_a, interior="all")))
         ub, vb, nub, nvb = (np.r_[x, y] for x, y in zip((ub, vb, nub, nvb),
-                                                         _projected_contour(model, view, T_b, interior=True)))
+                                                         _projected_contour(model, view, T_b, interior="all")))
     if min(na, nb) == 0:
         return float("nan"), float("nan")
     d2 = (ua[:, None] - ub[None]) ** 2 + (va[:, None] - vb[None]) ** 2
