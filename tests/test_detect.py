@@ -1,6 +1,7 @@
 """Detection: planted targets at poses between templates, the fast matcher against brute force,
 odd image sizes, and the CLI's bad inputs."""
 
+import dataclasses
 import json
 
 import cv2
@@ -385,3 +386,54 @@ def test_params_given_per_image_equal_a_detector_built_with_them(bracket_db, ren
     assert det.params is own and summary(det.detect(img)) == summary(Detector([bracket_db], own).detect(img))
     with pytest.raises(TypeError):
         det.with_params({"refine_top": 1})
+
+
+@pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(DetectParams)
+                                  if f.name not in ("match", "refinement")])
+def test_detect_params_refuse_a_string_in_any_field_with_one_value_error(name):
+    """Every scalar field of DetectParams given a string (or NaN, or a bool where a number
+    belongs) raises the same one-line ValueError (tmpl.errors.InputError) naming the field, never
+    a TypeError from a comparison deep in the check."""
+    from tmpl.errors import InputError
+
+    for bad in ("0.04", float("nan"), [1]):
+        with pytest.raises(InputError, match=f"^{name}: expected"):
+            DetectParams(**{name: bad})
+    default = getattr(DetectParams(), name)
+    if isinstance(default, bool):
+        with pytest.raises(InputError, match=f"^{name}: expected true or false"):
+            DetectParams(**{name: 1})
+    elif isinstance(default, int):
+        with pytest.raises(InputError, match=f"^{name}: expected an integer"):
+            DetectParams(**{name: float(default)})
+    assert DetectParams(**{name: default}) == DetectParams()
+
+
+def test_a_place_whose_interior_refuses_its_outline_finishes_its_other_screened_finds(bracket_db, renderer,
+                                                                                      monkeypatch):
+    """``DetectParams.finish_on_outline``: where a place's finished finds pass the outline's checks
+    and fail on their interior points, every screened find of the place is finished (the true turn
+    may have been screened lower: the screening ranks by the outline); off, or where the finds fail
+    the outline too, two per place at most (as many calls either way).  The finishing is stubbed to
+    count."""
+    T = between_pose(bracket_db, np.random.default_rng(5))
+    img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(np.random.default_rng(6)), np.random.default_rng(7), noise=3.0)
+    calls = []
+
+    def finish(self, d, T, part, view, rest, retry=False):
+        calls.append(id(d))
+        d.R_cam_obj_refined, d.t_cam_obj_refined = T[:3, :3].copy(), T[:3, 3].copy()
+        d.verification, d.verification_significance, d.verified = 0.0, 0.0, False
+        d.outline_verified = outline
+        return d
+
+    monkeypatch.setattr(Detector, "_finish", finish)
+    counts = {}
+    for outline in (True, False):
+        for on in (True, False):
+            calls.clear()
+            params = DetectParams(threshold=60, finish_on_outline=on, refine_alternatives=3)
+            Detector([bracket_db], params).detect(img)
+            counts[outline, on] = len(calls)
+    assert counts[False, True] == counts[False, False] == counts[True, False], counts
+    assert counts[True, True] > counts[True, False], counts
