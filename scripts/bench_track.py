@@ -13,7 +13,16 @@ keeps falling back to its whole image shows there).  With the
 fixed cameras' joint measurement on (``TrackParams.joint``, the default) each round tracks twice,
 with it and without it, one after the other: its cost per step is the 'joint' stage.
 
-Usage: python scripts/bench_track.py REC --db DB [--steps 60] [--rounds 2]
+With ``--follow`` a third run per round tracks by refinement (``TrackParams.follow``, joint on);
+its cameras' followed frames show with their mean ms (the refinement and verification of the
+region from the prediction, and the region's gradients) beside the searched ones.
+
+The detector is ``tmpl track``'s (:func:`tmpl.pipeline.tracking_detect_params`: verification on the
+outline alone).  To compare with another source tree, run this script with that tree first on
+``PYTHONPATH`` (it uses nothing newer than ``Tracker``'s ``detect_many`` and ``tracking_detect_params``;
+``--follow`` needs a tree with ``TrackParams.follow``).
+
+Usage: python scripts/bench_track.py REC --db DB [--steps 60] [--rounds 2] [--follow]
   e.g. tmpl simulate cad/bracket.stl -o out/rec --steps 60 && tmpl train cad/bracket.stl
        python scripts/bench_track.py out/rec --db templates/bracket.h5
 """
@@ -29,7 +38,7 @@ import numba
 import numpy as np
 
 from tmpl.detect import Detector
-from tmpl.pipeline import TrackParams, Tracker, near_symmetries, set_threads, track_recording
+from tmpl.pipeline import TrackParams, Tracker, near_symmetries, set_threads, track_recording, tracking_detect_params
 from tmpl.recording import open_recording
 from tmpl.workspace import load_workspace
 
@@ -67,14 +76,27 @@ class _TimedDetect:
 
 
 def per_camera(run, calls):
-    """One line: each camera's frames searched in a region and on its whole image, and the mean
-    detection ms of each kind."""
+    """One line: each camera's frames searched in a region and on its whole image, and tracked by
+    refinement (``TrackParams.follow``), and the mean detection ms of each kind."""
     seen = {}
-    for regions, spent in zip(run.regions, calls):
-        for (name, region), dt in zip(regions.items(), spent):
-            seen.setdefault(name, {"region": [], "whole": []})["whole" if region is None else "region"].append(dt)
+    for regions, spent, followed in zip(run.regions, calls, getattr(run, "followed", None) or [{}] * len(run.regions)):
+        searched = [(n, r) for n, r in regions.items() if n not in followed]
+        for (name, region), dt in zip(searched, spent):
+            seen.setdefault(name, {"region": [], "whole": [], "followed": []})["whole" if region is None else "region"].append(dt)
+        for name, dt in followed.items():
+            seen.setdefault(name, {"region": [], "whole": [], "followed": []})["followed"].append(dt)
     return "; ".join(f"{n}: " + ", ".join(f"{len(v)} {kind}" + (f" {1000 * np.mean(v):.1f} ms" if v else "")
-                                          for kind, v in kinds.items()) for n, kinds in seen.items())
+                                          for kind, v in kinds.items() if v or kind != "followed")
+                    for n, kinds in seen.items())
+
+
+def fused_error(run, rec, steps, name):
+    """The fused estimate's median position error over the last half of the steps (a sanity check
+    beside the speed: the runs must track alike; ``tmpl track --truth`` scores them properly)."""
+    oid = rec.objects[name]
+    e = [np.linalg.norm(est.fused.t - rec.truth(k, oid)[:3, 3]) for k, est in enumerate(run.estimates)
+         if k >= steps // 2 and est.fused is not None]
+    return f"fused position error, median over the last half: {1000 * np.median(e):.1f} mm" if e else "no fused estimate"
 
 
 class _Head:
@@ -99,14 +121,18 @@ def main():
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--threads", type=int, default=TrackParams().threads,
                     help="numba threads for detection (both runs); 0: numba's default")
+    ap.add_argument("--follow", action="store_true", help="a third run per round: tracking by refinement")
+    ap.add_argument("--no-off", action="store_true", help="leave out the joint-off run")
     a = ap.parse_args()
     set_threads(a.threads or None)
     ws = load_workspace(a.workspace or a.recording / "workspace.json")
     rec = open_recording(a.recording, ws)
     steps = min(a.steps, len(rec))
-    detector = Detector(a.db).warm_up()
+    detector = Detector(a.db, tracking_detect_params()).warm_up()
     params = TrackParams()
-    runs = [("joint on", params), ("joint off", replace(params, joint=False))] if params.joint else [("", params)]
+    runs = [("joint on", params)] + ([] if a.no_off else [("joint off", replace(params, joint=False))])
+    if a.follow:
+        runs.append(("follow", replace(params, follow=True)))
     img = rec.image(ws.hand or ws.fixed[0], 0)
     print(f"{a.recording}: {len(ws.cameras)} cameras at {img.shape[1]}x{img.shape[0]}, {steps} steps, "
           f"{detector.n_templates} templates, detection on {numba.get_num_threads()} thread(s)")
@@ -126,11 +152,11 @@ def main():
                   f"twins {1000 * run.seconds['twins'] / steps:4.1f} ms; "
                   f"{cropped}/{steps * len(ws.cameras)} frames searched in a region)")
             print(f"         detection per camera: {per_camera(run, timed.calls)}")
+            if rec.has_truth and name in rec.objects:
+                print(f"         {fused_error(run, rec, steps, name)}")
         bare, bare_cpu = bare_detection(rec, detector, list(ws.cameras), steps, params.candidates)
         print(f"         bare whole-image detection of the same frames: {1000 * bare / steps:6.1f} ms per step "
               f"= {steps / bare:6.1f} steps/s, CPU {steps / bare_cpu:6.1f} steps/s (detection only, images preloaded)")
-    print(f"fused error at the last step: {np.linalg.norm(run.estimates[-1].fused.t - rec.truth(steps - 1, 1)[:3, 3]) * 1000:.1f} mm"
-          if rec.has_truth and run.estimates[-1].fused is not None else "")
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ from .cluster import check_executor
 from .errors import InputError
 from .images import read_image
 from .estimation.estimators import EstimatorParams
+from .pipeline import TrackParams
 from .sim.cell3d import CellConfig
 from .sim.servo import ServoConfig
 
@@ -446,8 +447,11 @@ def track(
     executor: ExecutorName = typer.Option(ExecutorName.local, help="With --camera-workers > 1: " + _EXECUTOR_HELP),
     address: Optional[str] = typer.Option(None, help=_ADDRESS_HELP),
     calibrate: Optional[Path] = typer.Option(None, "--calibrate", help="Write the workspace with each camera's sigmas calibrated on this run against the truth (implies --truth)."),
+    follow: bool = typer.Option(TrackParams().follow, help="Track by refinement: refine a tracked camera's part from its predicted pose, searching its region only every few steps or where that fails verification."),
 ):
     """Track a part through a multi-camera recording: detection per camera, estimators I and II, fusion."""
+    from dataclasses import replace
+
     from .cluster import make_executor
     from .pipeline import track_command
 
@@ -461,7 +465,7 @@ def track(
         with make_executor(executor.value, workers, address) if parallel else _nothing() as ex:
             res = track_command(recording, db, workspace, output, measurements, truth, object_name, progress,
                                 lambda msg: typer.echo(f"tmpl: warning: {msg}", err=True), plot=plot, executor=ex,
-                                calibrate=calibrate)
+                                calibrate=calibrate, params=replace(TrackParams(), follow=follow))
     except InputError as e:
         _fail(str(e))
     typer.echo(res.summary)

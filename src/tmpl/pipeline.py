@@ -200,6 +200,16 @@ class TrackParams:
         the tuning cells: with 1 the bracket's seed 0 fused 0.51 degrees (its left camera alone
         0.28) and T-LESS obj 05 1.2 mm (left 1.0); with 3, 0.27 degrees and 1.1 mm; with 5, 0.18
         and 0.9.
+    follow : bool
+        Tracking by refinement (module notes, 2): a camera whose last measurement the gate
+        accepted is not searched; the part's contour is refined from its predicted pose against
+        the region (:func:`tmpl.refine.refine_pose`, the detector's refinement settings) and
+        verified (:func:`tmpl.refine.verify`), and the verified pose goes in as the camera's one
+        candidate, with the score and significance of its last searched measurement (the noise
+        law's).  Where it fails verification the region is searched at the same step.
+    follow_search_every : int
+        With `follow`, each camera's region is searched at least every this many steps (the
+        cameras staggered), which catches a track held on a wrong template or twin.
     estimator : EstimatorParams
     """
 
@@ -235,6 +245,8 @@ class TrackParams:
     joint_min_sigma_m: float = 2e-4
     joint_min_sigma_rad: float = 1e-3
     joint_samplings: int = 5
+    follow: bool = False
+    follow_search_every: int = 5
 
     def __post_init__(self):
         if not isinstance(self.joint, bool):
@@ -246,6 +258,10 @@ class TrackParams:
         for name in ("joint_min_sigma_m", "joint_min_sigma_rad"):
             if not 0.0 < getattr(self, name) < 1.0:
                 raise InputError(f"{name}: expected a standard deviation in (0, 1), got {getattr(self, name)!r}")
+        if not isinstance(self.follow, bool):
+            raise InputError(f"follow: expected true or false, got {self.follow!r}")
+        if not (isinstance(self.follow_search_every, (int, np.integer)) and self.follow_search_every >= 1):
+            raise InputError(f"follow_search_every: expected an integer >= 1, got {self.follow_search_every!r}")
         if not isinstance(self.corroborate_unverified, bool):
             raise InputError(f"corroborate_unverified: expected true or false, got {self.corroborate_unverified!r}")
         if self.init_agree_m is not None and not self.init_agree_m > 0.0:  # also refuses NaN
@@ -393,6 +409,9 @@ class TrackStep:
         Cameras whose measurement the gate accepted.
     seconds : dict of str -> float
         Time per stage: 'detect' (all cameras), 'estimate'.
+    followed : dict of str -> float
+        The cameras tracked by refinement at this step (``TrackParams.follow``, not searched) and
+        the seconds each took.
     """
 
     estimate: StepEstimate
@@ -401,6 +420,7 @@ class TrackStep:
     regions: dict
     accepted: set
     seconds: dict
+    followed: dict = field(default_factory=dict)
 
 
 class Tracker:
@@ -461,6 +481,8 @@ class Tracker:
         self._model = None
         self._votes = (None, 0)    # (twin index, consecutive tests it won)
         self.n_switches = 0
+        self._part = part
+        self._quality = {}         # follow: per camera (score, significance) of its last searched measurement
 
     def step(self, frames, T_base_hand=None, stamp=None, cameras=None):
         """Process one time step.
@@ -499,8 +521,16 @@ class Tracker:
             cam = self._camera(name, cameras)
             regions[name] = self._region(name, cam, step.T_base_hand)
             requests[name] = self._request(img, cam, regions[name])
-        found = {name: self._own(dets, regions[name])
-                 for name, dets in zip(requests, self.detect_many(list(requests.values())))}
+        followed, views = {}, {}
+        for i, name in enumerate(requests):
+            if self._may_follow(name, regions[name], k + i):
+                tf = time.perf_counter()
+                det, views[name] = self._follow(name, requests[name][0], requests[name][1])
+                if det is not None:
+                    followed[name] = (det, time.perf_counter() - tf)
+        searched = [n for n in requests if n not in followed]
+        found = dict(zip(searched, self.detect_many([requests[n] for n in searched])))
+        found = {n: self._own([followed[n][0]] if n in followed else found[n], regions[n]) for n in requests}
         if self.prior is not None:
             for name in found:
                 found[name] = self._apply_prior(found[name], self._T_base_cam(name, step.T_base_hand))
@@ -525,9 +555,12 @@ class Tracker:
             step.detections += picks
             if est is self.base and self.params.joint:
                 tj = time.perf_counter()
-                step.joint = self._joint(picks, requests)
+                step.joint = self._joint(picks, requests, views)
                 t_joint = time.perf_counter() - tj
             took = est.update(picks, step.joint) if est is self.base else est.update(picks)
+            for m in picks:
+                if m.camera in took and m.camera not in followed:
+                    self._quality[m.camera] = (m.score, m.significance)
             accepted |= took
             key = "hand" if est is self.hand else "base"
             self._est_misses[key] = 0 if took else self._est_misses[key] + 1
@@ -542,7 +575,45 @@ class Tracker:
         estimate = step_estimate(step, self.base, self.hand)
         return TrackStep(estimate, step, found, regions, accepted,
                          {"detect": t2 - t1, "estimate": (t1 - t0) + (t3 - t2) - t_joint, "joint": t_joint,
-                          "twins": t4 - t3})
+                          "twins": t4 - t3}, {n: v[1] for n, v in followed.items()})
+
+    def _may_follow(self, name, region, phase):
+        """Whether camera `name` is tracked by refinement at this step (``follow``): its region
+        comes from its own estimator's prediction, the gate accepted its last measurement (and one
+        of a search before), and `phase` (the step index plus the camera's, which staggers the
+        cameras' searches) is no multiple of ``follow_search_every``."""
+        p = self.params
+        if not p.follow or region is None or name not in self._quality or self.misses[name] > 0:
+            return False
+        if phase % p.follow_search_every == 0:
+            return False
+        est = self._estimator(name)
+        return est.filter.ready and self._contour_model() is not None
+
+    def _follow(self, name, image, camera):
+        """Camera `name`'s part refined from its predicted pose against `image` (its region, with
+        the shifted `camera`) and verified: ``(Detection or None, CameraView)``; None where it
+        failed verification (or ran out of correspondences)."""
+        from .detect import Detection
+        from .refine import CameraView, GradientPyramid, projected_box, refine_pose, verify
+
+        model = self._contour_model()
+        view = CameraView(GradientPyramid(image, self._part.feature_params), camera)
+        rp = self.detector.params.refinement
+        T0 = self.predicted_T_cam_obj(name)
+        res = refine_pose(model, [view], T0, replace(rp, chamfer_iter=0))
+        if res.n_inliers < rp.min_points:
+            return None, view
+        T = res.T_base_obj
+        ver = verify(model, view, T, rp)
+        if not ver.passed:
+            return None, view
+        score, sig = self._quality[name]
+        c = T[:3, :3] @ self._centre + T[:3, 3]
+        det = Detection(self.obj, -1, score, projected_box(model, view, T), T[:3, :3].copy(), T[:3, 3].copy(),
+                        camera.project(c[None])[0], sig, camera, T[:3, :3].copy(), T[:3, 3].copy(),
+                        float(ver.confirmed), float(ver.significance), True)
+        return det, view
 
     def _contour_model(self):
         """The tracked part's contour model (:class:`tmpl.refine.ContourModel`), or None without one."""
@@ -553,7 +624,7 @@ class Tracker:
             self._model = ContourModel.from_db(db) or False
         return self._model or None
 
-    def _joint(self, picks, requests):
+    def _joint(self, picks, requests, views=None):
         """This step's joint measurement of the fixed cameras whose own measurement estimator I's
         gate accepts (module notes, 4), or None: fewer than two of them, no pose or contour model
         yet, the refinement failed, or the joint pose contradicts the prediction or one of those
@@ -577,8 +648,10 @@ class Tracker:
         if model is None:
             return None
         # each camera's image as detected this step (`requests`): the searched crop, which holds the
-        # part, where a region was searched (its gradients are all the refiner needs)
-        views = [CameraView.from_image(requests[n][0], requests[n][1], invert_T(self.ws.cameras[n].T_base_cam))
+        # part, where a region was searched (its gradients are all the refiner needs); a followed
+        # camera's view (`views`) has its gradients already
+        views = [replace(views[n], T_cam_base=invert_T(self.ws.cameras[n].T_base_cam)) if n in (views or {}) else
+                 CameraView.from_image(requests[n][0], requests[n][1], invert_T(self.ws.cameras[n].T_base_cam))
                  for n in names]
         p = self.params
         out = joint_refine(model, views, self.base.filter.estimate().T, p.joint_refine, p.joint_inflation,
@@ -689,14 +762,18 @@ class Tracker:
         pose, a camera searches about the other estimator's (as that pose judges its candidates
         then, module notes 3) where that is confident (``prior_max_std_m``/``_rad``) and has
         accepted a measurement within ``lost_after`` steps: the bracket's eye-in-hand camera,
-        which finds nothing verified from afar, searched its whole image at the first 21 steps."""
+        which finds nothing verified from afar, searched its whole image at the first 21 steps.
+        A camera whose own track is lost (its estimator has accepted nothing for ``lost_after``
+        steps either) searches about that other pose too, where it is confident: the eye-in-hand
+        camera is its estimator's only camera, and on the bracket's README cell, with the
+        detector's interior check on, it lost its first pose and searched its whole image at 33
+        of the first 60 steps (72-81 ms each against 20-45 in a region)."""
         key, other = ("hand", "base") if name == self.ws.hand else ("base", "hand")
         T = self.predicted_T_cam_obj(name)
-        if T is not None:
-            if self.misses[name] >= self.params.lost_after and (
-                    self._est_misses[key] >= self.params.lost_after or not self.params.held_region):
-                return None
-        else:
+        if T is not None and self.misses[name] >= self.params.lost_after and (
+                self._est_misses[key] >= self.params.lost_after or not self.params.held_region):
+            T = None  # lost: about the other estimator's pose, as before a pose of its own
+        if T is None:
             prior = self._prior(name, T_base_hand) if self._est_misses[other] < self.params.lost_after else None
             if prior is None or not self._confident(prior):
                 return None
@@ -946,7 +1023,11 @@ class TrackRun:
     skipped : list of str
         One line per camera image that was missing or unreadable.
     seconds : dict of str -> float
-        Total time per stage: 'read', 'detect', 'estimate'.
+        Total time per stage: 'read', 'detect', 'estimate', 'joint', 'twins'.
+    regions : list of dict
+        Per step, :attr:`TrackStep.regions`.
+    followed : list of dict
+        Per step, :attr:`TrackStep.followed`.
     """
 
     estimates: list
@@ -954,6 +1035,7 @@ class TrackRun:
     skipped: list
     seconds: dict
     regions: list = field(default_factory=list)
+    followed: list = field(default_factory=list)
 
 
 def set_threads(n):
@@ -1011,6 +1093,7 @@ def track_recording(recording, tracker, progress=False, on_warning=None):
             run.estimates.append(res.estimate)
             run.steps.append(res.step)
             run.regions.append(res.regions)
+            run.followed.append(res.followed)
     return run
 
 
