@@ -1135,6 +1135,9 @@ def test_files_from_windows_editors_are_read(world, tmp_path):
     ("tmpl.pipeline:TrackParams", {"hypothesis_refit_margin": NAN}),
     ("tmpl.pipeline:TrackParams", {"hypothesis_refit_cameras": 0}),
     ("tmpl.pipeline:TrackParams", {"hypothesis_refit_cameras": 1.5}),
+    ("tmpl.pipeline:TrackParams", {"follow": 1}),
+    ("tmpl.pipeline:TrackParams", {"follow_search_every": 0}),
+    ("tmpl.pipeline:TrackParams", {"follow_search_every": 2.5}),
 ])
 def test_library_parameters_refuse_nan_and_out_of_range(cls, kwargs):
     """The library's parameter dataclasses validate too (a negative gate is not "off")."""

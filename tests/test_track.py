@@ -371,6 +371,39 @@ def test_a_camera_without_a_pose_of_its_own_searches_about_the_other_estimators_
     assert searched[found + p.lost_after]["hand"] is None
 
 
+def test_a_lost_camera_searches_about_the_other_estimators_confident_pose():
+    """The eye-in-hand camera is its estimator's only camera: once it has found nothing for
+    ``lost_after`` steps its own track is lost, and it searches a region about estimator I's
+    confident pose (the left camera holds it), not its whole image; once the left camera's finds
+    stop too, for ``lost_after`` steps, its whole image."""
+    from tmpl.pipeline import TrackParams, Tracker
+
+    T_base_obj = make_T(np.eye(3), TARGET)
+    T_base_left = camera_looking_at(TARGET + 0.3 * np.array([0.16, 0.61, 0.77]), TARGET)
+    T_base_hand = camera_looking_at(TARGET + 0.3 * np.array([-0.7, -0.1, 0.7]), TARGET)
+    ws = isotropic_workspace({"hand": None, "left": T_base_left}, 0.01, 0.02, 0.001, 0.001, SMALL.to_dict())
+    T_l, T_h = invert_T(T_base_left) @ T_base_obj, invert_T(T_base_hand) @ T_base_obj
+    p = TrackParams(region_max_fraction=1.0)
+    astray, found = 3, 16  # the hand camera's finds stop at this step, the left's at that
+    steps = found + p.lost_after + 1
+    plan = []
+    for k in range(steps):
+        plan.append([(T_h[:3, :3], T_h[:3, 3], 20.0)] if k < astray else [])
+        plan.append([(T_l[:3, :3], T_l[:3, 3], 20.0)] if k < found else [])
+    det = _PlantedDetector(plan)
+    tracker = Tracker(det, ws, p)
+    img = np.zeros((240, 320, 3), np.uint8)
+    out = [tracker.step({"hand": img, "left": img}, T_base_hand, 0.1 * k) for k in range(steps)]
+    assert all("hand" in out[k].accepted for k in range(1, astray))
+    assert tracker.hand.filter.ready
+    lost = astray + p.lost_after  # the hand camera's first step with its track lost
+    assert all(out[k].regions["hand"] is not None for k in range(1, found)), [o.regions["hand"] for o in out]
+    x0, y0, w, h = out[lost + 1].regions["hand"]  # about the part's true projection (estimator I's pose)
+    u, v = SMALL.project(T_h[:3, 3][None])[0]
+    assert x0 <= u <= x0 + w and y0 <= v <= y0 + h
+    assert out[found + p.lost_after].regions["hand"] is None
+
+
 def test_noise_law_against_the_conventions_text():
     """CONVENTIONS.md: a camera's sigmas hold at reference_m and scale as (z / reference_m) **
     exponent (z the measured depth); the estimators' notes: times (significance_ref / significance)
@@ -830,6 +863,68 @@ def test_joint_measurement_through_the_tracker(recording, small_db):
                 own.append(np.linalg.norm(T[:3, 3] - truth[:3, 3]))
     print(1000 * np.array(joint), 1000 * np.array(own))
     assert np.median(joint) < 0.5 * np.median(own)
+
+
+def test_follow_refines_from_the_prediction_between_searches(recording, small_db):
+    """``follow``: between the searches (each camera's at least every ``follow_search_every``
+    steps, the cameras staggered) a tracked camera's part is refined from its predicted pose and
+    verified instead of searched; its measurement carries the refined, verified pose with the
+    score and significance of the camera's last searched one; `run_estimation` on the steps
+    reproduces the tracker's estimates exactly, which stay as near the truth as the searches'."""
+    from tmpl.detect import Detector
+    from tmpl.estimation.run import run_estimation
+    from tmpl.pipeline import TrackParams, Tracker, track_recording
+    from tmpl.recording import open_recording
+    from tmpl.workspace import load_workspace
+
+    ws = load_workspace(recording / "workspace.json")
+    rec = open_recording(recording, ws)
+    det = Detector([small_db])
+    truth = _truth(recording)
+    p = TrackParams(region_max_fraction=1.0, follow_search_every=3)
+    runs = {on: track_recording(rec, Tracker(det, ws, replace(p, follow=on))) for on in (True, False)}
+    assert not any(runs[False].followed)
+    followed = runs[True].followed
+    assert sum(len(f) for f in followed) >= 3, followed
+    names, steps = list(ws.cameras), runs[True].steps
+    for k, f in enumerate(followed):
+        for name in f:
+            assert (k + names.index(name)) % 3 != 0  # searched at these steps
+            (m,) = [m for m in steps[k].detections if m.camera == name]
+            searched = [q.significance for j in range(k) if name not in followed[j]
+                        for q in steps[j].detections if q.camera == name]
+            assert m.significance == searched[-1]  # the last search's, carried on
+    again, _, _ = run_estimation(steps, ws, p.estimator, "block")
+    for a, b in zip(again, runs[True].estimates):
+        assert np.array_equal(a.base.t, b.base.t) and np.array_equal(a.fused.q, b.fused.q)
+    err = {on: [np.linalg.norm(e.fused.t - truth[:3, 3]) for e in runs[on].estimates[1:]] for on in (True, False)}
+    print({on: np.round(1000 * np.array(v), 2) for on, v in err.items()})
+    assert max(err[True]) < max(err[False]) + 0.002
+
+
+def test_follow_falls_back_to_the_search_where_verification_fails(recording, small_db):
+    """A prediction 3 cm off: the refinement from it does not verify (`_follow` gives no
+    detection), so the camera's region is searched at that step."""
+    from tmpl.detect import Detector
+    from tmpl.pipeline import TrackParams, Tracker
+    from tmpl.recording import open_recording
+    from tmpl.workspace import load_workspace
+
+    ws = load_workspace(recording / "workspace.json")
+    rec = open_recording(recording, ws)
+    tracker = Tracker(Detector([small_db]), ws, TrackParams(region_max_fraction=1.0, follow=True, follow_search_every=100))
+    cams = {n: rec.camera(n, 0, rec.image(n, 0).shape) for n in ws.cameras}
+    for k in range(3):
+        res = tracker.step({n: rec.image(n, k) for n in ws.cameras}, rec.T_base_hand("hand", k), float(k), cams)
+    assert res.followed, res.accepted
+    name = next(iter(res.followed))
+    img, cam, _ = tracker._request(rec.image(name, 3), cams[name], res.regions[name])
+    det, view = tracker._follow(name, img, cam)
+    assert det is not None and det.verified and det.refined
+    true_pose = tracker.predicted_T_cam_obj
+    tracker.predicted_T_cam_obj = lambda n: true_pose(n) @ make_T(np.eye(3), [0.03, 0.0, 0.0])
+    det, view = tracker._follow(name, img, cam)
+    assert det is None and view is not None
 
 
 def test_joint_measurement_only_from_cameras_the_gate_accepts(recording, small_db):
