@@ -9,6 +9,10 @@ A :class:`Tracker` holds the detector (databases loaded once) and the two estima
    camera, another fixed one) saw the part at one of the last ``lost_after`` steps, only a region around the predicted projection of the part is
    searched (a crop of side ``region_scale`` times the part's projected diameter plus a margin,
    detected with the camera shifted to the crop, the boxes shifted back); otherwise the whole image.
+   With ``follow`` (tracking by refinement, as model-based trackers reach camera rate), a camera
+   whose last measurement the gate accepted is not searched between its searches (every
+   ``follow_search_every`` steps): its part's contour is refined from the predicted pose against
+   the region and verified, and where that fails verification the region is searched at once.
 3. Choosing the measurement, one per camera: among the ``candidates`` most significant detections
    of the tracked part, the one the camera's estimator's gate accepts best (least squared
    Mahalanobis distance from its prediction), so that a wrong template loses to the right one.
@@ -483,6 +487,28 @@ class Tracker:
         self.n_switches = 0
         self._part = part
         self._quality = {}         # follow: per camera (score, significance) of its last searched measurement
+
+    def warm_up(self):
+        """Load (or compile) now the kernels this tracker calls beyond the detector's
+        (:meth:`tmpl.detect.Detector.warm_up`): the refinement against several cameras at once
+        (the joint measurement's, the twin test's: one kernel per number of cameras) and the twin
+        test's distinctive points, on a noise image, so that the first steps are timed like the
+        rest (a cold cache compiled them at the first joint measurement and twin test: several
+        seconds).  Returns the tracker."""
+        from .refine import CameraView, distinctive_shares, refine_pose
+
+        model = self._contour_model()
+        if model is None:
+            return self
+        cam = self._part.db.camera
+        noise = np.random.default_rng(0).integers(0, 256, (cam.height, cam.width, 3), dtype=np.uint8)
+        view = CameraView.from_image(noise, cam)
+        T = make_T(np.eye(3), [0.0, 0.0, float(np.median(model.distance))] - model.centre)  # ahead, at a training distance
+        for n in range(2, len(self.ws.cameras) + 1):
+            refine_pose(model, [view] * n, T, joint_refine_params())
+        if len(self.twins):
+            distinctive_shares(model, view, T, T @ self.twins[0])
+        return self
 
     def step(self, frames, T_base_hand=None, stamp=None, cameras=None):
         """Process one time step.
@@ -1351,7 +1377,7 @@ def track_command(recording, databases, workspace=None, output=None, measurement
         pool = DetectorPool(executor, detector)
     name = obj or detector.parts[0].db.name
     twins = near_symmetries(rec, name, params.near_symmetry_tol) if name in rec.objects else None
-    tracker = Tracker(detector, ws, params, obj, twins, detect_many=pool)
+    tracker = Tracker(detector, ws, params, obj, twins, detect_many=pool).warm_up()
     T_true = truth_poses(rec, tracker.obj) if truth else None
     S = part_symmetries(rec, tracker.obj) if truth else None
     run = track_recording(rec, tracker, progress, on_warning)
