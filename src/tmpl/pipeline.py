@@ -207,8 +207,8 @@ class TrackParams:
     follow : bool
         Tracking by refinement (module notes, 2): a camera whose last measurement the gate
         accepted is not searched; the part's contour is refined from its predicted pose against
-        the region (:func:`tmpl.refine.refine_pose`, the detector's refinement settings) and
-        verified (:func:`tmpl.refine.verify`), and the verified pose goes in as the camera's one
+        the region (:func:`tmpl.refine.refine_pose`, the detector's refinement settings at level
+        0 alone, then where that fails verification at the detector's levels) and verified (:func:`tmpl.refine.verify`), and the verified pose goes in as the camera's one
         candidate, with the score and significance of its last searched measurement (the noise
         law's).  Where it fails verification the region is searched at the same step.
     follow_search_every : int
@@ -627,12 +627,19 @@ class Tracker:
         view = CameraView(GradientPyramid(image, self._part.feature_params), camera)
         rp = self.detector.params.refinement
         T0 = self.predicted_T_cam_obj(name)
-        res = refine_pose(model, [view], T0, replace(rp, chamfer_iter=0))
-        if res.n_inliers < rp.min_points:
-            return None, view
-        T = res.T_base_obj
-        ver = verify(model, view, T, rp)
-        if not ver.passed:
+        # Level 0 alone first: the prediction lies within a pixel or two, and from it the coarse
+        # level turned the bracket's part by 7 degrees in seed 4's left camera (level 0 alone: 0.5,
+        # verified).  Where that fails verification, the detector's levels: flange seed 1's left
+        # camera, level 0 alone 0.75 of the contour confirmed (lift 0.5), the levels 0.89.
+        for levels in dict.fromkeys([(0,), tuple(rp.levels)]):
+            res = refine_pose(model, [view], T0, replace(rp, levels=levels, chamfer_iter=0))
+            if res.n_inliers < rp.min_points:
+                continue
+            T = res.T_base_obj
+            ver = verify(model, view, T, rp)
+            if ver.passed:
+                break
+        else:
             return None, view
         score, sig = self._quality[name]
         c = T[:3, :3] @ self._centre + T[:3, 3]
