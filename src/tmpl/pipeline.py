@@ -486,6 +486,8 @@ class Tracker:
         self._votes = (None, 0)    # (twin index, consecutive tests it won)
         self.n_switches = 0
         self._part = part
+        # follow needs the part's contour model and the detector's refinement settings
+        self._can_follow = params.follow and getattr(part, "contour", None) is not None and hasattr(dp, "refinement")
         self._quality = {}         # follow: per camera (score, significance) of its last searched measurement
 
     def warm_up(self):
@@ -608,13 +610,9 @@ class Tracker:
         comes from its own estimator's prediction, the gate accepted its last measurement (and one
         of a search before), and `phase` (the step index plus the camera's, which staggers the
         cameras' searches) is no multiple of ``follow_search_every``."""
-        p = self.params
-        if not p.follow or region is None or name not in self._quality or self.misses[name] > 0:
+        if not self._can_follow or region is None or name not in self._quality or self.misses[name] > 0:
             return False
-        if phase % p.follow_search_every == 0:
-            return False
-        est = self._estimator(name)
-        return est.filter.ready and self._contour_model() is not None
+        return phase % self.params.follow_search_every != 0 and self._estimator(name).filter.ready
 
     def _follow(self, name, image, camera):
         """Camera `name`'s part refined from its predicted pose against `image` (its region, with
