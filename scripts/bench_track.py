@@ -9,20 +9,21 @@ load stretches far less: on a shared machine that is the figure to compare acros
 Tracker is the one ``tmpl track`` builds: with the part's near-symmetric twins from the recording's
 model (their image tests are the 'twins' stage).  A line per round gives each camera's frames
 searched in a region and on its whole image, with the mean detection time of each (a camera that
-keeps falling back to its whole image shows there).  With the
-fixed cameras' joint measurement on (``TrackParams.joint``, the default) each round tracks twice,
-with it and without it, one after the other: its cost per step is the 'joint' stage.
+keeps falling back to its whole image shows there).  Each round also tracks with the fixed
+cameras' joint measurement off (``TrackParams.joint``; ``--no-off`` leaves that out): its cost per
+step is the 'joint' stage.
 
-With ``--follow`` a third run per round tracks by refinement (``TrackParams.follow``, joint on);
-its cameras' followed frames show with their mean ms (the refinement and verification of the
-region from the prediction, and the region's gradients) beside the searched ones.
+With tracking by refinement (``TrackParams.follow``, the default) the per-camera line gives each
+camera's followed frames with their mean ms (the region's gradients, the refinement from the
+prediction and its verification) beside the searched ones; ``--search`` adds a run per round with
+it off (every tracked camera's region searched at every step, as before it).
 
 The detector is ``tmpl track``'s (:func:`tmpl.pipeline.tracking_detect_params`: verification on the
 outline alone).  To compare with another source tree, run this script with that tree first on
 ``PYTHONPATH`` (it uses nothing newer than ``Tracker``'s ``detect_many`` and ``tracking_detect_params``;
-``--follow`` needs a tree with ``TrackParams.follow``).
+``--search`` needs a tree with ``TrackParams.follow``).
 
-Usage: python scripts/bench_track.py REC --db DB [--steps 60] [--rounds 2] [--follow]
+Usage: python scripts/bench_track.py REC --db DB [--steps 60] [--rounds 2] [--search] [--no-off]
   e.g. tmpl simulate cad/bracket.stl -o out/rec --steps 60 && tmpl train cad/bracket.stl
        python scripts/bench_track.py out/rec --db templates/bracket.h5
 """
@@ -121,7 +122,8 @@ def main():
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--threads", type=int, default=TrackParams().threads,
                     help="numba threads for detection (both runs); 0: numba's default")
-    ap.add_argument("--follow", action="store_true", help="a third run per round: tracking by refinement")
+    ap.add_argument("--search", action="store_true", help="a run per round without tracking by refinement "
+                    "(TrackParams.follow off)")
     ap.add_argument("--no-off", action="store_true", help="leave out the joint-off run")
     a = ap.parse_args()
     set_threads(a.threads or None)
@@ -130,16 +132,18 @@ def main():
     steps = min(a.steps, len(rec))
     detector = Detector(a.db, tracking_detect_params()).warm_up()
     params = TrackParams()
-    runs = [("joint on", params)] + ([] if a.no_off else [("joint off", replace(params, joint=False))])
-    if a.follow:
-        runs.append(("follow", replace(params, follow=True)))
+    runs = [("joint on", params)]
+    if a.search and getattr(params, "follow", False):
+        runs.append(("joint on, no follow", replace(params, follow=False)))
+    if not a.no_off:
+        runs.append(("joint off", replace(params, joint=False)))
     img = rec.image(ws.hand or ws.fixed[0], 0)
     print(f"{a.recording}: {len(ws.cameras)} cameras at {img.shape[1]}x{img.shape[0]}, {steps} steps, "
           f"{detector.n_templates} templates, detection on {numba.get_num_threads()} thread(s)")
     name = detector.parts[0].db.name
     twins = near_symmetries(rec, name, params.near_symmetry_tol) if name in rec.objects else None
     for r in range(a.rounds):
-        for label, p in runs:  # the joint measurement on and off, interleaved
+        for label, p in runs:  # interleaved
             timed = _TimedDetect(detector)
             c0 = time.process_time()
             run = track_recording(_Head(rec, steps), Tracker(detector, ws, p, near_symmetries=twins, detect_many=timed))

@@ -1136,6 +1136,7 @@ def test_files_from_windows_editors_are_read(world, tmp_path):
     ("tmpl.pipeline:TrackParams", {"hypothesis_refit_cameras": 0}),
     ("tmpl.pipeline:TrackParams", {"hypothesis_refit_cameras": 1.5}),
     ("tmpl.pipeline:TrackParams", {"follow": 1}),
+    ("tmpl.pipeline:TrackParams", {"follow_hand": "no"}),
     ("tmpl.pipeline:TrackParams", {"follow_search_every": 0}),
     ("tmpl.pipeline:TrackParams", {"follow_search_every": 2.5}),
 ])

@@ -9,8 +9,9 @@ A :class:`Tracker` holds the detector (databases loaded once) and the two estima
    camera, another fixed one) saw the part at one of the last ``lost_after`` steps, only a region around the predicted projection of the part is
    searched (a crop of side ``region_scale`` times the part's projected diameter plus a margin,
    detected with the camera shifted to the crop, the boxes shifted back); otherwise the whole image.
-   With ``follow`` (tracking by refinement, as model-based trackers reach camera rate), a camera
-   whose last measurement the gate accepted is not searched between its searches (every
+   With ``follow`` (tracking by refinement, as model-based trackers reach camera rate), a fixed
+   camera (with ``follow_hand`` the eye-in-hand one too) whose last measurement the gate accepted
+   is not searched between its searches (every
    ``follow_search_every`` steps): its part's contour is refined from the predicted pose against
    the region and verified, and where that fails verification the region is searched at once.
 3. Choosing the measurement, one per camera: among the ``candidates`` most significant detections
@@ -205,8 +206,8 @@ class TrackParams:
         0.28) and T-LESS obj 05 1.2 mm (left 1.0); with 3, 0.27 degrees and 1.1 mm; with 5, 0.18
         and 0.9.
     follow : bool
-        Tracking by refinement (module notes, 2): a camera whose last measurement the gate
-        accepted is not searched; the part's contour is refined from its predicted pose against
+        Tracking by refinement (module notes, 2): a fixed camera (see `follow_hand`) whose last
+        measurement the gate accepted is not searched; the part's contour is refined from its predicted pose against
         the region (:func:`tmpl.refine.refine_pose`, the detector's refinement settings at level
         0 alone, then where that fails verification at the detector's levels) and verified (:func:`tmpl.refine.verify`), and the verified pose goes in as the camera's one
         candidate, with the score and significance of its last searched measurement (the noise
@@ -214,6 +215,14 @@ class TrackParams:
     follow_search_every : int
         With `follow`, each camera's region is searched at least every this many steps (the
         cameras staggered), which catches a track held on a wrong template or twin.
+    follow_hand : bool
+        With `follow`, the eye-in-hand camera follows too.  Off by default: its measurements
+        alone feed estimator II, and refined from that estimator's prediction they held a wrong
+        one there (T-LESS obj 05: estimate II 5-6 degrees off from step 60 to 120, decaying only
+        at the searches, where the search's measurements had it reconciled with estimate I at
+        step 60; fused 0.25 degrees against 0.21).  The fixed cameras' own measurements reach
+        estimator I only where their joint measurement fails (``joint``), which is refined from
+        its prediction anyway.
     estimator : EstimatorParams
     """
 
@@ -249,8 +258,9 @@ class TrackParams:
     joint_min_sigma_m: float = 2e-4
     joint_min_sigma_rad: float = 1e-3
     joint_samplings: int = 5
-    follow: bool = False
+    follow: bool = True
     follow_search_every: int = 5
+    follow_hand: bool = False
 
     def __post_init__(self):
         if not isinstance(self.joint, bool):
@@ -262,8 +272,9 @@ class TrackParams:
         for name in ("joint_min_sigma_m", "joint_min_sigma_rad"):
             if not 0.0 < getattr(self, name) < 1.0:
                 raise InputError(f"{name}: expected a standard deviation in (0, 1), got {getattr(self, name)!r}")
-        if not isinstance(self.follow, bool):
-            raise InputError(f"follow: expected true or false, got {self.follow!r}")
+        for name in ("follow", "follow_hand"):
+            if not isinstance(getattr(self, name), bool):
+                raise InputError(f"{name}: expected true or false, got {getattr(self, name)!r}")
         if not (isinstance(self.follow_search_every, (int, np.integer)) and self.follow_search_every >= 1):
             raise InputError(f"follow_search_every: expected an integer >= 1, got {self.follow_search_every!r}")
         if not isinstance(self.corroborate_unverified, bool):
@@ -611,6 +622,8 @@ class Tracker:
         of a search before), and `phase` (the step index plus the camera's, which staggers the
         cameras' searches) is no multiple of ``follow_search_every``."""
         if not self._can_follow or region is None or name not in self._quality or self.misses[name] > 0:
+            return False
+        if name == self.ws.hand and not self.params.follow_hand:
             return False
         return phase % self.params.follow_search_every != 0 and self._estimator(name).filter.ready
 
