@@ -13,17 +13,17 @@ keeps falling back to its whole image shows there).  Each round also tracks with
 cameras' joint measurement off (``TrackParams.joint``; ``--no-off`` leaves that out): its cost per
 step is the 'joint' stage.
 
-With tracking by refinement (``TrackParams.follow``, the default) the per-camera line gives each
-camera's followed frames with their mean ms (the region's gradients, the refinement from the
-prediction and its verification) beside the searched ones; ``--search`` adds a run per round with
-it off (every tracked camera's region searched at every step, as before it).
+``--follow`` adds a run per round with tracking by refinement (``TrackParams.follow``) the other
+way from its default; with it on, the per-camera line gives each camera's followed frames with
+their mean ms (the region's gradients, the refinement from the prediction and its verification)
+beside the searched ones.
 
 The detector is ``tmpl track``'s (:func:`tmpl.pipeline.tracking_detect_params`: verification on the
 outline alone).  To compare with another source tree, run this script with that tree first on
 ``PYTHONPATH`` (it uses nothing newer than ``Tracker``'s ``detect_many`` and ``tracking_detect_params``;
-``--search`` needs a tree with ``TrackParams.follow``).
+``--follow`` needs a tree with ``TrackParams.follow``).
 
-Usage: python scripts/bench_track.py REC --db DB [--steps 60] [--rounds 2] [--search] [--no-off]
+Usage: python scripts/bench_track.py REC --db DB [--steps 60] [--rounds 2] [--follow] [--no-off]
   e.g. tmpl simulate cad/bracket.stl -o out/rec --steps 60 && tmpl train cad/bracket.stl
        python scripts/bench_track.py out/rec --db templates/bracket.h5
 """
@@ -122,8 +122,8 @@ def main():
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--threads", type=int, default=TrackParams().threads,
                     help="numba threads for detection (both runs); 0: numba's default")
-    ap.add_argument("--search", action="store_true", help="a run per round without tracking by refinement "
-                    "(TrackParams.follow off)")
+    ap.add_argument("--follow", action="store_true", help="a run per round with tracking by refinement "
+                    "(TrackParams.follow) the other way from its default")
     ap.add_argument("--no-off", action="store_true", help="leave out the joint-off run")
     a = ap.parse_args()
     set_threads(a.threads or None)
@@ -133,8 +133,8 @@ def main():
     detector = Detector(a.db, tracking_detect_params()).warm_up()
     params = TrackParams()
     runs = [("joint on", params)]
-    if a.search and getattr(params, "follow", False):
-        runs.append(("joint on, no follow", replace(params, follow=False)))
+    if a.follow and hasattr(params, "follow"):
+        runs.append((f"joint on, follow {'off' if params.follow else 'on'}", replace(params, follow=not params.follow)))
     if not a.no_off:
         runs.append(("joint off", replace(params, joint=False)))
     img = rec.image(ws.hand or ws.fixed[0], 0)

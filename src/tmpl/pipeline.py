@@ -223,6 +223,17 @@ class TrackParams:
         step 60; fused 0.25 degrees against 0.21).  The fixed cameras' own measurements reach
         estimator I only where their joint measurement fails (``joint``), which is refined from
         its prediction anyway.
+
+        Measured (``/tmp/lead/track_v3.sh`` cells, steps 100-199, against main before it): the fused
+        medians of the ten cells within 0.03 degrees and 0.0 mm of main's, flange seed 1 better
+        (0.4 mm / 0.60 deg against 0.6 / 0.68); ``scripts/bench_track.py`` CPU steps/s, loaded
+        machine: bracket README cell 16.0-18.0 against 11.1-12.1 without it (main 9.0-11.3),
+        flange seed 1 11.0-13.0 against 8.6-9.8 (main 6.7-9.0).  Off by default: the fixed cameras'
+        followed measurements start from estimator I's prediction, the gate accepts them where a
+        search's were rejected (bracket seed 2's torso camera), and estimator I takes their joint
+        measurement at more steps (67 of 100 against 35): its median NEES against the truth rose
+        from 6.6 to 16.0 there (T-LESS seed 1: 10.3 to 23.5; flange seeds 1, 2: 6.3 to 10.2, 4.0 to
+        8.1), the errors unchanged: more confident, not more right.
     estimator : EstimatorParams
     """
 
@@ -258,7 +269,7 @@ class TrackParams:
     joint_min_sigma_m: float = 2e-4
     joint_min_sigma_rad: float = 1e-3
     joint_samplings: int = 5
-    follow: bool = True
+    follow: bool = False
     follow_search_every: int = 5
     follow_hand: bool = False
 

@@ -544,11 +544,10 @@ def run_trial(cell, detector, grasp, part, part_path, config=ServoConfig(), rng=
     ws = servo_workspace(cell, sigma_v=np.pi if grasp.yaw_free else 0.25)
     # The fixed cameras' joint measurement (TrackParams.joint) stays off here: it was chosen on
     # tmpl track's cells (pyrender images, a part at rest); the servo trials (TinyRenderer
-    # images, a part that is pushed and grasped) have not been run with it; nor tracking by
-    # refinement (TrackParams.follow), for the same reason.
+    # images, a part that is pushed and grasped) have not been run with it.
     tracker = Tracker(detector, ws, track_params or TrackParams(
-        init_agree_m=config.init_agree_m, corroborate_unverified=config.corroborate_unverified, joint=False,
-        follow=False), prior=prior)
+        init_agree_m=config.init_agree_m, corroborate_unverified=config.corroborate_unverified, joint=False),
+        prior=prior)
     T_tcp_cam = invert_T(_T_GRIPPER_TCP) @ cell.T_gripper_cam
     dt = 1.0 / config.rate_hz
     hist, frames = [], []
