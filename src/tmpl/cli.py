@@ -447,7 +447,7 @@ def track(
     executor: ExecutorName = typer.Option(ExecutorName.local, help="With --camera-workers > 1: " + _EXECUTOR_HELP),
     address: Optional[str] = typer.Option(None, help=_ADDRESS_HELP),
     calibrate: Optional[Path] = typer.Option(None, "--calibrate", help="Write the workspace with each camera's sigmas calibrated on this run against the truth (implies --truth)."),
-    follow: bool = typer.Option(TrackParams().follow, help="Track by refinement: refine a tracked camera's part from its predicted pose, searching its region only every few steps or where that fails verification."),
+    follow: bool = typer.Option(TrackParams().follow, help="Track by refinement: refine a tracked fixed camera's part from its predicted pose, searching its region only every few steps or where that fails verification (TrackParams.follow)."),
 ):
     """Track a part through a multi-camera recording: detection per camera, estimators I and II, fusion."""
     from dataclasses import replace
