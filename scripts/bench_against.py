@@ -4,6 +4,14 @@ interleaved per image in one process: CPU ms (process_time) and wall ms per imag
 two versions return identical detections (template, score, box, significance, coarse and refined
 poses, verification: compared bit for bit).
 
+cv2.linemod's row is its ``match`` call alone (the speed target's baseline: same threshold, same
+templates, same thread count), timed inside :meth:`tmpl.baseline.LinemodBaseline.detect`; the row
+below it (``+NMS,poses``) is that whole call, which adds the BGR copy and, in Python, NMS over
+every match and the coarse poses (on the LM-O photographs, with thousands of matches, 13-18 ms more:
+counting it would flatter tmpl).  tmpl's rows are ``Detector.detect`` whole (matching, NMS, coarse
+poses, refinement, verification).  Per kind, also the median over images of each version's CPU time
+over linemod's match's.
+
 The other version's ``tmpl`` package (a source tree, e.g. ``git archive REV src | tar -x -C DIR``)
 is copied into a temporary folder as package ``tmpl_ref`` (tmpl's modules import each other
 relatively), so both run in this process on the same images, the load on a shared machine
@@ -83,27 +91,32 @@ def main():
     print(f"{part.name}: {len(db)} templates, {args.images} images 640x480 per background, threshold "
           f"{args.threshold:g}, threads {args.threads or 'default'}; other = {args.ref_src}")
     for kind in ("synthetic", "real"):
-        times = {"other": [], "this": [], "cv2.linemod": []}
+        times = {"other": [], "this": [], "cv2.linemod": [], "  +NMS,poses": []}
         same = 0
         for bg in backgrounds(kind, rng, args.images):
             img, _ = plant(renderer, between_pose(db, rng, off_axis=0.15), DEFAULT_CAMERA, bg, rng, noise=3.0)
             best = {k: [np.inf, np.inf] for k in times}
             out = {}
             for _ in range(3):
-                for k in times:
+                for k in ("other", "this", "cv2.linemod"):
                     w, c = time.perf_counter(), time.process_time()
                     if k == "cv2.linemod":
                         lm.detect(img, DEFAULT_CAMERA, args.threshold, top_k=5)
                     else:
                         out[k] = dets[k].detect(img, DEFAULT_CAMERA)
                     w, c = 1000 * (time.perf_counter() - w), 1000 * (time.process_time() - c)
+                    if k == "cv2.linemod":  # the target: linemod's match call alone
+                        best["  +NMS,poses"] = [min(best["  +NMS,poses"][0], c), min(best["  +NMS,poses"][1], w)]
+                        c, w = (1000 * v for v in lm.last_match_s)
                     best[k] = [min(best[k][0], c), min(best[k][1], w)]
             same += _records(out["other"]) == _records(out["this"])
             for k in times:
                 times[k].append(best[k])
+        ratio = {k: np.median(np.array(times[k])[:, 0] / np.array(times["cv2.linemod"])[:, 0]) for k in ("other", "this")}
         for k, v in times.items():
             a = np.array(v)
-            print(f"  {kind:<10}{k:<12} CPU {np.median(a[:, 0]):7.1f} ms   wall {np.median(a[:, 1]):7.1f} ms")
+            print(f"  {kind:<10}{k:<12} CPU {np.median(a[:, 0]):7.1f} ms   wall {np.median(a[:, 1]):7.1f} ms"
+                  + (f"   CPU / linemod match {ratio[k]:.2f}" if k in ratio else ""))
         print(f"  {kind:<10}identical detections (other, this) on {same}/{args.images} images")
     renderer.close()
     shutil.rmtree(tmp, ignore_errors=True)

@@ -15,7 +15,9 @@ and verification at its defaults: what ``tmpl detect`` does; with refinement tmp
 ``DetectParams.refine_margin`` below the threshold and keeps what verification confirms there),
 tmpl without refinement (and with --chamfer-iter or --chamfer-retry, "tmpl" has those settings and "tmpl
 defaults" is tmpl at its defaults), and cv2.linemod's match() with the same NMS and coarse-pose code, all at
-the same threshold (default 80).  Printed per part and background:
+the same threshold (default 80); linemod's time is its match() call alone (tmpl's is the whole
+``Detector.detect``): the Python NMS over its thousands of matches on the photographs is not
+linemod's work.  Printed per part and background:
 
 - ms/image: median and 10th percentile of the wall time of detect() (the percentile is the
   steadier figure on a shared machine: contention only ever adds time);
@@ -263,9 +265,10 @@ def bench_part(model, args):
                 t = time.perf_counter()
                 if name == "cv2.linemod":
                     found = lm.detect(img, DEFAULT_CAMERA, args.threshold, top_k=5)
+                    ms = 1000 * lm.last_match_s[1]  # its match call alone (NMS and poses in Python excluded)
                 else:
                     found = methods[name].detect(img, DEFAULT_CAMERA)
-                ms = 1000 * (time.perf_counter() - t)
+                    ms = 1000 * (time.perf_counter() - t)
                 hit = bool(found) and box_iou(found[0].bbox, box) >= 0.5
                 rot = tr = np.nan
                 ok = False

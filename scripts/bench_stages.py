@@ -60,8 +60,10 @@ def instrument():
     for n in ("gradients", "quantize", "spread", "response_maps", "_response_halves", "linearize"):
         _timed(M, n, f"pyramid: {n.strip('_')}")
     _timed(M, "_map_moments", "pyramid: background")
+    _timed(M, "_spread_background", "pyramid: background")
     _timed(M, "_coarse_scores" if hasattr(M, "_coarse_scores") else "coarse_scores", "search: coarse scores")
     _timed(M, "best_per_position", "search: best per position")
+    _timed(M, "_top_per_position", "search: best per position")
     _timed(M, "refine", "search: level windows")
     _timed(D, "significance", "detect: significance")
     _timed(D, "nms", "detect: nms")
@@ -140,7 +142,8 @@ def main():
                 if lm is not None:
                     t = time.process_time()
                     lm.detect(img, DEFAULT_CAMERA, args.threshold, top_k=5)
-                    _spent["cv2.linemod match"] = time.process_time() - t
+                    _spent["cv2.linemod match"] = lm.last_match_s[0]  # the match call alone
+                    _spent["cv2.linemod match + NMS, poses"] = time.process_time() - t
                 for key, v in _spent.items():
                     best[key] = min(best.get(key, np.inf), v)
             rows.append(best)

@@ -54,8 +54,9 @@ def ref_quantize(gx, gy, mag, weak, vote, bounds, out_bits):
     out_bits[:] = np.where((mag > weak) & (n >= vote), (1 << best).astype(np.uint8), 0)
 
 
-def ref_refine_pass(pyr, level, prepared, t, x, y, win, step):
-    """Every window position of every candidate summed from the response maps directly."""
+def ref_refine_pass(pyr, level, prepared, t, x, y, win, step, need=None):
+    """Every window position of every candidate summed from the response maps directly; with
+    `need`, a candidate whose best sum is below its template's need gets -1."""
     maps = pyr.maps[level]
     h, w = pyr.shape[level]
     best_sum = np.empty(len(t), np.int32)
@@ -75,6 +76,8 @@ def ref_refine_pass(pyr, level, prepared, t, x, y, win, step):
             top = max(sums.values())
             at = np.array([p for p, s in sums.items() if s == top], float)
             best_sum[c], bx[c], by[c] = top, at[:, 0].mean(), at[:, 1].mean()
+            if need is not None and top < need[t[c]]:
+                best_sum[c] = -1
     return best_sum, bx, by
 
 
@@ -277,3 +280,159 @@ def test_bin_pair_equals_the_angle_formula():
             y, x = s * nx + c * ny, c * nx - s * ny
             want = int(math.floor((math.degrees(math.atan2(y, x)) % 180.0) / 22.5 - 0.5))
             assert RF._bin_pair(y, x, RF._PAIR_COS, RF._PAIR_SIN) == want, (y, x)
+
+
+def ref_centred_3x3(bits):
+    """The verification's neighbourhood as first written: a forward 3x3 spread moved one pixel
+    down and right, the border rows and columns keeping their own."""
+    s = F.spread(bits, 3)
+    near = np.zeros_like(s)
+    near[1:, 1:] = s[:-1, :-1]
+    near[0, 1:] = s[0, :-1]
+    near[1:, 0] = s[:-1, 0]
+    near[0, 0] = s[0, 0]
+    return near
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 7), (6, 1), (2, 2), (3, 3), (37, 53)])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_near_3x3_equals_the_shifted_spread(shape, dtype):
+    rng = np.random.default_rng(5)
+    bits = (np.left_shift(1, rng.integers(0, 16 if dtype == np.uint16 else 8, shape))
+            * (rng.random(shape) < 0.3)).astype(dtype)
+    got = F.near_3x3(bits)
+    assert got.dtype == dtype and np.array_equal(got, ref_centred_3x3(bits))
+
+
+def test_signed_bits_equal_the_masked_shift():
+    rng = np.random.default_rng(6)
+    gx = rng.integers(-3, 4, (41, 67)).astype(np.float32)  # zeros on both axes: the fold's ties
+    gy = rng.integers(-3, 4, (41, 67)).astype(np.float32)
+    bits = (np.left_shift(1, rng.integers(0, 8, gx.shape)) * (rng.random(gx.shape) < 0.5)).astype(np.uint8)
+    want = bits.astype(np.uint16)
+    want[(gy < 0) | ((gy == 0) & (gx < 0))] <<= np.uint16(8)
+    assert np.array_equal(F.signed_bits(bits, gx, gy), want)
+
+
+def test_quantisation_of_a_dense_texture_equals_its_definition():
+    """The counters-in-a-word vote against the plain count where nearly every pixel has a
+    gradient (random texture) and at every strict-majority vote."""
+    rng = np.random.default_rng(8)
+    img = F.cv2.GaussianBlur(rng.integers(0, 256, (97, 131, 3), dtype=np.uint8), (3, 3), 0)
+    gx, gy, mag = F.gradients(img, 3)
+    for vote in (5, 6, 7, 8, 9):
+        got = F.quantize(gx, gy, mag, F.FeatureParams(vote=vote))
+        want = np.empty_like(got)
+        ref_quantize(gx, gy, mag, np.float32(10.0), vote, F._BOUNDS, want)
+        assert np.array_equal(got, want), vote
+        assert got.any()
+
+
+def ref_coarse_candidates(pyr, levels, threshold, params):
+    """Coarse candidates from the dense sums: the top k per position by a stable sort, then (when
+    more) the best `max_candidates` by score."""
+    top = len(levels) - 1
+    T = params.T_at(top)
+    sums = M.coarse_scores(pyr, levels[top]).astype(np.int64)
+    n = levels[top].n_features.astype(np.float64)
+    need = np.ceil(threshold / 100.0 * M.MAX_SIMILARITY * n - 1e-9)
+    n_t, hs, ws = sums.shape
+    out = []
+    for p in range(hs * ws):
+        gy, gx = divmod(p, ws)
+        v = sums[:, gy, gx]
+        ok = np.flatnonzero(v >= need)
+        sc = v[ok] * (1.0 / n[ok])  # the mean similarity, rounded as the matcher rounds it
+        for i in np.argsort(-sc, kind="stable")[: params.candidates_per_position]:
+            out.append((ok[i], gy, gx, sc[i] * (100.0 / M.MAX_SIMILARITY), v[ok[i]]))
+    if not out:
+        return [np.zeros(0, np.int64)] * 4
+    t, gy, gx, score, s = (np.array(a) for a in zip(*out))
+    if len(t) > params.max_candidates:  # else in position order
+        sel = np.argsort(-score, kind="stable")[: params.max_candidates]
+        t, gx, gy, s = t[sel], gx[sel], gy[sel], s[sel]
+    return t, gx * T, gy * T, s
+
+
+@pytest.mark.parametrize("threshold", [0.0, 40.0, 60.0])
+def test_coarse_candidates_equal_the_dense_definition(trained, threshold):
+    """The hits kept beside the coarse sums give the candidates the dense sums give (the top k
+    per position, ties by template, then the best `max_candidates` by a stable sort)."""
+    from tmpl.detect import Detector
+
+    rng = np.random.default_rng(9)
+    det = Detector([trained.db])
+    part = det.parts[0]
+    for params in (M.MatchParams(), M.MatchParams(candidates_per_position=2, max_candidates=40)):
+        pyr = M.ImagePyramid(_image(rng, (203, 251)), 2, part.feature_params, params)
+        got = M.coarse_candidates(pyr, part.levels, threshold, params)
+        want = ref_coarse_candidates(pyr, part.levels, threshold, params)
+        assert len(want[0]) > 0
+        if threshold == 0 and params.max_candidates == 40:
+            assert len(want[0]) == 40  # the cut by score exercised
+        for a, b in zip(got, want):
+            assert np.array_equal(a, b), threshold
+
+
+def test_window_search_with_a_need_equals_its_definition(trained):
+    """With a need per template, the candidates that reach it keep their sums and positions,
+    the others get -1 (the early stop drops only those)."""
+    from tmpl.detect import Detector
+
+    rng = np.random.default_rng(10)
+    det = Detector([trained.db])
+    part = det.parts[0]
+    pyr = M.ImagePyramid(_image(rng, (301, 397)), 2, part.feature_params, det.params.match)
+    lvl = part.levels[0]
+    h, w = pyr.shape[0]
+    n = 300
+    t = rng.integers(0, len(trained.db), n).astype(np.int64)
+    x = (rng.random(n) * (w - lvl.width[t] + 8)).astype(np.int64) - 4
+    y = (rng.random(n) * (h - lvl.height[t] + 8)).astype(np.int64) - 4
+    full = ref_refine_pass(pyr, 0, lvl, t, x, y, 5, 1)
+    scores = 100.0 * full[0][full[0] >= 0] / (M.MAX_SIMILARITY * lvl.n_features[t][full[0] >= 0])
+    # thresholds between scores and on one exactly (the boundary: a score equal to it passes)
+    for thr in (float(np.percentile(scores, 30)) + 1e-6, float(np.percentile(scores, 80)) - 1e-6,
+                float(np.sort(scores)[-5])):
+        need = M.needed_sums(lvl.n_features, thr)
+        got = M._refine_pass(pyr, 0, lvl, t, x, y, 5, 1, need)
+        keep = full[0] >= need[t]
+        assert 0 < keep.sum() < n, thr
+        assert np.array_equal(got[0], np.where(keep, full[0], -1))
+        for a, b in zip(got[1:], full[1:]):
+            assert np.array_equal(a[keep], b[keep])
+        score = 100.0 * full[0] / (M.MAX_SIMILARITY * lvl.n_features[t])
+        assert np.array_equal(keep, score >= thr)  # the need is the threshold's, exactly
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (3, 2), (5, 7), (40, 65), (16, 256)])
+def test_response_halves_equal_the_lut(shape):
+    """The bitwise response maps equal cv2.LUT of the similarity table, every spread set included
+    (the (16, 256) image holds each of the 256 sets in every column parity)."""
+    assert M._BITWISE_LUT
+    rng = np.random.default_rng(11)
+    sp = rng.integers(0, 256, shape).astype(np.uint8)
+    if shape == (16, 256):
+        sp[:] = np.arange(256, dtype=np.uint8)[None]
+        sp[1::2] = np.roll(sp[1::2], 1, axis=1)
+    flat, H, Wh = M._response_halves(sp)
+    got = flat[: 16 * H * Wh].reshape(2, 8, H, Wh)
+    H, W = shape
+    for o in range(8):
+        full = M.LUT[o][sp]
+        assert np.array_equal(got[0, o, :, : (W + 1) // 2], full[:, 0::2])
+        assert np.array_equal(got[1, o, :, : W // 2], full[:, 1::2])
+        assert not got[1, o, :, W // 2:].any()  # nothing past the last odd column
+    assert not flat[16 * H * Wh:].any()
+
+
+def test_pyramid_background_equals_the_map_moments():
+    """The background from the spread sets' histogram equals the moments of the response maps."""
+    rng = np.random.default_rng(12)
+    for levels in (1, 2):
+        pyr = M.ImagePyramid(_image(rng, (123, 181)), levels, F.FeatureParams(), M.MatchParams())
+        h, w = pyr.shape[0]
+        want = M.background_stats(pyr.maps[0], h, w)
+        for a, b in zip(pyr.background, want):
+            assert np.array_equal(a, b)
+        assert want[0].max() > 0

@@ -9,6 +9,8 @@ so the two differ only in the matching itself.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from .detect import Detection, nms
@@ -31,6 +33,7 @@ class LinemodBaseline:
     def __init__(self, parts):
         import cv2
 
+        self.last_match_s = (float("nan"), float("nan"))
         from .render import Renderer
         from .train import plan_views, view_windows
 
@@ -68,9 +71,16 @@ class LinemodBaseline:
         camera : tmpl.camera.Camera
         objects : collection of str, optional
             Match only these parts' templates (their names), as :meth:`tmpl.detect.Detector.detect`.
+
+        The CPU and wall seconds of cv2.linemod's ``match`` call alone (the baseline the speed
+        targets compare with: the conversion to BGR, NMS and poses after it excluded) are kept in
+        ``last_match_s``, ``(cpu, wall)``.
         """
         ids = [] if objects is None else sorted(objects)
-        matches, _ = self.detector.match([np.ascontiguousarray(image_rgb[..., ::-1])], float(threshold), ids)
+        bgr = np.ascontiguousarray(image_rgb[..., ::-1])
+        wall, cpu = time.perf_counter(), time.process_time()
+        matches, _ = self.detector.match([bgr], float(threshold), ids)
+        self.last_match_s = (time.process_time() - cpu, time.perf_counter() - wall)
         if not matches:
             return []
         boxes = np.array([[m.x, m.y, *self.info[(m.class_id, m.template_id)][4]] for m in matches], float)

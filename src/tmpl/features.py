@@ -24,7 +24,7 @@ import numpy as np
 from ._numba import njit, prange
 
 __all__ = ["FeatureParams", "ContourParams", "quantized_orientations", "quantize", "gradients", "extract_features",
-           "extract_contour", "spread", "N_BINS"]
+           "extract_contour", "spread", "near_3x3", "signed_bits", "N_BINS"]
 
 N_BINS = 8
 
@@ -146,6 +146,40 @@ def _strongest_channel(d, out_gx, out_gy, out_mag):
 @njit(cache=True, parallel=True)
 def _quantize(gx, gy, mag, weak, vote, bounds, out_bits):
     h, w = gx.shape
+    if 2 * vote <= 9:
+        _quantize_counted(gx, gy, mag, weak, vote, bounds, out_bits)
+        return
+    # A bin reaching `vote` > 4.5 of the 9 is the only one: count every bin at once, one byte
+    # counter per bin in a uint64 (1 << 8 b per pixel, summed over the 3x3 window: at most 9 per
+    # counter, no carry), then add 128 - vote to each counter: its top bit is set exactly where it
+    # reached `vote` (119 .. 136: no carry either).
+    one = np.empty((h, w), np.uint64)
+    for y in prange(h):
+        for x in range(w):
+            one[y, x] = np.uint64(1) << np.uint64(8 * _bin_of(gx[y, x], gy[y, x], bounds))
+    lift = np.uint64((128 - vote) * 0x0101010101010101)
+    for y in prange(h):
+        r0, r1, r2 = one[max(y - 1, 0)], one[y], one[min(y + 1, h - 1)]  # borders replicated
+        col = r0 + r1 + r2
+        win = np.empty(w, np.uint64)  # the 3x3 sums of the row
+        for x in range(1, w - 1):
+            win[x] = col[x - 1] + col[x] + col[x + 1]
+        win[0] = col[0] + col[0] + col[min(1, w - 1)]
+        if w > 1:
+            win[w - 1] = col[w - 2] + col[w - 1] + col[w - 1]
+        mr, o = mag[y], out_bits[y]
+        for x in range(w):
+            m = ((win[x] + lift) >> np.uint64(7)) & np.uint64(0x0101010101010101)
+            # byte b's bit to bit b: its product with 2 ** (56 - 7 b) lands on bit 56 + b, the
+            # other products on bits of their own below 56 or past 63 (no carries)
+            bits = np.uint8((m * np.uint64(0x0102040810204080)) >> np.uint64(56))
+            o[x] = bits if mr[x] > weak else np.uint8(0)
+
+
+@njit(cache=True, parallel=True)
+def _quantize_counted(gx, gy, mag, weak, vote, bounds, out_bits):
+    """`_quantize` for a vote of at most 4 of the 9: the most frequent bin, the lowest of equals."""
+    h, w = gx.shape
     raw = np.empty((h, w), np.uint8)
     for y in prange(h):
         for x in range(w):
@@ -159,22 +193,7 @@ def _quantize(gx, gy, mag, weak, vote, bounds, out_bits):
             if mr[x] <= weak:
                 continue
             xm, xp = max(x - 1, 0), min(x + 1, w - 1)
-            if 2 * vote > 9:
-                # A bin reaching `vote` is the majority of the 9: Boyer-Moore's candidate, counted.
-                cand, cnt = r0[xm], 1
-                for v in (r0[x], r0[xp], r1[xm], r1[x], r1[xp], r2[xm], r2[x], r2[xp]):
-                    if cnt == 0:
-                        cand, cnt = v, 1
-                    elif v == cand:
-                        cnt += 1
-                    else:
-                        cnt -= 1
-                n = ((r0[xm] == cand) + (r0[x] == cand) + (r0[xp] == cand) + (r1[xm] == cand) + (r1[x] == cand)
-                     + (r1[xp] == cand) + (r2[xm] == cand) + (r2[x] == cand) + (r2[xp] == cand))
-                if n >= vote:
-                    o[x] = 1 << cand
-                continue
-            counts[:] = 0  # a weaker vote: the most frequent bin, the lowest of equals
+            counts[:] = 0
             for v in (r0[xm], r0[x], r0[xp], r1[xm], r1[x], r1[xp], r2[xm], r2[x], r2[xp]):
                 counts[v] += 1
             b = 0
@@ -369,6 +388,87 @@ def spread(bits, T):
     out = rows.copy()
     for dy in range(1, T):
         out[: h - dy] |= rows[dy:]
+    return out
+
+
+@njit(cache=True, inline="always")
+def _or3(src, dst, n):
+    """``dst[i]`` = OR of ``src[j]`` over ``[max(i - 1, 0), max(i - 1, 0) + 3)`` within ``[0, n)``."""
+    if n == 1:
+        dst[0] = src[0]
+        return
+    dst[0] = src[0] | src[1] | src[min(2, n - 1)]
+    for i in range(1, n - 1):
+        dst[i] = src[i - 1] | src[i] | src[i + 1]
+    dst[n - 1] = src[n - 2] | src[n - 1]
+
+
+@njit(cache=True, parallel=True)
+def _near_3x3(bits, out):
+    h, w = bits.shape
+    rows = np.empty_like(bits)
+    for y in prange(h):
+        _or3(bits[y], rows[y], w)
+    for y in prange(h):
+        y0 = max(y - 1, 0)
+        a, o = rows[y0], out[y]
+        if y0 + 1 < h:
+            b, c = rows[y0 + 1], rows[min(y0 + 2, h - 1)]
+            for x in range(w):
+                o[x] = a[x] | b[x] | c[x]
+        else:
+            o[:] = a
+
+
+def near_3x3(bits):
+    """The orientations within one pixel: ``out[y, x]`` ORs `bits` over rows
+    ``[max(y - 1, 0), max(y - 1, 0) + 3)`` and columns likewise, within the image (the 3x3
+    neighbourhood centred on the pixel; on the first row and column the window starts there).
+    Equal to ``spread(bits, 3)`` moved one pixel down and right, the border rows and columns
+    keeping their own (what verification confirms against), in one pass.
+
+    Parameters
+    ----------
+    bits : ndarray, shape (H, W), uint8 or uint16
+
+    Returns
+    -------
+    near : ndarray, shape (H, W), the dtype of `bits`
+    """
+    bits = np.ascontiguousarray(bits)
+    out = np.empty_like(bits)
+    if bits.size:
+        _near_3x3(bits, out)
+    return out
+
+
+@njit(cache=True, parallel=True)
+def _signed_bits(bits, gx, gy, out):
+    h, w = bits.shape
+    for y in prange(h):
+        b, ax, ay, o = bits[y], gx[y], gy[y], out[y]
+        for x in range(w):
+            flip = (ay[x] < 0) | ((ay[x] == 0) & (ax[x] < 0))
+            o[x] = np.uint16(b[x]) << np.uint16(8 if flip else 0)
+
+
+def signed_bits(bits, gx, gy):
+    """Orientation bits over 360 degrees: bit b of 8 (``1 << b``, the folded bin of
+    :func:`quantize` and :func:`tmpl.refine.GradientPyramid.edge_orientations`) moved to bit
+    b + 8 where the gradient points into the lower half-plane (``gy < 0``, or ``gy == 0`` and
+    ``gx < 0``: the fold of :func:`_bin_of`).
+
+    Parameters
+    ----------
+    bits : ndarray, shape (H, W), uint8
+    gx, gy : ndarray, shape (H, W), float32
+
+    Returns
+    -------
+    signed : ndarray, shape (H, W), uint16
+    """
+    out = np.empty(bits.shape, np.uint16)
+    _signed_bits(np.ascontiguousarray(bits), np.ascontiguousarray(gx), np.ascontiguousarray(gy), out)
     return out
 
 

@@ -162,6 +162,9 @@ def linearize(maps, T):
         maps.reshape(n, hs, T, ws, T).transpose(0, 2, 4, 1, 3).reshape(n, T, T, hs * ws))
 
 
+_HALVES_SLACK = 64  # bytes past the end of the column halves (the window kernel's vector blocks)
+
+
 class ImagePyramid:
     """Spread response maps of one image at every level, computed once and shared by all parts.
 
@@ -226,9 +229,8 @@ class ImagePyramid:
             self._halves.append(None if top else _response_halves(spread_bits))
             self.shape.append((h, w))
             self.padded_shape.append((H, W))
-            if level == 0:  # every other row and column: the even columns' half
-                self.background = (background_stats(self._maps[0], h, w) if top else
-                                   _moments_to_stats(*_map_moments(self._halves[0][0], h, (w + 1) // 2, 2, 1)))
+            if level == 0:  # every other row and column
+                self.background = _spread_background(spread_bits, h, w)
             if top:  # rows padded with zeros for the coarse kernel; `lin` holds the views
                 n, H_, W_ = self._maps[level].shape
                 L = (H_ // T) * (W_ // T)
@@ -242,6 +244,7 @@ class ImagePyramid:
         for level, halves in enumerate(self._halves):
             if self._maps[level] is None:
                 H, W = self.padded_shape[level]
+                halves = self.column_halves(level)
                 full = np.empty((halves.shape[1], H, W), np.uint8)
                 full[:, :, 0::2] = halves[0, :, :, : (W + 1) // 2]
                 full[:, :, 1::2] = halves[1, :, :, : W // 2]
@@ -252,28 +255,98 @@ class ImagePyramid:
         """The level's response maps split by column parity, ``(2, 8, H_l, ceil(W_l / 2))``:
         ``[p, o, y, j] = maps[o, y, 2 j + p]`` (0 past the last column), what the window search
         reads (a stride-2 pass reads contiguous runs)."""
-        if self._halves[level] is None:
-            maps = self._maps[level]
-            n, H, W = maps.shape
-            out = np.zeros((2, n, H, (W + 1) // 2), np.uint8)
-            out[0] = maps[:, :, 0::2]
-            out[1, :, :, : W // 2] = maps[:, :, 1::2]
-            self._halves[level] = out
+        flat, H, Wh = self.flat_halves(level)
+        return flat[: 2 * 8 * H * Wh].reshape(2, 8, H, Wh)
+
+    def flat_halves(self, level, slack=_HALVES_SLACK):
+        """:meth:`column_halves` as one flat array with at least `slack` bytes past its end (the
+        window kernel reads whole vector blocks), and its rows and row length ``(flat, H, Wh)``."""
+        if self._halves[level] is None or len(self._halves[level][0]) < 16 * self._halves[level][1] \
+                * self._halves[level][2] + slack:
+            if self._halves[level] is not None:
+                self._halves[level] = _grown(self._halves[level], slack)
+            else:
+                self._halves[level] = _halves_of_maps(self._maps[level], slack)
         return self._halves[level]
 
 
+def _flat_halves(n, H, Wh, slack):
+    """A zeroed flat buffer for ``(2, n, H, Wh)`` column halves and `slack` bytes more."""
+    return np.zeros(2 * n * H * Wh + slack, np.uint8)
+
+
+def _grown(halves, slack):
+    flat, H, Wh = halves
+    out = _flat_halves(8, H, Wh, slack)
+    out[: 16 * H * Wh] = flat[: 16 * H * Wh]
+    return out, H, Wh
+
+
+def _halves_of_maps(maps, slack):
+    n, H, W = maps.shape
+    Wh = (W + 1) // 2
+    flat = _flat_halves(n, H, Wh, slack)
+    out = flat[: 2 * n * H * Wh].reshape(2, n, H, Wh)
+    out[0] = maps[:, :, 0::2]
+    out[1, :, :, : W // 2] = maps[:, :, 1::2]
+    return flat, H, Wh
+
+
 def _response_halves(spread_bits):
-    """:func:`response_maps` of the even and of the odd columns, ``(2, 8, H, ceil(W / 2))`` (0 past
+    """:func:`response_maps` of the even and of the odd columns as :meth:`ImagePyramid.flat_halves`
+    holds them: ``(flat, H, ceil(W / 2))``, ``flat[: 16 H Wh]`` the ``(2, 8, H, Wh)`` halves (0 past
     the last column)."""
     H, W = spread_bits.shape
-    half = np.zeros((2, H, (W + 1) // 2), np.uint8)
+    Wh = (W + 1) // 2
+    flat = _flat_halves(8, H, Wh, _HALVES_SLACK)
+    if _BITWISE_LUT:
+        _halves_kernel(np.ascontiguousarray(spread_bits), flat, Wh)
+        return flat, H, Wh
+    half = np.zeros((2, H, Wh), np.uint8)
     half[0] = spread_bits[:, 0::2]
     half[1, :, : W // 2] = spread_bits[:, 1::2]
-    out = np.empty((2, 8, H, (W + 1) // 2), np.uint8)
+    out = flat[: 16 * H * Wh].reshape(2, 8, H, Wh)
     for p in range(2):
         for o in range(8):
             cv2.LUT(half[p], LUT[o], dst=out[p, o])
-    return out
+    return flat, H, Wh
+
+
+# LUT as bit operations (what _halves_kernel computes): 4 where the spread set holds o itself, else 1
+# where it holds a neighbouring bin; tests/test_kernel_equivalence.py checks it against LUT.
+_BITWISE_LUT = tuple(_BY_DISTANCE) == (4, 1, 0, 0, 0)
+
+
+@njit(cache=True, parallel=True, boundscheck=False)
+def _halves_kernel(spread_bits, flat, Wh):
+    H, W = spread_bits.shape
+    plane = H * Wh
+    for y in prange(H):
+        row = spread_bits[y]
+        half = np.zeros(Wh, np.uint8)
+        for p in range(2):
+            nv = (W - p + 1) // 2  # the columns of this parity
+            for j in range(nv):
+                half[j] = row[2 * j + p]
+            half[nv:] = 0
+            for o in range(8):
+                base = (p * 8 + o) * plane + y * Wh
+                dst = flat[base: base + Wh]
+                so, up, down = np.uint8(o), np.uint8((o + 1) & 7), np.uint8((o - 1) & 7)
+                for j in range(Wh):
+                    v = half[j]
+                    own = (v >> so) & np.uint8(1)
+                    near = ((v >> up) | (v >> down)) & np.uint8(1)
+                    dst[j] = (own << np.uint8(2)) | (near & (own ^ np.uint8(1)))
+
+
+def _spread_background(spread_bits, h, w, step=2):
+    """:func:`background_stats` of the response maps of `spread_bits` (over its ``h x w`` image
+    part, every `step`-th row and column) from the histogram of the spread sets: the same sums."""
+    hist = np.bincount(spread_bits[:h:step, :w:step].ravel(), minlength=256).astype(np.int64)
+    lut = LUT.astype(np.int64)
+    return _moments_to_stats((lut @ hist).astype(np.float64), ((lut * lut) @ hist).astype(np.float64),
+                             int(hist.sum()))
 
 
 @dataclass
@@ -332,44 +405,108 @@ _LIN_PAD = 64  # zero bytes past each row of the coarse search's linearized memo
 
 
 @njit(parallel=True, cache=True, boundscheck=False)
-def _coarse_kernel(lin, T, hs, ws, qx, qy, rx, ry, fo, offsets, width, height, out, out_max):
-    """`lin`: linearized memories whose rows carry _LIN_PAD zeros past the L positions."""
+def _coarse_kernel(lin, T, hs, ws, qx, qy, rx, ry, fo, offsets, width, height, need, out, out_max, hit_pos, hit_val,
+                   n_hit):
+    """`lin`: linearized memories whose rows carry _LIN_PAD zeros past the L positions.  Each
+    template's sums go to ``out[t]`` where `out` has rows (a ``(0, L)`` `out`: none kept), its best
+    to ``out_max[t]``, and the positions where its sum reaches ``need[t]``, with those sums, to
+    ``hit_pos[t, :n_hit[t]]`` and ``hit_val[t, :n_hit[t]]`` (ascending; `hit_pos` may have no
+    rows where `need` is out of reach everywhere)."""
     n_t = len(offsets) - 1
     L = hs * ws
+    dense = out.shape[0] > 0
     block = 16  # templates per task: one scratch row each
     for b in prange((n_t + block - 1) // block):
         acc8 = np.empty(L + _LIN_PAD, np.uint8)
+        scratch = np.empty(L, np.uint16)
         for t in range(b * block, min((b + 1) * block, n_t)):
-            acc = out[t]
+            gw = ws - (width[t] - 1) // T  # positions where the template fits inside the image
+            gh = hs - (height[t] - 1) // T
+            if offsets[t + 1] - offsets[t] <= 63 and not dense:
+                # Up to 63 features of at most 4 each sum within a byte: the bytes are the sums.
+                _add_features(acc8, lin, ws, L, qx, qy, rx, ry, fo, offsets[t], offsets[t + 1])
+                _scan(acc8, L, ws, hs, gw, gh, need[t], t, out_max, hit_pos, hit_val, n_hit)
+                continue
+            acc = out[t] if dense else scratch
             acc[:] = 0
             k0 = offsets[t]
             while k0 < offsets[t + 1]:
-                # Up to 63 features of at most 4 each sum within a byte: add bytes (wide SIMD), then widen.
+                # Up to 63 features in bytes (wide SIMD), then widened.
                 k1 = min(k0 + 63, offsets[t + 1])
-                acc8[:] = 0
-                for k in range(k0, k1):
-                    # the feature's grid cell (qx, qy) and its place in the cell (rx, ry): x = qx T + rx
-                    start = qy[k] * ws + qx[k]
-                    # L - start positions, rounded up to whole vector blocks over the zero padding:
-                    # no scalar tail (on a small crop the tail was most of the work).
-                    n = (L - start + _LIN_PAD - 1) // _LIN_PAD * _LIN_PAD
-                    # Local slices let LLVM see contiguous, in-bounds runs and vectorise the loop.
-                    dst = acc8[:n]
-                    src = lin[fo[k], ry[k], rx[k], start:start + n]
-                    for i in range(n):
-                        dst[i] = dst[i] + src[i]
+                _add_features(acc8, lin, ws, L, qx, qy, rx, ry, fo, k0, k1)
                 for i in range(L):
                     acc[i] = acc[i] + acc8[i]
                 k0 = k1
-            # Positions where the template does not fit inside the image score nothing.
-            gw = ws - (width[t] - 1) // T
-            gh = hs - (height[t] - 1) // T
-            for gy in range(hs):  # whole rows below gh, the row's tail right of gw
-                acc[gy * ws + (max(gw, 0) if gy < gh else 0): (gy + 1) * ws] = 0
-            top = 0
-            for i in range(L):
-                top = max(top, acc[i])
-            out_max[t] = top
+            _scan(acc, L, ws, hs, gw, gh, need[t], t, out_max, hit_pos, hit_val, n_hit)
+
+
+@njit(cache=True, inline="always", boundscheck=False)
+def _add_features(acc8, lin, ws, L, qx, qy, rx, ry, fo, k0, k1):
+    """``acc8[:L]`` = the sum of features k0..k1 at every grid position (bytes)."""
+    acc8[:] = 0
+    for k in range(k0, k1):
+        # the feature's grid cell (qx, qy) and its place in the cell (rx, ry): x = qx T + rx
+        start = qy[k] * ws + qx[k]
+        # L - start positions, rounded up to whole vector blocks over the zero padding:
+        # no scalar tail (on a small crop the tail was most of the work).
+        n = (L - start + _LIN_PAD - 1) // _LIN_PAD * _LIN_PAD
+        # Local slices let LLVM see contiguous, in-bounds runs and vectorise the loop.
+        dst = acc8[:n]
+        src = lin[fo[k], ry[k], rx[k], start:start + n]
+        for i in range(n):
+            dst[i] = dst[i] + src[i]
+
+
+@njit(cache=True, inline="always", boundscheck=False)
+def _scan(acc, L, ws, hs, gw, gh, nt, t, out_max, hit_pos, hit_val, n_hit):
+    """Zero the positions where template t does not fit, record its best and its hits."""
+    for gy in range(hs):  # whole rows below gh, the row's tail right of gw
+        acc[gy * ws + (max(gw, 0) if gy < gh else 0): (gy + 1) * ws] = 0
+    top = 0
+    for i in range(L):
+        top = max(top, acc[i])
+    out_max[t] = top
+    m = 0
+    if top >= nt:  # rare: most templates reach the threshold nowhere
+        for i in range(L):
+            if acc[i] >= nt:
+                hit_pos[t, m] = i
+                hit_val[t, m] = acc[i]
+                m += 1
+    n_hit[t] = m
+
+
+@njit(cache=True)
+def _best_of_hits(hit_pos, hit_val, n_hit, n_feat, P, k, out_t, out_s, out_v):
+    """Per position the `k` best templates among the hits (templates ascending: equal scores keep
+    the lower template first), their scores ``sum / n`` and sums."""
+    for p in range(P):
+        for j in range(k):
+            out_t[p, j] = -1
+            out_s[p, j] = -1.0
+            out_v[p, j] = 0
+    for t in range(len(n_hit)):
+        inv = 1.0 / n_feat[t]
+        for m in range(n_hit[t]):
+            p = hit_pos[t, m]
+            v = hit_val[t, m]
+            sc = v * inv
+            if sc <= out_s[p, k - 1]:
+                continue
+            j = k - 1  # insertion into the sorted top-k list
+            while j > 0 and out_s[p, j - 1] < sc:
+                out_s[p, j] = out_s[p, j - 1]
+                out_t[p, j] = out_t[p, j - 1]
+                out_v[p, j] = out_v[p, j - 1]
+                j -= 1
+            out_s[p, j] = sc
+            out_t[p, j] = t
+            out_v[p, j] = v
+
+
+def _needed_coarse(n_features, threshold):
+    """The least sum per template at the coarsest level (as the candidates have always been cut)."""
+    return np.ceil(threshold / 100.0 * MAX_SIMILARITY * n_features - 1e-9).astype(np.int64)
 
 
 def coarse_scores(pyr, prepared):
@@ -384,51 +521,32 @@ def coarse_scores(pyr, prepared):
     return _coarse_scores(pyr, prepared)[0]
 
 
-def _coarse_scores(pyr, prepared):
-    """:func:`coarse_scores` and each template's best sum over the grid, ``(N,)`` uint16."""
+def _coarse_scores(pyr, prepared, threshold=None):
+    """:func:`coarse_scores` and each template's best sum over the grid, ``(N,)`` uint16; with a
+    `threshold`, instead of the sums, the hits ``(hit_pos, hit_val, n_hit)`` at or above it."""
     level = pyr.levels - 1
     T = pyr.params.T_at(level)
     lin = pyr.lin_padded
     H, W = pyr.padded_shape[level]
     hs, ws = H // T, W // T
     n_t = len(prepared.offsets) - 1
-    out = np.empty((n_t, hs * ws), np.uint16)
+    L = hs * ws
     top = np.empty(n_t, np.uint16)
+    n_hit = np.empty(n_t, np.int64)
     qx, qy, rx, ry = prepared.grid_split(T)
+    if threshold is None:
+        out = np.empty((n_t, L), np.uint16)
+        need = np.full(n_t, 1 << 40, np.int64)
+        hit_pos, hit_val = np.empty((0, 0), np.int32), np.empty((0, 0), np.uint16)
+    else:
+        out = np.empty((0, L), np.uint16)
+        need = _needed_coarse(prepared.n_features, threshold)
+        hit_pos, hit_val = np.empty((n_t, L), np.int32), np.empty((n_t, L), np.uint16)  # touched where hit
     _coarse_kernel(lin, T, hs, ws, qx, qy, rx, ry, prepared.fo, prepared.offsets, prepared.width, prepared.height,
-                   out, top)
-    return out.reshape(n_t, hs, ws), top
-
-
-@njit(parallel=True, cache=True)
-def _best_per_position_kernel(sums, n_feat, need, active, k, out_t, out_s):
-    P = sums.shape[1]
-    block = 64  # positions per task: rows of `sums` are read contiguously
-    for b in prange((P + block - 1) // block):
-        p0, p1 = b * block, min((b + 1) * block, P)
-        for p in range(p0, p1):
-            for j in range(k):
-                out_t[p, j] = -1
-                out_s[p, j] = -1.0
-        for t in active:  # ascending: equal scores keep the lower template first
-            row = sums[t, p0:p1]
-            nt = need[t]
-            inv = 1.0 / n_feat[t]
-            for q in range(p1 - p0):
-                v = row[q]
-                if v < nt:
-                    continue
-                p = p0 + q
-                sc = v * inv
-                if sc <= out_s[p, k - 1]:
-                    continue
-                j = k - 1  # insertion into the sorted top-k list
-                while j > 0 and out_s[p, j - 1] < sc:
-                    out_s[p, j] = out_s[p, j - 1]
-                    out_t[p, j] = out_t[p, j - 1]
-                    j -= 1
-                out_s[p, j] = sc
-                out_t[p, j] = t
+                   need, out, top, hit_pos, hit_val, n_hit)
+    if threshold is None:
+        return out.reshape(n_t, hs, ws), top
+    return (hit_pos, hit_val, n_hit), top
 
 
 def best_per_position(sums, n_features, threshold, k, top=None):
@@ -455,20 +573,49 @@ def best_per_position(sums, n_features, threshold, k, top=None):
         Coarse score, 0-100.
     """
     n_t, hs, ws = sums.shape
-    need = np.ceil(threshold / 100.0 * MAX_SIMILARITY * n_features - 1e-9).astype(np.int64)
-    out_t = np.empty((hs * ws, k), np.int64)
-    out_s = np.empty((hs * ws, k), np.float64)
-    active = np.arange(n_t) if top is None else np.flatnonzero(top >= need)
-    _best_per_position_kernel(sums.reshape(n_t, hs * ws), n_features.astype(np.float64), need, active, k, out_t, out_s)
+    need = _needed_coarse(n_features, threshold)
+    flat = sums.reshape(n_t, hs * ws)
+    hit = flat >= need[:, None]
+    n_hit = hit.sum(1)
+    hit_pos = np.zeros((n_t, max(int(n_hit.max(initial=0)), 1)), np.int32)
+    hit_val = np.zeros(hit_pos.shape, np.uint16)
+    ti, pos = np.nonzero(hit)  # templates ascending, positions ascending within each
+    col = np.arange(len(ti)) - np.repeat(np.cumsum(n_hit) - n_hit, n_hit)
+    hit_pos[ti, col], hit_val[ti, col] = pos, flat[ti, pos]
+    t, gy, gx, score, _ = _top_per_position((hit_pos, hit_val, n_hit), n_features, hs, ws, k)
+    return t, gy, gx, score
+
+
+def _top_per_position(hits, n_features, hs, ws, k):
+    """:func:`best_per_position` from the hits of :func:`_coarse_scores`, and the candidates' sums."""
+    P = hs * ws
+    out_t = np.empty((P, k), np.int64)
+    out_s = np.empty((P, k), np.float64)
+    out_v = np.empty((P, k), np.int32)
+    _best_of_hits(*hits, np.asarray(n_features, np.float64), P, k, out_t, out_s, out_v)
     pos, j = np.nonzero(out_t >= 0)
     t = out_t[pos, j]
-    return t, pos // ws, pos % ws, out_s[pos, j] * (100.0 / MAX_SIMILARITY)
+    return t, pos // ws, pos % ws, out_s[pos, j] * (100.0 / MAX_SIMILARITY), out_v[pos, j]
+
+
+_WIN_LANES = 16  # window columns summed per vector step (uint16 lanes)
 
 
 @njit(parallel=True, cache=True, boundscheck=False)
-def _refine_kernel(halves, h, w, cand_t, cand_x, cand_y, order, win, step, fx, fy, fo, offsets, width, height,
-                   best_sum, best_x, best_y):
+def _refine_kernel(flat, H, Wh, h, w, cand_t, cand_x, cand_y, order, win, step, fx, fy, fo, offsets, width, height,
+                   need, best_sum, best_x, best_y):
+    """The window search over the column halves held flat (`flat`: ``halves.ravel()`` with at least
+    `_WIN_LANES` * ceil(nw / _WIN_LANES) bytes of slack past the end, `H` rows of `Wh` bytes per
+    plane).  Each window row of a feature is summed as whole blocks of `_WIN_LANES` columns read
+    contiguously from one half (a stride-2 window reads one half; a stride-1 window is two such
+    column groups, its even and its odd columns): lanes past the window's columns are read (from
+    the row or the next one) and never looked at.  With ``need[t] >= 0`` a candidate is dropped
+    (sum -1) as soon as its best sum so far plus 4 per feature left cannot reach ``need[t]``."""
     nw = (win + step - 1) // step
+    ng = 2 if step == 1 else 1  # column groups of the window: stride 1 reads even and odd columns apart
+    ncol = (nw + ng - 1) // ng  # columns per group (at most)
+    nl = (ncol + _WIN_LANES - 1) // _WIN_LANES * _WIN_LANES
+    plane_size = H * Wh
     for i in prange(len(order)):
         c = order[i]  # candidates in image order: neighbours read the same rows of the maps
         t = cand_t[c]
@@ -481,49 +628,57 @@ def _refine_kernel(halves, h, w, cand_t, cand_x, cand_y, order, win, step, fx, f
         best_sum[c] = -1
         if ix1 <= ix0 or iy1 <= iy0:
             continue
-        acc = np.zeros((nw, nw), np.int32)
         n = ix1 - ix0
-        for k in range(offsets[t], offsets[t + 1]):
-            base = x0 + fx[k] + ix0 * step  # >= 0
-            if step == 2:  # the window's columns are every other pixel: contiguous in one half
-                plane = halves[base & 1, fo[k]]
-                b = base >> 1
-                for iy in range(iy0, iy1):   # feature-major: rows of the response map in order
-                    src = plane[y0 + iy * step + fy[k], b:b + n]
-                    dst = acc[iy, ix0:ix1]
-                    for j in range(n):
-                        dst[j] += src[j]
-            else:  # stride 1: the columns alternate between the halves
-                even, odd = halves[0, fo[k]], halves[1, fo[k]]
+        acc = np.zeros((ng, nw, nl), np.uint16)
+        k0, k1 = offsets[t], offsets[t + 1]
+        nt = need[t]
+        dropped = False
+        for k in range(k0, k1):
+            for g in range(ng):
+                base = x0 + fx[k] + ix0 * step + g  # >= 0: the group's first column
+                src0 = ((base & 1) * 8 + fo[k]) * plane_size + (base >> 1) + (y0 + fy[k]) * Wh
                 for iy in range(iy0, iy1):
-                    yy = y0 + iy * step + fy[k]
-                    re, ro = even[yy], odd[yy]
-                    dst = acc[iy, ix0:ix1]
-                    for j in range(n):
-                        x = base + j
-                        dst[j] += ro[x >> 1] if x & 1 else re[x >> 1]
+                    src = flat[src0 + iy * step * Wh: src0 + iy * step * Wh + nl]
+                    dst = acc[g, iy]
+                    for j in range(nl):
+                        dst[j] += src[j]
+            if nt >= 0 and (k - k0) % 16 == 15 and k + 1 < k1:
+                top = 0
+                for g in range(ng):
+                    for iy in range(iy0, iy1):
+                        for j in range((n - g + ng - 1) // ng):
+                            top = max(top, acc[g, iy, j])
+                if top + MAX_SIMILARITY * (k1 - k - 1) < nt:
+                    dropped = True
+                    break
+        if dropped:
+            continue
         bs = -1
         sx = 0.0
         sy = 0.0
-        nt = 0
-        for iy in range(iy0, iy1):
-            for ix in range(ix0, ix1):
-                v = acc[iy, ix]
-                if v > bs:
-                    bs = v
-                    sx = x0 + ix * step
-                    sy = y0 + iy * step
-                    nt = 1
-                elif v == bs:
-                    sx += x0 + ix * step
-                    sy += y0 + iy * step
-                    nt += 1
+        nties = 0
+        for g in range(ng):
+            for iy in range(iy0, iy1):
+                for j in range((n - g + ng - 1) // ng):
+                    v = np.int32(acc[g, iy, j])
+                    px = x0 + (ix0 + g + ng * j) * step
+                    if v > bs:
+                        bs = v
+                        sx = px
+                        sy = y0 + iy * step
+                        nties = 1
+                    elif v == bs:
+                        sx += px
+                        sy += y0 + iy * step
+                        nties += 1
+        if nt >= 0 and bs < nt:
+            continue
         best_sum[c] = bs
-        best_x[c] = sx / nt
-        best_y[c] = sy / nt
+        best_x[c] = sx / nties
+        best_y[c] = sy / nties
 
 
-def refine(pyr, level, prepared, cand_t, cand_x, cand_y, win):
+def refine(pyr, level, prepared, cand_t, cand_x, cand_y, win, need=None):
     """Best position of each candidate in a ``win x win`` window at one level.
 
     The window is searched at stride 2 first (spreading by T >= 2 makes every score plateau at least
@@ -536,13 +691,19 @@ def refine(pyr, level, prepared, cand_t, cand_x, cand_y, win):
     cand_x, cand_y : ndarray of int, shape (C,)
         Top-left of each search window (level pixels, anchor coordinates).
     win : int
+    need : ndarray of int, shape (N,), optional
+        Per template, the least sum wanted: a candidate whose best sum is below it gets sum -1
+        (its stride-1 pass stops as soon as the features left cannot lift it there, as
+        Hinterstoisser's search stops a template).  Default: every candidate's best sum.
 
     Returns
     -------
     sums : ndarray of int32, shape (C,)
-        Best summed similarity (-1 where the template fits nowhere in the window).
+        Best summed similarity (-1 where the template fits nowhere in the window, or its sum is
+        below `need`).
     x, y : ndarray of float64, shape (C,)
-        Anchor position of the best score (mean over ties: spreading makes plateaus).
+        Anchor position of the best score (mean over ties: spreading makes plateaus); undefined
+        where the sum is -1.
     """
     t = cand_t.astype(np.int64)
     x, y = cand_x.astype(np.int64), cand_y.astype(np.int64)
@@ -551,18 +712,35 @@ def refine(pyr, level, prepared, cand_t, cand_x, cand_y, win):
         x = np.round(bx).astype(np.int64) - 2
         y = np.round(by).astype(np.int64) - 2
         win = 5
-    return _refine_pass(pyr, level, prepared, t, x, y, win, 1)
+    return _refine_pass(pyr, level, prepared, t, x, y, win, 1, need)
 
 
-def _refine_pass(pyr, level, prepared, t, x, y, win, step):
+def _refine_pass(pyr, level, prepared, t, x, y, win, step, need=None):
     h, w = pyr.shape[level]
     c = len(t)
     best_sum = np.empty(c, np.int32)
     bx = x.astype(np.float64)
     by = y.astype(np.float64)
-    _refine_kernel(pyr.column_halves(level), h, w, t, x, y, np.lexsort((x, y)), win, step, prepared.fx, prepared.fy,
-                   prepared.fo, prepared.offsets, prepared.width, prepared.height, best_sum, bx, by)
+    nw = -(-win // step)
+    flat, H, Wh = pyr.flat_halves(level, -(-nw // _WIN_LANES) * _WIN_LANES)
+    if need is None:
+        need = np.full(len(prepared.offsets) - 1, -1, np.int64)
+    _refine_kernel(flat, H, Wh, h, w, t, x, y, np.lexsort((x, y)), win, step, prepared.fx, prepared.fy,
+                   prepared.fo, prepared.offsets, prepared.width, prepared.height, np.asarray(need, np.int64),
+                   best_sum, bx, by)
     return best_sum, bx, by
+
+
+def needed_sums(n_features, threshold):
+    """Per template, the least summed similarity s whose score ``100 * s / (4 n)``, computed as
+    :func:`search` computes it, reaches `threshold` (``(N,)`` int64; a template without features
+    never scores: its need is out of reach)."""
+    n = np.asarray(n_features, np.int64)
+    safe = np.maximum(n, 1)
+    s = np.maximum(np.floor(threshold / 100.0 * MAX_SIMILARITY * safe).astype(np.int64) - 2, 0)
+    for _ in range(5):  # the score is monotone in s: step up to the first that passes
+        s += 100.0 * s / (MAX_SIMILARITY * safe) < threshold
+    return np.where(n > 0, s, np.int64(1) << 40)
 
 
 def coarse_candidates(pyr, levels, threshold, params):
@@ -586,12 +764,14 @@ def coarse_candidates(pyr, levels, threshold, params):
     """
     top = len(levels) - 1
     T = params.T_at(top)
-    sums, best = _coarse_scores(pyr, levels[top])
-    t, gy, gx, score = best_per_position(sums, levels[top].n_features, threshold, params.candidates_per_position, best)
+    hits, _ = _coarse_scores(pyr, levels[top], threshold)
+    H, W = pyr.padded_shape[top]
+    t, gy, gx, score, sums = _top_per_position(hits, levels[top].n_features, H // T, W // T,
+                                               params.candidates_per_position)
     if len(t) > params.max_candidates:
         sel = np.argsort(-score, kind="stable")[: params.max_candidates]
-        t, gy, gx = t[sel], gy[sel], gx[sel]
-    return t, gx * T, gy * T, sums[t, gy, gx].astype(np.int32)
+        t, gy, gx, sums = t[sel], gy[sel], gx[sel], sums[sel]
+    return t, gx * T, gy * T, sums
 
 
 def search(pyr, levels, threshold, coarse_margin, params):
@@ -636,7 +816,9 @@ def search(pyr, levels, threshold, coarse_margin, params):
         x0 = np.floor(2 * (lo_x - s_up[:, 0]) + s_lo[:, 0]).astype(np.int64) - 1
         y0 = np.floor(2 * (lo_y - s_up[:, 1]) + s_lo[:, 1]).astype(np.int64) - 1
         win = int(2 * span + 3)
-        sums, bx, by = refine(pyr, level, levels[level], t, x0, y0, win)
+        # At level 0 a candidate below the threshold is dropped: its search may stop early.
+        need = needed_sums(n0, threshold) if level == 0 else None
+        sums, bx, by = refine(pyr, level, levels[level], t, x0, y0, win, need)
         T = params.T_at(level)
         # Spreading over [x, x + T) makes a plateau ending at the true anchor: correct the mean.
         lo_x, lo_y = bx + (T - 1) / 2.0 - 1.0, by + (T - 1) / 2.0 - 1.0

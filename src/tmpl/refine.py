@@ -135,7 +135,7 @@ import cv2
 import numpy as np
 from numba import njit
 
-from .features import FeatureParams, gradients, quantize, spread
+from .features import FeatureParams, gradients, near_3x3, quantize, signed_bits
 from .frames import exp_so3
 
 __all__ = ["RefineParams", "ContourModel", "GradientPyramid", "CameraView", "RefineResult", "Verification",
@@ -496,7 +496,7 @@ class GradientPyramid:
             gx, gy, mag = self.grads[0][:3]
             thin = np.empty(gx.shape, np.uint8)
             _thin_edges(gx, gy, mag, key, thin)
-            self._edges = (key, _centred_3x3(spread(thin, 3)), thin)
+            self._edges = (key, near_3x3(thin), thin)
         return self._edges[1]
 
     def signed_edge_orientations(self, min_magnitude):
@@ -508,10 +508,7 @@ class GradientPyramid:
         if self._signed is None or self._signed[0] != key:
             self.edge_orientations(key)
             gx, gy = self.grads[0][:2]
-            thin = self._edges[2].astype(np.uint16)
-            flip = (gy < 0) | ((gy == 0) & (gx < 0))  # the fold of _thin_edges
-            thin[flip] <<= np.uint16(8)
-            self._signed = (key, _centred_3x3(spread(thin, 3)))
+            self._signed = (key, near_3x3(signed_bits(self._edges[2], gx, gy)))  # the fold of _thin_edges
         return self._signed[1]
 
     def near_orientations(self):
@@ -521,19 +518,8 @@ class GradientPyramid:
             if self._bits0 is None:
                 self.level(0)
                 self._bits0 = quantize(*self.grads[0], self.params)
-            self._near = _centred_3x3(spread(self._bits0, 3))
+            self._near = near_3x3(self._bits0)
         return self._near
-
-
-def _centred_3x3(s):
-    """A spread over ``[x, x + 3) x [y, y + 3)`` (:func:`tmpl.features.spread`) moved to be centred
-    on each pixel (edge rows and columns keep their own)."""
-    near = np.zeros_like(s)
-    near[1:, 1:] = s[:-1, :-1]
-    near[0, 1:] = s[0, :-1]
-    near[1:, 0] = s[:-1, 0]
-    near[0, 0] = s[0, 0]
-    return near
 
 
 @njit(cache=True)
