@@ -54,10 +54,16 @@ def ref_quantize(gx, gy, mag, weak, vote, bounds, out_bits):
     out_bits[:] = np.where((mag > weak) & (n >= vote), (1 << best).astype(np.uint8), 0)
 
 
-def ref_refine_pass(pyr, level, prepared, t, x, y, win, step, need=None):
+def ref_refine_pass(pyr, level, prepared, t, x, y, win, step, need=None, wide=None):
     """Every window position of every candidate summed from the response maps directly; with
-    `need`, a candidate whose best sum is below its template's need gets -1."""
+    `need`, a candidate whose best sum is below its template's need gets -1; `wide` ``(win_y,
+    step_y)``: over the maps of the orientations spread over T + 1 columns and T + step_y - 1
+    rows, `win_y` rows at stride `step_y`."""
     maps = pyr.maps[level]
+    win_y, step_y = (win, step) if wide is None else wide
+    if wide is not None:
+        T = pyr.params.T_at(level)
+        maps = M.response_maps(F.spread(pyr._padded[level], T + 1, T + step_y - 1))
     h, w = pyr.shape[level]
     best_sum = np.empty(len(t), np.int32)
     bx, by = x.astype(np.float64), y.astype(np.float64)
@@ -65,7 +71,7 @@ def ref_refine_pass(pyr, level, prepared, t, x, y, win, step, need=None):
         k = slice(prepared.offsets[t[c]], prepared.offsets[t[c] + 1])
         fx, fy, fo = prepared.fx[k], prepared.fy[k], prepared.fo[k]
         sums = {}
-        for iy in range(0, win, step):
+        for iy in range(0, win_y, step_y):
             for ix in range(0, win, step):
                 px, py = x[c] + ix, y[c] + iy
                 if px < 0 or py < 0 or px + prepared.width[t[c]] > w or py + prepared.height[t[c]] > h:
@@ -179,12 +185,13 @@ def test_refine_windows_equal_their_definition(trained):
         lvl = part.levels[level]
         x = (rng.random(n) * (w - lvl.width[t] + 16)).astype(np.int64) - 12
         y = (rng.random(n) * (h - lvl.height[t] + 16)).astype(np.int64) - 12
-        for win, step in ((19, 2), (20, 2), (5, 1), (7, 1)):
-            got = M._refine_pass(pyr, level, part.levels[level], t, x, y, win, step)
-            want = ref_refine_pass(pyr, level, part.levels[level], t, x, y, win, step)
+        for win, step, wide in ((19, 2, None), (20, 2, None), (5, 1, None), (7, 1, None), (23, 2, (23, 12)),
+                                (23, 2, (24, 2)), (5, 1, (9, 3))):
+            got = M._refine_pass(pyr, level, part.levels[level], t, x, y, win, step, wide=wide)
+            want = ref_refine_pass(pyr, level, part.levels[level], t, x, y, win, step, wide=wide)
             assert (want[0] >= 0).sum() > 10
             for a, b in zip(got, want):
-                assert np.array_equal(a, b), (level, win, step)
+                assert np.array_equal(a, b), (level, win, step, wide)
 
 
 def _records(dets):
@@ -436,3 +443,34 @@ def test_pyramid_background_equals_the_map_moments():
         for a, b in zip(pyr.background, want):
             assert np.array_equal(a, b)
         assert want[0].max() > 0
+
+
+@pytest.mark.parametrize("trial", [M._SCREEN_TRIAL, 4])
+def test_screened_window_search_equals_the_unscreened(trained, monkeypatch, trial):
+    """The level-0 search with a need, its candidates screened by the wide bound first, keeps
+    exactly the candidates (sums and positions) the two passes alone keep at that need, candidates
+    at and past the image borders included; with a short trial the screening stops early or goes
+    on, the result alike."""
+    from tmpl.detect import Detector
+
+    monkeypatch.setattr(M, "_SCREEN_TRIAL", trial)
+    rng = np.random.default_rng(13)
+    det = Detector([trained.db])
+    part = det.parts[0]
+    pyr = M.ImagePyramid(_image(rng, (301, 397)), 2, part.feature_params, det.params.match)
+    lvl = part.levels[0]
+    h, w = pyr.shape[0]
+    n = 400
+    t = rng.integers(0, len(trained.db), n).astype(np.int64)
+    x = (rng.random(n) * (w - lvl.width[t] + 24)).astype(np.int64) - 20
+    y = (rng.random(n) * (h - lvl.height[t] + 24)).astype(np.int64) - 20
+    plain = M.refine(pyr, 0, lvl, t, x, y, 19)
+    scores = 100.0 * plain[0][plain[0] >= 0] / (M.MAX_SIMILARITY * lvl.n_features[t][plain[0] >= 0])
+    for thr in (float(np.percentile(scores, 50)), float(np.percentile(scores, 97))):
+        need = M.needed_sums(lvl.n_features, thr)
+        got = M.refine(pyr, 0, lvl, t, x, y, 19, need)
+        keep = plain[0] >= need[t]
+        assert 0 < keep.sum() < n
+        assert np.array_equal(got[0], np.where(keep, plain[0], -1)), thr
+        for a, b in zip(got[1:], plain[1:]):
+            assert np.array_equal(a[keep], b[keep])

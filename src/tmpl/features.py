@@ -365,7 +365,7 @@ def extract_features(image, mask, params=FeatureParams(), num_features=None):
     return np.stack([xs[idx], ys[idx], bins[idx]], axis=1).astype(np.int16)
 
 
-def spread(bits, T):
+def spread(bits, T, T_y=None):
     """OR the orientation bits over a T x T neighbourhood (Hinterstoisser eq. 4).
 
     Pixel ``(x, y)`` of the result holds every orientation present in
@@ -376,6 +376,8 @@ def spread(bits, T):
     ----------
     bits : ndarray, shape (H, W), uint8
     T : int
+    T_y : int, optional
+        Rows spread over instead of T (``[y, y + T_y)``).
 
     Returns
     -------
@@ -386,7 +388,7 @@ def spread(bits, T):
     for dx in range(1, T):  # separable: OR along x, then along y
         rows[:, : w - dx] |= bits[:, dx:]
     out = rows.copy()
-    for dy in range(1, T):
+    for dy in range(1, T if T_y is None else T_y):
         out[: h - dy] |= rows[dy:]
     return out
 

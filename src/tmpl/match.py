@@ -209,6 +209,7 @@ class ImagePyramid:
         # The coarsest level's maps are linearized; the finer levels' are searched at stride 2
         # first and kept split by column parity (`column_halves`), the full maps made on demand.
         self._maps, self._halves = [], []
+        self._padded, self._wide = [], {}  # each level's padded orientations; the wider-spread halves
         img = image
         for level in range(levels):
             if level:
@@ -227,6 +228,7 @@ class ImagePyramid:
             top = level == levels - 1
             self._maps.append(response_maps(spread_bits) if top else None)
             self._halves.append(None if top else _response_halves(spread_bits))
+            self._padded.append(padded)
             self.shape.append((h, w))
             self.padded_shape.append((H, W))
             if level == 0:  # every other row and column
@@ -257,6 +259,20 @@ class ImagePyramid:
         reads (a stride-2 pass reads contiguous runs)."""
         flat, H, Wh = self.flat_halves(level)
         return flat[: 2 * 8 * H * Wh].reshape(2, 8, H, Wh)
+
+    def wide_halves(self, level, rows, slack=_HALVES_SLACK):
+        """:meth:`flat_halves` of the level's orientations spread over ``T + 1`` columns and
+        ``T + rows - 1`` rows instead of T x T (made on first use): at any pixel at least the
+        response of every pixel of the block of 2 columns and `rows` rows it starts
+        (:func:`search`'s bound on a window's best)."""
+        have = self._wide.get((level, rows))
+        if have is None or len(have[0]) < 16 * have[1] * have[2] + slack:
+            T = self.params.T_at(level)
+            have = _response_halves(spread(self._padded[level], T + 1, T + rows - 1))
+            if len(have[0]) < 16 * have[1] * have[2] + slack:
+                have = _grown(have, slack)
+            self._wide[level, rows] = have
+        return have
 
     def flat_halves(self, level, slack=_HALVES_SLACK):
         """:meth:`column_halves` as one flat array with at least `slack` bytes past its end (the
@@ -602,16 +618,18 @@ _WIN_LANES = 16  # window columns summed per vector step (uint16 lanes)
 
 
 @njit(parallel=True, cache=True, boundscheck=False)
-def _refine_kernel(flat, H, Wh, h, w, cand_t, cand_x, cand_y, order, win, step, fx, fy, fo, offsets, width, height,
-                   need, best_sum, best_x, best_y):
+def _refine_kernel(flat, H, Wh, h, w, cand_t, cand_x, cand_y, order, win, step, win_y, step_y, fx, fy, fo, offsets,
+                   width, height, need, best_sum, best_x, best_y):
     """The window search over the column halves held flat (`flat`: ``halves.ravel()`` with at least
     `_WIN_LANES` * ceil(nw / _WIN_LANES) bytes of slack past the end, `H` rows of `Wh` bytes per
     plane).  Each window row of a feature is summed as whole blocks of `_WIN_LANES` columns read
     contiguously from one half (a stride-2 window reads one half; a stride-1 window is two such
     column groups, its even and its odd columns): lanes past the window's columns are read (from
     the row or the next one) and never looked at.  With ``need[t] >= 0`` a candidate is dropped
-    (sum -1) as soon as its best sum so far plus 4 per feature left cannot reach ``need[t]``."""
+    (sum -1) as soon as its best sum so far plus 4 per feature left cannot reach ``need[t]``.
+    Rows: `win_y` at stride `step_y` (1 or more)."""
     nw = (win + step - 1) // step
+    nwy = (win_y + step_y - 1) // step_y
     ng = 2 if step == 1 else 1  # column groups of the window: stride 1 reads even and odd columns apart
     ncol = (nw + ng - 1) // ng  # columns per group (at most)
     nl = (ncol + _WIN_LANES - 1) // _WIN_LANES * _WIN_LANES
@@ -623,13 +641,13 @@ def _refine_kernel(flat, H, Wh, h, w, cand_t, cand_x, cand_y, order, win, step, 
         # Window positions (as multiples of `step`) where the whole template fits in the image.
         ix0 = max(0, (-x0 + step - 1) // step)
         ix1 = min(nw, (w - width[t] - x0) // step + 1)
-        iy0 = max(0, (-y0 + step - 1) // step)
-        iy1 = min(nw, (h - height[t] - y0) // step + 1)
+        iy0 = max(0, (-y0 + step_y - 1) // step_y)
+        iy1 = min(nwy, (h - height[t] - y0) // step_y + 1)
         best_sum[c] = -1
         if ix1 <= ix0 or iy1 <= iy0:
             continue
         n = ix1 - ix0
-        acc = np.zeros((ng, nw, nl), np.uint16)
+        acc = np.zeros((ng, nwy, nl), np.uint16)
         k0, k1 = offsets[t], offsets[t + 1]
         nt = need[t]
         dropped = False
@@ -638,7 +656,7 @@ def _refine_kernel(flat, H, Wh, h, w, cand_t, cand_x, cand_y, order, win, step, 
                 base = x0 + fx[k] + ix0 * step + g  # >= 0: the group's first column
                 src0 = ((base & 1) * 8 + fo[k]) * plane_size + (base >> 1) + (y0 + fy[k]) * Wh
                 for iy in range(iy0, iy1):
-                    src = flat[src0 + iy * step * Wh: src0 + iy * step * Wh + nl]
+                    src = flat[src0 + iy * step_y * Wh: src0 + iy * step_y * Wh + nl]
                     dst = acc[g, iy]
                     for j in range(nl):
                         dst[j] += src[j]
@@ -665,11 +683,11 @@ def _refine_kernel(flat, H, Wh, h, w, cand_t, cand_x, cand_y, order, win, step, 
                     if v > bs:
                         bs = v
                         sx = px
-                        sy = y0 + iy * step
+                        sy = y0 + iy * step_y
                         nties = 1
                     elif v == bs:
                         sx += px
-                        sy += y0 + iy * step
+                        sy += y0 + iy * step_y
                         nties += 1
         if nt >= 0 and bs < nt:
             continue
@@ -707,6 +725,8 @@ def refine(pyr, level, prepared, cand_t, cand_x, cand_y, win, need=None):
     """
     t = cand_t.astype(np.int64)
     x, y = cand_x.astype(np.int64), cand_y.astype(np.int64)
+    if need is not None and win > 5:
+        return _screened(pyr, level, prepared, t, x, y, win, need)
     if win > 5:
         _, bx, by = _refine_pass(pyr, level, prepared, t, x, y, win, 2)
         x = np.round(bx).astype(np.int64) - 2
@@ -715,20 +735,70 @@ def refine(pyr, level, prepared, cand_t, cand_x, cand_y, win, need=None):
     return _refine_pass(pyr, level, prepared, t, x, y, win, 1, need)
 
 
-def _refine_pass(pyr, level, prepared, t, x, y, win, step, need=None):
+def _refine_pass(pyr, level, prepared, t, x, y, win, step, need=None, wide=None):
+    """One pass of :func:`refine`'s window search; `wide` ``(win_y, step_y)``: the bound's pass
+    over :meth:`ImagePyramid.wide_halves` (blocks of 2 columns and `step_y` rows), its rows
+    `win_y` at stride `step_y`."""
     h, w = pyr.shape[level]
     c = len(t)
     best_sum = np.empty(c, np.int32)
     bx = x.astype(np.float64)
     by = y.astype(np.float64)
     nw = -(-win // step)
-    flat, H, Wh = pyr.flat_halves(level, -(-nw // _WIN_LANES) * _WIN_LANES)
+    slack = -(-nw // _WIN_LANES) * _WIN_LANES
+    win_y, step_y = (win, step) if wide is None else wide
+    flat, H, Wh = pyr.flat_halves(level, slack) if wide is None else pyr.wide_halves(level, step_y, slack)
     if need is None:
         need = np.full(len(prepared.offsets) - 1, -1, np.int64)
-    _refine_kernel(flat, H, Wh, h, w, t, x, y, np.lexsort((x, y)), win, step, prepared.fx, prepared.fy,
+    _refine_kernel(flat, H, Wh, h, w, t, x, y, np.lexsort((x, y)), win, step, win_y, step_y, prepared.fx, prepared.fy,
                    prepared.fo, prepared.offsets, prepared.width, prepared.height, np.asarray(need, np.int64),
                    best_sum, bx, by)
     return best_sum, bx, by
+
+
+_SCREEN_TRIAL = 128  # candidates screened first; the rest only where most of them were dropped
+_BOUND_ROWS = 12  # rows of the bound's blocks (its columns: 2)
+
+
+def _screened(pyr, level, prepared, t, x, y, win, need):
+    """:func:`refine` with a `need` (`win` > 5), candidates that cannot reach it dropped first.
+
+    The two passes settle on a position within 2 pixels of the stride-2 window's, so inside
+    ``[x - 2, x + win + 1]`` (and likewise in y).  Over the level's orientations spread over
+    T + 1 columns and T + `_BOUND_ROWS` - 1 rows, a position's score is at least the T-spread
+    score of every pixel of the block of 2 columns and `_BOUND_ROWS` rows it starts (the
+    similarity of a set of orientations is that of its best, and the wider spread holds every
+    orientation the T-spread holds anywhere in the block): a pass over those blocks from
+    ``(x - 2, y - 2)`` (2 rows of 12 blocks for the 19-pixel window, each row one vector add per
+    feature) bounds every position the passes can settle on, and a candidate whose bound stays
+    below its need is dropped unsearched.  Candidates whose bound's window starts outside the
+    image (a block there starts where the template does not fit) are searched as they are.  Where
+    the first `_SCREEN_TRIAL` candidates were mostly kept (a textured photograph), the bound costs
+    more than it saves and the others are searched as they are: the result is the same either way.
+    """
+    c = len(t)
+    sums = np.full(c, -1, np.int32)
+    bx = x.astype(np.float64)
+    by = y.astype(np.float64)
+    inside = (x >= 2) & (y >= 2)
+    todo = np.flatnonzero(inside)
+    keep = ~inside
+    for i, part in enumerate((todo[:_SCREEN_TRIAL], todo[_SCREEN_TRIAL:])):
+        if len(part) == 0:
+            continue
+        bound = _refine_pass(pyr, level, prepared, t[part], x[part] - 2, y[part] - 2, win + 4, 2, need,
+                             wide=(win + 4, _BOUND_ROWS))[0]
+        keep[part] = bound >= 0
+        if i == 0 and keep[part].mean() > 0.5:
+            keep[todo[_SCREEN_TRIAL:]] = True
+            break
+    j = np.flatnonzero(keep)
+    if len(j):
+        _, px, py = _refine_pass(pyr, level, prepared, t[j], x[j], y[j], win, 2)
+        sx = np.round(px).astype(np.int64) - 2
+        sy = np.round(py).astype(np.int64) - 2
+        sums[j], bx[j], by[j] = _refine_pass(pyr, level, prepared, t[j], sx, sy, 5, 1, need)
+    return sums, bx, by
 
 
 def needed_sums(n_features, threshold):
