@@ -381,21 +381,28 @@ def test_coarse_candidates_equal_the_dense_definition(trained, threshold):
             assert np.array_equal(a, b), threshold
 
 
-def test_window_search_with_a_need_equals_its_definition(trained):
-    """With a need per template, the candidates that reach it keep their sums and positions,
-    the others get -1 (the early stop drops only those)."""
+def _level0_candidates(trained, seed, n, reach):
+    """A random image's pyramid, the level-0 templates and `n` random candidates ``(t, x, y)``,
+    their windows up to `reach` pixels past the image's left and top borders."""
     from tmpl.detect import Detector
 
-    rng = np.random.default_rng(10)
+    rng = np.random.default_rng(seed)
     det = Detector([trained.db])
     part = det.parts[0]
     pyr = M.ImagePyramid(_image(rng, (301, 397)), 2, part.feature_params, det.params.match)
     lvl = part.levels[0]
     h, w = pyr.shape[0]
-    n = 300
     t = rng.integers(0, len(trained.db), n).astype(np.int64)
-    x = (rng.random(n) * (w - lvl.width[t] + 8)).astype(np.int64) - 4
-    y = (rng.random(n) * (h - lvl.height[t] + 8)).astype(np.int64) - 4
+    x = (rng.random(n) * (w - lvl.width[t] + reach + 4)).astype(np.int64) - reach
+    y = (rng.random(n) * (h - lvl.height[t] + reach + 4)).astype(np.int64) - reach
+    return pyr, lvl, t, x, y
+
+
+def test_window_search_with_a_need_equals_its_definition(trained):
+    """With a need per template, the candidates that reach it keep their sums and positions,
+    the others get -1 (the early stop drops only those)."""
+    pyr, lvl, t, x, y = _level0_candidates(trained, 10, 300, 4)
+    n = len(t)
     full = ref_refine_pass(pyr, 0, lvl, t, x, y, 5, 1)
     scores = 100.0 * full[0][full[0] >= 0] / (M.MAX_SIMILARITY * lvl.n_features[t][full[0] >= 0])
     # thresholds between scores and on one exactly (the boundary: a score equal to it passes)
@@ -451,19 +458,9 @@ def test_screened_window_search_equals_the_unscreened(trained, monkeypatch, tria
     exactly the candidates (sums and positions) the two passes alone keep at that need, candidates
     at and past the image borders included; with a short trial the screening stops early or goes
     on, the result alike."""
-    from tmpl.detect import Detector
-
     monkeypatch.setattr(M, "_SCREEN_TRIAL", trial)
-    rng = np.random.default_rng(13)
-    det = Detector([trained.db])
-    part = det.parts[0]
-    pyr = M.ImagePyramid(_image(rng, (301, 397)), 2, part.feature_params, det.params.match)
-    lvl = part.levels[0]
-    h, w = pyr.shape[0]
-    n = 400
-    t = rng.integers(0, len(trained.db), n).astype(np.int64)
-    x = (rng.random(n) * (w - lvl.width[t] + 24)).astype(np.int64) - 20
-    y = (rng.random(n) * (h - lvl.height[t] + 24)).astype(np.int64) - 20
+    pyr, lvl, t, x, y = _level0_candidates(trained, 13, 400, 20)
+    n = len(t)
     plain = M.refine(pyr, 0, lvl, t, x, y, 19)
     scores = 100.0 * plain[0][plain[0] >= 0] / (M.MAX_SIMILARITY * lvl.n_features[t][plain[0] >= 0])
     for thr in (float(np.percentile(scores, 50)), float(np.percentile(scores, 97))):
