@@ -362,11 +362,15 @@ def ref_coarse_candidates(pyr, levels, threshold, params):
 
 
 @pytest.mark.parametrize("threshold", [0.0, 40.0, 60.0])
-def test_coarse_candidates_equal_the_dense_definition(trained, threshold):
+@pytest.mark.parametrize("dense", [False, True])
+def test_coarse_candidates_equal_the_dense_definition(trained, threshold, dense, monkeypatch):
     """The hits kept beside the coarse sums give the candidates the dense sums give (the top k
-    per position, ties by template, then the best `max_candidates` by a stable sort)."""
+    per position, ties by template, then the best `max_candidates` by a stable sort); `dense`:
+    through the fallback for huge images (hits found in the dense sums)."""
     from tmpl.detect import Detector
 
+    if dense:
+        monkeypatch.setattr(M, "_MAX_HIT_SLOTS", 0)
     rng = np.random.default_rng(9)
     det = Detector([trained.db])
     part = det.parts[0]

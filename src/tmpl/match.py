@@ -10,7 +10,10 @@ Hinterstoisser et al., PAMI 2012, Sec. 3-4.  For one image:
    that one template feature adds a contiguous run of memory to the score of every grid position
    (stride T): all templates at all positions in one numba kernel.
 4. Candidates above the threshold are refined level by level in a small window at stride 1 on the
-   (non-linearized) response maps of that level.
+   (non-linearized) response maps of that level.  At level 0, where only the candidates that reach
+   the threshold are kept, a candidate is dropped unsearched where an upper bound on its window's
+   best stays below the threshold, and its search stops as soon as the features left cannot lift
+   it there (Hinterstoisser's early termination): the same finds, less work.
 
 :func:`search` runs 3-4 for one part's templates; :func:`nms` then suppresses overlapping finds
 across positions, templates and parts.
@@ -578,8 +581,7 @@ def best_per_position(sums, n_features, threshold, k, top=None):
         Minimum score, 0-100.
     k : int
     top : ndarray, shape (N,), optional
-        Each template's best sum over the grid (:func:`coarse_scores` computes it beside the sums):
-        templates that reach the threshold nowhere are skipped.
+        Each template's best sum over the grid: not needed (kept for callers that pass it).
 
     Returns
     -------
@@ -588,9 +590,21 @@ def best_per_position(sums, n_features, threshold, k, top=None):
     score : ndarray of float64, shape (C,)
         Coarse score, 0-100.
     """
-    n_t, hs, ws = sums.shape
+    _, hs, ws = sums.shape
+    t, gy, gx, score, _ = _top_per_position(_hits_of_sums(sums, n_features, threshold), n_features, hs, ws, k)
+    return t, gy, gx, score
+
+
+# Hit slots the coarse kernel may address (templates x grid positions; allocated lazily, touched
+# only where a template hits): beyond it the hits are taken from the dense sums.
+_MAX_HIT_SLOTS = 1 << 25
+
+
+def _hits_of_sums(sums, n_features, threshold):
+    """The hits of :func:`_coarse_scores` found in its dense sums ``(N, hs, ws)``."""
+    n_t = sums.shape[0]
     need = _needed_coarse(n_features, threshold)
-    flat = sums.reshape(n_t, hs * ws)
+    flat = sums.reshape(n_t, -1)
     hit = flat >= need[:, None]
     n_hit = hit.sum(1)
     hit_pos = np.zeros((n_t, max(int(n_hit.max(initial=0)), 1)), np.int32)
@@ -598,8 +612,7 @@ def best_per_position(sums, n_features, threshold, k, top=None):
     ti, pos = np.nonzero(hit)  # templates ascending, positions ascending within each
     col = np.arange(len(ti)) - np.repeat(np.cumsum(n_hit) - n_hit, n_hit)
     hit_pos[ti, col], hit_val[ti, col] = pos, flat[ti, pos]
-    t, gy, gx, score, _ = _top_per_position((hit_pos, hit_val, n_hit), n_features, hs, ws, k)
-    return t, gy, gx, score
+    return hit_pos, hit_val, n_hit
 
 
 def _top_per_position(hits, n_features, hs, ws, k):
@@ -834,8 +847,12 @@ def coarse_candidates(pyr, levels, threshold, params):
     """
     top = len(levels) - 1
     T = params.T_at(top)
-    hits, _ = _coarse_scores(pyr, levels[top], threshold)
     H, W = pyr.padded_shape[top]
+    n_t = len(levels[top].offsets) - 1
+    if n_t * (H // T) * (W // T) <= _MAX_HIT_SLOTS:
+        hits, _ = _coarse_scores(pyr, levels[top], threshold)
+    else:  # a huge image or database: the hits found in the dense sums (the same hits)
+        hits = _hits_of_sums(_coarse_scores(pyr, levels[top])[0], levels[top].n_features, threshold)
     t, gy, gx, score, sums = _top_per_position(hits, levels[top].n_features, H // T, W // T,
                                                params.candidates_per_position)
     if len(t) > params.max_candidates:
