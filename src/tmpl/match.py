@@ -635,17 +635,15 @@ def _refine_kernel(flat, H, Wh, h, w, cand_t, cand_x, cand_y, order, win, step, 
                    width, height, need, best_sum, best_x, best_y):
     """The window search over the column halves held flat (`flat`: ``halves.ravel()`` with at least
     `_WIN_LANES` * ceil(nw / _WIN_LANES) bytes of slack past the end, `H` rows of `Wh` bytes per
-    plane).  Each window row of a feature is summed as whole blocks of `_WIN_LANES` columns read
-    contiguously from one half (a stride-2 window reads one half; a stride-1 window is two such
-    column groups, its even and its odd columns): lanes past the window's columns are read (from
-    the row or the next one) and never looked at.  With ``need[t] >= 0`` a candidate is dropped
-    (sum -1) as soon as its best sum so far plus 4 per feature left cannot reach ``need[t]``.
-    Rows: `win_y` at stride `step_y` (1 or more)."""
+    plane).  At stride 2 each window row of a feature is summed as whole blocks of `_WIN_LANES`
+    columns read contiguously from one half: lanes past the window's columns are read (from the
+    row or the next one) and never looked at.  At stride 1 the columns alternate between the
+    halves and are added one by one.  With ``need[t] >= 0`` a candidate is dropped (sum -1) as
+    soon as its best sum so far plus 4 per feature left cannot reach ``need[t]``.  Rows: `win_y`
+    at stride `step_y` (1 or more)."""
     nw = (win + step - 1) // step
     nwy = (win_y + step_y - 1) // step_y
-    ng = 2 if step == 1 else 1  # column groups of the window: stride 1 reads even and odd columns apart
-    ncol = (nw + ng - 1) // ng  # columns per group (at most)
-    nl = (ncol + _WIN_LANES - 1) // _WIN_LANES * _WIN_LANES
+    nl = (nw + _WIN_LANES - 1) // _WIN_LANES * _WIN_LANES
     plane_size = H * Wh
     for i in prange(len(order)):
         c = order[i]  # candidates in image order: neighbours read the same rows of the maps
@@ -660,25 +658,33 @@ def _refine_kernel(flat, H, Wh, h, w, cand_t, cand_x, cand_y, order, win, step, 
         if ix1 <= ix0 or iy1 <= iy0:
             continue
         n = ix1 - ix0
-        acc = np.zeros((ng, nwy, nl), np.uint16)
+        acc = np.zeros((nwy, nl), np.uint16)
         k0, k1 = offsets[t], offsets[t + 1]
         nt = need[t]
         dropped = False
         for k in range(k0, k1):
-            for g in range(ng):
-                base = x0 + fx[k] + ix0 * step + g  # >= 0: the group's first column
+            base = x0 + fx[k] + ix0 * step  # >= 0: the window's first column
+            if step == 2:  # the window's columns are every other pixel: contiguous in one half
                 src0 = ((base & 1) * 8 + fo[k]) * plane_size + (base >> 1) + (y0 + fy[k]) * Wh
                 for iy in range(iy0, iy1):
                     src = flat[src0 + iy * step_y * Wh: src0 + iy * step_y * Wh + nl]
-                    dst = acc[g, iy]
+                    dst = acc[iy]
                     for j in range(nl):
                         dst[j] += src[j]
+            else:  # stride 1: the columns alternate between the halves
+                even = fo[k] * plane_size + (y0 + fy[k]) * Wh
+                odd = even + 8 * plane_size
+                for iy in range(iy0, iy1):
+                    row = iy * step_y * Wh
+                    dst = acc[iy]
+                    for j in range(n):
+                        x = base + j
+                        dst[j] += flat[(odd if x & 1 else even) + row + (x >> 1)]
             if nt >= 0 and (k - k0) % 16 == 15 and k + 1 < k1:
                 top = 0
-                for g in range(ng):
-                    for iy in range(iy0, iy1):
-                        for j in range((n - g + ng - 1) // ng):
-                            top = max(top, acc[g, iy, j])
+                for iy in range(iy0, iy1):
+                    for j in range(n):
+                        top = max(top, acc[iy, j])
                 if top + MAX_SIMILARITY * (k1 - k - 1) < nt:
                     dropped = True
                     break
@@ -688,20 +694,19 @@ def _refine_kernel(flat, H, Wh, h, w, cand_t, cand_x, cand_y, order, win, step, 
         sx = 0.0
         sy = 0.0
         nties = 0
-        for g in range(ng):
-            for iy in range(iy0, iy1):
-                for j in range((n - g + ng - 1) // ng):
-                    v = np.int32(acc[g, iy, j])
-                    px = x0 + (ix0 + g + ng * j) * step
-                    if v > bs:
-                        bs = v
-                        sx = px
-                        sy = y0 + iy * step_y
-                        nties = 1
-                    elif v == bs:
-                        sx += px
-                        sy += y0 + iy * step_y
-                        nties += 1
+        for iy in range(iy0, iy1):
+            for j in range(n):
+                v = np.int32(acc[iy, j])
+                px = x0 + (ix0 + j) * step
+                if v > bs:
+                    bs = v
+                    sx = px
+                    sy = y0 + iy * step_y
+                    nties = 1
+                elif v == bs:
+                    sx += px
+                    sy += y0 + iy * step_y
+                    nties += 1
         if nt >= 0 and bs < nt:
             continue
         best_sum[c] = bs
