@@ -345,19 +345,22 @@ def test_interior_local_chance_counts_only_edges_of_the_points_polarity():
         assert v.interior_lift == 1.0 and free.interior_lift == 1.0
 
 
-@pytest.mark.parametrize("interior_at", [0, 10])
-def test_strong_interior_evidence_lowers_the_outline_lift_bar(interior_at):
+@pytest.mark.parametrize("case", ["on", "off", "partial"])
+def test_strong_interior_evidence_lowers_the_outline_lift_bar(case):
     """The grey rectangle with gaps in its outline (6 px of every 20 as bright as the part: an
-    outline lift of about 0.55, under ``min_lift``) and its three interior lines on steps of their
-    polarity: the interior's lift (1.0) over ``strong_interior_lift`` lets it pass at
-    ``strong_min_lift``, without that relief it fails; with the steps 10 px off the lines (the same
-    outline) the interior refuses it."""
+    outline lift of about 0.55, under ``min_lift``) and its three interior lines on steps of
+    their polarity: the interior's lift (1.0) over ``strong_interior_lift`` lets it pass at
+    ``strong_min_lift``, without that relief it fails ("on"); with the steps 10 px off the lines
+    (the same outline) the interior refuses it ("off"); with the third line's step alone 10 px off
+    ("partial") the interior's lift (about 0.5) neither refuses it nor reaches
+    ``strong_interior_lift``: no relief, it fails."""
     cam = DEFAULT_CAMERA
     model = _box_model((1.0, -1.0, 1.0))
     img = np.full((cam.height, cam.width), 30, np.uint8)
     img[140:340, 200:440] = 120
-    for u, b in ((280, 200), (320, 90), (360, 170)):
-        img[140:340, u + interior_at:440] = b
+    shifts = {"on": (0, 0, 0), "off": (10, 10, 10), "partial": (0, 0, 10)}[case]
+    for (u, b), shift in zip(((280, 200), (320, 90), (360, 170)), shifts):
+        img[140:340, u + shift:440] = b
     gaps = np.zeros(img.shape, bool)
     for k in range(0, 640, 20):
         gaps[130:150, k:k + 6] = gaps[330:350, k:k + 6] = gaps[k:k + 6, 190:210] = gaps[k:k + 6, 430:450] = True
@@ -367,11 +370,18 @@ def test_strong_interior_evidence_lowers_the_outline_lift_bar(interior_at):
     v = verify(model, view, np.eye(4), p)
     assert p.strong_min_lift + 0.05 < v.lift < p.min_lift and not v.outline_passed, v
     assert v.coverage == 1.0 and v.confirmed - v.local > p.min_margin, v
-    if interior_at == 0:
+    if case == "on":
         assert v.interior_lift >= p.strong_interior_lift and v.passed, v
         assert not verify(model, view, np.eye(4), RefineParams(strong_min_lift=p.min_lift)).passed
-    else:
+        # the relief needs its number of interior points too
+        assert not verify(model, view, np.eye(4), RefineParams(strong_interior_points=v.n_interior + 1)).passed
+    elif case == "off":
         assert v.interior_lift < p.min_interior_lift and not v.passed, v
+    else:
+        assert p.min_interior_lift <= v.interior_lift < p.strong_interior_lift and not v.passed, v
+        assert v.n_interior >= p.strong_interior_points, v
+        # what refuses it is the interior's lift alone: with the bar at that lift it passes
+        assert verify(model, view, np.eye(4), RefineParams(strong_interior_lift=v.interior_lift)).passed
 
 
 def _two_distance_model(with_sibling=True):
