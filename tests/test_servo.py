@@ -13,7 +13,7 @@ import pytest
 from tmpl.frames import exp_so3, invert_T, log_so3, make_T
 from tmpl.sim.pbvs import (PBVSParams, converged, integrate_camera, interaction_matrix, pbvs_error, pbvs_velocity,
                            saturate)
-from tmpl.sim.servo import Grasp, ServoConfig, TablePrior, grasp_from_mesh, wilson_interval
+from tmpl.sim.servo import ServoConfig, TablePrior, grasp_from_mesh, wilson_interval
 from tmpl.errors import InputError
 
 
