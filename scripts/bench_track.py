@@ -23,7 +23,12 @@ outline alone).  To compare with another source tree, run this script with that 
 ``PYTHONPATH`` (it uses nothing newer than ``Tracker``'s ``detect_many`` and ``tracking_detect_params``;
 ``--follow`` needs a tree with ``TrackParams.follow``).
 
-Usage: python scripts/bench_track.py REC --db DB [--steps 60] [--rounds 2] [--follow] [--no-off]
+``--baseline SRC`` interleaves another source tree (e.g. main's ``src``): before each round the
+same benchmark runs one round of the default settings in a child process with SRC first on
+``PYTHONPATH`` (its lines prefixed ``baseline``), then this tree's round, so that the two take
+turns under the same load; the ratio of their CPU steps/s is the figure to compare.
+
+Usage: python scripts/bench_track.py REC --db DB [--steps 60] [--rounds 2] [--follow] [--no-off] [--baseline SRC]
   e.g. tmpl simulate cad/bracket.stl -o out/rec --steps 60 && tmpl train cad/bracket.stl
        python scripts/bench_track.py out/rec --db templates/bracket.h5
 """
@@ -113,6 +118,23 @@ class _Head:
         return getattr(self.rec, name)
 
 
+def baseline_round(a, r):
+    """One round of this benchmark's default run with the source tree ``a.baseline`` (a child
+    process, its lines printed prefixed ``baseline``)."""
+    import os
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, __file__, str(a.recording), "--steps", str(a.steps), "--rounds", "1", "--no-off", "--no-bare",
+           "--threads", str(a.threads)] + [x for db in a.db for x in ("--db", str(db))]
+    if a.workspace is not None:
+        cmd += ["--workspace", str(a.workspace)]
+    env = dict(os.environ, PYTHONPATH=str(a.baseline.resolve()))
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True).stdout
+    for line in out.splitlines()[1:]:
+        print(f"baseline {line.replace('round 0', f'round {r}')}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("recording", type=Path)
@@ -125,6 +147,9 @@ def main():
     ap.add_argument("--follow", action="store_true", help="a run per round with tracking by refinement "
                     "(TrackParams.follow) the other way from its default")
     ap.add_argument("--no-off", action="store_true", help="leave out the joint-off run")
+    ap.add_argument("--baseline", type=Path, help="another source tree: one round of its default settings "
+                    "(a child process) before each of this tree's rounds")
+    ap.add_argument("--no-bare", action="store_true", help="leave out the bare detection (the baseline's child)")
     a = ap.parse_args()
     set_threads(a.threads or None)
     ws = load_workspace(a.workspace or a.recording / "workspace.json")
@@ -143,10 +168,15 @@ def main():
     name = detector.parts[0].db.name
     twins = near_symmetries(rec, name, params.near_symmetry_tol) if name in rec.objects else None
     for r in range(a.rounds):
+        if a.baseline is not None:
+            baseline_round(a, r)
         for label, p in runs:  # interleaved
             timed = _TimedDetect(detector)
+            tracker = Tracker(detector, ws, p, near_symmetries=twins, detect_many=timed)
+            if hasattr(tracker, "warm_up"):  # its kernels compiled (or loaded) before the clock, as tmpl track does
+                tracker.warm_up()
             c0 = time.process_time()
-            run = track_recording(_Head(rec, steps), Tracker(detector, ws, p, near_symmetries=twins, detect_many=timed))
+            run = track_recording(_Head(rec, steps), tracker)
             cpu = time.process_time() - c0
             total = sum(run.seconds.values())
             cropped = sum(1 for reg in run.regions for v in reg.values() if v is not None)
@@ -158,6 +188,8 @@ def main():
             print(f"         detection per camera: {per_camera(run, timed.calls)}")
             if rec.has_truth and name in rec.objects:
                 print(f"         {fused_error(run, rec, steps, name)}")
+        if a.no_bare:
+            continue
         bare, bare_cpu = bare_detection(rec, detector, list(ws.cameras), steps, params.candidates)
         print(f"         bare whole-image detection of the same frames: {1000 * bare / steps:6.1f} ms per step "
               f"= {steps / bare:6.1f} steps/s, CPU {steps / bare_cpu:6.1f} steps/s (detection only, images preloaded)")

@@ -456,3 +456,46 @@ def test_turn_and_restart_reach_the_fixed_cameras_own_filters():
     assert base.camera_estimates() == []
     base.step(sim.steps[10])
     assert len(base.camera_estimates()) == len(ws.fixed)
+
+
+def test_nees_of_estimates_whose_errors_follow_their_covariance():
+    """``report.nees``: one hand-computed step (errors 1, 2, 3 std along the principal axes of a
+    rotated covariance give 1 + 4 + 9), then 3000 estimates whose position and orientation errors
+    (a left perturbation, ``R_est = exp(e_v) R_true``) are drawn from their own anisotropic,
+    correlated covariances: medians of chi-square with 3 dof each (6 summed), and a covariance
+    claimed 4 times too small reads 4 times higher.  Errors taken against the estimate's nearest
+    symmetric twin of the truth where symmetries are given."""
+    from tmpl.estimation.report import NEES_MEDIAN, nees
+    from tmpl.estimation.types import StepEstimate
+
+    rng = np.random.default_rng(7)
+    T_true = make_T(exp_so3(np.array([0.3, -0.2, 1.0])), np.array([0.6, 0.1, 0.02]))
+    Q = exp_so3(np.array([0.5, 0.4, -0.3]))
+    P_t = Q @ np.diag([1e-6, 4e-6, 9e-6]) @ Q.T
+    P_v = Q.T @ np.diag([1e-4, 4e-4, 2.5e-3]) @ Q
+    e_t = Q @ np.array([1e-3, 2 * 2e-3, 3 * 3e-3])            # 1, 2, 3 std along P_t's axes
+    e_v = Q.T @ np.array([0.0, 2e-2, 0.0])                       # 1 std along P_v's second axis
+    one = PoseEstimate(T_true[:3, 3] + e_t, quat_from_matrix(exp_so3(e_v) @ T_true[:3, :3]), P_t, P_v)
+    got = nees([StepEstimate(0, 0.0, one, None, None)], "base", T_true)
+    np.testing.assert_allclose(got, [[1.0 + 4.0 + 9.0, 1.0]], rtol=1e-6)
+    assert np.isnan(nees([StepEstimate(0, 0.0, one, None, None)], "hand", T_true)).all()
+
+    n = 3000
+    Lt, Lv = np.linalg.cholesky(P_t), np.linalg.cholesky(P_v)
+    dt, dv = rng.normal(size=(n, 3)) @ Lt.T, rng.normal(size=(n, 3)) @ Lv.T
+    Ts = np.repeat(T_true[None], n, axis=0)
+
+    def estimates(scale):
+        return [StepEstimate(k, float(k), None, None,
+                             PoseEstimate(T_true[:3, 3] + a, quat_from_matrix(exp_so3(b) @ T_true[:3, :3]),
+                                          P_t * scale, P_v * scale)) for k, (a, b) in enumerate(zip(dt, dv))]
+
+    e = nees(estimates(1.0), "fused", Ts)
+    med3 = chi2.median(3)
+    assert abs(np.median(e[:, 0]) / med3 - 1) < 0.08 and abs(np.median(e[:, 1]) / med3 - 1) < 0.08, np.median(e, 0)
+    assert abs(np.median(e.sum(axis=1)) / chi2.median(6) - 1) < 0.08
+    np.testing.assert_allclose(NEES_MEDIAN, [chi2.median(6), chi2.median(3)], atol=0.01)
+    np.testing.assert_allclose(nees(estimates(0.25), "fused", Ts), 4 * e, rtol=1e-9)
+    # a symmetric part: the truth turned by a half-turn (a symmetry) scores as the truth
+    S = np.stack([np.eye(4), make_T(exp_so3(np.array([0.0, 0.0, np.pi])), np.zeros(3))])
+    np.testing.assert_allclose(nees(estimates(1.0)[:50], "fused", Ts[:50] @ S[1], S), e[:50], rtol=1e-6)

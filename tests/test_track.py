@@ -151,6 +151,22 @@ def test_track_end_to_end_and_fuse_reproduces_it(recording, small_db, tmp_path):
     row = next(ln for ln in res.stdout.splitlines() if ln.strip().startswith("hand in the base frame"))
     assert ts and np.allclose([float(x) for x in row.split()[5:7]], [np.median(ts), np.median(rs)], atol=0.06)
     assert not any(ln.strip().startswith(("left in the base", "torso in the base")) for ln in res.stdout.splitlines())
+    # Each estimate's line gives its median NEES over the last half (6-dof, position, orientation):
+    # that of the estimates written, against the truth.
+    from tmpl.estimation.report import nees
+    from tmpl.estimation.types import PoseEstimate, StepEstimate
+
+    def pose(d):
+        return None if d is None else PoseEstimate(*(np.array(d[k], float) for k in ("t", "q", "P_t", "P_v")))
+
+    ests = [StepEstimate(r["k"], r["stamp"], pose(r["base"]), pose(r["hand"]), pose(r["fused"]))
+            for r in map(json.loads, lines)]
+    for key, label in (("base", "estimate I (base)"), ("fused", "fused")):
+        e = nees(ests[3:], key, truth)
+        e = e[np.isfinite(e).all(axis=1)]
+        row = next(ln for ln in res.stdout.splitlines() if ln.strip().startswith(label + " "))
+        got = [float(x.split()[-1]) for x in row.split("NEES median ")[1].split(";")[0].split(",")]
+        np.testing.assert_allclose(got, [np.median(e.sum(1)), np.median(e[:, 0]), np.median(e[:, 1])], atol=0.051)
     # `tmpl fuse` on the measurements fed reproduces the estimates exactly.
     res = invoke("fuse", meas, "--workspace", recording / "workspace.json", "-o", tmp_path / "est2.jsonl")
     assert res.exit_code == 0, res.output
@@ -869,7 +885,7 @@ def test_follow_refines_from_the_prediction_between_searches(recording, small_db
     """``follow``: between the searches (each camera's at least every ``follow_search_every``
     steps, the cameras staggered) a tracked camera's part is refined from its predicted pose and
     verified instead of searched; its measurement carries the refined, verified pose with the
-    score and significance of the camera's last searched one; `run_estimation` on the steps
+    score and significance (less ``follow_inflation``) of the camera's last searched one; `run_estimation` on the steps
     reproduces the tracker's estimates exactly, which stay as near the truth as the searches'."""
     from tmpl.detect import Detector
     from tmpl.estimation.run import run_estimation
@@ -893,7 +909,7 @@ def test_follow_refines_from_the_prediction_between_searches(recording, small_db
             (m,) = [m for m in steps[k].detections if m.camera == name]
             searched = [q.significance for j in range(k) if name not in followed[j]
                         for q in steps[j].detections if q.camera == name]
-            assert m.significance == searched[-1]  # the last search's, carried on
+            assert m.significance == pytest.approx(searched[-1] / np.sqrt(p.follow_inflation))  # the last search's
     again, _, _ = run_estimation(steps, ws, p.estimator, "block")
     for a, b in zip(again, runs[True].estimates):
         assert np.array_equal(a.base.t, b.base.t) and np.array_equal(a.fused.q, b.fused.q)
@@ -961,3 +977,75 @@ def test_joint_measurement_only_from_cameras_the_gate_accepts(recording, small_d
         T = invert_T(ws.cameras[m.camera].T_base_cam) @ T
         away.append(replace(m, R_cam_obj=T[:3, :3], t_cam_obj=T[:3, 3]))
     assert tracker._joint(away, requests) is None
+
+
+def test_tracked_regions_leave_the_parts_turns_to_the_trackers_twins(recording, small_db):
+    """``region_turns`` off (the default): where the Tracker has near-symmetries (it feeds the
+    twin nearest to the prediction and tests the held pose against its twins), a tracked region
+    is detected without the detector's turns (``turn_tol`` 0); without near-symmetries, or with
+    ``region_turns``, with the detector's own; the whole image always with the detector's own."""
+    from tmpl.detect import Detector
+    from tmpl.pipeline import TrackParams, Tracker
+    from tmpl.workspace import load_workspace
+
+    ws = load_workspace(recording / "workspace.json")
+    det = Detector([small_db])
+    assert det.params.turn_tol > 0
+    twins = make_T(exp_so3(np.array([0.0, 0.0, np.pi])), np.zeros(3))[None]
+    img = np.zeros((240, 320, 3), np.uint8)
+    cam = ws.camera("left", det.parts[0].db.camera)
+
+    def turn_tol(tracker, region):
+        kw = tracker._request(img, cam, region)[2]
+        return kw["params"].turn_tol if "params" in kw else det.params.turn_tol
+
+    region = (16, 16, 96, 96)
+    assert turn_tol(Tracker(det, ws, TrackParams(), near_symmetries=twins), region) == 0.0
+    assert turn_tol(Tracker(det, ws, TrackParams(), near_symmetries=twins), None) == det.params.turn_tol
+    assert turn_tol(Tracker(det, ws, TrackParams()), region) == det.params.turn_tol
+    assert turn_tol(Tracker(det, ws, TrackParams(region_turns=True), near_symmetries=twins), region) == det.params.turn_tol
+
+
+def test_follow_feeds_the_joint_measurement_only_where_one_of_its_cameras_was_searched(recording, small_db):
+    """``follow_joint_searched``: a joint measurement refined from the prediction against cameras
+    that were all refined from it too (followed) adds the prediction back to itself, so the
+    steps where every fixed camera was followed carry none; with it off they do.  A followed
+    camera's significance is its last search's over ``sqrt(follow_inflation)`` (its noise-law
+    covariance times ``follow_inflation``)."""
+    from tmpl.detect import Detector
+    from tmpl.pipeline import TrackParams, Tracker, track_recording
+    from tmpl.recording import open_recording
+    from tmpl.workspace import load_workspace
+
+    ws = load_workspace(recording / "workspace.json")
+    rec = open_recording(recording, ws)
+    det = Detector([small_db])
+    p = TrackParams(region_max_fraction=1.0, follow=True, follow_search_every=3)
+    runs = {on: track_recording(rec, Tracker(det, ws, replace(p, follow_joint_searched=on, follow_inflation=4.0)))
+            for on in (True, False)}
+    all_followed = {on: [k for k, f in enumerate(r.followed) if set(ws.fixed) <= set(f)] for on, r in runs.items()}
+    assert all_followed[True] and all_followed[False], all_followed
+    assert not any(runs[True].steps[k].joint for k in all_followed[True])
+    assert any(runs[False].steps[k].joint for k in all_followed[False])
+    assert any(s.joint for s in runs[True].steps)  # where a fixed camera was searched
+    steps, followed = runs[True].steps, runs[True].followed
+    n = 0
+    for k, f in enumerate(followed):
+        for name in f:
+            (m,) = [m for m in steps[k].detections if m.camera == name]
+            searched = [q.significance for j in range(k) if name not in followed[j]
+                        for q in steps[j].detections if q.camera == name]
+            assert m.significance == pytest.approx(searched[-1] / 2.0)
+            n += 1
+    assert n >= 3
+
+
+@pytest.mark.parametrize("bad", [{"follow_inflation": 0.5}, {"follow_inflation": float("nan")},
+                                 {"follow_inflation": float("inf")}, {"follow_joint_searched": 1},
+                                 {"region_turns": "no"}])
+def test_track_params_refuse_bad_follow_settings_in_one_line(bad):
+    from tmpl.errors import InputError
+    from tmpl.pipeline import TrackParams
+
+    with pytest.raises(InputError, match=next(iter(bad))):
+        TrackParams(**bad)

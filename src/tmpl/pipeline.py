@@ -14,6 +14,11 @@ A :class:`Tracker` holds the detector (databases loaded once) and the two estima
    is not searched between its searches (every
    ``follow_search_every`` steps): its part's contour is refined from the predicted pose against
    the region and verified, and where that fails verification the region is searched at once.
+   Started from the prediction, a followed measurement is not independent of it: it goes in with
+   ``follow_inflation`` times its noise-law covariance, and no joint measurement (4) is made of
+   followed cameras alone (``follow_joint_searched``).  Where the Tracker has near-symmetries (6),
+   a region is searched without the detector's turns of its finds (``region_turns``): the
+   candidate's twin nearest to the prediction is refined and verified instead.
 3. Choosing the measurement, one per camera: among the ``candidates`` most significant detections
    of the tracked part, the one the camera's estimator's gate accepts best (least squared
    Mahalanobis distance from its prediction), so that a wrong template loses to the right one.
@@ -69,6 +74,7 @@ import numpy as np
 from .errors import InputError
 from .estimation.estimators import BaseEstimator, EstimatorParams, HandEstimator
 from .estimation.fusion import to_base, to_hand
+from .estimation.report import NEES_MEDIAN
 from .estimation.run import Reconciler, kinematics, step_estimate, turn_estimators
 from .estimation.types import JointMeasurement, Measurement, Step, StepEstimate
 from .frames import invert_T, make_T, rotation_angle
@@ -101,6 +107,21 @@ class TrackParams:
         templates per place, places refined to the end: :class:`tmpl.detect.DetectParams`): the
         crop holds the part and little else, and the filters' gate chooses among the finds.  The
         whole-image search keeps the detector's own settings.
+    region_turns : bool
+        Inside a tracked region, whether the detector also refines and verifies each place's best
+        find turned by every near-symmetry of the part (:attr:`tmpl.detect.DetectParams.turn_tol`)
+        where the Tracker has near-symmetries of its own: it then feeds, of each candidate and its
+        twins, the one nearest to the prediction, and tests the held pose against its twins on the
+        images (module notes, 6), so the detector's turns there only decided which of the twins
+        came first.  The candidate the gate picks, where it is a twin (the detector's pose turned),
+        is refined from the turned pose against the region (level 0) and verified instead
+        (:meth:`_refine_twin`; kept turned where that fails): without it the flange's cameras fed
+        the turn of another turn's fit (seed 0's torso camera 9.4 mm / 3.1 deg against 4.6 / 0.8
+        with the detector's turns; with the refined twin 2.4 / 0.43).  Off by default (where the
+        Tracker has no near-symmetries the detector turns as before, so the bracket's cells track
+        exactly as with it): on flange seed 1 (60 steps, cProfile) the five turns were 545 of the
+        regions' 1340 finished refinements and verifications, and ``scripts/bench_track.py`` with
+        follow off gave 16.1 CPU steps/s against main's 13.1 (interleaved, loaded machine).
     lost_after : int
         Steps without an accepted measurement after which a camera searches its whole image
         again, once its estimator has accepted no other camera's either (with `held_region`).
@@ -210,8 +231,11 @@ class TrackParams:
         measurement the gate accepted is not searched; the part's contour is refined from its predicted pose against
         the region (:func:`tmpl.refine.refine_pose`, the detector's refinement settings at level
         0 alone, then where that fails verification at the detector's levels) and verified (:func:`tmpl.refine.verify`), and the verified pose goes in as the camera's one
-        candidate, with the score and significance of its last searched measurement (the noise
-        law's).  Where it fails verification the region is searched at the same step.
+        candidate, with the score of its last searched measurement and its significance less
+        `follow_inflation` (the noise law's).  Where it fails verification the region is searched
+        at the same step.  On by default since session 9, with `follow_joint_searched` and
+        `follow_inflation` (session 8 had it off: without them estimator I's median NEES against
+        the truth rose 1.6-2.4 times on four cells, below).
     follow_search_every : int
         With `follow`, each camera's region is searched at least every this many steps (the
         cameras staggered), which catches a track held on a wrong template or twin.
@@ -223,17 +247,31 @@ class TrackParams:
         step 60; fused 0.25 degrees against 0.21).  The fixed cameras' own measurements reach
         estimator I only where their joint measurement fails (``joint``), which is refined from
         its prediction anyway.
+    follow_joint_searched : bool
+        With `follow` and ``joint``: no joint measurement at a step where every camera it would
+        cover was followed.  Refined from estimator I's prediction against cameras refined from
+        that prediction too, it re-measures the prediction (a fixed camera sees a part at rest the
+        same way at every step) and was fed as new at every such step: session 8's follow fed
+        bracket seed 2's joint measurement at 67 of 100 steps against 35 without follow, and
+        estimator I's median NEES rose from 6.6 to 16.0 (T-LESS seed 1: 10.3 to 23.5; flange seeds
+        1, 2: 6.3 to 10.2, 4.0 to 8.1), the errors unchanged: more confident, not more right.
+    follow_inflation : float
+        With `follow`, a followed measurement's covariance is its noise law's times this (its
+        significance divided by the square root, recorded in the measurements so that ``tmpl
+        fuse`` reproduces it): the ``follow_search_every - 1`` followed measurements between two
+        searches, started from the prediction, count together as one.  4 chosen over 1 on the
+        tuning cells (main, bracket seeds 1-2, T-LESS obj 05, flange seeds 0-1): estimator I's
+        median NEES 1.8-5.8 against 2.2-5.7, errors alike or closer (flange seed 0: estimate I
+        0.3 mm / 0.25 deg against 0.4 / 0.30).
 
-        Measured (``/tmp/lead/track_v3.sh`` cells, steps 100-199, against main before it): the fused
-        medians of the ten cells within 0.03 degrees and 0.0 mm of main's, flange seed 1 better
-        (0.4 mm / 0.60 deg against 0.6 / 0.68); ``scripts/bench_track.py`` CPU steps/s, loaded
-        machine: bracket README cell 16.0-18.0 against 11.1-12.1 without it (main 9.0-11.3),
-        flange seed 1 11.0-13.0 against 8.6-9.8 (main 6.7-9.0).  Off by default: the fixed cameras'
-        followed measurements start from estimator I's prediction, the gate accepts them where a
-        search's were rejected (bracket seed 2's torso camera), and estimator I takes their joint
-        measurement at more steps (67 of 100 against 35): its median NEES against the truth rose
-        from 6.6 to 16.0 there (T-LESS seed 1: 10.3 to 23.5; flange seeds 1, 2: 6.3 to 10.2, 4.0 to
-        8.1), the errors unchanged: more confident, not more right.
+        Measured with the defaults against session 8's main (``/tmp/lead/track_v3.sh``, ten
+        cells, steps 100-199; main's runs ``/tmp/cells/out/integ8_*``): the median 6-dof NEES of
+        estimate I, II and fused at most 1.23 times main's on every cell (estimate I 0.20-1.04
+        times, T-LESS obj 05 3.9 against 19.3; fused 0.13-1.21 times), every cell's fused
+        estimate within 10 mm and 5 degrees and closer than every camera wherever main's was
+        (all but bracket seed 3 and T-LESS obj 05, where neither was); fused medians within
+        0.1 mm and 0.02 degrees of main's (flange seed 1 0.40 mm / 0.47 deg against 0.57 / 0.61;
+        bracket seed 3 0.34 / 0.25 against 0.24 / 0.24).
     estimator : EstimatorParams
     """
 
@@ -269,9 +307,12 @@ class TrackParams:
     joint_min_sigma_m: float = 2e-4
     joint_min_sigma_rad: float = 1e-3
     joint_samplings: int = 5
-    follow: bool = False
+    region_turns: bool = False
+    follow: bool = True
     follow_search_every: int = 5
     follow_hand: bool = False
+    follow_joint_searched: bool = True
+    follow_inflation: float = 4.0
 
     def __post_init__(self):
         if not isinstance(self.joint, bool):
@@ -283,7 +324,9 @@ class TrackParams:
         for name in ("joint_min_sigma_m", "joint_min_sigma_rad"):
             if not 0.0 < getattr(self, name) < 1.0:
                 raise InputError(f"{name}: expected a standard deviation in (0, 1), got {getattr(self, name)!r}")
-        for name in ("follow", "follow_hand"):
+        if not 1.0 <= self.follow_inflation < float("inf"):  # also refuses NaN
+            raise InputError(f"follow_inflation: expected a finite factor >= 1, got {self.follow_inflation!r}")
+        for name in ("follow", "follow_hand", "follow_joint_searched", "region_turns"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"{name}: expected true or false, got {getattr(self, name)!r}")
         if not (isinstance(self.follow_search_every, (int, np.integer)) and self.follow_search_every >= 1):
@@ -492,10 +535,13 @@ class Tracker:
         self._weak = params.corroborate_unverified and dp is not None and getattr(part, "contour", None) is not None
         keep = dp is not None and (dp.keep_unverified or self._weak)
         self._full_params = replace(dp, keep_unverified=True) if self._weak and not dp.keep_unverified else None
+        self.twins = np.zeros((0, 4, 4)) if near_symmetries is None else np.asarray(near_symmetries, float).reshape(-1, 4, 4)
         self._region_params = None if dp is None else replace(
             dp, refine_top=min(dp.refine_top, params.region_refine_top),
             refine_alternatives=min(dp.refine_alternatives, params.region_refine_alternatives),
-            refine_keep=min(dp.refine_keep, params.region_refine_keep), keep_unverified=keep)
+            refine_keep=min(dp.refine_keep, params.region_refine_keep), keep_unverified=keep,
+            turn_tol=dp.turn_tol if params.region_turns or not len(self.twins) else 0.0)
+        self._region_turns_off = self._region_params is not None and self._region_params.turn_tol != dp.turn_tol
         self._centre, self._radius = np.asarray(db.model_centre, float), 0.5 * db.diameter
         self.base = BaseEstimator(workspace, params.estimator, self.obj) if workspace.fixed else None
         self.hand = HandEstimator(workspace, params.estimator, self.obj) if workspace.hand else None
@@ -503,7 +549,6 @@ class Tracker:
         self.k = 0
         self.misses = {n: params.lost_after for n in workspace.cameras}
         self._est_misses = {"base": params.lost_after, "hand": params.lost_after}  # per estimator, any camera
-        self.twins = np.zeros((0, 4, 4)) if near_symmetries is None else np.asarray(near_symmetries, float).reshape(-1, 4, 4)
         self._model = None
         self._votes = (None, 0)    # (twin index, consecutive tests it won)
         self.n_switches = 0
@@ -602,10 +647,12 @@ class Tracker:
             else:
                 picks = [self._choose(n, ms[n], step.T_base_hand, strong[n]) for n in names if n in found]
             picks = [m for m in picks if m is not None]
+            if self._region_turns_off:
+                picks = [self._refine_twin(m, ms[m.camera], requests[m.camera], regions[m.camera]) for m in picks]
             step.detections += picks
             if est is self.base and self.params.joint:
                 tj = time.perf_counter()
-                step.joint = self._joint(picks, requests, views)
+                step.joint = self._joint(picks, requests, views, followed)
                 t_joint = time.perf_counter() - tj
             took = est.update(picks, step.joint) if est is self.base else est.update(picks)
             for m in picks:
@@ -664,11 +711,33 @@ class Tracker:
         else:
             return None, view
         score, sig = self._quality[name]
+        sig = sig / np.sqrt(self.params.follow_inflation)
         c = T[:3, :3] @ self._centre + T[:3, 3]
         det = Detection(self.obj, -1, score, projected_box(model, view, T), T[:3, :3].copy(), T[:3, 3].copy(),
                         camera.project(c[None])[0], sig, camera, T[:3, :3].copy(), T[:3, 3].copy(),
                         float(ver.confirmed), float(ver.significance), True)
         return det, view
+
+    def _refine_twin(self, m, own, request, region):
+        """Measurement `m` of a camera; where it is a near-symmetric twin of the camera's own
+        measurements `own` (:meth:`_with_twins`: the detector's pose turned) from a region detected
+        without the detector's turns (``region_turns``), that twin refined against the region
+        (the detector's refinement at level 0 alone, from the turned pose) and verified, as the
+        detector's turns were: the turned pose of another turn's refinement carries that
+        refinement's fit of the other turn.  Kept turned where the refined one fails
+        verification."""
+        from .refine import CameraView, GradientPyramid, refine_pose, verify
+
+        model = self._contour_model()
+        if region is None or any(m is o for o in own) or model is None:
+            return m
+        view = CameraView(GradientPyramid(request[0], self._part.feature_params), request[1])
+        rp = self.detector.params.refinement
+        res = refine_pose(model, [view], make_T(m.R_cam_obj, m.t_cam_obj), replace(rp, levels=(0,), chamfer_iter=0))
+        if res.n_inliers < rp.min_points or not verify(model, view, res.T_base_obj, rp).passed:
+            return m
+        T = res.T_base_obj
+        return replace(m, R_cam_obj=T[:3, :3].copy(), t_cam_obj=T[:3, 3].copy())
 
     def _contour_model(self):
         """The tracked part's contour model (:class:`tmpl.refine.ContourModel`), or None without one."""
@@ -679,7 +748,7 @@ class Tracker:
             self._model = ContourModel.from_db(db) or False
         return self._model or None
 
-    def _joint(self, picks, requests, views=None):
+    def _joint(self, picks, requests, views=None, followed=()):
         """This step's joint measurement of the fixed cameras whose own measurement estimator I's
         gate accepts (module notes, 4), or None: fewer than two of them, no pose or contour model
         yet, the refinement failed, or the joint pose contradicts the prediction or one of those
@@ -697,7 +766,7 @@ class Tracker:
         gate = self.params.estimator.gate_chi2
         own = [m for m in picks if m.object == self.obj and self.base.distances([m])[0] <= gate]
         names = [m.camera for m in own]
-        if len(names) < 2:
+        if len(names) < 2 or (self.params.follow_joint_searched and all(n in followed for n in names)):
             return None
         model = self._contour_model()
         if model is None:
@@ -1461,6 +1530,20 @@ def _pose_errors(pairs, S=None):
     return np.array(ts), np.array(rs)
 
 
+def _nees_note(estimates, key, T_true, S=None):
+    """``NEES median`` 6-dof, position, orientation of one estimate stream against the truth
+    (:func:`tmpl.estimation.report.nees`), with the chi-square medians a consistent one has."""
+    from .estimation.report import nees
+
+    e = nees(estimates, key, T_true, S)
+    e = e[np.isfinite(e).all(axis=1)]
+    if not len(e):
+        return "no NEES"
+    m6, m3 = NEES_MEDIAN
+    return (f"NEES median {np.median(e.sum(axis=1)):.1f}, position {np.median(e[:, 0]):.1f}, orientation "
+            f"{np.median(e[:, 1]):.1f}; consistent: {m6:.1f}, {m3:.1f}, {m3:.1f}")
+
+
 def _error_summary(run, rec, obj, T_true, S=None, twins=()):
     """Median measurement error per camera beside the fused estimate's, over the last half; with
     near-symmetric twins, the fused error modulo them too (a diagnostic: a twin is not right)."""
@@ -1487,7 +1570,7 @@ def _error_summary(run, rec, obj, T_true, S=None, twins=()):
             dt, dv = j.t_base_obj - T[:3, 3], log_so3(j.R_base_obj @ T[:3, :3].T)
             nees.append(dt @ np.linalg.solve(j.P_t, dt) + dv @ np.linalg.solve(j.P_v, dv))
         line("joint measurements", ts, rs, f"({len(joint)} fed, {'+'.join(joint[0][0].cameras)}; "
-             f"NEES median {np.median(nees):.1f}, 6 if consistent)")
+             f"NEES median {np.median(nees):.1f}, {NEES_MEDIAN[0]:.1f} if consistent)")
     for name, cam in rec.cameras.items():
         if cam.moves:
             ts, rs = _pose_errors((invert_T(rec.T_cam_base(name, s.k)) @ make_T(m.R_cam_obj, m.t_cam_obj), T)
@@ -1499,7 +1582,8 @@ def _error_summary(run, rec, obj, T_true, S=None, twins=()):
         ts, rs = _pose_errors((getattr(est, key).T, T) for est, T in zip(run.estimates[half:], T_true[half:])
                               if getattr(est, key) is not None)
         if len(ts):
-            line(label, ts, rs, f"(max {1000 * np.max(ts):.1f} mm, {np.rad2deg(np.max(rs)):.2f} deg)")
+            line(label, ts, rs, f"(max {1000 * np.max(ts):.1f} mm, {np.rad2deg(np.max(rs)):.2f} deg; "
+                                f"{_nees_note(run.estimates[half:], key, T_true[half:], S)})")
     if len(twins):
         near = np.concatenate([np.eye(4)[None] if S is None else S, twins])
         ts, rs = _pose_errors(((est.fused.T, T) for est, T in zip(run.estimates[half:], T_true[half:])

@@ -17,7 +17,10 @@ import numpy as np
 
 from ..frames import log_so3, quat_to_matrix
 
-__all__ = ["errors", "table_ii", "format_table_ii", "plot_run", "nearest_equivalent"]
+__all__ = ["errors", "nees", "table_ii", "format_table_ii", "plot_run", "nearest_equivalent", "NEES_MEDIAN"]
+
+# Medians of chi-square with 6 and 3 degrees of freedom: a consistent estimate's NEES medians (6-dof, 3-dof)
+NEES_MEDIAN = (5.35, 2.37)
 
 AXES = ("x", "y", "z", "v0", "v1", "v2")
 
@@ -66,6 +69,36 @@ def errors(estimates, key, T_true, S=None):
             T = nearest_equivalent(R, T, S)
             out[i, :3] = e.t - T[:3, 3]
             out[i, 3:] = log_so3(R @ T[:3, :3].T)
+    return out
+
+
+def nees(estimates, key, T_true, S=None):
+    """(K, 2) normalised estimation error squared of one estimate stream against the truth.
+
+    Per step, the position's ``e_t^T P_t^-1 e_t`` (3 dof) and the orientation's ``e_v^T P_v^-1 e_v``
+    (3 dof), with the errors of :func:`errors` (``P_v`` is the left perturbation's covariance in
+    the base frame, the frame of ``e_v``); their sum is the 6-dof NEES of the block-diagonal pose
+    covariance the estimates carry (they keep no cross-covariance).  A consistent estimate's NEES
+    follows chi-square: medians :data:`NEES_MEDIAN` (5.35 for 6 dof, 2.37 for 3), means 6 and 3;
+    an overconfident one (covariance too small by a factor f) lies f times higher.
+
+    Parameters
+    ----------
+    estimates, key, T_true, S :
+        As :func:`errors` (the estimates' ``P_t`` (m^2) and ``P_v`` (rad^2) in the base frame).
+
+    Returns
+    -------
+    ndarray, shape (K, 2)
+        Position and orientation NEES; NaN where the estimate does not exist.
+    """
+    e = errors(estimates, key, T_true, S)
+    out = np.full((len(estimates), 2), np.nan)
+    for i, s in enumerate(estimates):
+        est = getattr(s, key)
+        if est is not None and np.isfinite(e[i]).all():
+            out[i, 0] = e[i, :3] @ np.linalg.solve(est.P_t, e[i, :3])
+            out[i, 1] = e[i, 3:] @ np.linalg.solve(est.P_v, e[i, 3:])
     return out
 
 
