@@ -1049,3 +1049,40 @@ def test_track_params_refuse_bad_follow_settings_in_one_line(bad):
 
     with pytest.raises(InputError, match=next(iter(bad))):
         TrackParams(**bad)
+
+
+def test_a_twin_picked_in_a_region_without_the_detectors_turns_is_refined_and_verified(recording, small_db):
+    """``region_turns`` off: the gate's pick, where it is the twin of a find (the find's pose
+    turned, :meth:`Tracker._with_twins`), is refined against the region from the turned pose and
+    verified (:meth:`Tracker._refine_twin`): a find 3 degrees and 2 mm off the truth at the
+    wrong half-turn gives a twin that lands back within a degree and a millimetre; the find
+    itself, and any pick on the whole image (which the detector turned), go in as they are."""
+    from tmpl.detect import Detector
+    from tmpl.estimation.types import Measurement
+    from tmpl.pipeline import TrackParams, Tracker
+    from tmpl.recording import open_recording
+    from tmpl.workspace import load_workspace
+
+    ws = load_workspace(recording / "workspace.json")
+    rec = open_recording(recording, ws)
+    S = _half_turn_about_centre(small_db)
+    tracker = Tracker(Detector([small_db]), ws, TrackParams(), near_symmetries=S[None])
+    assert tracker._region_turns_off
+    img = rec.image("left", 0)
+    cam = rec.camera("left", 0, img.shape)
+    T_true = rec.truth_cam("left", 0, 1)
+    T_off = T_true @ make_T(exp_so3(np.deg2rad([2.0, -2.0, 1.0])), [0.002, 0.0, 0.0])
+    found = T_off @ S                                  # the detector's find at the wrong half-turn
+    m = Measurement("left", tracker.obj, 90.0, found[:3, :3], found[:3, 3], 30.0)
+    twin = tracker._with_twins(m)[1]
+    np.testing.assert_allclose(make_T(twin.R_cam_obj, twin.t_cam_obj), T_off, atol=1e-9)
+    region = (0, 0, img.shape[1], img.shape[0])
+    request = tracker._request(img, cam, region)
+    out = tracker._refine_twin(twin, [m], request, region)
+    assert out is not twin and out.significance == twin.significance and out.score == twin.score
+    before = np.rad2deg(rotation_angle(twin.R_cam_obj, T_true[:3, :3]))
+    after = np.rad2deg(rotation_angle(out.R_cam_obj, T_true[:3, :3]))
+    assert before > 2.5 and after < 1.0, (before, after)
+    assert np.linalg.norm(out.t_cam_obj - T_true[:3, 3]) < 0.001
+    assert tracker._refine_twin(m, [m], request, region) is m
+    assert tracker._refine_twin(twin, [m], tracker._request(img, cam, None), None) is twin
