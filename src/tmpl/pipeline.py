@@ -258,7 +258,7 @@ class TrackParams:
     follow_inflation : float
         With `follow`, a followed measurement's covariance is its noise law's times this (its
         significance divided by the square root, recorded in the measurements so that ``tmpl
-        fuse`` reproduces it): the ``follow_search_every - 1`` followed measurements between two
+        fuse`` reproduces it; less where that reaches ``EstimatorParams.significance_floor``): the ``follow_search_every - 1`` followed measurements between two
         searches, started from the prediction, count together as one.  4 chosen over 1 on the
         tuning cells (main, bracket seeds 1-2, T-LESS obj 05, flange seeds 0-1): estimator I's
         median NEES 1.8-5.8 against 2.2-5.7, errors alike or closer (flange seed 0: estimate I
