@@ -246,7 +246,9 @@ class TrackParams:
         at the searches, where the search's measurements had it reconciled with estimate I at
         step 60; fused 0.25 degrees against 0.21).  The fixed cameras' own measurements reach
         estimator I only where their joint measurement fails (``joint``), which is refined from
-        its prediction anyway.
+        its prediction anyway.  Tried again with `follow_inflation` 4 (session 9, tuning cells):
+        estimate II 2.07 degrees against 0.96 on T-LESS obj 05, 1.91 against 1.21 on the bracket's
+        main cell, though its NEES fell (the hand camera held its own errors).
     follow_joint_searched : bool
         With `follow` and ``joint``: no joint measurement at a step where every camera it would
         cover was followed.  Refined from estimator I's prediction against cameras refined from
@@ -271,7 +273,11 @@ class TrackParams:
         estimate within 10 mm and 5 degrees and closer than every camera wherever main's was
         (all but bracket seed 3 and T-LESS obj 05, where neither was); fused medians within
         0.1 mm and 0.02 degrees of main's (flange seed 1 0.40 mm / 0.47 deg against 0.57 / 0.61;
-        bracket seed 3 0.34 / 0.25 against 0.24 / 0.24).
+        bracket seed 3 0.34 / 0.25 against 0.24 / 0.24).  ``scripts/bench_track.py --steps 60
+        --rounds 3 --no-off --follow --baseline MAIN_SRC`` (interleaved, CPU steps/s, a machine
+        loaded by other work, load 5-8): flange seed 1 17.4-20.5 against main's 10.5-13.4 (follow
+        off, regions without turns: 14.2-14.8); the bracket's README cell 24.4-26.9 against
+        12.8-15.9 (follow off: 15.1-15.4, as main).
     estimator : EstimatorParams
     """
 
