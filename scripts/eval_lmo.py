@@ -103,6 +103,10 @@ def main():
                     help="tmpl: coarse search's templates per grid position")
     ap.add_argument("--max-candidates", type=int, default=DatasetDetectConfig.max_candidates,
                     help="tmpl: coarse search's candidates refined to level 0")
+    ap.add_argument("--refine-levels", default=",".join(map(str, DatasetDetectConfig.refine_levels)),
+                    help="tmpl: the refinement's pyramid levels, coarse to fine (comma-separated; single images: 1,0)")
+    ap.add_argument("--refine-search-px", type=int, default=DatasetDetectConfig.refine_search_px,
+                    help="tmpl: the refinement's correspondence search, +- pixels of each level (single images: 8)")
     ap.add_argument("--all-at-once", action="store_true", help="both methods: detect every object in one call "
                                                                 "(default: each target object on its own)")
     ap.add_argument("--reuse-linemod", action="store_true",
@@ -131,7 +135,9 @@ def main():
         targets = [t for t in targets if t.obj_id in keep_ids]
     ids = {name: oid for oid, name in NAMES.items()}
     dcfg = DatasetDetectConfig(keep_unverified=not args.verified_only, per_object=not args.all_at_once,
-                               candidates_per_position=args.candidates_per_position, max_candidates=args.max_candidates)
+                               candidates_per_position=args.candidates_per_position, max_candidates=args.max_candidates,
+                               refine_levels=tuple(int(v) for v in args.refine_levels.split(",")),
+                               refine_search_px=args.refine_search_px)
     # The defaults of tmpl detect --dataset (top 10), but for the places refined (--refine-top, --refine-keep).
     methods = {"tmpl": Detector(dbs, dcfg.detect_params(threshold=args.threshold, refine=not args.no_refine,
                                                         refine_top=args.refine_top,

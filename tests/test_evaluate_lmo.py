@@ -94,3 +94,49 @@ def test_unknown_image_names_the_csv_line(lmo, tmp_path):
     ests[-1] = Estimate(2, 3, 77, 0.5, np.eye(3), np.array([0, 0, 1.0]), 0.25)
     res = invoke("evaluate", write_results(ests, csv), "--dataset", lmo.root, "-o", tmp_path / "s")
     assert res.exit_code == 2 and ":5: object 77 is not in the dataset" in res.output
+
+
+def _outline_box(cam, z, x0, y0, x1, y1, n=30):
+    """A rectangle's outline in the image of `cam` at depth `z` (identity pose): 4n points, inward normals."""
+    from tmpl.refine import ContourModel
+
+    t = np.linspace(0.0, 1.0, n, endpoint=False)
+    sides = [(x0 + (x1 - x0) * t, np.full(n, y0), 0.0, 1.0), (x0 + (x1 - x0) * t, np.full(n, y1), 0.0, -1.0),
+             (np.full(n, x0), y0 + (y1 - y0) * t, 1.0, 0.0), (np.full(n, x1), y0 + (y1 - y0) * t, -1.0, 0.0)]
+    P = np.concatenate([np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, np.full(n, z)], 1)
+                        for u, v, _, _ in sides])
+    Q = np.concatenate([np.tile([nx, ny, 0.0], (n, 1)) for _, _, nx, ny in sides])
+    return ContourModel([P], [Q], np.eye(3)[None], np.zeros((1, 3)), np.array([0.0, 0.0, z]), [np.zeros(len(P), bool)])
+
+
+def test_dataset_refinement_keeps_to_the_parts_own_edges_where_clutter_lies_near():
+    """A real frame's part: a faint outline (grey 100 on 85) and, 10 pixels outside two of its
+    sides, a strong edge of the clutter around (a black line on white).  Refined from the true
+    pose, the single image's refinement (level 1 then 0, +-8 pixels of each level: 16 at level 0)
+    reaches the clutter's edges and takes them for the part's, and the pose walks 30 mm towards
+    the camera and aside (as the LM-O frames' cat walked off its truth); ``tmpl detect
+    --dataset``'s (level 0, +-4 pixels) keeps the truth.  The settings themselves: only the
+    refinement's levels and search differ from a single image's."""
+    from dataclasses import replace
+
+    from tmpl.camera import DEFAULT_CAMERA
+    from tmpl.dataset.run import DatasetDetectConfig
+    from tmpl.detect import DetectParams
+    from tmpl.refine import CameraView, refine_pose
+
+    cam, z = DEFAULT_CAMERA, 0.5
+    model = _outline_box(cam, z, 220, 160, 420, 320)
+    img = np.full((cam.height, cam.width), 85, np.uint8)
+    img[160:320, 220:420] = 100
+    img[130:150, 190:450] = 255  # white tiles above and left of the part, a black line at their border
+    img[130:350, 190:210] = 255
+    img[150, 210:430] = 0
+    img[150:330, 210] = 0
+    view = CameraView.from_image(np.dstack([img] * 3), cam)
+    single, dataset = DetectParams().refinement, DatasetDetectConfig().detect_params().refinement
+    assert replace(dataset, levels=single.levels, search_px=single.search_px) == DetectParams().outline_only().refinement
+    assert (single.levels, single.search_px, dataset.levels, dataset.search_px) == ((1, 0), 8, (0,), 4)
+    wide = refine_pose(model, [view], np.eye(4), single).T_base_obj
+    narrow = refine_pose(model, [view], np.eye(4), dataset).T_base_obj
+    assert np.abs(narrow[:3, 3]).max() < 0.001 and np.allclose(narrow[:3, :3], np.eye(3), atol=1e-3), narrow
+    assert wide[2, 3] < -0.015, wide  # nearer by more than 3 % of the distance

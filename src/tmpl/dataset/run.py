@@ -89,6 +89,19 @@ class DatasetDetectConfig:
         and with the check the refined find near the truth verified for 0 of duck's 28 instances
         (9 without; ``scripts/lmo_losses.py``), AR_MSSD / AR_MSPD 0.271 / 0.457 -> 0.250 / 0.429
         (ape and can unchanged).
+    refine_levels : tuple of int
+    refine_search_px : int
+        The refinement's pyramid levels and correspondence search (:class:`tmpl.refine.RefineParams`
+        ``levels`` and ``search_px``; (1, 0) and 8 for single images and tracking).  On a real
+        photograph the wide search at level 1 (16 level-0 pixels along each normal) reaches the
+        dense texture and clutter around the part, and the moving edges walk off a right start: on
+        the first 30 LM-O frames, refined from the true pose itself, cat kept AR_MSSD / AR_MSPD
+        0.15 / 0.60 of the truth's 1 / 1, driller 0.58 / 0.75, eggbox 0.21 / 0.63, duck 0.51 / 0.93
+        (every other frame, ``scripts/lmo_losses.py --refine``).  At level 0 alone, +-4 pixels,
+        refined as the detector does (screening, then the rest of the levels: none) from the
+        nearest template's coarse pose at the true place, every object of the eight kept more
+        of the coarse pose's projection and most gained depth: mean over the eight AR_MSSD 0.37 ->
+        0.47, AR_MSPD 0.74 -> 0.87 (every third frame).
     """
 
     keep_unverified: bool = True
@@ -96,6 +109,8 @@ class DatasetDetectConfig:
     max_candidates: int = 4000
     per_object: bool = True
     interior_check: bool = False
+    refine_levels: tuple = (0,)
+    refine_search_px: int = 4
 
     def detect_params(self, base=None, **fields):
         """`base` (default :class:`tmpl.detect.DetectParams`'s defaults) with these settings and
@@ -107,7 +122,8 @@ class DatasetDetectConfig:
                         max_candidates=self.max_candidates)
         if not self.interior_check:
             base = base.outline_only()
-        return replace(base, keep_unverified=self.keep_unverified, match=match, **fields)
+        refinement = replace(base.refinement, levels=tuple(self.refine_levels), search_px=self.refine_search_px)
+        return replace(base, keep_unverified=self.keep_unverified, match=match, refinement=refinement, **fields)
 
 
 def parse_obj_map(items):
