@@ -21,7 +21,8 @@ ones, 8 templates per coarse position), linemod with its top 50 after the same N
 
 Usage: python scripts/eval_lmo.py [--data ../shared/data/lmo-dev] [--out out/lmo] [--threshold 70]
        [--frames N] [--no-linemod] [--reuse-linemod] [--no-refine] [--verified-only] [--all-at-once]
-       [--objects ape,can,...]
+       [--objects ape,can,...] [--refine-top 8] [--refine-keep 4] [--refine-alternatives 3]
+       [--candidates-per-position 8] [--max-candidates 12000] [--refine-levels 1,0] [--refine-search-px 8]
 Databases are cached in --out; delete them to retrain.
 """
 
@@ -97,6 +98,8 @@ def main():
                     help="tmpl: places screened per object and frame")
     ap.add_argument("--refine-keep", type=int, default=DetectParams.refine_keep,
                     help="tmpl: places refined to the end and verified per object and frame (after screening)")
+    ap.add_argument("--refine-alternatives", type=int, default=DetectParams.refine_alternatives,
+                    help="tmpl: templates screened per place (other viewpoints of the same place)")
     ap.add_argument("--verified-only", action="store_true", help="tmpl: drop the refined finds failing verification "
                                                                   "(tmpl detect --dataset --verified-only)")
     ap.add_argument("--candidates-per-position", type=int, default=DatasetDetectConfig.candidates_per_position,
@@ -104,9 +107,9 @@ def main():
     ap.add_argument("--max-candidates", type=int, default=DatasetDetectConfig.max_candidates,
                     help="tmpl: coarse search's candidates refined to level 0")
     ap.add_argument("--refine-levels", default=",".join(map(str, DatasetDetectConfig.refine_levels)),
-                    help="tmpl: the refinement's pyramid levels, coarse to fine (comma-separated; single images: 1,0)")
+                    help="tmpl: the refinement's pyramid levels, coarse to fine (comma-separated)")
     ap.add_argument("--refine-search-px", type=int, default=DatasetDetectConfig.refine_search_px,
-                    help="tmpl: the refinement's correspondence search, +- pixels of each level (single images: 8)")
+                    help="tmpl: the refinement's correspondence search, +- pixels of each level")
     ap.add_argument("--all-at-once", action="store_true", help="both methods: detect every object in one call "
                                                                 "(default: each target object on its own)")
     ap.add_argument("--reuse-linemod", action="store_true",
@@ -141,7 +144,8 @@ def main():
     # The defaults of tmpl detect --dataset (top 10), but for the places refined (--refine-top, --refine-keep).
     methods = {"tmpl": Detector(dbs, dcfg.detect_params(threshold=args.threshold, refine=not args.no_refine,
                                                         refine_top=args.refine_top,
-                                                        refine_keep=args.refine_keep)).warm_up()}
+                                                        refine_keep=args.refine_keep,
+                                                        refine_alternatives=args.refine_alternatives)).warm_up()}
     reused = {}
     if args.reuse_linemod and not args.no_linemod:
         path = results_path(str(args.out) + "/", args.data, "test", method="linemod")

@@ -26,8 +26,8 @@ the nearest template's coarse pose at the true centre, refined as the detector r
 (screening at the first of the refinement's levels with every ``screen_step``-th contour point,
 then the remaining levels with all of them), scored as BOP19 scores a top estimate (AR_MSSD and
 AR_MSPD of that one instance: the share of the thresholds its error passes); ``coarse`` is the
-start itself.  ``--refine-levels`` / ``--refine-search-px`` set the refinement compared (default
-the detector's).
+start itself.  ``--refine-levels`` / ``--refine-search-px`` / ``--finish-search-px`` set the
+refinement compared (default the detector's).
 
 ``--dataset-params``: the detector's settings of ``tmpl detect --dataset``
 (:class:`tmpl.dataset.run.DatasetDetectConfig`); by default a single image's
@@ -35,6 +35,7 @@ the detector's).
 
 Usage: python scripts/lmo_losses.py --db-dir /tmp/lmo/base --objects ape,can [--frames 20] [--every 1]
        [--oracle] [--places] [--refine] [--dataset-params] [--refine-levels 1,0 --refine-search-px 8]
+       [--finish-search-px 4]
 The databases are ``DB_DIR/NAME.h5`` (scripts/eval_lmo.py trains and caches them).
 """
 
@@ -115,13 +116,15 @@ def place_stage(part, pyr, params, cand, cam, u, v, errs, nearest, size):
                 s_win=float(s0[w]) if w >= 0 else np.nan, win_deg=float(errs[w]) if w >= 0 else np.nan)
 
 
-def detector_refine(model, view, T, rp, screen_step, screen_iter):
+def detector_refine(model, view, T, rp, screen_step, screen_iter, finish_search_px=0):
     """`T` refined as :meth:`tmpl.detect.Detector._refine` refines a find: screening at the first
-    level (every `screen_step`-th contour point, `screen_iter` iterations), then the other levels."""
+    level (every `screen_step`-th contour point, `screen_iter` iterations), then the other levels
+    (with the search `finish_search_px`, 0: the refinement's)."""
     first = replace(rp, levels=tuple(rp.levels[:1]), max_iter=screen_iter)
     T = refine_pose(model.thinned(screen_step), [view], T, first).T_base_obj
     if len(rp.levels) > 1:
-        T = refine_pose(model, [view], T, replace(rp, levels=tuple(rp.levels[1:]), chamfer_iter=0)).T_base_obj
+        rest = replace(rp, levels=tuple(rp.levels[1:]), chamfer_iter=0, search_px=finish_search_px or rp.search_px)
+        T = refine_pose(model, [view], T, rest).T_base_obj
     return T
 
 
@@ -150,6 +153,8 @@ def main():
     ap.add_argument("--dataset-params", action="store_true", help="the detector's settings of tmpl detect --dataset")
     ap.add_argument("--refine-levels", help="--refine: these pyramid levels (comma-separated; default the detector's)")
     ap.add_argument("--refine-search-px", type=int, help="--refine: this search (default the detector's)")
+    ap.add_argument("--finish-search-px", type=int, help="--refine: this search after screening (default the "
+                                                         "detector's finish_search_px)")
     a = ap.parse_args()
     split = BopSplit(a.data, "test")
     objects = a.objects.split(",")
@@ -160,6 +165,7 @@ def main():
     rp = params.refinement
     rp_cmp = replace(rp, levels=tuple(int(x) for x in a.refine_levels.split(",")) if a.refine_levels else rp.levels,
                      search_px=a.refine_search_px or rp.search_px)
+    finish = params.finish_search_px if a.finish_search_px is None else a.finish_search_px
     models_info = split.models_info()
     syms = {n: M.symmetry_transforms(models_info[ids[n]]) for n in objects}
     images = list(dict.fromkeys((t.scene_id, t.im_id) for t in split.targets()))[: a.frames][:: a.every]
@@ -236,7 +242,8 @@ def main():
                     rec["ar"] = {"coarse": instance_recall(T_near, *args)}
                     for key, T0 in (("truth", T), ("near", T_near)):
                         rec["ar"][key] = instance_recall(detector_refine(part.contour, view, T0, rp_cmp,
-                                                                         params.screen_step, params.screen_iter), *args)
+                                                                         params.screen_step, params.screen_iter,
+                                                                         finish), *args)
                 vt = verify(part.contour, view, T, rp)
                 rec.update(truth_ok=vt.passed, truth_fail=failing_checks(vt, rp), truth_conf=vt.confirmed,
                            truth_local=vt.local)
@@ -282,7 +289,8 @@ def main():
                   f"place within 15 deg {np.mean([r['win_deg'] < 15 for r in rs]):.2f}; nearest template's score there "
                   f"median {np.nanmedian([r['s_near'] for r in rs]):.1f} (winner's {np.nanmedian([r['s_win'] for r in rs]):.1f})")
         if a.refine:
-            print(f"\n   {name}: refinement (levels {rp_cmp.levels}, search +-{rp_cmp.search_px} px) from a right start, "
+            print(f"\n   {name}: refinement (levels {rp_cmp.levels}, search +-{rp_cmp.search_px} px, after screening "
+                  f"+-{finish or rp_cmp.search_px} px) from a right start, "
                   f"BOP19 recall of that instance (AR_MSSD / AR_MSPD)")
             print(f"{'frame':>5} {'coarse':>11} {'from truth':>11} {'from near':>11}")
             for r in rs:

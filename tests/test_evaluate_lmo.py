@@ -109,14 +109,14 @@ def _outline_box(cam, z, x0, y0, x1, y1, n=30):
     return ContourModel([P], [Q], np.eye(3)[None], np.zeros((1, 3)), np.array([0.0, 0.0, z]), [np.zeros(len(P), bool)])
 
 
-def test_dataset_refinement_keeps_to_the_parts_own_edges_where_clutter_lies_near():
+def test_narrow_refinement_keeps_to_the_parts_own_edges_where_clutter_lies_near():
     """A real frame's part: a faint outline (grey 100 on 85) and, 10 pixels outside two of its
     sides, a strong edge of the clutter around (a black line on white).  Refined from the true
-    pose, the single image's refinement (level 1 then 0, +-8 pixels of each level: 16 at level 0)
-    reaches the clutter's edges and takes them for the part's, and the pose walks 30 mm towards
-    the camera and aside (as the LM-O frames' cat walked off its truth); ``tmpl detect
-    --dataset``'s (level 0, +-4 pixels) keeps the truth.  The settings themselves: only the
-    refinement's levels and search differ from a single image's."""
+    pose, ``tmpl detect --dataset``'s refinement (a single image's: level 1 then 0, +-8 pixels of
+    each level, 16 at level 0) reaches the clutter's edges and takes them for the part's, and the
+    pose walks 30 mm towards the camera and aside (as the LM-O frames' cat walked off its truth:
+    ``DatasetDetectConfig``'s notes); at level 0 alone, +-4 pixels, it keeps the truth.  The
+    fields set nothing else."""
     from dataclasses import replace
 
     from tmpl.camera import DEFAULT_CAMERA
@@ -133,10 +133,24 @@ def test_dataset_refinement_keeps_to_the_parts_own_edges_where_clutter_lies_near
     img[150, 210:430] = 0
     img[150:330, 210] = 0
     view = CameraView.from_image(np.dstack([img] * 3), cam)
-    single, dataset = DetectParams().refinement, DatasetDetectConfig().detect_params().refinement
-    assert replace(dataset, levels=single.levels, search_px=single.search_px) == DetectParams().outline_only().refinement
-    assert (single.levels, single.search_px, dataset.levels, dataset.search_px) == ((1, 0), 8, (0,), 4)
-    wide = refine_pose(model, [view], np.eye(4), single).T_base_obj
-    narrow = refine_pose(model, [view], np.eye(4), dataset).T_base_obj
-    assert np.abs(narrow[:3, 3]).max() < 0.001 and np.allclose(narrow[:3, :3], np.eye(3), atol=1e-3), narrow
+    default = DatasetDetectConfig().detect_params().refinement
+    narrow = DatasetDetectConfig(refine_levels=(0,), refine_search_px=4).detect_params().refinement
+    assert default == DetectParams().outline_only().refinement
+    assert replace(narrow, levels=default.levels, search_px=default.search_px) == default
+    wide = refine_pose(model, [view], np.eye(4), default).T_base_obj
+    kept = refine_pose(model, [view], np.eye(4), narrow).T_base_obj
+    assert np.abs(kept[:3, 3]).max() < 0.001 and np.allclose(kept[:3, :3], np.eye(3), atol=1e-3), kept
     assert wide[2, 3] < -0.015, wide  # nearer by more than 3 % of the distance
+
+
+def test_dataset_search_keeps_every_coarse_candidate_of_a_vga_image():
+    """``tmpl detect --dataset``'s coarse search caps nothing at 640 x 480: every grid position of
+    the coarsest level may keep its `candidates_per_position` templates (on the LM-O frames about
+    8000 candidates passed, and the cap of 4000 cut them by a score that does not tell views
+    apart)."""
+    from tmpl.dataset.run import DatasetDetectConfig
+
+    p = DatasetDetectConfig().detect_params()
+    top = p.match.T_at(1)  # the databases' two pyramid levels: the coarsest is level 1
+    positions = (640 // 2 // top) * (480 // 2 // top)
+    assert p.match.max_candidates >= p.match.candidates_per_position * positions

@@ -77,7 +77,14 @@ class DatasetDetectConfig:
         the cap of 1000 cut candidates by a score that does not tell the views apart.  On the
         first 50 LM-O frames (per object, unverified kept) 8 and 4000 took AR_MSPD of can 0.036
         -> 0.152, cat 0.044 -> 0.056, duck 0.309 -> 0.396 and driller 0.038 -> 0.036 (ape 0.057 ->
-        0.009), for 4 % more CPU time per image (five objects, one thread: 2.87 -> 2.99 s).
+        0.009), for 4 % more CPU time per image (five objects, one thread: 2.87 -> 2.99 s).  With
+        8 per position about 8000 candidates pass on those frames (7200-8700 per object and
+        image; a 640 x 480 image's coarsest level, 40 x 30 grid positions, holds 9600 at most),
+        and 4000 still cut half of them: 12000 cuts none at that size.  On the 50 frames, all
+        eight objects: AR_MSSD / AR_MSPD 0.072 / 0.113 -> 0.076 / 0.116 (cat 0.024 / 0.040 ->
+        0.024 / 0.056, can, glue and holepuncher up as well, duck 0.249 / 0.413 -> 0.245 /
+        0.396, the others equal), 5 % more CPU time per object and image (interleaved, under
+        contention: 0.372 -> 0.389 s).
     per_object : bool
         Detect each target object of an image on its own (see the module notes).
     interior_check : bool
@@ -92,25 +99,30 @@ class DatasetDetectConfig:
     refine_levels : tuple of int
     refine_search_px : int
         The refinement's pyramid levels and correspondence search (:class:`tmpl.refine.RefineParams`
-        ``levels`` and ``search_px``; (1, 0) and 8 for single images and tracking).  On a real
-        photograph the wide search at level 1 (16 level-0 pixels along each normal) reaches the
-        dense texture and clutter around the part, and the moving edges walk off a right start: on
-        the first 30 LM-O frames, refined from the true pose itself, cat kept AR_MSSD / AR_MSPD
-        0.15 / 0.60 of the truth's 1 / 1, driller 0.58 / 0.75, eggbox 0.21 / 0.63, duck 0.51 / 0.93
-        (every other frame, ``scripts/lmo_losses.py --refine``).  At level 0 alone, +-4 pixels,
-        refined as the detector does (screening, then the rest of the levels: none) from the
-        nearest template's coarse pose at the true place, every object of the eight kept more
-        of the coarse pose's projection and most gained depth: mean over the eight AR_MSSD 0.37 ->
-        0.47, AR_MSPD 0.74 -> 0.87 (every third frame).
+        ``levels`` and ``search_px``), as for single images: (1, 0) and 8.  On a real photograph the
+        search at level 1 (16 level-0 pixels along each normal) reaches the dense texture and
+        clutter around the part, and the moving edges walk off a right start: on the first 30 LM-O
+        frames (every other one), refined as the detector refines a find, from the true pose cat
+        kept AR_MSSD / AR_MSPD 0.18 / 0.73 of the truth's 1 / 1, eggbox 0.19 / 0.71, the eight
+        objects 0.43 / 0.80 on average; at level 0 alone, +-4 pixels, cat 0.45 / 0.92, eggbox
+        0.46 / 0.89, the eight 0.60 / 0.92; from the nearest template's coarse pose at the true
+        place 0.35 / 0.76 -> 0.48 / 0.87 (``scripts/lmo_losses.py --refine``).  Yet the finds the
+        search returns start farther off (the template scoring best at the true place turns the
+        part by more than 15 degrees in 53-100 % of the instances, ``--places``), and the narrow
+        basin lost them: on the first 50 frames, eight objects, AR_MSSD / AR_MSPD 0.072 / 0.113 ->
+        0.059 / 0.101 (duck 0.249 / 0.413 -> 0.130 / 0.270; ape 0.036 / 0.091 -> 0.077 / 0.127);
+        level 0 at +-4 pixels after screening at level 1 (+-8; a patch of the detector, not kept)
+        kept the level-1 drift and scored as before (0.073 / 0.117).  So the defaults stay; the
+        fields let ``scripts/eval_lmo.py`` compare.
     """
 
     keep_unverified: bool = True
     candidates_per_position: int = 8
-    max_candidates: int = 4000
+    max_candidates: int = 12000
     per_object: bool = True
     interior_check: bool = False
-    refine_levels: tuple = (0,)
-    refine_search_px: int = 4
+    refine_levels: tuple = (1, 0)
+    refine_search_px: int = 8
 
     def detect_params(self, base=None, **fields):
         """`base` (default :class:`tmpl.detect.DetectParams`'s defaults) with these settings and
