@@ -17,7 +17,9 @@ The same is available to any user without this script::
 Both methods detect each target object of an image on its own (BOP19's targets name them; as
 ``tmpl detect --dataset`` does), tmpl with the defaults of ``tmpl detect --dataset``
 (:class:`tmpl.dataset.run.DatasetDetectConfig`: unverified refined poses kept below the verified
-ones, 8 templates per coarse position), linemod with its top 50 after the same NMS.
+ones, 8 templates per coarse position and no cap on the coarse candidates of a 640 x 480 image),
+linemod with its top 50 after the same NMS.  The --refine-* and --max-candidates flags compare other
+settings (``DatasetDetectConfig``'s notes give what they scored).
 
 Usage: python scripts/eval_lmo.py [--data ../shared/data/lmo-dev] [--out out/lmo] [--threshold 70]
        [--frames N] [--no-linemod] [--reuse-linemod] [--no-refine] [--verified-only] [--all-at-once]
