@@ -153,8 +153,8 @@ def main():
     ap.add_argument("--dataset-params", action="store_true", help="the detector's settings of tmpl detect --dataset")
     ap.add_argument("--refine-levels", help="--refine: these pyramid levels (comma-separated; default the detector's)")
     ap.add_argument("--refine-search-px", type=int, help="--refine: this search (default the detector's)")
-    ap.add_argument("--finish-search-px", type=int, help="--refine: this search after screening (default the "
-                                                         "detector's finish_search_px)")
+    ap.add_argument("--finish-search-px", type=int, help="--refine: this search after screening (default: "
+                                                         "the refinement's, as the detector)")
     a = ap.parse_args()
     split = BopSplit(a.data, "test")
     objects = a.objects.split(",")
@@ -165,7 +165,7 @@ def main():
     rp = params.refinement
     rp_cmp = replace(rp, levels=tuple(int(x) for x in a.refine_levels.split(",")) if a.refine_levels else rp.levels,
                      search_px=a.refine_search_px or rp.search_px)
-    finish = params.finish_search_px if a.finish_search_px is None else a.finish_search_px
+    finish = a.finish_search_px or 0
     models_info = split.models_info()
     syms = {n: M.symmetry_transforms(models_info[ids[n]]) for n in objects}
     images = list(dict.fromkeys((t.scene_id, t.im_id) for t in split.targets()))[: a.frames][:: a.every]
