@@ -17,11 +17,14 @@ The same is available to any user without this script::
 Both methods detect each target object of an image on its own (BOP19's targets name them; as
 ``tmpl detect --dataset`` does), tmpl with the defaults of ``tmpl detect --dataset``
 (:class:`tmpl.dataset.run.DatasetDetectConfig`: unverified refined poses kept below the verified
-ones, 8 templates per coarse position), linemod with its top 50 after the same NMS.
+ones, 8 templates per coarse position and no cap on the coarse candidates of a 640 x 480 image),
+linemod with its top 50 after the same NMS.  The --refine-* and --max-candidates flags compare other
+settings (``DatasetDetectConfig``'s notes give what they scored).
 
 Usage: python scripts/eval_lmo.py [--data ../shared/data/lmo-dev] [--out out/lmo] [--threshold 70]
        [--frames N] [--no-linemod] [--reuse-linemod] [--no-refine] [--verified-only] [--all-at-once]
-       [--objects ape,can,...]
+       [--objects ape,can,...] [--refine-top 8] [--refine-keep 4] [--refine-alternatives 3]
+       [--candidates-per-position 8] [--max-candidates 12000] [--refine-levels 1,0] [--refine-search-px 8]
 Databases are cached in --out; delete them to retrain.
 """
 
@@ -97,12 +100,18 @@ def main():
                     help="tmpl: places screened per object and frame")
     ap.add_argument("--refine-keep", type=int, default=DetectParams.refine_keep,
                     help="tmpl: places refined to the end and verified per object and frame (after screening)")
+    ap.add_argument("--refine-alternatives", type=int, default=DetectParams.refine_alternatives,
+                    help="tmpl: templates screened per place (other viewpoints of the same place)")
     ap.add_argument("--verified-only", action="store_true", help="tmpl: drop the refined finds failing verification "
                                                                   "(tmpl detect --dataset --verified-only)")
     ap.add_argument("--candidates-per-position", type=int, default=DatasetDetectConfig.candidates_per_position,
                     help="tmpl: coarse search's templates per grid position")
     ap.add_argument("--max-candidates", type=int, default=DatasetDetectConfig.max_candidates,
                     help="tmpl: coarse search's candidates refined to level 0")
+    ap.add_argument("--refine-levels", default=",".join(map(str, DatasetDetectConfig.refine_levels)),
+                    help="tmpl: the refinement's pyramid levels, coarse to fine (comma-separated)")
+    ap.add_argument("--refine-search-px", type=int, default=DatasetDetectConfig.refine_search_px,
+                    help="tmpl: the refinement's correspondence search, +- pixels of each level")
     ap.add_argument("--all-at-once", action="store_true", help="both methods: detect every object in one call "
                                                                 "(default: each target object on its own)")
     ap.add_argument("--reuse-linemod", action="store_true",
@@ -131,11 +140,14 @@ def main():
         targets = [t for t in targets if t.obj_id in keep_ids]
     ids = {name: oid for oid, name in NAMES.items()}
     dcfg = DatasetDetectConfig(keep_unverified=not args.verified_only, per_object=not args.all_at_once,
-                               candidates_per_position=args.candidates_per_position, max_candidates=args.max_candidates)
+                               candidates_per_position=args.candidates_per_position, max_candidates=args.max_candidates,
+                               refine_levels=tuple(int(v) for v in args.refine_levels.split(",")),
+                               refine_search_px=args.refine_search_px)
     # The defaults of tmpl detect --dataset (top 10), but for the places refined (--refine-top, --refine-keep).
     methods = {"tmpl": Detector(dbs, dcfg.detect_params(threshold=args.threshold, refine=not args.no_refine,
                                                         refine_top=args.refine_top,
-                                                        refine_keep=args.refine_keep)).warm_up()}
+                                                        refine_keep=args.refine_keep,
+                                                        refine_alternatives=args.refine_alternatives)).warm_up()}
     reused = {}
     if args.reuse_linemod and not args.no_linemod:
         path = results_path(str(args.out) + "/", args.data, "test", method="linemod")

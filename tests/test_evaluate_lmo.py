@@ -94,3 +94,63 @@ def test_unknown_image_names_the_csv_line(lmo, tmp_path):
     ests[-1] = Estimate(2, 3, 77, 0.5, np.eye(3), np.array([0, 0, 1.0]), 0.25)
     res = invoke("evaluate", write_results(ests, csv), "--dataset", lmo.root, "-o", tmp_path / "s")
     assert res.exit_code == 2 and ":5: object 77 is not in the dataset" in res.output
+
+
+def _outline_box(cam, z, x0, y0, x1, y1, n=30):
+    """A rectangle's outline in the image of `cam` at depth `z` (identity pose): 4n points, inward normals."""
+    from tmpl.refine import ContourModel
+
+    t = np.linspace(0.0, 1.0, n, endpoint=False)
+    sides = [(x0 + (x1 - x0) * t, np.full(n, y0), 0.0, 1.0), (x0 + (x1 - x0) * t, np.full(n, y1), 0.0, -1.0),
+             (np.full(n, x0), y0 + (y1 - y0) * t, 1.0, 0.0), (np.full(n, x1), y0 + (y1 - y0) * t, -1.0, 0.0)]
+    P = np.concatenate([np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, np.full(n, z)], 1)
+                        for u, v, _, _ in sides])
+    Q = np.concatenate([np.tile([nx, ny, 0.0], (n, 1)) for _, _, nx, ny in sides])
+    return ContourModel([P], [Q], np.eye(3)[None], np.zeros((1, 3)), np.array([0.0, 0.0, z]), [np.zeros(len(P), bool)])
+
+
+def test_narrow_refinement_keeps_to_the_parts_own_edges_where_clutter_lies_near():
+    """A real frame's part: a faint outline (grey 100 on 85) and, 10 pixels outside two of its
+    sides, a strong edge of the clutter around (a black line on white).  Refined from the true
+    pose, ``tmpl detect --dataset``'s refinement (a single image's: level 1 then 0, +-8 pixels of
+    each level, 16 at level 0) reaches the clutter's edges and takes them for the part's, and the
+    pose walks 30 mm towards the camera and aside (as the LM-O frames' cat walked off its truth:
+    ``DatasetDetectConfig``'s notes); at level 0 alone, +-4 pixels, it keeps the truth.  The
+    fields set nothing else."""
+    from dataclasses import replace
+
+    from tmpl.camera import DEFAULT_CAMERA
+    from tmpl.dataset.run import DatasetDetectConfig
+    from tmpl.detect import DetectParams
+    from tmpl.refine import CameraView, refine_pose
+
+    cam, z = DEFAULT_CAMERA, 0.5
+    model = _outline_box(cam, z, 220, 160, 420, 320)
+    img = np.full((cam.height, cam.width), 85, np.uint8)
+    img[160:320, 220:420] = 100
+    img[130:150, 190:450] = 255  # white tiles above and left of the part, a black line at their border
+    img[130:350, 190:210] = 255
+    img[150, 210:430] = 0
+    img[150:330, 210] = 0
+    view = CameraView.from_image(np.dstack([img] * 3), cam)
+    default = DatasetDetectConfig().detect_params().refinement
+    narrow = DatasetDetectConfig(refine_levels=(0,), refine_search_px=4).detect_params().refinement
+    assert default == DetectParams().outline_only().refinement
+    assert replace(narrow, levels=default.levels, search_px=default.search_px) == default
+    wide = refine_pose(model, [view], np.eye(4), default).T_base_obj
+    kept = refine_pose(model, [view], np.eye(4), narrow).T_base_obj
+    assert np.abs(kept[:3, 3]).max() < 0.001 and np.allclose(kept[:3, :3], np.eye(3), atol=1e-3), kept
+    assert wide[2, 3] < -0.015, wide  # nearer by more than 3 % of the distance
+
+
+def test_dataset_search_keeps_every_coarse_candidate_of_a_vga_image():
+    """``tmpl detect --dataset``'s coarse search caps nothing at 640 x 480: every grid position of
+    the coarsest level may keep its `candidates_per_position` templates (on the LM-O frames about
+    8000 candidates passed, and the cap of 4000 cut them by a score that does not tell views
+    apart)."""
+    from tmpl.dataset.run import DatasetDetectConfig
+
+    p = DatasetDetectConfig().detect_params()
+    top = p.match.T_at(1)  # the databases' two pyramid levels: the coarsest is level 1
+    positions = (640 // 2 // top) * (480 // 2 // top)
+    assert p.match.max_candidates >= p.match.candidates_per_position * positions
