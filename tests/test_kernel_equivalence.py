@@ -475,3 +475,289 @@ def test_screened_window_search_equals_the_unscreened(trained, monkeypatch, tria
         assert np.array_equal(got[0], np.where(keep, plain[0], -1)), thr
         for a, b in zip(got[1:], plain[1:]):
             assert np.array_equal(a[keep], b[keep])
+
+
+# --- refinement and verification kernels (written without early returns, fused) ---------------
+
+def ref_grad_at(gx, gy, x, y):
+    """The bilinear gradient as first written (an early return outside the image)."""
+    h, w = gx.shape
+    if not (0.0 <= x <= w - 1.001 and 0.0 <= y <= h - 1.001):
+        return 0.0, 0.0, False
+    x0, y0 = int(x), int(y)
+    ax, ay = x - x0, y - y0
+    w00, w01, w10, w11 = (1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay
+    gx, gy = gx[y0:y0 + 2, x0:x0 + 2].astype(float), gy[y0:y0 + 2, x0:x0 + 2].astype(float)  # in float64
+    sx = w00 * gx[0, 0] + w01 * gx[0, 1] + w10 * gx[1, 0] + w11 * gx[1, 1]
+    sy = w00 * gy[0, 0] + w01 * gy[0, 1] + w10 * gy[1, 0] + w11 * gy[1, 1]
+    return float(sx), float(sy), True
+
+
+def ref_edge_response(gx, gy, x, y, nu, nv, min_mag, cos_min, sign):
+    import math
+
+    sx, sy, inside = ref_grad_at(gx, gy, x, y)
+    if not inside:
+        return 0.0
+    m = math.sqrt(sx * sx + sy * sy)
+    r = sign * (sx * nu + sy * nv) if sign != 0 else abs(sx * nu + sy * nv)
+    if m < min_mag or r < cos_min * m:
+        return 0.0
+    return r
+
+
+def ref_project(p, q, R_bo, t_bo, R_cb, t_cb, K):
+    """Point and normal -> base point, camera point, pixel, unit image normal, ok; as first written
+    (numpy float64 scalars, the kernel's order of operations)."""
+    import math
+
+    def mv(R, x0, x1, x2):
+        return (R[0, 0] * x0 + R[0, 1] * x1 + R[0, 2] * x2, R[1, 0] * x0 + R[1, 1] * x1 + R[1, 2] * x2,
+                R[2, 0] * x0 + R[2, 1] * x1 + R[2, 2] * x2)
+
+    b0, b1, b2 = mv(R_bo, p[0], p[1], p[2])
+    b0, b1, b2 = b0 + t_bo[0], b1 + t_bo[1], b2 + t_bo[2]
+    X, Y, Z = mv(R_cb, b0, b1, b2)
+    X, Y, Z = X + t_cb[0], Y + t_cb[1], Z + t_cb[2]
+    n0, n1, n2 = mv(R_cb, *mv(R_bo, q[0], q[1], q[2]))
+    if Z < 1e-6:
+        return b0, b1, b2, X, Y, Z, 0.0, 0.0, 0.0, 0.0, False
+    u = K[0] * X / Z + K[2]
+    v = K[1] * Y / Z + K[3]
+    du = K[0] * (n0 * Z - X * n2) / (Z * Z)
+    dv = K[1] * (n1 * Z - Y * n2) / (Z * Z)
+    nn = math.sqrt(du * du + dv * dv)
+    if nn < 1e-12:
+        return b0, b1, b2, X, Y, Z, u, v, 0.0, 0.0, False
+    return b0, b1, b2, X, Y, Z, u, v, du / nn, dv / nn, True
+
+
+def _jitted_helpers():
+    from numba import njit
+
+    @njit
+    def grad_at(gx, gy, x, y):
+        return RF._grad_at(gx, gy, x, y)
+
+    @njit
+    def edge_response(gx, gy, x, y, nu, nv, min_mag, cos_min, sign):
+        return RF._edge_response(gx, gy, x, y, nu, nv, min_mag, cos_min, sign)
+
+    @njit
+    def project(p, q, R_bo, t_bo, R_cb, t_cb, K):
+        return RF._project(p, q, R_bo, t_bo, R_cb, t_cb, K)
+
+    return grad_at, edge_response, project
+
+
+def test_moving_edge_helpers_equal_their_definitions():
+    """The select-written bilinear gradient, edge response and projection (no early return) give
+    the floats of the early-return code they replaced: inside, on and past every border, NaN
+    places, both polarities and none; points behind the camera and normals along the line of
+    sight."""
+    import math
+
+    grad_at, edge_response, project = _jitted_helpers()
+    rng = np.random.default_rng(20)
+    gx = rng.integers(-300, 300, (23, 31)).astype(np.float32)
+    gy = rng.integers(-300, 300, (23, 31)).astype(np.float32)
+    h, w = gx.shape
+    xs = list(rng.uniform(-2, w + 1, 3000)) + [0.0, w - 1.001, w - 1.0, -0.0, math.nan, -1e-300]
+    ys = list(rng.uniform(-2, h + 1, 3000)) + [h - 1.001, 0.0, h - 1.0, 5.0, 3.0, math.nan]
+    inside = 0
+    for x, y in zip(xs, ys):
+        got, want = grad_at(gx, gy, x, y), ref_grad_at(gx, gy, x, y)
+        assert got == want, (x, y)
+        inside += want[2]
+        a = rng.uniform(0, 2 * math.pi)
+        for sign in (0.0, 1.0, -1.0):
+            for mm in (10.0, 150.0):
+                g = edge_response(gx, gy, x, y, math.cos(a), math.sin(a), mm, 0.866, sign)
+                assert g == ref_edge_response(gx, gy, x, y, math.cos(a), math.sin(a), mm, 0.866, sign), (x, y)
+    assert 1000 < inside < 3000
+    K = np.array([500.0, 510.0, 320.0, 240.0])
+    R_cb, t_cb = np.linalg.qr(rng.normal(size=(3, 3)))[0], np.array([0.01, -0.02, 0.0])
+    for k in range(3000):
+        R_bo = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        t_bo = np.array([0.0, 0.0, rng.choice([0.5, -0.5, 0.0])])
+        p, q = rng.normal(size=3) * 0.1, rng.normal(size=3)
+        if k % 7 == 0:  # the normal along the line of sight: no image normal
+            X = R_cb @ (R_bo @ p + t_bo) + t_cb
+            q = R_bo.T @ (R_cb.T @ X)
+        if k % 11 == 0:  # Z exactly 0
+            t_bo = np.zeros(3)
+            p = np.zeros(3)
+            t_cb = np.zeros(3)
+        got = project(p, q, R_bo, t_bo, R_cb, t_cb, K)
+        want = ref_project(p, q, R_bo, t_bo, R_cb, t_cb, K)
+        assert np.array_equal(np.array(got, float), np.array(want, float), equal_nan=True), k
+        t_cb = np.array([0.01, -0.02, 0.0])
+
+
+def ref_correspond(P, Q, W, R_bo, t_bo, R_cb, t_cb, c_b, K, gx, gy, search, min_mag, cos_min):
+    """The moving-edge search as first written, per point in Python over the references; the
+    image's polarity sign from the kernel's own vote (tested through the search it steers)."""
+    sign = RF._polarity_sign(P, Q, W, R_bo, t_bo, R_cb, t_cb, K, gx, gy, min(search, 2), min_mag, cos_min)
+    n = len(P)
+    e, ok, polar = np.zeros(n), np.zeros(n, bool), np.zeros(n, bool)
+    for k in range(n):
+        pb0, pb1, pb2, X, Y, Z, u, v, nu, nv, good = ref_project(P[k], Q[k], R_bo, t_bo, R_cb, t_cb, K)
+        if not good:
+            continue
+        pol = sign if W[k] else 0
+        polar[k] = pol != 0
+        r = [ref_edge_response(gx, gy, u + i * nu, v + i * nv, nu, nv, min_mag, cos_min, pol)
+             for i in range(-search, search + 1)] + [0.0]
+        best, i_best, r_lo, r_hi = 0.0, 0, 0.0, 0.0
+        for j, i in enumerate(range(-search, search + 1)):
+            if r[j] > best:
+                best, i_best, r_lo, r_hi = r[j], i, (r[j - 1] if j else 0.0), r[j + 1]
+        if best <= 0.0:
+            continue
+        den = r_lo - 2.0 * best + r_hi
+        e[k] = i_best + (min(max(0.5 * (r_lo - r_hi) / den, -0.5), 0.5) if den < 0.0 else 0.0)
+        ok[k] = True
+    return e, ok, polar
+
+
+def test_moving_edge_search_equals_its_definition():
+    """The correspondence kernel's residuals, flags and polarity flags against the plain search,
+    a contour projected over a blurred random image (edges of both polarities), partly outside."""
+    import math
+
+    rng = np.random.default_rng(21)
+    img = F.cv2.GaussianBlur(rng.integers(0, 256, (120, 160, 3), dtype=np.uint8), (9, 9), 0)
+    img[30:90, 40:120] = 230
+    gx, gy, _ = F.gradients(img, 5)
+    n = 150
+    a = rng.uniform(0, 2 * math.pi, n)
+    P = np.c_[0.05 * np.cos(a), 0.035 * np.sin(a), rng.normal(0, 0.003, n)]
+    P[:10, 0] += 0.2  # some points past the image's border
+    Q = np.c_[np.cos(a), np.sin(a), np.zeros(n)]
+    W = rng.random(n) < 0.4
+    K = np.array([300.0, 300.0, 80.0, 60.0])
+    agree = 0
+    for trial in range(6):
+        R_bo = F.cv2.Rodrigues(rng.normal(0, 0.1, 3))[0]
+        t_bo = np.array([rng.normal(0, 0.005), rng.normal(0, 0.005), 0.5])
+        c_b = t_bo.copy()
+        e, J, ok, pol = np.empty(n), np.empty((n, 6)), np.empty(n, np.bool_), np.empty(n, np.bool_)
+        RF._correspond_kernel(P, Q, W, R_bo, t_bo, np.eye(3), np.zeros(3), c_b, K, gx, gy, 8, 10.0,
+                              math.cos(math.radians(30.0)), math.nan, e, J, ok, pol)
+        e_ref, ok_ref, pol_ref = ref_correspond(P, Q, W, R_bo, t_bo, np.eye(3), np.zeros(3), c_b, K, gx, gy, 8, 10.0,
+                                                math.cos(math.radians(30.0)))
+        assert np.array_equal(ok, ok_ref) and np.array_equal(e[ok], e_ref[ok])
+        assert np.array_equal(pol[ok], pol_ref[ok])
+        agree += ok.sum()
+    assert agree > 200  # edges found to compare
+
+
+def ref_bin_pair_count(ny, nx):
+    """The bin pair by the count over all 8 boundaries, as first written."""
+    import math
+
+    fx, fy = nx, ny
+    if fy < 0 or (fy == 0 and fx < 0):
+        fx, fy = -fx, -fy
+    tol = 1e-9 * (abs(fx) + abs(fy))
+    c = 0
+    for j in range(8):
+        cr = RF._PAIR_COS[j] * fy - RF._PAIR_SIN[j] * fx
+        if abs(cr) <= tol:
+            return int(math.floor((math.degrees(math.atan2(ny, nx)) % 180.0) / 22.5 - 0.5))
+        if cr > 0:
+            c += 1
+    return c - 1
+
+
+def test_bin_pair_bisection_equals_the_full_count():
+    """The bisection over the boundaries against the count over all 8, at random directions of
+    random lengths, on and beside the boundaries, at zero and NaN."""
+    import math
+
+    rng = np.random.default_rng(22)
+    a = list(rng.uniform(-np.pi, np.pi, 20000))
+    for k in range(16):
+        b = math.radians(11.25 + 22.5 * k)
+        a += [b + s * d for d in (0.0, 1e-15, 1e-10, 1e-9, 1e-8) for s in (-1, 1)]
+    r = 10 ** rng.uniform(-6, 3, len(a))
+    cases = [(ri * math.sin(t), ri * math.cos(t)) for ri, t in zip(r, a)]
+    cases += [(0.0, 0.0), (-0.0, 0.0), (math.nan, 1.0), (1.0, math.nan)]
+    for ny, nx in cases:
+        assert RF._bin_pair(ny, nx, RF._PAIR_COS, RF._PAIR_SIN) == ref_bin_pair_count(ny, nx), (ny, nx)
+
+
+def test_fused_interior_shares_equal_the_polar_hits():
+    """The interior shares of every placement in one pass (either polarity, and the better sign)
+    against :func:`tmpl.refine._polar_hits` per sign, over a random signed edge map, axis-aligned
+    normals (the fold's ties) included."""
+    import math
+
+    rng = np.random.default_rng(23)
+    signed = (np.left_shift(1, rng.integers(0, 16, (60, 80))) * (rng.random((60, 80)) < 0.35)).astype(np.uint16)
+    for n in (1, 9, 64):
+        u, v = rng.uniform(-5, 85, n), rng.uniform(-5, 65, n)
+        a = rng.uniform(0, 2 * math.pi, n)
+        a[: n // 3] = rng.integers(0, 4, n // 3) * (math.pi / 2)
+        nu, nv = np.cos(a), np.sin(a)
+        nu[: n // 3], nv[: n // 3] = np.round(nu[: n // 3]), np.round(nv[: n // 3])
+        cu, cv = float(u.mean()), float(v.mean())
+        th = np.r_[0.0, rng.uniform(-0.2, 0.2, 10), math.pi / 2]
+        ou, ov = cu + rng.normal(0, 3, 12), cv + rng.normal(0, 3, 12)
+        free, polar = RF._interior_shares(signed, u, v, nu, nv, cu, cv, th, ou, ov)
+        h = np.empty(n, np.bool_)
+        for i in range(len(th)):
+            c, s = math.cos(th[i]), math.sin(th[i])
+            assert free[i] == RF._polar_hits(signed, u, v, nu, nv, 0.0, c, s, cu, cv, ou[i], ov[i], h)
+            assert polar[i] == max(RF._polar_hits(signed, u, v, nu, nv, 1.0, c, s, cu, cv, ou[i], ov[i], h),
+                                   RF._polar_hits(signed, u, v, nu, nv, -1.0, c, s, cu, cv, ou[i], ov[i], h))
+        assert free.max() > 0 and polar.max() > 0
+
+
+def ref_pixels(pc, nc, cam):
+    """The projected contour's pixels and normals as first written (numpy, then the mask)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = pc[:, 2]
+        u = cam.fx * pc[:, 0] / z + cam.cx
+        v = cam.fy * pc[:, 1] / z + cam.cy
+        du = cam.fx * (nc[:, 0] * z - pc[:, 0] * nc[:, 2]) / z ** 2
+        dv = cam.fy * (nc[:, 1] * z - pc[:, 1] * nc[:, 2]) / z ** 2
+        nn = np.maximum(np.hypot(du, dv), 1e-12)
+        inside = (z > 0) & (u >= 0) & (v >= 0) & (u <= cam.width - 1) & (v <= cam.height - 1)
+        return u[inside], v[inside], (du / nn)[inside], (dv / nn)[inside]
+
+
+def test_projected_pixels_equal_the_numpy_expressions():
+    """The projection kernel against the numpy expressions it replaced: points in front of,
+    behind and on the camera's plane, inside, on and past the image's borders, normals along the
+    line of sight (no image normal: the floor of 1e-12)."""
+    cam = DEFAULT_CAMERA
+    rng = np.random.default_rng(24)
+    for n in (0, 1, 200):
+        pc = np.c_[rng.normal(0, 0.3, n), rng.normal(0, 0.25, n), rng.uniform(-0.2, 1.0, n)]
+        nc = rng.normal(size=(n, 3))
+        if n > 10:
+            pc[:5, 2] = 0.0
+            nc[5:10] = pc[5:10]  # along the line of sight
+            pc[10, :2] = [(0 - cam.cx) * pc[10, 2] / cam.fx, (cam.height - 1 - cam.cy) * pc[10, 2] / cam.fy]
+        got = RF._pixels(pc, nc, float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy), cam.width, cam.height)
+        want = ref_pixels(pc, nc, cam)
+        for a, b in zip(got, want):
+            assert np.array_equal(a, b)
+        if n > 10:
+            assert 20 < len(want[0]) < n
+
+
+def test_local_placements_equal_their_definition():
+    """The local chance model's placements, with and without the pose's own first, against the
+    concatenations first written."""
+    for p in (RF.RefineParams(), RF.RefineParams(perturb_px=2.0, perturb_deg=6.0)):
+        for cu, cv in ((100.25, 200.5), (np.float64(3.1), np.float64(-7.0))):
+            r = p.perturb_px
+            ou = np.r_[cu + r * RF._SHIFT_COS, cu, cu]
+            ov = np.r_[cv + r * RF._SHIFT_SIN, cv, cv]
+            th = np.r_[np.zeros(8), np.radians([-p.perturb_deg, p.perturb_deg])]
+            for a, b in zip(RF._local_placements(cu, cv, p), (th, ou, ov)):
+                assert np.array_equal(a, b)
+            for a, b in zip(RF._local_placements(cu, cv, p, own=True), (np.r_[0.0, th], np.r_[cu, ou], np.r_[cv, ov])):
+                assert np.array_equal(a, b)

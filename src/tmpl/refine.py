@@ -695,18 +695,24 @@ def lift_over_chance(confirmed, local):
 
 # --- kernels --------------------------------------------------------------------------------------
 
+# The helpers the kernels inline (inline="always") that take arrays are written without an early
+# return (selects instead): inlined with one, numba keeps a reference-count increment and a call
+# to decrement it per array per call, which in the moving-edge search cost more than the
+# bilinear samples themselves (a refinement at level 0 took 2.4 times as long).
+
 @njit(cache=True, inline="always")
 def _grad_at(gx, gy, x, y):
     """Bilinear gradient at (x, y); (0, 0, False) outside the image."""
     h, w = gx.shape
-    if not (0.0 <= x <= w - 1.001 and 0.0 <= y <= h - 1.001):
-        return 0.0, 0.0, False
-    x0, y0 = int(x), int(y)
-    ax, ay = x - x0, y - y0
+    inside = (0.0 <= x) & (x <= w - 1.001) & (0.0 <= y) & (y <= h - 1.001)
+    xs = x if inside else 0.0  # outside (or NaN): pixel (0, 0) is read, and the result dropped
+    ys = y if inside else 0.0
+    x0, y0 = int(xs), int(ys)
+    ax, ay = xs - x0, ys - y0
     w00, w01, w10, w11 = (1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay
     sx = w00 * gx[y0, x0] + w01 * gx[y0, x0 + 1] + w10 * gx[y0 + 1, x0] + w11 * gx[y0 + 1, x0 + 1]
     sy = w00 * gy[y0, x0] + w01 * gy[y0, x0 + 1] + w10 * gy[y0 + 1, x0] + w11 * gy[y0 + 1, x0 + 1]
-    return sx, sy, True
+    return (sx if inside else 0.0), (sy if inside else 0.0), inside
 
 
 @njit(cache=True, inline="always")
@@ -714,13 +720,10 @@ def _edge_response(gx, gy, x, y, nu, nv, min_mag, cos_min, sign):
     """|g . n| where the gradient at (x, y) is strong enough and within the angle of n, else 0;
     with `sign` +-1, ``sign * g . n`` within the angle of ``sign * n`` only (one polarity)."""
     sx, sy, inside = _grad_at(gx, gy, x, y)
-    if not inside:
-        return 0.0
     m = math.sqrt(sx * sx + sy * sy)
     r = sign * (sx * nu + sy * nv) if sign != 0 else abs(sx * nu + sy * nv)
-    if m < min_mag or r < cos_min * m:
-        return 0.0
-    return r
+    keep = inside & (m >= min_mag) & (r >= cos_min * m)  # (outside: g = 0)
+    return r if keep else 0.0
 
 
 @njit(cache=True, inline="always")
@@ -739,16 +742,17 @@ def _project(p, q, R_bo, t_bo, R_cb, t_cb, K):
     X, Y, Z = X + t_cb[0], Y + t_cb[1], Z + t_cb[2]
     m0, m1, m2 = _mv(R_bo, q[0], q[1], q[2])
     n0, n1, n2 = _mv(R_cb, m0, m1, m2)
-    if Z < 1e-6:
-        return b0, b1, b2, X, Y, Z, 0.0, 0.0, 0.0, 0.0, False
-    u = K[0] * X / Z + K[2]
-    v = K[1] * Y / Z + K[3]
-    du = K[0] * (n0 * Z - X * n2) / (Z * Z)
-    dv = K[1] * (n1 * Z - Y * n2) / (Z * Z)
+    front = not Z < 1e-6  # behind the camera: no pixel (selects, no early return: see _grad_at)
+    Zs = Z if front else 1.0
+    u = K[0] * X / Zs + K[2]
+    v = K[1] * Y / Zs + K[3]
+    du = K[0] * (n0 * Zs - X * n2) / (Zs * Zs)
+    dv = K[1] * (n1 * Zs - Y * n2) / (Zs * Zs)
     nn = math.sqrt(du * du + dv * dv)
-    if nn < 1e-12:
-        return b0, b1, b2, X, Y, Z, u, v, 0.0, 0.0, False
-    return b0, b1, b2, X, Y, Z, u, v, du / nn, dv / nn, True
+    ok = front & (not nn < 1e-12)  # a normal along the line of sight: no image normal
+    nns = nn if ok else 1.0
+    return (b0, b1, b2, X, Y, Z, u if front else 0.0, v if front else 0.0, du / nns if ok else 0.0,
+            dv / nns if ok else 0.0, ok)
 
 
 @njit(cache=True, inline="always")
@@ -1073,8 +1077,10 @@ def refine_pose(model, views, T_base_obj, params=RefineParams()):
     for level in params.levels:
         grads = [v.grads.level(level) for v in views]
         K = np.stack([_level_K(v.camera, level) for v in views])
-        c_cam = T_cb[0] @ T @ np.r_[model.centre, 1.0]  # the part's projected diameter in the first camera
-        start = params.start_scale * 2.0 * model.radius * K[0, 0] / max(float(c_cam[2]), 1e-6)
+        start = 0.0  # the part's projected diameter in the first camera, times start_scale
+        if params.start_scale:
+            c_cam = T_cb[0] @ T @ np.append(model.centre, 1.0)
+            start = params.start_scale * 2.0 * model.radius * K[0, 0] / max(float(c_cam[2]), 1e-6)
         scale = 1 << level  # a coarse level needs no finer step than its pixels show
         m = model if level <= params.interior_max_level else model.outline()
         polar = m.polar if params.polarity else np.zeros_like(m.polar)
@@ -1128,17 +1134,36 @@ def _project_contour(model, view, T_base_obj, interior=False):
         P, Q = P[model.polarity(i)], Q[model.polarity(i)]
     else:
         P, Q = model.outline().view(i)
-    pc = P @ R.T + t
-    nc = Q @ R.T
     cam = view.camera
-    z = pc[:, 2]
-    u = cam.fx * pc[:, 0] / z + cam.cx
-    v = cam.fy * pc[:, 1] / z + cam.cy
-    du = cam.fx * (nc[:, 0] * z - pc[:, 0] * nc[:, 2]) / z ** 2
-    dv = cam.fy * (nc[:, 1] * z - pc[:, 1] * nc[:, 2]) / z ** 2
-    nn = np.maximum(np.hypot(du, dv), 1e-12)
-    inside = (z > 0) & (u >= 0) & (v >= 0) & (u <= cam.width - 1) & (v <= cam.height - 1)
-    return u[inside], v[inside], (du / nn)[inside], (dv / nn)[inside]
+    # the rotations by numpy (BLAS: its sums are the reference's), the pixels by the kernel
+    return _pixels(P @ R.T + t, Q @ R.T, float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy),
+                   int(cam.width), int(cam.height))
+
+
+@njit(cache=True)
+def _pixels(pc, nc, fx, fy, cx, cy, width, height):
+    """Camera-frame points `pc` and normals `nc` ``(P, 3)`` -> ``(u, v, nu, nv)`` of those in front
+    of the camera and inside the image (unit image normals), the same floats as the numpy
+    expressions ``u = fx * X / Z + cx``, ``du = fx * (n_x Z - X n_z) / Z ** 2``, ``nn =
+    max(hypot(du, dv), 1e-12)``, ``du / nn`` (element by element, in that order)."""
+    n = pc.shape[0]
+    u, v, nu, nv = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    m = 0
+    for k in range(n):
+        X, Y, z = pc[k, 0], pc[k, 1], pc[k, 2]
+        if not z > 0:
+            continue
+        uk = fx * X / z + cx
+        vk = fy * Y / z + cy
+        if not (uk >= 0 and vk >= 0 and uk <= width - 1 and vk <= height - 1):
+            continue
+        du = fx * (nc[k, 0] * z - X * nc[k, 2]) / (z * z)
+        dv = fy * (nc[k, 1] * z - Y * nc[k, 2]) / (z * z)
+        nn = math.hypot(du, dv)
+        nn = 1e-12 if nn < 1e-12 else nn  # (np.maximum: NaN stays NaN)
+        u[m], v[m], nu[m], nv[m] = uk, vk, du / nn, dv / nn
+        m += 1
+    return u[:m], v[:m], nu[:m], nv[:m]
 
 
 def _confirming_edges(view, params):
@@ -1153,15 +1178,27 @@ _SHIFT_COS = np.cos(np.arange(8) * np.pi / 4)
 _SHIFT_SIN = np.sin(np.arange(8) * np.pi / 4)
 
 
-def _local_placements(cu, cv, params):
+def _local_placements(cu, cv, params, own=False):
     """The local chance model's placements of a contour whose mean is (cu, cv): that mean shifted
     by ``perturb_px`` in 8 directions, then turned by ``+-perturb_deg`` about it in place;
-    ``(theta, ou, ov)``, (10,) each."""
-    r = params.perturb_px
-    ou = np.r_[cu + r * _SHIFT_COS, cu, cu]
-    ov = np.r_[cv + r * _SHIFT_SIN, cv, cv]
-    th = np.r_[np.zeros(8), np.radians([-params.perturb_deg, params.perturb_deg])]
+    ``(theta, ou, ov)``, (10,) each; with `own`, (11,): the contour's own placement first (no
+    shift, no turn)."""
+    k = int(own)
+    ou, ov, th = np.empty(10 + k), np.empty(10 + k), np.zeros(10 + k)
+    ou[:k], ov[:k] = cu, cv
+    ou[k:k + 8] = cu + params.perturb_px * _SHIFT_COS
+    ov[k:k + 8] = cv + params.perturb_px * _SHIFT_SIN
+    ou[k + 8:], ov[k + 8:] = cu, cv
+    th[k + 8:] = _local_turns(params.perturb_deg)
     return th, ou, ov
+
+
+@lru_cache(maxsize=8)
+def _local_turns(perturb_deg):
+    """``radians([-perturb_deg, perturb_deg])``, made once per value (read-only)."""
+    out = np.radians([-perturb_deg, perturb_deg])
+    out.flags.writeable = False
+    return out
 
 
 def _local_share(near, u, v, nu, nv, params):
@@ -1181,11 +1218,11 @@ def _interior_evidence(model, view, T_base_obj, cu, cv, params):
     ui, vi, nui, nvi = _projected_contour(model, view, T_base_obj, interior=True)
     if len(ui) < max(params.min_interior_points, 1):
         return (len(ui),) + (float("nan"),) * 4
-    th, ou, ov = _local_placements(cu, cv, params)
-    th, ou, ov = np.r_[0.0, th], np.r_[cu, ou], np.r_[cv, ov]
+    th, ou, ov = _local_placements(cu, cv, params, own=True)
     signed = view.grads.signed_edge_orientations(params.min_magnitude)
-    free = _interior_shares(signed, ui, vi, nui, nvi, cu, cv, th, ou, ov, False)
-    polar = _interior_shares(signed, ui, vi, nui, nvi, cu, cv, th, ou, ov, True) if params.polarity else free
+    free, polar = _interior_shares(signed, ui, vi, nui, nvi, cu, cv, th, ou, ov)
+    if not params.polarity:
+        polar = free
     return len(ui), float(polar[0]), float(polar[1:].mean()), float(free[0]), float(free[1:].mean())
 
 
@@ -1239,14 +1276,20 @@ def _bin_pair(ny, nx, pair_cos, pair_sin):
     if fy < 0 or (fy == 0 and fx < 0):
         fx, fy = -fx, -fy
     tol = 1e-9 * (abs(fx) + abs(fy))
-    c = 0
-    for j in range(8):
-        cr = pair_cos[j] * fy - pair_sin[j] * fx
-        if abs(cr) <= tol:
-            return int(math.floor((math.degrees(math.atan2(ny, nx)) % 180.0) / 22.5 - 0.5))
+    # The count of boundaries below the direction, by bisection: the cross products' signs are
+    # monotone in the boundary (all of them lie in (0, 180) degrees), and the two boundaries
+    # about the direction, the only ones it can lie within `tol` of, are always among those tried.
+    lo, hi = 0, 8
+    near = False
+    while lo < hi:
+        mid = (lo + hi) // 2
+        cr = pair_cos[mid] * fy - pair_sin[mid] * fx
+        near |= abs(cr) <= tol
         if cr > 0:
-            c += 1
-    return c - 1
+            lo = mid + 1
+        else:
+            hi = mid
+    return int(math.floor((math.degrees(math.atan2(ny, nx)) % 180.0) / 22.5 - 0.5)) if near else lo - 1
 
 
 @njit(cache=True)
@@ -1319,21 +1362,43 @@ def _polar_hits(signed, u, v, nu, nv, sign, cos_t, sin_t, cu, cv, ou, ov, out):
 
 
 @njit(cache=True)
-def _interior_shares(signed, u, v, nu, nv, cu, cv, theta, ou, ov, polarity):
+def _interior_shares(signed, u, v, nu, nv, cu, cv, theta, ou, ov):
     """Per placement (the points turned by `theta` about (cu, cv), that centre moved to (ou, ov)):
-    the share of the interior points confirmed with their polarity, the better of the two signs
-    (the image's lighting decides the sign, :func:`_polarity_sign`; each placement gets its best,
-    so that chance gets the same choice as the pose); `polarity` False: of either polarity."""
-    scratch = np.empty(len(u), np.bool_)
-    out = np.empty(len(theta))
+    the share of the interior points confirmed in either polarity, and with their polarity, the
+    better of the two signs (the image's lighting decides the sign, :func:`_polarity_sign`; each
+    placement gets its best, so that chance gets the same choice as the pose); ``(free, polar)``.
+
+    :func:`_polar_hits` with `sign` 0, then the larger of its shares with `sign` +1 and -1, in one
+    pass: each point's place and bin pair are computed once for the three."""
+    h, w = signed.shape
+    n = len(u)
+    free = np.empty(len(theta))
+    polar = np.empty(len(theta))
     for i in range(len(theta)):
         c, s = math.cos(theta[i]), math.sin(theta[i])
-        if polarity:
-            out[i] = max(_polar_hits(signed, u, v, nu, nv, 1.0, c, s, cu, cv, ou[i], ov[i], scratch),
-                         _polar_hits(signed, u, v, nu, nv, -1.0, c, s, cu, cv, ou[i], ov[i], scratch))
-        else:
-            out[i] = _polar_hits(signed, u, v, nu, nv, 0.0, c, s, cu, cv, ou[i], ov[i], scratch)
-    return out
+        h0 = hp = hm = 0
+        for k in range(n):
+            x = min(max(int(round(c * (u[k] - cu) - s * (v[k] - cv) + ou[i])), 0), w - 1)
+            y = min(max(int(round(s * (u[k] - cu) + c * (v[k] - cv) + ov[i])), 0), h - 1)
+            ny, nx = s * nu[k] + c * nv[k], c * nu[k] - s * nv[k]
+            lo = _bin_pair(ny, nx, _PAIR_COS, _PAIR_SIN)  # of the folded direction
+            # the signed direction of +n lies in the lower half-plane: its bins are lo + 8, lo + 9
+            # (those of -n lo, lo + 1); of either polarity, all four
+            low = ny < 0 or (ny == 0 and nx < 0)
+            fm, fp = -nx, -ny
+            low_m = fp < 0 or (fp == 0 and fm < 0)
+            b = signed[y, x]
+            lp = lo + 8 if low else lo
+            lm = lo + 8 if low_m else lo
+            pair_p = (1 << (lp % 16)) | (1 << ((lp + 1) % 16))
+            pair_m = (1 << (lm % 16)) | (1 << ((lm + 1) % 16))
+            either = (1 << (lo % 16)) | (1 << ((lo + 1) % 16)) | (1 << ((lo + 8) % 16)) | (1 << ((lo + 9) % 16))
+            h0 += (b & either) != 0
+            hp += (b & pair_p) != 0
+            hm += (b & pair_m) != 0
+        free[i] = h0 / max(n, 1)
+        polar[i] = max(hp / max(n, 1), hm / max(n, 1))
+    return free, polar
 
 
 def _sector_shares(u, v, hits, sectors, min_points=3):
