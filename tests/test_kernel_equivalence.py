@@ -761,3 +761,26 @@ def test_local_placements_equal_their_definition():
                 assert np.array_equal(a, b)
             for a, b in zip(RF._local_placements(cu, cv, p, own=True), (np.r_[0.0, th], np.r_[cu, ou], np.r_[cv, ov])):
                 assert np.array_equal(a, b)
+
+
+def test_distinct_points_equal_the_pair_matrices():
+    """The distinctive points of two contours without the pair matrices, against the numpy
+    definition over every pair, points on the radius and normals on the angle included."""
+    import math
+
+    rng = np.random.default_rng(25)
+    for na, nb in ((1, 1), (40, 70), (300, 200)):
+        ua, va = rng.uniform(0, 50, na), rng.uniform(0, 50, na)
+        ub, vb = rng.uniform(0, 50, nb), rng.uniform(0, 50, nb)
+        ub[: nb // 4] = np.round(ua[: nb // 4 % na + 1].repeat(nb)[: nb // 4]) + 2.0  # pairs on the radius
+        aa, ab = rng.uniform(0, 2 * math.pi, na), rng.uniform(0, 2 * math.pi, nb)
+        nua, nva, nub, nvb = np.cos(aa), np.sin(aa), np.cos(ab), np.sin(ab)
+        for r, deg in ((2.0, 30.0), (5.0, 10.0), (0.5, 60.0)):
+            cos_min = math.cos(math.radians(deg))
+            d2 = (ua[:, None] - ub[None]) ** 2 + (va[:, None] - vb[None]) ** 2
+            same = (d2 <= r ** 2) & (np.abs(nua[:, None] * nub[None] + nva[:, None] * nvb[None]) >= cos_min)
+            oa, ob = np.empty(na, np.bool_), np.empty(nb, np.bool_)
+            RF._distinct_points(ua, va, nua, nva, ub, vb, nub, nvb, float(r ** 2), cos_min, oa, ob)
+            assert np.array_equal(oa, ~same.any(1)) and np.array_equal(ob, ~same.any(0))
+        if na > 100:
+            assert 0 < oa.sum() < na  # both kinds of points

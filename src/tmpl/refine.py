@@ -1049,6 +1049,12 @@ def apply_increment(T_base_obj, xi, centre_obj):
     return out
 
 
+def _stack(arrays):
+    """``np.stack(arrays)``, a view of the one array where there is one (a single camera: the
+    detector's every call)."""
+    return arrays[0][None] if len(arrays) == 1 else np.stack(arrays)
+
+
 def refine_pose(model, views, T_base_obj, params=RefineParams()):
     """Refine one pose against the edges of one or more images (stacked residuals).
 
@@ -1070,13 +1076,13 @@ def refine_pose(model, views, T_base_obj, params=RefineParams()):
         from .chamfer import chamfer_align  # (its kernels import this module's)
 
         T = chamfer_align(model, views, T, params)
-    T_cb = np.ascontiguousarray(np.stack([v.T_cam_base for v in views]), dtype=np.float64)
+    T_cb = np.ascontiguousarray(_stack([v.T_cam_base for v in views]), dtype=np.float64)
     picked = np.full(len(views), -1, np.int64)
     search = _search_args(params)
     iterations, inliers, converged = 0, 0, False
     for level in params.levels:
         grads = [v.grads.level(level) for v in views]
-        K = np.stack([_level_K(v.camera, level) for v in views])
+        K = _stack([_level_K(v.camera, level) for v in views])
         start = 0.0  # the part's projected diameter in the first camera, times start_scale
         if params.start_scale:
             c_cam = T_cb[0] @ T @ np.append(model.centre, 1.0)
@@ -1113,19 +1119,27 @@ def _projected_contour(model, view, T_base_obj, interior=False):
     hit = cache.get(key)
     if hit is not None and hit[0] is model:
         return hit[1]
-    out = _project_contour(model, view, T_base_obj, interior)
+    seen = cache.get(key[:1] + key[2:])  # the nearest view, found for the outline or interior already
+    if seen is not None and seen[0] is model:
+        i = seen[1]
+    else:
+        T_cam_obj = view.T_cam_base @ T_base_obj
+        i = model.nearest(T_cam_obj[:3, :3], T_cam_obj[:3, 3])
+    out = _project_contour(model, view, T_base_obj, interior, i)
     if len(cache) >= 256:  # a view kept for long (many poses): bounded
         cache.clear()
     cache[key] = (model, out)
+    cache[key[:1] + key[2:]] = (model, i)
     return out
 
 
-def _project_contour(model, view, T_base_obj, interior=False):
+def _project_contour(model, view, T_base_obj, interior=False, index=None):
     """:func:`_projected_contour`, computed (`interior` "all": the interior points of every view
-    along the nearest one's viewing direction, :meth:`ContourModel.siblings`)."""
+    along the nearest one's viewing direction, :meth:`ContourModel.siblings`; `index`: the
+    nearest view, found before)."""
     T_cam_obj = view.T_cam_base @ T_base_obj
     R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
-    i = model.nearest(R, t)  # the outline's views are the model's
+    i = model.nearest(R, t) if index is None else index  # the outline's views are the model's
     if interior == "all":
         P = np.concatenate([model.view(j)[0][model.polarity(j)] for j in model.siblings(i)])
         Q = np.concatenate([model.view(j)[1][model.polarity(j)] for j in model.siblings(i)])
@@ -1401,10 +1415,11 @@ def _interior_shares(signed, u, v, nu, nv, cu, cv, theta, ou, ov):
     return free, polar
 
 
-def _sector_shares(u, v, hits, sectors, min_points=3):
-    """Confirmed share per angular sector about the contour's mean (sectors with at least
-    `min_points` points), ``(S,)``."""
-    a = np.arctan2(v - v.mean(), u - u.mean())
+def _sector_shares(u, v, hits, sectors, min_points=3, centre=None):
+    """Confirmed share per angular sector about the contour's mean (`centre`: ``(u.mean(),
+    v.mean())`` computed already; sectors with at least `min_points` points), ``(S,)``."""
+    cu, cv = (u.mean(), v.mean()) if centre is None else centre
+    a = np.arctan2(v - cv, u - cu)
     s = np.minimum(((a + np.pi) / (2 * np.pi) * sectors).astype(np.int64), sectors - 1)
     n = np.bincount(s, minlength=sectors)
     k = np.bincount(s, weights=hits, minlength=sectors)
@@ -1442,7 +1457,8 @@ def verify(model, view, T_base_obj, params=RefineParams()):
         return Verification(0.0, float("nan"), float("nan"), len(u), False)
     near = _confirming_edges(view, params)
     hits = np.empty(len(u), np.bool_)
-    confirmed = _contour_hits(near, u, v, nu, nv, 1.0, 0.0, float(u.mean()), float(v.mean()), hits)
+    cu, cv = float(u.mean()), float(v.mean())
+    confirmed = _contour_hits(near, u, v, nu, nv, 1.0, 0.0, cu, cv, hits)
     # Chance far away: random places and in-plane turns of the image (seeded).
     m = params.verify_placements
     nan = np.full(m, np.nan)
@@ -1452,15 +1468,14 @@ def verify(model, view, T_base_obj, params=RefineParams()):
     floor = math.sqrt(max(chance * (1 - chance), 1e-4) / len(u))  # never below a binomial spread
     z = (confirmed - chance) / max(float(shares.std(ddof=1)), floor)
     local = _local_share(near, u, v, nu, nv, params)
-    sector = _sector_shares(u, v, hits.astype(float), params.verify_sectors)
+    sector = _sector_shares(u, v, hits.astype(float), params.verify_sectors, centre=(cu, cv))
     coverage = float(np.mean(sector >= 0.5)) if len(sector) else 0.0
     lift = lift_over_chance(confirmed, local)
     rest_ok = (confirmed >= params.min_confirmed and z >= params.min_significance and coverage >= params.min_coverage
                and confirmed - local >= params.min_margin)
     ok = rest_ok and lift >= params.min_lift
     if params.min_interior_lift > 0:
-        n_in, c_in, l_in, c_free, l_free = _interior_evidence(model, view, T_base_obj, float(u.mean()),
-                                                              float(v.mean()), params)
+        n_in, c_in, l_in, c_free, l_free = _interior_evidence(model, view, T_base_obj, cu, cv, params)
     else:  # the interior check is off (outline only: tmpl track, tmpl detect --dataset): not measured
         n_in, c_in, l_in, c_free, l_free = 0, *(float("nan"),) * 4
     lift_in = lift_over_chance(c_in, l_in) if math.isfinite(c_in) else float("nan")
@@ -1522,10 +1537,9 @@ def distinctive_shares(model, view, T_a, T_b, params=RefineParams(), radius_px=2
                                                          _projected_contour(model, view, T_b, interior="all")))
     if min(na, nb) == 0:
         return float("nan"), float("nan")
-    d2 = (ua[:, None] - ub[None]) ** 2 + (va[:, None] - vb[None]) ** 2
-    same = (d2 <= radius_px ** 2) & \
-        (np.abs(nua[:, None] * nub[None] + nva[:, None] * nvb[None]) >= math.cos(math.radians(params.max_angle_deg)))
-    only_a, only_b = ~same.any(1), ~same.any(0)
+    only_a, only_b = np.empty(len(ua), np.bool_), np.empty(len(ub), np.bool_)
+    _distinct_points(ua, va, nua, nva, ub, vb, nub, nvb, float(radius_px ** 2),
+                     math.cos(math.radians(params.max_angle_deg)), only_a, only_b)
     if min(only_a.sum(), only_b.sum()) < min_distinct:
         return float("nan"), float("nan")
     near = _confirming_edges(view, params)
@@ -1544,6 +1558,22 @@ def distinctive_shares(model, view, T_a, T_b, params=RefineParams(), radius_px=2
                     best, hits[n:] = share, h
         out.append(float(hits[only].mean()))
     return out[0], out[1]
+
+
+@njit(cache=True)
+def _distinct_points(ua, va, nua, nva, ub, vb, nub, nvb, r2, cos_min, only_a, only_b):
+    """Into `only_a`, `only_b`: the points of each contour with no point of the other within
+    ``sqrt(r2)`` pixels whose normal is within the angle of `cos_min` (either sign): the numpy
+    definition ``same = (d2 <= r2) & (|n_a . n_b| >= cos_min)`` over every pair, ``~same.any``
+    along each axis, with ``d2 = (u_a - u_b) ** 2 + (v_a - v_b) ** 2``, without the pair matrices."""
+    only_a[:] = True
+    only_b[:] = True
+    for i in range(len(ua)):
+        for j in range(len(ub)):
+            if (ua[i] - ub[j]) ** 2 + (va[i] - vb[j]) ** 2 <= r2 and \
+                    abs(nua[i] * nub[j] + nva[i] * nvb[j]) >= cos_min:
+                only_a[i] = False
+                only_b[j] = False
 
 
 def pose_covariance(model, views, T_base_obj, params=RefineParams(), level=0):
