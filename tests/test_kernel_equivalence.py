@@ -784,3 +784,18 @@ def test_distinct_points_equal_the_pair_matrices():
             assert np.array_equal(oa, ~same.any(1)) and np.array_equal(ob, ~same.any(0))
         if na > 100:
             assert 0 < oa.sum() < na  # both kinds of points
+
+
+def test_mean_distance_decision_equals_the_full_mean():
+    """The near-symmetry test's chunked, early-ending decision against the mean of every
+    distance, bounds just below, at and above the mean, chunks smaller than the cloud."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(26)
+    p = rng.normal(size=(3000, 3))
+    tree = cKDTree(p)
+    for q in (p @ F.cv2.Rodrigues(np.array([0.0, 0.0, 0.05]))[0].T, rng.normal(size=(2500, 3)), p[:7] + 1e-3):
+        mean = tree.query(q)[0].mean()
+        for bound in (0.5 * mean, np.nextafter(mean, 0), mean, np.nextafter(mean, 1), 1.01 * mean, 2 * mean):
+            for chunk in (1, 64, 4096):
+                assert RF._mean_distance_within(tree, q, bound, chunk) == (mean <= bound), (bound, chunk)
