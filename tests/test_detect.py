@@ -437,3 +437,107 @@ def test_a_place_whose_interior_refuses_its_outline_finishes_its_other_screened_
             counts[outline, on] = len(calls)
     assert counts[False, True] == counts[False, False] == counts[True, False], counts
     assert counts[True, True] > counts[True, False], counts
+
+
+def test_places_beyond_refine_top_are_screened_and_the_best_screened_finished(bracket_db, renderer, monkeypatch):
+    """``screen_top`` places are screened, at most ``refine_top`` of them refined to the end, the
+    best screened first: with the screening stubbed to favour the place ranked last by
+    significance, ``refine_top=1`` finishes that place where ``screen_top`` reaches it, and the
+    best-ranked place where it does not (screen_top below refine_top: refine_top places)."""
+    import tmpl.detect as detect_module
+
+    rng = np.random.default_rng(5)
+    img, _ = plant(renderer, between_pose(bracket_db, rng), DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+    order = []  # the screened finds' templates, in screening order (places by significance)
+
+    def share(model, view, T, params, lift=False):
+        order.append(len(order))
+        return float(len(order))  # the later screened, the better
+
+    finished = []
+
+    def finish(self, d, T, part, view, rest, retry=False):
+        finished.append(d.template_id)
+        d.R_cam_obj_refined, d.t_cam_obj_refined = T[:3, :3].copy(), T[:3, 3].copy()
+        d.verification, d.verification_significance, d.verified, d.outline_verified = 0.0, 0.0, False, False
+        return d
+
+    monkeypatch.setattr(detect_module, "confirmed_share", share)
+    monkeypatch.setattr(Detector, "_finish", finish)
+    base = DetectParams(threshold=50, refine_alternatives=1, turn_tol=0.0, finish_on_outline=False)
+    # the places refinement draws from: down to refine_margin below the threshold
+    places = Detector([bracket_db], replace_params(base, refine=False, top_k=100,
+                                                   threshold=base.threshold - base.refine_margin)).detect(img)
+    assert len(places) > 6
+    for screen_top, last in ((6, places[5]), (1, places[0])):
+        order.clear()
+        finished.clear()
+        Detector([bracket_db], replace_params(base, refine_top=1, screen_top=screen_top)).detect(img)
+        assert len(order) == max(screen_top, 1)
+        assert finished == [last.template_id], (screen_top, finished)
+
+
+def replace_params(params, **kw):
+    return dataclasses.replace(params, **kw)
+
+
+def test_screening_by_lift_is_verifications_lift_and_discounts_dense_texture(bracket_db, renderer):
+    """``confirmed_share(..., lift=True)`` is :func:`tmpl.refine.verify`'s lift at the same pose;
+    the part at its true pose on a plain background lifts about as much as it confirms, the same
+    contour on dense random texture confirms a good share by chance and lifts little."""
+    from tmpl.refine import CameraView, confirmed_share, verify
+
+    part = Detector([bracket_db]).parts[0]
+    T = make_T(bracket_db.R_cam_obj[400], bracket_db.t_cam_obj[400])
+    plain = renderer.render(T, DEFAULT_CAMERA).colour
+    texture = np.random.default_rng(0).integers(0, 256, plain.shape, dtype=np.uint8)
+    texture = cv2.resize(cv2.resize(texture, (160, 120), interpolation=cv2.INTER_AREA), plain.shape[1::-1],
+                         interpolation=cv2.INTER_NEAREST)  # 4 px blocks: edges everywhere
+    out = {}
+    for name, img in (("plain", plain), ("texture", texture)):
+        view = CameraView.from_image(img, DEFAULT_CAMERA, feature_params=part.feature_params)
+        ver = verify(part.contour, view, T)
+        lift = confirmed_share(part.contour, view, T, lift=True)
+        assert lift == pytest.approx(ver.lift) and confirmed_share(part.contour, view, T) == pytest.approx(ver.confirmed)
+        out[name] = (ver.confirmed, lift)
+    assert out["plain"][0] > 0.9 and out["plain"][1] > 0.85, out
+    assert out["texture"][0] > 0.3 and out["texture"][1] < 0.5 * out["texture"][0], out
+
+
+def test_polish_verifies_more_finds_refined_from_10_degrees_over_real_photographs(bracket_db, renderer):
+    """``DetectParams.polish_px``: a find refined at the refinement's levels and then once more
+    at level 0 within +-2 px is right and verified more often over the LM-O photographs (dense
+    texture: the levels' search takes the strongest edge within 8 px) than without: 8 scenes, 4
+    starts each turned 10 degrees and moved 3 mm off the truth, screened and finished as the
+    detector does (seen: 26 of 32 within 2 degrees and 2 mm and verified, 23 without)."""
+    from conftest import shared_data
+    from tmpl.detect import Detection
+    from tmpl.refine import CameraView, apply_increment, refine_pose
+
+    files = sorted(shared_data("lmo-dev", "test").glob("*/rgb/*.png"))
+    det = Detector([bracket_db], DetectParams(polish_px=0))
+    polished = det.with_params(dataclasses.replace(det.params, polish_px=2))
+    part = det.parts[0]
+    rp = det.params.refinement
+    first = dataclasses.replace(rp, levels=rp.levels[:1], max_iter=det.params.screen_iter)
+    rest = dataclasses.replace(rp, levels=rp.levels[1:], chamfer_iter=0)
+    rng = np.random.default_rng(3)
+    n = {"levels": 0, "polished": 0}
+    for _ in range(8):
+        bg = cv2.imread(str(files[rng.integers(len(files))]))[..., ::-1]
+        bg = np.ascontiguousarray(cv2.resize(bg, (DEFAULT_CAMERA.width, DEFAULT_CAMERA.height)))
+        T = between_pose(bracket_db, rng, off_axis=0.15)
+        img, _ = plant(renderer, T, DEFAULT_CAMERA, bg, rng, noise=3.0)
+        view = CameraView.from_image(img, DEFAULT_CAMERA, feature_params=part.feature_params)
+        for _ in range(4):
+            a, b = rng.normal(size=3), rng.normal(size=3)
+            T0 = apply_increment(T, np.r_[a / np.linalg.norm(a) * np.radians(10), b / np.linalg.norm(b) * 0.003],
+                                 part.contour.centre)
+            Ts = refine_pose(part.contour.thinned(det.params.screen_step), [view], T0, first).T_base_obj
+            for name, d in (("levels", det), ("polished", polished)):
+                f = d._finish(Detection("bracket", 0, 80.0, np.zeros(4), T0[:3, :3], T0[:3, 3], np.zeros(2)), Ts, part,
+                              view, rest)
+                right = (np.degrees(rotation_angle(f.pose[0], T[:3, :3])) < 2.0
+                         and np.linalg.norm(f.pose[1] - T[:3, 3]) < 0.002)
+                n[name] += bool(right and f.verified)
+    assert n["polished"] >= n["levels"] + 2, n

@@ -13,9 +13,11 @@ threshold still applies to the score.  ``DetectParams(rank="score")`` ranks by s
 LINE-2D does.
 
 Refinement (on by default, ``DetectParams(refine=False)`` for the coarse poses alone).  The best
-``refine_top`` places after NMS (finds down to ``refine_margin`` below the threshold), each with up
+``screen_top`` places after NMS (finds down to ``refine_margin`` below the threshold), each with up
 to ``refine_alternatives`` templates of different viewpoints, are screened by a quick refinement;
-the places, best screened first, are refined against the image's edges to the end and verified
+the places, best screened first (by the lift of the screened contour over chance nearby), at most
+``refine_top`` of them, are refined against the image's edges to the end (then once more within
+``polish_px`` pixels) and verified
 (:mod:`tmpl.refine`, :meth:`Detector._refine`) until ``refine_keep`` are kept; those that fail
 verification are dropped (so they do not count towards ``refine_keep``, and on a cluttered image
 every screened place may be refined; where a place's finished finds fit the outline and the
@@ -77,8 +79,21 @@ class DetectParams:
     refine : bool
         Refine and verify the best finds (see the module notes).
     refine_top : int
-        How many of the best finds after NMS are refined; the detections are the verified among
-        them (at most `top_k`).
+        How many places are refined to the end at most (the best screened of the `screen_top`
+        best finds after NMS); the detections are the verified among them (at most `top_k`).
+    screen_top : int
+        How many of the best finds after NMS are screened (their places; `refine_top` where
+        that is more).  Screening is cheap (a few iterations at the coarse level on every other
+        contour point, under a millisecond per find), finishing is not; on the LM-O photographs
+        the truth's place ranks 15th-35th by significance on about half the bracket's misses, and
+        screens first among them on some (``scripts/bench_detect.py``, seeds 0-2).
+    screen_rank : {'share', 'lift'}
+        What orders the screened places for refinement: the share of the contour the image
+        confirms at the screened pose, or that share's lift over verification's local chance
+        model (:attr:`tmpl.refine.Verification.lift`: on dense texture, chance nearby confirms
+        much of any contour).  Over seeds 0-2 of ``scripts/bench_detect.py`` (12 images per part
+        and background, polish on): 24 places screened by share 6 false finds in the top 5 (the
+        8 by share before: 4), by lift 4, 16 by lift 3, with as many or more right ones.
     refinement : tmpl.refine.RefineParams
     refine_alternatives : int
         Templates refined per place at most: the best find kept by NMS and the best of those it
@@ -138,6 +153,16 @@ class DetectParams:
         screening ranks by the outline, which cannot tell such turns apart): on seed 0 of
         ``scripts/bench_detect.py``'s scenes a find 20 degrees off, screened third, came back.
         With the interior check off (:meth:`outline_only`) it never applies.
+    polish_px : int
+        A place's find, once refined at the refinement's levels, is refined once more at level 0
+        searching only +- this many pixels along each normal (0: no such stage): the levels'
+        search (``refinement.search_px``) takes the strongest edge in reach, which on dense
+        texture can be a neighbouring one; within a pixel or two of the truth, the nearest edge
+        is the part's own.  From the coarse poses over the truth within 15 degrees
+        (``scripts/bench_detect.py``'s scenes over the LM-O photographs, seeds 0-2), screened and
+        finished as the detector does, 0.64 of the bracket's and 0.61 of T-LESS obj 05's were
+        right and verified, 0.76 and 0.67 with a polish of 2 px (0.70 for the bracket with 6 more
+        iterations at the levels' search instead); on synthetic clutter unchanged (0.84).
     twin_interior : bool
         The choice between a place's find and its near-symmetric turn
         (:func:`tmpl.refine.distinctive_shares`) counts the interior points too.
@@ -158,6 +183,8 @@ class DetectParams:
     match: MatchParams = field(default_factory=MatchParams)
     refine: bool = True
     refine_top: int = 8
+    screen_top: int = 16
+    screen_rank: str = "lift"
     refinement: RefineParams = field(default_factory=RefineParams)
     keep_unverified: bool = False
     refine_alternatives: int = 3
@@ -170,6 +197,7 @@ class DetectParams:
     chamfer_retry: int = 0
     retry_lift: float = 0.2
     interior_retry_scale: float = 0.04
+    polish_px: int = 2
     twin_interior: bool = True
     finish_on_outline: bool = True
 
@@ -180,8 +208,10 @@ class DetectParams:
 
         if self.rank not in ("significance", "score"):
             raise InputError(f"rank: expected 'significance' or 'score', got {self.rank!r}")
-        ints = [("top_k", 1), ("chamfer_retry", 0), ("refine_top", 1), ("refine_alternatives", 1), ("refine_keep", 1),
-                ("screen_step", 1), ("screen_iter", 1)]
+        if self.screen_rank not in ("share", "lift"):
+            raise InputError(f"screen_rank: expected 'share' or 'lift', got {self.screen_rank!r}")
+        ints = [("top_k", 1), ("chamfer_retry", 0), ("refine_top", 1), ("screen_top", 1), ("refine_alternatives", 1), ("refine_keep", 1),
+                ("screen_step", 1), ("screen_iter", 1), ("polish_px", 0)]
         if self.evidence_cell_px is not None:
             ints.append(("evidence_cell_px", 1))
         for name, lo in ints:
@@ -486,7 +516,7 @@ class Detector:
             size[part_i == i] = part.db.bbox[t[part_i == i], 2:]
         boxes = np.column_stack([x, y, size])
         rank = z if self.params.rank == "significance" else score
-        reach = self.params.refine_top
+        reach = max(self.params.refine_top, self.params.screen_top)  # the places screened
         limit = (max(reach, k) if self.params.keep_unverified else reach) if self.params.refine else k
         keep = nms(boxes, rank, self.params.nms_iou, limit)
 
@@ -549,10 +579,13 @@ class Detector:
         """Refine and verify the finds of each place, in two stages.
 
         Screening: every find is refined at the first of the refinement's levels alone and
-        scored by the share of its contour the image confirms there (no chance model; less the
-        local chance model's share, as tried, lost one of 12 synthetic scenes and won none).  Finds
-        whose screened contours overlap by more than ``nms_iou`` are one place.  Places, by their
-        best screened share, are refined on (the remaining levels) and verified until
+        scored by the share of its contour the image confirms there, or (``screen_rank`` "lift",
+        the default) that share's lift over verification's local chance model.  (With the 8 places
+        screened before, the share less the local chance share lost one of 12 synthetic scenes and
+        won none; with 16 places screened the lift let fewer false finds through than the share,
+        ``scripts/bench_detect.py``'s scenes, seeds 0-2.)  Finds whose screened contours overlap by
+        more than ``nms_iou`` are one place.  Places, by their best screened score, at most
+        ``refine_top`` of them, are refined on (the remaining levels) and verified until
         ``refine_keep`` are kept (a dropped place does not count), each with its two best finds turned at least
         ``alternative_min_deg`` apart, and the better of them, where it confirms ``min_confirmed``, turned
         by each near-symmetry of the part (``turn_tol``); each place keeps its best
@@ -578,17 +611,19 @@ class Detector:
             for d in group:
                 T = refine_pose(part.contour.thinned(self.params.screen_step), [view], make_T(d.R_cam_obj, d.t_cam_obj),
                                 first).T_base_obj
-                share = confirmed_share(part.contour, view, T, rp)
+                share = confirmed_share(part.contour, view, T, rp, lift=self.params.screen_rank == "lift")
                 screened.append((share, d, part, view, T, projected_box(part.contour, view, T)))
         screened.sort(key=lambda r: -r[0])
         verified, failed = [], []
         taken = np.zeros(len(screened), bool)
         cos_min = np.cos(np.radians(self.params.alternative_min_deg))
+        finished = 0  # places refined to the end
         for i, (_, _, part, view, _, box) in enumerate(screened):
             if taken[i]:
                 continue
-            if len(verified) + len(failed) >= self.params.refine_keep:
+            if len(verified) + len(failed) >= self.params.refine_keep or finished >= self.params.refine_top:
                 break
+            finished += 1
             same = [j for j in range(i, len(screened)) if not taken[j] and screened[j][2] is part
                     and box_iou(screened[j][5], box) > self.params.nms_iou]
             taken[same] = True
@@ -621,6 +656,9 @@ class Detector:
         pose with the directional chamfer stage first and takes that pose where it verifies (with
         ``retry_lift`` more lift)."""
         T = refine_pose(part.contour, [view], T, rest).T_base_obj if rest.levels else T
+        if self.params.polish_px:
+            T = refine_pose(part.contour, [view], T, replace(self.params.refinement, levels=(0,), chamfer_iter=0,
+                                                             search_px=self.params.polish_px)).T_base_obj
         ver = verify(part.contour, view, T, self.params.refinement)
         if not ver.passed and ver.outline_passed and self.params.interior_retry_scale > 0:
             # The outline fits and the interior points do not: refined again at level 0, the

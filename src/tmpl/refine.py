@@ -1201,15 +1201,18 @@ def _placement_draws(m):
     return out
 
 
-def confirmed_share(model, view, T_base_obj, params=RefineParams()):
+def confirmed_share(model, view, T_base_obj, params=RefineParams(), lift=False):
     """Share of a pose's projected contour points (inside the image) the image confirms, as
-    :func:`verify` counts them, without its chance models; 0 where no point is inside."""
+    :func:`verify` counts them, without its chance models; 0 where no point is inside.  With
+    `lift`, that share's lift over verification's local chance model instead
+    (:func:`lift_over_chance`, as :attr:`Verification.lift`: -inf where no point is inside)."""
     u, v, nu, nv = _projected_contour(model, view, T_base_obj)
     if len(u) == 0:
-        return 0.0
+        return -math.inf if lift else 0.0
     hits = np.empty(len(u), np.bool_)
     near = _confirming_edges(view, params)
-    return float(_contour_hits(near, u, v, nu, nv, 1.0, 0.0, float(u.mean()), float(v.mean()), hits))
+    share = float(_contour_hits(near, u, v, nu, nv, 1.0, 0.0, float(u.mean()), float(v.mean()), hits))
+    return lift_over_chance(share, _local_share(near, u, v, nu, nv, params)) if lift else share
 
 
 def projected_box(model, view, T_base_obj):
