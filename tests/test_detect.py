@@ -509,7 +509,8 @@ def test_polish_verifies_more_finds_refined_from_10_degrees_over_real_photograph
     at level 0 within +-2 px is right and verified more often over the LM-O photographs (dense
     texture: the levels' search takes the strongest edge within 8 px) than without: 8 scenes, 4
     starts each turned 10 degrees and moved 3 mm off the truth, screened and finished as the
-    detector does (seen: 26 of 32 within 2 degrees and 2 mm and verified, 23 without)."""
+    detector does (seen: 25 of 32 within 2 degrees and 2 mm and verified, 23 without; 26 polishing
+    every find, ``polish_min_share`` 0)."""
     from conftest import shared_data
     from tmpl.detect import Detection
     from tmpl.refine import CameraView, apply_increment, refine_pose
@@ -541,3 +542,31 @@ def test_polish_verifies_more_finds_refined_from_10_degrees_over_real_photograph
                          and np.linalg.norm(f.pose[1] - T[:3, 3]) < 0.002)
                 n[name] += bool(right and f.verified)
     assert n["polished"] >= n["levels"] + 2, n
+
+
+def test_only_finds_confirming_polish_min_share_are_polished(bracket_db, renderer, monkeypatch):
+    """``polish_min_share``: a find whose levels' pose confirms less than it is not polished (its
+    pose is the unpolished one, bit for bit), one confirming it is (another pose); the share is
+    stubbed, the refinement real."""
+    import tmpl.detect as detect_module
+    from tmpl.detect import Detection
+    from tmpl.refine import CameraView, apply_increment
+
+    rng = np.random.default_rng(8)
+    T = between_pose(bracket_db, rng)
+    img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+    det = Detector([bracket_db], DetectParams(polish_px=0))
+    part = det.parts[0]
+    view = CameraView.from_image(img, DEFAULT_CAMERA, feature_params=part.feature_params)
+    rest = dataclasses.replace(det.params.refinement, levels=(0,), max_iter=2)  # unconverged: polish moves it
+    T0 = apply_increment(T, np.r_[0.05, -0.03, 0.02, 0.002, 0.0, 0.001], part.contour.centre)
+
+    def pose(params, share):
+        monkeypatch.setattr(detect_module, "confirmed_share", lambda *a, **k: share)
+        d = Detection("bracket", 0, 80.0, np.zeros(4), T0[:3, :3], T0[:3, 3], np.zeros(2))
+        return det.with_params(params)._finish(d, T0, part, view, rest).T_cam_obj
+
+    plain = pose(det.params, 0.9)
+    gated = dataclasses.replace(det.params, polish_px=2, polish_min_share=0.5)
+    np.testing.assert_array_equal(pose(gated, 0.4), plain)
+    assert np.abs(pose(gated, 0.6) - plain).max() > 1e-6

@@ -163,6 +163,11 @@ class DetectParams:
         finished as the detector does, 0.64 of the bracket's and 0.61 of T-LESS obj 05's were
         right and verified, 0.76 and 0.67 with a polish of 2 px (0.70 for the bracket with 6 more
         iterations at the levels' search instead); on synthetic clutter unchanged (0.84).
+    polish_min_share : float
+        Only finds whose contour the image confirms this share of at the levels' pose are
+        polished (:func:`tmpl.refine.confirmed_share`; verification asks ``min_confirmed``): on
+        the photographs most finished finds lie on clutter, and polishing every one cost 15-17 %
+        more CPU time per image (``scripts/bench_detect.py``'s scenes, seed 0).
     twin_interior : bool
         The choice between a place's find and its near-symmetric turn
         (:func:`tmpl.refine.distinctive_shares`) counts the interior points too.
@@ -183,8 +188,8 @@ class DetectParams:
     match: MatchParams = field(default_factory=MatchParams)
     refine: bool = True
     refine_top: int = 8
-    screen_top: int = 16
-    screen_rank: str = "lift"
+    screen_top: int = 8
+    screen_rank: str = "share"
     refinement: RefineParams = field(default_factory=RefineParams)
     keep_unverified: bool = False
     refine_alternatives: int = 3
@@ -198,6 +203,7 @@ class DetectParams:
     retry_lift: float = 0.2
     interior_retry_scale: float = 0.04
     polish_px: int = 2
+    polish_min_share: float = 0.5
     twin_interior: bool = True
     finish_on_outline: bool = True
 
@@ -221,7 +227,7 @@ class DetectParams:
             integer(v, name, lo)
         for name, lo, hi in (("threshold", 0.0, 100.0), ("coarse_margin", 0.0, 100.0), ("nms_iou", 0.0, 1.0),
                              ("alternative_min_deg", 0.0, 180.0), ("refine_margin", 0.0, math.inf),
-                             ("turn_tol", 0.0, math.inf), ("retry_lift", 0.0, 1.0), ("interior_retry_scale", 0.0, 1.0)):
+                             ("turn_tol", 0.0, math.inf), ("retry_lift", 0.0, 1.0), ("polish_min_share", 0.0, 1.0), ("interior_retry_scale", 0.0, 1.0)):
             number(getattr(self, name), name, lo, hi)
         for name in ("refine", "keep_unverified", "twin_interior", "finish_on_outline"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
@@ -656,7 +662,8 @@ class Detector:
         pose with the directional chamfer stage first and takes that pose where it verifies (with
         ``retry_lift`` more lift)."""
         T = refine_pose(part.contour, [view], T, rest).T_base_obj if rest.levels else T
-        if self.params.polish_px:
+        if self.params.polish_px and confirmed_share(part.contour, view, T, self.params.refinement) \
+                >= self.params.polish_min_share:
             T = refine_pose(part.contour, [view], T, replace(self.params.refinement, levels=(0,), chamfer_iter=0,
                                                              search_px=self.params.polish_px)).T_base_obj
         ver = verify(part.contour, view, T, self.params.refinement)
