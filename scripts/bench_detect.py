@@ -104,7 +104,7 @@ class Breakdown:
       no limit: ``coarse cut``), or only 10 below the threshold, or not even there;
     - ``not refined: place N``: hits overlap the truth, but no refined find does (every screened
       place refined and kept, verified or not, down to the refinement's margin); N is the rank of
-      the truth's place among the places after NMS (tmpl screens ``refine_top`` of them);
+      the truth's place among the places after NMS (tmpl screens ``screen_top`` of them);
     - ``wrong pose``: a refined find overlaps the truth, but no overlapping one is refined to a
       correct pose (split by whether its coarse pose was already correct: ``refined away``, or the
       pool held a correct coarse pose at all: ``pool had one``);
@@ -129,8 +129,9 @@ class Breakdown:
         # Every screened place refined and kept, verified or not, down to the pool's floor (the
         # detector stops refining at refine_keep verified places and drops failed finds scoring
         # below its threshold: here those count as refined, so that "not refined" means not refined).
+        screened = max(DetectParams().screen_top, DetectParams().refine_top)  # every screened place finished
         self.refined = Detector([db], DetectParams(threshold=threshold, refine_margin=0.0, top_k=100,
-                                                   keep_unverified=True, refine_keep=DetectParams().refine_top,
+                                                   keep_unverified=True, refine_keep=screened, refine_top=screened,
                                                    refinement=refinement, chamfer_retry=chamfer_retry,
                                                    retry_lift=retry_lift))
         wide = MatchParams(candidates_per_position=10, max_candidates=100000)

@@ -570,3 +570,10 @@ def test_only_finds_confirming_polish_min_share_are_polished(bracket_db, rendere
     gated = dataclasses.replace(det.params, polish_px=2, polish_min_share=0.5)
     np.testing.assert_array_equal(pose(gated, 0.4), plain)
     assert np.abs(pose(gated, 0.6) - plain).max() > 1e-6
+
+
+def test_outline_only_parameters_have_no_polish():
+    """The tracker's and the dataset runs' parameters (:meth:`DetectParams.outline_only`) leave the
+    polish out (it locked the flange's tracking cell on a wrong turn); the detector's default has it."""
+    assert DetectParams().polish_px > 0 and DetectParams().outline_only().polish_px == 0
+    assert DetectParams(polish_px=3).outline_only() == DetectParams().outline_only()

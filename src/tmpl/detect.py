@@ -236,9 +236,11 @@ class DetectParams:
     def outline_only(self):
         """These parameters with verification on the outline alone, as before the interior points
         counted (``refinement.min_interior_lift`` 0, no `interior_retry_scale`, no
-        `twin_interior`)."""
+        `twin_interior`), and no `polish_px` stage (``tmpl track`` and ``tmpl detect --dataset``
+        use these: with the polish, the flange's cell fl1 of the lead's tracking cells locked its
+        fused estimate on a wrong turn, 156 degrees median over the last half, 0.6 without)."""
         return replace(self, refinement=replace(self.refinement, min_interior_lift=0.0), interior_retry_scale=0.0,
-                       twin_interior=False)
+                       twin_interior=False, polish_px=0)
 
     @property
     def cell_px(self):
