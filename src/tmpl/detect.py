@@ -92,8 +92,10 @@ class DetectParams:
         confirms at the screened pose, or that share's lift over verification's local chance
         model (:attr:`tmpl.refine.Verification.lift`: on dense texture, chance nearby confirms
         much of any contour).  Over seeds 0-2 of ``scripts/bench_detect.py`` (12 images per part
-        and background, polish on): 24 places screened by share 6 false finds in the top 5 (the
-        8 by share before: 4), by lift 4, 16 by lift 3, with as many or more right ones.
+        and background, every finished find polished, ``polish_min_share`` 0): 24 places screened by share 6 false finds in the top 5 (the
+        8 by share before: 4), by lift 4, 16 by lift 3, with as many or more right ones; 16 by
+        lift cost 29-32 % more CPU per image on the photographs (with the gated polish), so the
+        default stays 8 by share.
     refinement : tmpl.refine.RefineParams
     refine_alternatives : int
         Templates refined per place at most: the best find kept by NMS and the best of those it
