@@ -129,7 +129,7 @@ class Breakdown:
         # Every screened place refined and kept, verified or not, down to the pool's floor (the
         # detector stops refining at refine_keep verified places and drops failed finds scoring
         # below its threshold: here those count as refined, so that "not refined" means not refined).
-        screened = max(DetectParams().screen_top, DetectParams().refine_top)  # every screened place finished
+        screened = max(DetectParams().screen_top or 0, DetectParams().refine_top)  # every screened place finished
         self.refined = Detector([db], DetectParams(threshold=threshold, refine_margin=0.0, top_k=100,
                                                    keep_unverified=True, refine_keep=screened, refine_top=screened,
                                                    refinement=refinement, chamfer_retry=chamfer_retry,

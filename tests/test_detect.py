@@ -443,7 +443,7 @@ def test_places_beyond_refine_top_are_screened_and_the_best_screened_finished(br
     """``screen_top`` places are screened, at most ``refine_top`` of them refined to the end, the
     best screened first: with the screening stubbed to favour the place ranked last by
     significance, ``refine_top=1`` finishes that place where ``screen_top`` reaches it, and the
-    best-ranked place where it does not (screen_top below refine_top: refine_top places)."""
+    best-ranked place where it does not (screen_top below refine_top, or None: refine_top places)."""
     import tmpl.detect as detect_module
 
     rng = np.random.default_rng(5)
@@ -469,11 +469,11 @@ def test_places_beyond_refine_top_are_screened_and_the_best_screened_finished(br
     places = Detector([bracket_db], replace_params(base, refine=False, top_k=100,
                                                    threshold=base.threshold - base.refine_margin)).detect(img)
     assert len(places) > 6
-    for screen_top, last in ((6, places[5]), (1, places[0])):
+    for screen_top, last in ((6, places[5]), (1, places[0]), (None, places[0])):  # None: refine_top
         order.clear()
         finished.clear()
         Detector([bracket_db], replace_params(base, refine_top=1, screen_top=screen_top)).detect(img)
-        assert len(order) == max(screen_top, 1)
+        assert len(order) == (screen_top or 1)
         assert finished == [last.template_id], (screen_top, finished)
 
 

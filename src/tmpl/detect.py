@@ -81,9 +81,10 @@ class DetectParams:
     refine_top : int
         How many places are refined to the end at most (the best screened of the `screen_top`
         best finds after NMS); the detections are the verified among them (at most `top_k`).
-    screen_top : int
+    screen_top : int or None
         How many of the best finds after NMS are screened (their places; `refine_top` where
-        that is more).  Screening is cheap (a few iterations at the coarse level on every other
+        that is more; None: `refine_top`, so that a lighter refinement, e.g. the tracker's in a
+        region, screens as few).  Screening is cheap (a few iterations at the coarse level on every other
         contour point, under a millisecond per find), finishing is not; on the LM-O photographs
         the truth's place ranks 15th-35th by significance on about half the bracket's misses, and
         screens first among them on some (``scripts/bench_detect.py``, seeds 0-2).
@@ -190,7 +191,7 @@ class DetectParams:
     match: MatchParams = field(default_factory=MatchParams)
     refine: bool = True
     refine_top: int = 8
-    screen_top: int = 8
+    screen_top: int | None = None
     screen_rank: str = "share"
     refinement: RefineParams = field(default_factory=RefineParams)
     keep_unverified: bool = False
@@ -218,10 +219,11 @@ class DetectParams:
             raise InputError(f"rank: expected 'significance' or 'score', got {self.rank!r}")
         if self.screen_rank not in ("share", "lift"):
             raise InputError(f"screen_rank: expected 'share' or 'lift', got {self.screen_rank!r}")
-        ints = [("top_k", 1), ("chamfer_retry", 0), ("refine_top", 1), ("screen_top", 1), ("refine_alternatives", 1), ("refine_keep", 1),
+        ints = [("top_k", 1), ("chamfer_retry", 0), ("refine_top", 1), ("refine_alternatives", 1), ("refine_keep", 1),
                 ("screen_step", 1), ("screen_iter", 1), ("polish_px", 0)]
-        if self.evidence_cell_px is not None:
-            ints.append(("evidence_cell_px", 1))
+        for name in ("evidence_cell_px", "screen_top"):
+            if getattr(self, name) is not None:
+                ints.append((name, 1))
         for name, lo in ints:
             v = getattr(self, name)
             if isinstance(v, float):  # a count, used as one: 5.0 is refused as "5" is
@@ -526,7 +528,7 @@ class Detector:
             size[part_i == i] = part.db.bbox[t[part_i == i], 2:]
         boxes = np.column_stack([x, y, size])
         rank = z if self.params.rank == "significance" else score
-        reach = max(self.params.refine_top, self.params.screen_top)  # the places screened
+        reach = max(self.params.refine_top, self.params.screen_top or 0)  # the places screened
         limit = (max(reach, k) if self.params.keep_unverified else reach) if self.params.refine else k
         keep = nms(boxes, rank, self.params.nms_iou, limit)
 
