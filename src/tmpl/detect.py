@@ -13,9 +13,11 @@ threshold still applies to the score.  ``DetectParams(rank="score")`` ranks by s
 LINE-2D does.
 
 Refinement (on by default, ``DetectParams(refine=False)`` for the coarse poses alone).  The best
-``refine_top`` places after NMS (finds down to ``refine_margin`` below the threshold), each with up
+``screen_top`` places after NMS (finds down to ``refine_margin`` below the threshold), each with up
 to ``refine_alternatives`` templates of different viewpoints, are screened by a quick refinement;
-the places, best screened first, are refined against the image's edges to the end and verified
+the places, best screened first (by the lift of the screened contour over chance nearby), at most
+``refine_top`` of them, are refined against the image's edges to the end (then once more within
+``polish_px`` pixels) and verified
 (:mod:`tmpl.refine`, :meth:`Detector._refine`) until ``refine_keep`` are kept; those that fail
 verification are dropped (so they do not count towards ``refine_keep``, and on a cluttered image
 every screened place may be refined; where a place's finished finds fit the outline and the
@@ -77,8 +79,24 @@ class DetectParams:
     refine : bool
         Refine and verify the best finds (see the module notes).
     refine_top : int
-        How many of the best finds after NMS are refined; the detections are the verified among
-        them (at most `top_k`).
+        How many places are refined to the end at most (the best screened of the `screen_top`
+        best finds after NMS); the detections are the verified among them (at most `top_k`).
+    screen_top : int or None
+        How many of the best finds after NMS are screened (their places; `refine_top` where
+        that is more; None: `refine_top`, so that a lighter refinement, e.g. the tracker's in a
+        region, screens as few).  Screening is cheap (a few iterations at the coarse level on every other
+        contour point, under a millisecond per find), finishing is not; on the LM-O photographs
+        the truth's place ranks 15th-35th by significance on about half the bracket's misses, and
+        screens first among them on some (``scripts/bench_detect.py``, seeds 0-2).
+    screen_rank : {'share', 'lift'}
+        What orders the screened places for refinement: the share of the contour the image
+        confirms at the screened pose, or that share's lift over verification's local chance
+        model (:attr:`tmpl.refine.Verification.lift`: on dense texture, chance nearby confirms
+        much of any contour).  Over seeds 0-2 of ``scripts/bench_detect.py`` (12 images per part
+        and background, every finished find polished, ``polish_min_share`` 0): 24 places screened by share 6 false finds in the top 5 (the
+        8 by share before: 4), by lift 4, 16 by lift 3, with as many or more right ones; 16 by
+        lift cost 29-32 % more CPU per image on the photographs (with the gated polish), so the
+        default stays 8 by share.
     refinement : tmpl.refine.RefineParams
     refine_alternatives : int
         Templates refined per place at most: the best find kept by NMS and the best of those it
@@ -138,6 +156,21 @@ class DetectParams:
         screening ranks by the outline, which cannot tell such turns apart): on seed 0 of
         ``scripts/bench_detect.py``'s scenes a find 20 degrees off, screened third, came back.
         With the interior check off (:meth:`outline_only`) it never applies.
+    polish_px : int
+        A place's find, once refined at the refinement's levels, is refined once more at level 0
+        searching only +- this many pixels along each normal (0: no such stage): the levels'
+        search (``refinement.search_px``) takes the strongest edge in reach, which on dense
+        texture can be a neighbouring one; within a pixel or two of the truth, the nearest edge
+        is the part's own.  From the coarse poses over the truth within 15 degrees
+        (``scripts/bench_detect.py``'s scenes over the LM-O photographs, seeds 0-2), screened and
+        finished as the detector does, 0.64 of the bracket's and 0.61 of T-LESS obj 05's were
+        right and verified, 0.76 and 0.67 with a polish of 2 px (0.70 for the bracket with 6 more
+        iterations at the levels' search instead); on synthetic clutter unchanged (0.84).
+    polish_min_share : float
+        Only finds whose contour the image confirms this share of at the levels' pose are
+        polished (:func:`tmpl.refine.confirmed_share`; verification asks ``min_confirmed``): on
+        the photographs most finished finds lie on clutter, and polishing every one cost 15-17 %
+        more CPU time per image (``scripts/bench_detect.py``'s scenes, seed 0).
     twin_interior : bool
         The choice between a place's find and its near-symmetric turn
         (:func:`tmpl.refine.distinctive_shares`) counts the interior points too.
@@ -158,6 +191,8 @@ class DetectParams:
     match: MatchParams = field(default_factory=MatchParams)
     refine: bool = True
     refine_top: int = 8
+    screen_top: int | None = None
+    screen_rank: str = "share"
     refinement: RefineParams = field(default_factory=RefineParams)
     keep_unverified: bool = False
     refine_alternatives: int = 3
@@ -170,6 +205,8 @@ class DetectParams:
     chamfer_retry: int = 0
     retry_lift: float = 0.2
     interior_retry_scale: float = 0.04
+    polish_px: int = 2
+    polish_min_share: float = 0.5
     twin_interior: bool = True
     finish_on_outline: bool = True
 
@@ -180,10 +217,13 @@ class DetectParams:
 
         if self.rank not in ("significance", "score"):
             raise InputError(f"rank: expected 'significance' or 'score', got {self.rank!r}")
+        if self.screen_rank not in ("share", "lift"):
+            raise InputError(f"screen_rank: expected 'share' or 'lift', got {self.screen_rank!r}")
         ints = [("top_k", 1), ("chamfer_retry", 0), ("refine_top", 1), ("refine_alternatives", 1), ("refine_keep", 1),
-                ("screen_step", 1), ("screen_iter", 1)]
-        if self.evidence_cell_px is not None:
-            ints.append(("evidence_cell_px", 1))
+                ("screen_step", 1), ("screen_iter", 1), ("polish_px", 0)]
+        for name in ("evidence_cell_px", "screen_top"):
+            if getattr(self, name) is not None:
+                ints.append((name, 1))
         for name, lo in ints:
             v = getattr(self, name)
             if isinstance(v, float):  # a count, used as one: 5.0 is refused as "5" is
@@ -191,7 +231,7 @@ class DetectParams:
             integer(v, name, lo)
         for name, lo, hi in (("threshold", 0.0, 100.0), ("coarse_margin", 0.0, 100.0), ("nms_iou", 0.0, 1.0),
                              ("alternative_min_deg", 0.0, 180.0), ("refine_margin", 0.0, math.inf),
-                             ("turn_tol", 0.0, math.inf), ("retry_lift", 0.0, 1.0), ("interior_retry_scale", 0.0, 1.0)):
+                             ("turn_tol", 0.0, math.inf), ("retry_lift", 0.0, 1.0), ("polish_min_share", 0.0, 1.0), ("interior_retry_scale", 0.0, 1.0)):
             number(getattr(self, name), name, lo, hi)
         for name in ("refine", "keep_unverified", "twin_interior", "finish_on_outline"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
@@ -200,9 +240,11 @@ class DetectParams:
     def outline_only(self):
         """These parameters with verification on the outline alone, as before the interior points
         counted (``refinement.min_interior_lift`` 0, no `interior_retry_scale`, no
-        `twin_interior`)."""
+        `twin_interior`), and no `polish_px` stage (``tmpl track`` and ``tmpl detect --dataset``
+        use these: with the polish, the flange's cell fl1 of the lead's tracking cells locked its
+        fused estimate on a wrong turn, 156 degrees median over the last half, 0.6 without)."""
         return replace(self, refinement=replace(self.refinement, min_interior_lift=0.0), interior_retry_scale=0.0,
-                       twin_interior=False)
+                       twin_interior=False, polish_px=0)
 
     @property
     def cell_px(self):
@@ -486,7 +528,7 @@ class Detector:
             size[part_i == i] = part.db.bbox[t[part_i == i], 2:]
         boxes = np.column_stack([x, y, size])
         rank = z if self.params.rank == "significance" else score
-        reach = self.params.refine_top
+        reach = max(self.params.refine_top, self.params.screen_top or 0)  # the places screened
         limit = (max(reach, k) if self.params.keep_unverified else reach) if self.params.refine else k
         keep = nms(boxes, rank, self.params.nms_iou, limit)
 
@@ -549,10 +591,13 @@ class Detector:
         """Refine and verify the finds of each place, in two stages.
 
         Screening: every find is refined at the first of the refinement's levels alone and
-        scored by the share of its contour the image confirms there (no chance model; less the
-        local chance model's share, as tried, lost one of 12 synthetic scenes and won none).  Finds
-        whose screened contours overlap by more than ``nms_iou`` are one place.  Places, by their
-        best screened share, are refined on (the remaining levels) and verified until
+        scored by the share of its contour the image confirms there, or (``screen_rank`` "lift",
+        the default) that share's lift over verification's local chance model.  (With the 8 places
+        screened before, the share less the local chance share lost one of 12 synthetic scenes and
+        won none; with 16 places screened the lift let fewer false finds through than the share,
+        ``scripts/bench_detect.py``'s scenes, seeds 0-2.)  Finds whose screened contours overlap by
+        more than ``nms_iou`` are one place.  Places, by their best screened score, at most
+        ``refine_top`` of them, are refined on (the remaining levels) and verified until
         ``refine_keep`` are kept (a dropped place does not count), each with its two best finds turned at least
         ``alternative_min_deg`` apart, and the better of them, where it confirms ``min_confirmed``, turned
         by each near-symmetry of the part (``turn_tol``); each place keeps its best
@@ -578,17 +623,19 @@ class Detector:
             for d in group:
                 T = refine_pose(part.contour.thinned(self.params.screen_step), [view], make_T(d.R_cam_obj, d.t_cam_obj),
                                 first).T_base_obj
-                share = confirmed_share(part.contour, view, T, rp)
+                share = confirmed_share(part.contour, view, T, rp, lift=self.params.screen_rank == "lift")
                 screened.append((share, d, part, view, T, projected_box(part.contour, view, T)))
         screened.sort(key=lambda r: -r[0])
         verified, failed = [], []
         taken = np.zeros(len(screened), bool)
         cos_min = np.cos(np.radians(self.params.alternative_min_deg))
+        finished = 0  # places refined to the end
         for i, (_, _, part, view, _, box) in enumerate(screened):
             if taken[i]:
                 continue
-            if len(verified) + len(failed) >= self.params.refine_keep:
+            if len(verified) + len(failed) >= self.params.refine_keep or finished >= self.params.refine_top:
                 break
+            finished += 1
             same = [j for j in range(i, len(screened)) if not taken[j] and screened[j][2] is part
                     and box_iou(screened[j][5], box) > self.params.nms_iou]
             taken[same] = True
@@ -621,6 +668,10 @@ class Detector:
         pose with the directional chamfer stage first and takes that pose where it verifies (with
         ``retry_lift`` more lift)."""
         T = refine_pose(part.contour, [view], T, rest).T_base_obj if rest.levels else T
+        if self.params.polish_px and confirmed_share(part.contour, view, T, self.params.refinement) \
+                >= self.params.polish_min_share:
+            T = refine_pose(part.contour, [view], T, replace(self.params.refinement, levels=(0,), chamfer_iter=0,
+                                                             search_px=self.params.polish_px)).T_base_obj
         ver = verify(part.contour, view, T, self.params.refinement)
         if not ver.passed and ver.outline_passed and self.params.interior_retry_scale > 0:
             # The outline fits and the interior points do not: refined again at level 0, the
