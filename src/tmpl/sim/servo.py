@@ -542,11 +542,13 @@ def run_trial(cell, detector, grasp, part, part_path, config=ServoConfig(), rng=
     bias = _fk_bias(config, rng)
     prior = TablePrior(T_rest, cell.config.work_xy, config.spread_m + config.push_m + 0.04)
     ws = servo_workspace(cell, sigma_v=np.pi if grasp.yaw_free else 0.25)
-    # The fixed cameras' joint measurement (TrackParams.joint) stays off here: it was chosen on
-    # tmpl track's cells (pyrender images, a part at rest); the servo trials (TinyRenderer
-    # images, a part that is pushed and grasped) have not been run with it.
+    # The fixed cameras' joint measurement (TrackParams.joint) and tracking by refinement
+    # (TrackParams.follow) stay off here: both were chosen on tmpl track's cells (pyrender
+    # images, a part at rest); the servo trials (TinyRenderer images, a part that is pushed and
+    # grasped) have not been run with them.
     tracker = Tracker(detector, ws, track_params or TrackParams(
-        init_agree_m=config.init_agree_m, corroborate_unverified=config.corroborate_unverified, joint=False),
+        init_agree_m=config.init_agree_m, corroborate_unverified=config.corroborate_unverified, joint=False,
+        follow=False),
         prior=prior)
     T_tcp_cam = invert_T(_T_GRIPPER_TCP) @ cell.T_gripper_cam
     dt = 1.0 / config.rate_hz
@@ -694,13 +696,15 @@ def run_servo(part_path, databases, config=ServoConfig(), distractors=(), grasp=
     ServoRun
     """
     from ..cad import load_part
-    from ..detect import Detector
+    from ..detect import DetectParams, Detector
     from ..pipeline import set_threads
     from .arm import PandaCell
 
     t0 = time.perf_counter()
     part = load_part(part_path)
-    detector = Detector(databases).warm_up()
+    # No polish (DetectParams.polish_px): chosen on pyrender images over photographs, it cost
+    # TinyRenderer's bracket seed 29 its detection (picked without it).
+    detector = Detector(databases, params=replace(DetectParams(), polish_px=0)).warm_up()
     if part.name not in [p.db.name for p in detector.parts]:
         raise InputError(f"--db: no database for part {part.name!r} (given: "
                          f"{', '.join(p.db.name for p in detector.parts)})")
