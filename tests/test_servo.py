@@ -407,3 +407,21 @@ def _base_point(ws, T_base_hand, m):
     """A measurement's position in the base frame."""
     T = T_base_hand if m.camera == ws.hand else ws.cameras[m.camera].T_base_cam
     return T[:3, :3] @ m.t_cam_obj + T[:3, 3]
+
+
+def test_servo_keeps_the_settings_its_trials_were_run_with():
+    """``tmpl servo``'s detector has no polish and its tracker neither the joint measurement nor
+    tracking by refinement (each chosen on tmpl track's pyrender cells, each now a default that
+    reached the servo through its dataclass: with them TinyRenderer's bracket seed 29 was not
+    detected); everything else is the defaults."""
+    from dataclasses import replace
+
+    from tmpl.detect import DetectParams
+    from tmpl.pipeline import TrackParams
+    from tmpl.sim.servo import servo_detect_params, servo_track_params
+
+    assert servo_detect_params() == replace(DetectParams(), polish_px=0)
+    cfg = ServoConfig()
+    assert servo_track_params(cfg) == replace(TrackParams(), init_agree_m=cfg.init_agree_m,
+                                              corroborate_unverified=cfg.corroborate_unverified,
+                                              joint=False, follow=False)

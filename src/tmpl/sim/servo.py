@@ -508,6 +508,28 @@ def _fk_bias(config, rng):
 
 
 # --- one trial ----------------------------------------------------------------------------------------------
+def servo_detect_params():
+    """The detector settings of ``tmpl servo``: :class:`tmpl.detect.DetectParams`' defaults without
+    the polish (``polish_px`` 0).  The polish was chosen on pyrender images over photographs; with
+    it TinyRenderer's bracket seed 29 was not detected (picked without it)."""
+    from ..detect import DetectParams
+
+    return replace(DetectParams(), polish_px=0)
+
+
+def servo_track_params(config=None):
+    """The tracker settings of ``tmpl servo`` (:class:`tmpl.pipeline.TrackParams`): the cell's
+    corroboration of unverified finds (`config`, a :class:`ServoConfig`), and the fixed cameras'
+    joint measurement and tracking by refinement off: both were chosen on ``tmpl track``'s cells
+    (pyrender images, a part at rest); the servo trials (TinyRenderer images, a part that is pushed
+    and grasped) have not been run with them."""
+    from ..pipeline import TrackParams
+
+    config = ServoConfig() if config is None else config
+    return TrackParams(init_agree_m=config.init_agree_m, corroborate_unverified=config.corroborate_unverified,
+                       joint=False, follow=False)
+
+
 def run_trial(cell, detector, grasp, part, part_path, config=ServoConfig(), rng=None, distractors=(),
               record_frames=False, max_steps=None, track_params=None):
     """One trial of the closed loop (module notes).
@@ -532,7 +554,7 @@ def run_trial(cell, detector, grasp, part, part_path, config=ServoConfig(), rng=
     -------
     TrialResult
     """
-    from ..pipeline import TrackParams, Tracker
+    from ..pipeline import Tracker
 
     rng = rng or np.random.default_rng(config.seed)
     _clear_world(cell)
@@ -542,14 +564,7 @@ def run_trial(cell, detector, grasp, part, part_path, config=ServoConfig(), rng=
     bias = _fk_bias(config, rng)
     prior = TablePrior(T_rest, cell.config.work_xy, config.spread_m + config.push_m + 0.04)
     ws = servo_workspace(cell, sigma_v=np.pi if grasp.yaw_free else 0.25)
-    # The fixed cameras' joint measurement (TrackParams.joint) and tracking by refinement
-    # (TrackParams.follow) stay off here: both were chosen on tmpl track's cells (pyrender
-    # images, a part at rest); the servo trials (TinyRenderer images, a part that is pushed and
-    # grasped) have not been run with them.
-    tracker = Tracker(detector, ws, track_params or TrackParams(
-        init_agree_m=config.init_agree_m, corroborate_unverified=config.corroborate_unverified, joint=False,
-        follow=False),
-        prior=prior)
+    tracker = Tracker(detector, ws, track_params or servo_track_params(config), prior=prior)
     T_tcp_cam = invert_T(_T_GRIPPER_TCP) @ cell.T_gripper_cam
     dt = 1.0 / config.rate_hz
     hist, frames = [], []
@@ -696,15 +711,13 @@ def run_servo(part_path, databases, config=ServoConfig(), distractors=(), grasp=
     ServoRun
     """
     from ..cad import load_part
-    from ..detect import DetectParams, Detector
+    from ..detect import Detector
     from ..pipeline import set_threads
     from .arm import PandaCell
 
     t0 = time.perf_counter()
     part = load_part(part_path)
-    # No polish (DetectParams.polish_px): chosen on pyrender images over photographs, it cost
-    # TinyRenderer's bracket seed 29 its detection (picked without it).
-    detector = Detector(databases, params=replace(DetectParams(), polish_px=0)).warm_up()
+    detector = Detector(databases, params=servo_detect_params()).warm_up()
     if part.name not in [p.db.name for p in detector.parts]:
         raise InputError(f"--db: no database for part {part.name!r} (given: "
                          f"{', '.join(p.db.name for p in detector.parts)})")
