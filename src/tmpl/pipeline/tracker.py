@@ -71,18 +71,15 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .errors import InputError
-from .estimation.estimators import BaseEstimator, EstimatorParams, HandEstimator
-from .estimation.fusion import to_base, to_hand
-from .estimation.report import NEES_MEDIAN
-from .estimation.run import Reconciler, kinematics, step_estimate, turn_estimators
-from .estimation.types import JointMeasurement, Measurement, Step, StepEstimate
-from .frames import invert_T, make_T, rotation_angle
+from ..errors import InputError
+from ..estimation.estimators import BaseEstimator, EstimatorParams, HandEstimator
+from ..estimation.fusion import to_base, to_hand
+from ..estimation.run import Reconciler, kinematics, step_estimate, turn_estimators
+from ..estimation.types import JointMeasurement, Measurement, Step, StepEstimate
+from ..frames import invert_T, make_T
+from .joint import joint_refine, joint_refine_params, refit_gains, twin_gains
 
-__all__ = ["TrackParams", "Tracker", "joint_refine", "joint_refine_params", "TrackStep", "TrackRun", "TrackResult", "detection_pose", "to_measurement", "track_command",
-           "tracking_detect_params",
-           "track_recording", "set_threads", "measurement_errors", "camera_errors", "calibrate_noise",
-           "part_symmetries", "refit_gains", "truth_poses", "twin_gains"]
+__all__ = ["TrackParams", "TrackStep", "Tracker", "detection_pose", "to_measurement"]
 
 
 @dataclass(frozen=True)
@@ -350,106 +347,6 @@ class TrackParams:
             raise InputError(f"weak_min_confirmed: expected a share in 0..1, got {self.weak_min_confirmed!r}")
 
 
-JOINT_RESAMPLE_ITER = 2  # iterations of each further sampling of joint_refine (it starts converged)
-
-
-def joint_refine_params():
-    """The joint refinement's default settings (:attr:`TrackParams.joint_refine`): level 0 only, at
-    most 4 iterations (it starts from estimator I's prediction, within a few pixels), the
-    refiner's other defaults."""
-    from .refine import RefineParams
-
-    return RefineParams(levels=(0,), max_iter=4)
-
-
-def joint_refine(model, views, T_base_obj, params=None, inflation=1.0, min_sigma_m=0.0, min_sigma_rad=0.0,
-                 samplings=1):
-    """One ``T_base_obj`` refined against several cameras' images together, with its covariance.
-
-    The refiner fits each camera's image with the contour of the training view nearest to the
-    pose (:meth:`tmpl.refine.ContourModel.nearest`), a view up to half the viewpoint spacing away
-    whose silhouette is not quite the one the camera sees: a bias of a few tenths of a degree
-    that repeats at every step.  With `samplings` > 1 the pose is refined again that many times
-    in all, each time with the views used so far excluded (the next nearest: another sampling of
-    the same contour, :meth:`tmpl.refine.ContourModel.excluding`), and the poses are averaged;
-    their scatter (divided by their number) joins the covariance.  On the bracket's main cell
-    (steps 120, 150, 180, refined from the truth) the nearest views alone erred 0.35-0.59
-    degrees, the mean of 3 samplings 0.23-0.31, of 5 0.19-0.23.
-
-    Parameters
-    ----------
-    model : tmpl.refine.ContourModel
-    views : sequence of tmpl.refine.CameraView
-        Each with its ``T_cam_base``.
-    T_base_obj : ndarray, shape (4, 4)
-        The start (e.g. estimator I's prediction).
-    params : tmpl.refine.RefineParams, optional
-        Default :func:`joint_refine_params`.
-    inflation : float
-        The Gauss-Newton covariance (:func:`tmpl.refine.pose_covariance`) is scaled by its square.
-    min_sigma_m, min_sigma_rad : float
-        Floors of the standard deviations along the covariance's principal axes (m, rad).
-    samplings : int
-        Refinements averaged, each with other training views (1: the nearest only).
-
-    Returns
-    -------
-    (T_base_obj (4, 4), P_t (3, 3), P_v (3, 3)) or None
-        The refined pose; the covariance of its origin's position (m^2) and of its orientation
-        (rad^2, left perturbation in the base frame); None when the refinement ran out of
-        correspondences or the covariance is undefined.
-    """
-    from .frames import exp_so3, log_so3, skew
-    from .refine import pose_covariance, refine_pose
-
-    params = params or joint_refine_params()
-    res = refine_pose(model, views, T_base_obj, params)
-    if res.n_inliers < params.min_points:
-        return None
-    T = res.T_base_obj
-    C, _ = pose_covariance(model, views, T, params, level=min(params.levels))
-    if C is None:
-        return None
-    C = C * inflation ** 2
-    if samplings > 1:
-        # xi of each sampling's pose from the first, about the part's centre (apply_increment's)
-        c0 = T[:3, :3] @ model.centre + T[:3, 3]
-        xis, used, m = [np.zeros(6)], set(), model
-        again = replace(params, max_iter=min(params.max_iter, JOINT_RESAMPLE_ITER))  # from T: a few tenths of a degree
-        for _ in range(samplings - 1):
-            used |= {m.nearest(*_rt(v.T_cam_base @ res.T_base_obj)) for v in views}
-            m = model.excluding(used)
-            res = refine_pose(m, views, T, again)
-            if res.n_inliers < params.min_points:
-                continue
-            Ti = res.T_base_obj
-            xis.append(np.r_[log_so3(Ti[:3, :3] @ T[:3, :3].T), Ti[:3, :3] @ model.centre + Ti[:3, 3] - c0])
-        xis = np.array(xis)
-        mean = xis.mean(0)
-        if len(xis) > 1:
-            C = C + np.cov(xis.T) / len(xis)
-        T_new = np.eye(4)
-        T_new[:3, :3] = exp_so3(mean[:3]) @ T[:3, :3]
-        T_new[:3, 3] = c0 + mean[3:] - T_new[:3, :3] @ model.centre
-        T = T_new
-    # xi = (omega, v) turns about the centre c and moves it: the origin moves by v - [t - c]x omega.
-    c = T[:3, :3] @ model.centre + T[:3, 3]
-    A = np.hstack([-skew(T[:3, 3] - c), np.eye(3)])
-    P_t, P_v = A @ C @ A.T, C[:3, :3]
-    return T, _floored(P_t, min_sigma_m), _floored(P_v, min_sigma_rad)
-
-
-def _rt(T):
-    return T[:3, :3], T[:3, 3]
-
-
-def _floored(P, sigma):
-    """A symmetric covariance whose principal standard deviations are at least `sigma`."""
-    w, V = np.linalg.eigh(0.5 * (P + P.T))
-    P = (V * np.maximum(w, sigma * sigma)) @ V.T
-    return 0.5 * (P + P.T)
-
-
 def detection_pose(det):
     """The pose a detection contributes to the estimators: ``(R_cam_obj (3, 3), t_cam_obj (3,))``.
 
@@ -570,7 +467,7 @@ class Tracker:
         test's distinctive points, on a noise image, so that the first steps are timed like the
         rest (a cold cache compiled them at the first joint measurement and twin test: several
         seconds).  Returns the tracker."""
-        from .refine import CameraView, distinctive_shares, refine_pose
+        from ..refine import CameraView, distinctive_shares, refine_pose
 
         model = self._contour_model()
         if model is None:
@@ -695,8 +592,8 @@ class Tracker:
         """Camera `name`'s part refined from its predicted pose against `image` (its region, with
         the shifted `camera`) and verified: ``(Detection or None, CameraView)``; None where it
         failed verification (or ran out of correspondences)."""
-        from .detect import Detection
-        from .refine import CameraView, GradientPyramid, projected_box, refine_pose, verify
+        from ..detect import Detection
+        from ..refine import CameraView, GradientPyramid, projected_box, refine_pose, verify
 
         model = self._contour_model()
         view = CameraView(GradientPyramid(image, self._part.feature_params), camera)
@@ -732,7 +629,7 @@ class Tracker:
         detector's turns were: the turned pose of another turn's refinement carries that
         refinement's fit of the other turn.  Kept turned where the refined one fails
         verification."""
-        from .refine import CameraView, GradientPyramid, refine_pose, verify
+        from ..refine import CameraView, GradientPyramid, refine_pose, verify
 
         model = self._contour_model()
         if region is None or any(m is o for o in own) or model is None:
@@ -748,7 +645,7 @@ class Tracker:
     def _contour_model(self):
         """The tracked part's contour model (:class:`tmpl.refine.ContourModel`), or None without one."""
         if self._model is None:
-            from .refine import ContourModel
+            from ..refine import ContourModel
 
             db = next(p.db for p in self.detector.parts if p.db.name == self.obj)
             self._model = ContourModel.from_db(db) or False
@@ -763,9 +660,9 @@ class Tracker:
         from them as before (the gate rejects them; ``reinit_after``): refined from a wrong
         prediction, the joint pose fits the wrong part in every image and would hold it there
         (T-LESS seed 1: a distractor 235 mm away that the left camera saw first)."""
-        from .estimation.estimators import _PoseFilter
-        from .estimation.types import PoseEstimate
-        from .refine import CameraView
+        from ..estimation.estimators import _PoseFilter
+        from ..estimation.types import PoseEstimate
+        from ..refine import CameraView
 
         if not self.base.filter.ready:
             return None
@@ -990,7 +887,7 @@ class Tracker:
 
     def _views(self, frames, cameras, T_base_hand):
         """Every camera's image of this step as a refinement view (with its ``T_cam_base``)."""
-        from .refine import CameraView
+        from ..refine import CameraView
 
         views = []
         for name, img in frames.items():
@@ -1002,7 +899,7 @@ class Tracker:
 
     def _test_twins(self, frames, cameras, step):
         """The held pose against its near-symmetric twins on this step's images (module notes, 5)."""
-        from .refine import refine_pose
+        from ..refine import refine_pose
 
         held = step_estimate(step, self.base, self.hand).fused
         if held is None:
@@ -1046,554 +943,3 @@ class Tracker:
         p = self.params
         return (np.sqrt(np.linalg.eigvalsh(est.P_t)[-1]) <= p.prior_max_std_m
                 and np.sqrt(np.linalg.eigvalsh(est.P_v)[-1]) <= p.prior_max_std_rad)
-
-
-def twin_gains(model, views, T_base_obj, twins, radius_px=2.5, min_distinct=3):
-    """How much better the images confirm each near-symmetric twin of a pose than the pose itself,
-    where the poses differ.
-
-    A pose and its twin ``T_base_obj @ S`` project nearly the same contour (that is what makes it a
-    twin: the flange's bolt holes land on bolt holes), so the share of the whole contour each
-    confirms is decided by the few points that differ (the flange's notch: 4 of 128) and drowned
-    by the sampling of the training views nearest to each (the two poses see the part from
-    directions 60 degrees apart, so their contour points are different samples: in the flange's
-    cell, at steps 40-180, a wrong twin placed at the truth's exact turn confirmed more of its
-    contour in the left camera than the true pose at all 8 steps tested, and 6 of 8 when each was
-    refined).  Only the distinctive points count here (:func:`tmpl.refine.distinctive_shares`):
-    every pair of hypotheses (the pose and its twins) is compared in every camera that has enough
-    of them, each hypothesis scores the mean of its share less the other's over its pairs (a round
-    robin: two wrong twins of the flange differ at the notch as much as a wrong twin and the truth
-    do, and a held wrong twin compared with the others alone switched to another wrong one in 2
-    of 5 tests), and the gain of a twin is half its score less the pose's (with one twin: its
-    distinctive share less the pose's, averaged over the cameras).
-
-    Parameters
-    ----------
-    model : tmpl.refine.ContourModel
-    views : list of tmpl.refine.CameraView
-    T_base_obj : ndarray, shape (4, 4)
-        The held pose (refined against `views`).
-    twins : ndarray, shape (n, 4, 4)
-        ``T_obj_obj``.
-    radius_px, min_distinct :
-        Of :func:`tmpl.refine.distinctive_shares`.
-
-    Returns
-    -------
-    gains : ndarray, shape (n,)
-        NaN for a twin that no camera tells from any other hypothesis.
-    """
-    from .refine import distinctive_shares
-
-    poses = [T_base_obj] + [T_base_obj @ S for S in twins]
-    n = len(poses)
-    diff = [[] for _ in range(n)]
-    for i in range(n):
-        for j in range(i + 1, n):
-            for v in views:
-                a, b = distinctive_shares(model, v, poses[i], poses[j], radius_px=radius_px, min_distinct=min_distinct)
-                if a == a:
-                    diff[i].append(a - b)
-                    diff[j].append(b - a)
-    score = np.array([np.mean(d) if d else np.nan for d in diff])
-    return 0.5 * (score[1:] - (score[0] if score[0] == score[0] else 0.0))
-
-
-def refit_gains(model, views, T_base_obj, twins, min_cameras=2):
-    """How much better the images confirm each near-symmetric twin of a pose than the pose itself,
-    each refined on its own, over their whole outlines: the test of :meth:`Tracker._test_twins`
-    where :func:`twin_gains` finds no distinctive points.
-
-    T-LESS obj 05's half-turn moves its surface by 0.3 mm on average and 6 mm at most, the
-    points that move most lying inside the outline: projected, the pose and its twin differ by
-    less than a pixel all round the outline, so no camera has distinctive points, and the
-    interior (polar) points mislead (T-LESS seed 1, every 10th step, the whole model's distinctive
-    points: the torso camera preferred the twin at 19 of 20 steps, the left the truth at 20).  Each
-    hypothesis refined against every view converges to its own fit, and the share of the
-    outline each confirms there is higher for the truth in most cameras (seed 1, the truth
-    against its twin at every 10th step: the left camera 20 of 20 steps, the torso 18, the hand
-    8; never two cameras for the twin); a twin's gain counts only where `min_cameras` prefer it.
-
-    Parameters
-    ----------
-    model : tmpl.refine.ContourModel
-    views : list of tmpl.refine.CameraView
-    T_base_obj : ndarray, shape (4, 4)
-        The held pose (refined against `views`).
-    twins : ndarray, shape (n, 4, 4)
-        ``T_obj_obj``.
-    min_cameras : int
-
-    Returns
-    -------
-    gains : ndarray, shape (n,)
-        Mean over the views of the twin's confirmed share less the pose's; NaN where fewer than
-        `min_cameras` views prefer the twin.
-    """
-    from .refine import confirmed_share, refine_pose
-
-    held = np.array([confirmed_share(model, v, T_base_obj) for v in views])
-    out = np.full(len(twins), np.nan)
-    for i, S in enumerate(twins):
-        T = refine_pose(model, views, T_base_obj @ S).T_base_obj
-        d = np.array([confirmed_share(model, v, T) for v in views]) - held
-        if (d > 0).sum() >= min_cameras:
-            out[i] = float(d.mean())
-    return out
-
-
-@dataclass
-class TrackRun:
-    """A recording tracked: per step the estimates and the measurements fed, and timings.
-
-    Attributes
-    ----------
-    estimates : list of StepEstimate
-    steps : list of Step
-    skipped : list of str
-        One line per camera image that was missing or unreadable.
-    seconds : dict of str -> float
-        Total time per stage: 'read', 'detect', 'estimate', 'joint', 'twins'.
-    regions : list of dict
-        Per step, :attr:`TrackStep.regions`.
-    followed : list of dict
-        Per step, :attr:`TrackStep.followed`.
-    """
-
-    estimates: list
-    steps: list
-    skipped: list
-    seconds: dict
-    regions: list = field(default_factory=list)
-    followed: list = field(default_factory=list)
-
-
-def set_threads(n):
-    """Run the detection kernels on `n` threads (None: leave numba's setting)."""
-    if n:
-        import numba
-
-        numba.set_num_threads(min(int(n), numba.config.NUMBA_NUM_THREADS))
-
-
-def track_recording(recording, tracker, progress=False, on_warning=None):
-    """Run a Tracker over every step of a recording.
-
-    The images of step k + 1 are read (and decoded) in a thread while step k is tracked: the
-    decoders release the GIL, so on a machine with a core to spare reading costs no step time
-    (three 640x480 JPEGs: about 10 ms of a flange step's 75).  The frames, the warnings and their
-    order are those of reading each step when it comes.
-
-    Parameters
-    ----------
-    recording : tmpl.recording.Recording
-    tracker : Tracker
-    progress : bool
-        A progress bar with the current rate (steps/s).
-    on_warning : callable, optional
-        Called with one line per camera image missing or unreadable (that camera skips the step).
-
-    Returns
-    -------
-    TrackRun
-        Its 'read' seconds are the time spent waiting for each step's images.
-    """
-    from concurrent.futures import ThreadPoolExecutor
-
-    hand = tracker.ws.hand
-    names = list(tracker.ws.cameras)
-    n = len(recording)
-    run = TrackRun([], [], [], {"read": 0.0, "detect": 0.0, "estimate": 0.0, "joint": 0.0, "twins": 0.0})
-    with ThreadPoolExecutor(1, thread_name_prefix="tmpl-read") as reader:
-        ahead = reader.submit(_read_step, recording, names, 0) if n else None
-        for k in _progress(range(n), progress):
-            t0 = time.perf_counter()
-            frames, cams, skipped = ahead.result()
-            if k + 1 < n:
-                ahead = reader.submit(_read_step, recording, names, k + 1)
-            run.seconds["read"] += time.perf_counter() - t0
-            for msg in skipped:
-                run.skipped.append(msg)
-                if on_warning:
-                    on_warning(msg)
-            T_base_hand = recording.T_base_hand(hand, k) if hand else None
-            res = tracker.step(frames, T_base_hand, float(recording.stamps[k]), cams)
-            for key, v in res.seconds.items():
-                run.seconds[key] += v
-            run.estimates.append(res.estimate)
-            run.steps.append(res.step)
-            run.regions.append(res.regions)
-            run.followed.append(res.followed)
-    return run
-
-
-def _read_step(recording, names, k):
-    """Step k's images and cameras of the cameras `names` (those readable), and one warning line
-    per image missing or unreadable: ``(frames, cameras, lines)``."""
-    from .recording import ImageUnavailable
-
-    frames, cams, skipped = {}, {}, []
-    for name in names:
-        try:
-            img = recording.image(name, k)
-        except ImageUnavailable as e:
-            skipped.append(f"{e}; camera {name!r} skips step {k}")
-            continue
-        frames[name], cams[name] = img, recording.camera(name, k, img.shape)
-    return frames, cams, skipped
-
-
-def _progress(it, show):
-    if not show:
-        return it
-    from tqdm import tqdm
-
-    return tqdm(it, desc="track", unit="step")
-
-
-def truth_poses(recording, obj):
-    """The true ``T_base_obj`` per step (K, 4, 4) of part `obj` of a recording with truth.
-
-    Raises
-    ------
-    InputError
-        When the recording carries no truth for it.
-    """
-    if obj not in recording.objects:
-        raise InputError(f"{recording.path}: --truth: part {obj!r} is not among the recording's objects "
-                         f"({', '.join(recording.objects) or 'none'})")
-    oid = recording.objects[obj]
-    out = []
-    for k in range(len(recording)):
-        T = recording.truth(k, oid)
-        if T is None:
-            raise InputError(f"{recording.path}: --truth: no truth for {obj!r} at step {k} (scene_gt.json)")
-        out.append(T)
-    return np.array(out)
-
-
-def part_symmetries(recording, obj):
-    """The symmetry transformations of part `obj` of a recording, from its BOP ``models_info.json``.
-
-    Returns
-    -------
-    S : ndarray, shape (n, 4, 4)
-        ``T_obj_obj`` (m), the identity first (:func:`tmpl.dataset.metrics.symmetry_transforms`,
-        continuous symmetries discretised as bop_toolkit does); the identity alone where the
-        recording has no ``models/models_info.json``, or it lists no symmetry for the part (BOP: none).
-    """
-    from .dataset.bop import read_models_info
-    from .dataset.metrics import symmetry_transforms
-
-    path = recording.path / "models" / "models_info.json"
-    info = read_models_info(path).get(recording.objects[obj]) if path.is_file() else None
-    return np.eye(4)[None] if info is None else symmetry_transforms(info)
-
-
-def near_symmetries(recording, obj, tol):
-    """Turns ``T_obj_obj`` (n, 4, 4) that map part `obj`'s surface within `tol` diameters of itself,
-    from the recording's model (``models/obj_NNNNNN.ply``, mm; :func:`tmpl.dataset.symmetry.find_symmetries`),
-    the identity left out; none (shape (0, 4, 4)) without a model, or for `tol` 0."""
-    from .cad import load_part
-    from .dataset.symmetry import SymmetryParams, find_symmetries
-
-    path = recording.path / "models" / f"obj_{recording.objects[obj]:06d}.ply"
-    if not tol or not path.is_file():
-        return np.zeros((0, 4, 4))
-    part = load_part(path, "mm")
-    return find_symmetries(part.mesh, part.diameter, SymmetryParams(tol=tol))[0]
-
-
-def camera_errors(steps, recording, obj, steps_range=None, S=None):
-    """Each camera's measurement errors against the recording's truth, per camera axis.
-
-    Parameters
-    ----------
-    steps : list of Step
-    recording : tmpl.recording.Recording
-    obj : str
-    steps_range : slice, optional
-    S : ndarray, shape (n, 4, 4), optional
-        The part's symmetries: each error against the equivalent true pose nearest to the measurement.
-
-    Returns
-    -------
-    errors : dict of str -> list of (Measurement, ndarray (6,))
-        Per camera, per measurement fed: ``t_meas - t_true`` (m) and ``log(R_meas R_true^T)`` (rad),
-        both in the camera's axes (the left perturbation of CONVENTIONS.md).
-    """
-    from .estimation.report import nearest_equivalent
-    from .frames import log_so3
-
-    oid = recording.objects[obj]
-    out = {}
-    for s in steps if steps_range is None else steps[steps_range]:
-        for m in s.detections:
-            T = recording.truth_cam(m.camera, s.k, oid)
-            if T is None:
-                continue
-            T = nearest_equivalent(m.R_cam_obj, T, S)
-            out.setdefault(m.camera, []).append(
-                (m, np.concatenate([m.t_cam_obj - T[:3, 3], log_so3(m.R_cam_obj @ T[:3, :3].T)])))
-    return out
-
-
-def measurement_errors(steps, recording, obj, steps_range=None, S=None):
-    """Each camera's measurement errors against the recording's truth (modulo the symmetries `S`).
-
-    Returns
-    -------
-    errors : dict of str -> ndarray, shape (n, 2)
-        Per camera, per measurement fed: position error (m) and rotation error (rad).
-    """
-    return {n: np.array([(np.linalg.norm(e[:3]), np.linalg.norm(e[3:])) for _, e in v])
-            for n, v in camera_errors(steps, recording, obj, steps_range, S).items()}
-
-
-def calibrate_noise(steps, recording, obj, workspace, params=EstimatorParams(), steps_range=None, S=None, max_rho=0.9):
-    """Each camera's measurement sigmas calibrated on a run with truth, as the paper calibrated its Table I.
-
-    A camera's errors (:func:`camera_errors`) are divided by the noise law's factor
-    (:func:`tmpl.estimation.estimators.noise_factor`: distance and significance); per camera axis,
-    at ``reference_m``, the sigma is then ``sqrt(mean^2 + var * (1 + rho) / (1 - rho))``: the
-    bias counts in full (a fixed camera errs the same way at every step), and the scatter about it
-    by the variance of a mean of first-order autocorrelated errors (rho, the lag-1
-    autocorrelation over consecutive measurements, clipped to [0, ``max_rho``]), since the filters
-    average the measurements as if each were new: errors that persist for a few steps (the
-    eye-in-hand camera's, rho about 0.75) are worth fewer measurements than they count.  The
-    image-plane position and a fixed camera's rotation about its optical axis come out far sharper
-    than the depth and the tilts, which a shared isotropic sigma cannot express.
-
-    Returns
-    -------
-    workspace : tmpl.workspace.Workspace
-        `workspace` with the cameras' ``sigma_t``/``sigma_v`` replaced (cameras without a
-        measurement keep theirs), each at least ``MIN_MEASUREMENT_SIGMA``.
-    counts : dict of str -> int
-        Measurements per camera used.
-    """
-    from .estimation.estimators import noise_factor
-    from .workspace import MIN_MEASUREMENT_SIGMA
-
-    cams, counts = dict(workspace.cameras), {}
-    for name, rows in camera_errors(steps, recording, obj, steps_range, S).items():
-        r = np.array([e / noise_factor(m, workspace, params) for m, e in rows])
-        mean = r.mean(axis=0)
-        d = r - mean
-        var = np.mean(d * d, axis=0)
-        rho = np.clip(np.sum(d[1:] * d[:-1], axis=0) / np.maximum(np.sum(d * d, axis=0), 1e-300), 0.0, max_rho)
-        sig = np.maximum(np.sqrt(mean ** 2 + var * (1 + rho) / (1 - rho)), MIN_MEASUREMENT_SIGMA)
-        cams[name] = replace(cams[name], sigma_t=sig[:3], sigma_v=sig[3:])
-        counts[name] = len(rows)
-    return replace(workspace, cameras=cams, source=f"{workspace.source} (calibrated)"), counts
-
-
-# Table II of Di Stefano et al. (their real Baxter system), rows as in tmpl.estimation.report.table_ii
-PAPER_TABLE_II = {"std_base": np.array([0.008, 0.008, 0.01, 0.004, 0.006, 0.004]),
-                  "std_hand": np.array([0.01, 0.009, 0.01, 0.004, 0.005, 0.004]),
-                  "std_fused": np.array([0.007, 0.007, 0.008, 0.002, 0.004, 0.003]),
-                  "mean_err_fused": np.array([0.006, 0.006, 0.007, 0.006, 0.005, 0.006])}
-
-
-@dataclass
-class TrackResult:
-    """What ``tmpl track`` did: the run, the truth (or None) and the lines to print."""
-
-    run: TrackRun
-    T_true: np.ndarray | None
-    summary: str
-
-
-def tracking_detect_params(base=None):
-    """`base` (default :class:`tmpl.detect.DetectParams`'s defaults) with verification on the
-    outline alone, as before the interior points counted (``RefineParams.min_interior_lift`` 0,
-    no ``interior_retry_scale``, no ``twin_interior``): ``tmpl track``'s detector.  The cells'
-    fixed lights shade the part otherwise than the renders' (which move with their camera), and
-    its creases' polarity and contrast with them, crease by crease; the filters' gate stands
-    guard against clutter there.  With the interior check the T-LESS cell's eye-in-hand camera
-    fed 118 measurements of 200 (192 without), the bracket's main cell 132 (159), for fused
-    errors about the same (0.5 mm / 0.34 deg against 0.5 / 0.25; T-LESS 1.1 / 0.52 against
-    1.1 / 0.39; the flange 0.3 / 0.37 against 0.4 / 0.66)."""
-    from .detect import DetectParams
-
-    return (DetectParams() if base is None else base).outline_only()
-
-
-def track_command(recording, databases, workspace=None, output=None, measurements=None, truth=False, obj=None,
-                  progress=False, on_warning=None, params=TrackParams(), plot=None, executor=None,
-                  calibrate=None, detect_params=None):
-    """``tmpl track``: open and check everything, track, write the estimates (and measurements).
-
-    Parameters
-    ----------
-    recording : path-like
-    databases : list of path-like
-    workspace : path-like, optional
-        Default ``RECORDING/workspace.json``.
-    output, measurements, plot : path-like, optional
-        Estimates JSONL; measurements JSONL (for ``tmpl fuse``); Figures 6-7.  All checked before the
-        run (:class:`tmpl.outputs.OutputPlan`) and written together only when it completes.
-    truth : bool
-        Report Table II and the measurement errors against the recording's truth, modulo the part's
-        symmetries (:func:`part_symmetries`).
-    calibrate : path-like, optional
-        Write the workspace with each camera's sigmas calibrated on this run's measurements over
-        its last half (:func:`calibrate_noise`; needs the truth, implies `truth`).
-    detect_params : tmpl.detect.DetectParams, optional
-        The detector's settings (default :func:`tracking_detect_params`).
-    executor : tmpl.cluster.LocalExecutor or RayExecutor, optional
-        Detect each step's cameras in parallel on its workers (:class:`tmpl.cluster.DetectorPool`);
-        default one after another, here.
-
-    Returns
-    -------
-    TrackResult
-    """
-    from pathlib import Path
-
-    from .detect import Detector
-    from .estimation.report import format_table_ii, plot_run, table_ii
-    from .formats import estimate_record, measurement_records, write_json, write_jsonl
-    from .outputs import OutputPlan
-    from .recording import open_recording
-    from .workspace import load_workspace
-
-    recording = Path(recording)
-    if not recording.is_dir():
-        raise InputError(f"{recording}: recording folder not found")
-    if workspace is None:
-        workspace = recording / "workspace.json"
-        if not workspace.is_file():
-            raise InputError(f"{recording}: no workspace.json in the recording; give --workspace")
-    plan = OutputPlan({"recording": recording / "recording.json", "workspace file": workspace,
-                       "database": list(databases)})
-    plan.add("-o", output).add("--measurements", measurements).add("--plot", plot, kind="matplotlib")
-    plan.add("--calibrate", calibrate).check()
-    truth = truth or calibrate is not None
-    ws = load_workspace(workspace)
-    rec = open_recording(recording, ws)
-    set_threads(params.threads)
-    detector = Detector(databases, tracking_detect_params() if detect_params is None else detect_params).warm_up()
-    pool = None
-    if executor is not None:
-        from .cluster import DetectorPool
-
-        pool = DetectorPool(executor, detector)
-    name = obj or detector.parts[0].db.name
-    twins = near_symmetries(rec, name, params.near_symmetry_tol) if name in rec.objects else None
-    tracker = Tracker(detector, ws, params, obj, twins, detect_many=pool).warm_up()
-    T_true = truth_poses(rec, tracker.obj) if truth else None
-    S = part_symmetries(rec, tracker.obj) if truth else None
-    run = track_recording(rec, tracker, progress, on_warning)
-    ws_cal = None
-    if calibrate is not None:
-        ws_cal, counts = calibrate_noise(run.steps, rec, tracker.obj, ws, params.estimator,
-                                         slice(len(run.steps) // 2, None), S)
-    est_records = [estimate_record(e.k, e.stamp, e.as_dict()) for e in run.estimates]
-    meas_records = measurement_records(run.steps)
-    T_plot = T_true if T_true is not None else np.full((4, 4), np.nan)
-    plan.write({output: output and (lambda tmp: write_jsonl(est_records, tmp)),
-                measurements: measurements and (lambda tmp: write_jsonl(meas_records, tmp)),
-                plot: plot and (lambda tmp: plot_run(run.estimates, T_plot, tmp)),
-                calibrate: calibrate and (lambda tmp: write_json(ws_cal.to_dict(), tmp))})
-    n = len(run.steps)
-    per_cam = {c: sum(1 for s in run.steps for m in s.detections if m.camera == c) for c in ws.cameras}
-    total = sum(run.seconds.values())
-    lines = [f"tracked {tracker.obj!r} over {n} steps: measurements per camera "
-             + ", ".join(f"{c} {v}" for c, v in per_cam.items())
-             + f"; {sum(e.filter.n_rejected for e in (tracker.base, tracker.hand) if e)} rejected by the gate; "
-             + (f"{len(tracker.twins)} near-symmetric twins tested, {tracker.n_switches} switches; " if len(tracker.twins) else "")
-             + f"{n / total:.1f} steps/s (read {1000 * run.seconds['read'] / n:.1f}, detect "
-             f"{1000 * run.seconds['detect'] / n:.1f}, estimate {1000 * run.seconds['estimate'] / n:.1f}, joint "
-             f"{1000 * run.seconds['joint'] / n:.1f}, twins "
-             f"{1000 * run.seconds['twins'] / n:.1f} ms per step)"]
-    if output is not None:
-        lines.append(f"wrote {output}" + (f" and {measurements}" if measurements is not None else ""))
-    if plot is not None:
-        lines.append(f"wrote {plot}")
-    if calibrate is not None:
-        lines.append(f"wrote {calibrate}: sigmas calibrated on the last half ("
-                     + ", ".join(f"{c} {n} measurements" for c, n in counts.items()) + ")")
-    if T_true is not None:
-        sym = (f"errors modulo the part's {len(S) - 1} symmetries (models_info.json)" if len(S) > 1 else
-               "the part has no symmetry in the recording's models_info.json: errors against the truth as it is")
-        lines += ["", sym, "Table II, this run:", format_table_ii(table_ii(run.estimates, T_true, S)),
-                  "Table II, the paper (real Baxter cell):", format_table_ii(PAPER_TABLE_II).split("\n", 1)[1],
-                  "", _error_summary(run, rec, tracker.obj, T_true, S, tracker.twins)]
-    return TrackResult(run, T_true, "\n".join(lines))
-
-
-def _pose_errors(pairs, S=None):
-    """Position (m) and rotation (rad) errors of ``(T_est, T_true)`` pairs (4, 4) each, every
-    estimate against the true pose equivalent under `S` nearest to it; ``(n,)`` arrays each."""
-    from .estimation.report import nearest_equivalent
-
-    ts, rs = [], []
-    for T_est, T in pairs:
-        T = nearest_equivalent(T_est[:3, :3], T, S)
-        ts.append(np.linalg.norm(T_est[:3, 3] - T[:3, 3]))
-        rs.append(rotation_angle(T_est[:3, :3], T[:3, :3]))
-    return np.array(ts), np.array(rs)
-
-
-def _nees_note(estimates, key, T_true, S=None):
-    """``NEES median`` 6-dof, position, orientation of one estimate stream against the truth
-    (:func:`tmpl.estimation.report.nees`), with the chi-square medians a consistent one has."""
-    from .estimation.report import nees
-
-    e = nees(estimates, key, T_true, S)
-    e = e[np.isfinite(e).all(axis=1)]
-    if not len(e):
-        return "no NEES"
-    m6, m3 = NEES_MEDIAN
-    return (f"NEES median {np.median(e.sum(axis=1)):.1f}, position {np.median(e[:, 0]):.1f}, orientation "
-            f"{np.median(e[:, 1]):.1f}; consistent: {m6:.1f}, {m3:.1f}, {m3:.1f}")
-
-
-def _error_summary(run, rec, obj, T_true, S=None, twins=()):
-    """Median measurement error per camera beside the fused estimate's, over the last half; with
-    near-symmetric twins, the fused error modulo them too (a diagnostic: a twin is not right)."""
-    half = len(run.steps) // 2
-    errs = measurement_errors(run.steps, rec, obj, slice(half, None), S)
-    lines = [f"last half (steps {half}-{len(run.steps) - 1}): median error position (mm), rotation (deg)"]
-
-    def line(label, ts, rs, note):
-        lines.append(f"  {label:<24}{1000 * np.median(ts):8.1f} {np.rad2deg(np.median(rs)):8.2f}   {note}")
-
-    for name, e in errs.items():
-        line(name + " measurements", e[:, 0], e[:, 1], f"({len(e)} fed)")
-    # A camera's own error is against its true T_cam_obj.  Mapped into the base frame, where every
-    # estimate is scored, the eye-in-hand camera's measurements also carry the arm's kinematic error.
-    joint = [(s.joint, T) for s, T in zip(run.steps[half:], T_true[half:]) if s.joint is not None and T is not None]
-    if joint:
-        from .estimation.report import nearest_equivalent
-        from .frames import log_so3
-
-        ts, rs = _pose_errors(((make_T(j.R_base_obj, j.t_base_obj), T) for j, T in joint), S)
-        nees = []
-        for j, T in joint:
-            T = nearest_equivalent(j.R_base_obj, T, S)
-            dt, dv = j.t_base_obj - T[:3, 3], log_so3(j.R_base_obj @ T[:3, :3].T)
-            nees.append(dt @ np.linalg.solve(j.P_t, dt) + dv @ np.linalg.solve(j.P_v, dv))
-        line("joint measurements", ts, rs, f"({len(joint)} fed, {'+'.join(joint[0][0].cameras)}; "
-             f"NEES median {np.median(nees):.1f}, {NEES_MEDIAN[0]:.1f} if consistent)")
-    for name, cam in rec.cameras.items():
-        if cam.moves:
-            ts, rs = _pose_errors((invert_T(rec.T_cam_base(name, s.k)) @ make_T(m.R_cam_obj, m.t_cam_obj), T)
-                                  for s, T in zip(run.steps[half:], T_true[half:]) if T is not None
-                                  for m in s.detections if m.camera == name and m.object == obj)
-            if len(ts):
-                line(name + " in the base frame", ts, rs, "(through the reported kinematics)")
-    for key, label in (("base", "estimate I (base)"), ("hand", "estimate II (hand)"), ("fused", "fused")):
-        ts, rs = _pose_errors((getattr(est, key).T, T) for est, T in zip(run.estimates[half:], T_true[half:])
-                              if getattr(est, key) is not None)
-        if len(ts):
-            line(label, ts, rs, f"(max {1000 * np.max(ts):.1f} mm, {np.rad2deg(np.max(rs)):.2f} deg; "
-                                f"{_nees_note(run.estimates[half:], key, T_true[half:], S)})")
-    if len(twins):
-        near = np.concatenate([np.eye(4)[None] if S is None else S, twins])
-        ts, rs = _pose_errors(((est.fused.T, T) for est, T in zip(run.estimates[half:], T_true[half:])
-                               if est.fused is not None), near)
-        if len(ts):
-            line("fused modulo twins", ts, rs, f"(a diagnostic: the {len(twins)} near-symmetric twins forgiven)")
-    return "\n".join(lines)
