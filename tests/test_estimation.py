@@ -407,9 +407,8 @@ def _pose_estimate(T, s_t, s_v):
 def test_robust_fuse_downweights_the_source_that_disagrees():
     """Three estimates of one pose: two agree, the third is 10 sigma off in orientation and 10
     sigma in position.  The paper's fusion (dof inf, which is `fuse` in turn) moves a third of the
-    way to it; the Student-t fusion stays within a tenth of it of the two, with a larger
-    covariance than the plain fusion's would claim for three agreeing sources only by the
-    t's efficiency factor; one source comes back as it is, none as None."""
+    way to it; the Student-t fusion stays within a tenth of it of the two; one source comes back
+    as it is, none as None."""
     from tmpl.estimation.fusion import robust_fuse
 
     sd_t, sd_v = 0.002, 0.01
@@ -428,6 +427,42 @@ def test_robust_fuse_downweights_the_source_that_disagrees():
     np.testing.assert_allclose(same.t, truth[:3, 3], atol=1e-12)
     assert np.linalg.norm(log_so3(same.T[:3, :3] @ truth[:3, :3].T)) < 1e-9
     assert robust_fuse(ests[:1], 3.0) is ests[0] and robust_fuse([None], 3.0) is None
+
+
+def _fused_nees(n_sources, covariance, trials=600, seed=7):
+    """NEES (6 dof) of `robust_fuse` (3 dof) of sources drawn from their own Gaussian covariances
+    about one true pose: their median over the trials."""
+    from tmpl.estimation.fusion import robust_fuse
+
+    rng = np.random.default_rng(seed)
+    truth = make_T(exp_so3([0.3, -0.2, 2.9]), [0.5, 0.1, 0.0])
+    sds = [(0.001, 0.004), (0.003, 0.01), (0.002, 0.006)][:n_sources]
+    out = []
+    for _ in range(trials):
+        ests = []
+        for s_t, s_v in sds:
+            T = make_T(exp_so3(rng.normal(0.0, s_v, 3)) @ truth[:3, :3], truth[:3, 3] + rng.normal(0.0, s_t, 3))
+            ests.append(_pose_estimate(T, s_t, s_v))
+        f = robust_fuse(ests, 3.0, covariance=covariance)
+        dt, dv = f.t - truth[:3, 3], log_so3(f.T[:3, :3] @ truth[:3, :3].T)
+        out.append(dt @ np.linalg.solve(f.P_t, dt) + dv @ np.linalg.solve(f.P_v, dv))
+    return float(np.median(out))
+
+
+@pytest.mark.parametrize("n_sources", [2, 3])
+def test_robust_fuse_covariance_is_that_of_its_error(n_sources):
+    """Sources that are what their covariances say (Gaussian, independent): the fused estimate's
+    median NEES is the chi-square's (5.35, 6 dof), within the scatter of 600 trials and the
+    robust weights' own, where the t's information at the fused pose (``"fisher"``, session 9's)
+    claims several times too little (median NEES 36-39, about seven times the chi-square's: the
+    sources nearest to the fused pose weigh up to 3 at 3 dof)."""
+    m = chi2.median(6)
+    assert 0.8 * m <= _fused_nees(n_sources, "sandwich") <= 1.35 * m
+    assert _fused_nees(n_sources, "fisher") > 3.0 * m
+    with pytest.raises(ValueError, match="covariance"):
+        from tmpl.estimation.fusion import robust_fuse
+
+        robust_fuse([None], 3.0, covariance="plain")
 
 
 def test_turn_and_restart_reach_the_fixed_cameras_own_filters():

@@ -112,7 +112,7 @@ def fuse(a, b):
     return PoseEstimate(t, q, symmetrize(a.P_t - K_t @ a.P_t), symmetrize(a.P_v - K_v @ a.P_v))
 
 
-def robust_fuse(estimates, dof, tol=1e-10, max_iter=50):
+def robust_fuse(estimates, dof, tol=1e-10, max_iter=50, covariance="sandwich"):
     """The fusion of several independent estimates of one pose whose errors are Student-t: a
     source may be off by far more than its covariance says (a camera held at a false minimum).
 
@@ -124,9 +124,21 @@ def robust_fuse(estimates, dof, tol=1e-10, max_iter=50):
     the position is ``(sum w_k C_t,k^-1)^-1 sum w_k C_t,k^-1 t_k`` and the orientation the
     weighted intrinsic mean (Gauss-Newton steps ``exp(sum w_k C_v,k^-1 dv_k / ...)`` on the left,
     ``dv_k = log(q_k q^-1)``), from the plain fusion of them all until the step is below `tol`.
-    The fused covariances are ``(sum w_k C_k^-1)^-1`` with the final weights.  With all sources
-    agreeing within their covariances every weight is near 1 and the result is near the plain
-    fusion; a source that disagrees with the others counts less the further it lies.
+    With all sources agreeing within their covariances every weight is near 1 and the result is
+    near the plain fusion; a source that disagrees with the others counts less the further it lies.
+
+    The fused covariances (``covariance="sandwich"``) are those of the weighted combination the
+    pose is, with the final weights and the sources' own covariances ``C_k`` (``A^-1 B A^-1``,
+    ``A = sum w_k C_k^-1``, ``B = sum w_k^2 C_k^-1``): the plain fusion's ``(sum C_k^-1)^-1``
+    where the weights are alike, about the dominant source's own where one source outweighs the
+    rest.  ``"fisher"``: the t's observed information at the fused pose, ``(dof + 8) / (dof + 6)
+    (sum w_k S_k^-1)^-1`` with the scale matrices ``S_k = C_k (dof - 2) / dof``, as before
+    session 10.  That one is right for many sources whose errors are t-distributed with those
+    scales; for the two sources of ``tmpl track``'s fused estimate (the joint measurements'
+    filter and estimate II) the fused pose lands on the sharper one, whose weight then nears
+    ``(dof + 6) / dof`` (3 at 3 dof), and its covariance came out about a seventh of that source's
+    own (session 9's ten cells: the fused median NEES 5.7-19.1, 5.3 if consistent, against
+    estimate I's 1.7-10.4).
 
     Parameters
     ----------
@@ -135,12 +147,16 @@ def robust_fuse(estimates, dof, tol=1e-10, max_iter=50):
     dof : float
         Degrees of freedom of the t (> 2: a covariance ``C`` is the scale matrix times
         ``dof / (dof - 2)``); ``inf``: the Gaussian, i.e. the plain fusion (:func:`fuse`, in turn).
+    covariance : {"sandwich", "fisher"}
+        How the fused covariances are computed (above).
 
     Returns
     -------
     PoseEstimate or None
         None when no estimate is given; the estimate itself when one is.
     """
+    if covariance not in ("sandwich", "fisher"):
+        raise ValueError(f"covariance: expected 'sandwich' or 'fisher', got {covariance!r}")
     ests = [e for e in estimates if e is not None]
     if len(ests) <= 1:
         return ests[0] if ests else None
@@ -168,6 +184,14 @@ def robust_fuse(estimates, dof, tol=1e-10, max_iter=50):
         t = t_new
         if moved < tol:
             break
-    # The t's Fisher information for its location is (dof + 6) / (dof + 8) times the scale's inverse.
-    f = (dof + 8.0) / (dof + 6.0)
-    return PoseEstimate(t, np.array(q), symmetrize(f * np.linalg.inv(A_t)), symmetrize(f * np.linalg.inv(A_v)))
+    if covariance == "fisher":
+        f = (dof + 8.0) / (dof + 6.0)  # the t's Fisher information for its location: (dof + 6) / (dof + 8) S^-1
+        return PoseEstimate(t, np.array(q), symmetrize(f * np.linalg.inv(A_t)), symmetrize(f * np.linalg.inv(A_v)))
+    return PoseEstimate(t, np.array(q), _sandwich(w, I_t / c), _sandwich(w, I_v / c))
+
+
+def _sandwich(w, I):
+    """The covariance (3, 3) of ``A^-1 sum_k w_k I_k x_k`` (``A = sum_k w_k I_k``) for independent
+    ``x_k`` of covariances ``I_k^-1``: ``A^-1 (sum_k w_k^2 I_k) A^-1``.  `w` (n,), `I` (n, 3, 3)."""
+    A_inv = np.linalg.inv(np.einsum("k,kij->ij", w, I))
+    return symmetrize(A_inv @ np.einsum("k,kij->ij", w * w, I) @ A_inv)
