@@ -429,31 +429,6 @@ def test_robust_fuse_downweights_the_source_that_disagrees():
     assert robust_fuse(ests[:1], 3.0) is ests[0] and robust_fuse([None], 3.0) is None
 
 
-def test_robust_fuse_weighs_position_and_orientation_apart():
-    """Three sources of like covariances: two agree in position, their orientations half a sigma
-    one way; the third's orientation errs a sigma the other way (the three average to the truth)
-    and its position is 10 sigma off (estimate II through an arm's kinematic error).  Weighed
-    apart (`separate`, the default), the orientations count about alike (the third a little
-    less, a sigma from the rest) and the fused one lands a quarter sigma from the truth; with one
-    weight over 6 dof (session 9's) the third's position took its orientation out too, and the
-    fused orientation was the first two's (half a sigma off)."""
-    from tmpl.estimation.fusion import robust_fuse
-
-    sd_t, sd_v = 0.002, 0.01
-    truth = make_T(exp_so3([0.3, -0.2, 2.9]), [0.5, 0.1, 0.0])
-    a = make_T(exp_so3([0.5 * sd_v, 0.0, 0.0]) @ truth[:3, :3], truth[:3, 3])
-    b = make_T(exp_so3([-sd_v, 0.0, 0.0]) @ truth[:3, :3], truth[:3, 3] + [0.0, 10 * sd_t, 0.0])
-    ests = [_pose_estimate(a, sd_t, sd_v), _pose_estimate(a, sd_t, sd_v), _pose_estimate(b, sd_t, sd_v)]
-
-    def rot_err(e):
-        return np.linalg.norm(log_so3(e.T[:3, :3] @ truth[:3, :3].T)) / sd_v
-
-    apart, together = robust_fuse(ests, 3.0), robust_fuse(ests, 3.0, separate=False)
-    assert rot_err(apart) < 0.3 and rot_err(together) > 0.45, (rot_err(apart), rot_err(together))
-    # the position still follows the two (the third is the outlier there)
-    assert np.linalg.norm(apart.t - truth[:3, 3]) < 0.1 * 10 * sd_t
-
-
 def _fused_nees(n_sources, covariance, trials=600, seed=7):
     """NEES (6 dof) of `robust_fuse` (3 dof) of sources drawn from their own Gaussian covariances
     about one true pose: their median over the trials."""

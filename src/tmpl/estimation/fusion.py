@@ -112,12 +112,12 @@ def fuse(a, b):
     return PoseEstimate(t, q, symmetrize(a.P_t - K_t @ a.P_t), symmetrize(a.P_v - K_v @ a.P_v))
 
 
-def robust_fuse(estimates, dof, tol=1e-10, max_iter=50, covariance="sandwich", separate=True):
+def robust_fuse(estimates, dof, tol=1e-10, max_iter=50, covariance="sandwich"):
     """The fusion of several independent estimates of one pose whose errors are Student-t: a
     source may be off by far more than its covariance says (a camera held at a false minimum).
 
     Each source k is an estimate with covariance ``C_k`` (the scale matrix of a multivariate t
-    with `dof` degrees of freedom, position and orientation together, 6 dof, unless `separate`); the fused pose is
+    with `dof` degrees of freedom, position and orientation together, 6 dof); the fused pose is
     the maximum-likelihood estimate, found by iteratively reweighted inverse-covariance fusion (the
     EM algorithm for the t): a source at squared Mahalanobis distance ``d2_k = dt^T C_t^-1 dt +
     dv^T C_v^-1 dv`` from the current fused pose weighs ``w_k = (dof + 6) / (dof + d2_k)``,
@@ -126,15 +126,6 @@ def robust_fuse(estimates, dof, tol=1e-10, max_iter=50, covariance="sandwich", s
     ``dv_k = log(q_k q^-1)``), from the plain fusion of them all until the step is below `tol`.
     With all sources agreeing within their covariances every weight is near 1 and the result is
     near the plain fusion; a source that disagrees with the others counts less the further it lies.
-
-    With `separate`, a source's position and orientation are two t's of 3 dof each, weighed on
-    their own: ``w_t,k = (dof + 3) / (dof + dt^T C_t^-1 dt)`` for its position, ``w_v,k`` alike
-    for its orientation.  Estimate II in the base frame carries the arm's kinematic error, a few
-    millimetres there (4-6 mm on session 9's cells) while its orientation may be the sharpest
-    source's (bracket seed 3: 0.24 degrees); one weight over 6 dof let its position's distance
-    discount its orientation too (``tmpl fuse`` over session 9's six tuning cells: flange seed 1
-    fused 0.40 degrees against 0.47, T-LESS obj 05 0.21 against 0.22, flange seed 0 0.24 against
-    0.23, the others alike).
 
     The fused covariances (``covariance="sandwich"``) are those of the weighted combination the
     pose is, with the final weights and the sources' own covariances ``C_k`` (``A^-1 B A^-1``,
@@ -158,9 +149,6 @@ def robust_fuse(estimates, dof, tol=1e-10, max_iter=50, covariance="sandwich", s
         ``dof / (dof - 2)``); ``inf``: the Gaussian, i.e. the plain fusion (:func:`fuse`, in turn).
     covariance : {"sandwich", "fisher"}
         How the fused covariances are computed (above).
-    separate : bool
-        Weigh each source's position and orientation on their own (above); False: one weight
-        from both, as before session 10.
 
     Returns
     -------
@@ -186,24 +174,20 @@ def robust_fuse(estimates, dof, tol=1e-10, max_iter=50, covariance="sandwich", s
         q_inv = qconj_s(q)
         dv = np.array([qlog_s(qmul_s(e.q.tolist(), q_inv)) for e in ests])
         dt = T - t
-        d2_t, d2_v = np.einsum("ki,kij,kj->k", dt, I_t, dt), np.einsum("ki,kij,kj->k", dv, I_v, dv)
-        if separate:
-            w_t, w_v = (dof + 3.0) / (dof + d2_t), (dof + 3.0) / (dof + d2_v)
-        else:
-            w_t = w_v = (dof + 6.0) / (dof + d2_t + d2_v)
-        A_t, A_v = np.einsum("k,kij->ij", w_t, I_t), np.einsum("k,kij->ij", w_v, I_v)
-        t_new = np.linalg.solve(A_t, np.einsum("k,kij,kj->i", w_t, I_t, T))
-        step = np.linalg.solve(A_v, np.einsum("k,kij,kj->i", w_v, I_v, dv))
+        d2 = np.einsum("ki,kij,kj->k", dt, I_t, dt) + np.einsum("ki,kij,kj->k", dv, I_v, dv)
+        w = (dof + 6.0) / (dof + d2)
+        A_t, A_v = np.einsum("k,kij->ij", w, I_t), np.einsum("k,kij->ij", w, I_v)
+        t_new = np.linalg.solve(A_t, np.einsum("k,kij,kj->i", w, I_t, T))
+        step = np.linalg.solve(A_v, np.einsum("k,kij,kj->i", w, I_v, dv))
         q = qcanon_s(qmul_s(qexp_s(step.tolist()), q))
         moved = max(float(np.abs(t_new - t).max()), float(np.abs(step).max()))
         t = t_new
         if moved < tol:
             break
     if covariance == "fisher":
-        # the t's Fisher information for its location: (n + dof) / (n + dof + 2) S^-1, n its dimension
-        f = (dof + 8.0) / (dof + 6.0) if not separate else (dof + 5.0) / (dof + 3.0)
+        f = (dof + 8.0) / (dof + 6.0)  # the t's Fisher information for its location: (dof + 6) / (dof + 8) S^-1
         return PoseEstimate(t, np.array(q), symmetrize(f * np.linalg.inv(A_t)), symmetrize(f * np.linalg.inv(A_v)))
-    return PoseEstimate(t, np.array(q), _sandwich(w_t, I_t / c), _sandwich(w_v, I_v / c))
+    return PoseEstimate(t, np.array(q), _sandwich(w, I_t / c), _sandwich(w, I_v / c))
 
 
 def _sandwich(w, I):
