@@ -593,26 +593,19 @@ class Tracker:
         the shifted `camera`) and verified: ``(Detection or None, CameraView)``; None where it
         failed verification (or ran out of correspondences)."""
         from ..detect import Detection
-        from ..refine import CameraView, GradientPyramid, projected_box, refine_pose, verify
+        from ..refine import CameraView, GradientPyramid, projected_box
 
         model = self._contour_model()
         view = CameraView(GradientPyramid(image, self._part.feature_params), camera)
-        rp = self.detector.params.refinement
-        T0 = self.predicted_T_cam_obj(name)
         # Level 0 alone first: the prediction lies within a pixel or two, and from it the coarse
         # level turned the bracket's part by 7 degrees in seed 4's left camera (level 0 alone: 0.5,
         # verified).  Where that fails verification, the detector's levels: flange seed 1's left
         # camera, level 0 alone 0.75 of the contour confirmed (lift 0.5), the levels 0.89.
-        for levels in dict.fromkeys([(0,), tuple(rp.levels)]):
-            res = refine_pose(model, [view], T0, replace(rp, levels=levels, chamfer_iter=0))
-            if res.n_inliers < rp.min_points:
-                continue
-            T = res.T_base_obj
-            ver = verify(model, view, T, rp)
-            if ver.passed:
-                break
-        else:
+        found = self._refine_verified(model, view, self.predicted_T_cam_obj(name),
+                                      [(0,), tuple(self.detector.params.refinement.levels)])
+        if found is None:
             return None, view
+        T, ver = found
         score, sig = self._quality[name]
         sig = sig / np.sqrt(self.params.follow_inflation)
         c = T[:3, :3] @ self._centre + T[:3, 3]
@@ -620,6 +613,23 @@ class Tracker:
                         camera.project(c[None])[0], sig, camera, T[:3, :3].copy(), T[:3, 3].copy(),
                         float(ver.confirmed), float(ver.significance), True)
         return det, view
+
+    def _refine_verified(self, model, view, T0, levels):
+        """`T0` (4, 4) refined against one camera's `view` with the detector's refinement settings
+        (no chamfer iterations) at each pyramid levels tuple of `levels` in turn, until one
+        refinement keeps enough correspondences and passes verification: ``(T (4, 4),
+        tmpl.refine.Verification)`` of that one, or None (the same levels are tried once)."""
+        from ..refine import refine_pose, verify
+
+        rp = self.detector.params.refinement
+        for lv in dict.fromkeys(levels):
+            res = refine_pose(model, [view], T0, replace(rp, levels=lv, chamfer_iter=0))
+            if res.n_inliers < rp.min_points:
+                continue
+            ver = verify(model, view, res.T_base_obj, rp)
+            if ver.passed:
+                return res.T_base_obj, ver
+        return None
 
     def _refine_twin(self, m, own, request, region):
         """Measurement `m` of a camera; where it is a near-symmetric twin of the camera's own
@@ -629,17 +639,16 @@ class Tracker:
         detector's turns were: the turned pose of another turn's refinement carries that
         refinement's fit of the other turn.  Kept turned where the refined one fails
         verification."""
-        from ..refine import CameraView, GradientPyramid, refine_pose, verify
+        from ..refine import CameraView, GradientPyramid
 
         model = self._contour_model()
         if region is None or any(m is o for o in own) or model is None:
             return m
         view = CameraView(GradientPyramid(request[0], self._part.feature_params), request[1])
-        rp = self.detector.params.refinement
-        res = refine_pose(model, [view], make_T(m.R_cam_obj, m.t_cam_obj), replace(rp, levels=(0,), chamfer_iter=0))
-        if res.n_inliers < rp.min_points or not verify(model, view, res.T_base_obj, rp).passed:
+        found = self._refine_verified(model, view, make_T(m.R_cam_obj, m.t_cam_obj), [(0,)])
+        if found is None:
             return m
-        T = res.T_base_obj
+        T = found[0]
         return replace(m, R_cam_obj=T[:3, :3].copy(), t_cam_obj=T[:3, 3].copy())
 
     def _contour_model(self):
