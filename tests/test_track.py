@@ -1086,3 +1086,31 @@ def test_a_twin_picked_in_a_region_without_the_detectors_turns_is_refined_and_ve
     assert np.linalg.norm(out.t_cam_obj - T_true[:3, 3]) < 0.001
     assert tracker._refine_twin(m, [m], request, region) is m
     assert tracker._refine_twin(twin, [m], tracker._request(img, cam, None), None) is twin
+
+
+def test_truth_report_gives_a_followed_cameras_searched_measurements_apart():
+    """`tmpl track --truth`'s report: a camera tracked by refinement at some steps (a followed
+    measurement starts from the prediction) gets a line over its searched measurements alone, beside
+    the line over all it fed; a camera never followed gets none."""
+    from types import SimpleNamespace
+
+    from tmpl.estimation.types import Measurement, Step, StepEstimate
+    from tmpl.pipeline.truth import _error_summary
+
+    def meas(cam, dx_mm):
+        return Measurement(cam, "p", 90.0, np.eye(3), np.array([dx_mm / 1000, 0.0, 0.5]), 20.0)
+
+    truth_cam = make_T(np.eye(3), [0.0, 0.0, 0.5])
+    rec = SimpleNamespace(objects={"p": 1}, cameras={n: SimpleNamespace(moves=False) for n in ("left", "torso")},
+                          truth_cam=lambda cam, k, oid: truth_cam)
+    # steps 3-5 are the last half: left searched at 3 (2 mm off), followed at 4 and 5 (0.5 mm)
+    errs = {"left": [9, 9, 9, 2.0, 0.5, 0.5], "torso": [9, 9, 9, 1.0, 1.0, 3.0]}
+    steps = [Step(k, float(k), None, [meas(n, errs[n][k]) for n in errs]) for k in range(6)]
+    followed = [{}, {}, {}, {}, {"left": 0.01}, {"left": 0.01}]
+    run = SimpleNamespace(steps=steps, estimates=[StepEstimate(k, float(k), None, None, None) for k in range(6)],
+                          followed=followed)
+    out = _error_summary(run, rec, "p", np.repeat(np.eye(4)[None], 6, 0))
+    rows = {ln.split("  ")[1].strip(): ln.split() for ln in out.splitlines()[1:]}
+    assert float(rows["left measurements"][2]) == pytest.approx(0.5)
+    assert float(rows["left searched only"][3]) == pytest.approx(2.0) and "1 of them" in out
+    assert float(rows["torso measurements"][2]) == pytest.approx(1.0) and "torso searched only" not in rows

@@ -191,9 +191,16 @@ def _nees_note(estimates, key, T_true, S=None):
 
 def _error_summary(run, rec, obj, T_true, S=None, twins=()):
     """Median measurement error per camera beside the fused estimate's, over the last half; with
-    near-symmetric twins, the fused error modulo them too (a diagnostic: a twin is not right)."""
+    near-symmetric twins, the fused error modulo them too (a diagnostic: a twin is not right).
+
+    A camera tracked by refinement at some steps (``TrackParams.follow``: ``run.followed``) gets a
+    second line over its searched measurements alone: a followed one starts from the prediction,
+    to which it may stay close, so its error is not wholly the camera's own."""
     half = len(run.steps) // 2
     errs = measurement_errors(run.steps, rec, obj, slice(half, None), S)
+    followed = list(getattr(run, "followed", None) or [{}] * len(run.steps))
+    searched = measurement_errors([replace(s, detections=[m for m in s.detections if m.camera not in f])
+                                   for s, f in zip(run.steps, followed)], rec, obj, slice(half, None), S)
     lines = [f"last half (steps {half}-{len(run.steps) - 1}): median error position (mm), rotation (deg)"]
 
     def line(label, ts, rs, note):
@@ -201,6 +208,9 @@ def _error_summary(run, rec, obj, T_true, S=None, twins=()):
 
     for name, e in errs.items():
         line(name + " measurements", e[:, 0], e[:, 1], f"({len(e)} fed)")
+        e_s = searched.get(name, np.zeros((0, 2)))
+        if 0 < len(e_s) < len(e):
+            line(name + " searched only", e_s[:, 0], e_s[:, 1], f"({len(e_s)} of them; the others followed)")
     # A camera's own error is against its true T_cam_obj.  Mapped into the base frame, where every
     # estimate is scored, the eye-in-hand camera's measurements also carry the arm's kinematic error.
     joint = [(s.joint, T) for s, T in zip(run.steps[half:], T_true[half:]) if s.joint is not None and T is not None]
