@@ -355,6 +355,35 @@ def test_reconciler_restarts_the_less_certain_estimator_from_the_other():
     assert np.allclose(got.P_v, T_base_hand[:3, :3].T @ (np.eye(3) * 0.01 ** 2) @ T_base_hand[:3, :3])
 
 
+def test_reconciler_restarts_by_the_filters_own_covariances():
+    """Which estimator restarts is judged by the stacked filter's orientation covariance against
+    estimate II's, not by the consensus's (which may be wide where the fixed cameras disagree,
+    while the stacked filter is sharp): a sharp estimator I and a vaguer, flipped estimator II
+    with a consensus ten times vaguer still than II restart II; judged by the consensus, I
+    restarted from II."""
+    from tmpl.estimation.run import Reconciler
+
+    ws = default_workspace()
+    params = EstimatorParams(reconcile_after=2)
+    T_base_hand = make_T(exp_so3([0.2, -0.4, 0.1]), [0.3, -0.2, 0.7])
+    T_base_obj = make_T(exp_so3([0.0, 0.0, 0.5]), [0.6, 0.0, 0.0])
+    flipped = invert_T(T_base_hand) @ T_base_obj @ make_T(exp_so3([0.0, 0.0, np.pi]), np.zeros(3))
+    base, hand = BaseEstimator(ws, params), HandEstimator(ws, params)
+    base.filter.reset(_pose_estimate(T_base_obj, 0.002, 0.01))
+    hand.filter.reset(_pose_estimate(flipped, 0.01, 0.05))
+    wide = _pose_estimate(T_base_obj, 0.02, 0.5)
+    base.consensus = lambda: wide
+    rec = Reconciler(params)
+    for _ in range(2):
+        rec(base, hand, T_base_hand)
+    from tmpl.frames import rotation_angle
+
+    assert rec.n_resets == 1
+    assert rotation_angle(quat_to_matrix(base.filter.estimate().q), T_base_obj[:3, :3]) < 1e-6   # I kept
+    T_hand_obj = invert_T(T_base_hand) @ T_base_obj
+    assert rotation_angle(quat_to_matrix(hand.filter.estimate().q), T_hand_obj[:3, :3]) < 1e-6   # II unflipped
+
+
 def _biased_camera_stream(seed, bias_deg=9.0):
     """Measurement steps of the simulated approach (the hand camera 1.0 m -> 0.3 m, fixed cameras
     'torso' and 'side'), with noise drawn here and not by the estimators' law: every fixed camera
@@ -429,7 +458,7 @@ def test_robust_fuse_downweights_the_source_that_disagrees():
     assert robust_fuse(ests[:1], 3.0) is ests[0] and robust_fuse([None], 3.0) is None
 
 
-def _fused_nees(n_sources, covariance, trials=600, seed=7):
+def _fused_nees(n_sources, trials=600, seed=7):
     """NEES (6 dof) of `robust_fuse` (3 dof) of sources drawn from their own Gaussian covariances
     about one true pose: their median over the trials."""
     from tmpl.estimation.fusion import robust_fuse
@@ -443,7 +472,7 @@ def _fused_nees(n_sources, covariance, trials=600, seed=7):
         for s_t, s_v in sds:
             T = make_T(exp_so3(rng.normal(0.0, s_v, 3)) @ truth[:3, :3], truth[:3, 3] + rng.normal(0.0, s_t, 3))
             ests.append(_pose_estimate(T, s_t, s_v))
-        f = robust_fuse(ests, 3.0, covariance=covariance)
+        f = robust_fuse(ests, 3.0)
         dt, dv = f.t - truth[:3, 3], log_so3(f.T[:3, :3] @ truth[:3, :3].T)
         out.append(dt @ np.linalg.solve(f.P_t, dt) + dv @ np.linalg.solve(f.P_v, dv))
     return float(np.median(out))
@@ -452,17 +481,11 @@ def _fused_nees(n_sources, covariance, trials=600, seed=7):
 @pytest.mark.parametrize("n_sources", [2, 3])
 def test_robust_fuse_covariance_is_that_of_its_error(n_sources):
     """Sources that are what their covariances say (Gaussian, independent): the fused estimate's
-    median NEES is the chi-square's (5.35, 6 dof), within the scatter of 600 trials and the
-    robust weights' own, where the t's information at the fused pose (``"fisher"``, session 9's)
-    claims several times too little (median NEES 36-39, about seven times the chi-square's: the
-    sources nearest to the fused pose weigh up to 3 at 3 dof)."""
+    median NEES is the chi-square's (5.35, 6 dof; 5.4-5.6 measured), within the scatter of 600
+    trials and the robust weights' own.  The t's information at the fused pose (session 9's
+    covariance) claimed several times too little here: median NEES 36-39."""
     m = chi2.median(6)
-    assert 0.8 * m <= _fused_nees(n_sources, "sandwich") <= 1.35 * m
-    assert _fused_nees(n_sources, "fisher") > 3.0 * m
-    with pytest.raises(ValueError, match="covariance"):
-        from tmpl.estimation.fusion import robust_fuse
-
-        robust_fuse([None], 3.0, covariance="plain")
+    assert 0.8 * m <= _fused_nees(n_sources) <= 1.35 * m
 
 
 def test_turn_and_restart_reach_the_fixed_cameras_own_filters():

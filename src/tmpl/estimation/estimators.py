@@ -459,19 +459,11 @@ class BaseEstimator:
         """Estimate I with an honest covariance: the robust fusion of the fixed cameras' own
         estimates (:meth:`camera_estimates`, :func:`tmpl.estimation.fusion.robust_fuse`), or the
         stacked filter's estimate with ``consensus_dof`` inf or before any camera has one; None
-        before any estimate.
-
-        Its covariance is the t's information (``covariance="fisher"``), not the fused estimate's
-        sandwich (:func:`tmpl.estimation.run.fused_estimate`): the reconciliation's gate and its
-        choice of the estimator to restart (:class:`tmpl.estimation.run.Reconciler`) were chosen
-        with it, and with the sandwich's larger covariance flange seed 1 restarted estimator I
-        from estimate II at two more steps (estimate I's median NEES 6.3 against 4.3, ``tmpl fuse``
-        over session 9's measurements).  A follow-up: choose the restart by the stacked filters'
-        own covariances, then let the consensus carry the sandwich too."""
+        before any estimate."""
         from .fusion import robust_fuse
 
         srcs = self.camera_estimates() if np.isfinite(self.params.consensus_dof) else []
-        return robust_fuse(srcs, self.params.consensus_dof, covariance="fisher") if srcs else self.filter.estimate()
+        return robust_fuse(srcs, self.params.consensus_dof) if srcs else self.filter.estimate()
 
     def camera_estimates(self):
         """Each fixed camera's own estimate of ``T_base_obj`` with its persistent error (the sources

@@ -112,7 +112,7 @@ def fuse(a, b):
     return PoseEstimate(t, q, symmetrize(a.P_t - K_t @ a.P_t), symmetrize(a.P_v - K_v @ a.P_v))
 
 
-def robust_fuse(estimates, dof, tol=1e-10, max_iter=50, covariance="sandwich"):
+def robust_fuse(estimates, dof, tol=1e-10, max_iter=50):
     """The fusion of several independent estimates of one pose whose errors are Student-t: a
     source may be off by far more than its covariance says (a camera held at a false minimum).
 
@@ -127,18 +127,18 @@ def robust_fuse(estimates, dof, tol=1e-10, max_iter=50, covariance="sandwich"):
     With all sources agreeing within their covariances every weight is near 1 and the result is
     near the plain fusion; a source that disagrees with the others counts less the further it lies.
 
-    The fused covariances (``covariance="sandwich"``) are those of the weighted combination the
-    pose is, with the final weights and the sources' own covariances ``C_k`` (``A^-1 B A^-1``,
-    ``A = sum w_k C_k^-1``, ``B = sum w_k^2 C_k^-1``): the plain fusion's ``(sum C_k^-1)^-1``
-    where the weights are alike, about the dominant source's own where one source outweighs the
-    rest.  ``"fisher"``: the t's observed information at the fused pose, ``(dof + 8) / (dof + 6)
-    (sum w_k S_k^-1)^-1`` with the scale matrices ``S_k = C_k (dof - 2) / dof``, as before
-    session 10.  That one is right for many sources whose errors are t-distributed with those
-    scales; for the two sources of ``tmpl track``'s fused estimate (the joint measurements'
-    filter and estimate II) the fused pose lands on the sharper one, whose weight then nears
-    ``(dof + 6) / dof`` (3 at 3 dof), and its covariance came out about a seventh of that source's
-    own (session 9's ten cells: the fused median NEES 5.7-19.1, 5.3 if consistent, against
-    estimate I's 1.7-10.4).
+    The fused covariances are those of the weighted combination the pose is, with the final
+    weights and the sources' own covariances ``C_k`` (the sandwich ``A^-1 B A^-1``, ``A = sum w_k
+    C_k^-1``, ``B = sum w_k^2 C_k^-1``): the plain fusion's ``(sum C_k^-1)^-1`` where the weights
+    are alike, about the dominant source's own where one source outweighs the rest.  Not the t's
+    observed information at the fused pose, ``(dof + 8) / (dof + 6) (sum w_k S_k^-1)^-1`` with
+    the scale matrices ``S_k = C_k (dof - 2) / dof``, as before session 10: the sources nearest to
+    the fused pose weigh up to ``(dof + 6) / dof`` (3 at 3 dof), and with the two sources of
+    ``tmpl track``'s fused estimate (the joint measurements' filter and estimate II) the pose lands
+    on the sharper one, whose covariance that formula then divided by about seven (Gaussian
+    sources drawn from their covariances: median NEES 36-39 against 5.4-5.6 with the sandwich, 5.35
+    if consistent; session 9's ten cells: the fused median NEES 5.7-19.1 against estimate I's
+    1.7-10.4).
 
     Parameters
     ----------
@@ -147,16 +147,12 @@ def robust_fuse(estimates, dof, tol=1e-10, max_iter=50, covariance="sandwich"):
     dof : float
         Degrees of freedom of the t (> 2: a covariance ``C`` is the scale matrix times
         ``dof / (dof - 2)``); ``inf``: the Gaussian, i.e. the plain fusion (:func:`fuse`, in turn).
-    covariance : {"sandwich", "fisher"}
-        How the fused covariances are computed (above).
 
     Returns
     -------
     PoseEstimate or None
         None when no estimate is given; the estimate itself when one is.
     """
-    if covariance not in ("sandwich", "fisher"):
-        raise ValueError(f"covariance: expected 'sandwich' or 'fisher', got {covariance!r}")
     ests = [e for e in estimates if e is not None]
     if len(ests) <= 1:
         return ests[0] if ests else None
@@ -184,9 +180,6 @@ def robust_fuse(estimates, dof, tol=1e-10, max_iter=50, covariance="sandwich"):
         t = t_new
         if moved < tol:
             break
-    if covariance == "fisher":
-        f = (dof + 8.0) / (dof + 6.0)  # the t's Fisher information for its location: (dof + 6) / (dof + 8) S^-1
-        return PoseEstimate(t, np.array(q), symmetrize(f * np.linalg.inv(A_t)), symmetrize(f * np.linalg.inv(A_v)))
     return PoseEstimate(t, np.array(q), _sandwich(w, I_t / c), _sandwich(w, I_v / c))
 
 

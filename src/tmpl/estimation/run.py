@@ -20,8 +20,15 @@ class Reconciler:
     would call an estimate II a few degrees from a biased camera inconsistent) and estimate II
     mapped into the base frame, with their covariances summed (6 dof); when it exceeds ``gate_chi2`` for
     ``reconcile_after`` consecutive steps, the estimator whose orientation covariance has the larger
-    trace restarts from the other's estimate (mapped into its frame, with its covariances and the
-    arm's kinematic error, :func:`kinematics`).  Without
+    trace (estimator I's stacked filter's, the one that restarts, against estimate II's in the base
+    frame) restarts from the other's estimate (estimator II from the consensus; mapped into its
+    frame, with its covariances and the arm's kinematic error, :func:`kinematics`).  The
+    consensus's covariance judges the disagreement, not which filter restarts: since session 10 it
+    is its robust fusion's honest one (the sandwich, :func:`tmpl.estimation.fusion.robust_fuse`),
+    several times the t's information it was before, and compared with estimate II's it restarted
+    flange seed 1's estimator I from estimate II at two more steps (estimate I's median NEES 6.3
+    against 4.3, ``tmpl fuse`` over session 9's measurements); the stacked filters' own
+    covariances chose as before there.  Without
     it, an estimator that started on a wrong template (a near-symmetric flip of the part) keeps
     gating in measurements that agree with its mistake, and the fusion averages the two.
     """
@@ -41,7 +48,7 @@ class Reconciler:
             return
         self.disagree = 0
         self.n_resets += 1
-        if np.trace(e1.P_v) >= np.trace(e2.P_v):
+        if np.trace(base.filter.estimate().P_v) >= np.trace(e2.P_v):
             base.filter.reset(e2)
         else:
             hand.filter.reset(to_hand(e1, T_base_hand, kin))
