@@ -30,6 +30,14 @@ def ref_strongest_channel(d, out_gx, out_gy, out_mag):
     out_mag[:] = np.sqrt(np.take_along_axis(m, c, 2)[..., 0].astype(np.float64)).astype(np.float32)
 
 
+def ref_sobel_strongest(p, out_gx, out_gy, out_mag):
+    """`tmpl.features._sobel_strongest` as first written: cv2.Sobel (3x3, borders replicated) per
+    channel plane of `p` ``(C, H, W)``, then the strongest channel."""
+    d = [F.cv2.Sobel(ch, F.cv2.CV_16S, dx, 1 - dx, ksize=3, borderType=F.cv2.BORDER_REPLICATE)
+         for ch in p for dx in (1, 0)]
+    ref_strongest_channel(np.stack(d), out_gx, out_gy, out_mag)
+
+
 def ref_bins(gx, gy, bounds):
     """`tmpl.features._bin_of` over an image."""
     gx, gy = gx.astype(np.float64), gy.astype(np.float64)
@@ -38,10 +46,10 @@ def ref_bins(gx, gy, bounds):
     return sum((bounds[k, 0] * gy - bounds[k, 1] * gx >= 0).astype(np.uint8) for k in range(7))
 
 
-def ref_quantize(gx, gy, mag, weak, vote, bounds, out_bits):
+def ref_quantize(gx, gy, mag, weak, vote, out_bits):
     """3x3 majority vote (borders replicated): the most frequent bin, the lowest of equals, where it
     has at least `vote` of the 9 and the magnitude exceeds `weak`."""
-    raw = np.pad(ref_bins(gx, gy, bounds), 1, mode="edge")
+    raw = np.pad(ref_bins(gx, gy, F._BOUNDS), 1, mode="edge")
     h, w = gx.shape
     counts = np.zeros((8, h, w), np.int32)
     for dy in range(3):
@@ -164,7 +172,7 @@ def test_gradients_and_quantisation_equal_their_definitions(grey):
     for vote in (3, 4, 5, 6, 9):  # a strict majority (Boyer-Moore) and the counting path
         got = F.quantize(gx, gy, mag, F.FeatureParams(vote=vote))
         want = np.empty_like(got)
-        ref_quantize(gx, gy, mag, np.float32(10.0), vote, F._BOUNDS, want)
+        ref_quantize(gx, gy, mag, np.float32(10.0), vote, want)
         assert np.array_equal(got, want), vote
         assert got.any()
 
@@ -219,7 +227,8 @@ def test_detections_equal_those_of_the_reference_kernels(trained, part_stl, monk
         renderer.close()
     params = DetectParams(threshold=70, top_k=5, keep_unverified=True)
     fast = _records(Detector([db], params).detect(img, DEFAULT_CAMERA))
-    monkeypatch.setattr(F, "_strongest_channel", ref_strongest_channel)
+    monkeypatch.setattr(F, "_sobel_strongest", ref_sobel_strongest)
+    monkeypatch.setattr(M, "coarse_candidates", ref_coarse_candidates)
     monkeypatch.setattr(F, "_quantize", ref_quantize)
     monkeypatch.setattr(M, "_refine_pass", ref_refine_pass)
     monkeypatch.setattr(RF, "_contour_hits", ref_contour_hits)
@@ -330,7 +339,7 @@ def test_quantisation_of_a_dense_texture_equals_its_definition():
     for vote in (5, 6, 7, 8, 9):
         got = F.quantize(gx, gy, mag, F.FeatureParams(vote=vote))
         want = np.empty_like(got)
-        ref_quantize(gx, gy, mag, np.float32(10.0), vote, F._BOUNDS, want)
+        ref_quantize(gx, gy, mag, np.float32(10.0), vote, want)
         assert np.array_equal(got, want), vote
         assert got.any()
 

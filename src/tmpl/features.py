@@ -107,47 +107,76 @@ def _bin_of(gx, gy, bounds):
     return b
 
 
-@njit(cache=True, parallel=True)
-def _strongest_channel(d, out_gx, out_gy, out_mag):
-    """Per pixel, the channel with the largest Sobel magnitude (the first of equals): its (gx, gy)
-    and magnitude.  `d` is ``(2 C, H, W)`` int16, ``d[2 c]`` and ``d[2 c + 1]`` channel c's x and y
-    derivatives.  Squared magnitudes in int32: exact, as 3x3 Sobel responses of 8-bit images
-    stay below 2**24 squared and summed, so the float32 magnitudes are the correctly rounded roots."""
-    nc = d.shape[0] // 2
-    h, w = d.shape[1:]
+@njit(cache=True, inline="always")
+def _sobel_at(r0, r1, r2, xm, x, xp):
+    """OpenCV's 3x3 Sobel derivatives (dx, dy), int32, of the rows above, at and below a pixel at
+    columns xm, x, xp (the border replicated by the caller's choice of rows and columns)."""
+    a0, a1, a2 = np.int32(r0[xm]), np.int32(r0[x]), np.int32(r0[xp])
+    c0, c1, c2 = np.int32(r2[xm]), np.int32(r2[x]), np.int32(r2[xp])
+    dx = (a2 - a0) + 2 * (np.int32(r1[xp]) - np.int32(r1[xm])) + (c2 - c0)
+    dy = (c0 + 2 * c1 + c2) - (a0 + 2 * a1 + a2)
+    return dx, dy
+
+
+@njit(cache=True, inline="always")
+def _strongest3(p, y0, y1, y2, xm, x, xp):
+    """Of the three channels of `p` ``(3, H, W)``, the Sobel derivatives of the one of largest
+    squared magnitude (the first of equals) and that squared magnitude."""
+    x0, y0_ = _sobel_at(p[0, y0], p[0, y1], p[0, y2], xm, x, xp)
+    x1, y1_ = _sobel_at(p[1, y0], p[1, y1], p[1, y2], xm, x, xp)
+    x2, y2_ = _sobel_at(p[2, y0], p[2, y1], p[2, y2], xm, x, xp)
+    m0, m1, m2 = x0 * x0 + y0_ * y0_, x1 * x1 + y1_ * y1_, x2 * x2 + y2_ * y2_
+    s1 = m1 > m0
+    bm, bx, by = (m1, x1, y1_) if s1 else (m0, x0, y0_)
+    s2 = m2 > bm
+    return (m2, x2, y2_) if s2 else (bm, bx, by)
+
+
+@njit(cache=True, parallel=True, boundscheck=False)
+def _sobel_strongest(p, out_gx, out_gy, out_mag):
+    """Per pixel, OpenCV's 3x3 Sobel derivatives (borders replicated: ``cv2.Sobel(...,
+    borderType=cv2.BORDER_REPLICATE)``'s values) of the channel with the largest magnitude (the
+    first of equals): its (gx, gy) and magnitude.  `p` is ``(C, H, W)`` uint8, the channels as
+    planes.  Squared magnitudes in int32: exact, as 3x3 Sobel responses of 8-bit images stay below
+    2**24 squared and summed, so the float32 magnitudes are the correctly rounded roots."""
+    nc, h, w = p.shape
     for y in prange(h):
+        ya, yb = max(y - 1, 0), min(y + 1, h - 1)
         ogx, ogy, om = out_gx[y], out_gy[y], out_mag[y]
-        if nc == 3:  # RGB unrolled: selects, no inner loop
-            a0, b0, a1, b1, a2, b2 = d[0, y], d[1, y], d[2, y], d[3, y], d[4, y], d[5, y]
-            for x in range(w):
-                x0, y0 = np.int32(a0[x]), np.int32(b0[x])
-                x1, y1 = np.int32(a1[x]), np.int32(b1[x])
-                x2, y2 = np.int32(a2[x]), np.int32(b2[x])
-                m0, m1, m2 = x0 * x0 + y0 * y0, x1 * x1 + y1 * y1, x2 * x2 + y2 * y2
-                s1 = m1 > m0
-                bm, bx, by = (m1, x1, y1) if s1 else (m0, x0, y0)
-                s2 = m2 > bm
-                bm, bx, by = (m2, x2, y2) if s2 else (bm, bx, by)
-                ogx[x], ogy[x] = bx, by
-                om[x] = np.sqrt(np.float32(bm))
+        if nc == 3:  # RGB: the interior columns in one vectorisable loop, the two borders apart
+            for x in range(1, w - 1):
+                bm, bx, by = _strongest3(p, ya, y, yb, x - 1, x, x + 1)
+                ogx[x], ogy[x], om[x] = bx, by, np.sqrt(np.float32(bm))
+            for x in (0, w - 1):
+                if x >= 0:
+                    bm, bx, by = _strongest3(p, ya, y, yb, max(x - 1, 0), x, min(x + 1, w - 1))
+                    ogx[x], ogy[x], om[x] = bx, by, np.sqrt(np.float32(bm))
         else:
             for x in range(w):
-                bx, by = np.int32(d[0, y, x]), np.int32(d[1, y, x])
+                xm, xp = max(x - 1, 0), min(x + 1, w - 1)
+                bx, by = _sobel_at(p[0, ya], p[0, y], p[0, yb], xm, x, xp)
                 bm = bx * bx + by * by
                 for c in range(1, nc):
-                    gx, gy = np.int32(d[2 * c, y, x]), np.int32(d[2 * c + 1, y, x])
+                    gx, gy = _sobel_at(p[c, ya], p[c, y], p[c, yb], xm, x, xp)
                     m = gx * gx + gy * gy
                     if m > bm:
                         bm, bx, by = m, gx, gy
-                ogx[x], ogy[x] = bx, by
-                om[x] = np.sqrt(np.float32(bm))
+                ogx[x], ogy[x], om[x] = bx, by, np.sqrt(np.float32(bm))
+
+
+@njit(cache=True, inline="always")
+def _bin(gx, gy):
+    """:func:`_bin_of` with the bounds `_BOUNDS`, read as a module constant (frozen into the
+    kernel: faster than an argument read per pixel, 540 -> 341 us per 640x480 image in the
+    one-hot pass as measured in session 9)."""
+    return _bin_of(gx, gy, _BOUNDS)
 
 
 @njit(cache=True, parallel=True)
-def _quantize(gx, gy, mag, weak, vote, bounds, out_bits):
+def _quantize(gx, gy, mag, weak, vote, out_bits):
     h, w = gx.shape
     if 2 * vote <= 9:
-        _quantize_counted(gx, gy, mag, weak, vote, bounds, out_bits)
+        _quantize_counted(gx, gy, mag, weak, vote, out_bits)
         return
     # A bin reaching `vote` > 4.5 of the 9 is the only one: count every bin at once, one byte
     # counter per bin in a uint64 (1 << 8 b per pixel, summed over the 3x3 window: at most 9 per
@@ -156,7 +185,7 @@ def _quantize(gx, gy, mag, weak, vote, bounds, out_bits):
     one = np.empty((h, w), np.uint64)
     for y in prange(h):
         for x in range(w):
-            one[y, x] = np.uint64(1) << np.uint64(8 * _bin_of(gx[y, x], gy[y, x], bounds))
+            one[y, x] = np.uint64(1) << np.uint64(8 * _bin(gx[y, x], gy[y, x]))
     lift = np.uint64((128 - vote) * 0x0101010101010101)
     for y in prange(h):
         r0, r1, r2 = one[max(y - 1, 0)], one[y], one[min(y + 1, h - 1)]  # borders replicated
@@ -177,13 +206,13 @@ def _quantize(gx, gy, mag, weak, vote, bounds, out_bits):
 
 
 @njit(cache=True, parallel=True)
-def _quantize_counted(gx, gy, mag, weak, vote, bounds, out_bits):
+def _quantize_counted(gx, gy, mag, weak, vote, out_bits):
     """`_quantize` for a vote of at most 4 of the 9: the most frequent bin, the lowest of equals."""
     h, w = gx.shape
     raw = np.empty((h, w), np.uint8)
     for y in prange(h):
         for x in range(w):
-            raw[y, x] = _bin_of(gx[y, x], gy[y, x], bounds)
+            raw[y, x] = _bin(gx[y, x], gy[y, x])
     for y in prange(h):
         r0, r1, r2 = raw[max(y - 1, 0)], raw[y], raw[min(y + 1, h - 1)]  # borders replicated
         mr, o = mag[y], out_bits[y]
@@ -207,21 +236,22 @@ def _quantize_counted(gx, gy, mag, weak, vote, bounds, out_bits):
 def _gradients(image, blur_ksize):
     """Per-pixel strongest-channel Sobel gradient: (gx, gy, magnitude), float32 (H, W) each.
 
-    Gaussian blur, then OpenCV's 3x3 Sobel on every channel (borders replicated, int16; by
-    ``cv2.spatialGradient``, which gives both derivatives of a channel in one pass, the very values
-    of ``cv2.Sobel``), then the channel with the largest magnitude per pixel.
+    Gaussian blur, then OpenCV's 3x3 Sobel on every channel (borders replicated; the values of
+    ``cv2.Sobel``, computed with the choice of channel in one pass, :func:`_sobel_strongest`),
+    then the channel with the largest magnitude per pixel.
     """
     img = np.asarray(image)
     smooth = cv2.GaussianBlur(img, (blur_ksize, blur_ksize), 0, borderType=cv2.BORDER_REPLICATE)
-    channels = [smooth] if smooth.ndim == 2 else cv2.split(smooth)
     h, w = smooth.shape[:2]
-    d = np.empty((2 * len(channels), h, w), np.int16)
-    for c, ch in enumerate(channels):
-        cv2.spatialGradient(np.ascontiguousarray(ch), d[2 * c], d[2 * c + 1], 3, cv2.BORDER_REPLICATE)
+    if smooth.ndim == 2:
+        planes = smooth[None]
+    else:
+        planes = np.empty((smooth.shape[2], h, w), np.uint8)
+        cv2.split(smooth, list(planes))  # into the planes (no copy after)
     gx = np.empty((h, w), np.float32)
     gy = np.empty((h, w), np.float32)
     mag = np.empty((h, w), np.float32)
-    _strongest_channel(d, gx, gy, mag)
+    _sobel_strongest(np.ascontiguousarray(planes), gx, gy, mag)
     return gx, gy, mag
 
 
@@ -266,12 +296,12 @@ def quantized_orientations(image, params=FeatureParams()):
 def quantize(gx, gy, mag, params=FeatureParams()):
     """The orientation bits of :func:`quantized_orientations` from gradients already computed."""
     bits = np.empty(gx.shape, np.uint8)
-    _quantize(gx, gy, mag, np.float32(params.weak_threshold), params.vote, _BOUNDS, bits)
+    _quantize(gx, gy, mag, np.float32(params.weak_threshold), params.vote, bits)
     return bits
 
 
 @njit(cache=True)
-def _vote_at_kernel(gx, gy, ys, xs, vote, bounds, out):
+def _vote_at_kernel(gx, gy, ys, xs, vote, out):
     h, w = gx.shape
     counts = np.zeros(8, np.int32)
     for i in range(len(ys)):
@@ -279,7 +309,7 @@ def _vote_at_kernel(gx, gy, ys, xs, vote, bounds, out):
         for yy in range(ys[i] - 1, ys[i] + 2):
             for xx in range(xs[i] - 1, xs[i] + 2):
                 cy, cx = min(max(yy, 0), h - 1), min(max(xx, 0), w - 1)
-                counts[_bin_of(gx[cy, cx], gy[cy, cx], bounds)] += 1
+                counts[_bin(gx[cy, cx], gy[cy, cx])] += 1
         b = 0
         for k in range(1, 8):
             if counts[k] > counts[b]:
@@ -296,7 +326,7 @@ def _vote_at(gx, gy, ys, xs, vote):
         The winning bin, or 255 where fewer than `vote` neighbours agree.
     """
     out = np.empty(len(ys), np.uint8)
-    _vote_at_kernel(gx, gy, ys.astype(np.int64), xs.astype(np.int64), vote, _BOUNDS, out)
+    _vote_at_kernel(gx, gy, ys.astype(np.int64), xs.astype(np.int64), vote, out)
     return out
 
 

@@ -443,7 +443,7 @@ def _coarse_kernel(lin, T, hs, ws, qx, qy, rx, ry, fo, offsets, width, height, n
             gh = hs - (height[t] - 1) // T
             if offsets[t + 1] - offsets[t] <= 63 and not dense:
                 # Up to 63 features of at most 4 each sum within a byte: the bytes are the sums.
-                _add_features(acc8, lin, ws, L, qx, qy, rx, ry, fo, offsets[t], offsets[t + 1])
+                _fitting_sums(acc8, lin, ws, L, qx, qy, rx, ry, fo, offsets[t], offsets[t + 1])
                 _scan(acc8, L, ws, hs, gw, gh, need[t], t, out_max, hit_pos, hit_val, n_hit)
                 continue
             acc = out[t] if dense else scratch
@@ -474,6 +474,44 @@ def _add_features(acc8, lin, ws, L, qx, qy, rx, ry, fo, k0, k1):
         src = lin[fo[k], ry[k], rx[k], start:start + n]
         for i in range(n):
             dst[i] = dst[i] + src[i]
+
+
+@njit(cache=True, inline="always", boundscheck=False)
+def _fitting_sums(acc8, lin, ws, L, qx, qy, rx, ry, fo, k0, k1):
+    """``acc8[i]`` = the sum of features k0..k1 (bytes) at every grid position i where the
+    template fits, four features per pass; at the others the bytes are left for :func:`_scan`
+    to zero (those of ``[n, L)`` zeroed here).
+
+    Where the template fits every feature lies inside the image: ``i + start_k < L`` for each
+    feature's start ``start_k = qy ws + qx``, so ``i < L - max_k start_k``; the passes cover that
+    many positions, n, rounded up to whole vector blocks (``_LIN_PAD``), reading at most
+    ``_LIN_PAD - 1`` bytes past a row's L positions, into its zero padding (the sums of
+    :func:`_add_features`, less work: the rows a template cannot reach are not summed, and the
+    sums are loaded and stored once per four features)."""
+    s_max = 0
+    for k in range(k0, k1):
+        s_max = max(s_max, qy[k] * ws + qx[k])
+    n = max(L - s_max + _LIN_PAD - 1, 0) // _LIN_PAD * _LIN_PAD  # (no early return: see refine.py)
+    dst = acc8[:n]
+    dst[:] = 0
+    k = k0
+    while k + 3 < k1:  # four features' runs per pass over the sums (bytes, wrapping: never above 252)
+        s0, s1 = qy[k] * ws + qx[k], qy[k + 1] * ws + qx[k + 1]
+        s2, s3 = qy[k + 2] * ws + qx[k + 2], qy[k + 3] * ws + qx[k + 3]
+        a = lin[fo[k], ry[k], rx[k], s0:s0 + n]
+        b = lin[fo[k + 1], ry[k + 1], rx[k + 1], s1:s1 + n]
+        c = lin[fo[k + 2], ry[k + 2], rx[k + 2], s2:s2 + n]
+        d = lin[fo[k + 3], ry[k + 3], rx[k + 3], s3:s3 + n]
+        for i in range(n):
+            dst[i] = np.uint8(np.uint8(dst[i] + a[i]) + np.uint8(b[i] + c[i])) + d[i]
+        k += 4
+    while k < k1:
+        s0 = qy[k] * ws + qx[k]
+        a = lin[fo[k], ry[k], rx[k], s0:s0 + n]
+        for i in range(n):
+            dst[i] = dst[i] + a[i]
+        k += 1
+    acc8[n:L] = 0
 
 
 @njit(cache=True, inline="always", boundscheck=False)
