@@ -808,3 +808,25 @@ def test_mean_distance_decision_equals_the_full_mean():
         for bound in (0.5 * mean, np.nextafter(mean, 0), mean, np.nextafter(mean, 1), 1.01 * mean, 2 * mean):
             for chunk in (1, 64, 4096):
                 assert RF._mean_distance_within(tree, q, bound, chunk) == (mean <= bound), (bound, chunk)
+
+
+def ref_spread(bits, T, T_y=None):
+    """OR of the orientation bits over ``[x, x + T) x [y, y + T_y)`` (what lies past the image:
+    none), pixel by pixel."""
+    h, w = bits.shape
+    ty = T if T_y is None else T_y
+    out = np.zeros_like(bits)
+    for y in range(h):
+        for x in range(w):
+            out[y, x] = np.bitwise_or.reduce(bits[y: y + ty, x: x + T], axis=None)
+    return out
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (3, 2), (7, 5), (23, 41)])
+def test_spread_by_doubling_equals_the_window_or(shape):
+    """Spreading by doubling runs equals the OR over each pixel's window, windows longer than the
+    image and of one pixel included."""
+    rng = np.random.default_rng(14)
+    bits = ((1 << rng.integers(0, 8, shape)) * (rng.random(shape) < 0.2)).astype(np.uint8)
+    for T, T_y in ((1, None), (2, None), (5, None), (8, None), (6, 16), (3, 1), (9, 7), (70, 3)):
+        assert np.array_equal(F.spread(bits, T, T_y), ref_spread(bits, T, T_y)), (T, T_y)

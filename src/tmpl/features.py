@@ -182,14 +182,17 @@ def _quantize(gx, gy, mag, weak, vote, out_bits):
     # counter per bin in a uint64 (1 << 8 b per pixel, summed over the 3x3 window: at most 9 per
     # counter, no carry), then add 128 - vote to each counter: its top bit is set exactly where it
     # reached `vote` (119 .. 136: no carry either).
-    one = np.empty((h, w), np.uint64)
+    raw = np.empty((h, w), np.uint8)  # the bins (a uint8 pass: an eighth of one-hot words' memory)
     for y in prange(h):
         for x in range(w):
-            one[y, x] = np.uint64(1) << np.uint64(8 * _bin(gx[y, x], gy[y, x]))
+            raw[y, x] = _bin(gx[y, x], gy[y, x])
     lift = np.uint64((128 - vote) * 0x0101010101010101)
+    one = np.uint64(1)
     for y in prange(h):
-        r0, r1, r2 = one[max(y - 1, 0)], one[y], one[min(y + 1, h - 1)]  # borders replicated
-        col = r0 + r1 + r2
+        r0, r1, r2 = raw[max(y - 1, 0)], raw[y], raw[min(y + 1, h - 1)]  # borders replicated
+        col = np.empty(w, np.uint64)  # the one-hot words of the 3 rows, summed per column
+        for x in range(w):
+            col[x] = (one << np.uint64(8 * r0[x])) + (one << np.uint64(8 * r1[x])) + (one << np.uint64(8 * r2[x]))
         win = np.empty(w, np.uint64)  # the 3x3 sums of the row
         for x in range(1, w - 1):
             win[x] = col[x - 1] + col[x] + col[x + 1]
@@ -413,14 +416,27 @@ def spread(bits, T, T_y=None):
     -------
     spread : ndarray, shape (H, W), uint8
     """
-    h, w = bits.shape
-    rows = bits.copy()
-    for dx in range(1, T):  # separable: OR along x, then along y
-        rows[:, : w - dx] |= bits[:, dx:]
-    out = rows.copy()
-    for dy in range(1, T if T_y is None else T_y):
-        out[: h - dy] |= rows[dy:]
+    out = bits.copy()
+    _or_forward(out, T, 1)  # separable: OR along x, then along y
+    _or_forward(out, T if T_y is None else T_y, 0)
     return out
+
+
+def _or_forward(a, n, axis):
+    """In place: ``a[i]`` = OR of ``a[i : i + n]`` along `axis` (what lies past the end: none),
+    by doubling runs (``ceil(log2 n)`` passes, not ``n - 1``: a run of `have` ORed with itself
+    moved by ``step <= have`` is the run of ``have + step``)."""
+    m = a.shape[axis]
+    have = 1
+    while have < n:
+        step = min(have, n - have)
+        if step >= m:
+            break
+        if axis == 0:
+            a[: m - step] |= a[step:]  # overlapping: numpy buffers it (the result of a copy)
+        else:
+            a[:, : m - step] |= a[:, step:]
+        have += step
 
 
 @njit(cache=True, inline="always")
