@@ -830,3 +830,56 @@ def test_spread_by_doubling_equals_the_window_or(shape):
     bits = ((1 << rng.integers(0, 8, shape)) * (rng.random(shape) < 0.2)).astype(np.uint8)
     for T, T_y in ((1, None), (2, None), (5, None), (8, None), (6, 16), (3, 1), (9, 7), (70, 3)):
         assert np.array_equal(F.spread(bits, T, T_y), ref_spread(bits, T, T_y)), (T, T_y)
+
+
+def ref_thin_edges(gx, gy, mag, min_mag, out):
+    """`tmpl.refine._thin_edges` as first written (branches, pixel by pixel)."""
+    import math
+
+    h, w = mag.shape
+    t1, t3 = math.tan(math.pi / 8), math.tan(3 * math.pi / 8)
+    out[:] = 0
+    for y in range(1, h - 1):
+        for x in range(1, w - 1):
+            m = mag[y, x]
+            if m < min_mag:
+                continue
+            ax, ay = gx[y, x], gy[y, x]
+            if ay < 0 or (ay == 0 and ax < 0):
+                ax, ay = -ax, -ay
+            r = ay / max(abs(ax), 1e-12)
+            if ax > 0:
+                b = 0 if r < t1 else 1 if r < 1.0 else 2 if r < t3 else 3
+            else:
+                b = 7 - (0 if r <= t1 else 1 if r <= 1.0 else 2 if r <= t3 else 3)
+            if r < t1:
+                m1, m2 = mag[y, x - 1], mag[y, x + 1]
+            elif r >= t3:
+                m1, m2 = mag[y - 1, x], mag[y + 1, x]
+            elif ax >= 0:
+                m1, m2 = mag[y - 1, x - 1], mag[y + 1, x + 1]
+            else:
+                m1, m2 = mag[y - 1, x + 1], mag[y + 1, x - 1]
+            if m >= m1 and m >= m2:
+                out[y, x] = 1 << b
+
+
+@pytest.mark.parametrize("shape", [(0, 0), (1, 1), (2, 5), (3, 3), (61, 83)])
+def test_thin_edges_equal_the_branching_loop(shape):
+    """The branch-free thin edges equal the loop they replaced: a blurred random image's gradients
+    (magnitude ties between neighbours included) and integer gradients on every bin boundary
+    (0, 45, 90 and 135 degrees exactly, both polarities, zeros)."""
+    rng = np.random.default_rng(15)
+    if shape[0] * shape[1]:
+        img = F.cv2.GaussianBlur(rng.integers(0, 256, shape + (3,), dtype=np.uint8), (5, 5), 0)
+        gx, gy, mag = F.gradients(img, 3)
+    else:
+        gx = gy = mag = np.zeros(shape, np.float32)
+    edge = rng.choice(np.array([-8, -3, 0, 3, 8], np.float32), (2,) + shape)
+    for a, b, m in ((gx, gy, mag), (edge[0], edge[1], np.hypot(edge[0], edge[1]).astype(np.float32))):
+        got, want = np.empty(shape, np.uint8), np.empty(shape, np.uint8)
+        RF._thin_edges(np.ascontiguousarray(a), np.ascontiguousarray(b), m, 4.0, got)
+        ref_thin_edges(a, b, m, 4.0, want)
+        assert np.array_equal(got, want)
+    if shape == (61, 83):
+        assert want.any()

@@ -142,8 +142,8 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
-from numba import njit
 
+from ._numba import njit, prange
 from .features import FeatureParams, gradients, near_3x3, quantize, signed_bits
 from .frames import exp_so3
 
@@ -570,37 +570,43 @@ class GradientPyramid:
         return self._near
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def _thin_edges(gx, gy, mag, min_mag, out):
     """Orientation bits (``1 << bin``, 8 bins over 180 degrees) of the pixels whose magnitude is at
-    least `min_mag` and not below either neighbour along the gradient (4 directions), else 0."""
+    least `min_mag` and not below either neighbour along the gradient (4 directions), else 0.
+
+    Written with selects, no branches (every pixel computes its bin and both neighbours, the
+    weak ones dropped at the end), so that the row loop vectorises: the values of the branching
+    loop it replaced (tests/test_kernel_equivalence.py)."""
     h, w = mag.shape
     t1, t3 = math.tan(math.pi / 8), math.tan(3 * math.pi / 8)  # 22.5 and 67.5 degrees as slopes
-    out[:] = 0
-    for y in range(1, h - 1):
+    out[:1] = 0
+    out[h - 1:] = 0
+    for y in prange(1, h - 1):
+        m0, m1, m2 = mag[y - 1], mag[y], mag[y + 1]
+        rx, ry, o = gx[y], gy[y], out[y]
+        o[:1] = 0
+        o[w - 1:] = 0
         for x in range(1, w - 1):
-            m = mag[y, x]
-            if m < min_mag:
-                continue
-            ax, ay = gx[y, x], gy[y, x]
-            if ay < 0 or (ay == 0 and ax < 0):  # polarity ignored: the upper half-plane
-                ax, ay = -ax, -ay
+            m = m1[x]
+            ax, ay = rx[x], ry[x]
+            flip = (ay < 0) | ((ay == 0) & (ax < 0))  # polarity ignored: the upper half-plane
+            ax, ay = (-ax if flip else ax), (-ay if flip else ay)
             r = ay / max(abs(ax), 1e-12)  # tan of the angle to the x axis, folded into [0, 90]
-            if ax > 0:  # bin b covers [b, b + 1) * 22.5 degrees
-                b = 0 if r < t1 else 1 if r < 1.0 else 2 if r < t3 else 3
-            else:  # 180 degrees less the angle: the boundaries belong to the bin above
-                b = 7 - (0 if r <= t1 else 1 if r <= 1.0 else 2 if r <= t3 else 3)
+            # bin b covers [b, b + 1) * 22.5 degrees; past 90, 180 degrees less the angle: the
+            # boundaries belong to the bin above
+            up = np.int64(r >= t1) + np.int64(r >= 1.0) + np.int64(r >= t3)
+            down = 7 - (np.int64(r > t1) + np.int64(r > 1.0) + np.int64(r > t3))
+            b = up if ax > 0 else down
             # the neighbours along the gradient: the nearest of 0, 45, 90, 135 degrees
-            if r < t1:
-                m1, m2 = mag[y, x - 1], mag[y, x + 1]
-            elif r >= t3:
-                m1, m2 = mag[y - 1, x], mag[y + 1, x]
-            elif ax >= 0:
-                m1, m2 = mag[y - 1, x - 1], mag[y + 1, x + 1]
-            else:
-                m1, m2 = mag[y - 1, x + 1], mag[y + 1, x - 1]
-            if m >= m1 and m >= m2:
-                out[y, x] = 1 << b
+            diag = ax >= 0
+            d1 = m0[x - 1] if diag else m0[x + 1]
+            d2 = m2[x + 1] if diag else m2[x - 1]
+            flat, steep = r < t1, r >= t3
+            n1 = m1[x - 1] if flat else (m0[x] if steep else d1)
+            n2 = m1[x + 1] if flat else (m2[x] if steep else d2)
+            keep = (m >= min_mag) & (m >= n1) & (m >= n2)
+            o[x] = np.uint8(1 << b) if keep else np.uint8(0)
 
 
 @dataclass
