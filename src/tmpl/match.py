@@ -359,10 +359,21 @@ def _halves_kernel(spread_bits, flat, Wh):
                     dst[j] = (own << np.uint8(2)) | (near & (own ^ np.uint8(1)))
 
 
+@njit(cache=True, boundscheck=False)
+def _histogram(spread_bits, h, w, step, hist):
+    """``hist[v]`` += the count of value v over rows and columns ``0, step, ...`` below (h, w)
+    (``np.bincount`` of that slice, without its copy)."""
+    for y in range(0, h, step):
+        row = spread_bits[y]
+        for x in range(0, w, step):
+            hist[row[x]] += 1
+
+
 def _spread_background(spread_bits, h, w, step=2):
     """:func:`background_stats` of the response maps of `spread_bits` (over its ``h x w`` image
     part, every `step`-th row and column) from the histogram of the spread sets: the same sums."""
-    hist = np.bincount(spread_bits[:h:step, :w:step].ravel(), minlength=256).astype(np.int64)
+    hist = np.zeros(256, np.int64)
+    _histogram(spread_bits, h, w, step, hist)
     lut = LUT.astype(np.int64)
     return _moments_to_stats((lut @ hist).astype(np.float64), ((lut * lut) @ hist).astype(np.float64),
                              int(hist.sum()))
