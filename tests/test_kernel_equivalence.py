@@ -883,3 +883,28 @@ def test_thin_edges_equal_the_branching_loop(shape):
         assert np.array_equal(got, want)
     if shape == (61, 83):
         assert want.any()
+
+
+@pytest.mark.parametrize("shape", [(17, 23), (45, 61), (90, 130), (131, 187)])
+def test_coarse_hits_on_small_images_equal_the_dense_sums(trained, shape):
+    """Where templates fit in few rows or nowhere (their features' runs then cover no position),
+    the hits of the four-features-per-pass sums equal those of the dense sums, at thresholds where
+    every position is a hit (0: those where a template does not fit, at sum 0, too) and above."""
+    from tmpl.detect import Detector
+
+    rng = np.random.default_rng(16)
+    part = Detector([trained.db]).parts[0]
+    pyr = M.ImagePyramid(_image(rng, shape), 2, part.feature_params, M.MatchParams())
+    top = part.levels[-1]
+    sums = M.coarse_scores(pyr, top)
+    hs, ws = sums.shape[1:]
+    fits = (hs - (top.height - 1) // 8 > 0) & (ws - (top.width - 1) // 8 > 0)
+    for threshold in (0.0, 30.0, 60.0):
+        (hit_pos, hit_val, n_hit), _ = M._coarse_scores(pyr, top, threshold)
+        want_pos, want_val, want_n = M._hits_of_sums(sums, top.n_features, threshold)
+        assert np.array_equal(n_hit, want_n), threshold
+        for t in np.flatnonzero(n_hit):
+            assert np.array_equal(hit_pos[t, : n_hit[t]], want_pos[t, : n_hit[t]])
+            assert np.array_equal(hit_val[t, : n_hit[t]], want_val[t, : n_hit[t]])
+    if shape == (90, 130):  # templates that fit in a few rows and templates that fit nowhere
+        assert fits.any() and not fits.all()
