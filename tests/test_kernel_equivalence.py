@@ -908,3 +908,25 @@ def test_coarse_hits_on_small_images_equal_the_dense_sums(trained, shape):
             assert np.array_equal(hit_val[t, : n_hit[t]], want_val[t, : n_hit[t]])
     if shape == (90, 130):  # templates that fit in a few rows and templates that fit nowhere
         assert fits.any() and not fits.all()
+
+
+@pytest.mark.parametrize("levels", [1, 2])
+def test_linearized_memories_equal_the_linearized_response_maps(levels, monkeypatch):
+    """The coarsest level's linear memories, made from the spread sets in one pass, equal
+    ``linearize`` of its response maps (cv2.LUT of the table), zeros past each row's positions;
+    and the table's path (a similarity table without the bitwise form) gives the same."""
+    rng = np.random.default_rng(17)
+    for shape in ((37, 45), (123, 181)):
+        img = _image(rng, shape)
+        pyr = M.ImagePyramid(img, levels, F.FeatureParams(), M.MatchParams())
+        top = levels - 1
+        T = M.MatchParams().T_at(top)
+        lin = M.linearize(pyr.maps[top], T)
+        L = lin.shape[-1]
+        assert np.array_equal(pyr.lin_padded[..., :L], lin)
+        assert not pyr.lin_padded[..., L:].any()
+        assert lin.any()
+        monkeypatch.setattr(M, "_BITWISE_LUT", False)
+        assert np.array_equal(M.ImagePyramid(img, levels, F.FeatureParams(), M.MatchParams()).lin_padded,
+                              pyr.lin_padded)
+        monkeypatch.setattr(M, "_BITWISE_LUT", True)

@@ -168,14 +168,46 @@ def linearize(maps, T):
 _HALVES_SLACK = 64  # bytes past the end of the column halves (the window kernel's vector blocks)
 
 
+def _linearized_responses(spread_bits, T, row_len):
+    """``linearize(response_maps(spread_bits), T)`` with each row zero-padded to `row_len`
+    positions, ``(8, T, T, row_len)`` uint8: the spread sets linearized once (a copy of one byte
+    per pixel), then the eight similarities of each by bit operations where they are the table's
+    (:data:`_BITWISE_LUT`), contiguous runs."""
+    H, W = spread_bits.shape
+    hs, ws = H // T, W // T
+    L = hs * ws
+    out = np.zeros((8, T, T, row_len), np.uint8)
+    if _BITWISE_LUT:
+        sets = np.ascontiguousarray(spread_bits.reshape(hs, T, ws, T).transpose(1, 3, 0, 2)).reshape(T, T, L)
+        _linearized_kernel(sets, out)
+    else:
+        out[..., :L] = linearize(response_maps(spread_bits), T)
+    return out
+
+
+@njit(cache=True, boundscheck=False)
+def _linearized_kernel(sets, out):
+    """``out[o, ry, rx, :L]`` = the similarity (:func:`_similarity`) of orientation o with each
+    spread set of ``sets[ry, rx]`` ``(T, T, L)``."""
+    T, _, L = sets.shape
+    for o in range(8):
+        so, up, down = np.uint8(o), np.uint8((o + 1) & 7), np.uint8((o - 1) & 7)
+        for ry in range(T):
+            for rx in range(T):
+                src, dst = sets[ry, rx], out[o, ry, rx, :L]
+                for i in range(L):
+                    dst[i] = _similarity(src[i], so, up, down)
+
+
 class ImagePyramid:
     """Spread response maps of one image at every level, computed once and shared by all parts.
 
     Attributes
     ----------
     maps : list of ndarray, shape (8, H_l, W_l), uint8
-        Made on first use at the finer levels, which keep them split by column parity
-        (:meth:`column_halves`: what the window search reads).
+        Made on first use (the finer levels keep them split by column parity,
+        :meth:`column_halves`, what the window search reads; the coarsest its linearized
+        memories).
     lin : list
         Linearized memories of the coarsest level (None at the others): views of `lin_padded`.
     lin_padded : ndarray, shape (8, T, T, L + 64), uint8
@@ -229,7 +261,7 @@ class ImagePyramid:
             padded[:h, :w] = bits
             spread_bits = spread(padded, T)
             top = level == levels - 1
-            self._maps.append(response_maps(spread_bits) if top else None)
+            self._maps.append(None)  # the top level's made on demand (`maps`) from its spread bits
             self._halves.append(None if top else _response_halves(spread_bits))
             self._padded.append(padded)
             self.shape.append((h, w))
@@ -237,17 +269,18 @@ class ImagePyramid:
             if level == 0:  # every other row and column
                 self.background = _spread_background(spread_bits, h, w)
             if top:  # rows padded with zeros for the coarse kernel; `lin` holds the views
-                n, H_, W_ = self._maps[level].shape
-                L = (H_ // T) * (W_ // T)
-                self.lin_padded = np.zeros((n, T, T, L + _LIN_PAD), np.uint8)
-                self.lin_padded[..., :L] = linearize(self._maps[level], T)
+                self._top_spread = spread_bits
+                L = (H // T) * (W // T)
+                self.lin_padded = _linearized_responses(spread_bits, T, L + _LIN_PAD)
             self.lin.append(self.lin_padded[..., :L] if top else None)
 
     @property
     def maps(self):
         """Each level's response maps, ``(8, H_l, W_l)`` uint8 (the padded size)."""
         for level, halves in enumerate(self._halves):
-            if self._maps[level] is None:
+            if halves is None:  # the coarsest level
+                self._top_maps()
+            elif self._maps[level] is None:
                 H, W = self.padded_shape[level]
                 halves = self.column_halves(level)
                 full = np.empty((halves.shape[1], H, W), np.uint8)
@@ -255,6 +288,13 @@ class ImagePyramid:
                 full[:, :, 1::2] = halves[1, :, :, : W // 2]
                 self._maps[level] = full
         return self._maps
+
+    def _top_maps(self):
+        """The coarsest level's response maps (made on first use: the search reads its linearized
+        memories)."""
+        if self._maps[-1] is None:
+            self._maps[-1] = response_maps(self._top_spread)
+        return self._maps[-1]
 
     def column_halves(self, level):
         """The level's response maps split by column parity, ``(2, 8, H_l, ceil(W_l / 2))``:
@@ -285,7 +325,7 @@ class ImagePyramid:
             if self._halves[level] is not None:
                 self._halves[level] = _grown(self._halves[level], slack)
             else:
-                self._halves[level] = _halves_of_maps(self._maps[level], slack)
+                self._halves[level] = _halves_of_maps(self._top_maps(), slack)  # only it has none
         return self._halves[level]
 
 
@@ -336,6 +376,15 @@ def _response_halves(spread_bits):
 _BITWISE_LUT = tuple(_BY_DISTANCE) == (4, 1, 0, 0, 0)
 
 
+@njit(cache=True, inline="always")
+def _similarity(v, so, up, down):
+    """:data:`LUT` ``[o, v]`` by bit operations (`so` = o, `up`, `down` its neighbouring bins, uint8):
+    4 where the spread set `v` holds o, else 1 where it holds a neighbour, else 0."""
+    own = (v >> so) & np.uint8(1)
+    near = ((v >> up) | (v >> down)) & np.uint8(1)
+    return (own << np.uint8(2)) | (near & (own ^ np.uint8(1)))
+
+
 @njit(cache=True, parallel=True, boundscheck=False)
 def _halves_kernel(spread_bits, flat, Wh):
     H, W = spread_bits.shape
@@ -353,10 +402,7 @@ def _halves_kernel(spread_bits, flat, Wh):
                 dst = flat[base: base + Wh]
                 so, up, down = np.uint8(o), np.uint8((o + 1) & 7), np.uint8((o - 1) & 7)
                 for j in range(Wh):
-                    v = half[j]
-                    own = (v >> so) & np.uint8(1)
-                    near = ((v >> up) | (v >> down)) & np.uint8(1)
-                    dst[j] = (own << np.uint8(2)) | (near & (own ^ np.uint8(1)))
+                    dst[j] = _similarity(half[j], so, up, down)
 
 
 @njit(cache=True, boundscheck=False)
