@@ -30,6 +30,14 @@ def ref_strongest_channel(d, out_gx, out_gy, out_mag):
     out_mag[:] = np.sqrt(np.take_along_axis(m, c, 2)[..., 0].astype(np.float64)).astype(np.float32)
 
 
+def ref_sobel_strongest(p, out_gx, out_gy, out_mag):
+    """`tmpl.features._sobel_strongest` as first written: cv2.Sobel (3x3, borders replicated) per
+    channel plane of `p` ``(C, H, W)``, then the strongest channel."""
+    d = [F.cv2.Sobel(ch, F.cv2.CV_16S, dx, 1 - dx, ksize=3, borderType=F.cv2.BORDER_REPLICATE)
+         for ch in p for dx in (1, 0)]
+    ref_strongest_channel(np.stack(d), out_gx, out_gy, out_mag)
+
+
 def ref_bins(gx, gy, bounds):
     """`tmpl.features._bin_of` over an image."""
     gx, gy = gx.astype(np.float64), gy.astype(np.float64)
@@ -38,10 +46,10 @@ def ref_bins(gx, gy, bounds):
     return sum((bounds[k, 0] * gy - bounds[k, 1] * gx >= 0).astype(np.uint8) for k in range(7))
 
 
-def ref_quantize(gx, gy, mag, weak, vote, bounds, out_bits):
+def ref_quantize(gx, gy, mag, weak, vote, out_bits):
     """3x3 majority vote (borders replicated): the most frequent bin, the lowest of equals, where it
     has at least `vote` of the 9 and the magnitude exceeds `weak`."""
-    raw = np.pad(ref_bins(gx, gy, bounds), 1, mode="edge")
+    raw = np.pad(ref_bins(gx, gy, F._BOUNDS), 1, mode="edge")
     h, w = gx.shape
     counts = np.zeros((8, h, w), np.int32)
     for dy in range(3):
@@ -164,7 +172,7 @@ def test_gradients_and_quantisation_equal_their_definitions(grey):
     for vote in (3, 4, 5, 6, 9):  # a strict majority (Boyer-Moore) and the counting path
         got = F.quantize(gx, gy, mag, F.FeatureParams(vote=vote))
         want = np.empty_like(got)
-        ref_quantize(gx, gy, mag, np.float32(10.0), vote, F._BOUNDS, want)
+        ref_quantize(gx, gy, mag, np.float32(10.0), vote, want)
         assert np.array_equal(got, want), vote
         assert got.any()
 
@@ -219,7 +227,8 @@ def test_detections_equal_those_of_the_reference_kernels(trained, part_stl, monk
         renderer.close()
     params = DetectParams(threshold=70, top_k=5, keep_unverified=True)
     fast = _records(Detector([db], params).detect(img, DEFAULT_CAMERA))
-    monkeypatch.setattr(F, "_strongest_channel", ref_strongest_channel)
+    monkeypatch.setattr(F, "_sobel_strongest", ref_sobel_strongest)
+    monkeypatch.setattr(M, "coarse_candidates", ref_coarse_candidates)
     monkeypatch.setattr(F, "_quantize", ref_quantize)
     monkeypatch.setattr(M, "_refine_pass", ref_refine_pass)
     monkeypatch.setattr(RF, "_contour_hits", ref_contour_hits)
@@ -330,7 +339,7 @@ def test_quantisation_of_a_dense_texture_equals_its_definition():
     for vote in (5, 6, 7, 8, 9):
         got = F.quantize(gx, gy, mag, F.FeatureParams(vote=vote))
         want = np.empty_like(got)
-        ref_quantize(gx, gy, mag, np.float32(10.0), vote, F._BOUNDS, want)
+        ref_quantize(gx, gy, mag, np.float32(10.0), vote, want)
         assert np.array_equal(got, want), vote
         assert got.any()
 
@@ -799,3 +808,125 @@ def test_mean_distance_decision_equals_the_full_mean():
         for bound in (0.5 * mean, np.nextafter(mean, 0), mean, np.nextafter(mean, 1), 1.01 * mean, 2 * mean):
             for chunk in (1, 64, 4096):
                 assert RF._mean_distance_within(tree, q, bound, chunk) == (mean <= bound), (bound, chunk)
+
+
+def ref_spread(bits, T, T_y=None):
+    """OR of the orientation bits over ``[x, x + T) x [y, y + T_y)`` (what lies past the image:
+    none), pixel by pixel."""
+    h, w = bits.shape
+    ty = T if T_y is None else T_y
+    out = np.zeros_like(bits)
+    for y in range(h):
+        for x in range(w):
+            out[y, x] = np.bitwise_or.reduce(bits[y: y + ty, x: x + T], axis=None)
+    return out
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (3, 2), (7, 5), (23, 41)])
+def test_spread_by_doubling_equals_the_window_or(shape):
+    """Spreading by doubling runs equals the OR over each pixel's window, windows longer than the
+    image and of one pixel included."""
+    rng = np.random.default_rng(14)
+    bits = ((1 << rng.integers(0, 8, shape)) * (rng.random(shape) < 0.2)).astype(np.uint8)
+    for T, T_y in ((1, None), (2, None), (5, None), (8, None), (6, 16), (3, 1), (9, 7), (70, 3)):
+        assert np.array_equal(F.spread(bits, T, T_y), ref_spread(bits, T, T_y)), (T, T_y)
+
+
+def ref_thin_edges(gx, gy, mag, min_mag, out):
+    """`tmpl.refine._thin_edges` as first written (branches, pixel by pixel)."""
+    import math
+
+    h, w = mag.shape
+    t1, t3 = math.tan(math.pi / 8), math.tan(3 * math.pi / 8)
+    out[:] = 0
+    for y in range(1, h - 1):
+        for x in range(1, w - 1):
+            m = mag[y, x]
+            if m < min_mag:
+                continue
+            ax, ay = gx[y, x], gy[y, x]
+            if ay < 0 or (ay == 0 and ax < 0):
+                ax, ay = -ax, -ay
+            r = ay / max(abs(ax), 1e-12)
+            if ax > 0:
+                b = 0 if r < t1 else 1 if r < 1.0 else 2 if r < t3 else 3
+            else:
+                b = 7 - (0 if r <= t1 else 1 if r <= 1.0 else 2 if r <= t3 else 3)
+            if r < t1:
+                m1, m2 = mag[y, x - 1], mag[y, x + 1]
+            elif r >= t3:
+                m1, m2 = mag[y - 1, x], mag[y + 1, x]
+            elif ax >= 0:
+                m1, m2 = mag[y - 1, x - 1], mag[y + 1, x + 1]
+            else:
+                m1, m2 = mag[y - 1, x + 1], mag[y + 1, x - 1]
+            if m >= m1 and m >= m2:
+                out[y, x] = 1 << b
+
+
+@pytest.mark.parametrize("shape", [(0, 0), (1, 1), (2, 5), (3, 3), (61, 83)])
+def test_thin_edges_equal_the_branching_loop(shape):
+    """The branch-free thin edges equal the loop they replaced: a blurred random image's gradients
+    (magnitude ties between neighbours included) and integer gradients on every bin boundary
+    (0, 45, 90 and 135 degrees exactly, both polarities, zeros)."""
+    rng = np.random.default_rng(15)
+    if shape[0] * shape[1]:
+        img = F.cv2.GaussianBlur(rng.integers(0, 256, shape + (3,), dtype=np.uint8), (5, 5), 0)
+        gx, gy, mag = F.gradients(img, 3)
+    else:
+        gx = gy = mag = np.zeros(shape, np.float32)
+    edge = rng.choice(np.array([-8, -3, 0, 3, 8], np.float32), (2,) + shape)
+    for a, b, m in ((gx, gy, mag), (edge[0], edge[1], np.hypot(edge[0], edge[1]).astype(np.float32))):
+        got, want = np.empty(shape, np.uint8), np.empty(shape, np.uint8)
+        RF._thin_edges(np.ascontiguousarray(a), np.ascontiguousarray(b), m, 4.0, got)
+        ref_thin_edges(a, b, m, 4.0, want)
+        assert np.array_equal(got, want)
+    if shape == (61, 83):
+        assert want.any()
+
+
+@pytest.mark.parametrize("shape", [(17, 23), (45, 61), (90, 130), (131, 187)])
+def test_coarse_hits_on_small_images_equal_the_dense_sums(trained, shape):
+    """Where templates fit in few rows or nowhere (their features' runs then cover no position),
+    the hits of the four-features-per-pass sums equal those of the dense sums, at thresholds where
+    every position is a hit (0: those where a template does not fit, at sum 0, too) and above."""
+    from tmpl.detect import Detector
+
+    rng = np.random.default_rng(16)
+    part = Detector([trained.db]).parts[0]
+    pyr = M.ImagePyramid(_image(rng, shape), 2, part.feature_params, M.MatchParams())
+    top = part.levels[-1]
+    sums = M.coarse_scores(pyr, top)
+    hs, ws = sums.shape[1:]
+    fits = (hs - (top.height - 1) // 8 > 0) & (ws - (top.width - 1) // 8 > 0)
+    for threshold in (0.0, 30.0, 60.0):
+        (hit_pos, hit_val, n_hit), _ = M._coarse_scores(pyr, top, threshold)
+        want_pos, want_val, want_n = M._hits_of_sums(sums, top.n_features, threshold)
+        assert np.array_equal(n_hit, want_n), threshold
+        for t in np.flatnonzero(n_hit):
+            assert np.array_equal(hit_pos[t, : n_hit[t]], want_pos[t, : n_hit[t]])
+            assert np.array_equal(hit_val[t, : n_hit[t]], want_val[t, : n_hit[t]])
+    if shape == (90, 130):  # templates that fit in a few rows and templates that fit nowhere
+        assert fits.any() and not fits.all()
+
+
+@pytest.mark.parametrize("levels", [1, 2])
+def test_linearized_memories_equal_the_linearized_response_maps(levels, monkeypatch):
+    """The coarsest level's linear memories, made from the spread sets in one pass, equal
+    ``linearize`` of its response maps (cv2.LUT of the table), zeros past each row's positions;
+    and the table's path (a similarity table without the bitwise form) gives the same."""
+    rng = np.random.default_rng(17)
+    for shape in ((37, 45), (123, 181)):
+        img = _image(rng, shape)
+        pyr = M.ImagePyramid(img, levels, F.FeatureParams(), M.MatchParams())
+        top = levels - 1
+        T = M.MatchParams().T_at(top)
+        lin = M.linearize(pyr.maps[top], T)
+        L = lin.shape[-1]
+        assert np.array_equal(pyr.lin_padded[..., :L], lin)
+        assert not pyr.lin_padded[..., L:].any()
+        assert lin.any()
+        monkeypatch.setattr(M, "_BITWISE_LUT", False)
+        assert np.array_equal(M.ImagePyramid(img, levels, F.FeatureParams(), M.MatchParams()).lin_padded,
+                              pyr.lin_padded)
+        monkeypatch.setattr(M, "_BITWISE_LUT", True)
