@@ -17,14 +17,16 @@ The same is available to any user without this script::
 Both methods detect each target object of an image on its own (BOP19's targets name them; as
 ``tmpl detect --dataset`` does), tmpl with the defaults of ``tmpl detect --dataset``
 (:class:`tmpl.dataset.run.DatasetDetectConfig`: unverified refined poses kept below the verified
-ones, 8 templates per coarse position and no cap on the coarse candidates of a 640 x 480 image),
+ones, 8 templates per coarse position and no cap on the coarse candidates of a 640 x 480 image,
+64 places screened, the refinement searching +-4 pixels of each level),
 linemod with its top 50 after the same NMS.  The --refine-* and --max-candidates flags compare other
 settings (``DatasetDetectConfig``'s notes give what they scored).
 
 Usage: python scripts/eval_lmo.py [--data ../shared/data/lmo-dev] [--out out/lmo] [--threshold 70]
        [--frames N] [--no-linemod] [--reuse-linemod] [--no-refine] [--verified-only] [--all-at-once]
-       [--objects ape,can,...] [--refine-top 8] [--refine-keep 4] [--refine-alternatives 3]
-       [--candidates-per-position 8] [--max-candidates 12000] [--refine-levels 1,0] [--refine-search-px 8]
+       [--objects ape,can,...] [--refine-top 8] [--screen-top 64] [--refine-keep 4] [--refine-alternatives 3]
+       [--candidates-per-position 8] [--max-candidates 12000] [--refine-levels 1,0] [--refine-search-px 4]
+       [--polish-px 0]
 Databases are cached in --out; delete them to retrain.
 """
 
@@ -97,9 +99,13 @@ def main():
     ap.add_argument("--no-linemod", action="store_true", help="skip the cv2.linemod baseline (tmpl only)")
     ap.add_argument("--no-refine", action="store_true", help="tmpl: coarse poses only (no refinement)")
     ap.add_argument("--refine-top", type=int, default=DetectParams.refine_top,
-                    help="tmpl: places screened per object and frame")
+                    help="tmpl: places refined to the end per object and frame at most (the best screened)")
     ap.add_argument("--refine-keep", type=int, default=DetectParams.refine_keep,
                     help="tmpl: places refined to the end and verified per object and frame (after screening)")
+    ap.add_argument("--screen-top", type=int, default=DatasetDetectConfig.screen_top,
+                    help="tmpl: places screened per object and frame, of which --refine-top are refined on")
+    ap.add_argument("--polish-px", type=int, default=0,
+                    help="tmpl: a last level-0 refinement of every finished find, +- this many pixels (0: none)")
     ap.add_argument("--refine-alternatives", type=int, default=DetectParams.refine_alternatives,
                     help="tmpl: templates screened per place (other viewpoints of the same place)")
     ap.add_argument("--verified-only", action="store_true", help="tmpl: drop the refined finds failing verification "
@@ -142,11 +148,12 @@ def main():
     dcfg = DatasetDetectConfig(keep_unverified=not args.verified_only, per_object=not args.all_at_once,
                                candidates_per_position=args.candidates_per_position, max_candidates=args.max_candidates,
                                refine_levels=tuple(int(v) for v in args.refine_levels.split(",")),
-                               refine_search_px=args.refine_search_px)
+                               refine_search_px=args.refine_search_px, screen_top=args.screen_top)
     # The defaults of tmpl detect --dataset (top 10), but for the places refined (--refine-top, --refine-keep).
     methods = {"tmpl": Detector(dbs, dcfg.detect_params(threshold=args.threshold, refine=not args.no_refine,
                                                         refine_top=args.refine_top,
                                                         refine_keep=args.refine_keep,
+                                                        polish_px=args.polish_px,
                                                         refine_alternatives=args.refine_alternatives)).warm_up()}
     reused = {}
     if args.reuse_linemod and not args.no_linemod:

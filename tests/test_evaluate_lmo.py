@@ -109,14 +109,15 @@ def _outline_box(cam, z, x0, y0, x1, y1, n=30):
     return ContourModel([P], [Q], np.eye(3)[None], np.zeros((1, 3)), np.array([0.0, 0.0, z]), [np.zeros(len(P), bool)])
 
 
-def test_narrow_refinement_keeps_to_the_parts_own_edges_where_clutter_lies_near():
-    """A real frame's part: a faint outline (grey 100 on 85) and, 10 pixels outside two of its
+def test_dataset_refinement_keeps_to_the_parts_own_edges_where_clutter_lies_near():
+    """A real frame's part: a faint outline (grey 100 on 85) and, 14 pixels outside two of its
     sides, a strong edge of the clutter around (a black line on white).  Refined from the true
-    pose, ``tmpl detect --dataset``'s refinement (a single image's: level 1 then 0, +-8 pixels of
-    each level, 16 at level 0) reaches the clutter's edges and takes them for the part's, and the
-    pose walks 30 mm towards the camera and aside (as the LM-O frames' cat walked off its truth:
-    ``DatasetDetectConfig``'s notes); at level 0 alone, +-4 pixels, it keeps the truth.  The
-    fields set nothing else."""
+    pose with a single image's refinement (level 1 then 0, +-8 pixels of each level, 16 at level
+    0), it reaches the clutter's edges and takes them for the part's, and the pose walks 15 mm
+    and more towards the camera (as the LM-O frames' cat walked off its truth:
+    ``DatasetDetectConfig``'s notes); ``tmpl detect --dataset``'s refinement (the same levels,
+    +-4 pixels of each) keeps the truth, as level 0 alone at +-4 does.  The fields set nothing
+    else."""
     from dataclasses import replace
 
     from tmpl.camera import DEFAULT_CAMERA
@@ -128,19 +129,56 @@ def test_narrow_refinement_keeps_to_the_parts_own_edges_where_clutter_lies_near(
     model = _outline_box(cam, z, 220, 160, 420, 320)
     img = np.full((cam.height, cam.width), 85, np.uint8)
     img[160:320, 220:420] = 100
-    img[130:150, 190:450] = 255  # white tiles above and left of the part, a black line at their border
-    img[130:350, 190:210] = 255
-    img[150, 210:430] = 0
-    img[150:330, 210] = 0
+    img[126:146, 186:450] = 255  # white tiles above and left of the part, a black line at their border
+    img[126:350, 186:206] = 255
+    img[146, 206:430] = 0
+    img[146:330, 206] = 0
     view = CameraView.from_image(np.dstack([img] * 3), cam)
-    default = DatasetDetectConfig().detect_params().refinement
-    narrow = DatasetDetectConfig(refine_levels=(0,), refine_search_px=4).detect_params().refinement
-    assert default == DetectParams().outline_only().refinement
-    assert replace(narrow, levels=default.levels, search_px=default.search_px) == default
-    wide = refine_pose(model, [view], np.eye(4), default).T_base_obj
-    kept = refine_pose(model, [view], np.eye(4), narrow).T_base_obj
-    assert np.abs(kept[:3, 3]).max() < 0.001 and np.allclose(kept[:3, :3], np.eye(3), atol=1e-3), kept
+    single = DetectParams().outline_only().refinement
+    dataset = DatasetDetectConfig().detect_params().refinement
+    level0 = DatasetDetectConfig(refine_levels=(0,), refine_search_px=4).detect_params().refinement
+    assert dataset.levels == single.levels and dataset.search_px < single.search_px
+    for other in (dataset, level0):
+        assert replace(other, levels=single.levels, search_px=single.search_px) == single
+    wide = refine_pose(model, [view], np.eye(4), single).T_base_obj
     assert wide[2, 3] < -0.015, wide  # nearer by more than 3 % of the distance
+    for params in (dataset, level0):
+        kept = refine_pose(model, [view], np.eye(4), params).T_base_obj
+        assert np.abs(kept[:3, 3]).max() < 0.001 and np.allclose(kept[:3, :3], np.eye(3), atol=1e-3), (params, kept)
+
+
+def test_dataset_detection_screens_more_places_than_it_refines(trained):
+    """``tmpl detect --dataset`` screens 64 places per object and image (the LM-O frames' true
+    places rank far below 8th by the coarse significance) and refines the best screened 8 of
+    them: on a scene where the fixture part lies among more than 8 coarse places, the dataset's
+    detector screens them all, the single image's 8, and both finish no more than 8."""
+    from dataclasses import replace
+
+    from tmpl.dataset.run import DatasetDetectConfig
+    from tmpl.detect import DetectParams, Detector
+    from tmpl.templates import load_db
+
+    p = DatasetDetectConfig().detect_params()
+    assert p.screen_top == 64 and p.refine_top == DetectParams().refine_top == 8
+    db = load_db(trained.path)
+    rng = np.random.default_rng(3)
+    img = (rng.random((db.camera.height, db.camera.width)) < 0.5).astype(np.uint8) * 255  # dense clutter
+    img = np.dstack([img] * 3)
+    screened = {}
+    for name, params in (("dataset", p), ("single", replace(DetectParams(), keep_unverified=True))):
+        det = Detector([db], replace(params, threshold=40.0))
+        calls = []
+        real = det._refine
+
+        def spy(groups, parts, pyramids, camera, real=real, calls=calls):
+            calls.append(len(groups))
+            return real(groups, parts, pyramids, camera)
+
+        det._refine = spy
+        dets = det.detect(img)
+        screened[name] = calls[0]
+        assert sum(d.refined for d in dets) <= 8
+    assert screened["single"] == 8 and 8 < screened["dataset"] <= 64, screened
 
 
 def test_dataset_search_keeps_every_coarse_candidate_of_a_vga_image():

@@ -99,21 +99,42 @@ class DatasetDetectConfig:
     refine_levels : tuple of int
     refine_search_px : int
         The refinement's pyramid levels and correspondence search (:class:`tmpl.refine.RefineParams`
-        ``levels`` and ``search_px``), as for single images: (1, 0) and 8.  On a real photograph the
-        search at level 1 (16 level-0 pixels along each normal) reaches the dense texture and
-        clutter around the part, and the moving edges walk off a right start: on the first 30 LM-O
-        frames (every other one), refined as the detector refines a find, from the true pose cat
-        kept AR_MSSD / AR_MSPD 0.18 / 0.73 of the truth's 1 / 1, eggbox 0.19 / 0.71, the eight
-        objects 0.43 / 0.80 on average; at level 0 alone, +-4 pixels, cat 0.45 / 0.92, eggbox
-        0.46 / 0.89, the eight 0.60 / 0.92; from the nearest template's coarse pose at the true
-        place 0.35 / 0.76 -> 0.48 / 0.87 (``scripts/lmo_losses.py --refine``).  Yet the finds the
-        search returns start farther off (the template scoring best at the true place turns the
-        part by more than 15 degrees in 53-100 % of the instances, ``--places``), and the narrow
-        basin lost them: on the first 50 frames, eight objects, AR_MSSD / AR_MSPD 0.072 / 0.113 ->
-        0.059 / 0.101 (duck 0.249 / 0.413 -> 0.130 / 0.270; ape 0.036 / 0.091 -> 0.077 / 0.127);
-        level 0 at +-4 pixels after screening at level 1 (+-8; a patch of the detector, not kept)
-        kept the level-1 drift and scored as before (0.073 / 0.117).  So the defaults stay; the
-        fields let ``scripts/eval_lmo.py`` compare.
+        ``levels`` and ``search_px``): levels (1, 0) as for single images, but +-4 pixels of each
+        level instead of 8.  On a real photograph the search at level 1 +-8 (16 level-0 pixels
+        along each normal) reaches the dense texture and clutter around the part, takes their
+        stronger edges for the part's, and walks off a right start, mostly towards the camera
+        (the contour grows onto edges outside it): refined from the true pose as the detector
+        refines a find, first 30 LM-O frames, the median depth error was -8.1 % of the distance
+        for cat (rotation 23 degrees), -3.4 % driller, -4.2 % eggbox, -5.4 % ape; BOP19's MSSD
+        is a 3-D error (5 % of the diameter is 0.6-1 % of the distance there).  Level 0 alone at
+        +-4 pixels keeps the truth too (cat -1.8 %, 11 degrees) but loses the far-off starts the
+        search returns (session 9: eight objects, 50 frames, AR_MSSD / AR_MSPD 0.072 / 0.113 ->
+        0.059 / 0.101); +-4 at both levels keeps a basin of +-8 level-0 pixels.  First 30 frames,
+        `screen_top` 64, +-8 -> +-6 -> +-4 -> +-3: cat 0.038 / 0.062 -> 0.055 / 0.062 -> 0.110 /
+        0.128 -> 0.134 / 0.210, driller 0.060 / 0.087 -> 0.083 / 0.087 -> 0.087 / 0.083 -> 0.087 /
+        0.083; the other six objects at +-8 -> +-4 -> +-3: ape 0.079 / 0.161 -> 0.111 / 0.232 ->
+        0.118 / 0.236, duck 0.279 / 0.421 -> 0.296 / 0.461 -> 0.239 / 0.375, can, glue and
+        holepuncher within an instance or two, eggbox 0.012 / 0.056 -> 0 / 0.004 (one instance).
+        A last level-0 polish at +-2 pixels after +-4 (``polish_px``) changed nothing beyond an
+        instance (cat 0.103 / 0.159, driller 0.083 / 0.083).
+    screen_top : int
+        Places screened per object and image (:class:`tmpl.detect.DetectParams` ``screen_top``;
+        a single image's detection screens as many as it may refine, 8); the best screened ones
+        are refined to the end (with `keep_unverified`, ``refine_keep``: 4).  On the LM-O frames
+        the truth's place ranks far below 8th by the coarse search's significance (the best find
+        near the truth ranked 10th-470th in most of cat's instances, first 30 frames,
+        ``scripts/lmo_losses.py``), and screening (a few iterations at level 1 on every other
+        contour point) is cheap.  First 30 frames, all eight objects, AR_MSSD / AR_MSPD
+        (``scripts/eval_lmo.py --frames 30``): screen_top 8 and +-8 pixels (before) 0.087 / 0.129;
+        8 and +-4: cat 0.086 / 0.093, driller 0.030 / 0.030; 24 and +-4: 0.101 / 0.148 (driller
+        0.030 / 0.030); 64 and +-4: 0.104 / 0.157 (ape 0.111 / 0.232, can 0.140 / 0.157, cat
+        0.110 / 0.128, driller 0.087 / 0.083, duck 0.296 / 0.461, eggbox 0 / 0.004, glue 0.062 /
+        0.131, holepuncher 0.013 / 0.053), every object but eggbox at twice cv2.linemod's or more
+        on both; refining 8 of the 64 instead of 4, 0.104 / 0.156 for 16 % more time.  More
+        places cost can (0.203 / 0.200 -> 0.140 / 0.157) and holepuncher (0.067 / 0.103 -> 0.013 /
+        0.053): their true places ranked among the first 8 by significance, and clutter places
+        screen better.  CPU time per image, three objects, under contention: 1.06 s (8 places)
+        -> 1.53-1.58 s (64, +-8).
     """
 
     keep_unverified: bool = True
@@ -122,7 +143,8 @@ class DatasetDetectConfig:
     per_object: bool = True
     interior_check: bool = False
     refine_levels: tuple = (1, 0)
-    refine_search_px: int = 8
+    refine_search_px: int = 4
+    screen_top: int = 64
 
     def detect_params(self, base=None, **fields):
         """`base` (default :class:`tmpl.detect.DetectParams`'s defaults) with these settings and
@@ -135,7 +157,8 @@ class DatasetDetectConfig:
         if not self.interior_check:
             base = base.outline_only()
         refinement = replace(base.refinement, levels=tuple(self.refine_levels), search_px=self.refine_search_px)
-        return replace(base, keep_unverified=self.keep_unverified, match=match, refinement=refinement, **fields)
+        return replace(base, keep_unverified=self.keep_unverified, match=match, refinement=refinement,
+                       **{"screen_top": self.screen_top, **fields})
 
 
 def parse_obj_map(items):
