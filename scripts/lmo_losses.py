@@ -266,6 +266,7 @@ def main():
                                ref_ok=vr.passed, ref_fail=failing_checks(vr, rp), coarse_deg=rot_deg(d.R_cam_obj, R),
                                coarse_mm=1000 * float(np.linalg.norm(d.t_cam_obj - tr)))
                 rows[name].append(rec)
+    reach = max(params.refine_top, params.screen_top or 0)  # the places the detector screens
     for name, rs in rows.items():
         print(f"\n== {name}: {len(rs)} instances")
         print(f"{'frame':>5} {'visib':>5} {'dist':>5} {'cov_deg':>7} {'cov_dz':>6} {'oracle':>6} {'n_good':>6} "
@@ -302,7 +303,8 @@ def main():
         n = len(rs)
         f = lambda k: np.mean([bool(k(r)) for r in rs]) if n else np.nan
         print(f"summary {name}: median cover {np.median([r['cover_deg'] for r in rs]):.1f} deg; "
-              f"some find near truth {f(lambda r: r['n_good'] > 0):.2f}; in top 8 of object {f(lambda r: 0 <= r['rank_obj'] < 8):.2f}; "
+              f"some find near truth {f(lambda r: r['n_good'] > 0):.2f}; in top 8 of object {f(lambda r: 0 <= r['rank_obj'] < 8):.2f}, "
+              f"among the {reach} screened {f(lambda r: 0 <= r['rank_obj'] < reach):.2f}; "
               f"top 1 {f(lambda r: r['rank_obj'] == 0):.2f}; refined within 5cm/15deg "
               f"{f(lambda r: r['ref_mm'] < 50 and r['ref_deg'] < 15):.2f}; refined verified {f(lambda r: r['ref_ok']):.2f}; "
               f"truth verifies {f(lambda r: r['truth_ok']):.2f}")

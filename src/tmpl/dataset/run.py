@@ -133,8 +133,11 @@ class DatasetDetectConfig:
         on both; refining 8 of the 64 instead of 4, 0.104 / 0.156 for 16 % more time.  More
         places cost can (0.203 / 0.200 -> 0.140 / 0.157) and holepuncher (0.067 / 0.103 -> 0.013 /
         0.053): their true places ranked among the first 8 by significance, and clutter places
-        screen better.  CPU time per image, three objects, under contention: 1.06 s (8 places)
-        -> 1.53-1.58 s (64, +-8).
+        screen better; finishing the coarse search's best 1 or 2 places before the screened ones
+        (a patch of the detector, not kept) scored 0.098 / 0.146 and 0.100 / 0.142.  First 50
+        frames: 0.076 / 0.116 -> 0.081 / 0.124.  CPU time per object and image (cat, driller,
+        eggbox, duck, 10 frames, interleaved, one thread, under contention): median 0.082 ->
+        0.135 s, mean 0.187 -> 0.232 s.
     """
 
     keep_unverified: bool = True
