@@ -111,7 +111,9 @@ class Breakdown:
     - ``failed verification``: an overlapping find is refined correctly but fails verification;
     - ``outranked``: it passes but tmpl's top detection is another find.
 
-    Beside each lost image the report gives what refinement does from the true pose itself
+    Beside each lost image the report gives the least rotation error of a coarse find on the
+    truth's box (``best coarse rot``), of a refined one (``refined to``: where the refinement left
+    the truth's place; NaN where none was refined), and what refinement does from the true pose itself
     (``from truth``), with the detector's refinement (its levels, coarse to fine) and at level 0
     alone: ``kept`` where the refined pose is still correct, ``drifts`` where it is not (the
     refiner leaves the truth for other edges), each with ``P`` where the result passes
@@ -176,7 +178,9 @@ class Breakdown:
         else:
             cat = "outranked"
         ver = [round(float(d.verification), 2) for _, d in good]
-        self.rows.append((kind, cat, len(pool), best_rot, ver, self._from_truth(img, T) if cat != "ok" else ""))
+        # Where the refinement left the truth's place: the least rotation error of its refined finds.
+        ended = min((self._correct(d.pose, T)[1] for _, d in over), default=np.nan)
+        self.rows.append((kind, cat, len(pool), best_rot, ver, self._from_truth(img, T) if cat != "ok" else "", ended))
 
     def _from_truth(self, img, T):
         """Refined from the true pose with the detector's refinement, then at level 0 alone:
@@ -205,7 +209,8 @@ class Breakdown:
         for c, v in sorted(cats.items()):
             if c != "ok":
                 print(f"      {c:<26} hits on truth {[r[2] for r in v]}, best coarse rot deg "
-                      f"{[round(float(r[3]), 1) for r in v]}, verification of correct {[r[4] for r in v]}, "
+                      f"{[round(float(r[3]), 1) for r in v]}, refined to rot deg {[round(float(r[6]), 1) for r in v]}, "
+                      f"verification of correct {[r[4] for r in v]}, "
                       f"from truth {[r[5] for r in v]}")
 
 

@@ -504,6 +504,15 @@ def test_screening_by_lift_is_verifications_lift_and_discounts_dense_texture(bra
     assert out["texture"][0] > 0.3 and out["texture"][1] < 0.5 * out["texture"][0], out
 
 
+def planted_on_photo(db, renderer, files, rng):
+    """(T_cam_obj, image): the part planted between template poses over one of the photographs."""
+    bg = cv2.imread(str(files[rng.integers(len(files))]))[..., ::-1]
+    bg = np.ascontiguousarray(cv2.resize(bg, (DEFAULT_CAMERA.width, DEFAULT_CAMERA.height)))
+    T = between_pose(db, rng, off_axis=0.15)
+    img, _ = plant(renderer, T, DEFAULT_CAMERA, bg, rng, noise=3.0)
+    return T, img
+
+
 def test_polish_verifies_more_finds_refined_from_10_degrees_over_real_photographs(bracket_db, renderer):
     """``DetectParams.polish_px``: a find refined at the refinement's levels and then once more
     at level 0 within +-2 px is right and verified more often over the LM-O photographs (dense
@@ -525,10 +534,7 @@ def test_polish_verifies_more_finds_refined_from_10_degrees_over_real_photograph
     rng = np.random.default_rng(3)
     n = {"levels": 0, "polished": 0}
     for _ in range(8):
-        bg = cv2.imread(str(files[rng.integers(len(files))]))[..., ::-1]
-        bg = np.ascontiguousarray(cv2.resize(bg, (DEFAULT_CAMERA.width, DEFAULT_CAMERA.height)))
-        T = between_pose(bracket_db, rng, off_axis=0.15)
-        img, _ = plant(renderer, T, DEFAULT_CAMERA, bg, rng, noise=3.0)
+        T, img = planted_on_photo(bracket_db, renderer, files, rng)
         view = CameraView.from_image(img, DEFAULT_CAMERA, feature_params=part.feature_params)
         for _ in range(4):
             a, b = rng.normal(size=3), rng.normal(size=3)
@@ -577,3 +583,89 @@ def test_outline_only_parameters_have_no_polish():
     polish out (it locked the flange's tracking cell on a wrong turn); the detector's default has it."""
     assert DetectParams().polish_px > 0 and DetectParams().outline_only().polish_px == 0
     assert DetectParams(polish_px=3).outline_only() == DetectParams().outline_only()
+
+
+def test_the_failed_places_confirming_most_are_rescued_and_a_rescued_find_is_a_detection(bracket_db, renderer,
+                                                                                        monkeypatch):
+    """``rescue_top`` / ``rescue_min_share``: of the finished places that fail verification, the
+    ``rescue_top`` confirming most (at least ``rescue_min_share``) are refined again from other
+    starts (:meth:`Detector._rescue`), none with 0; one that then verifies is a detection, the
+    others are dropped.  Finishing and rescuing are stubbed: every place fails, confirming a
+    random share."""
+    rng = np.random.default_rng(5)
+    img, _ = plant(renderer, between_pose(bracket_db, rng), DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+    given, rescued = [], []
+    draw = np.random.default_rng(0)
+
+    def finish(self, d, T, part, view, rest, retry=False):
+        d.R_cam_obj_refined, d.t_cam_obj_refined = T[:3, :3].copy(), T[:3, 3].copy()
+        d.verification, d.verification_significance = float(draw.uniform(0.1, 0.9)), 1.0
+        d.verified = d.outline_verified = False
+        given.append(d.verification)
+        return d
+
+    def rescue(self, d, part, view, rest):
+        rescued.append(d.verification)
+        d.verified = len(rescued) == 1  # the first rescued verifies
+        return d
+
+    monkeypatch.setattr(Detector, "_finish", finish)
+    monkeypatch.setattr(Detector, "_rescue", rescue)
+    base = DetectParams(threshold=60, refine_alternatives=1, turn_tol=0.0, finish_on_outline=False, refine_top=6)
+    for top, least in ((0, 0.0), (2, 0.0), (3, 0.0), (3, 0.6)):
+        given.clear()
+        rescued.clear()
+        found = Detector([bracket_db], replace_params(base, rescue_top=top, rescue_min_share=least)).detect(img)
+        assert len(given) == 6  # one find per place, every place finished
+        expected = sorted((s for s in given if s >= least), reverse=True)[:top]
+        assert rescued == expected, (top, least, given)
+        assert [d.verified for d in found] == ([True] if expected else [])
+        if expected:
+            assert found[0].verification == expected[0]
+
+
+def test_outline_only_parameters_rescue_nothing():
+    """The tracker's and the dataset runs' parameters leave the rescue out (not measured on the
+    tracking cells); the detector's default has it."""
+    assert DetectParams().rescue_top > 0 and DetectParams().outline_only().rescue_top == 0
+
+
+def test_rescue_verifies_more_finds_refined_from_15_degrees_over_real_photographs(bracket_db, renderer):
+    """``Detector._rescue``: finds screened and finished as the detector does from starts turned 15
+    degrees and moved 3 mm off the truth over the LM-O photographs, and failing verification, come
+    back right (within 2 degrees and 3 mm) and verified from the rescue's starts (level 0 from the
+    coarse pose, then the refined pose turned); none verified more than 5 degrees off.  8 scenes, 4
+    starts each (seen: 27 of 32 right and verified at once, 4 of the 5 others rescued)."""
+    from conftest import shared_data
+    from tmpl.detect import Detection
+    from tmpl.refine import CameraView, apply_increment, refine_pose
+
+    files = sorted(shared_data("lmo-dev", "test").glob("*/rgb/*.png"))
+    det = Detector([bracket_db])
+    part = det.parts[0]
+    rp = det.params.refinement
+    first = dataclasses.replace(rp, levels=rp.levels[:1], max_iter=det.params.screen_iter)
+    rest = dataclasses.replace(rp, levels=rp.levels[1:], chamfer_iter=0)
+    rng = np.random.default_rng(3)
+    n = {"finished": 0, "failed": 0, "rescued": 0, "wrong": 0}
+    for _ in range(8):
+        T, img = planted_on_photo(bracket_db, renderer, files, rng)
+        view = CameraView.from_image(img, DEFAULT_CAMERA, feature_params=part.feature_params)
+
+        def right(f):
+            return np.degrees(rotation_angle(f.pose[0], T[:3, :3])) < 2.0 and np.linalg.norm(f.pose[1] - T[:3, 3]) < 0.003
+
+        for _ in range(4):
+            a, b = rng.normal(size=3), rng.normal(size=3)
+            T0 = apply_increment(T, np.r_[a / np.linalg.norm(a) * np.radians(15), b / np.linalg.norm(b) * 0.003],
+                                 part.contour.centre)
+            Ts = refine_pose(part.contour.thinned(det.params.screen_step), [view], T0, first).T_base_obj
+            f = det._finish(Detection("bracket", 0, 80.0, np.zeros(4), T0[:3, :3], T0[:3, 3], np.zeros(2)), Ts, part,
+                            view, rest)
+            n["finished"] += bool(right(f) and f.verified)
+            if not f.verified:
+                n["failed"] += 1
+                f = det._rescue(f, part, view, rest)
+                n["rescued"] += bool(right(f) and f.verified)
+                n["wrong"] += bool(f.verified and np.degrees(rotation_angle(f.pose[0], T[:3, :3])) > 5.0)
+    assert n["rescued"] >= 3 and n["wrong"] == 0, n

@@ -174,6 +174,23 @@ class DetectParams:
     twin_interior : bool
         The choice between a place's find and its near-symmetric turn
         (:func:`tmpl.refine.distinctive_shares`) counts the interior points too.
+    rescue_top : int
+        Of the finished places that fail verification, the `rescue_top` whose best find confirms
+        most (at least `rescue_min_share` of its contour) are refined again from other starts
+        (:meth:`Detector._rescue`): from the find's coarse pose at level 0 alone, and where that
+        fails, from its refined pose turned by +-`rescue_turn_deg` about each camera axis (the
+        six screened, the best finished); a rescued pose counts where it verifies and its interior
+        points lift at least `rescue_interior_lift` (a second start fits clutter too: without that
+        bar 3 clutter finds of 36 photographs got through, each with an interior lift of 0.23-0.40,
+        the rescued true ones 0.87-0.95).  0: no rescue (:meth:`outline_only`: none, not measured
+        on the tracking cells).  Why: on ``scripts/bench_detect.py``'s scenes (seeds 0-2) 19 of
+        the 45 misses had the truth's place refined, from coarse starts 8-17 degrees off, to a
+        wrong pose (``--breakdown``: "wrong pose: none in pool"), and the refiner kept the truth
+        from the truth itself: the starts, not the image, were at fault; most ended 5-14 degrees
+        off, in a false minimum that the first level's search (+-8 of its pixels, +-16 at level 0)
+        had reached on texture edges.
+    rescue_min_share, rescue_turn_deg, rescue_interior_lift : float
+        See `rescue_top`.
     keep_unverified : bool
         Keep the refined finds that fail verification, after the verified ones (``verified``
         False), instead of dropping them, and after them the places refinement did not finish
@@ -209,6 +226,10 @@ class DetectParams:
     polish_min_share: float = 0.5
     twin_interior: bool = True
     finish_on_outline: bool = True
+    rescue_top: int = 2
+    rescue_min_share: float = 0.5
+    rescue_turn_deg: float = 6.0
+    rescue_interior_lift: float = 0.6
 
     def __post_init__(self):
         # One check per kind of field (tmpl.checks): each bad value, a string included, raises
@@ -220,7 +241,7 @@ class DetectParams:
         if self.screen_rank not in ("share", "lift"):
             raise InputError(f"screen_rank: expected 'share' or 'lift', got {self.screen_rank!r}")
         ints = [("top_k", 1), ("chamfer_retry", 0), ("refine_top", 1), ("refine_alternatives", 1), ("refine_keep", 1),
-                ("screen_step", 1), ("screen_iter", 1), ("polish_px", 0)]
+                ("screen_step", 1), ("screen_iter", 1), ("polish_px", 0), ("rescue_top", 0)]
         for name in ("evidence_cell_px", "screen_top"):
             if getattr(self, name) is not None:
                 ints.append((name, 1))
@@ -231,7 +252,8 @@ class DetectParams:
             integer(v, name, lo)
         for name, lo, hi in (("threshold", 0.0, 100.0), ("coarse_margin", 0.0, 100.0), ("nms_iou", 0.0, 1.0),
                              ("alternative_min_deg", 0.0, 180.0), ("refine_margin", 0.0, math.inf),
-                             ("turn_tol", 0.0, math.inf), ("retry_lift", 0.0, 1.0), ("polish_min_share", 0.0, 1.0), ("interior_retry_scale", 0.0, 1.0)):
+                             ("turn_tol", 0.0, math.inf), ("retry_lift", 0.0, 1.0), ("rescue_turn_deg", 0.0, 90.0),
+                             ("rescue_min_share", 0.0, 1.0), ("rescue_interior_lift", 0.0, 1.0), ("polish_min_share", 0.0, 1.0), ("interior_retry_scale", 0.0, 1.0)):
             number(getattr(self, name), name, lo, hi)
         for name in ("refine", "keep_unverified", "twin_interior", "finish_on_outline"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
@@ -244,7 +266,7 @@ class DetectParams:
         use these: with the polish, the flange's cell fl1 of the lead's tracking cells locked its
         fused estimate on a wrong turn, 156 degrees median over the last half, 0.6 without)."""
         return replace(self, refinement=replace(self.refinement, min_interior_lift=0.0), interior_retry_scale=0.0,
-                       twin_interior=False, polish_px=0)
+                       twin_interior=False, polish_px=0, rescue_top=0)
 
     @property
     def cell_px(self):
@@ -633,7 +655,8 @@ class Detector:
         for i, (_, _, part, view, _, box) in enumerate(screened):
             if taken[i]:
                 continue
-            if len(verified) + len(failed) >= self.params.refine_keep or finished >= self.params.refine_top:
+            kept = len(verified) + (len(failed) if self.params.keep_unverified else 0)
+            if kept >= self.params.refine_keep or finished >= self.params.refine_top:
                 break
             finished += 1
             same = [j for j in range(i, len(screened)) if not taken[j] and screened[j][2] is part
@@ -656,8 +679,17 @@ class Detector:
             if len(turns) and (lead.verified or lead.verification >= rp.min_confirmed):
                 place += [self._finish(replace(lead), lead.T_cam_obj @ S, part, view, rest) for S in turns]
             best = self._best_of_place(place, part, view)
-            if best.verified or self.params.keep_unverified:
-                (verified if best.verified else failed).append(best)
+            if best.verified or self.params.keep_unverified or self.params.rescue_top:
+                (verified if best.verified else failed).append((best, part, view))
+        # The failed places confirming most, rescued from other starts (see rescue_top).
+        near = sorted((f for f in failed if f[0].verification >= self.params.rescue_min_share),
+                      key=lambda f: -f[0].verification)[:self.params.rescue_top]
+        for f in near:
+            if self._rescue(*f, rest).verified:
+                failed.remove(f)
+                verified.append(f)
+        verified = [f[0] for f in verified]
+        failed = [f[0] for f in failed] if self.params.keep_unverified else []
         verified.sort(key=lambda d: -d.verification_significance)
         failed.sort(key=lambda d: -d.verification_significance)
         return verified + failed + unrefined
@@ -693,6 +725,31 @@ class Detector:
         d.outline_verified = ver.outline_passed
         return d
 
+    def _rescue(self, d, part, view, rest):
+        """Refine a place's failed find `d` again from other starts, in place where one verifies:
+        first from its coarse pose at level 0 alone (the coarser level's wider search can take
+        texture edges for the part's and leave a good start), then from its refined pose turned by
+        +-``rescue_turn_deg`` about each camera axis, screened, the best screened finished.
+        Returns `d`."""
+        rp = self.params.refinement
+        level0 = replace(rp, levels=(0,), chamfer_iter=0)
+        T = self._finish(replace(d), make_T(d.R_cam_obj, d.t_cam_obj), part, view, level0)
+        if not T.verified and self.params.rescue_turn_deg > 0:
+            first = replace(level0, max_iter=self.params.screen_iter)
+            thin = part.contour.thinned(self.params.screen_step)
+            screened = []
+            for T0 in turned_starts(d.T_cam_obj, part.contour.centre, self.params.rescue_turn_deg):
+                T1 = refine_pose(thin, [view], T0, first).T_base_obj
+                screened.append((confirmed_share(part.contour, view, T1, rp), T1))
+            T = self._finish(replace(d), max(screened, key=lambda s: s[0])[1], part, view, level0)
+        if T.verified and not verify(part.contour, view, T.T_cam_obj, rp).interior_lift >= self.params.rescue_interior_lift:
+            T.verified = False  # a second start fits clutter too: the interior must confirm it
+        if T.verified:
+            for name in ("R_cam_obj_refined", "t_cam_obj_refined", "verification", "verification_significance",
+                         "verified", "outline_verified"):
+                setattr(d, name, getattr(T, name))
+        return d
+
     def _best_of_place(self, group, part, view):
         """The best refined find of one place: verified first, then by the share confirmed,
         except that a verified find turned by at least ``alternative_min_deg`` from the leader
@@ -726,6 +783,34 @@ class Detector:
         R, tvec = coarse_pose(db.R_cam_obj[ti], db.model_centre, db.distance_m[ti], u, v, camera, db.camera)
         bbox = np.array([corner_x, corner_y, db.bbox[ti, 2], db.bbox[ti, 3]], float)
         return Detection(db.name, ti, score, bbox, R, tvec, np.array([u, v]), z, camera)
+
+
+def turned_starts(T_cam_obj, centre_obj, deg):
+    """The pose turned by +-`deg` degrees about each camera axis through the part's centre: six
+    more starting poses for the refinement around one coarse pose.
+
+    Parameters
+    ----------
+    T_cam_obj : ndarray, shape (4, 4)
+    centre_obj : ndarray, shape (3,)
+        The part's centre in the object frame (metres).
+    deg : float
+
+    Returns
+    -------
+    list of ndarray, shape (4, 4)
+        ``T_cam_obj`` turned, the part's centre where it was (camera frame).
+    """
+    from .frames import exp_so3
+
+    R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
+    c = R @ centre_obj + t
+    out = []
+    for axis in np.eye(3):
+        for sign in (1.0, -1.0):
+            D = exp_so3(sign * math.radians(deg) * axis)
+            out.append(make_T(D @ R, c - D @ (c - t)))
+    return out
 
 
 def detect(image, databases, camera=None, params=DetectParams()):
