@@ -22,7 +22,9 @@ the places, best screened first (by the lift of the screened contour over chance
 verification are dropped (so they do not count towards ``refine_keep``, and on a cluttered image
 every screened place may be refined; where a place's finished finds fit the outline and the
 interior points refuse them, its other screened finds are finished too, ``finish_on_outline``)
-and the rest ranked by their verification significance.  Each place's verified best is refined once
+and the rest ranked by their verification significance; the ``rescue_top`` failed places that
+confirm most are refined again from other starts and kept where verification and their interior
+points confirm them (:meth:`Detector._rescue`).  Each place's verified best is refined once
 more turned by each near-symmetry of its part (``turn_tol``), and the image decides between the
 two where their contours differ.  Where the recall is lost and why these stages
 exist: ``scripts/bench_detect.py --breakdown``.  A Detection keeps its coarse pose in ``R_cam_obj``/``t_cam_obj`` (their
