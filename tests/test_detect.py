@@ -587,11 +587,11 @@ def test_outline_only_parameters_have_no_polish():
 
 def test_the_failed_places_confirming_most_are_rescued_and_a_rescued_find_is_a_detection(bracket_db, renderer,
                                                                                         monkeypatch):
-    """``rescue_top`` / ``rescue_min_share``: of the finished places that fail verification, the
+    """``rescue_top`` / ``rescue_min_share``: where every finished place fails verification, the
     ``rescue_top`` confirming most (at least ``rescue_min_share``) are refined again from other
     starts (:meth:`Detector._rescue`), none with 0; one that then verifies is a detection, the
-    others are dropped.  Finishing and rescuing are stubbed: every place fails, confirming a
-    random share."""
+    others are dropped; where a place verified, none is rescued.  Finishing and rescuing are
+    stubbed: every place fails (but the one asked to pass), confirming a random share."""
     rng = np.random.default_rng(5)
     img, _ = plant(renderer, between_pose(bracket_db, rng), DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
     given, rescued = [], []
@@ -600,7 +600,7 @@ def test_the_failed_places_confirming_most_are_rescued_and_a_rescued_find_is_a_d
     def finish(self, d, T, part, view, rest, retry=False):
         d.R_cam_obj_refined, d.t_cam_obj_refined = T[:3, :3].copy(), T[:3, 3].copy()
         d.verification, d.verification_significance = float(draw.uniform(0.1, 0.9)), 1.0
-        d.verified = d.outline_verified = False
+        d.verified = d.outline_verified = len(given) == passing
         given.append(d.verification)
         return d
 
@@ -612,14 +612,14 @@ def test_the_failed_places_confirming_most_are_rescued_and_a_rescued_find_is_a_d
     monkeypatch.setattr(Detector, "_finish", finish)
     monkeypatch.setattr(Detector, "_rescue", rescue)
     base = DetectParams(threshold=60, refine_alternatives=1, turn_tol=0.0, finish_on_outline=False, refine_top=6)
-    for top, least in ((0, 0.0), (2, 0.0), (3, 0.0), (3, 0.6)):
+    for top, least, passing in ((0, 0.0, -1), (2, 0.0, -1), (3, 0.0, -1), (3, 0.6, -1), (3, 0.0, 2)):
         given.clear()
         rescued.clear()
         found = Detector([bracket_db], replace_params(base, rescue_top=top, rescue_min_share=least)).detect(img)
         assert len(given) == 6  # one find per place, every place finished
-        expected = sorted((s for s in given if s >= least), reverse=True)[:top]
+        expected = [] if passing >= 0 else sorted((s for s in given if s >= least), reverse=True)[:top]
         assert rescued == expected, (top, least, given)
-        assert [d.verified for d in found] == ([True] if expected else [])
+        assert [d.verified for d in found] == ([True] if expected or passing >= 0 else [])
         if expected:
             assert found[0].verification == expected[0]
 

@@ -177,7 +177,7 @@ class DetectParams:
         The choice between a place's find and its near-symmetric turn
         (:func:`tmpl.refine.distinctive_shares`) counts the interior points too.
     rescue_top : int
-        Of the finished places that fail verification, the `rescue_top` whose best find confirms
+        Where no finished place passes verification, the `rescue_top` whose best find confirms
         most (at least `rescue_min_share` of its contour) are refined again from other starts
         (:meth:`Detector._rescue`): from the find's coarse pose at level 0 alone, and where that
         fails, from its refined pose turned by +-`rescue_turn_deg` about each camera axis (the
@@ -683,9 +683,10 @@ class Detector:
             best = self._best_of_place(place, part, view)
             if best.verified or self.params.keep_unverified or self.params.rescue_top:
                 (verified if best.verified else failed).append((best, part, view))
-        # The failed places confirming most, rescued from other starts (see rescue_top).
-        near = sorted((f for f in failed if f[0].verification >= self.params.rescue_min_share),
-                      key=lambda f: -f[0].verification)[:self.params.rescue_top]
+        # Where no place verified: the failed places confirming most, rescued from other starts
+        # (see rescue_top).
+        near = [] if verified else sorted((f for f in failed if f[0].verification >= self.params.rescue_min_share),
+                                          key=lambda f: -f[0].verification)[:self.params.rescue_top]
         for f in near:
             if self._rescue(*f, rest).verified:
                 failed.remove(f)
