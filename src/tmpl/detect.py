@@ -190,7 +190,11 @@ class DetectParams:
         wrong pose (``--breakdown``: "wrong pose: none in pool"), and the refiner kept the truth
         from the truth itself: the starts, not the image, were at fault; most ended 5-14 degrees
         off, in a false minimum that the first level's search (+-8 of its pixels, +-16 at level 0)
-        had reached on texture edges.
+        had reached on texture edges.  With 2 (seeds 0-2, 36 images per part and background): the
+        bracket 28 -> 29 right on synthetic clutter and 20 -> 21 over photographs, T-LESS obj 05
+        unchanged (31, 20), false finds unchanged; 0.90-1.06 times the CPU time (interleaved,
+        under contention).  Rescuing where a place had verified too cost 14-22 % more time for
+        nothing (``scripts/bench_against.py``, seed 7).
     rescue_min_share, rescue_turn_deg, rescue_interior_lift : float
         See `rescue_top`.
     keep_unverified : bool
