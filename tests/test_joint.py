@@ -145,3 +145,47 @@ def test_bad_joint_lines_are_refused_in_one_line(cell, tmp_path):
             "P_t", "positive definite")
     refused(fuse(lambda r: r["joint"].pop("R_base_obj"), "miss"), "miss.jsonl:3", "missing 'R_base_obj'")
     assert not (tmp_path / "never.jsonl").exists()
+
+
+def test_per_camera_weights_keep_the_joint_pose_near_the_unbiased_view(tmp_path):
+    """Two views of the fixture block: A exactly from a trained view, B from between trained
+    viewpoints of a part 4 % larger than the trained one (its silhouette fits no training view:
+    alone it errs 12 mm in depth).  Stacked under one robust scale the joint pose follows B's
+    misfit (1.0 degree, 1.4 mm); each camera weighed by its own contour samplings' scatter
+    (``per_camera``: A's view repeated in the stack) it errs less than half that (0.43 degrees,
+    0.1 mm; A alone 0.23, 0.2 mm)."""
+    import math
+
+    from conftest import make_fixture_part
+    from tmpl.camera import DEFAULT_CAMERA
+    from tmpl.frames import make_T
+    from tmpl.pipeline.joint import joint_refine
+    from tmpl.refine import CameraView, ContourModel
+    from tmpl.render import Renderer
+    from tmpl.sim.scenes import between_pose, clutter, plant
+    from tmpl.train import TrainConfig, train
+
+    mesh = make_fixture_part()
+    mesh.export(tmp_path / "block.stl")
+    db = train(tmp_path / "block.stl", TrainConfig(level=2, distances=(0.30,), inplane_step_deg=10.0,
+                                                   inplane_range_deg=20.0), workers=1).db
+    model = ContourModel.from_db(db)
+    rng = np.random.default_rng(0)
+    T_base_obj = make_T(exp_so3([0.4, -0.3, 0.2]), [0.1, -0.05, 0.02])
+    k = int(rng.integers(len(db.R_cam_obj)))
+    poses = (make_T(db.R_cam_obj[k], db.t_cam_obj[k]), between_pose(db, rng, off_axis=0.05))
+    views = []
+    for T_cam_obj, scale in zip(poses, (0.001, 0.00104)):
+        m = mesh.copy()
+        m.apply_scale(scale)
+        img, _ = plant(Renderer(m), T_cam_obj, DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+        views.append(CameraView.from_image(img, DEFAULT_CAMERA, T_cam_obj @ invert_T(T_base_obj)))
+
+    def errors(per_camera):
+        T = joint_refine(model, views, T_base_obj, samplings=5, per_camera=per_camera)[0]
+        return (math.degrees(rotation_angle(T[:3, :3], T_base_obj[:3, :3])),
+                1000 * float(np.linalg.norm(T[:3, 3] - T_base_obj[:3, 3])))
+
+    stacked, weighed = errors(False), errors(True)
+    assert stacked[0] > 0.6, stacked  # the biased view pulls the stack
+    assert weighed[0] < 0.5 * stacked[0] and weighed[1] <= stacked[1], (weighed, stacked)

@@ -26,7 +26,7 @@ def joint_refine_params():
 
 
 def joint_refine(model, views, T_base_obj, params=None, inflation=1.0, min_sigma_m=0.0, min_sigma_rad=0.0,
-                 samplings=1):
+                 samplings=1, per_camera=False):
     """One ``T_base_obj`` refined against several cameras' images together, with its covariance.
 
     The refiner fits each camera's image with the contour of the training view nearest to the
@@ -54,6 +54,11 @@ def joint_refine(model, views, T_base_obj, params=None, inflation=1.0, min_sigma
         Floors of the standard deviations along the covariance's principal axes (m, rad).
     samplings : int
         Refinements averaged, each with other training views (1: the nearest only).
+    per_camera : bool
+        Weigh each camera by its own contour samplings' agreement (:func:`_camera_weights`):
+        the residuals of a camera whose poses refined alone with different training views
+        scatter more (its training views fit what it sees worse) pull less (the others' views
+        are repeated in the stack, :func:`_replicated`).
 
     Returns
     -------
@@ -62,18 +67,47 @@ def joint_refine(model, views, T_base_obj, params=None, inflation=1.0, min_sigma
         (rad^2, left perturbation in the base frame); None when the refinement ran out of
         correspondences or the covariance is undefined.
     """
-    from ..frames import exp_so3, log_so3, skew
-    from ..refine import pose_covariance, refine_pose
+    from ..frames import skew
 
     params = params or joint_refine_params()
-    res = refine_pose(model, views, T_base_obj, params)
+    weights = None
+    if per_camera and len(views) > 1:
+        weights = _camera_weights(model, views, T_base_obj, params, samplings)
+    out = _sampled(model, views, T_base_obj, params, samplings, weights, inflation)
+    if out is None:
+        return None
+    T, C, _ = out
+    # xi = (omega, v) turns about the centre c and moves it: the origin moves by v - [t - c]x omega.
+    c = T[:3, :3] @ model.centre + T[:3, 3]
+    A = np.hstack([-skew(T[:3, 3] - c), np.eye(3)])
+    P_t, P_v = A @ C @ A.T, C[:3, :3]
+    return T, _floored(P_t, min_sigma_m), _floored(P_v, min_sigma_rad)
+
+
+def _sampled(model, views, T_base_obj, params, samplings, weights=None, inflation=1.0):
+    """:func:`joint_refine`'s refinement and the mean over its `samplings`: ``(T_base_obj, C,
+    scatter)`` with C (6, 6) the covariance of ``xi = (omega, v)`` about the part's centre (the
+    Gauss-Newton one, :func:`_covariance`, times `inflation` squared, plus the samplings' scatter
+    over their number) and `scatter`
+    the variance of the samplings' rotations (rad^2, the trace; 0 with one), or None.  `weights`
+    (one per view) repeat each view in the stacked refinement in proportion (:func:`_replicated`)."""
+    from ..frames import log_so3
+    from ..refine import refine_pose
+
+    stacked = views if weights is None else _replicated(views, weights)
+
+    def refine(m, T, p):
+        return refine_pose(m, stacked, T, p)
+
+    res = refine(model, T_base_obj, params)
     if res.n_inliers < params.min_points:
         return None
     T = res.T_base_obj
-    C, _ = pose_covariance(model, views, T, params, level=min(params.levels))
+    C = _covariance(model, views, T, params, weights)
     if C is None:
         return None
     C = C * inflation ** 2
+    scatter = 0.0
     if samplings > 1:
         # xi of each sampling's pose from the first, about the part's centre (apply_increment's)
         c0 = T[:3, :3] @ model.centre + T[:3, 3]
@@ -82,24 +116,79 @@ def joint_refine(model, views, T_base_obj, params=None, inflation=1.0, min_sigma
         for _ in range(samplings - 1):
             used |= {m.nearest(*_rt(v.T_cam_base @ res.T_base_obj)) for v in views}
             m = model.excluding(used)
-            res = refine_pose(m, views, T, again)
+            res = refine(m, T, again)
             if res.n_inliers < params.min_points:
                 continue
             Ti = res.T_base_obj
             xis.append(np.r_[log_so3(Ti[:3, :3] @ T[:3, :3].T), Ti[:3, :3] @ model.centre + Ti[:3, 3] - c0])
         xis = np.array(xis)
-        mean = xis.mean(0)
         if len(xis) > 1:
-            C = C + np.cov(xis.T) / len(xis)
-        T_new = np.eye(4)
-        T_new[:3, :3] = exp_so3(mean[:3]) @ T[:3, :3]
-        T_new[:3, 3] = c0 + mean[3:] - T_new[:3, :3] @ model.centre
-        T = T_new
-    # xi = (omega, v) turns about the centre c and moves it: the origin moves by v - [t - c]x omega.
-    c = T[:3, :3] @ model.centre + T[:3, 3]
-    A = np.hstack([-skew(T[:3, 3] - c), np.eye(3)])
-    P_t, P_v = A @ C @ A.T, C[:3, :3]
-    return T, _floored(P_t, min_sigma_m), _floored(P_v, min_sigma_rad)
+            S = np.cov(xis.T)
+            C = C + S / len(xis)
+            scatter = float(np.trace(S[:3, :3]))
+        T = _moved(T, xis.mean(0), model.centre)
+    return T, C, scatter
+
+
+def _covariance(model, views, T, params, weights=None):
+    """The Gauss-Newton covariance (6, 6) of `T` (:func:`tmpl.refine.pose_covariance`, all views
+    stacked), or with `weights` each view's information (its own) times its weight, summed and
+    inverted: a view weighed ``a`` counts as one whose residuals scatter ``1 / sqrt(a)`` times
+    more.  None where undefined."""
+    from ..refine import pose_covariance
+
+    level = min(params.levels)
+    if weights is None:
+        return pose_covariance(model, views, T, params, level=level)[0]
+    H = np.zeros((6, 6))
+    for v, a in zip(views, weights):
+        C, _ = pose_covariance(model, [v], T, params, level=level)
+        if C is None:
+            return None
+        H += a * np.linalg.inv(C)
+    try:
+        C = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return None
+    return 0.5 * (C + C.T)
+
+
+def _moved(T, xi, centre):
+    """`T` turned by ``xi[:3]`` (rad, base frame) about the part's centre and the centre moved by
+    ``xi[3:]`` (m)."""
+    from ..frames import exp_so3
+
+    c = T[:3, :3] @ centre + T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = exp_so3(xi[:3]) @ T[:3, :3]
+    out[:3, 3] = c + xi[3:] - out[:3, :3] @ centre
+    return out
+
+
+def _camera_weights(model, views, T_base_obj, params, samplings):
+    """Each camera's weight in the joint refinement (:func:`joint_refine`'s `per_camera`): the
+    camera alone is refined from `T_base_obj` with its nearest training views and the next
+    nearest (:func:`_sampled`, `samplings` of them, at least 3), and weighed by the inverse of
+    the variance of those poses' rotations, the least scattered camera's weight 1; all 1 where a
+    camera fails or none scatters."""
+    var = []
+    for v in views:
+        out = _sampled(model, [v], T_base_obj, params, max(samplings, 3))
+        if out is None:
+            return None
+        var.append(out[2])
+    var = np.array(var)
+    if not np.all(var > 0):
+        return None
+    return var.min() / var
+
+
+def _replicated(views, weights, most=4):
+    """`views` each repeated in proportion to its weight (the least weighed once, at most `most`
+    times), for the refiner's stacked residuals (:func:`tmpl.refine.refine_pose`: its kernel,
+    one robust scale for all)."""
+    n = np.clip(np.round(np.asarray(weights, float) / min(weights)), 1, most).astype(int)
+    return [v for v, k in zip(views, n) for _ in range(k)]
 
 
 def _rt(T):

@@ -37,7 +37,8 @@ A :class:`Tracker` holds the detector (databases loaded once) and the two estima
    I's prediction, against their images at once (:func:`tmpl.refine.refine_pose`, stacked
    residuals, level 0: :func:`joint_refine`).  A camera's poorly constrained directions (its depth,
    the turn about its line of sight) are well constrained in another's image, which fusing the
-   cameras' separate poses cannot use.  Its covariance comes from the Gauss-Newton information
+   cameras' separate poses cannot use (``joint_per_camera``: each camera weighed by its own
+   contour samplings' agreement).  Its covariance comes from the Gauss-Newton information
    matrix at the refined pose, inflated (``joint_inflation``).  When the gate of estimator I
    accepts it, the step carries it (:attr:`tmpl.estimation.types.Step.joint`) and estimator I
    takes it in place of the fixed cameras' own measurements (recorded beside it, not fed: the
@@ -223,6 +224,18 @@ class TrackParams:
         the tuning cells: with 1 the bracket's seed 0 fused 0.51 degrees (its left camera alone
         0.28) and T-LESS obj 05 1.2 mm (left 1.0); with 3, 0.27 degrees and 1.1 mm; with 5, 0.18
         and 0.9.
+    joint_per_camera : bool
+        Weigh each fixed camera inside the joint refinement by its own contour samplings'
+        agreement (:func:`joint_refine`'s `per_camera`): a camera whose pose refined alone with
+        its nearest training views and the next nearest scatters more pulls less.  On T-LESS
+        obj 05 the torso camera (alone 1.3 degrees off, its samplings' rotations scattered 0.64
+        degrees against the left camera's 0.27) pulls the stacked joint measurement to 0.32
+        degrees (left alone 0.18).  Off by default: on the ten cells (``track_v3.sh``, tag
+        joint_d against fusion_d) it made the fused estimate closer than every camera on all
+        ten (T-LESS obj 05 0.8 mm / 0.13 degrees against 0.9 / 0.22, bracket seed 3 0.10
+        degrees against 0.25, seed 1 0.15 against 0.24), but bracket seed 2 fused 0.51 degrees
+        against 0.44 with a fused NEES median of 3.2 against 2.4 (the torso camera, weakly
+        constraining there, scatters more and is discounted where it helped).
     follow : bool
         Tracking by refinement (module notes, 2): a fixed camera (see `follow_hand`) whose last
         measurement the gate accepted is not searched; the part's contour is refined from its predicted pose against
@@ -310,6 +323,7 @@ class TrackParams:
     joint_min_sigma_m: float = 2e-4
     joint_min_sigma_rad: float = 1e-3
     joint_samplings: int = 5
+    joint_per_camera: bool = False
     region_turns: bool = False
     follow: bool = True
     follow_search_every: int = 5
@@ -329,7 +343,7 @@ class TrackParams:
                 raise InputError(f"{name}: expected a standard deviation in (0, 1), got {getattr(self, name)!r}")
         if not 1.0 <= self.follow_inflation < float("inf"):  # also refuses NaN
             raise InputError(f"follow_inflation: expected a finite factor >= 1, got {self.follow_inflation!r}")
-        for name in ("follow", "follow_hand", "follow_joint_searched", "region_turns"):
+        for name in ("follow", "follow_hand", "follow_joint_searched", "region_turns", "joint_per_camera"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"{name}: expected true or false, got {getattr(self, name)!r}")
         if not (isinstance(self.follow_search_every, (int, np.integer)) and self.follow_search_every >= 1):
@@ -691,7 +705,7 @@ class Tracker:
                  for n in names]
         p = self.params
         out = joint_refine(model, views, self.base.filter.estimate().T, p.joint_refine, p.joint_inflation,
-                           p.joint_min_sigma_m, p.joint_min_sigma_rad, p.joint_samplings)
+                           p.joint_min_sigma_m, p.joint_min_sigma_rad, p.joint_samplings, p.joint_per_camera)
         if out is None:
             return None
         T, P_t, P_v = out
