@@ -230,12 +230,13 @@ class TrackParams:
         its nearest training views and the next nearest scatters more pulls less.  On T-LESS
         obj 05 the torso camera (alone 1.3 degrees off, its samplings' rotations scattered 0.64
         degrees against the left camera's 0.27) pulls the stacked joint measurement to 0.32
-        degrees (left alone 0.18).  Off by default: on the ten cells (``track_v3.sh``, tag
-        joint_d against fusion_d) it made the fused estimate closer than every camera on all
-        ten (T-LESS obj 05 0.8 mm / 0.13 degrees against 0.9 / 0.22, bracket seed 3 0.10
-        degrees against 0.25, seed 1 0.15 against 0.24), but bracket seed 2 fused 0.51 degrees
-        against 0.44 with a fused NEES median of 3.2 against 2.4 (the torso camera, weakly
-        constraining there, scatters more and is discounted where it helped).
+        degrees (left alone 0.18).  Off by default: on (``track_v3.sh`` against session 10's
+        fusion_d) bracket seed 3 fused 0.08 degrees against 0.25 and T-LESS obj 05 0.9 mm /
+        0.13 degrees against 0.9 / 0.22, but bracket seed 2 0.51 degrees against 0.44 with a
+        fused NEES median of 3.4 against 2.4 (its torso camera, weakly constraining there,
+        scatters more and is discounted where it helped); a variant that also inflated the
+        samplings' scatter by ``joint_inflation`` made all ten cells' fused estimates closer
+        than every camera, seed 2 still 0.51 degrees, NEES 3.2.
     follow : bool
         Tracking by refinement (module notes, 2): a fixed camera (see `follow_hand`) whose last
         measurement the gate accepted is not searched; the part's contour is refined from its predicted pose against
