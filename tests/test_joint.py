@@ -189,3 +189,9 @@ def test_per_camera_weights_keep_the_joint_pose_near_the_unbiased_view(tmp_path)
     stacked, weighed = errors(False), errors(True)
     assert stacked[0] > 0.6, stacked  # the biased view pulls the stack
     assert weighed[0] < 0.5 * stacked[0] and weighed[1] <= stacked[1], (weighed, stacked)
+
+    # The inflation scales the whole covariance, the samplings' scatter included.
+    (_, P_t1, P_v1), (_, P_t2, P_v2) = (joint_refine(model, views, T_base_obj, samplings=5, inflation=f)
+                                        for f in (1.0, 2.0))
+    np.testing.assert_allclose(P_t2, 4 * P_t1, rtol=1e-6)
+    np.testing.assert_allclose(P_v2, 4 * P_v1, rtol=1e-6)

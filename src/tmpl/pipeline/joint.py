@@ -87,8 +87,8 @@ def joint_refine(model, views, T_base_obj, params=None, inflation=1.0, min_sigma
 def _sampled(model, views, T_base_obj, params, samplings, weights=None, inflation=1.0):
     """:func:`joint_refine`'s refinement and the mean over its `samplings`: ``(T_base_obj, C,
     scatter)`` with C (6, 6) the covariance of ``xi = (omega, v)`` about the part's centre (the
-    Gauss-Newton one, :func:`_covariance`, times `inflation` squared, plus the samplings' scatter
-    over their number) and `scatter`
+    Gauss-Newton one, :func:`_covariance`, plus the samplings' scatter over their number, times
+    `inflation` squared) and `scatter`
     the variance of the samplings' rotations (rad^2, the trace; 0 with one), or None.  `weights`
     (one per view) repeat each view in the stacked refinement in proportion (:func:`_replicated`)."""
     from ..frames import log_so3
@@ -106,7 +106,6 @@ def _sampled(model, views, T_base_obj, params, samplings, weights=None, inflatio
     C = _covariance(model, views, T, params, weights)
     if C is None:
         return None
-    C = C * inflation ** 2
     scatter = 0.0
     if samplings > 1:
         # xi of each sampling's pose from the first, about the part's centre (apply_increment's)
@@ -127,6 +126,9 @@ def _sampled(model, views, T_base_obj, params, samplings, weights=None, inflatio
             C = C + S / len(xis)
             scatter = float(np.trace(S[:3, :3]))
         T = _moved(T, xis.mean(0), model.centre)
+    # The samplings' scatter is inflated with the rest: it measures how much the contour's views
+    # move the pose, a part of the error the Gauss-Newton covariance does not see, not all of it.
+    C = C * inflation ** 2
     return T, C, scatter
 
 

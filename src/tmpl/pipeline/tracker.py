@@ -230,13 +230,14 @@ class TrackParams:
         its nearest training views and the next nearest scatters more pulls less.  On T-LESS
         obj 05 the torso camera (alone 1.3 degrees off, its samplings' rotations scattered 0.64
         degrees against the left camera's 0.27) pulls the stacked joint measurement to 0.32
-        degrees (left alone 0.18).  Off by default: on (``track_v3.sh`` against session 10's
-        fusion_d) bracket seed 3 fused 0.08 degrees against 0.25 and T-LESS obj 05 0.9 mm /
-        0.13 degrees against 0.9 / 0.22, but bracket seed 2 0.51 degrees against 0.44 with a
-        fused NEES median of 3.4 against 2.4 (its torso camera, weakly constraining there,
-        scatters more and is discounted where it helped); a variant that also inflated the
-        samplings' scatter by ``joint_inflation`` made all ten cells' fused estimates closer
-        than every camera, seed 2 still 0.51 degrees, NEES 3.2.
+        degrees (left alone 0.18).  On by default since session 10, with the samplings' scatter
+        inflated by ``joint_inflation`` like the rest of the joint covariance: over the ten
+        cells the fused estimate is closer than every camera on all ten (8 without), fused
+        rotation 0.10-0.51 degrees against 0.19-0.51 (bracket seed 3 0.10 against 0.25, T-LESS
+        obj 05 0.8 mm / 0.13 against 0.9 / 0.22, its seed 1 0.25 against 0.51); bracket seed 2
+        0.7 mm / 0.51 against 0.6 / 0.44 (its torso camera, weakly constraining there, scatters
+        more and is discounted where it helped), flange seed 2 0.48 against 0.43.  The joint
+        step costs 2-3 ms more (each camera refined alone over its samplings).
     follow : bool
         Tracking by refinement (module notes, 2): a fixed camera (see `follow_hand`) whose last
         measurement the gate accepted is not searched; the part's contour is refined from its predicted pose against
@@ -324,7 +325,7 @@ class TrackParams:
     joint_min_sigma_m: float = 2e-4
     joint_min_sigma_rad: float = 1e-3
     joint_samplings: int = 5
-    joint_per_camera: bool = False
+    joint_per_camera: bool = True
     region_turns: bool = False
     follow: bool = True
     follow_search_every: int = 5
