@@ -705,7 +705,12 @@ class Detector:
         """Refine `d` from `T` at the remaining levels (`rest`), verify it, record both in `d`; with
         `retry` and ``chamfer_retry``, a find failing verification is refined again from its coarse
         pose with the directional chamfer stage first and takes that pose where it verifies (with
-        ``retry_lift`` more lift)."""
+        ``retry_lift`` more lift).  Returns `d`."""
+        return self._finished(d, T, part, view, rest, retry)[0]
+
+    def _finished(self, d, T, part, view, rest, retry=False):
+        """:meth:`_finish`, returning ``(d, verification)`` (:class:`tmpl.refine.Verification`
+        of the pose recorded in `d`)."""
         T = refine_pose(part.contour, [view], T, rest).T_base_obj if rest.levels else T
         if self.params.polish_px and confirmed_share(part.contour, view, T, self.params.refinement) \
                 >= self.params.polish_min_share:
@@ -730,7 +735,7 @@ class Detector:
         d.verification, d.verification_significance = ver.confirmed, ver.significance
         d.verified = ver.passed
         d.outline_verified = ver.outline_passed
-        return d
+        return d, ver
 
     def _rescue(self, d, part, view, rest):
         """Refine a place's failed find `d` again from other starts, in place where one verifies:
@@ -740,21 +745,20 @@ class Detector:
         Returns `d`."""
         rp = self.params.refinement
         level0 = replace(rp, levels=(0,), chamfer_iter=0)
-        T = self._finish(replace(d), make_T(d.R_cam_obj, d.t_cam_obj), part, view, level0)
-        if not T.verified and self.params.rescue_turn_deg > 0:
+        r, ver = self._finished(replace(d), make_T(d.R_cam_obj, d.t_cam_obj), part, view, level0)
+        if not r.verified and self.params.rescue_turn_deg > 0:
             first = replace(level0, max_iter=self.params.screen_iter)
             thin = part.contour.thinned(self.params.screen_step)
             screened = []
             for T0 in turned_starts(d.T_cam_obj, part.contour.centre, self.params.rescue_turn_deg):
                 T1 = refine_pose(thin, [view], T0, first).T_base_obj
                 screened.append((confirmed_share(part.contour, view, T1, rp), T1))
-            T = self._finish(replace(d), max(screened, key=lambda s: s[0])[1], part, view, level0)
-        if T.verified and not verify(part.contour, view, T.T_cam_obj, rp).interior_lift >= self.params.rescue_interior_lift:
-            T.verified = False  # a second start fits clutter too: the interior must confirm it
-        if T.verified:
+            r, ver = self._finished(replace(d), max(screened, key=lambda s: s[0])[1], part, view, level0)
+        # A second start fits clutter too: the interior must confirm it.
+        if r.verified and ver.interior_lift >= self.params.rescue_interior_lift:
             for name in ("R_cam_obj_refined", "t_cam_obj_refined", "verification", "verification_significance",
                          "verified", "outline_verified"):
-                setattr(d, name, getattr(T, name))
+                setattr(d, name, getattr(r, name))
         return d
 
     def _best_of_place(self, group, part, view):
