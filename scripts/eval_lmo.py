@@ -46,6 +46,7 @@ from tmpl.dataset.bop import BopSplit, read_results, write_results
 from tmpl.dataset.evaluate import evaluate
 from tmpl.dataset.run import DatasetDetectConfig, detect_dataset, results_path, target_images, write_bbox_json
 from tmpl.detect import DetectParams, Detector, box_iou
+from tmpl.errors import InputError
 from tmpl.templates import load_db
 from tmpl.train import TrainConfig, train
 
@@ -127,6 +128,17 @@ def main():
     ap.add_argument("--objects", help="comma-separated object names (default all eight): targets of the others "
                                       "are left out")
     args = ap.parse_args()
+    try:  # checked before anything is trained or written
+        dcfg = DatasetDetectConfig(keep_unverified=not args.verified_only, per_object=not args.all_at_once,
+                                   candidates_per_position=args.candidates_per_position,
+                                   max_candidates=args.max_candidates,
+                                   refine_levels=tuple(int(v) for v in args.refine_levels.split(",")),
+                                   refine_search_px=args.refine_search_px, screen_top=args.screen_top)
+        detect_params = dcfg.detect_params(threshold=args.threshold, refine=not args.no_refine,
+                                           refine_top=args.refine_top, refine_keep=args.refine_keep,
+                                           polish_px=args.polish_px, refine_alternatives=args.refine_alternatives)
+    except (InputError, ValueError) as e:
+        ap.error(str(e))
     if not args.data.is_dir():
         raise SystemExit(f"LM-O data not found at {args.data}")
     cfg = TrainConfig(level=args.level, distances=tuple(np.geomspace(0.5, 1.35, 6).round(3)),
@@ -145,16 +157,8 @@ def main():
         keep_ids = {oid for oid, name in NAMES.items() if name in objects}
         targets = [t for t in targets if t.obj_id in keep_ids]
     ids = {name: oid for oid, name in NAMES.items()}
-    dcfg = DatasetDetectConfig(keep_unverified=not args.verified_only, per_object=not args.all_at_once,
-                               candidates_per_position=args.candidates_per_position, max_candidates=args.max_candidates,
-                               refine_levels=tuple(int(v) for v in args.refine_levels.split(",")),
-                               refine_search_px=args.refine_search_px, screen_top=args.screen_top)
     # The defaults of tmpl detect --dataset (top 10), but for the places refined (--refine-top, --refine-keep).
-    methods = {"tmpl": Detector(dbs, dcfg.detect_params(threshold=args.threshold, refine=not args.no_refine,
-                                                        refine_top=args.refine_top,
-                                                        refine_keep=args.refine_keep,
-                                                        polish_px=args.polish_px,
-                                                        refine_alternatives=args.refine_alternatives)).warm_up()}
+    methods = {"tmpl": Detector(dbs, detect_params).warm_up()}
     reused = {}
     if args.reuse_linemod and not args.no_linemod:
         path = results_path(str(args.out) + "/", args.data, "test", method="linemod")
