@@ -603,10 +603,39 @@ def test_moving_edge_helpers_equal_their_definitions():
         t_cb = np.array([0.01, -0.02, 0.0])
 
 
+def ref_polarity_sign(P, Q, W, R_bo, t_bo, R_cb, t_cb, K, gx, gy, search, min_mag, cos_min):
+    """The image's polarity vote as first written (its own kernel, the polar points projected and
+    sampled again): each polar point votes with the sign of ``g . n`` of its strongest
+    orientation-consistent edge within `search` pixels along its normal; +1 / -1 where the majority
+    is at least a third of the voters, else 0."""
+    import math
+
+    votes, voters = 0, 0
+    for k in range(len(P)):
+        if not W[k]:
+            continue
+        _, _, _, _, _, _, u, v, nu, nv, ok = ref_project(P[k], Q[k], R_bo, t_bo, R_cb, t_cb, K)
+        if not ok:
+            continue
+        best, s_best = 0.0, 0.0
+        for i in range(-search, search + 1):
+            sx, sy, inside = ref_grad_at(gx, gy, u + i * nu, v + i * nv)
+            d = sx * nu + sy * nv
+            m = math.sqrt(sx * sx + sy * sy)
+            if inside and m >= min_mag and abs(d) >= cos_min * m and abs(d) > best:
+                best, s_best = abs(d), d
+        if s_best != 0.0:
+            voters += 1
+            votes += 1 if s_best > 0.0 else -1
+    if 3 * abs(votes) < voters or voters == 0:
+        return 0
+    return 1 if votes > 0 else -1
+
+
 def ref_correspond(P, Q, W, R_bo, t_bo, R_cb, t_cb, c_b, K, gx, gy, search, min_mag, cos_min):
-    """The moving-edge search as first written, per point in Python over the references; the
-    image's polarity sign from the kernel's own vote (tested through the search it steers)."""
-    sign = RF._polarity_sign(P, Q, W, R_bo, t_bo, R_cb, t_cb, K, gx, gy, min(search, 2), min_mag, cos_min)
+    """The moving-edge search as first written, per point in Python over the references (the
+    polarity vote first, :func:`ref_polarity_sign`, then every point projected and searched)."""
+    sign = ref_polarity_sign(P, Q, W, R_bo, t_bo, R_cb, t_cb, K, gx, gy, min(search, 2), min_mag, cos_min)
     n = len(P)
     e, ok, polar = np.zeros(n), np.zeros(n, bool), np.zeros(n, bool)
     for k in range(n):
@@ -659,6 +688,114 @@ def test_moving_edge_search_equals_its_definition():
         assert np.array_equal(pol[ok], pol_ref[ok])
         agree += ok.sum()
     assert agree > 200  # edges found to compare
+
+
+def _edge_scene(rng, n=160):
+    """A blurred random image with a bright rectangle (edges of both polarities) and its
+    gradients; contour points along the rectangle's outline seen at 0.5 m (their normals
+    outwards; jittered by up to 2 pixels), some moved past the image's border."""
+    img = F.cv2.GaussianBlur(rng.integers(0, 256, (120, 160, 3), dtype=np.uint8), (9, 9), 0)
+    img[30:90, 40:120] = 230
+    gx, gy, _ = F.gradients(img, 5)
+    s = rng.uniform(0, 1, n)
+    side = np.arange(n) % 4
+    hx, hy = 40 * 0.5 / 300, 30 * 0.5 / 300  # the rectangle's half sides (m) at 0.5 m, f = 300
+    x = np.where(side < 2, np.where(side == 0, -hx, hx), (2 * s - 1) * hx)
+    y = np.where(side < 2, (2 * s - 1) * hy, np.where(side == 2, -hy, hy))
+    P = np.c_[x, y, np.zeros(n)] + rng.uniform(-0.003, 0.003, (n, 3))
+    Q = np.c_[np.where(side < 2, np.where(side == 0, -1.0, 1.0), 0.0),
+              np.where(side < 2, 0.0, np.where(side == 2, -1.0, 1.0)), np.zeros(n)]
+    P[:10, 0] += 0.2  # past the image's border
+    return gx, gy, P, Q
+
+
+@pytest.mark.parametrize("search", [0, 1, 2, 3, 8])
+def test_moving_edge_search_of_every_width_equals_its_definition(search):
+    """The two-pass correspondence kernel (every point sampled once, the polarity vote from those
+    samples) against the search with its own vote, at every search width (narrower than the vote's
+    2 pixels too), with no polar point, all polar and some, points behind the camera and normals
+    along the line of sight; residuals, Jacobian rows, flags and polarity flags; and the fixed
+    offset of the tests (no search, no vote)."""
+    import math
+
+    rng = np.random.default_rng(30 + search)
+    gx, gy, P, Q = _edge_scene(rng)
+    n = len(P)
+    K = np.array([300.0, 300.0, 80.0, 60.0])
+    cos_min = math.cos(math.radians(30.0))
+    found = polar_found = 0
+    for trial in range(9):
+        W = [np.zeros(n, bool), np.ones(n, bool), rng.random(n) < 0.4][trial % 3]
+        R_bo = F.cv2.Rodrigues(rng.normal(0, 0.1, 3))[0]
+        t_bo = np.array([rng.normal(0, 0.005), rng.normal(0, 0.005), 0.5])
+        Pt, Qt = P.copy(), Q.copy()
+        Pt[10:14, 2] = -0.6  # behind the camera
+        X = R_bo @ Pt[14] + t_bo
+        Qt[14] = R_bo.T @ X  # its normal along the line of sight: no image normal
+        c_b = t_bo + rng.normal(0, 0.01, 3)
+        args = (Pt, Qt, W, R_bo, t_bo, np.eye(3), np.zeros(3), c_b, K, gx, gy, search, 10.0, cos_min)
+        e, J, ok, pol = np.empty(n), np.empty((n, 6)), np.empty(n, np.bool_), np.empty(n, np.bool_)
+        RF._correspond_kernel(*args, math.nan, e, J, ok, pol)
+        e_ref, ok_ref, pol_ref = ref_correspond(*args)
+        assert np.array_equal(ok, ok_ref) and np.array_equal(e[ok], e_ref[ok]), trial
+        assert np.array_equal(pol, pol_ref), trial  # (set where the point projects, edge or not)
+        assert not ok[10:15].any()
+        # the Jacobian rows: those of the plain expressions at each found point
+        for k in np.flatnonzero(ok):
+            pb0, pb1, pb2, Xc, Yc, Zc, _, _, nu, nv, _ = ref_project(Pt[k], Qt[k], R_bo, t_bo, np.eye(3), np.zeros(3), K)
+            row = np.empty(6)
+            RF._pose_row.py_func(-nu, -nv, Xc, Yc, Zc, K, np.eye(3), pb0 - c_b[0], pb1 - c_b[1], pb2 - c_b[2], row)
+            assert np.array_equal(J[k], row), (trial, k)
+        found += ok.sum()
+        polar_found += (pol & ok).sum()
+        # a fixed offset: every valid point placed there, none polar
+        RF._correspond_kernel(*args, 0.25, e, J, ok, pol)
+        valid = np.array([ref_project(Pt[k], Qt[k], R_bo, t_bo, np.eye(3), np.zeros(3), K)[-1] for k in range(n)])
+        assert np.array_equal(ok, valid) and np.all(e[ok] == 0.25) and not pol.any()
+    assert found > 400 and polar_found > 100  # edges found, polar ones matched with a sign
+
+
+def ref_nearest_view(R_co, t_co, centre, vdirs, vdist, current, margin):
+    """The nearest view's rule as first written (every view's key, its logarithm included)."""
+    import math
+
+    o = [-(R_co[0, j] * t_co[0] + R_co[1, j] * t_co[1] + R_co[2, j] * t_co[2]) - centre[j] for j in range(3)]
+    d = math.sqrt(o[0] * o[0] + o[1] * o[1] + o[2] * o[2])
+    best, k_best, k_cur = -1e300, 0, -1e300
+    for i in range(len(vdist)):
+        k = (vdirs[i, 0] * o[0] + vdirs[i, 1] * o[1] + vdirs[i, 2] * o[2]) / d - 0.01 * abs(math.log(vdist[i] / d))
+        if k > best:
+            best, k_best = k, i
+        if i == current:
+            k_cur = k
+    if current >= 0 and best < k_cur + margin:
+        return current
+    return k_best
+
+
+def test_nearest_view_kernel_equals_the_full_scan():
+    """The nearest view skipping the logarithm of views that cannot win equals the scan of every
+    key: random poses against a view sphere of repeated directions at several distances (equal
+    keys: the first wins), with and without a current view (its hysteresis), the current view
+    anywhere in the scan."""
+    rng = np.random.default_rng(31)
+    d = rng.normal(size=(60, 3))
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    vdirs = np.repeat(d, 4, axis=0)  # 4 distances per direction
+    vdist = np.tile([0.3, 0.45, 0.67, 1.0], 60)
+    vdirs = np.r_[vdirs, vdirs[:8]]  # exact duplicates: ties
+    vdist = np.r_[vdist, vdist[:8]]
+    centre = np.array([0.001, -0.002, 0.01])
+    switched = 0
+    for trial in range(3000):
+        R = F.cv2.Rodrigues(rng.normal(0, 2.0, 3))[0]
+        t = np.array([rng.normal(0, 0.05), rng.normal(0, 0.05), rng.uniform(0.2, 1.3)])
+        current = int(rng.integers(-1, len(vdist)))
+        margin = float(rng.choice([0.0, 0.003, 0.05]))
+        got = RF._nearest_kernel(R, t, centre, vdirs, vdist, current, margin)
+        assert got == ref_nearest_view(R, t, centre, vdirs, vdist, current, margin), trial
+        switched += current >= 0 and got != current
+    assert switched > 100  # the current view is left where another is better by the margin
 
 
 def ref_bin_pair_count(ny, nx):

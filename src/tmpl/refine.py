@@ -14,7 +14,7 @@ is sampled along the normal (``+-search_px`` pixels, bilinear, one-pixel steps) 
 whose gradient has the largest component along the normal, among those within ``max_angle_deg`` of
 it and above ``min_magnitude``, is the point's edge, placed to sub-pixel by a parabola through its
 neighbours.  A silhouette point ignores polarity (the background is unknown).  A polar point takes
-only an edge of its polarity, up to one sign per image (:func:`_polarity_sign`: the polar points
+only an edge of its polarity, up to one sign per image (:func:`_correspond_kernel`: the polar points
 vote with the sign of their strongest edge within 2 pixels; decided on a majority of a third):
 the render's lights move with its camera, the cell's are fixed, and in the flange's cells 80-100 %
 of the polar points showed the render's contrast reversed, the bolt holes all of them, so the
@@ -99,7 +99,7 @@ and on T-LESS obj 05 (a near-rectangular outline) over the LM-O photographs fals
 confirmed 0.77-0.94 of their outline with lifts of 0.62-0.87, as much as true poses.  Their
 interior points, which land on the clutter unfitted, hardly beat their own chance nearby: with
 their polarity (:meth:`GradientPyramid.signed_edge_orientations`, the better of the image's two
-signs, as :func:`_polarity_sign` lets the lighting decide; each of the local chance model's
+signs, as :func:`_correspond_kernel`'s vote lets the lighting decide; each of the local chance model's
 placements, shifted and turned with the outline, takes its own better sign) their lift was
 0.01-0.16 on every false find over the photographs and 0.32 at most on synthetic clutter, against
 0.35-0.98 for most true poses.  The check is one-sided and local, as the outline's lift: a
@@ -739,14 +739,20 @@ def _grad_at(gx, gy, x, y):
 
 
 @njit(cache=True, inline="always")
-def _edge_response(gx, gy, x, y, nu, nv, min_mag, cos_min, sign):
-    """|g . n| where the gradient at (x, y) is strong enough and within the angle of n, else 0;
-    with `sign` +-1, ``sign * g . n`` within the angle of ``sign * n`` only (one polarity)."""
-    sx, sy, inside = _grad_at(gx, gy, x, y)
+def _response(sx, sy, inside, nu, nv, min_mag, cos_min, sign):
+    """:func:`_edge_response` of a gradient (sx, sy) sampled already (`inside`: within the image)."""
     m = math.sqrt(sx * sx + sy * sy)
     r = sign * (sx * nu + sy * nv) if sign != 0 else abs(sx * nu + sy * nv)
     keep = inside & (m >= min_mag) & (r >= cos_min * m)  # (outside: g = 0)
     return r if keep else 0.0
+
+
+@njit(cache=True, inline="always")
+def _edge_response(gx, gy, x, y, nu, nv, min_mag, cos_min, sign):
+    """|g . n| where the gradient at (x, y) is strong enough and within the angle of n, else 0;
+    with `sign` +-1, ``sign * g . n`` within the angle of ``sign * n`` only (one polarity)."""
+    sx, sy, inside = _grad_at(gx, gy, x, y)
+    return _response(sx, sy, inside, nu, nv, min_mag, cos_min, sign)
 
 
 @njit(cache=True, inline="always")
@@ -798,29 +804,27 @@ def _pose_row(gu, gv, X, Y, Z, K, R_cb, q0, q1, q2, out):
     out[5] = b2
 
 
-@njit(cache=True)
-def _polarity_sign(P, Q, W, R_bo, t_bo, R_cb, t_cb, K, gx, gy, search, min_mag, cos_min):
-    """The image's polarity of the polar points relative to the render's: +1 (as rendered), -1
-    (reversed: the lighting differs) or 0 (undecided), by a vote of the polar points, each the
-    sign of ``g . n`` of its strongest orientation-consistent edge within `search` pixels along
-    its normal; decided where the majority is at least a third of the points voting."""
-    votes, voters = 0, 0
-    for k in range(P.shape[0]):
-        if not W[k]:
-            continue
-        _, _, _, _, _, _, u, v, nu, nv, ok = _project(P[k], Q[k], R_bo, t_bo, R_cb, t_cb, K)
-        if not ok:
-            continue
-        best, s_best = 0.0, 0.0
-        for i in range(-search, search + 1):
-            sx, sy, inside = _grad_at(gx, gy, u + i * nu, v + i * nv)
-            d = sx * nu + sy * nv
-            m = math.sqrt(sx * sx + sy * sy)
-            if inside and m >= min_mag and abs(d) >= cos_min * m and abs(d) > best:
-                best, s_best = abs(d), d
-        if s_best != 0.0:
-            voters += 1
-            votes += 1 if s_best > 0.0 else -1
+@njit(cache=True, inline="always")
+def _vote(sx, sy, ok, nu, nv, search, half, min_mag, cos_min):
+    """One polar point's vote on the image's polarity (:func:`_correspond_kernel`): ``g . n`` (its
+    sign the vote) of its strongest orientation-consistent edge within `half` pixels of the middle
+    of its ``2 search + 1`` samples along its normal (gradients `sx`, `sy`, inside flags `ok`);
+    0.0 where it has none."""
+    best, s_best = 0.0, 0.0
+    for i in range(-half, half + 1):
+        j = i + search
+        d = sx[j] * nu + sy[j] * nv
+        m = math.sqrt(sx[j] * sx[j] + sy[j] * sy[j])
+        if ok[j] and m >= min_mag and abs(d) >= cos_min * m and abs(d) > best:
+            best, s_best = abs(d), d
+    return s_best
+
+
+@njit(cache=True, inline="always")
+def _sign_of_votes(votes, voters):
+    """The image's polarity of the polar points relative to the render's from their votes: +1 (as
+    rendered), -1 (reversed: the lighting differs) or 0 (undecided: no voter, or a majority under
+    a third of the voters)."""
     if 3 * abs(votes) < voters or voters == 0:
         return 0
     return 1 if votes > 0 else -1
@@ -831,31 +835,60 @@ def _correspond_kernel(P, Q, W, R_bo, t_bo, R_cb, t_cb, c_b, K, gx, gy, search, 
                        fixed_s, out_e, out_J, out_ok, out_polar):
     """Moving-edge residuals and their Jacobian rows for one camera (see the module notes).
 
-    `W` (P,) bool: the points whose edge polarity is known up to one sign for the image
-    (:func:`_polarity_sign`), matched only to edges of that polarity; the others, either.
-    `out_polar`: the points matched with their polarity (polar, and the image's sign decided).
-    With ``fixed_s`` finite, no search: every valid point's edge is placed at that offset (tests).
+    `W` (P,) bool: the points whose edge polarity is known up to one sign for the image, matched
+    only to edges of that polarity; the others, either.  The sign: a vote of the polar points,
+    each the sign of ``g . n`` of its strongest orientation-consistent edge within
+    ``min(search, 2)`` pixels along its normal (:func:`_vote`), decided where the majority is at
+    least a third of the points voting (:func:`_sign_of_votes`).  `out_polar`: the points matched
+    with their polarity (polar, and the image's sign decided).  With ``fixed_s`` finite, no
+    search: every valid point's edge is placed at that offset (tests).
+
+    In two passes: every point is projected and its gradient sampled at the ``2 search + 1``
+    places along its normal once, the vote taken from the middle ``2 min(search, 2) + 1`` of
+    those samples, then each point's strongest edge found among them (the floats of the kernel
+    before, which projected and sampled each polar point again for the vote; a refinement 4 %
+    faster: tests/test_kernel_equivalence.py).
     """
-    sign = 0 if math.isfinite(fixed_s) else _polarity_sign(P, Q, W, R_bo, t_bo, R_cb, t_cb, K, gx, gy,
-                                                           min(search, 2), min_mag, cos_min)
-    for k in range(P.shape[0]):
+    n = P.shape[0]
+    search_on = not math.isfinite(fixed_s)
+    ns = 2 * search + 1 if search_on else 0
+    half = min(search, 2)
+    sxs, sys_, ins = np.empty((n, ns)), np.empty((n, ns)), np.empty((n, ns), np.bool_)
+    pr = np.empty((n, 10))  # per point: base point, camera point, image normal; pr[k, 9] < 0: not ok
+    votes, voters = 0, 0
+    for k in range(n):
         pb0, pb1, pb2, X, Y, Z, u, v, nu, nv, ok = _project(P[k], Q[k], R_bo, t_bo, R_cb, t_cb, K)
+        pr[k, 0], pr[k, 1], pr[k, 2], pr[k, 3], pr[k, 4], pr[k, 5] = pb0, pb1, pb2, X, Y, Z
+        pr[k, 6], pr[k, 7], pr[k, 8] = nu, nv, 1.0 if ok else -1.0
+        if not ok or not search_on:
+            continue
+        sx, sy, inside = sxs[k], sys_[k], ins[k]
+        for j in range(ns):
+            sx[j], sy[j], inside[j] = _grad_at(gx, gy, u + (j - search) * nu, v + (j - search) * nv)
+        if W[k]:
+            s_best = _vote(sx, sy, inside, nu, nv, search, half, min_mag, cos_min)
+            if s_best != 0.0:
+                voters += 1
+                votes += 1 if s_best > 0.0 else -1
+    sign = _sign_of_votes(votes, voters) if search_on else 0
+    for k in range(n):
         out_ok[k] = False
         out_polar[k] = False
-        if not ok:
+        if pr[k, 8] < 0.0:
             continue
-        if math.isfinite(fixed_s):
+        nu, nv = pr[k, 6], pr[k, 7]
+        if not search_on:
             s_best = fixed_s
         else:
             best, i_best = 0.0, 0
             pol = sign if W[k] else 0
             out_polar[k] = pol != 0
-            r_prev, r_here = 0.0, _edge_response(gx, gy, u - search * nu, v - search * nv, nu, nv, min_mag, cos_min,
-                                                 pol)
+            sx, sy, inside = sxs[k], sys_[k], ins[k]
+            r_prev, r_here = 0.0, _response(sx[0], sy[0], inside[0], nu, nv, min_mag, cos_min, pol)
             r_lo = r_hi = 0.0
             for i in range(-search, search + 1):
-                r_next = _edge_response(gx, gy, u + (i + 1) * nu, v + (i + 1) * nv, nu, nv, min_mag, cos_min,
-                                        pol) if i < search else 0.0
+                j = i + search + 1
+                r_next = _response(sx[j], sy[j], inside[j], nu, nv, min_mag, cos_min, pol) if i < search else 0.0
                 if r_here > best:
                     best, i_best, r_lo, r_hi = r_here, i, r_prev, r_next
                 r_prev, r_here = r_here, r_next
@@ -864,7 +897,8 @@ def _correspond_kernel(P, Q, W, R_bo, t_bo, R_cb, t_cb, c_b, K, gx, gy, search, 
             den = r_lo - 2.0 * best + r_hi
             s_best = i_best + (min(max(0.5 * (r_lo - r_hi) / den, -0.5), 0.5) if den < 0.0 else 0.0)
         # e = n . (x_edge - pi(p)); de/dp_cam = -(nu dpi_u/dp + nv dpi_v/dp)
-        _pose_row(-nu, -nv, X, Y, Z, K, R_cb, pb0 - c_b[0], pb1 - c_b[1], pb2 - c_b[2], out_J[k])
+        _pose_row(-nu, -nv, pr[k, 3], pr[k, 4], pr[k, 5], K, R_cb, pr[k, 0] - c_b[0], pr[k, 1] - c_b[1],
+                  pr[k, 2] - c_b[2], out_J[k])
         out_e[k] = s_best
         out_ok[k] = True
 
@@ -880,7 +914,12 @@ def _nearest_kernel(R_co, t_co, centre, vdirs, vdist, current, margin):
     d = math.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
     best, k_best, k_cur = -1e300, 0, -1e300
     for i in range(len(vdist)):
-        k = (vdirs[i, 0] * o0 + vdirs[i, 1] * o1 + vdirs[i, 2] * o2) / d - 0.01 * abs(math.log(vdist[i] / d))
+        a = (vdirs[i, 0] * o0 + vdirs[i, 1] * o1 + vdirs[i, 2] * o2) / d
+        # the key is a less a non-negative term, so no larger than a (rounded, too): a view whose a
+        # does not beat the best cannot, and its logarithm is not needed (but the current view's)
+        if a <= best and i != current:
+            continue
+        k = a - 0.01 * abs(math.log(vdist[i] / d))
         if k > best:
             best, k_best = k, i
         if i == current:
@@ -1405,7 +1444,7 @@ def _polar_hits(signed, u, v, nu, nv, sign, cos_t, sin_t, cu, cv, ou, ov, out):
 def _interior_shares(signed, u, v, nu, nv, cu, cv, theta, ou, ov):
     """Per placement (the points turned by `theta` about (cu, cv), that centre moved to (ou, ov)):
     the share of the interior points confirmed in either polarity, and with their polarity, the
-    better of the two signs (the image's lighting decides the sign, :func:`_polarity_sign`; each
+    better of the two signs (the image's lighting decides the sign, :func:`_correspond_kernel`; each
     placement gets its best, so that chance gets the same choice as the pose); ``(free, polar)``.
 
     :func:`_polar_hits` with `sign` 0, then the larger of its shares with `sign` +1 and -1, in one
