@@ -1067,3 +1067,33 @@ def test_linearized_memories_equal_the_linearized_response_maps(levels, monkeypa
         assert np.array_equal(M.ImagePyramid(img, levels, F.FeatureParams(), M.MatchParams()).lin_padded,
                               pyr.lin_padded)
         monkeypatch.setattr(M, "_BITWISE_LUT", True)
+
+
+def test_refinement_and_verification_from_threads_equal_the_serial_ones(trained):
+    """The serial kernels release the GIL (nogil): refining and verifying the same poses from four
+    threads at once, each with its own view of the same image, gives the floats of one thread
+    (no kernel keeps state between calls), and the refinement kernel is compiled to release it."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    db = trained.db
+    model = RF.ContourModel.from_db(db)
+    rng = np.random.default_rng(32)
+    img = rng.integers(0, 256, (DEFAULT_CAMERA.height, DEFAULT_CAMERA.width, 3), dtype=np.uint8)
+    img[100:300, 200:420] = 200
+    poses = [np.r_[np.c_[db.R_cam_obj[i], db.t_cam_obj[i]], [[0, 0, 0, 1]]] for i in range(0, len(db), max(1, len(db) // 8))]
+
+    def run(_):
+        view = RF.CameraView.from_image(img, DEFAULT_CAMERA)
+        out = []
+        for T in poses:
+            r = RF.refine_pose(model, [view], T)
+            out.append((r.T_base_obj.tobytes(), r.iterations, r.n_inliers, repr(RF.verify(model, view, r.T_base_obj))))
+        return out
+
+    serial = run(None)
+    with ThreadPoolExecutor(4) as ex:
+        threaded = list(ex.map(run, range(8)))
+    assert all(t == serial for t in threaded)
+    assert any(s[2] > 0 for s in serial)  # correspondences found: the kernels ran
+    for kernel in (RF._refine_level_kernel, RF._correspond_kernel, RF._placement_shares, RF._pixels):
+        assert kernel.targetoptions.get("nogil") is True, kernel

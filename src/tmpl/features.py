@@ -303,7 +303,7 @@ def quantize(gx, gy, mag, params=FeatureParams()):
     return bits
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _vote_at_kernel(gx, gy, ys, xs, vote, out):
     h, w = gx.shape
     counts = np.zeros(8, np.int32)
