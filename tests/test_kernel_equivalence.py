@@ -95,12 +95,13 @@ def ref_refine_pass(pyr, level, prepared, t, x, y, win, step, need=None, wide=No
     return best_sum, bx, by
 
 
-def ref_contour_hits(near, u, v, nu, nv, cos_t, sin_t, ou, ov, out):
-    """The confirmed share with the bin pair from the angle itself (atan2), as before."""
+def ref_contour_hits(near, u, v, nu, nv, cos_t, sin_t, ou, ov, out, mean=np.mean):
+    """The confirmed share with the bin pair from the angle itself (atan2), as before (`mean`:
+    how the contour's mean is taken)."""
     import math
 
     h, w = near.shape
-    cu, cv = u.mean(), v.mean()
+    cu, cv = mean(u), mean(v)
     for k in range(len(u)):
         x = min(max(int(round(cos_t * (u[k] - cu) - sin_t * (v[k] - cv) + ou)), 0), w - 1)
         y = min(max(int(round(sin_t * (u[k] - cu) + cos_t * (v[k] - cv) + ov)), 0), h - 1)
@@ -110,12 +111,12 @@ def ref_contour_hits(near, u, v, nu, nv, cos_t, sin_t, ou, ov, out):
     return out.sum() / len(u)
 
 
-def ref_placement_shares(near, u, v, nu, nv, theta, ou, ov, fu, fv):
+def ref_placement_shares(near, u, v, nu, nv, theta, ou, ov, fu, fv, mean=np.mean):
     """`tmpl.refine._placement_shares` over `ref_contour_hits`."""
     import math
 
     h, w = near.shape
-    cu, cv = u.mean(), v.mean()
+    cu, cv = mean(u), mean(v)
     out = np.empty(len(theta))
     for i in range(len(theta)):
         c, s = math.cos(theta[i]), math.sin(theta[i])
@@ -125,11 +126,11 @@ def ref_placement_shares(near, u, v, nu, nv, theta, ou, ov, fu, fv):
             rv = s * (u - cu) + c * (v - cv)
             x = -ru.min() + fu[i] * max(w - 1 - ru.max() + ru.min(), 0.0)
             y = -rv.min() + fv[i] * max(h - 1 - rv.max() + rv.min(), 0.0)
-        out[i] = ref_contour_hits(near, u, v, nu, nv, c, s, x, y, np.empty(len(u), np.bool_))
+        out[i] = ref_contour_hits(near, u, v, nu, nv, c, s, x, y, np.empty(len(u), np.bool_), mean)
     return out
 
 
-def ref_local_share(near, u, v, nu, nv, params):
+def ref_local_share(near, u, v, nu, nv, params, centre=None):
     """The local chance model as first written: shifts and turns built per call."""
     a = np.arange(8) * np.pi / 4
     r = params.perturb_px
@@ -1097,3 +1098,58 @@ def test_refinement_and_verification_from_threads_equal_the_serial_ones(trained)
     assert any(s[2] > 0 for s in serial)  # correspondences found: the kernels ran
     for kernel in (RF._refine_level_kernel, RF._correspond_kernel, RF._placement_shares, RF._pixels):
         assert kernel.targetoptions.get("nogil") is True, kernel
+
+
+def test_refine_params_checks_once_per_value_set_refuse_as_before():
+    """RefineParams checks a set of values once (dataclasses.replace per hypothesis is then cheap),
+    and still refuses every bad value after a good set has been seen: a share past 1, a bool for
+    a count (True == 1 to a set, not to the checks), a number for the polarity flag; and every
+    field its checks read is one the memo keys on."""
+    from dataclasses import fields, replace
+
+    from tmpl.errors import InputError
+
+    good = RF.RefineParams(min_lift=0.5, min_interior_points=1)
+    assert replace(good) == good
+    for bad in ({"min_lift": 1.5}, {"min_interior_points": True}, {"polarity": 1}, {"chamfer_trunc_px": 0.0},
+                {"min_lift": float("nan")}, {"start_scale": [0.1]}):
+        with pytest.raises(InputError):
+            replace(good, **bad)
+        with pytest.raises(InputError):
+            RF.RefineParams(**bad)
+    for f in fields(RF.RefineParams):
+        p = object.__new__(RF.RefineParams)
+        for g in fields(RF.RefineParams):
+            object.__setattr__(p, g.name, "bad" if g is f else g.default)
+        try:
+            p._check()
+        except InputError:
+            assert f.name in RF._CHECKED, f.name
+
+
+def test_placement_shares_equal_the_contour_hits_per_placement():
+    """The chance placements' shares (the mean, each point's offset and each turned point computed
+    once per placement) against :func:`ref_placement_shares` per placement over the plain hits,
+    the mean the kernel's own (numba's sum; numpy's pairwise sum may differ in the last bit):
+    far placements (NaN: fitted into the image) and local ones, contours of 1 to 300 points, some
+    larger than the image, some at its border."""
+    from numba import njit
+
+    nb_mean = njit(lambda a: a.mean())
+    rng = np.random.default_rng(33)
+    near = rng.integers(0, 256, (97, 131)).astype(np.uint8)
+    h, w = near.shape
+    for trial, n in enumerate((1, 2, 7, 60, 300, 300)):
+        spread = (20.0, 150.0)[trial % 2]  # a contour smaller or larger than the image
+        u = rng.uniform(0, w - 1, n) if trial < 5 else np.full(n, w - 1.0)  # the last along the border
+        v = rng.normal(h / 2, spread, n)
+        a = rng.uniform(0, 2 * np.pi, n)
+        nu, nv = np.cos(a), np.sin(a)
+        m = 16
+        theta = np.r_[rng.uniform(0, 2 * np.pi, m), 0.0, -0.07, 0.07]
+        ou = np.r_[np.full(m, np.nan), u.mean() + 3.0, u.mean(), u.mean()]
+        ov = np.r_[np.full(m, np.nan), v.mean() - 3.0, v.mean(), v.mean()]
+        fu, fv = rng.random(m + 3), rng.random(m + 3)
+        got = RF._placement_shares(near, u, v, nu, nv, theta, ou, ov, fu, fv)
+        assert np.array_equal(got, ref_placement_shares(near, u, v, nu, nv, theta, ou, ov, fu, fv, nb_mean)), n
+        assert 0 < got.mean() < 1 or n < 3

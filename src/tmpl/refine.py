@@ -292,6 +292,21 @@ class RefineParams:
     chamfer_min_magnitude: float = 10.0
 
     def __post_init__(self):
+        # The checks below run once per set of checked values: the detector and the tracker
+        # derive parameters with dataclasses.replace per hypothesis (38 -> 4 us a copy).
+        try:
+            key = tuple((type(v), v) for v in (getattr(self, n) for n in _CHECKED))
+            if key in _CHECKED_OK:
+                return
+        except TypeError:  # an unhashable value: checked (and refused) below
+            key = None
+        self._check()
+        if key is not None:
+            if len(_CHECKED_OK) >= 256:
+                _CHECKED_OK.clear()
+            _CHECKED_OK.add(key)
+
+    def _check(self):
         from .checks import integer, number
         from .errors import InputError
 
@@ -308,6 +323,15 @@ class RefineParams:
             number(getattr(self, name), name, 0.0, lo_open=name == "chamfer_trunc_px")
         if not isinstance(self.polarity, (bool, np.bool_)):
             raise InputError(f"polarity: expected true or false, got {self.polarity!r}")
+
+
+# The fields RefineParams checks, and the value sets that passed (keys of (type, value) pairs:
+# True and 1 differ there, as they do to the checks).
+_CHECKED = ("min_confirmed", "min_coverage", "min_margin", "min_lift", "min_interior_lift", "min_interior_free_lift",
+            "strong_interior_lift", "strong_min_lift", "min_interior_points", "strong_interior_points", "start_scale",
+            "interior_max_level", "chamfer_iter", "chamfer_level", "chamfer_bins", "chamfer_orient_px",
+            "chamfer_trunc_px", "chamfer_min_magnitude", "polarity")
+_CHECKED_OK = set()
 
 
 def _mean_distance_within(tree, q, bound, chunk=4096):
@@ -388,7 +412,7 @@ class ContourModel:
         the viewing directions' angle), so that the choice does not flicker at a boundary.
         """
         o = -R_cam_obj.T @ t_cam_obj - self.centre
-        dist = float(np.linalg.norm(o))
+        dist = math.sqrt(float(o.dot(o)))  # np.linalg.norm's float, without its dispatch
         key = self.view_dirs @ (o / dist) - 0.01 * np.abs(np.log(self.distance / dist))
         best = int(np.argmax(key))
         if current >= 0 and key[best] < key[current] + margin:
@@ -463,7 +487,11 @@ class ContourModel:
         """This model with each view's silhouette points only (those not polar; the views, their
         poses and the centre shared): what a near-symmetric turn of the part maps onto itself
         (:meth:`near_symmetries`).  The model itself where no point is polar.  Made once."""
+        hit = self.__dict__.get("_outline")
+        if hit is not None:
+            return hit
         if not self.polar.any():
+            self.__dict__["_outline"] = self  # (polar is never written after construction)
             return self
         if "_outline" not in self.__dict__:
             m = object.__new__(ContourModel)
@@ -1282,10 +1310,11 @@ def _local_turns(perturb_deg):
     return out
 
 
-def _local_share(near, u, v, nu, nv, params):
+def _local_share(near, u, v, nu, nv, params, centre=None):
     """Chance nearby: the mean share of the contour shifted by ``perturb_px`` in 8 directions and
-    turned by ``+-perturb_deg`` about its mean."""
-    th, ou, ov = _local_placements(u.mean(), v.mean(), params)
+    turned by ``+-perturb_deg`` about its mean (`centre`: ``(u.mean(), v.mean())`` computed
+    already)."""
+    th, ou, ov = _local_placements(*((u.mean(), v.mean()) if centre is None else centre), params)
     return float(_placement_shares(near, u, v, nu, nv, th, ou, ov, ou, ov).mean())
 
 
@@ -1329,8 +1358,9 @@ def confirmed_share(model, view, T_base_obj, params=RefineParams(), lift=False):
         return -math.inf if lift else 0.0
     hits = np.empty(len(u), np.bool_)
     near = _confirming_edges(view, params)
-    share = float(_contour_hits(near, u, v, nu, nv, 1.0, 0.0, float(u.mean()), float(v.mean()), hits))
-    return lift_over_chance(share, _local_share(near, u, v, nu, nv, params)) if lift else share
+    cu, cv = float(u.mean()), float(v.mean())
+    share = float(_contour_hits(near, u, v, nu, nv, 1.0, 0.0, cu, cv, hits))
+    return lift_over_chance(share, _local_share(near, u, v, nu, nv, params, (cu, cv))) if lift else share
 
 
 def projected_box(model, view, T_base_obj):
@@ -1399,24 +1429,36 @@ def _contour_hits(near, u, v, nu, nv, cos_t, sin_t, ou, ov, out):
 def _placement_shares(near, u, v, nu, nv, theta, ou, ov, fu, fv):
     """Shares confirmed with the contour turned by each `theta` about its mean and its mean moved
     to (`ou`, `ov`), or where `ou` is NaN, to the fractions (`fu`, `fv`) of the range of places
-    at which it fits in the image."""
+    at which it fits in the image.
+
+    :func:`_contour_hits` per placement, its mean and each point's offset from it computed once
+    and each turned point once (for the range and the hits): the same floats."""
     h, w = near.shape
     n = len(u)
     cu, cv = u.mean(), v.mean()
-    scratch = np.empty(n, np.bool_)
+    du, dv, ru, rv = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    for k in range(n):
+        du[k], dv[k] = u[k] - cu, v[k] - cv
     out = np.empty(len(theta))
     for i in range(len(theta)):
         c, s = math.cos(theta[i]), math.sin(theta[i])
+        for k in range(n):
+            ru[k] = c * du[k] - s * dv[k]
+            rv[k] = s * du[k] + c * dv[k]
         x, y = ou[i], ov[i]
         if math.isnan(x):
             lo_u, hi_u, lo_v, hi_v = 1e300, -1e300, 1e300, -1e300
             for k in range(n):
-                ru = c * (u[k] - cu) - s * (v[k] - cv)
-                rv = s * (u[k] - cu) + c * (v[k] - cv)
-                lo_u, hi_u, lo_v, hi_v = min(lo_u, ru), max(hi_u, ru), min(lo_v, rv), max(hi_v, rv)
+                lo_u, hi_u, lo_v, hi_v = min(lo_u, ru[k]), max(hi_u, ru[k]), min(lo_v, rv[k]), max(hi_v, rv[k])
             x = -lo_u + fu[i] * max(w - 1 - hi_u + lo_u, 0.0)
             y = -lo_v + fv[i] * max(h - 1 - hi_v + lo_v, 0.0)
-        out[i] = _contour_hits(near, u, v, nu, nv, c, s, x, y, scratch)
+        hits = 0
+        for k in range(n):
+            xi = min(max(int(round(ru[k] + x)), 0), w - 1)
+            yi = min(max(int(round(rv[k] + y)), 0), h - 1)
+            lo = _bin_pair(s * nu[k] + c * nv[k], c * nu[k] - s * nv[k], _PAIR_COS, _PAIR_SIN)
+            hits += (near[yi, xi] & ((1 << (lo % 8)) | (1 << ((lo + 1) % 8)))) != 0
+        out[i] = hits / n
     return out
 
 
@@ -1537,7 +1579,7 @@ def verify(model, view, T_base_obj, params=RefineParams()):
     chance = float(shares.mean())
     floor = math.sqrt(max(chance * (1 - chance), 1e-4) / len(u))  # never below a binomial spread
     z = (confirmed - chance) / max(float(shares.std(ddof=1)), floor)
-    local = _local_share(near, u, v, nu, nv, params)
+    local = _local_share(near, u, v, nu, nv, params, (cu, cv))
     sector = _sector_shares(u, v, hits.astype(float), params.verify_sectors, centre=(cu, cv))
     coverage = float(np.mean(sector >= 0.5)) if len(sector) else 0.0
     lift = lift_over_chance(confirmed, local)
