@@ -357,10 +357,14 @@ def _response_halves(spread_bits):
     the last column)."""
     H, W = spread_bits.shape
     Wh = (W + 1) // 2
-    flat = _flat_halves(8, H, Wh, _HALVES_SLACK)
     if _BITWISE_LUT:
+        # the kernel writes every byte of the halves (their last odd column's 0 too): only the
+        # slack is zeroed (np.zeros cleared 2.5 MB of reused heap per 640x480 level first)
+        flat = np.empty(16 * H * Wh + _HALVES_SLACK, np.uint8)
+        flat[16 * H * Wh:] = 0
         _halves_kernel(np.ascontiguousarray(spread_bits), flat, Wh)
         return flat, H, Wh
+    flat = _flat_halves(8, H, Wh, _HALVES_SLACK)
     half = np.zeros((2, H, Wh), np.uint8)
     half[0] = spread_bits[:, 0::2]
     half[1, :, : W // 2] = spread_bits[:, 1::2]
