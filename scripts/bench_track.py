@@ -23,12 +23,19 @@ outline alone).  To compare with another source tree, run this script with that 
 ``PYTHONPATH`` (it uses nothing newer than ``Tracker``'s ``detect_many`` and ``tracking_detect_params``;
 ``--follow`` needs a tree with ``TrackParams.follow``).
 
+``--serial`` adds a run per round with the cameras one after another (``TrackParams.camera_threads``
+1; by default a step's cameras run in threads at once): its estimates must be those of the
+threaded run exactly (the line says whether they are), its wall-clock steps/s the figure the
+threads gain on (the CPU steps/s of both count every thread).  With a tree whose Tracker times
+each camera's detection itself (``TrackStep.searched``) the per-camera line reads those times.
+
 ``--baseline SRC`` interleaves another source tree (e.g. main's ``src``): before each round the
 same benchmark runs one round of the default settings in a child process with SRC first on
 ``PYTHONPATH`` (its lines prefixed ``baseline``), then this tree's round, so that the two take
 turns under the same load; the ratio of their CPU steps/s is the figure to compare.
 
-Usage: python scripts/bench_track.py REC --db DB [--steps 60] [--rounds 2] [--follow] [--no-off] [--baseline SRC]
+Usage: python scripts/bench_track.py REC --db DB [--steps 60] [--rounds 2] [--follow] [--no-off] [--serial]
+       [--baseline SRC]
   e.g. tmpl simulate cad/bracket.stl -o out/rec --steps 60 && tmpl train cad/bracket.stl
        python scripts/bench_track.py out/rec --db templates/bracket.h5
 """
@@ -83,8 +90,11 @@ class _TimedDetect:
 
 def per_camera(run, calls):
     """One line: each camera's frames searched in a region and on its whole image, and tracked by
-    refinement (``TrackParams.follow``), and the mean detection ms of each kind."""
+    refinement (``TrackParams.follow``), and the mean detection ms of each kind.  `calls`: the
+    :class:`_TimedDetect`'s, or None where the Tracker timed each camera (``run.searched``)."""
     seen = {}
+    if calls is None:
+        calls = [[s[n] for n in r if n in s] for r, s in zip(run.regions, run.searched)]
     for regions, spent, followed in zip(run.regions, calls, getattr(run, "followed", None) or [{}] * len(run.regions)):
         searched = [(n, r) for n, r in regions.items() if n not in followed]
         for (name, region), dt in zip(searched, spent):
@@ -103,6 +113,19 @@ def fused_error(run, rec, steps, name):
     e = [np.linalg.norm(est.fused.t - rec.truth(k, oid)[:3, 3]) for k, est in enumerate(run.estimates)
          if k >= steps // 2 and est.fused is not None]
     return f"fused position error, median over the last half: {1000 * np.median(e):.1f} mm" if e else "no fused estimate"
+
+
+def same_estimates(a, b):
+    """Whether two runs gave the same estimates (I, II and fused; poses and covariances) at every
+    step, exactly."""
+    def flat(run):
+        out = []
+        for e in run.estimates:
+            for p in (e.base, e.hand, e.fused):
+                out.append(None if p is None else np.concatenate([np.ravel(p.t), np.ravel(p.q), np.ravel(p.P_t), np.ravel(p.P_v)]))
+        return out
+    return all((x is None and y is None) or (x is not None and y is not None and np.array_equal(x, y))
+               for x, y in zip(flat(a), flat(b))) and len(a.estimates) == len(b.estimates)
 
 
 class _Head:
@@ -147,6 +170,8 @@ def main():
     ap.add_argument("--follow", action="store_true", help="a run per round with tracking by refinement "
                     "(TrackParams.follow) the other way from its default")
     ap.add_argument("--no-off", action="store_true", help="leave out the joint-off run")
+    ap.add_argument("--serial", action="store_true", help="a run per round with the cameras one after another "
+                    "(TrackParams.camera_threads 1), its estimates compared with the threaded run's")
     ap.add_argument("--baseline", type=Path, help="another source tree: one round of its default settings "
                     "(a child process) before each of this tree's rounds")
     ap.add_argument("--no-bare", action="store_true", help="leave out the bare detection (the baseline's child)")
@@ -160,6 +185,8 @@ def main():
     runs = [("joint on", params)]
     if a.follow and hasattr(params, "follow"):
         runs.append((f"joint on, follow {'off' if params.follow else 'on'}", replace(params, follow=not params.follow)))
+    if a.serial and getattr(params, "camera_threads", 1) > 1:
+        runs.append(("joint on, cameras serial", replace(params, camera_threads=1)))
     if not a.no_off:
         runs.append(("joint off", replace(params, joint=False)))
     img = rec.image(ws.hand or ws.fixed[0], 0)
@@ -170,8 +197,10 @@ def main():
     for r in range(a.rounds):
         if a.baseline is not None:
             baseline_round(a, r)
+        first = None  # the default run's estimates, which the serial run's must equal
         for label, p in runs:  # interleaved
-            timed = _TimedDetect(detector)
+            own_timing = hasattr(p, "camera_threads")  # the Tracker times each camera (TrackStep.searched)
+            timed = None if own_timing else _TimedDetect(detector)
             tracker = Tracker(detector, ws, p, near_symmetries=twins, detect_many=timed)
             if hasattr(tracker, "warm_up"):  # its kernels compiled (or loaded) before the clock, as tmpl track does
                 tracker.warm_up()
@@ -185,7 +214,12 @@ def main():
                   f"estimate {1000 * run.seconds['estimate'] / steps:4.1f} ms, joint {1000 * run.seconds['joint'] / steps:4.1f} ms, "
                   f"twins {1000 * run.seconds['twins'] / steps:4.1f} ms; "
                   f"{cropped}/{steps * len(ws.cameras)} frames searched in a region)")
-            print(f"         detection per camera: {per_camera(run, timed.calls)}")
+            print(f"         detection per camera: {per_camera(run, None if timed is None else timed.calls)}")
+            if first is None:
+                first = run
+            elif p.follow == params.follow and p.joint == params.joint:
+                print(f"         estimates {'identical to' if same_estimates(first, run) else 'DIFFERENT from'} "
+                      f"the first run's (every step, estimates I, II and fused)")
             if rec.has_truth and name in rec.objects:
                 print(f"         {fused_error(run, rec, steps, name)}")
         if a.no_bare:

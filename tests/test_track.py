@@ -1114,3 +1114,88 @@ def test_truth_report_gives_a_followed_cameras_searched_measurements_apart():
     assert float(rows["left measurements"][2]) == pytest.approx(0.5)
     assert float(rows["left searched only"][3]) == pytest.approx(2.0) and "1 of them" in out
     assert float(rows["torso measurements"][2]) == pytest.approx(1.0) and "torso searched only" not in rows
+
+
+def test_cameras_in_threads_track_exactly_as_one_after_another(recording, small_db):
+    """``camera_threads``: a step's cameras (followed or searched) run in threads at once, and
+    the estimates, the measurements fed and the regions are those of one camera after another
+    exactly; each searched camera's detection is timed (``TrackStep.searched``), the followed
+    ones not among them; the threads run numba's kernels on as many threads as the tracker's
+    caller set."""
+    import threading
+
+    import numba
+
+    from tmpl.detect import Detector
+    from tmpl.formats import estimate_record, measurement_records
+    from tmpl.pipeline import TrackParams, Tracker, set_threads, track_recording
+    from tmpl.recording import open_recording
+    from tmpl.workspace import load_workspace
+
+    ws = load_workspace(recording / "workspace.json")
+    rec = open_recording(recording, ws)
+    det = Detector([small_db])
+    p = TrackParams(region_max_fraction=1.0, follow_search_every=3)
+    before = numba.get_num_threads()
+    set_threads(1)
+    try:
+        runs, trackers, where = {}, {}, {}
+        for n in (1, 2):
+            tracker = trackers[n] = Tracker(det, ws, replace(p, camera_threads=n))
+            work, where[n] = tracker._camera_work, []
+
+            def recorded(*a, work=work, seen=where[n]):
+                seen.append((threading.current_thread().name, numba.get_num_threads()))
+                return work(*a)
+
+            tracker._camera_work = recorded
+            runs[n] = track_recording(rec, tracker)
+    finally:
+        numba.set_num_threads(before)
+    assert trackers[1]._pool is None and {name for name, _ in where[1]} == {threading.current_thread().name}
+    assert all(name.startswith("tmpl-camera") and threads == 1 for name, threads in where[2])
+    for records in (lambda r: [estimate_record(e.k, e.stamp, e.as_dict()) for e in r.estimates],
+                    lambda r: measurement_records(r.steps)):  # as written: every float's repr
+        assert json.dumps(records(runs[1])) == json.dumps(records(runs[2]))
+    assert runs[1].regions == runs[2].regions and [set(f) for f in runs[1].followed] == [set(f) for f in runs[2].followed]
+    assert sum(len(f) for f in runs[2].followed) >= 3
+    for run in runs.values():
+        for regions, followed, searched in zip(run.regions, run.followed, run.searched):
+            assert set(searched) == set(regions) - set(followed) and all(dt > 0 for dt in searched.values())
+
+
+def test_cameras_run_one_after_another_where_numbas_threading_layer_is_not_thread_safe(monkeypatch, recording,
+                                                                                      small_db):
+    """numba's ``workqueue`` layer aborts the process when two threads run parallel kernels at
+    once: there the Tracker runs its cameras in the calling thread, as with ``camera_threads`` 1;
+    so it does with a ``detect_many`` of its own (which then detects every searched camera in one
+    call and times none)."""
+    import numba
+
+    from tmpl.detect import Detector
+    from tmpl.pipeline import TrackParams, Tracker
+    from tmpl.recording import open_recording
+    from tmpl.workspace import load_workspace
+
+    ws = load_workspace(recording / "workspace.json")
+    det = Detector([small_db])
+    monkeypatch.setattr(numba, "threading_layer", lambda: "workqueue")
+    assert Tracker(det, ws, TrackParams(camera_threads=3))._camera_pool() is None
+    monkeypatch.setattr(numba, "threading_layer", lambda: "omp")
+    assert Tracker(det, ws, TrackParams(camera_threads=3))._camera_pool()._max_workers == len(ws.cameras)
+    calls = []
+    tracker = Tracker(det, ws, TrackParams(camera_threads=3),
+                      detect_many=lambda reqs: calls.append(len(reqs)) or [det.detect(i, c, **kw) for i, c, kw in reqs])
+    rec = open_recording(recording, ws)
+    cams = {n: rec.camera(n, 0, rec.image(n, 0).shape) for n in ws.cameras}
+    res = tracker.step({n: rec.image(n, 0) for n in ws.cameras}, rec.T_base_hand("hand", 0), 0.0, cams)
+    assert calls == [len(ws.cameras)] and res.searched == {} and tracker._pool is None
+
+
+@pytest.mark.parametrize("bad", [0, 1.5, "2"])
+def test_track_params_refuse_bad_camera_threads_in_one_line(bad):
+    from tmpl.errors import InputError
+    from tmpl.pipeline import TrackParams
+
+    with pytest.raises(InputError, match="camera_threads"):
+        TrackParams(camera_threads=bad)

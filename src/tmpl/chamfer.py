@@ -99,7 +99,7 @@ def directional_distance(grads, level, params):
     return cache[key]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _edge_bins(gx, gy, thin, n_bins, out):
     """Per pixel the orientation bin (``[b, b + 1) * 180 / n_bins`` degrees, polarity ignored) of a
     thin edge (`thin` non-zero), else 255."""
@@ -113,7 +113,7 @@ def _edge_bins(gx, gy, thin, n_bins, out):
                 out[y, x] = min(int(a * n_bins / math.pi), n_bins - 1)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _orientation_envelope(D, lam, trunc):
     """In place, per pixel: ``D[b] <- min(min_b' D[b'] + lam * |b - b'|, trunc)``, the bin distance
     circular (Felzenszwalb's lower envelope of cones: twice around the circle each way)."""
@@ -164,7 +164,7 @@ def _distance_at(D, x, y, nu, nv):
     return r, gu, gv
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _chamfer_kernel(P, Q, R_bo, t_bo, R_cb, t_cb, c_b, K, D, trunc, out_e, out_J):
     """Directional chamfer residuals (level pixels) of one camera's points and their Jacobian rows
     ``d r / d xi``; a point off the image or behind the camera gets `trunc` and a zero row."""
@@ -180,7 +180,7 @@ def _chamfer_kernel(P, Q, R_bo, t_bo, R_cb, t_cb, c_b, K, D, trunc, out_e, out_J
         _pose_row(gu, gv, X, Y, Z, K, R_cb, pb0 - c_b[0], pb1 - c_b[1], pb2 - c_b[2], out_J[k])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _stacked(Pall, Qall, count, picked, T_bo, T_cb, K, Ds, centre, trunc, e, J):
     """Every camera's residuals and rows into `e`, `J` (the views in `picked`); returns how many."""
     c0, c1, c2 = _mv(T_bo, centre[0], centre[1], centre[2])
@@ -194,7 +194,7 @@ def _stacked(Pall, Qall, count, picked, T_bo, T_cb, K, Ds, centre, trunc, e, J):
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _chamfer_lm_kernel(Pall, Qall, count, centre, vdirs, vdist, T_bo, T_cb, K, Ds, trunc, max_iter, damping,
                        max_step, tol_rad, tol_rel):
     """Levenberg-Marquardt on the summed squared directional distance; `T_bo` updated in place.

@@ -132,7 +132,7 @@ def _strongest3(p, y0, y1, y2, xm, x, xp):
     return (m2, x2, y2_) if s2 else (bm, bx, by)
 
 
-@njit(cache=True, parallel=True, boundscheck=False)
+@njit(cache=True, parallel=True, boundscheck=False, nogil=True)
 def _sobel_strongest(p, out_gx, out_gy, out_mag):
     """Per pixel, OpenCV's 3x3 Sobel derivatives (borders replicated: ``cv2.Sobel(...,
     borderType=cv2.BORDER_REPLICATE)``'s values) of the channel with the largest magnitude (the
@@ -172,7 +172,7 @@ def _bin(gx, gy):
     return _bin_of(gx, gy, _BOUNDS)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _quantize(gx, gy, mag, weak, vote, out_bits):
     h, w = gx.shape
     if 2 * vote <= 9:
@@ -208,7 +208,7 @@ def _quantize(gx, gy, mag, weak, vote, out_bits):
             o[x] = bits if mr[x] > weak else np.uint8(0)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _quantize_counted(gx, gy, mag, weak, vote, out_bits):
     """`_quantize` for a vote of at most 4 of the 9: the most frequent bin, the lowest of equals."""
     h, w = gx.shape
@@ -303,7 +303,7 @@ def quantize(gx, gy, mag, params=FeatureParams()):
     return bits
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _vote_at_kernel(gx, gy, ys, xs, vote, out):
     h, w = gx.shape
     counts = np.zeros(8, np.int32)
@@ -451,7 +451,7 @@ def _or3(src, dst, n):
     dst[n - 1] = src[n - 2] | src[n - 1]
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _near_3x3(bits, out):
     h, w = bits.shape
     rows = np.empty_like(bits)
@@ -490,7 +490,7 @@ def near_3x3(bits):
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _signed_bits(bits, gx, gy, out):
     h, w = bits.shape
     for y in prange(h):

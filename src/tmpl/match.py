@@ -102,7 +102,7 @@ def response_maps(spread_bits):
     return out
 
 
-@njit(cache=True, boundscheck=False)
+@njit(cache=True, boundscheck=False, nogil=True)
 def _map_moments(maps, h, w, ystep, xstep):
     s1 = np.zeros(8)
     s2 = np.zeros(8)
@@ -185,7 +185,7 @@ def _linearized_responses(spread_bits, T, row_len):
     return out
 
 
-@njit(cache=True, boundscheck=False)
+@njit(cache=True, boundscheck=False, nogil=True)
 def _linearized_kernel(sets, out):
     """``out[o, ry, rx, :L]`` = the similarity (:func:`_similarity`) of orientation o with each
     spread set of ``sets[ry, rx]`` ``(T, T, L)``."""
@@ -385,7 +385,7 @@ def _similarity(v, so, up, down):
     return (own << np.uint8(2)) | (near & (own ^ np.uint8(1)))
 
 
-@njit(cache=True, parallel=True, boundscheck=False)
+@njit(cache=True, parallel=True, boundscheck=False, nogil=True)
 def _halves_kernel(spread_bits, flat, Wh):
     H, W = spread_bits.shape
     plane = H * Wh
@@ -405,7 +405,7 @@ def _halves_kernel(spread_bits, flat, Wh):
                     dst[j] = _similarity(half[j], so, up, down)
 
 
-@njit(cache=True, boundscheck=False)
+@njit(cache=True, boundscheck=False, nogil=True)
 def _histogram(spread_bits, h, w, step, hist):
     """``hist[v]`` += the count of value v over rows and columns ``0, step, ...`` below (h, w)
     (``np.bincount`` of that slice, without its copy)."""
@@ -480,7 +480,7 @@ def prepare_level(features):
 _LIN_PAD = 64  # zero bytes past each row of the coarse search's linearized memories
 
 
-@njit(parallel=True, cache=True, boundscheck=False)
+@njit(parallel=True, cache=True, boundscheck=False, nogil=True)
 def _coarse_kernel(lin, T, hs, ws, qx, qy, rx, ry, fo, offsets, width, height, need, out, out_max, hit_pos, hit_val,
                    n_hit):
     """`lin`: linearized memories whose rows carry _LIN_PAD zeros past the L positions.  Each
@@ -590,7 +590,7 @@ def _scan(acc, L, ws, hs, gw, gh, nt, t, out_max, hit_pos, hit_val, n_hit):
     n_hit[t] = m
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _best_of_hits(hit_pos, hit_val, n_hit, n_feat, P, k, out_t, out_s, out_v):
     """Per position the `k` best templates among the hits (templates ascending: equal scores keep
     the lower template first), their scores ``sum / n`` and sums."""
@@ -725,7 +725,7 @@ def _top_per_position(hits, n_features, hs, ws, k):
 _WIN_LANES = 16  # window columns summed per vector step (uint16 lanes)
 
 
-@njit(parallel=True, cache=True, boundscheck=False)
+@njit(parallel=True, cache=True, boundscheck=False, nogil=True)
 def _refine_kernel(flat, H, Wh, h, w, cand_t, cand_x, cand_y, order, win, step, win_y, step_y, fx, fy, fo, offsets,
                    width, height, need, best_sum, best_x, best_y):
     """The window search over the column halves held flat (`flat`: ``halves.ravel()`` with at least

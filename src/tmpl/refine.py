@@ -570,7 +570,7 @@ class GradientPyramid:
         return self._near
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _thin_edges(gx, gy, mag, min_mag, out):
     """Orientation bits (``1 << bin``, 8 bins over 180 degrees) of the pixels whose magnitude is at
     least `min_mag` and not below either neighbour along the gradient (4 directions), else 0.
@@ -798,7 +798,7 @@ def _pose_row(gu, gv, X, Y, Z, K, R_cb, q0, q1, q2, out):
     out[5] = b2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _polarity_sign(P, Q, W, R_bo, t_bo, R_cb, t_cb, K, gx, gy, search, min_mag, cos_min):
     """The image's polarity of the polar points relative to the render's: +1 (as rendered), -1
     (reversed: the lighting differs) or 0 (undecided), by a vote of the polar points, each the
@@ -826,7 +826,7 @@ def _polarity_sign(P, Q, W, R_bo, t_bo, R_cb, t_cb, K, gx, gy, search, min_mag, 
     return 1 if votes > 0 else -1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _correspond_kernel(P, Q, W, R_bo, t_bo, R_cb, t_cb, c_b, K, gx, gy, search, min_mag, cos_min,
                        fixed_s, out_e, out_J, out_ok, out_polar):
     """Moving-edge residuals and their Jacobian rows for one camera (see the module notes).
@@ -871,7 +871,7 @@ def _correspond_kernel(P, Q, W, R_bo, t_bo, R_cb, t_cb, c_b, K, gx, gy, search, 
 
 # --- refinement -----------------------------------------------------------------------------------
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _nearest_kernel(R_co, t_co, centre, vdirs, vdist, current, margin):
     """:meth:`ContourModel.nearest` for the kernels (same rule, same hysteresis)."""
     o0 = -(R_co[0, 0] * t_co[0] + R_co[1, 0] * t_co[1] + R_co[2, 0] * t_co[2]) - centre[0]
@@ -890,7 +890,7 @@ def _nearest_kernel(R_co, t_co, centre, vdirs, vdist, current, margin):
     return k_best
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _mm(A, B, n):
     """``A[:n, :n] @ B[:n, :n]`` for small matrices of any layout."""
     out = np.zeros((n, n))
@@ -903,7 +903,7 @@ def _mm(A, B, n):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _increment_kernel(T, xi, centre):
     """In place: ``p_base <- c + exp(omega) (p_base - c) + v`` (see :func:`apply_increment`)."""
     c0, c1, c2 = _mv(T, centre[0], centre[1], centre[2])
@@ -920,7 +920,7 @@ def _increment_kernel(T, xi, centre):
     T[0, 3], T[1, 3], T[2, 3] = d0 + c0 + xi[3], d1 + c1 + xi[4], d2 + c2 + xi[5]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _irls_increment(e, J, wide, tukey_c, min_scale, wide_scale, damping):
     """Tukey-weighted, damped Gauss-Newton step ``-(J' W J + D)^-1 J' W e`` and the inlier count;
     the residuals flagged `wide` are weighed with a scale of at least `wide_scale`."""
@@ -949,7 +949,7 @@ def _irls_increment(e, J, wide, tukey_c, min_scale, wide_scale, damping):
     return -np.linalg.solve(H, g), inliers
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _refine_level_kernel(Pall, Qall, Wall, count, centre, vdirs, vdist, T_bo, T_cb, K, gxs, gys, picked, search,
                          min_mag, cos_min, tukey_c, min_scale, damping, min_points, max_iter, tol_rad,
                          tol_rel, max_step, start_scale):
@@ -1177,7 +1177,7 @@ def _project_contour(model, view, T_base_obj, interior=False, index=None):
                    int(cam.width), int(cam.height))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _pixels(pc, nc, fx, fy, cx, cy, width, height):
     """Camera-frame points `pc` and normals `nc` ``(P, 3)`` -> ``(u, v, nu, nv)`` of those in front
     of the camera and inside the image (unit image normals), the same floats as the numpy
@@ -1332,7 +1332,7 @@ def _bin_pair(ny, nx, pair_cos, pair_sin):
     return int(math.floor((math.degrees(math.atan2(ny, nx)) % 180.0) / 22.5 - 0.5)) if near else lo - 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _contour_hits(near, u, v, nu, nv, cos_t, sin_t, ou, ov, out):
     """Per contour point (in `out`): confirmed, with the contour turned by (cos_t, sin_t) about its
     mean and its mean moved to (ou, ov) (cos 1, sin 0 and the mean itself: the contour as it is).
@@ -1351,7 +1351,7 @@ def _contour_hits(near, u, v, nu, nv, cos_t, sin_t, ou, ov, out):
     return hits / n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _placement_shares(near, u, v, nu, nv, theta, ou, ov, fu, fv):
     """Shares confirmed with the contour turned by each `theta` about its mean and its mean moved
     to (`ou`, `ov`), or where `ou` is NaN, to the fractions (`fu`, `fv`) of the range of places
@@ -1376,7 +1376,7 @@ def _placement_shares(near, u, v, nu, nv, theta, ou, ov, fu, fv):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _polar_hits(signed, u, v, nu, nv, sign, cos_t, sin_t, cu, cv, ou, ov, out):
     """Per interior point (in `out`): confirmed by a thin edge of its polarity, ``sign`` (+-1)
     times its normal's direction within the two nearest of the 16 signed bins
@@ -1401,7 +1401,7 @@ def _polar_hits(signed, u, v, nu, nv, sign, cos_t, sin_t, cu, cv, ou, ov, out):
     return hits / max(len(u), 1)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _interior_shares(signed, u, v, nu, nv, cu, cv, theta, ou, ov):
     """Per placement (the points turned by `theta` about (cu, cv), that centre moved to (ou, ov)):
     the share of the interior points confirmed in either polarity, and with their polarity, the
@@ -1586,7 +1586,7 @@ def distinctive_shares(model, view, T_a, T_b, params=RefineParams(), radius_px=2
     return out[0], out[1]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _distinct_points(ua, va, nua, nva, ub, vb, nub, nvb, r2, cos_min, only_a, only_b):
     """Into `only_a`, `only_b`: the points of each contour with no point of the other within
     ``sqrt(r2)`` pixels whose normal is within the angle of `cos_min` (either sign): the numpy

@@ -32,6 +32,8 @@ class TrackRun:
         Per step, :attr:`TrackStep.regions`.
     followed : list of dict
         Per step, :attr:`TrackStep.followed`.
+    searched : list of dict
+        Per step, :attr:`TrackStep.searched`.
     """
 
     estimates: list
@@ -40,6 +42,7 @@ class TrackRun:
     seconds: dict
     regions: list = field(default_factory=list)
     followed: list = field(default_factory=list)
+    searched: list = field(default_factory=list)
 
 
 def set_threads(n):
@@ -98,6 +101,7 @@ def track_recording(recording, tracker, progress=False, on_warning=None):
             run.steps.append(res.step)
             run.regions.append(res.regions)
             run.followed.append(res.followed)
+            run.searched.append(res.searched)
     return run
 
 

@@ -199,6 +199,14 @@ class TrackParams:
         cores).  One by default: the crops are small, and on a loaded 2-core machine the parallel
         kernels cost more than they give (a 200x200 crop: 17 ms on one thread, 127 ms on two
         threads beside other work).
+    camera_threads : int
+        Python threads that run a step's cameras at once (each camera's following, else its
+        search, module notes 2): the cameras' work is independent until the estimators, and the
+        refiner's, matcher's and OpenCV's kernels release the GIL.  The estimates are those of
+        one thread exactly (each camera's work is the same; the threads only overlap it).  1: one
+        camera after another; also where the Tracker was given its own ``detect_many`` or numba's
+        threading layer is not thread-safe (``workqueue``).  Each thread runs the kernels on
+        ``threads`` threads.
     joint : bool
         Refine one ``T_base_obj`` against the fixed cameras' images together each step and feed
         that to estimator I in place of their own measurements (module notes, 4).  On by
@@ -315,6 +323,7 @@ class TrackParams:
     hypothesis_refit_margin: float = 0.005
     hypothesis_refit_cameras: int = 2
     threads: int | None = 1
+    camera_threads: int = 2
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
     init_agree_m: float | None = None
     corroborate_unverified: bool = False
@@ -334,6 +343,8 @@ class TrackParams:
     follow_inflation: float = 4.0
 
     def __post_init__(self):
+        if not (isinstance(self.camera_threads, (int, np.integer)) and self.camera_threads >= 1):
+            raise InputError(f"camera_threads: expected an integer >= 1, got {self.camera_threads!r}")
         if not isinstance(self.joint, bool):
             raise InputError(f"joint: expected true or false, got {self.joint!r}")
         if not 1.0 <= self.joint_inflation < float("inf"):  # also refuses NaN
@@ -400,6 +411,10 @@ class TrackStep:
     followed : dict of str -> float
         The cameras tracked by refinement at this step (``TrackParams.follow``, not searched) and
         the seconds each took.
+    searched : dict of str -> float
+        The cameras searched at this step (a region or the whole image) and the seconds each
+        detection took (with a failed following before it not counted); empty where the Tracker
+        was given its own ``detect_many``.
     """
 
     estimate: StepEstimate
@@ -409,6 +424,7 @@ class TrackStep:
     accepted: set
     seconds: dict
     followed: dict = field(default_factory=dict)
+    searched: dict = field(default_factory=dict)
 
 
 class Tracker:
@@ -442,7 +458,10 @@ class Tracker:
     def __init__(self, detector, workspace, params=TrackParams(), obj=None, near_symmetries=None, detect_many=None,
                  prior=None):
         self.detector, self.ws, self.params, self.prior = detector, workspace, params, prior
+        self._own_detect = detect_many is None  # each camera's detection its own call (timed, threaded)
         self.detect_many = detect_many or (lambda reqs: [detector.detect(im, cam, **kw) for im, cam, kw in reqs])
+        self._pool = None          # camera_threads: the threads running a step's cameras (made at the first step)
+        self._step_views = {}      # this step's refinement view per camera (its request's image), shared
         names = [p.db.name for p in detector.parts]
         self.obj = obj or names[0]
         if self.obj not in names:
@@ -535,15 +554,8 @@ class Tracker:
             cam = self._camera(name, cameras)
             regions[name] = self._region(name, cam, step.T_base_hand)
             requests[name] = self._request(img, cam, regions[name])
-        followed, views = {}, {}
-        for i, name in enumerate(requests):
-            if self._may_follow(name, regions[name], k + i):
-                tf = time.perf_counter()
-                det, views[name] = self._follow(name, requests[name][0], requests[name][1])
-                if det is not None:
-                    followed[name] = (det, time.perf_counter() - tf)
-        searched = [n for n in requests if n not in followed]
-        found = dict(zip(searched, self.detect_many([requests[n] for n in searched])))
+        self._step_views = {}
+        followed, found, searched = self._cameras(requests, regions, k)
         found = {n: self._own([followed[n][0]] if n in followed else found[n], regions[n]) for n in requests}
         if self.prior is not None:
             for name in found:
@@ -571,7 +583,7 @@ class Tracker:
             step.detections += picks
             if est is self.base and self.params.joint:
                 tj = time.perf_counter()
-                step.joint = self._joint(picks, requests, views, followed)
+                step.joint = self._joint(picks, requests, followed)
                 t_joint = time.perf_counter() - tj
             took = est.update(picks, step.joint) if est is self.base else est.update(picks)
             for m in picks:
@@ -589,9 +601,81 @@ class Tracker:
             self._test_twins(frames, cameras, step)
         t4 = time.perf_counter()
         estimate = step_estimate(step, self.base, self.hand)
+        self._step_views = {}
         return TrackStep(estimate, step, found, regions, accepted,
                          {"detect": t2 - t1, "estimate": (t1 - t0) + (t3 - t2) - t_joint, "joint": t_joint,
-                          "twins": t4 - t3}, {n: v[1] for n, v in followed.items()})
+                          "twins": t4 - t3}, {n: v[1] for n, v in followed.items()}, searched)
+
+    def _cameras(self, requests, regions, k):
+        """Each camera's work of step `k` up to the estimators (module notes, 2): followed where
+        :meth:`_may_follow` lets it and the following verifies, else its request detected.
+        Returns ``(followed {camera: (Detection, seconds)}, found {camera: detections} of the
+        searched ones, searched {camera: seconds of its detection}`` (empty with the Tracker's
+        own ``detect_many``, which detects the searched cameras in one call after the
+        followings)).  With ``camera_threads`` the cameras run at once, each camera's work as
+        one after another would do it."""
+        may = {n: self._may_follow(n, regions[n], k + i) for i, n in enumerate(requests)}
+        if not self._own_detect:
+            followed = {}
+            for name in requests:
+                if may[name]:
+                    tf = time.perf_counter()
+                    det = self._follow(name, requests[name][0], requests[name][1])[0]
+                    if det is not None:
+                        followed[name] = (det, time.perf_counter() - tf)
+            rest = [n for n in requests if n not in followed]
+            return followed, dict(zip(rest, self.detect_many([requests[n] for n in rest]))), {}
+        pool = self._camera_pool() if len(requests) > 1 else None
+        run = pool.map if pool is not None else map
+        done = dict(zip(requests, run(lambda n: self._camera_work(n, requests[n], may[n]), requests)))
+        followed = {n: (d, dt) for n, (kind, d, dt) in done.items() if kind == "followed"}
+        found = {n: d for n, (kind, d, _) in done.items() if kind == "searched"}
+        return followed, found, {n: dt for n, (kind, _, dt) in done.items() if kind == "searched"}
+
+    def _camera_work(self, name, request, may_follow):
+        """One camera's :meth:`_cameras` work: ``("followed", Detection, seconds)`` or
+        ``("searched", detections, seconds of the detection)``."""
+        t0 = time.perf_counter()
+        if may_follow:
+            det = self._follow(name, request[0], request[1])[0]
+            if det is not None:
+                return "followed", det, time.perf_counter() - t0
+            t0 = time.perf_counter()
+        img, cam, kw = request
+        return "searched", self.detector.detect(img, cam, **kw), time.perf_counter() - t0
+
+    def _camera_pool(self):
+        """The threads of ``camera_threads`` (made once, each running numba's kernels on as many
+        threads as the thread that made them), or None: one thread, or numba's threading layer
+        is not thread-safe (``workqueue`` aborts the process on concurrent parallel kernels)."""
+        n = min(self.params.camera_threads, len(self.ws.cameras))
+        if n <= 1:
+            return None
+        if self._pool is None:
+            import weakref
+            from concurrent.futures import ThreadPoolExecutor
+
+            import numba
+
+            kernels = numba.get_num_threads()  # (starts numba's threading layer)
+            if numba.threading_layer() == "workqueue":
+                self._pool = False
+            else:
+                self._pool = ThreadPoolExecutor(n, thread_name_prefix="tmpl-camera",
+                                                initializer=numba.set_num_threads, initargs=(kernels,))
+                weakref.finalize(self, self._pool.shutdown, wait=False)
+        return self._pool or None
+
+    def _view(self, name, request):
+        """Camera `name`'s refinement view of this step (:class:`tmpl.refine.CameraView` of its
+        request's image, the region where one is searched, with the part's feature settings; its
+        ``T_cam_base`` the identity), made once per step and shared by the following, the twin's
+        refinement and the joint measurement (its gradients computed once)."""
+        if name not in self._step_views:
+            from ..refine import CameraView, GradientPyramid
+
+            self._step_views[name] = CameraView(GradientPyramid(request[0], self._part.feature_params), request[1])
+        return self._step_views[name]
 
     def _may_follow(self, name, region, phase):
         """Whether camera `name` is tracked by refinement at this step (``follow``): its region
@@ -607,12 +691,12 @@ class Tracker:
     def _follow(self, name, image, camera):
         """Camera `name`'s part refined from its predicted pose against `image` (its region, with
         the shifted `camera`) and verified: ``(Detection or None, CameraView)``; None where it
-        failed verification (or ran out of correspondences)."""
+        failed verification (or ran out of correspondences).  The view is the step's (:meth:`_view`)."""
         from ..detect import Detection
-        from ..refine import CameraView, GradientPyramid, projected_box
+        from ..refine import projected_box
 
         model = self._contour_model()
-        view = CameraView(GradientPyramid(image, self._part.feature_params), camera)
+        view = self._view(name, (image, camera))
         # Level 0 alone first: the prediction lies within a pixel or two, and from it the coarse
         # level turned the bracket's part by 7 degrees in seed 4's left camera (level 0 alone: 0.5,
         # verified).  Where that fails verification, the detector's levels: flange seed 1's left
@@ -655,12 +739,10 @@ class Tracker:
         detector's turns were: the turned pose of another turn's refinement carries that
         refinement's fit of the other turn.  Kept turned where the refined one fails
         verification."""
-        from ..refine import CameraView, GradientPyramid
-
         model = self._contour_model()
         if region is None or any(m is o for o in own) or model is None:
             return m
-        view = CameraView(GradientPyramid(request[0], self._part.feature_params), request[1])
+        view = self._view(m.camera, request)
         found = self._refine_verified(model, view, make_T(m.R_cam_obj, m.t_cam_obj), [(0,)])
         if found is None:
             return m
@@ -676,7 +758,7 @@ class Tracker:
             self._model = ContourModel.from_db(db) or False
         return self._model or None
 
-    def _joint(self, picks, requests, views=None, followed=()):
+    def _joint(self, picks, requests, followed=()):
         """This step's joint measurement of the fixed cameras whose own measurement estimator I's
         gate accepts (module notes, 4), or None: fewer than two of them, no pose or contour model
         yet, the refinement failed, or the joint pose contradicts the prediction or one of those
@@ -687,7 +769,6 @@ class Tracker:
         (T-LESS seed 1: a distractor 235 mm away that the left camera saw first)."""
         from ..estimation.estimators import _PoseFilter
         from ..estimation.types import PoseEstimate
-        from ..refine import CameraView
 
         if not self.base.filter.ready:
             return None
@@ -700,11 +781,9 @@ class Tracker:
         if model is None:
             return None
         # each camera's image as detected this step (`requests`): the searched crop, which holds the
-        # part, where a region was searched (its gradients are all the refiner needs); a followed
-        # camera's view (`views`) has its gradients already
-        views = [replace(views[n], T_cam_base=invert_T(self.ws.cameras[n].T_base_cam)) if n in (views or {}) else
-                 CameraView.from_image(requests[n][0], requests[n][1], invert_T(self.ws.cameras[n].T_base_cam))
-                 for n in names]
+        # part, where a region was searched (its gradients are all the refiner needs); the step's
+        # view of it (:meth:`_view`), whose gradients a following or a twin's refinement made already
+        views = [replace(self._view(n, requests[n]), T_cam_base=invert_T(self.ws.cameras[n].T_base_cam)) for n in names]
         p = self.params
         out = joint_refine(model, views, self.base.filter.estimate().T, p.joint_refine, p.joint_inflation,
                            p.joint_min_sigma_m, p.joint_min_sigma_rad, p.joint_samplings, p.joint_per_camera)
