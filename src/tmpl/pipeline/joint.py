@@ -26,7 +26,7 @@ def joint_refine_params():
 
 
 def joint_refine(model, views, T_base_obj, params=None, inflation=1.0, min_sigma_m=0.0, min_sigma_rad=0.0,
-                 samplings=1, per_camera=False):
+                 samplings=1, per_camera=False, camera_map=map):
     """One ``T_base_obj`` refined against several cameras' images together, with its covariance.
 
     The refiner fits each camera's image with the contour of the training view nearest to the
@@ -59,6 +59,10 @@ def joint_refine(model, views, T_base_obj, params=None, inflation=1.0, min_sigma
         the residuals of a camera whose poses refined alone with different training views
         scatter more (its training views fit what it sees worse) pull less (the others' views
         are repeated in the stack, :func:`_replicated`).
+    camera_map : callable
+        ``camera_map(f, views)``, an iterable of ``f(view)`` in order: how the cameras' own
+        refinements of `per_camera` run (e.g. a thread pool's ``map``: the refiner's kernels
+        release the GIL); the built-in ``map`` by default.  The result does not depend on it.
 
     Returns
     -------
@@ -72,7 +76,7 @@ def joint_refine(model, views, T_base_obj, params=None, inflation=1.0, min_sigma
     params = params or joint_refine_params()
     weights = None
     if per_camera and len(views) > 1:
-        weights = _camera_weights(model, views, T_base_obj, params, samplings)
+        weights = _camera_weights(model, views, T_base_obj, params, samplings, camera_map)
     out = _sampled(model, views, T_base_obj, params, samplings, weights, inflation)
     if out is None:
         return None
@@ -167,15 +171,14 @@ def _moved(T, xi, centre):
     return out
 
 
-def _camera_weights(model, views, T_base_obj, params, samplings):
+def _camera_weights(model, views, T_base_obj, params, samplings, camera_map=map):
     """Each camera's weight in the joint refinement (:func:`joint_refine`'s `per_camera`): the
     camera alone is refined from `T_base_obj` with its nearest training views and the next
     nearest (:func:`_sampled`, `samplings` of them, at least 3), and weighed by the inverse of
     the variance of those poses' rotations, the least scattered camera's weight 1; all 1 where a
-    camera fails or none scatters."""
+    camera fails or none scatters.  The cameras' refinements run through `camera_map`."""
     var = []
-    for v in views:
-        out = _sampled(model, [v], T_base_obj, params, max(samplings, 3))
+    for out in list(camera_map(lambda v: _sampled(model, [v], T_base_obj, params, max(samplings, 3)), views)):
         if out is None:
             return None
         var.append(out[2])
@@ -204,7 +207,7 @@ def _floored(P, sigma):
     return 0.5 * (P + P.T)
 
 
-def twin_gains(model, views, T_base_obj, twins, radius_px=2.5, min_distinct=3):
+def twin_gains(model, views, T_base_obj, twins, radius_px=2.5, min_distinct=3, camera_map=map):
     """How much better the images confirm each near-symmetric twin of a pose than the pose itself,
     where the poses differ.
 
@@ -233,6 +236,9 @@ def twin_gains(model, views, T_base_obj, twins, radius_px=2.5, min_distinct=3):
         ``T_obj_obj``.
     radius_px, min_distinct :
         Of :func:`tmpl.refine.distinctive_shares`.
+    camera_map : callable
+        ``camera_map(f, views)``: how each camera's comparisons run (:func:`joint_refine`'s); the
+        result does not depend on it.
 
     Returns
     -------
@@ -243,14 +249,16 @@ def twin_gains(model, views, T_base_obj, twins, radius_px=2.5, min_distinct=3):
 
     poses = [T_base_obj] + [T_base_obj @ S for S in twins]
     n = len(poses)
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    shares = list(camera_map(lambda v: [distinctive_shares(model, v, poses[i], poses[j], radius_px=radius_px,
+                                                           min_distinct=min_distinct) for i, j in pairs], views))
     diff = [[] for _ in range(n)]
-    for i in range(n):
-        for j in range(i + 1, n):
-            for v in views:
-                a, b = distinctive_shares(model, v, poses[i], poses[j], radius_px=radius_px, min_distinct=min_distinct)
-                if a == a:
-                    diff[i].append(a - b)
-                    diff[j].append(b - a)
+    for q, (i, j) in enumerate(pairs):
+        for per_view in shares:  # each pair's cameras in turn, as the means add them up
+            a, b = per_view[q]
+            if a == a:
+                diff[i].append(a - b)
+                diff[j].append(b - a)
     score = np.array([np.mean(d) if d else np.nan for d in diff])
     return 0.5 * (score[1:] - (score[0] if score[0] == score[0] else 0.0))
 

@@ -202,10 +202,12 @@ class TrackParams:
     camera_threads : int
         Python threads that run a step's cameras at once (each camera's following, else its
         search, module notes 2): the cameras' work is independent until the estimators, and the
-        refiner's, matcher's and OpenCV's kernels release the GIL.  The estimates are those of
-        one thread exactly (each camera's work is the same; the threads only overlap it).  1: one
-        camera after another; also where the Tracker was given its own ``detect_many`` or numba's
-        threading layer is not thread-safe (``workqueue``).  Each thread runs the kernels on
+        refiner's, matcher's and OpenCV's kernels release the GIL; so do the joint measurement's
+        refinements of each camera alone (``joint_per_camera``) and the twin test's gradients and
+        comparisons per camera.  The estimates are those of one thread exactly (each camera's work
+        is the same; the threads only overlap it).  1: one camera after another; also where numba's
+        threading layer is not thread-safe (``workqueue``); with a ``detect_many`` given to the
+        Tracker its followings and searches run as with 1.  Each thread runs the kernels on
         ``threads`` threads.
     joint : bool
         Refine one ``T_base_obj`` against the fixed cameras' images together each step and feed
@@ -785,8 +787,10 @@ class Tracker:
         # view of it (:meth:`_view`), whose gradients a following or a twin's refinement made already
         views = [replace(self._view(n, requests[n]), T_cam_base=invert_T(self.ws.cameras[n].T_base_cam)) for n in names]
         p = self.params
+        pool = self._camera_pool()
         out = joint_refine(model, views, self.base.filter.estimate().T, p.joint_refine, p.joint_inflation,
-                           p.joint_min_sigma_m, p.joint_min_sigma_rad, p.joint_samplings, p.joint_per_camera)
+                           p.joint_min_sigma_m, p.joint_min_sigma_rad, p.joint_samplings, p.joint_per_camera,
+                           map if pool is None else pool.map)
         if out is None:
             return None
         T, P_t, P_v = out
@@ -1003,7 +1007,7 @@ class Tracker:
 
     def _test_twins(self, frames, cameras, step):
         """The held pose against its near-symmetric twins on this step's images (module notes, 5)."""
-        from ..refine import refine_pose
+        from ..refine import RefineParams, refine_pose
 
         held = step_estimate(step, self.base, self.hand).fused
         if held is None:
@@ -1012,9 +1016,14 @@ class Tracker:
         views = self._views(frames, cameras, step.T_base_hand)
         if model is None or not views:
             return
+        pool = self._camera_pool()
+        if pool is not None:  # each image's gradients at the refiner's levels, at once
+            levels = RefineParams().levels
+            list(pool.map(lambda v: v.grads.level(max(levels)), views))
         T = refine_pose(model, views, held.T).T_base_obj
         p = self.params
-        gains = twin_gains(model, views, T, self.twins, p.hypothesis_radius_px, p.hypothesis_min_distinct)
+        gains = twin_gains(model, views, T, self.twins, p.hypothesis_radius_px, p.hypothesis_min_distinct,
+                           map if pool is None else pool.map)
         margin = p.hypothesis_margin
         if not np.isfinite(gains).any():   # no camera tells them apart where they differ
             gains = refit_gains(model, views, T, self.twins, p.hypothesis_refit_cameras)
