@@ -104,7 +104,17 @@ class TrackParams:
         Inside a tracked region the detector's refinement is capped at these (places screened,
         templates per place, places refined to the end: :class:`tmpl.detect.DetectParams`): the
         crop holds the part and little else, and the filters' gate chooses among the finds.  The
-        whole-image search keeps the detector's own settings.
+        whole-image search keeps the detector's own settings.  Two places since session 11 (three
+        before): a region then screens 4 finds instead of 6 and finishes 2 places at most (the
+        third was reached only where one of the first two failed verification).  On the ten
+        tracking cells (``/tmp/lead/track_v3.sh``, 200 steps, the last half) the fused estimate
+        moved by at most 0.1 mm and 0.03 degrees (flange seed 0 0.23 degrees against 0.20, bracket
+        seed 2 0.50 against 0.51, flange seed 2 0.45 against 0.48) and stayed closer than every
+        camera on all ten; estimate II of the bracket's README cell 2.22 degrees against 1.24 (its
+        hand measurements 1.89 against 1.93).  One template per place instead (alternatives 1,
+        tried) cost the flange's hand camera 1.83 degrees against 1.36 (seed 1).  CPU steps/s
+        over 60 steps, one process, loaded machine: flange seed 1 25.9 against 22.1, the bracket's
+        README cell 33.6 against 25.9.
     region_turns : bool
         Inside a tracked region, whether the detector also refines and verifies each place's best
         find turned by every near-symmetry of the part (:attr:`tmpl.detect.DetectParams.turn_tol`)
@@ -308,7 +318,7 @@ class TrackParams:
     region_scale: float = 2.0
     region_margin_px: int = 24
     region_max_fraction: float = 0.5
-    region_refine_top: int = 3
+    region_refine_top: int = 2
     region_refine_alternatives: int = 2
     region_refine_keep: int = 2
     lost_after: int = 3
