@@ -1199,3 +1199,36 @@ def test_track_params_refuse_bad_camera_threads_in_one_line(bad):
 
     with pytest.raises(InputError, match="camera_threads"):
         TrackParams(camera_threads=bad)
+
+
+def test_joint_refinement_and_twin_gains_in_threads_equal_one_after_another(recording, small_db):
+    """``camera_map``: the joint refinement's per-camera refinements (``per_camera``) and the twin
+    gains' per-camera comparisons run on a thread pool give the values of the built-in ``map``
+    exactly (the round robin of three hypotheses adds each pair's cameras in the same order)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from tmpl.pipeline import twin_gains
+    from tmpl.pipeline.joint import joint_refine
+    from tmpl.recording import open_recording
+    from tmpl.refine import CameraView, ContourModel
+    from tmpl.templates import load_db
+    from tmpl.workspace import load_workspace
+
+    ws = load_workspace(recording / "workspace.json")
+    rec = open_recording(recording, ws)
+    model = ContourModel.from_db(load_db(small_db))
+    k = 4
+    T = rec.truth(k, 1)
+    start = T @ make_T(exp_so3([0.02, -0.01, 0.03]), [0.002, -0.001, 0.001])
+    twins = np.stack([_half_turn_about_centre(small_db), make_T(exp_so3([0.0, 0.0, np.pi / 2]), [0.0, 0.0, 0.0])])
+    with ThreadPoolExecutor(2) as pool:
+        out = {}
+        for label, camera_map in (("serial", map), ("threads", pool.map)):
+            views = [CameraView.from_image(rec.image(n, k), rec.camera(n, k, rec.image(n, k).shape),
+                                           rec.truth_cam(n, k, 1) @ invert_T(T)) for n in ws.cameras]
+            out[label] = (joint_refine(model, views[1:], start, samplings=3, per_camera=True, camera_map=camera_map),
+                          twin_gains(model, views, T, twins, camera_map=camera_map))
+    (Ts, Pts, Pvs), gs = out["serial"]
+    (Tt, Ptt, Pvt), gt = out["threads"]
+    assert np.array_equal(Ts, Tt) and np.array_equal(Pts, Ptt) and np.array_equal(Pvs, Pvt)
+    assert np.array_equal(gs, gt, equal_nan=True) and np.isfinite(gs).any()
