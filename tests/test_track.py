@@ -1140,7 +1140,7 @@ def test_cameras_in_threads_track_exactly_as_one_after_another(recording, small_
     set_threads(1)
     try:
         runs, trackers, where = {}, {}, {}
-        for n in (1, 2):
+        for n in (1, 2, 3):
             tracker = trackers[n] = Tracker(det, ws, replace(p, camera_threads=n))
             work, where[n] = tracker._camera_work, []
 
@@ -1153,12 +1153,14 @@ def test_cameras_in_threads_track_exactly_as_one_after_another(recording, small_
     finally:
         numba.set_num_threads(before)
     assert trackers[1]._pool is None and {name for name, _ in where[1]} == {threading.current_thread().name}
-    assert all(name.startswith("tmpl-camera") and threads == 1 for name, threads in where[2])
-    for records in (lambda r: [estimate_record(e.k, e.stamp, e.as_dict()) for e in r.estimates],
-                    lambda r: measurement_records(r.steps)):  # as written: every float's repr
-        assert json.dumps(records(runs[1])) == json.dumps(records(runs[2]))
-    assert runs[1].regions == runs[2].regions and [set(f) for f in runs[1].followed] == [set(f) for f in runs[2].followed]
-    assert sum(len(f) for f in runs[2].followed) >= 3
+    for n in (2, 3):
+        assert all(name.startswith("tmpl-camera") and threads == 1 for name, threads in where[n])
+        for records in (lambda r: [estimate_record(e.k, e.stamp, e.as_dict()) for e in r.estimates],
+                        lambda r: measurement_records(r.steps)):  # as written: every float's repr
+            assert json.dumps(records(runs[1])) == json.dumps(records(runs[n]))
+        assert runs[1].regions == runs[n].regions
+        assert [set(f) for f in runs[1].followed] == [set(f) for f in runs[n].followed]
+    assert sum(len(f) for f in runs[1].followed) >= 3 and trackers[3]._pool._max_workers == 3
     for run in runs.values():
         for regions, followed, searched in zip(run.regions, run.followed, run.searched):
             assert set(searched) == set(regions) - set(followed) and all(dt > 0 for dt in searched.values())
