@@ -389,7 +389,7 @@ def _similarity(v, so, up, down):
     return (own << np.uint8(2)) | (near & (own ^ np.uint8(1)))
 
 
-@njit(cache=True, parallel=True, boundscheck=False)
+@njit(cache=True, parallel=True, boundscheck=False, nogil=True)
 def _halves_kernel(spread_bits, flat, Wh):
     H, W = spread_bits.shape
     plane = H * Wh
@@ -484,7 +484,7 @@ def prepare_level(features):
 _LIN_PAD = 64  # zero bytes past each row of the coarse search's linearized memories
 
 
-@njit(parallel=True, cache=True, boundscheck=False)
+@njit(parallel=True, cache=True, boundscheck=False, nogil=True)
 def _coarse_kernel(lin, T, hs, ws, qx, qy, rx, ry, fo, offsets, width, height, need, out, out_max, hit_pos, hit_val,
                    n_hit):
     """`lin`: linearized memories whose rows carry _LIN_PAD zeros past the L positions.  Each
@@ -729,7 +729,7 @@ def _top_per_position(hits, n_features, hs, ws, k):
 _WIN_LANES = 16  # window columns summed per vector step (uint16 lanes)
 
 
-@njit(parallel=True, cache=True, boundscheck=False)
+@njit(parallel=True, cache=True, boundscheck=False, nogil=True)
 def _refine_kernel(flat, H, Wh, h, w, cand_t, cand_x, cand_y, order, win, step, win_y, step_y, fx, fy, fo, offsets,
                    width, height, need, best_sum, best_x, best_y):
     """The window search over the column halves held flat (`flat`: ``halves.ravel()`` with at least

@@ -598,7 +598,7 @@ class GradientPyramid:
         return self._near
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _thin_edges(gx, gy, mag, min_mag, out):
     """Orientation bits (``1 << bin``, 8 bins over 180 degrees) of the pixels whose magnitude is at
     least `min_mag` and not below either neighbour along the gradient (4 directions), else 0.
