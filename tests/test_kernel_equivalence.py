@@ -1076,6 +1076,11 @@ def test_refinement_and_verification_from_threads_equal_the_serial_ones(trained)
     (no kernel keeps state between calls), and the refinement kernel is compiled to release it."""
     from concurrent.futures import ThreadPoolExecutor
 
+    import numba
+
+    numba.get_num_threads()  # (starts numba's threading layer)
+    if numba.threading_layer() == "workqueue":
+        pytest.skip("numba's workqueue threading layer aborts on parallel kernels entered from two threads")
     db = trained.db
     model = RF.ContourModel.from_db(db)
     rng = np.random.default_rng(32)

@@ -746,10 +746,11 @@ def lift_over_chance(confirmed, local):
 
 # --- kernels --------------------------------------------------------------------------------------
 
-# The serial kernels (here, in tmpl.features, tmpl.match and tmpl.chamfer) release the GIL
-# (nogil=True): several threads, e.g. one per camera, refine and verify at once.  The parallel
-# ones (prange) keep it: numba's workqueue threading layer, its fallback where neither OpenMP nor
-# TBB is installed, must not be entered from two threads at once.
+# The kernels (here, in tmpl.features, tmpl.match and tmpl.chamfer) release the GIL
+# (nogil=True): several threads, e.g. one per camera, refine, verify and search at once.  The
+# parallel ones (prange) then must not be entered from two threads under numba's workqueue
+# threading layer, its fallback where neither OpenMP nor TBB is installed: the tracker's camera
+# threads fall back to one there (tmpl.pipeline.Tracker._camera_pool).
 
 # The helpers the kernels inline (inline="always") that take arrays are written without an early
 # return (selects instead): inlined with one, numba keeps a reference-count increment and a call
