@@ -30,7 +30,7 @@ from . import interrupt
 from .errors import InputError
 
 __all__ = ["atomic_output", "atomic_outputs", "replace_all", "temp_prefix", "remove_stale_temporaries",
-           "make_temporary_folder", "remove_temporary"]
+           "make_temporary_folder", "remove_temporary", "remove_empty_folders"]
 
 
 @contextmanager
@@ -49,16 +49,19 @@ def atomic_output(path, suffix=""):
         When the folder cannot be created or written.
     """
     path = Path(path)
-    tmp = None
+    tmp, created, done = None, [], False
     try:
         with interrupt.deferred():  # the temporary file exists only once `finally` will delete it
-            tmp = _create_temporary(path, suffix)
+            tmp = _create_temporary(path, suffix, created)
         yield tmp
         replace_all([(tmp, path)])
+        done = True
     finally:
-        if tmp is not None:
-            with interrupt.deferred():
+        with interrupt.deferred():
+            if tmp is not None:
                 remove_temporary(tmp)
+            if not done:
+                remove_empty_folders(created)
 
 
 @contextmanager
@@ -83,17 +86,21 @@ def atomic_outputs(paths, folders=()):
         The temporary files in the order of `paths`, then the temporary folders in that of `folders`.
     """
     targets = [Path(p) for p in paths] + [Path(p) for p in folders]
-    tmps = []
+    tmps, created, done = [], [], False
     try:
         for i, path in enumerate(targets):
             with interrupt.deferred():
-                tmps.append(_create_temporary(path, path.suffix) if i < len(paths) else make_temporary_folder(path))
+                tmps.append(_create_temporary(path, path.suffix, created) if i < len(paths)
+                            else make_temporary_folder(path, created))
         yield list(tmps)
         replace_all(list(zip(tmps, targets)))
+        done = True
     finally:
         with interrupt.deferred():
             for tmp in tmps:
                 remove_temporary(tmp)
+            if not done:
+                remove_empty_folders(created)
 
 
 def replace_all(pairs):
@@ -130,12 +137,13 @@ def replace_all(pairs):
             shutil.rmtree(aside, ignore_errors=True)
 
 
-def make_temporary_folder(path):
+def make_temporary_folder(path, created=None):
     """Create an empty temporary folder beside the folder `path` (named as the temporary files are,
-    so that a SIGKILLed writer's folder is swept by the next write); returns it."""
+    so that a SIGKILLed writer's folder is swept by the next write); returns it.  The folders made
+    above it are appended to `created` (deepest first) for :func:`remove_empty_folders`."""
     path = Path(path)
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
+        _make_parents(path, created)
         remove_stale_temporaries(path)
         return Path(tempfile.mkdtemp(prefix=temp_prefix(path), dir=path.parent))
     except OSError as e:
@@ -183,9 +191,30 @@ def remove_stale_temporaries(path):
     return removed
 
 
-def _create_temporary(path, suffix):
+def remove_empty_folders(folders):
+    """Remove each of `folders` (deepest first) that is empty: the folders a failed or interrupted
+    write created for its outputs, so that it leaves nothing behind."""
+    for d in folders:
+        try:
+            os.rmdir(d)
+        except OSError:  # not empty (another writer's file), or gone
+            pass
+
+
+def _make_parents(path, created=None):
+    """``path.parent.mkdir(parents=True)``, appending the folders it makes (deepest first) to `created`."""
+    new, folder = [], path.parent
+    while not folder.exists() and folder != folder.parent:
+        new.append(folder)
+        folder = folder.parent
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if created is not None:
+        created.extend(new)
+
+
+def _create_temporary(path, suffix, created=None):
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
+        _make_parents(path, created)
         remove_stale_temporaries(path)
         fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path), suffix=suffix, dir=path.parent)
         os.close(fd)

@@ -236,9 +236,9 @@ def detect(
     targets: Optional[Path] = typer.Option(None, help="With --dataset: targets JSON (default DATASET/test_targets_bop19.json)."),
     obj_map: Optional[List[str]] = typer.Option(None, "--obj-map", help="With --dataset: NAME=ID, the BOP obj_id "
                                                 "of database NAME (default: databases named obj_NNNNNN)."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="With --dataset: results CSV, or a folder "
-                                          "for METHOD_DATASET-SPLIT.csv (BOP's name); also writes the BOP22 "
-                                          "2D-detection JSON beside it."),
+    output: Optional[str] = typer.Option(None, "-o", "--output", help="With --dataset: results CSV, or a folder "
+                                         "(an existing one, or a name ending in /) for METHOD_DATASET-SPLIT.csv "
+                                         "(BOP's name); also writes the BOP22 2D-detection JSON beside it."),
     executor: ExecutorName = typer.Option(ExecutorName.local, help="With --dataset: " + _EXECUTOR_HELP
                                           + " 'ray': one task per image."),
     address: Optional[str] = typer.Option(None, help=_ADDRESS_HELP),
@@ -251,6 +251,8 @@ def detect(
     import json
 
     if dataset is not None:
+        if image is not None:
+            _fail(f"detect: give an IMAGE or --dataset, not both (got {image} and --dataset {dataset})")
         try:
             check_executor(executor.value, address)
         except InputError as e:
@@ -263,6 +265,10 @@ def detect(
         _fail("--verified-only: only with --dataset (a single image's detection JSON carries 'verified')")
     if executor is not ExecutorName.local or address is not None:
         _fail("--executor/--address: only with --dataset (one image is detected here)")
+    for option, given in (("-o", output is not None), ("--targets", targets is not None), ("--obj-map", bool(obj_map)),
+                          ("--split", split != "test")):
+        if given:  # silently ignored, a user would look for a file that was never written
+            _fail(f"{option}: only with --dataset (one image's detections go to --json OUT.json or stdout)")
 
     from .camera import load_camera
     from .checks import integer, number
@@ -519,6 +525,7 @@ def servo(
 
     try:
         integer(trials, "--trials", 1, 100000)
+        integer(seed, "--seed (trial i uses seed + i)", 0, 2 ** 63 - 1 - trials)
         number(rate, "--rate (Hz)", 1.0, 100.0)
         cfg = replace(_SERVO, trials=trials, seed=seed, fault=fault, rate_hz=rate)
         others = _parse_paths(distractors)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Camera
-from .atomic import make_temporary_folder, remove_temporary, replace_all
+from .atomic import make_temporary_folder, remove_empty_folders, remove_temporary, replace_all
 from .errors import InputError, read_json
 from .frames import invert_T, make_T
 from .images import read_image
@@ -168,6 +168,11 @@ class Recording:
         return invert_T(self.cameras[name].T_cam_base[k])
 
 
+def _is_int(v):
+    """A JSON integer (``true`` is not a scene id)."""
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
 def _nearest_rigid(R, t):
     """A pose read from BOP's rounded matrices, canonicalised: the nearest rotation to `R` (within
     the reader's tolerance already), with `t` (m)."""
@@ -193,8 +198,6 @@ def _read_scene(rec_path, name, scene_id, n_steps):
             raise InputError(f"{where}: missing (recording.json has {n_steps} steps)")
         if c.T_cam_world is None:
             raise InputError(f"{where}: missing 'cam_R_w2c'/'cam_t_w2c'")
-        if c.K[0, 0] <= 0 or c.K[1, 1] <= 0:
-            raise InputError(f"{where}.cam_K: expected finite numbers with positive focal lengths")
         K[k] = c.K
         T[k] = _nearest_rigid(c.T_cam_world[:3, :3], c.T_cam_world[:3, 3])
     gt_path = folder / "scene_gt.json"
@@ -257,7 +260,7 @@ def open_recording(path, workspace=None):
     if meta.get("format") != RECORDING_FORMAT:
         raise InputError(f"{meta_path}: unknown recording format {meta.get('format')!r} (expected {RECORDING_FORMAT})")
     cams, objs, stamps = meta.get("cameras"), meta.get("objects", {}), meta.get("stamps")
-    if not isinstance(cams, dict) or not cams or not all(isinstance(v, int) and v >= 0 for v in cams.values()):
+    if not isinstance(cams, dict) or not cams or not all(_is_int(v) and v >= 0 for v in cams.values()):
         raise InputError(f"{meta_path}: 'cameras' must map camera names to BOP scene ids")
     by_id = {}
     for name, sid in cams.items():
@@ -265,9 +268,10 @@ def open_recording(path, workspace=None):
             raise InputError(f"{meta_path}: cameras {by_id[sid]!r} and {name!r} share BOP scene id {sid} "
                              "(one scene per camera)")
         by_id[sid] = name
-    if not isinstance(objs, dict) or not all(isinstance(v, int) and v > 0 for v in objs.values()):
+    if not isinstance(objs, dict) or not all(_is_int(v) and v > 0 for v in objs.values()):
         raise InputError(f"{meta_path}: 'objects' must map object names to BOP obj_ids")
-    if not isinstance(stamps, list) or not stamps or not all(isinstance(s, (int, float)) for s in stamps):
+    if not isinstance(stamps, list) or not stamps or not all(isinstance(s, (int, float)) and not isinstance(s, bool)
+                                                             for s in stamps):
         raise InputError(f"{meta_path}: 'stamps' must be a non-empty list of seconds")
     if np.any(np.diff(stamps) < 0) or not np.all(np.isfinite(stamps)):
         raise InputError(f"{meta_path}: 'stamps' must be finite and non-decreasing")
@@ -303,7 +307,8 @@ class RecordingWriter:
                              f"refusing to replace it")
         if self.path.exists() and not self.path.is_dir():
             raise InputError(f"{self.path}: exists and is not a folder; refusing to replace it")
-        self.tmp = make_temporary_folder(self.path)  # swept by the next write if this process is SIGKILLed
+        self._created = []  # folders made above it: removed again when the recording is not written
+        self.tmp = make_temporary_folder(self.path, self._created)  # swept by the next write if SIGKILLed
         self.stamps = []
         self._camera = {n: {} for n in cameras}
         self._gt = {n: {} for n in cameras}
@@ -380,6 +385,7 @@ class RecordingWriter:
 
     def abort(self):
         remove_temporary(self.tmp)
+        remove_empty_folders(self._created)
 
     def __enter__(self):
         return self

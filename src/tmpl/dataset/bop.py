@@ -219,27 +219,45 @@ def _rotation(value, where):
     return R
 
 
+def _list(rec, key, where):
+    """An optional list field (absent: empty)."""
+    value = rec.get(key, [])
+    if not isinstance(value, list):
+        raise InputError(f"{where}: {key} must be a list, got {type(value).__name__}")
+    return value
+
+
 def _field(rec, key, where):
     if not isinstance(rec, dict) or key not in rec:
         raise InputError(f"{where}: missing field {key!r}")
     return rec[key]
 
 
+def _intrinsics(value, where):
+    """``cam_K`` (9 numbers, row-major) as (3, 3): positive focal lengths, the last row (0, 0, 1)."""
+    K = _floats(value, 9, where).reshape(3, 3)
+    if not (K[0, 0] > 0 and K[1, 1] > 0) or K[1, 0] != 0 or np.abs(K[2] - (0.0, 0.0, 1.0)).max() > 1e-9:
+        raise InputError(f"{where}: expected [fx, s, cx, 0, fy, cy, 0, 0, 1] with fx, fy > 0, "
+                         f"got {[float(v) for v in K.reshape(-1)]}")
+    return K
+
+
 def read_scene_camera(path):
     """``scene_camera.json`` as {im_id: SceneCamera}."""
+    from ..checks import number
+
     out = {}
     for im_id, rec in _read_keyed(path, "scene_camera.json").items():
         where = f"{path}: image {im_id}"
-        K = _floats(_field(rec, "cam_K", where), 9, f"{where} cam_K").reshape(3, 3)
+        K = _intrinsics(_field(rec, "cam_K", where), f"{where} cam_K")
         T = None
         if "cam_R_w2c" in rec and "cam_t_w2c" in rec:
             T = np.eye(4)
             T[:3, :3] = _rotation(rec["cam_R_w2c"], f"{where} cam_R_w2c")
             T[:3, 3] = _floats(rec["cam_t_w2c"], 3, f"{where} cam_t_w2c") * MM
-        scale = rec.get("depth_scale", 1.0)
-        if not isinstance(scale, (int, float)) or not scale > 0:
-            raise InputError(f"{where}: depth_scale must be a positive number, got {scale!r}")
-        out[im_id] = SceneCamera(K=K, depth_scale=float(scale), T_cam_world=T)
+        scale = number(rec.get("depth_scale", 1.0), f"{where} depth_scale (mm per depth unit)", 0.0, 1e6,
+                       lo_open=True)
+        out[im_id] = SceneCamera(K=K, depth_scale=scale, T_cam_world=T)
     return out
 
 
@@ -276,29 +294,37 @@ def read_scene_gt_info(path):
                     tuple(int(v) for v in rec.get("bbox_visib", (-1, -1, -1, -1))),
                     int(rec.get("px_count_all", 0)), int(rec.get("px_count_valid", 0)),
                     int(rec.get("px_count_visib", 0)), float(_field(rec, "visib_fract", where))))
-            except (TypeError, ValueError, AttributeError) as e:
+            except (TypeError, ValueError, AttributeError, OverflowError) as e:
                 raise InputError(f"{where}: bad field ({e})") from None
+            if not 0.0 <= infos[-1].visib_fract <= 1.0:  # NaN included
+                raise InputError(f"{where}: visib_fract must be in [0, 1], got {infos[-1].visib_fract!r}")
         out[im_id] = infos
     return out
 
 
 def read_models_info(path):
     """``models_info.json`` as {obj_id: ModelInfo} (metres)."""
+    from ..checks import number
+
     out = {}
     for obj_id, rec in _read_keyed(path, "models_info.json").items():
         where = f"{path}: object {obj_id}"
         diameter = _field(rec, "diameter", where)
-        if not isinstance(diameter, (int, float)) or not diameter > 0:
-            raise InputError(f"{where}: diameter must be a positive number, got {diameter!r}")
-        mins = np.array([float(rec.get(f"min_{a}", 0.0)) for a in "xyz"]) * MM
-        sizes = np.array([float(rec.get(f"size_{a}", 0.0)) for a in "xyz"]) * MM
+        if isinstance(diameter, bool) or not isinstance(diameter, (int, float)) or not 0 < diameter < 1e6:
+            raise InputError(f"{where}: diameter must be a positive number of mm (below 1 km), got {diameter!r}")
+        mins = np.array([number(rec.get(f"min_{a}", 0.0), f"{where} min_{a}", -1e6, 1e6) for a in "xyz"]) * MM
+        sizes = np.array([number(rec.get(f"size_{a}", 0.0), f"{where} size_{a}", 0.0, 1e6) for a in "xyz"]) * MM
         disc = []
-        for i, s in enumerate(rec.get("symmetries_discrete", [])):
-            T = _floats(s, 16, f"{where} symmetries_discrete[{i}]").reshape(4, 4).copy()
+        for i, s in enumerate(_list(rec, "symmetries_discrete", where)):
+            w = f"{where} symmetries_discrete[{i}]"
+            T = _floats(s, 16, w).reshape(4, 4).copy()
+            _rotation(T[:3, :3], w)
+            if np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-9:
+                raise InputError(f"{w}: the last row of a 4x4 rigid transform must be 0 0 0 1, got {T[3].tolist()}")
             T[:3, 3] *= MM
             disc.append(T)
         cont = []
-        for i, s in enumerate(rec.get("symmetries_continuous", [])):
+        for i, s in enumerate(_list(rec, "symmetries_continuous", where)):
             w = f"{where} symmetries_continuous[{i}]"
             axis = _floats(_field(s, "axis", w), 3, f"{w} axis")
             if not np.linalg.norm(axis) > 0:
@@ -309,16 +335,27 @@ def read_models_info(path):
 
 
 def read_targets(path):
-    """``test_targets_bop19.json`` as a list of Target (file order)."""
+    """``test_targets_bop19.json`` as a list of Target (file order).
+
+    Raises
+    ------
+    InputError
+        Not a non-empty JSON list of targets; an id that is not a non-negative integer (obj_id
+        positive), an ``inst_count`` below 1.
+    """
     data = read_json(path, "targets file")
     if not isinstance(data, list):
         raise InputError(f"{path}: expected a JSON list of targets")
+    if not data:
+        raise InputError(f"{path}: no targets (an empty list)")
     out = []
     for i, rec in enumerate(data):
         where = f"{path}: target {i}"
         vals = [_field(rec, k, where) for k in ("scene_id", "im_id", "obj_id", "inst_count")]
-        if not all(isinstance(v, int) for v in vals):
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
             raise InputError(f"{where}: scene_id, im_id, obj_id, inst_count must be integers")
+        if min(vals[:2]) < 0 or min(vals[2:]) < 1:
+            raise InputError(f"{where}: expected scene_id, im_id >= 0 and obj_id, inst_count >= 1, got {vals}")
         out.append(Target(*vals))
     return out
 
@@ -468,14 +505,29 @@ def write_results_file(estimates, path):
 # --- images -----------------------------------------------------------------------------------------
 
 def read_depth_mm(path, depth_scale):
-    """A depth image in millimetres, (H, W) float32, 0 = no measurement (as bop_toolkit reads it)."""
-    import cv2
+    """A depth image in millimetres, (H, W) float32, 0 = no measurement (as bop_toolkit reads it).
 
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError(f"{path}: depth image not found or unreadable")
-    if img.ndim != 2:
-        raise InputError(f"{path}: depth image must have one channel, got shape {img.shape}")
+    Decoded by Pillow (the values cv2.imread's IMREAD_UNCHANGED gives), so that a damaged file is one
+    InputError line and not libpng's own lines on stderr as well.
+    """
+    from PIL import Image
+
+    from ..errors import input_file, one_line
+    from ..images import MAX_PIXELS
+
+    path = input_file(path, "depth image")
+    try:
+        with Image.open(path) as im:
+            if im.size[0] * im.size[1] > MAX_PIXELS:
+                raise InputError(f"{path}: depth image header says {im.size[0]}x{im.size[1]} pixels, more than "
+                                 f"the {MAX_PIXELS} tmpl reads")
+            if im.mode not in ("I;16", "I;16B", "I;16L", "I", "L", "F"):
+                raise InputError(f"{path}: depth image must have one channel of 8, 16 or 32 bits, got mode {im.mode}")
+            img = np.asarray(im)
+    except InputError:
+        raise
+    except Exception as e:  # the decoder's damage reports
+        raise InputError(f"{path}: not a readable depth image ({one_line(e)})") from None
     d = img.astype(np.float32)
     d *= np.float32(depth_scale)
     return d
@@ -515,6 +567,7 @@ class BopSplit:
 
     def __init__(self, root, split="test"):
         self.root = Path(root)
+        check_split_name(split)
         if not self.root.is_dir():
             raise InputError(f"{self.root}: dataset folder not found")
         if (self.root / split).is_dir():
@@ -543,9 +596,18 @@ class BopSplit:
         if key not in self._cache:
             p = self.scene_dir(scene_id) / name
             if not p.is_file():
-                raise InputError(f"{p}: missing file ({name} of scene {scene_id})")
+                raise InputError(f"{p}: missing file ({name} of scene {scene_id}){self._scene_hint(scene_id)}")
             self._cache[key] = reader(p)
         return self._cache[key]
+
+    def _scene_hint(self, scene_id):
+        """Where scene `scene_id`'s folder is missing: the folders that look like it under another name."""
+        if self.scene_dir(scene_id).is_dir():
+            return ""
+        near = sorted(p.name for p in self.path.iterdir() if p.is_dir() and p.name.isdigit()
+                      and int(p.name) == int(scene_id))
+        return (f"; found {', '.join(near)}: BOP names scene folders with 6 digits ({int(scene_id):06d})"
+                if near else "")
 
     def scene_camera(self, scene_id):
         return self._load(scene_id, "scene_camera.json", read_scene_camera)
@@ -597,16 +659,31 @@ class BopSplit:
         return any((self.scene_dir(s) / "depth").is_dir() for s in self.scene_ids())
 
     def image_size(self, scene_id=None, im_id=None):
-        """(width, height) from ``camera.json``, else from the image (scene_id, im_id)."""
+        """(width, height) from ``camera.json``, else from the image's header (scene_id, im_id)."""
+        from ..checks import integer
+
+        key = ("image_size", None if (self.root / "camera.json").is_file() else (scene_id, im_id))
+        if key not in self._cache:
+            self._cache[key] = self._image_size(scene_id, im_id, integer)
+        return self._cache[key]
+
+    def _image_size(self, scene_id, im_id, integer):
         cam = self.root / "camera.json"
         if cam.is_file():
             c = read_json(cam, "camera file")
             if isinstance(c, dict) and "width" in c and "height" in c:
-                return int(c["width"]), int(c["height"])
-        import cv2
+                return (integer(c["width"], f"{cam}: width", 1, 1 << 16),
+                        integer(c["height"], f"{cam}: height", 1, 1 << 16))
+        from PIL import Image
 
-        img = cv2.imread(str(self.image_path(scene_id, im_id)), cv2.IMREAD_UNCHANGED)
-        return int(img.shape[1]), int(img.shape[0])
+        from ..errors import one_line
+
+        path = self.image_path(scene_id, im_id)
+        try:
+            with Image.open(path) as im:
+                return im.size
+        except Exception as e:
+            raise InputError(f"{path}: not a readable image ({one_line(e)})") from None
 
     def targets(self, path=None):
         """The targets file (default ``test_targets_bop19.json`` in the dataset or split folder)."""
@@ -619,6 +696,17 @@ class BopSplit:
                 raise InputError(f"{self.root / 'test_targets_bop19.json'}: missing file (targets; "
                                  f"give --targets)")
         return read_targets(path)
+
+
+def check_split_name(split):
+    """A split's name is one folder name (``test``, ``train_pbr``): not a path, not ``.`` or ``..``,
+    so that reading or writing a split never leaves the dataset's folder."""
+    import os
+
+    if (not isinstance(split, str) or not split or split in (".", "..") or "/" in split or os.sep in split
+            or (os.altsep and os.altsep in split) or "\0" in split):
+        raise InputError(f"--split: expected a folder name inside the dataset (like test or train_tmpl), got {split!r}")
+    return split
 
 
 def _scene_dirs(path):

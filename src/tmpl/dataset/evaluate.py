@@ -255,6 +255,9 @@ def image_errors(split, models, scene_id, im_id, im_targets, ests, cfg, kinds):
                              f"image {im_id}, for VSD; --no-vsd skips it)")
         depth = read_depth_mm(path, cam.depth_scale)
         size = (depth.shape[1], depth.shape[0])
+        if size != tuple(split.image_size(scene_id, im_id)):  # VSD renders at the depth's size
+            w, h = split.image_size(scene_id, im_id)
+            raise InputError(f"{path}: a {size[0]}x{size[1]} depth image for {w}x{h} images (--no-vsd skips depth)")
     gt_depth = {}
     out = {k: [] for k in kinds}
     for obj_id, n_top in im_targets.items():

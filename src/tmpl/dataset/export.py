@@ -121,7 +121,9 @@ def plan_export(out_root, split, inputs):
         `out_root` is a file, an existing folder that is not a dataset, or the scene exists already.
     """
     from ..outputs import OutputPlan
+    from .bop import check_split_name
 
+    check_split_name(split)
     out_root = Path(out_root)
     if out_root.exists() and not out_root.is_dir():
         raise InputError(f"-o {out_root}: is a file, not a dataset folder")

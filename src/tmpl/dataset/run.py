@@ -41,6 +41,7 @@ otherwise be missed.
 
 from __future__ import annotations
 
+import os
 import re
 import time
 from dataclasses import dataclass, replace
@@ -169,7 +170,7 @@ def parse_obj_map(items):
     out = {}
     for it in items or ():
         name, sep, value = it.partition("=")
-        if not sep or not name or not value.strip().isdigit():
+        if not sep or not name or not value.strip().isdigit() or int(value) < 1:
             raise InputError(f"--obj-map: expected NAME=ID (ID a positive integer), got {it!r}")
         out[name] = int(value)
     return out
@@ -192,9 +193,13 @@ def object_ids(names, obj_map=None):
 
 
 def results_path(output, dataset_root, split, method="tmpl"):
-    """`output` itself, or the BOP file name inside it when it is a folder (or ends with ``/``)."""
+    """`output` itself, or the BOP file name inside it when it is a folder (or ends with ``/``).
+
+    Pass the user's text (a str) to keep its trailing ``/``: ``Path("out/")`` is ``Path("out")``.
+    """
+    folder = isinstance(output, str) and output.endswith(("/", os.sep))
     output = Path(output)
-    if output.is_dir() or str(output).endswith("/"):
+    if output.is_dir() or folder:
         dataset = re.split(r"[-_]", Path(dataset_root).resolve().name)[0]
         return output / results_filename(method, dataset, split)
     return output

@@ -354,9 +354,18 @@ def simulate_cell(part_path, out, config=CellConfig(), workspace=None, distracto
         raise InputError(f"--steps: expected at least 1, got {config.steps}")
     if not config.rate_hz > 0:
         raise InputError(f"--rate: expected a positive rate, got {config.rate_hz:g}")
+    from ..checks import integer, number
+
+    number(config.start_m, "--start (m)", 0.0, 100.0, lo_open=True)
+    number(config.end_m, "--end (m)", 0.0, 100.0, lo_open=True)
+    integer(config.seed, "--seed", 0, 2 ** 63 - 1)  # numpy's generators take no negative seed
     ws = with_arm_error(ws, config.arm_error_corr)
     rng = np.random.default_rng(config.seed)
     part = load_part(part_path, units)
+    for name, d in (("--start", config.start_m), ("--end", config.end_m)):
+        if d < part.diameter / 2 + 0.01:  # the camera inside the part's bounding sphere, or within 1 cm of it
+            raise InputError(f"{name}: {d:g} m puts the camera inside the part or closer than 1 cm to it "
+                             f"(it is {part.diameter * 1000:.1f} mm across)")
     others = [load_part(p, units).mesh for p in distractors]
     T_base_obj = _yawed(stable_pose(part.mesh), rng.uniform(0, 2 * np.pi), config.part_xy)
     centre = T_base_obj[:3, :3] @ np.asarray(part.mesh.bounding_box.centroid) + T_base_obj[:3, 3]
