@@ -194,7 +194,7 @@ def remove_stale_temporaries(path):
 def remove_empty_folders(folders):
     """Remove each of `folders` (deepest first) that is empty: the folders a failed or interrupted
     write created for its outputs, so that it leaves nothing behind."""
-    for d in folders:
+    for d in sorted(folders, key=lambda p: len(Path(p).parts), reverse=True):
         try:
             os.rmdir(d)
         except OSError:  # not empty (another writer's file), or gone

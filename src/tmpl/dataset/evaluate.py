@@ -204,6 +204,10 @@ def _organise(estimates, split, targets, models_info, source):
     for s in tg:
         if s not in scenes:
             raise InputError(f"targets: scene {s} is not in {split.path}")
+        # every scene file read and validated before the first error is computed: one line, not a line
+        # after minutes of work
+        split.scene_camera(s), split.scene_gt(s), split.scene_gt_info(s)
+        split.image_size(s, min(tg[s]))
     est = {}
     for e in estimates:
         where = f"{source}:{e.line}" if e.line else source

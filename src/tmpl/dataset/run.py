@@ -284,6 +284,7 @@ def detect_dataset(split, detect_fn, names_to_ids, targets=None, ranking="score"
         images = [(s, i, tuple(dict.fromkeys(wanted.get((s, i), ())))) for s, i in images]
     else:
         images = [(s, i, None) for s, i in images]
+    check_target_images(split, images)
     bar = tqdm(total=len(images), disable=not progress, unit="image", leave=False)
     try:
         if executor is None:
@@ -326,6 +327,21 @@ def _setup_detect(context):
 
     split, dbs, params = context
     return _DetectState(split, detector_setup((dbs, params)).detect)
+
+
+def check_target_images(split, images):
+    """Before any detection: every target image's scene_camera.json entry (the files read and
+    validated whole) and image file exist, so that a bad split is one error, not one after hours.
+
+    Raises
+    ------
+    InputError
+        A scene's scene_camera.json missing or bad, an image not in it, or its file missing.
+    """
+    for scene_id, im_id, *_ in images:
+        if im_id not in split.scene_camera(scene_id):
+            raise InputError(f"targets: image {im_id} is not in scene {scene_id} ({split.scene_dir(scene_id)})")
+        split.image_path(scene_id, im_id)
 
 
 def _detect_image(state, image):
