@@ -58,6 +58,10 @@ def _works(args):
 def recording(tmp_path_factory, trained):
     """A CONVENTIONS-layout recording: cameras hand (moving), left and torso (fixed), 2 steps of
     noise images as JPEG, truth, gt_info, models_info; its workspace.json beside."""
+    return _write_recording(tmp_path_factory.mktemp("rec") / "rec", trained, STEPS)
+
+
+def _write_recording(path, trained, steps):
     from tmpl.camera import DEFAULT_CAMERA
     from tmpl.frames import invert_T, make_T
     from tmpl.recording import RecordingWriter
@@ -69,12 +73,11 @@ def recording(tmp_path_factory, trained):
     ws = isotropic_workspace({"hand": None, **fixed}, 0.01, 0.01, 0.001, 0.001, camera=DEFAULT_CAMERA.to_dict())
     T_base_obj = make_T(np.eye(3), target)
     rng = np.random.default_rng(0)
-    path = tmp_path_factory.mktemp("rec") / "rec"
     with RecordingWriter(path, {"hand": 1, "left": 2, "torso": 3}, {trained.db.name: 1}, ".jpg") as w:
-        for k in range(STEPS):
+        for k in range(steps):
             w.add_step(k / 30)
             for name in ("hand", "left", "torso"):
-                T_base_cam = fixed.get(name, camera_looking_at(target + [0.0, 0.05 * k, 0.6 - 0.05 * k], target))
+                T_base_cam = fixed.get(name, camera_looking_at(target + [0.0, 0.002 * k, 0.6 - 0.002 * k], target))
                 T_cam_obj = invert_T(T_base_cam) @ T_base_obj
                 img = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
                 w.add_image(name, k, img, DEFAULT_CAMERA.K, invert_T(T_base_cam), truth=[(1, T_cam_obj)],
@@ -206,6 +209,42 @@ def test_bad_recording_files(recording, trained, tmp_path, case):
     mutate, words = BAD_RECORDINGS[case]
     d, out = _rec(recording, tmp_path, mutate)
     _refused(_track(d, out, trained.path, "--truth"), tmp_path, *words)
+
+
+def test_ctrl_c_mid_track_keeps_the_old_outputs_and_stops_the_workers(trained, tmp_path):
+    """SIGINT while `tmpl track` detects (two camera workers): one line, status 130, the old
+    estimates and measurements byte-identical, no temporary file, no worker left."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tests.test_interrupt import ENV, _descendants, _no_survivors, _temporaries
+
+    rec = _write_recording(tmp_path / "long rec", trained, 40)
+    old = {name: f"old {name}\n".encode() for name in ("e.jsonl", "m.jsonl")}
+    for name, data in old.items():
+        (tmp_path / name).write_bytes(data)
+    p = subprocess.Popen([sys.executable, "-m", "tmpl", "track", str(rec), "--db", str(trained.path), "-o",
+                          str(tmp_path / "e.jsonl"), "--measurements", str(tmp_path / "m.jsonl"), "--no-progress",
+                          "--camera-workers", "2"], env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, start_new_session=True)
+    seen, t_end = set(), time.monotonic() + 120
+    while len(seen) < 2 and p.poll() is None and time.monotonic() < t_end:  # the two workers run
+        seen.update(_descendants(p.pid))
+        time.sleep(0.02)
+    time.sleep(1.0)  # into the steps
+    seen.update(_descendants(p.pid))
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=60)
+    assert not _no_survivors(seen), "a camera worker outlived the run"
+    assert _temporaries(tmp_path) == []
+    if p.returncode == 0:  # every step was done before the signal: the new files, complete
+        assert "tracked" in out and (tmp_path / "e.jsonl").read_bytes() != old["e.jsonl"]
+        return
+    assert p.returncode == 130 and err.strip() == "tmpl: interrupted", (p.returncode, err)
+    for name, data in old.items():
+        assert (tmp_path / name).read_bytes() == data
 
 
 # --- simulate, servo: option values that gave tracebacks or nonsense -----------------------------------
