@@ -88,14 +88,19 @@ def _write_recording(path, trained, steps):
     return path
 
 
-def _rec(recording, tmp_path, mutate=None):
-    d = tmp_path / "rec ü"  # a space and a non-ASCII letter in every path
-    shutil.copytree(recording, d)
+def _copy(source, tmp_path, name, mutate=None):
+    """A copy of the fixture `source` as tmp_path/name, changed by `mutate`; and an empty out/ beside."""
+    d = tmp_path / name
+    shutil.copytree(source, d)
     if mutate:
         mutate(d)
     out = tmp_path / "out"
     out.mkdir(exist_ok=True)
     return d, out
+
+
+def _rec(recording, tmp_path, mutate=None):
+    return _copy(recording, tmp_path, "rec ü", mutate)  # a space and a non-ASCII letter in every path
 
 
 def _track(d, out, db, *extra):
@@ -186,6 +191,7 @@ BAD_RECORDINGS = {
                    ["scene_camera.json", "image 0 cam_K", "0, 0, 1"]),
     "K_skew_row": (_edit(SC1, lambda j: j["1"].update(cam_K=[572, 0, 320, 3, 573, 240, 0, 0, 1])),
                    ["image 1 cam_K"]),
+    "K_skew": (_edit(SC1, lambda j: j["1"].update(cam_K=[572, 0.5, 320, 0, 573, 240, 0, 0, 1])), ["image 1 cam_K"]),
     "K_zero_focal": (_edit(SC1, lambda j: j["0"].update(cam_K=[0, 0, 320, 0, 0, 240, 0, 0, 1])), ["fx, fy > 0"]),
     "depth_scale_bool": (_edit(SC1, lambda j: j["0"].update(depth_scale=True)), ["depth_scale"]),
     "min_x_text": (_edit(MI, lambda j: j["1"].update(min_x="abc")), ["models_info.json", "object 1 min_x"]),
@@ -259,6 +265,17 @@ def test_simulate_refuses_distances_and_seeds_before_rendering(part_stl, tmp_pat
              tmp_path, words)
 
 
+def test_simulate_checks_its_output_folder_before_rendering(part_stl, tmp_path, monkeypatch):
+    """A recording under a file (or in a read-only place) was found unwritable only after the fixed
+    cameras were rendered."""
+    from tmpl.sim import cell3d
+
+    monkeypatch.setattr(cell3d, "_render_view", lambda *a: pytest.fail("rendered before the output was checked"))
+    (tmp_path / "file").write_text("x")
+    _refused(["simulate", part_stl, "-o", tmp_path / "file" / "rec", "--steps", "1", "--no-progress"], tmp_path,
+             "-o", "not a directory")
+
+
 def test_servo_refuses_a_negative_seed(part_stl, trained, tmp_path):
     pytest.importorskip("pybullet", reason="tmpl servo needs the sim extra (pybullet)")
     _refused(["servo", part_stl, "--db", trained.path, "-o", tmp_path / "servo", "--trials", "1", "--seed", "-1"],
@@ -309,13 +326,7 @@ def dataset(tmp_path_factory, trained):
 
 
 def _ds(dataset, tmp_path, mutate=None):
-    d = tmp_path / "ds"
-    shutil.copytree(dataset, d)
-    if mutate:
-        mutate(d)
-    out = tmp_path / "out"
-    out.mkdir(exist_ok=True)
-    return d, out
+    return _copy(dataset, tmp_path, "ds", mutate)
 
 
 def _detect_ds(d, out, db, *extra):

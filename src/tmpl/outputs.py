@@ -24,7 +24,7 @@ from pathlib import Path
 
 from .errors import InputError, one_line
 
-__all__ = ["OutputPlan", "atomic_write", "same_file", "check_distinct_from"]
+__all__ = ["OutputPlan", "atomic_write", "same_file", "check_distinct_from", "check_folder"]
 
 
 def same_file(a, b):
@@ -99,7 +99,7 @@ class OutputPlan:
             if path.is_dir():
                 raise InputError(f"{where}: is a directory (expected a file name)")
             _check_suffix(where, path, kind)
-            _check_folder(where, path)
+            check_folder(where, path)
         return self
 
     def write(self, writers):
@@ -155,7 +155,7 @@ def _reason(e):
     return m.group(1) if m else one_line(e.strerror or e)
 
 
-def _check_folder(where, path):
+def check_folder(where, path):
     """The nearest existing folder above `path` must be a writable directory (probed with a file)."""
     import tempfile
 

@@ -299,20 +299,29 @@ class RecordingWriter:
     """
 
     def __init__(self, path, cameras, objects, image_suffix=".png"):
-        self.path = Path(path)
+        self.path = self.check_destination(path)
         self.cameras, self.objects, self.suffix = dict(cameras), dict(objects), image_suffix
-        if self.path.exists() and not (self.path / "recording.json").is_file():
-            # replacing the folder would delete whatever it holds: only an older recording may go
-            raise InputError(f"{self.path}: exists and is not a recording (no recording.json); "
-                             f"refusing to replace it")
-        if self.path.exists() and not self.path.is_dir():
-            raise InputError(f"{self.path}: exists and is not a folder; refusing to replace it")
         self._created = []  # folders made above it: removed again when the recording is not written
         self.tmp = make_temporary_folder(self.path, self._created)  # swept by the next write if SIGKILLed
         self.stamps = []
         self._camera = {n: {} for n in cameras}
         self._gt = {n: {} for n in cameras}
         self._gt_info = {n: {} for n in cameras}
+
+    @staticmethod
+    def check_destination(path):
+        """`path` as a Path when a recording can be written there, else InputError: it exists and is
+        not a recording (replacing it would delete what it holds: only an older recording may go), or
+        its folder cannot be written.  Cheap: a command calls it before any work."""
+        from .outputs import check_folder
+
+        path = Path(path)
+        if path.exists() and not (path / "recording.json").is_file():
+            raise InputError(f"{path}: exists and is not a recording (no recording.json); refusing to replace it")
+        if path.exists() and not path.is_dir():
+            raise InputError(f"{path}: exists and is not a folder; refusing to replace it")
+        check_folder(f"-o {path}", path)
+        return path
 
     def folder(self, name):
         return self.tmp / f"{self.cameras[name]:06d}"

@@ -234,10 +234,12 @@ def _field(rec, key, where):
 
 
 def _intrinsics(value, where):
-    """``cam_K`` (9 numbers, row-major) as (3, 3): positive focal lengths, the last row (0, 0, 1)."""
+    """``cam_K`` (9 numbers, row-major) as (3, 3): ``[fx, 0, cx, 0, fy, cy, 0, 0, 1]`` with fx, fy > 0
+    (no skew: tmpl's cameras have none, and dropping it would move every projection)."""
     K = _floats(value, 9, where).reshape(3, 3)
-    if not (K[0, 0] > 0 and K[1, 1] > 0) or K[1, 0] != 0 or np.abs(K[2] - (0.0, 0.0, 1.0)).max() > 1e-9:
-        raise InputError(f"{where}: expected [fx, s, cx, 0, fy, cy, 0, 0, 1] with fx, fy > 0, "
+    if (not (0 < K[0, 0] <= 1e6 and 0 < K[1, 1] <= 1e6) or abs(K[0, 1]) > 1e-9 * K[0, 0] or K[1, 0] != 0
+            or np.abs(K[2] - (0.0, 0.0, 1.0)).max() > 1e-9):
+        raise InputError(f"{where}: expected [fx, 0, cx, 0, fy, cy, 0, 0, 1] with fx, fy > 0, "
                          f"got {[float(v) for v in K.reshape(-1)]}")
     return K
 

@@ -359,6 +359,7 @@ def simulate_cell(part_path, out, config=CellConfig(), workspace=None, distracto
     number(config.start_m, "--start (m)", 0.0, 100.0, lo_open=True)
     number(config.end_m, "--end (m)", 0.0, 100.0, lo_open=True)
     integer(config.seed, "--seed", 0, 2 ** 63 - 1)  # numpy's generators take no negative seed
+    RecordingWriter.check_destination(out)  # before rendering anything
     ws = with_arm_error(ws, config.arm_error_corr)
     rng = np.random.default_rng(config.seed)
     part = load_part(part_path, units)
