@@ -253,6 +253,26 @@ def test_ctrl_c_mid_track_keeps_the_old_outputs_and_stops_the_workers(trained, t
         assert (tmp_path / name).read_bytes() == data
 
 
+@pytest.mark.parametrize("extra, words", [(["-o", "ds"], "-o: only with a database"),
+                                          (["--obj-id", "3"], "--obj-id: only with a database"),
+                                          (["--split", "val"], "--split: only with a database")])
+def test_recording_export_refuses_the_options_of_a_database_export(recording, trained, tmp_path, extra, words):
+    """``tmpl export REC -o DS`` wrote into REC and ignored -o (and --obj-id, --split)."""
+    d, out = _rec(recording, tmp_path)
+    _refused(["export", d, "--db", trained.path, *extra], tmp_path, words)
+
+
+def test_recording_export_without_databases_says_it_wrote_only_the_targets(recording, tmp_path):
+    d, out = _rec(recording, tmp_path, lambda d: shutil.rmtree(d / "models"))
+    res = _works(["export", d])
+    assert "no models" in res.stdout and not (d / "models").exists(), res.stdout
+    assert len(json.loads((d / "test_targets_bop19.json").read_text())) == STEPS * 3
+
+
+def test_database_export_refuses_db(trained, tmp_path):
+    _refused(["export", trained.path, "-o", tmp_path / "ds", "--db", trained.path], tmp_path, "--db: only with a recording")
+
+
 # --- simulate, servo: option values that gave tracebacks or nonsense -----------------------------------
 
 @pytest.mark.parametrize("option, value, words", [

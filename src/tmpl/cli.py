@@ -637,9 +637,19 @@ def export_cmd(
 
     try:
         if (source / "recording.json").is_file():
+            for option, given in (("-o", output is not None), ("--obj-id", obj_id is not None),
+                                  ("--split", split != "train_tmpl")):
+                if given:  # a recording's export writes into the recording, its objects' ids are its own
+                    raise InputError(f"{option}: only with a database (a recording's models and targets are "
+                                     f"written into {source})")
             tg = export_recording(source, db or [], model)
-            typer.echo(f"wrote {source / 'models'} and {source / 'test_targets_bop19.json'} ({len(tg)} targets)")
+            wrote = f"{source / 'models'} and " if db else ""  # without --db only the targets are written
+            typer.echo(f"wrote {wrote}{source / 'test_targets_bop19.json'} ({len(tg)} targets)"
+                       + ("" if db else "; no --db: no models"))
             return
+        if db:
+            raise InputError(f"--db: only with a recording (a folder with recording.json); {source} is exported "
+                             f"as a database")
         if output is None:
             raise InputError("export: give -o DATASET")
         if obj_id is not None and obj_id < 1:
