@@ -1024,10 +1024,13 @@ def test_each_detection_carries_the_camera_of_its_pose(world, tmp_path):
 
 
 def test_an_estimator_that_never_starts_reports_nan_without_warnings(world, tmp_path):
-    """`--object` matching no detection: the run succeeds, Table II says nan, and no NumPy warning
-    ("Mean of empty slice") leaks."""
-    res, warns, c_err = invoke(["fuse", world.meas, "--workspace", world.ws, "-o", tmp_path / "e.jsonl",
-                                "--object", "nothing", "--truth", world.truth, "--plot", tmp_path / "p.png"])
+    """Steps without a single detection: the run succeeds, Table II says nan, and no NumPy warning
+    ("Mean of empty slice") leaks.  (``--object`` naming no detected object is refused: test_cli_probe.py.)"""
+    from tmpl.formats import write_jsonl_atomic
+
+    empty = write_jsonl_atomic([dict(r, detections=[]) for r in world.records], tmp_path / "m.jsonl")
+    res, warns, c_err = invoke(["fuse", empty, "--workspace", world.ws, "-o", tmp_path / "e.jsonl",
+                                "--truth", world.truth, "--plot", tmp_path / "p.png"])
     assert res.exit_code == 0, res.output
     assert not warns and not res.stderr.strip() and not c_err.strip(), (warns, res.stderr)
     assert "nan" in res.stdout and (tmp_path / "p.png").stat().st_size > 0

@@ -273,6 +273,21 @@ def test_database_export_refuses_db(trained, tmp_path):
     _refused(["export", trained.path, "-o", tmp_path / "ds", "--db", trained.path], tmp_path, "--db: only with a recording")
 
 
+def test_fuse_refuses_an_object_never_detected(tmp_path):
+    """``fuse --object brakcet`` (a typo) wrote a file of null estimates and exit status 0."""
+    from tmpl.formats import write_json_atomic, write_jsonl_atomic
+    from tmpl.sim.cell import default_workspace, simulate_approach, steps_to_records
+
+    ws = default_workspace()
+    sim = simulate_approach(ws, 3, np.random.default_rng(4), dropout_rate=0.0)
+    write_json_atomic(ws.to_dict(), tmp_path / "ws.json")
+    write_jsonl_atomic(steps_to_records(sim.steps), tmp_path / "m.jsonl")
+    name = sim.steps[0].detections[0].object
+    args = ["fuse", tmp_path / "m.jsonl", "--workspace", tmp_path / "ws.json", "-o", tmp_path / "out" / "e.jsonl"]
+    _refused([*args, "--object", name + "x"], tmp_path, f"--object {name}x", f"objects detected there: {name!r}")
+    _works([*args, "--object", name])
+
+
 # --- simulate, servo: option values that gave tracebacks or nonsense -----------------------------------
 
 @pytest.mark.parametrize("option, value, words", [

@@ -407,6 +407,7 @@ def fuse(
         plan.add("-o", output).add("--plot", plot, kind="matplotlib").check()
         ws = load_workspace(workspace)
         steps = read_measurements(measurements, cameras=set(ws.cameras), require_hand=ws.hand is not None)
+        _check_object(object_name, steps, measurements)
         T_true = _read_truth(truth) if truth else None
         params = EstimatorParams(gate_chi2=gate if gate > 0 else float("inf"), score_exponent=score_exponent)
         est, base, hand = run_estimation(steps, ws, params, object_name)
@@ -535,6 +536,16 @@ def servo(
     except InputError as e:
         _fail(str(e))
     typer.echo("\n".join(lines))
+
+
+def _check_object(name, steps, path):
+    """``fuse --object NAME``: NAME must be detected somewhere in the file (a typo tracked nothing)."""
+    if name is None:
+        return
+    names = {d.object for s in steps for d in s.detections}
+    if name not in names:
+        found = ", ".join(sorted(repr(n) if n else "unnamed" for n in names)) or "none"
+        raise InputError(f"--object {name}: no detection of it in {path} (objects detected there: {found})")
 
 
 def _read_truth(path):
