@@ -461,6 +461,15 @@ def test_bad_dataset_files_for_evaluation(dataset, tmp_path, case):
     _refused(_evaluate(dataset, d, out), tmp_path, *words)
 
 
+def test_evaluate_results_without_a_suffix_need_an_output_folder(dataset, tmp_path):
+    """The default scores folder is RESULTS less .csv: for ``results`` that is the results file itself,
+    and the message was "-o results: is a file" though no -o was given."""
+    d, out = _ds(dataset, tmp_path)
+    shutil.copy(dataset.parent / "res_ds-test.csv", out / "results")
+    _refused(["evaluate", out / "results", "--dataset", d, "--no-vsd"], tmp_path, "without a suffix", "-o")
+    _works(["evaluate", out / "results", "--dataset", d, "--no-vsd", "-o", out / "scores"])
+
+
 @pytest.mark.parametrize("mapping", ["block=0", "block=007x"])
 def test_obj_map_ids_are_positive(dataset, trained, tmp_path, mapping):
     d, out = _ds(dataset, tmp_path)

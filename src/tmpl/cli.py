@@ -618,6 +618,8 @@ def evaluate(
                                    write_evaluation)
 
     try:
+        if output is None and not results.suffix:  # the default scores folder would be RESULTS itself
+            raise InputError(f"{results}: a results file without a suffix (.csv): give the scores folder with -o")
         out = output or results.with_suffix("")
         check_evaluation_output(out, {"results": results, "targets": targets})
         check_executor(executor.value, address)
