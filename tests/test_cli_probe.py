@@ -317,6 +317,16 @@ def test_servo_refuses_a_negative_seed(part_stl, trained, tmp_path):
              tmp_path, "--seed")
 
 
+def test_servo_refuses_a_database_of_another_focal_length(part_stl, trained, tmp_path, monkeypatch):
+    """A database of the default 640x480 camera (fx 572) ran every trial to "not detected"."""
+    pytest.importorskip("pybullet", reason="tmpl servo needs the sim extra (pybullet)")
+    from tmpl.sim import servo
+
+    monkeypatch.setattr(servo, "run_servo", lambda *a, **k: pytest.fail("ran trials with a database that cannot work"))
+    _refused(["servo", part_stl, "--db", trained.path, "-o", tmp_path / "servo", "--trials", "1"], tmp_path,
+             "--db", "trained with a 640x480 camera", "286 px")
+
+
 # --- a BOP dataset laid out by bop_toolkit --------------------------------------------------------------
 
 @pytest.fixture(scope="module")

@@ -788,6 +788,22 @@ def format_summary(s):
     return lines
 
 
+def check_servo_databases(databases, tol=0.1):
+    """Every database must be trained with the hand camera's focal length (within `tol`): the
+    detector corrects a pose for another focal length but matches templates at their trained scale,
+    so a database of the default 640x480 camera finds nothing in the cell and every trial failed as
+    "not detected"."""
+    from ..templates import load_db
+    from .arm import HAND_CAMERA
+
+    for path in databases:
+        cam = load_db(path).camera
+        if max(abs(cam.fx / HAND_CAMERA.fx - 1), abs(cam.fy / HAND_CAMERA.fy - 1)) > tol:
+            raise InputError(f"--db {path}: trained with a {cam.width}x{cam.height} camera of focal length "
+                             f"{cam.fx:.0f} px; tmpl servo's hand camera is {HAND_CAMERA.width}x{HAND_CAMERA.height}, "
+                             f"{HAND_CAMERA.fx:.0f} px: train with --camera of those intrinsics (README, Closed loop)")
+
+
 def servo_command(part_path, databases, out, config=ServoConfig(), distractors=(), grasp_path=None, progress=None):
     """``tmpl servo``: check every output, run the trials, write OUT/summary.json, trials.jsonl,
     errors.png and montage.png together at the end.
@@ -816,6 +832,7 @@ def servo_command(part_path, databases, out, config=ServoConfig(), distractors=(
     plan.add("-o", paths["summary"]).add("-o", paths["trials"]).add("-o", paths["errors"], kind="matplotlib")
     plan.add("-o", paths["montage"], kind="cv2-image").check()
     grasp = load_grasp(grasp_path) if grasp_path else None
+    check_servo_databases(databases)
     run = run_servo(part_path, databases, config, distractors, grasp, progress)
     s = run.summary()
     recs = [{"trial": i, "seed": config.seed + i, "success": t.success, "cause": t.cause, "reached_s": t.reached_s,
