@@ -288,6 +288,22 @@ def test_fuse_refuses_an_object_never_detected(tmp_path):
     _works([*args, "--object", name])
 
 
+def test_a_renderer_that_cannot_start_is_one_line_even_in_workers(part_stl, tmp_path, platform="glx"):
+    """PYOPENGL_PLATFORM set to another platform (a desktop's glx; another tool's osmesa without
+    OSMesa installed, checked by hand) was a traceback; in the training workers a broken process pool."""
+    import subprocess
+    import sys
+
+    from tests.test_interrupt import ENV, TRAIN
+
+    p = subprocess.run([sys.executable, "-m", "tmpl", "train", str(part_stl), "-o", str(tmp_path / "out" / "p.h5"),
+                        "--workers", "2", *TRAIN], env=dict(ENV, PYOPENGL_PLATFORM=platform), capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.strip().splitlines() == [p.stderr.strip()] and "cannot start the headless renderer" in p.stderr
+    assert f"PYOPENGL_PLATFORM={platform}" in p.stderr and not (tmp_path / "out").exists()
+
+
 # --- simulate, servo: option values that gave tracebacks or nonsense -----------------------------------
 
 @pytest.mark.parametrize("option, value, words", [

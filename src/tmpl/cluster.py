@@ -170,10 +170,15 @@ def _init_spawned(parent_pid, payload):
     interrupt.tie_to_parent(parent_pid)
     single_threaded()
     setup, context = pickle.loads(payload)
-    _LOCAL["state"] = setup(context)
+    try:
+        _LOCAL["state"] = setup(context)
+    except InputError as e:  # raised from the first item instead: the parent's one line, not a broken pool
+        _LOCAL["error"] = e
 
 
 def _call_local(work, item):
+    if "error" in _LOCAL:
+        raise _LOCAL["error"]
     return work(_LOCAL["state"], item)
 
 

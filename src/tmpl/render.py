@@ -28,9 +28,21 @@ def import_pyrender():
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     if not hasattr(np, "infty"):
         np.infty = np.inf  # pyrender 0.1.45 still refers to the alias numpy 2 removed
-    import pyrender
-
+    try:
+        import pyrender
+    except Exception as e:  # PyOpenGL loads the platform's library on import: OSMesa absent, ...
+        raise _renderer_error(e) from None
     return pyrender
+
+
+def _renderer_error(e):
+    """The one line for a renderer that cannot start (a platform other than EGL, EGL not installed)."""
+    from .errors import InputError, one_line
+
+    platform = os.environ.get("PYOPENGL_PLATFORM", "")
+    return InputError(f"cannot start the headless renderer (PYOPENGL_PLATFORM={platform}: {one_line(e, 120)}); "
+                      f"tmpl renders with EGL: unset PYOPENGL_PLATFORM or set it to egl, with Mesa's EGL "
+                      f"installed (scripts/setup.sh)")
 
 
 class Render:
@@ -217,5 +229,8 @@ def _offscreen(pyrender):
     context of the process; so a process keeps one renderer and resizes its viewport per call.
     """
     if not _OFFSCREEN:
-        _OFFSCREEN.append(pyrender.OffscreenRenderer(64, 64))
+        try:
+            _OFFSCREEN.append(pyrender.OffscreenRenderer(64, 64))
+        except Exception as e:  # an unsupported platform (glx without a display), no EGL device
+            raise _renderer_error(e) from None
     return _OFFSCREEN[0]
