@@ -304,6 +304,24 @@ def test_a_renderer_that_cannot_start_is_one_line_even_in_workers(part_stl, tmp_
     assert f"PYOPENGL_PLATFORM={platform}" in p.stderr and not (tmp_path / "out").exists()
 
 
+def test_a_model_whose_file_name_is_not_utf8_is_trained(part_stl, tmp_path):
+    """A Latin-1 file name (``bl\xf6ck.stl`` from an old archive): trimesh failed on it ("cannot parse
+    mesh (UnicodeEncodeError)"), and the database's attributes could not hold it (a traceback after
+    rendering).  Trained; the part is named by its escaped bytes."""
+    import os
+
+    from tests.test_interrupt import TRAIN
+
+    try:
+        model = Path(os.fsdecode(bytes(tmp_path) + b"/bl\xf6ck.stl"))
+        shutil.copy(part_stl, model)
+    except (OSError, UnicodeError):
+        pytest.skip("this file system does not take file names that are not UTF-8")
+    _works(["train", model, "-o", tmp_path / "db.h5", "--workers", "1", *TRAIN])
+    res = _works(["info", tmp_path / "db.h5"])
+    assert "part         bl\\xf6ck  from bl\\xf6ck.stl" in res.stdout, res.stdout
+
+
 # --- simulate, servo: option values that gave tracebacks or nonsense -----------------------------------
 
 @pytest.mark.parametrize("option, value, words", [

@@ -130,6 +130,30 @@ def _looks_like_text(data):
     return True
 
 
+def text_name(name):
+    """A file name as text that UTF-8 files (HDF5 attributes, JSON) can hold: itself, or, for a
+    name whose bytes are not UTF-8 (Latin-1 from an old archive), those bytes escaped (``bl\\xf6ck``)."""
+    import os
+
+    try:
+        name.encode("utf-8")
+        return name
+    except UnicodeEncodeError:
+        return os.fsencode(name).decode("utf-8", "backslashreplace")
+
+
+def _loadable(path, data):
+    """What trimesh loads: the path, or the bytes already read where the path cannot be encoded
+    (a file name that is not UTF-8, e.g. Latin-1 from an old archive: trimesh encodes it)."""
+    import io
+
+    try:
+        str(path).encode("utf-8")
+    except UnicodeEncodeError:
+        return io.BytesIO(data)
+    return path
+
+
 def _check_extent(path, verts, units):
     """Refuse coordinates no part has: beyond 1 km from the origin, or a part larger than 100 m or
     smaller than 0.1 mm (computed without squaring, so 1e200 does not overflow)."""
@@ -189,7 +213,7 @@ def load_part(path, units="mm"):
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            mesh = trimesh.load(path, force="mesh", process=False)
+            mesh = trimesh.load(_loadable(path, data), file_type=path.suffix.lower()[1:], force="mesh", process=False)
     except Exception as e:  # trimesh raises many types on malformed files
         raise InputError(f"{path}: cannot parse mesh ({type(e).__name__}: {e})") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
@@ -204,7 +228,7 @@ def load_part(path, units="mm"):
     mesh.apply_scale(UNITS[units])
     if mesh.area <= 0:
         raise InputError(f"{path}: mesh has zero surface area (degenerate faces only)")
-    part = Part(name=path.stem, path=path, sha256=_sha256(path), units=units, mesh=mesh)
+    part = Part(name=text_name(path.stem), path=path, sha256=_sha256(path), units=units, mesh=mesh)
     size = float(np.max(mesh.extents))
     if size < _MIN_SIZE_M or size > _MAX_SIZE_M:
         warnings.warn(f"{path}: part is {size * 1000:.1f} mm across after reading it in {units}; "

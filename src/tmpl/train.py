@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from . import interrupt
-from .cad import load_part
+from .cad import load_part, text_name
 from .cluster import default_workers
 from .camera import DEFAULT_CAMERA, Camera
 from .errors import InputError, input_file
@@ -352,7 +352,7 @@ def _assemble(part, config, views, distances, centre, results):
     keep = np.array(keep)
     cam = config.camera
     meta = {
-        "model_file": part.path.name, "model_sha256": part.sha256, "model_units": part.units,
+        "model_file": text_name(part.path.name), "model_sha256": part.sha256, "model_units": part.units,
         "diameter_m": part.diameter, "sampling": config.sampling_dict(distances),
         "features": params.to_dict(), "contour": config.contour.to_dict(),
     }
