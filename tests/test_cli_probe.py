@@ -217,6 +217,16 @@ def test_bad_recording_files(recording, trained, tmp_path, case):
     _refused(_track(d, out, trained.path, "--truth"), tmp_path, *words)
 
 
+def test_a_camera_without_images_warns_a_bounded_number_of_lines(trained, tmp_path):
+    """A camera without a single image warned at every step: a 1000-step run printed 1000 lines."""
+    rec = _write_recording(tmp_path / "rec", trained, 25)
+    shutil.rmtree(rec / "000002" / "rgb")
+    res = _works(_track(rec, tmp_path, trained.path))
+    warnings = [ln for ln in res.stderr.splitlines() if ln.startswith("tmpl: warning:")]
+    assert len(warnings) == 21 and "skips step 19" in warnings[19], res.stderr
+    assert warnings[-1] == "tmpl: warning: 5 more warnings not shown (25 in all)"
+
+
 def test_ctrl_c_mid_track_keeps_the_old_outputs_and_stops_the_workers(trained, tmp_path):
     """SIGINT while `tmpl track` detects (two camera workers): one line, status 130, the old
     estimates and measurements byte-identical, no temporary file, no worker left."""
@@ -491,6 +501,8 @@ BAD_EVALUATIONS = {
         (d / "test/000001/scene_gt_info.json").read_text().replace('"visib_fract": 1.0', '"visib_fract": NaN')),
         ["image 0 instance 0", "visib_fract"]),
     "camera_width_text": (_edit("camera.json", lambda j: j.update(width="640")), ["camera.json: width"]),
+    "scene_folder_7_digits": (lambda d: (d / "test" / "000001").rename(d / "test" / "0000001"),
+                              ["scene 1 is not in", "found 0000001", "6 digits (000001)"]),
     "min_z_text": (_edit("models/models_info.json", lambda j: j["1"].update(min_z="low")), ["object 1 min_z"]),
 }
 

@@ -493,13 +493,32 @@ def track(
         integer(camera_workers, "--camera-workers", 1, 64)
         parallel = camera_workers > 1 or executor is not ExecutorName.local
         workers = camera_workers if camera_workers > 1 else None  # ray alone: every core of a local instance
+        warn = _WarningLines()
         with make_executor(executor.value, workers, address) if parallel else _nothing() as ex:
             res = track_command(recording, db, workspace, output, measurements, truth, object_name, progress,
-                                lambda msg: typer.echo(f"tmpl: warning: {msg}", err=True), plot=plot, executor=ex,
-                                calibrate=calibrate, params=replace(TrackParams(), follow=follow))
+                                warn, plot=plot, executor=ex, calibrate=calibrate,
+                                params=replace(TrackParams(), follow=follow))
     except InputError as e:
         _fail(str(e))
+    warn.close()
     typer.echo(res.summary)
+
+
+class _WarningLines:
+    """Print a run's warnings (``tmpl: warning: ...``), the first `limit` of them: a camera without
+    images warned at every step, thousands of lines over the summary; the rest are counted in one line."""
+
+    def __init__(self, limit=20):
+        self.limit, self.n = limit, 0
+
+    def __call__(self, msg):
+        self.n += 1
+        if self.n <= self.limit:
+            typer.echo(f"tmpl: warning: {msg}", err=True)
+
+    def close(self):
+        if self.n > self.limit:
+            typer.echo(f"tmpl: warning: {self.n - self.limit} more warnings not shown ({self.n} in all)", err=True)
 
 
 _SERVO = ServoConfig()

@@ -598,11 +598,11 @@ class BopSplit:
         if key not in self._cache:
             p = self.scene_dir(scene_id) / name
             if not p.is_file():
-                raise InputError(f"{p}: missing file ({name} of scene {scene_id}){self._scene_hint(scene_id)}")
+                raise InputError(f"{p}: missing file ({name} of scene {scene_id}){self.scene_hint(scene_id)}")
             self._cache[key] = reader(p)
         return self._cache[key]
 
-    def _scene_hint(self, scene_id):
+    def scene_hint(self, scene_id):
         """Where scene `scene_id`'s folder is missing: the folders that look like it under another name."""
         if self.scene_dir(scene_id).is_dir():
             return ""

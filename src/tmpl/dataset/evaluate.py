@@ -203,7 +203,7 @@ def _organise(estimates, split, targets, models_info, source):
     scenes = set(split.scene_ids())
     for s in tg:
         if s not in scenes:
-            raise InputError(f"targets: scene {s} is not in {split.path}")
+            raise InputError(f"targets: scene {s} is not in {split.path}{split.scene_hint(s)}")
         # every scene file read and validated before the first error is computed: one line, not a line
         # after minutes of work
         split.scene_camera(s), split.scene_gt(s), split.scene_gt_info(s)
