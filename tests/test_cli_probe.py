@@ -534,6 +534,18 @@ def test_obj_map_ids_are_positive(dataset, trained, tmp_path, mapping):
     _refused(args, tmp_path, "--obj-map")
 
 
+def test_export_into_a_dataset_of_another_camera_is_refused(dataset, part_stl, tmp_path):
+    """The split was written beside a camera.json of another sensor, which evaluation then read."""
+    from tmpl.camera import Camera
+    from tmpl.train import TrainConfig, train
+
+    d, out = _ds(dataset, tmp_path)
+    cfg = TrainConfig(level=0, distances=(0.6,), inplane_range_deg=0.0, camera=Camera(1000, 1000, 639.5, 359.5, 1280, 720))
+    db = train(part_stl, cfg, tmp_path / "wide.h5", workers=1).path
+    _refused(["export", db, "-o", d, "--split", "wide", "--model", part_stl], tmp_path, "camera.json",
+             "is not the camera", "width 1280")
+
+
 @pytest.mark.parametrize("split", ["..", "a/b", "/abs/split", "."])
 def test_a_split_is_a_folder_name_not_a_path(dataset, trained, tmp_path, split):
     """``export --split ..`` wrote the views beside the dataset folder, an absolute split anywhere."""

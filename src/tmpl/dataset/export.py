@@ -144,6 +144,23 @@ def plan_export(out_root, split, inputs):
         [] if (out_root / "camera.json").is_file() else [out_root / "camera.json"])
 
 
+def _check_dataset_camera(out_root, cam, db_path):
+    """A dataset that exists already keeps its camera.json (BOP: one sensor per dataset): the
+    database's training camera must be it, or the new split's images would not fit the camera its
+    evaluation reads (MSPD's image width, VSD's depth size)."""
+    from ..camera import load_camera
+
+    path = Path(out_root) / "camera.json"
+    if not path.is_file():
+        return
+    have = load_camera(path)
+    fields = ("fx", "fy", "cx", "cy", "width", "height")
+    if any(abs(getattr(have, f) - getattr(cam, f)) > 1e-6 for f in fields):
+        got = ", ".join(f"{f} {getattr(cam, f):g}" for f in fields)
+        raise InputError(f"{path}: the dataset's camera ({have.width}x{have.height}, fx {have.fx:g}) is not the "
+                         f"camera {db_path} was trained with ({got}); export into another dataset")
+
+
 def _gt_info(mask):
     ys, xs = np.nonzero(mask)
     n = int(len(xs))
@@ -212,6 +229,7 @@ def export_database(db_path, out_root, split="train_tmpl", obj_id=None, model=No
     if files:
         files.insert(0, ply)
     cam = db.camera
+    _check_dataset_camera(out_root, cam, db_path)
     info = model_info(part, symmetry_params)
     infos = _models_infos(out_root / "models", obj_id, info)
     with atomic_outputs(files, folders=[staged]) as tmps:
