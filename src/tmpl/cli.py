@@ -236,9 +236,9 @@ def detect(
     targets: Optional[Path] = typer.Option(None, help="With --dataset: targets JSON (default DATASET/test_targets_bop19.json)."),
     obj_map: Optional[List[str]] = typer.Option(None, "--obj-map", help="With --dataset: NAME=ID, the BOP obj_id "
                                                 "of database NAME (default: databases named obj_NNNNNN)."),
-    output: Optional[Path] = typer.Option(None, "-o", "--output", help="With --dataset: results CSV, or a folder "
-                                          "for METHOD_DATASET-SPLIT.csv (BOP's name); also writes the BOP22 "
-                                          "2D-detection JSON beside it."),
+    output: Optional[str] = typer.Option(None, "-o", "--output", help="With --dataset: results CSV, or a folder "
+                                         "(an existing one, or a name ending in /) for METHOD_DATASET-SPLIT.csv "
+                                         "(BOP's name); also writes the BOP22 2D-detection JSON beside it."),
     executor: ExecutorName = typer.Option(ExecutorName.local, help="With --dataset: " + _EXECUTOR_HELP
                                           + " 'ray': one task per image."),
     address: Optional[str] = typer.Option(None, help=_ADDRESS_HELP),
@@ -251,6 +251,8 @@ def detect(
     import json
 
     if dataset is not None:
+        if image is not None:
+            _fail(f"detect: give an IMAGE or --dataset, not both (got {image} and --dataset {dataset})")
         try:
             check_executor(executor.value, address)
         except InputError as e:
@@ -263,6 +265,10 @@ def detect(
         _fail("--verified-only: only with --dataset (a single image's detection JSON carries 'verified')")
     if executor is not ExecutorName.local or address is not None:
         _fail("--executor/--address: only with --dataset (one image is detected here)")
+    for option, given in (("-o", output is not None), ("--targets", targets is not None), ("--obj-map", bool(obj_map)),
+                          ("--split", split != "test")):
+        if given:  # silently ignored, a user would look for a file that was never written
+            _fail(f"{option}: only with --dataset (one image's detections go to --json OUT.json or stdout)")
 
     from .camera import load_camera
     from .checks import integer, number
@@ -401,6 +407,7 @@ def fuse(
         plan.add("-o", output).add("--plot", plot, kind="matplotlib").check()
         ws = load_workspace(workspace)
         steps = read_measurements(measurements, cameras=set(ws.cameras), require_hand=ws.hand is not None)
+        _check_object(object_name, steps, measurements)
         T_true = _read_truth(truth) if truth else None
         params = EstimatorParams(gate_chi2=gate if gate > 0 else float("inf"), score_exponent=score_exponent)
         est, base, hand = run_estimation(steps, ws, params, object_name)
@@ -486,13 +493,32 @@ def track(
         integer(camera_workers, "--camera-workers", 1, 64)
         parallel = camera_workers > 1 or executor is not ExecutorName.local
         workers = camera_workers if camera_workers > 1 else None  # ray alone: every core of a local instance
+        warn = _WarningLines()
         with make_executor(executor.value, workers, address) if parallel else _nothing() as ex:
             res = track_command(recording, db, workspace, output, measurements, truth, object_name, progress,
-                                lambda msg: typer.echo(f"tmpl: warning: {msg}", err=True), plot=plot, executor=ex,
-                                calibrate=calibrate, params=replace(TrackParams(), follow=follow))
+                                warn, plot=plot, executor=ex, calibrate=calibrate,
+                                params=replace(TrackParams(), follow=follow))
     except InputError as e:
         _fail(str(e))
+    warn.close()
     typer.echo(res.summary)
+
+
+class _WarningLines:
+    """Print a run's warnings (``tmpl: warning: ...``), the first `limit` of them: a camera without
+    images warned at every step, thousands of lines over the summary; the rest are counted in one line."""
+
+    def __init__(self, limit=20):
+        self.limit, self.n = limit, 0
+
+    def __call__(self, msg):
+        self.n += 1
+        if self.n <= self.limit:
+            typer.echo(f"tmpl: warning: {msg}", err=True)
+
+    def close(self):
+        if self.n > self.limit:
+            typer.echo(f"tmpl: warning: {self.n - self.limit} more warnings not shown ({self.n} in all)", err=True)
 
 
 _SERVO = ServoConfig()
@@ -519,6 +545,7 @@ def servo(
 
     try:
         integer(trials, "--trials", 1, 100000)
+        integer(seed, "--seed (trial i uses seed + i)", 0, 2 ** 63 - 1 - trials)
         number(rate, "--rate (Hz)", 1.0, 100.0)
         cfg = replace(_SERVO, trials=trials, seed=seed, fault=fault, rate_hz=rate)
         others = _parse_paths(distractors)
@@ -528,6 +555,16 @@ def servo(
     except InputError as e:
         _fail(str(e))
     typer.echo("\n".join(lines))
+
+
+def _check_object(name, steps, path):
+    """``fuse --object NAME``: NAME must be detected somewhere in the file (a typo tracked nothing)."""
+    if name is None:
+        return
+    names = {d.object for s in steps for d in s.detections}
+    if name not in names:
+        found = ", ".join(sorted(repr(n) if n else "unnamed" for n in names)) or "none"
+        raise InputError(f"--object {name}: no detection of it in {path} (objects detected there: {found})")
 
 
 def _read_truth(path):
@@ -600,6 +637,8 @@ def evaluate(
                                    write_evaluation)
 
     try:
+        if output is None and not results.suffix:  # the default scores folder would be RESULTS itself
+            raise InputError(f"{results}: a results file without a suffix (.csv): give the scores folder with -o")
         out = output or results.with_suffix("")
         check_evaluation_output(out, {"results": results, "targets": targets})
         check_executor(executor.value, address)
@@ -630,9 +669,19 @@ def export_cmd(
 
     try:
         if (source / "recording.json").is_file():
+            for option, given in (("-o", output is not None), ("--obj-id", obj_id is not None),
+                                  ("--split", split != "train_tmpl")):
+                if given:  # a recording's export writes into the recording, its objects' ids are its own
+                    raise InputError(f"{option}: only with a database (a recording's models and targets are "
+                                     f"written into {source})")
             tg = export_recording(source, db or [], model)
-            typer.echo(f"wrote {source / 'models'} and {source / 'test_targets_bop19.json'} ({len(tg)} targets)")
+            wrote = f"{source / 'models'} and " if db else ""  # without --db only the targets are written
+            typer.echo(f"wrote {wrote}{source / 'test_targets_bop19.json'} ({len(tg)} targets)"
+                       + ("" if db else "; no --db: no models"))
             return
+        if db:
+            raise InputError(f"--db: only with a recording (a folder with recording.json); {source} is exported "
+                             f"as a database")
         if output is None:
             raise InputError("export: give -o DATASET")
         if obj_id is not None and obj_id < 1:

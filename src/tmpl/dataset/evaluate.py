@@ -203,7 +203,11 @@ def _organise(estimates, split, targets, models_info, source):
     scenes = set(split.scene_ids())
     for s in tg:
         if s not in scenes:
-            raise InputError(f"targets: scene {s} is not in {split.path}")
+            raise InputError(f"targets: scene {s} is not in {split.path}{split.scene_hint(s)}")
+        # every scene file read and validated before the first error is computed: one line, not a line
+        # after minutes of work
+        split.scene_camera(s), split.scene_gt(s), split.scene_gt_info(s)
+        split.image_size(s, min(tg[s]))
     est = {}
     for e in estimates:
         where = f"{source}:{e.line}" if e.line else source
@@ -255,6 +259,9 @@ def image_errors(split, models, scene_id, im_id, im_targets, ests, cfg, kinds):
                              f"image {im_id}, for VSD; --no-vsd skips it)")
         depth = read_depth_mm(path, cam.depth_scale)
         size = (depth.shape[1], depth.shape[0])
+        if size != tuple(split.image_size(scene_id, im_id)):  # VSD renders at the depth's size
+            w, h = split.image_size(scene_id, im_id)
+            raise InputError(f"{path}: a {size[0]}x{size[1]} depth image for {w}x{h} images (--no-vsd skips depth)")
     gt_depth = {}
     out = {k: [] for k in kinds}
     for obj_id, n_top in im_targets.items():

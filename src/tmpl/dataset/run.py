@@ -41,6 +41,7 @@ otherwise be missed.
 
 from __future__ import annotations
 
+import os
 import re
 import time
 from dataclasses import dataclass, replace
@@ -169,7 +170,7 @@ def parse_obj_map(items):
     out = {}
     for it in items or ():
         name, sep, value = it.partition("=")
-        if not sep or not name or not value.strip().isdigit():
+        if not sep or not name or not value.strip().isdigit() or int(value) < 1:
             raise InputError(f"--obj-map: expected NAME=ID (ID a positive integer), got {it!r}")
         out[name] = int(value)
     return out
@@ -192,9 +193,13 @@ def object_ids(names, obj_map=None):
 
 
 def results_path(output, dataset_root, split, method="tmpl"):
-    """`output` itself, or the BOP file name inside it when it is a folder (or ends with ``/``)."""
+    """`output` itself, or the BOP file name inside it when it is a folder (or ends with ``/``).
+
+    Pass the user's text (a str) to keep its trailing ``/``: ``Path("out/")`` is ``Path("out")``.
+    """
+    folder = isinstance(output, str) and output.endswith(("/", os.sep))
     output = Path(output)
-    if output.is_dir() or str(output).endswith("/"):
+    if output.is_dir() or folder:
         dataset = re.split(r"[-_]", Path(dataset_root).resolve().name)[0]
         return output / results_filename(method, dataset, split)
     return output
@@ -279,6 +284,7 @@ def detect_dataset(split, detect_fn, names_to_ids, targets=None, ranking="score"
         images = [(s, i, tuple(dict.fromkeys(wanted.get((s, i), ())))) for s, i in images]
     else:
         images = [(s, i, None) for s, i in images]
+    check_target_images(split, images)
     bar = tqdm(total=len(images), disable=not progress, unit="image", leave=False)
     try:
         if executor is None:
@@ -321,6 +327,21 @@ def _setup_detect(context):
 
     split, dbs, params = context
     return _DetectState(split, detector_setup((dbs, params)).detect)
+
+
+def check_target_images(split, images):
+    """Before any detection: every target image's scene_camera.json entry (the files read and
+    validated whole) and image file exist, so that a bad split is one error, not one after hours.
+
+    Raises
+    ------
+    InputError
+        A scene's scene_camera.json missing or bad, an image not in it, or its file missing.
+    """
+    for scene_id, im_id, *_ in images:
+        if im_id not in split.scene_camera(scene_id):
+            raise InputError(f"targets: image {im_id} is not in scene {scene_id} ({split.scene_dir(scene_id)})")
+        split.image_path(scene_id, im_id)
 
 
 def _detect_image(state, image):
