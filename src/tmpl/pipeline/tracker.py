@@ -78,6 +78,7 @@ from ..estimation.fusion import to_base, to_hand
 from ..estimation.run import Reconciler, kinematics, step_estimate, turn_estimators
 from ..estimation.types import JointMeasurement, Measurement, Step, StepEstimate
 from ..frames import invert_T, make_T
+from .hypotheses import HypothesisBank, HypothesisParams
 from .joint import joint_refine, joint_refine_params, refit_gains, twin_gains
 
 __all__ = ["TrackParams", "TrackStep", "Tracker", "detection_pose", "to_measurement"]
@@ -290,6 +291,13 @@ class TrackParams:
         loaded by other work, load 5-8): flange seed 1 17.4-20.5 against main's 10.5-13.4 (follow
         off, regions without turns: 14.2-14.8); the bracket's README cell 24.4-26.9 against
         12.8-15.9 (follow off: 15.1-15.4, as main).
+    hypotheses : tmpl.pipeline.hypotheses.HypothesisParams
+        The track's start (module notes, 3): before either estimator has a pose, every camera's
+        candidates seed hypotheses tracked side by side, each with estimators of its own, scored
+        by the log-likelihood ratio of a track (:mod:`tmpl.pipeline.hypotheses`); the estimators
+        start from the best one's measurements once it is chosen, and feed nothing before.
+        ``max_hypotheses`` 0: the first step's most significant find starts them, as before;
+        with ``init_agree_m`` the agreement decides instead.
     estimator : EstimatorParams
     """
 
@@ -332,6 +340,7 @@ class TrackParams:
     follow_hand: bool = False
     follow_joint_searched: bool = True
     follow_inflation: float = 4.0
+    hypotheses: HypothesisParams = field(default_factory=HypothesisParams)
 
     def __post_init__(self):
         if not isinstance(self.joint, bool):
@@ -475,6 +484,8 @@ class Tracker:
         # follow needs the part's contour model and the detector's refinement settings
         self._can_follow = params.follow and getattr(part, "contour", None) is not None and hasattr(dp, "refinement")
         self._quality = {}         # follow: per camera (score, significance) of its last searched measurement
+        self._bank = None          # the hypotheses of the start (module notes, 3), while they run
+        self.n_starts = 0          # starts chosen from the hypotheses
 
     def warm_up(self):
         """Load (or compile) now the kernels this tracker calls beyond the detector's
@@ -555,6 +566,9 @@ class Tracker:
         strong = {n: [self._strong(d) for d in found[n]] for n in found}
         if self._needs_agreement():
             agreed = self._agreeing({n: ms[n] for n in ms if ms[n]}, step.T_base_hand, strong)
+        elif self._needs_hypotheses():
+            agreed = self._hypotheses(step, found, ms, strong)
+        guided = self._guided(step, found, ms, strong) if agreed is None else {}
         # Fixed cameras first: their estimate (this step's) judges the eye-in-hand camera's
         # candidates until estimator II has a pose of its own.
         t_joint = 0.0
@@ -564,7 +578,8 @@ class Tracker:
             if agreed is not None:
                 picks = [agreed[n] for n in names if n in agreed]
             else:
-                picks = [self._choose(n, ms[n], step.T_base_hand, strong[n]) for n in names if n in found]
+                picks = [guided[n] if n in guided else self._choose(n, ms[n], step.T_base_hand, strong[n])
+                         for n in names if n in found]
             picks = [m for m in picks if m is not None]
             if self._region_turns_off:
                 picks = [self._refine_twin(m, ms[m.camera], requests[m.camera], regions[m.camera]) for m in picks]
@@ -735,6 +750,39 @@ class Tracker:
         if self.params.init_agree_m is None or self.k > self.params.prior_patience or len(self.ws.cameras) < 2:
             return False
         return not any(e is not None and e.filter.ready for e in (self.base, self.hand))
+
+    def _needs_hypotheses(self):
+        """Whether the hypotheses choose this step's measurements (``TrackParams.hypotheses``):
+        while neither estimator has a pose (the start), unless switched off."""
+        if not self.params.hypotheses.max_hypotheses:
+            return False
+        return not any(e is not None and e.filter.ready for e in (self.base, self.hand))
+
+    def _guided(self, step, found, ms, strong):
+        """After the start's choice, ``{camera: measurement or None}`` of the chosen hypothesis
+        while the estimators are vaguer than it (``HypothesisParams.guide_ratio``), else empty."""
+        if self._bank is None or self._bank.chosen is None:
+            return {}
+        verified = {n: [bool(d.verified) for d in found[n]] for n in found}
+        out = self._bank.guide(step, ms, strong, verified, self.base, self.hand, self.params.lost_after)
+        if out is None:
+            self._bank = None
+            return {}
+        return out
+
+    def _hypotheses(self, step, found, ms, strong):
+        """This step of the start's hypotheses (:class:`tmpl.pipeline.hypotheses.HypothesisBank`):
+        ``{camera: measurement}`` of the chosen one where one is chosen at this step, else empty
+        (nothing is fed while they run)."""
+        if self._bank is None:
+            self._bank = HypothesisBank(self.ws, self.params.estimator, self.params.hypotheses, self.obj,
+                                        self._confident)
+        verified = {n: [bool(d.verified) for d in found[n]] for n in found}
+        chosen = self._bank.step(step, ms, strong, verified)
+        if chosen is None:
+            return {}
+        self.n_starts += 1
+        return chosen
 
     def _strong(self, det):
         """Whether a detection may go in on its own (verified), or only where another camera

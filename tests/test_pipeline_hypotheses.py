@@ -1,0 +1,127 @@
+"""The track's start from several hypotheses side by side (tmpl.pipeline.hypotheses): a clutter find
+that comes first and stays put loses to the part within a few steps; the log-likelihood ratio's
+terms; the settings refused in one line."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from test_track import SMALL, TARGET, _PlantedDetector
+from tmpl.errors import InputError
+from tmpl.frames import exp_so3, invert_T, make_T, rotation_angle
+from tmpl.sim.cell import camera_looking_at, isotropic_workspace
+
+STEPS = 10
+
+
+def _approach(k):
+    """The eye-in-hand camera's pose at step k: approaching the part from 0.5 m, circling it."""
+    a = 0.08 * k
+    eye = TARGET + (0.5 - 0.015 * k) * np.array([np.cos(a) * 0.3, np.sin(a) * 0.3, 0.95])
+    return camera_looking_at(eye, TARGET)
+
+
+def _clutter_first_plan(rng):
+    """Per step the hand camera's finds, best first: a clutter find (more significant, at one place
+    in the base frame 6 cm from the part, but its fitted orientation swinging by 0.2-0.3 rad from
+    step to step, as a template fitted to clutter does when the view changes; missed at every
+    fourth step) and the part (its true pose, 2 mm / 0.01 rad of noise)."""
+    T_base_obj = make_T(exp_so3([0.2, -0.1, 0.4]), TARGET)
+    T_base_clutter = make_T(exp_so3([2.0, 0.5, 0.0]), TARGET + [0.06, 0.03, 0.0])
+    plan = []
+    for k in range(STEPS):
+        T_hand_base = invert_T(_approach(k))
+        T_part = T_hand_base @ T_base_obj
+        swing = exp_so3(rng.normal(0, 1, 3) * 0.15 + [0.25 * (-1) ** k, 0.0, 0.0])
+        T_clut = T_hand_base @ T_base_clutter @ make_T(swing, rng.normal(0, 0.002, 3))
+        part = (T_part[:3, :3] @ exp_so3(rng.normal(0, 0.01, 3)), T_part[:3, 3] + rng.normal(0, 0.002, 3), 18.0)
+        clutter = (T_clut[:3, :3], T_clut[:3, 3], 30.0)
+        plan.append([clutter, part] if k % 4 != 3 else [part])
+    return plan, T_base_obj
+
+
+def _track(params, plan):
+    from tmpl.pipeline import Tracker
+
+    ws = isotropic_workspace({"hand": None}, 0.01, 0.02, 0.001, 0.001, SMALL.to_dict())
+    tracker = Tracker(_PlantedDetector([list(p) for p in plan]), ws, params)
+    img = np.zeros((240, 320, 3), np.uint8)
+    return tracker, [tracker.step({"hand": img}, _approach(k), 0.1 * k) for k in range(STEPS)]
+
+
+def _errors(out, T_base_obj):
+    """Per step with an estimate: (position error m, rotation error rad) of the fused T_base_obj."""
+    errs = []
+    for o in out:
+        e = o.estimate.fused
+        if e is not None:
+            errs.append((np.linalg.norm(e.t - T_base_obj[:3, 3]), rotation_angle(e.T[:3, :3], T_base_obj[:3, :3])))
+    return np.array(errs)
+
+
+def test_the_start_picks_the_part_over_clutter_that_came_first_and_stays_put(rng):
+    """The clutter find is the most significant at step 0 and stays put in the base frame: the
+    old start (the first step's best find) holds it to the end; the hypotheses start on the part
+    within a few steps, and nothing is fed before."""
+    from tmpl.pipeline import TrackParams
+    from tmpl.pipeline.hypotheses import HypothesisParams
+
+    plan, T_base_obj = _clutter_first_plan(rng)
+    p = TrackParams(region_max_fraction=1.0)
+    old, out_old = _track(replace(p, hypotheses=HypothesisParams(max_hypotheses=0)), plan)
+    e_old = _errors(out_old, T_base_obj)
+    assert len(e_old) == STEPS and np.all(e_old[-3:, 0] > 0.04), e_old  # held on the clutter
+    new, out_new = _track(p, plan)
+    fed = [k for k, o in enumerate(out_new) if o.step.detections]
+    assert fed and fed[0] <= p.hypotheses.max_steps, fed
+    assert all(not o.step.detections and o.estimate.fused is None for o in out_new[:fed[0]])
+    assert new.n_starts == 1
+    first = out_new[fed[0]].step.detections[0]
+    assert first.significance == 18.0  # the part's find, not the clutter's
+    e_new = _errors(out_new, T_base_obj)
+    assert np.all(e_new[:, 0] < 0.02) and np.all(e_new[-3:, 1] < 0.05), e_new
+
+
+def test_a_lone_find_starts_the_track_at_once():
+    """With no rival hypothesis (one find per step) the track starts at the first step, as before."""
+    from tmpl.pipeline import TrackParams
+
+    R, t = exp_so3([0.3, 0.2, 0.1]), np.array([0.0, 0.0, 0.3])
+    plan = [[(R, t, 20.0)] for _ in range(3)]
+    ws = isotropic_workspace({"hand": None}, 0.01, 0.02, 0.001, 0.001, SMALL.to_dict())
+    from tmpl.pipeline import Tracker
+
+    tracker = Tracker(_PlantedDetector(plan), ws, TrackParams(region_max_fraction=1.0))
+    img = np.zeros((240, 320, 3), np.uint8)
+    out = tracker.step({"hand": img}, np.eye(4), 0.0)
+    assert len(out.step.detections) == 1 and out.estimate.fused is not None
+
+
+def test_hit_llr_is_the_gaussian_density_against_clutter():
+    """hit_llr = ln P_D + ln N(nu; 0, P + R) - ln beta, checked against scipy's 6-D normal density;
+    a vaguer prediction gains less from the same find."""
+    from scipy.stats import multivariate_normal
+
+    from tmpl.pipeline.hypotheses import HypothesisParams, hit_llr
+
+    hp = HypothesisParams()
+    P_t, P_v = np.diag([1e-4, 2e-4, 3e-4]), np.diag([1e-2, 2e-2, 1e-2])
+    R_t, R_v = np.diag([4e-4, 4e-4, 1e-3]), np.diag([5e-3, 5e-3, 5e-3])
+    S = np.zeros((6, 6))
+    S[:3, :3], S[3:, 3:] = P_t + R_t, P_v + R_v
+    nu = np.array([0.01, -0.02, 0.03, 0.05, -0.1, 0.02])
+    d2 = float(nu @ np.linalg.solve(S, nu))
+    want = np.log(hp.detect_prob) + multivariate_normal(np.zeros(6), S).logpdf(nu) - np.log(hp.clutter_density)
+    assert hit_llr(d2, P_t, P_v, R_t, R_v, hp) == pytest.approx(want, abs=1e-9)
+    assert hit_llr(d2, 100 * P_t, 100 * P_v, R_t, R_v, hp) < hit_llr(d2, P_t, P_v, R_t, R_v, hp)
+
+
+@pytest.mark.parametrize("bad", [{"min_steps": 0}, {"min_steps": 5, "max_steps": 4}, {"detect_prob": 1.0},
+                                 {"clutter_density": 0.0}, {"margin_llr": float("nan")}, {"max_hypotheses": -1}])
+def test_hypothesis_params_refuse_bad_settings_in_one_line(bad):
+    from tmpl.pipeline.hypotheses import HypothesisParams
+
+    with pytest.raises(InputError) as e:
+        HypothesisParams(**bad)
+    assert "\n" not in str(e.value) and "hypotheses" in str(e.value)
