@@ -13,8 +13,14 @@ settings of ``tmpl detect --dataset`` (:class:`tmpl.dataset.run.DatasetDetectCon
 finds failing verification kept, after the verified ones, and 8 templates per coarse position);
 by default those of ``tmpl track`` (verified finds only).
 
+With ``--start first`` the track starts as before session 11, from the first frame's most
+significant find (``HypothesisParams.max_hypotheses`` 0); by default from the hypotheses tracked
+side by side (:mod:`tmpl.pipeline.hypotheses`).  The step the first measurement went in at is
+printed after the tracker's summary.
+
 Usage: python scripts/lmo_track.py [--obj 8] [--data ../shared/data/lmo-dev] [--out out/lmo_track]
        [--dataset-params] [--db DB.h5] [--sigma-t 0.02,0.02,0.1] [--sigma-v 0.25] [--no-baseline]
+       [--start hypotheses|first]
 The database is cached in --out (delete it to retrain); ``--db`` takes one trained elsewhere (e.g.
 scripts/eval_lmo.py's, same training settings), and the recording then names the part as that
 database does.
@@ -24,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +40,8 @@ from tmpl.dataset.run import DatasetDetectConfig
 from tmpl.detect import DetectParams, Detector
 from tmpl.frames import invert_T, make_T, rotation_angle
 from tmpl.images import read_image
-from tmpl.pipeline import track_command
+from tmpl.pipeline import TrackParams, track_command
+from tmpl.pipeline.hypotheses import HypothesisParams
 from tmpl.recording import RecordingWriter
 from tmpl.sim.cell import isotropic_workspace
 from tmpl.sim.cell3d import arm_errors, with_arm_error
@@ -86,6 +94,8 @@ def main():
                     help="the hand camera's measurement sigmas along its x, y, z (m at 1 m) in the workspace")
     ap.add_argument("--sigma-v", type=float, default=0.25, help="... and of its rotation (rad at 1 m)")
     ap.add_argument("--no-baseline", action="store_true", help="track only (no per-frame detection baseline)")
+    ap.add_argument("--start", choices=("hypotheses", "first"), default="hypotheses",
+                    help="the track's start: hypotheses side by side (default), or the first frame's best find")
     a = ap.parse_args()
     dp = DatasetDetectConfig().detect_params() if a.dataset_params else DetectParams()
     name = NAMES[a.obj]
@@ -96,8 +106,13 @@ def main():
     if not db.exists():
         cfg = TrainConfig(distances=tuple(np.geomspace(0.5, 1.35, 6).round(3)), camera=load_camera(a.data / "camera.json"))
         train(a.data / "models" / f"obj_{a.obj:06d}.ply", cfg, db)
-    res = track_command(rec, [db], output=a.out / f"est_{name}.jsonl", truth=True, detect_params=dp)
+    params = TrackParams()
+    if a.start == "first":
+        params = replace(params, hypotheses=HypothesisParams(max_hypotheses=0))
+    res = track_command(rec, [db], output=a.out / f"est_{name}.jsonl", truth=True, detect_params=dp, params=params)
     print(res.summary)
+    first = next((s.k for s in res.run.steps if s.detections), None)
+    print(f"start ({a.start}): the first measurement went in at step {first}")
     if a.no_baseline:
         return
     # Baseline: the top-ranked detection of each frame on its own, and how often the right pose is

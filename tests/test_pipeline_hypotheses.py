@@ -22,6 +22,18 @@ def _approach(k):
     return camera_looking_at(eye, TARGET)
 
 
+def _finds(k, T_base_obj, T_base_clutter, rng):
+    """Step k's finds in the hand camera: the part's (its pose with 2 mm / 0.01 rad of noise,
+    significance 18) and a clutter find's (significance 30; its fitted orientation swinging by
+    0.2-0.3 rad from step to step)."""
+    T_hand_base = invert_T(_approach(k))
+    T_part = T_hand_base @ T_base_obj
+    swing = exp_so3(rng.normal(0, 1, 3) * 0.15 + [0.25 * (-1) ** k, 0.0, 0.0])
+    T_clut = T_hand_base @ T_base_clutter @ make_T(swing, rng.normal(0, 0.002, 3))
+    part = (T_part[:3, :3] @ exp_so3(rng.normal(0, 0.01, 3)), T_part[:3, 3] + rng.normal(0, 0.002, 3), 18.0)
+    return part, (T_clut[:3, :3], T_clut[:3, 3], 30.0)
+
+
 def _clutter_first_plan(rng):
     """Per step the hand camera's finds, best first: a clutter find (more significant, at one place
     in the base frame 6 cm from the part, but its fitted orientation swinging by 0.2-0.3 rad from
@@ -31,23 +43,18 @@ def _clutter_first_plan(rng):
     T_base_clutter = make_T(exp_so3([2.0, 0.5, 0.0]), TARGET + [0.06, 0.03, 0.0])
     plan = []
     for k in range(STEPS):
-        T_hand_base = invert_T(_approach(k))
-        T_part = T_hand_base @ T_base_obj
-        swing = exp_so3(rng.normal(0, 1, 3) * 0.15 + [0.25 * (-1) ** k, 0.0, 0.0])
-        T_clut = T_hand_base @ T_base_clutter @ make_T(swing, rng.normal(0, 0.002, 3))
-        part = (T_part[:3, :3] @ exp_so3(rng.normal(0, 0.01, 3)), T_part[:3, 3] + rng.normal(0, 0.002, 3), 18.0)
-        clutter = (T_clut[:3, :3], T_clut[:3, 3], 30.0)
+        part, clutter = _finds(k, T_base_obj, T_base_clutter, rng)
         plan.append([clutter, part] if k % 4 != 3 else [part])
     return plan, T_base_obj
 
 
-def _track(params, plan):
+def _track(params, plan, steps=STEPS):
     from tmpl.pipeline import Tracker
 
     ws = isotropic_workspace({"hand": None}, 0.01, 0.02, 0.001, 0.001, SMALL.to_dict())
     tracker = Tracker(_PlantedDetector([list(p) for p in plan]), ws, params)
     img = np.zeros((240, 320, 3), np.uint8)
-    return tracker, [tracker.step({"hand": img}, _approach(k), 0.1 * k) for k in range(STEPS)]
+    return tracker, [tracker.step({"hand": img}, _approach(k), 0.1 * k) for k in range(steps)]
 
 
 def _errors(out, T_base_obj):
@@ -81,6 +88,34 @@ def test_the_start_picks_the_part_over_clutter_that_came_first_and_stays_put(rng
     assert first.significance == 18.0  # the part's find, not the clutter's
     e_new = _errors(out_new, T_base_obj)
     assert np.all(e_new[:, 0] < 0.02) and np.all(e_new[-3:, 1] < 0.05), e_new
+
+
+def test_a_lost_track_restarts_from_the_hypotheses_not_the_most_significant_find(rng):
+    """The part alone for 6 steps (the track starts at once), then moved 10 cm, and a clutter
+    find, more significant, beside it: the gate rejects both for ``reinit_after`` steps; the
+    estimator restarted from the most significant find holds the clutter, the restart from the
+    hypotheses the part, guided by the chosen hypothesis after."""
+    from tmpl.pipeline import TrackParams
+    from tmpl.pipeline.hypotheses import HypothesisParams
+
+    T_base_obj = make_T(exp_so3([0.2, -0.1, 0.4]), TARGET)
+    T_moved = make_T(exp_so3([0.2, -0.1, 1.4]), TARGET + [-0.1, 0.0, 0.0])
+    T_base_clutter = make_T(exp_so3([2.0, 0.5, 0.0]), TARGET + [-0.1, 0.06, 0.0])
+    steps, moved = 18, 6
+    plan = []
+    for k in range(steps):
+        part, clutter = _finds(k, T_base_obj if k < moved else T_moved, T_base_clutter, rng)
+        plan.append([part] if k < moved else [clutter, part])
+    p = TrackParams(region_max_fraction=1.0)
+    _, out_old = _track(replace(p, hypotheses=HypothesisParams(max_hypotheses=0)), plan, steps)
+    tracker, out_new = _track(p, plan, steps)
+    for out in (out_old, out_new):
+        assert all(o.accepted == {"hand"} for o in out[:moved])
+        assert all(not o.accepted for o in out[moved:moved + p.estimator.reinit_after - 1])
+    e_old, e_new = _errors(out_old, T_moved), _errors(out_new, T_moved)
+    assert np.all(e_old[-3:, 0] > 0.04), e_old  # restarted on the clutter
+    assert np.all(e_new[-3:, 0] < 0.01) and np.all(e_new[-3:, 1] < 0.05), e_new
+    assert tracker.n_starts == 2  # the start (a lone find) and the restart
 
 
 def test_a_lone_find_starts_the_track_at_once():

@@ -21,7 +21,7 @@ one that keeps re-finding its part where it predicts it gains the most, one whos
 scattered clutter misses and loses.  Hypotheses that picked the same candidates at a step are one
 (the lower score is dropped: track coalescence); those more than ``drop_llr`` below the best, and
 beyond the ``max_hypotheses`` best, are pruned.  The best is chosen (M-of-N confirmation: at least
-``confirm_hits`` steps re-found) once it leads the runner-up by ``margin_llr`` after ``min_steps``
+``confirm_hits`` finds, over the steps and cameras) once it leads the runner-up by ``margin_llr`` after ``min_steps``
 steps, or at ``max_steps`` anyway, at a step where it was re-found; a hypothesis without a rival
 (every camera's candidates one find) at once, as the first find started the track before; the Tracker's estimators then
 start from that hypothesis's measurements of that step (what the measurements JSONL carries, so that
@@ -44,7 +44,6 @@ from ..errors import InputError
 from ..estimation.estimators import BaseEstimator, HandEstimator, _PoseFilter
 from ..estimation.fusion import to_base, to_hand
 from ..estimation.run import Reconciler, kinematics
-from ..estimation.types import PoseEstimate
 
 __all__ = ["HypothesisParams", "Hypothesis", "HypothesisBank", "hit_llr"]
 
@@ -63,14 +62,16 @@ class HypothesisParams:
     seed_steps : int
         Candidates seed new hypotheses during this many steps of the bank.
     min_steps, max_steps : int
-        The best is chosen after at least `min_steps` steps where it leads by `margin_llr`, and
-        after `max_steps` anyway (each at a step where it was re-found).
+        The best is chosen at the `min_steps`-th step of the bank or later where it leads by
+        `margin_llr`, and at the `max_steps`-th anyway (each at a step where it was found).
     margin_llr : float
         The lead (natural log units) over the runner-up that decides before `max_steps`.
     drop_llr : float
         Hypotheses this far below the best are dropped.
     confirm_hits : int
-        Steps a hypothesis must have been found at (its seed counts) before it can be chosen.
+        Finds a hypothesis must have gathered (over the steps and cameras, its seed's included)
+        before it can be chosen: M-of-N confirmation, where two cameras seeing it at one step
+        confirm it as two steps of one camera do.
     detect_prob : float
         ``P_D``: the chance that a camera's candidates hold the part where it is.
     clutter_density : float
@@ -88,7 +89,7 @@ class HypothesisParams:
 
     max_hypotheses: int = 12
     seed_steps: int = 3
-    min_steps: int = 3
+    min_steps: int = 1
     max_steps: int = 8
     margin_llr: float = 6.0
     drop_llr: float = 40.0
@@ -152,7 +153,7 @@ class Hypothesis:
     score : float
         The track's log-likelihood ratio (module notes).
     hits : int
-        Steps at which a camera's find was gated in (the seed's included).
+        Finds gated in, over the steps and cameras (the seed's included).
     born : int
         The step it was seeded at.
     fed : dict of str -> Measurement
@@ -253,15 +254,16 @@ class HypothesisBank:
             est.update(picks)
         h.reconcile(h.base, h.hand, step.T_base_hand)
         h.score += gain
-        h.hits += bool(h.fed)
+        h.hits += len(h.fed)
 
-    def _associate(self, h, name, ms, strong, T_base_hand):
-        """``(index, llr)`` of the strong candidate of camera `name` that `h` gates in best, or None.
+    def _associate(self, h, name, ms, strong, T_base_hand, exclude=()):
+        """``(index, llr)`` of the strong candidate of camera `name` (not in `exclude`) that `h`
+        gates in best, or None.
 
         The camera's estimator of `h` judges where it has a pose; else `h`'s other estimator's
         pose (mapped into its frame), where confident; else none."""
         est = h.estimator(name, self.ws)
-        idx = [i for i, s in enumerate(strong) if s]
+        idx = [i for i, s in enumerate(strong) if s and i not in exclude]
         if not idx:
             return None
         if est.filter.ready:
@@ -296,26 +298,33 @@ class HypothesisBank:
         return to_hand(e, T_base_hand, kin) if name == self.ws.hand else to_base(e, T_base_hand, kin)
 
     def _seed(self, step, ms, strong):
-        """A hypothesis from each strong candidate no hypothesis picked at this step, but one per
-        find: a candidate within the gate of a more significant one of the same camera (their
-        measurement covariances summed) is that find again (another template at the same place)."""
+        """A hypothesis from each strong candidate no hypothesis picked at this step, joined by
+        the candidates of the other cameras that it gates in best (and no other took), so that
+        the cameras seeing one part at the start make one hypothesis (the fixed cameras first:
+        their pose judges the eye-in-hand camera's candidates, as in the Tracker)."""
         taken = {(n, i) for h in self.hypotheses for n, i in h.picked.items()}
-        for n in ms:
-            seeds = []
+        order = [n for n in [*self.ws.fixed, self.ws.hand] if n in ms]  # the fixed cameras' pose judges the hand's
+        for n in order:
             for i, (m, s) in enumerate(zip(ms[n], strong[n])):
                 if not s or (n, i) in taken:
                     continue
                 h = self._new(step.k)
-                est = h.estimator(n, self.ws)
-                z = est.measurement(m)
-                if seeds and np.min(_PoseFilter.distances_to(PoseEstimate(*(np.asarray(v, float) for v in z)), seeds)) <= self.ep.gate_chi2:
-                    continue
-                seeds.append(z)
                 for e in (h.base, h.hand):
                     if e is not None:
                         e.predict(step)
-                est.update([m])
-                h.fed, h.picked, h.hits, h.score = {n: m}, {n: i}, 1, self._amplitude(n, i)
+                h.estimator(n, self.ws).update([m])
+                h.fed, h.picked, h.score = {n: m}, {n: i}, self._amplitude(n, i)
+                taken.add((n, i))
+                for n2 in order:
+                    best = None if n2 == n else self._associate(h, n2, ms[n2], strong[n2], step.T_base_hand,
+                                                                {j for c, j in taken if c == n2})
+                    if best is not None:
+                        j, llr = best
+                        h.estimator(n2, self.ws).update([ms[n2][j]])
+                        h.fed[n2], h.picked[n2] = ms[n2][j], j
+                        h.score += llr
+                        taken.add((n2, j))
+                h.hits = len(h.fed)
                 self.hypotheses.append(h)
 
     def _prune(self):
@@ -346,6 +355,14 @@ class HypothesisBank:
                 return None
         self.chosen = best
         return dict(best.fed)
+
+    def best(self):
+        """The best hypothesis where it was found at the last step and confirmed (``confirm_hits``,
+        or without a rival), whatever its lead; else None."""
+        if not self.hypotheses or not self.hypotheses[0].fed:
+            return None
+        h = self.hypotheses[0]
+        return h if len(self.hypotheses) == 1 or h.hits >= self.params.confirm_hits else None
 
     def guide(self, step, ms, strong, verified, base, hand, lost_after):
         """After the choice: the chosen hypothesis's measurement per camera it has an estimator

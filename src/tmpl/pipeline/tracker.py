@@ -26,9 +26,15 @@ A :class:`Tracker` holds the detector (databases loaded once) and the two estima
    covariance) judges the candidates the same way: the fixed cameras pick the eye-in-hand
    camera's first measurement and vice versa; a camera waits (feeds nothing, for at most
    ``prior_patience`` steps) while that estimate is still vague (its largest std above
-   ``prior_max_std_m``/``prior_max_std_rad``) and while its candidates all contradict it.  With no pose at all, the
-   most significant detection goes in; when the camera's own gate accepts none, too (the gate
-   rejects it, and a track lost for ``reinit_after`` steps restarts from it).  With
+   ``prior_max_std_m``/``prior_max_std_rad``) and while its candidates all contradict it.  With no pose at all,
+   hypotheses decide the start (``hypotheses``, :mod:`tmpl.pipeline.hypotheses`): every
+   camera's candidates seed hypotheses tracked side by side with estimators of their own and
+   scored by a track's log-likelihood ratio; nothing is fed until the best is chosen (after a few
+   steps, at once where it has no rival), the estimators start from its measurements, and it
+   chooses each camera's measurement while they are vaguer than it.  When the camera's own gate
+   accepts none, the most significant detection goes in (the gate rejects it); a track lost for
+   ``reinit_after`` steps restarts, from the best of the hypotheses run while it was lost where
+   one is confirmed, else from that detection.  With
    ``init_agree_m`` the first estimate waits for cameras that agree in the base frame; with
    ``corroborate_unverified`` finds that failed verification come too, and count only where
    another camera corroborates them (:class:`TrackParams`).
@@ -485,6 +491,7 @@ class Tracker:
         self._can_follow = params.follow and getattr(part, "contour", None) is not None and hasattr(dp, "refinement")
         self._quality = {}         # follow: per camera (score, significance) of its last searched measurement
         self._bank = None          # the hypotheses of the start (module notes, 3), while they run
+        self._rebank = None        # the hypotheses of a lost track's restart, while it is lost
         self.n_starts = 0          # starts chosen from the hypotheses
 
     def warm_up(self):
@@ -569,6 +576,7 @@ class Tracker:
         elif self._needs_hypotheses():
             agreed = self._hypotheses(step, found, ms, strong)
         guided = self._guided(step, found, ms, strong) if agreed is None else {}
+        guided = {**guided, **self._restart(step, found, ms, strong)} if agreed is None else guided
         # Fixed cameras first: their estimate (this step's) judges the eye-in-hand camera's
         # candidates until estimator II has a pose of its own.
         t_joint = 0.0
@@ -757,6 +765,34 @@ class Tracker:
         if not self.params.hypotheses.max_hypotheses:
             return False
         return not any(e is not None and e.filter.ready for e in (self.base, self.hand))
+
+    def _restart(self, step, found, ms, strong):
+        """A lost track's restart from hypotheses (``TrackParams.hypotheses``): while an
+        estimator's gate has rejected every measurement fed since its last accepted one, every
+        camera's candidates seed and feed hypotheses as at the start; at the step where the
+        estimator restarts (its ``EstimatorParams.reinit_after``-th such step, from the last
+        measurement fed: :meth:`tmpl.estimation.estimators._PoseFilter.update`), its cameras are
+        fed the best hypothesis's measurements in place of their most significant finds, and that
+        hypothesis guides the estimators after (:meth:`_guided`).  Returns ``{camera:
+        measurement}`` at that step, else empty."""
+        hp = self.params.hypotheses
+        lost = [e for e in (self.base, self.hand) if e is not None and e.filter.ready and e.filter.rejected_steps > 0]
+        if not hp.max_hypotheses or not lost:
+            self._rebank = None
+            return {}
+        if self._rebank is None:
+            self._rebank = HypothesisBank(self.ws, self.params.estimator, hp, self.obj, self._confident)
+        verified = {n: [bool(d.verified) for d in found[n]] for n in found}
+        self._rebank.step(step, ms, strong, verified)
+        due = [e for e in lost if e.filter.rejected_steps >= self.params.estimator.reinit_after - 1]
+        best = self._rebank.best()
+        if not due or best is None:
+            return {}
+        names = {n for e in due for n in (self.ws.fixed if e is self.base else [self.ws.hand])}
+        self._bank, self._rebank = self._rebank, None
+        self._bank.chosen = best
+        self.n_starts += 1
+        return {n: m for n, m in best.fed.items() if n in names}
 
     def _guided(self, step, found, ms, strong):
         """After the start's choice, ``{camera: measurement or None}`` of the chosen hypothesis
