@@ -34,17 +34,18 @@ def _finds(k, T_base_obj, T_base_clutter, rng):
     return part, (T_clut[:3, :3], T_clut[:3, 3], 30.0)
 
 
-def _clutter_first_plan(rng):
+def _clutter_first_plan(rng, empty=0):
     """Per step the hand camera's finds, best first: a clutter find (more significant, at one place
     in the base frame 6 cm from the part, but its fitted orientation swinging by 0.2-0.3 rad from
     step to step, as a template fitted to clutter does when the view changes; missed at every
-    fourth step) and the part (its true pose, 2 mm / 0.01 rad of noise)."""
+    fourth step) and the part (its true pose, 2 mm / 0.01 rad of noise); no finds at the first
+    `empty` steps."""
     T_base_obj = make_T(exp_so3([0.2, -0.1, 0.4]), TARGET)
     T_base_clutter = make_T(exp_so3([2.0, 0.5, 0.0]), TARGET + [0.06, 0.03, 0.0])
     plan = []
     for k in range(STEPS):
         part, clutter = _finds(k, T_base_obj, T_base_clutter, rng)
-        plan.append([clutter, part] if k % 4 != 3 else [part])
+        plan.append([] if k < empty else [clutter, part] if (k - empty) % 4 != 3 else [part])
     return plan, T_base_obj
 
 
@@ -131,6 +132,22 @@ def test_a_lone_find_starts_the_track_at_once():
     img = np.zeros((240, 320, 3), np.uint8)
     out = tracker.step({"hand": img}, np.eye(4), 0.0)
     assert len(out.step.detections) == 1 and out.estimate.fused is not None
+
+
+def test_the_hypotheses_wait_for_the_part_to_come_into_view(rng):
+    """No finds at all for the first steps (the part out of view): the hypotheses' seeding
+    counts from their first seed, so the clutter-first plan after four empty steps starts on the
+    part as it does from step 0."""
+    from tmpl.pipeline import TrackParams
+
+    empty = 4
+    plan, T_base_obj = _clutter_first_plan(rng, empty)
+    _, out = _track(TrackParams(region_max_fraction=1.0), plan)
+    fed = [k for k, o in enumerate(out) if o.step.detections]
+    assert fed and empty < fed[0] <= empty + TrackParams().hypotheses.max_steps, fed
+    assert out[fed[0]].step.detections[0].significance == 18.0
+    e = _errors(out, T_base_obj)
+    assert len(e) and np.all(e[:, 0] < 0.02), e
 
 
 def test_hit_llr_is_the_gaussian_density_against_clutter():

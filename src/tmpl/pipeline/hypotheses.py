@@ -221,6 +221,8 @@ class HypothesisBank:
         """
         self._verified = verified
         p = self.params
+        if not self.hypotheses:
+            self.age = 0  # the bank's steps count from its first seed (the part may come into view late)
         for h in self.hypotheses:
             for est in (h.base, h.hand):
                 if est is not None:
