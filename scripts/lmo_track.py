@@ -121,14 +121,17 @@ def main():
 
     r = open_recording(rec)
     det = Detector([db], dp).warm_up()
-    top, any_right, n_det, half = [], 0, 0, []
+    top, any_right, n_det, half, early = [], 0, 0, [], 0
+    window = params.hypotheses.max_steps  # the frames the start's hypotheses may be seeded and chosen in
     for k in range(len(r)):
         img = r.image("hand", k)
         T = r.truth_cam("hand", k, 1)
         ds = det.detect(img, r.camera("hand", k, img.shape), top_k=5)
         errs = [(np.linalg.norm(d.pose[1] - T[:3, 3]), rotation_angle(d.pose[0], T[:3, :3])) for d in ds]
         n_det += bool(ds)
-        any_right += any(e[0] < 0.05 and e[1] < np.deg2rad(15) for e in errs)
+        right = any(e[0] < 0.05 and e[1] < np.deg2rad(15) for e in errs)
+        any_right += right
+        early += right and k < window
         if errs:
             top.append(errs[0])
             if k >= len(r) // 2:  # the steps the tracker's summary covers
@@ -138,7 +141,7 @@ def main():
     print(f"per-frame top-ranked detection ({kind}): {n_det} of {len(r)} frames have one; over those, "
           f"median {1000 * np.median(e[:, 0]):.1f} mm, {np.rad2deg(np.median(e[:, 1])):.2f} deg; within 5 cm and "
           f"15 deg in {np.mean((e[:, 0] < 0.05) & (e[:, 1] < np.deg2rad(15))) * n_det / len(r):.0%} of all frames; "
-          f"the right pose is among the top 5 in {any_right} of {len(r)} frames")
+          f"the right pose is among the top 5 in {any_right} of {len(r)} frames ({early} of the first {window})")
     h = np.array(half).reshape(-1, 2)
     print(f"  the same over the last half (steps {len(r) // 2}-{len(r) - 1}, as the tracker's summary): {len(h)} frames "
           f"with one, median {1000 * np.median(h[:, 0]):.1f} mm, {np.rad2deg(np.median(h[:, 1])):.2f} deg")

@@ -18,14 +18,28 @@ sequential track score, as multiple-hypothesis trackers rank tracks: Blackman an
 
 A hypothesis with a vague prediction gains little from a find (``N`` is low where ``S`` is wide),
 one that keeps re-finding its part where it predicts it gains the most, one whose "finds" are
-scattered clutter misses and loses.  Hypotheses that picked the same candidates at a step are one
-(the lower score is dropped: track coalescence); those more than ``drop_llr`` below the best, and
-beyond the ``max_hypotheses`` best, are pruned.  The best is chosen (M-of-N confirmation: at least
-``confirm_hits`` finds, over the steps and cameras) once it leads the runner-up by ``margin_llr`` after ``min_steps``
-steps, or at ``max_steps`` anyway, at a step where it was re-found; a hypothesis without a rival
-(every camera's candidates one find) at once, as the first find started the track before; the Tracker's estimators then
-start from that hypothesis's measurements of that step (what the measurements JSONL carries, so that
-``tmpl fuse`` reproduces the estimates: the hypotheses' own filters feed nothing to the file).
+scattered clutter misses and loses.  Where a gated-in find scores below a miss, the hypothesis
+takes the miss and is not updated: of the two branches a track-oriented MHT would carry on, the
+better is kept (one branch per hypothesis, no branching).  A seed starts its estimators with
+``init_scale`` (2) times its measurement sigmas, not the Tracker's 10: that wide, every hypothesis
+gated in whatever lay near it for several steps.  A seed is joined at its step by the other
+cameras' candidates it gates in (the fixed cameras first), so that cameras seeing one part make
+one hypothesis.  Hypotheses that picked the same candidates at a step are one (the lower score is
+dropped: track coalescence); those more than ``drop_llr`` below the best, and beyond the
+``max_hypotheses`` best, are pruned.
+
+The best is chosen (M-of-N confirmation: at least ``confirm_hits`` finds over the steps and
+cameras) once it leads the runner-up by ``margin_llr``, from the ``min_steps``-th step of the bank
+on, or at the ``max_steps``-th anyway, at a step where it was found; a hypothesis without a rival
+at once (as the first find started the track before).  The Tracker's estimators then start from
+that hypothesis's measurements of that step: the measurements JSONL carries what they were fed,
+so ``tmpl fuse`` reproduces the estimates (the hypotheses' own filters feed nothing to the file;
+nothing is fed while they run).  Started from one measurement with ``EstimatorParams.init_scale``,
+the estimators are vaguer than the chosen hypothesis, which goes on choosing each camera's
+measurement while they are (``guide_ratio``).  A track lost later (the gate rejecting every
+measurement fed) runs a bank of its own; where the estimator would restart from its newest
+measurement (``EstimatorParams.reinit_after``), it is fed the best hypothesis's instead
+(:meth:`tmpl.pipeline.tracker.Tracker._restart`).
 
 Why the LLR and not a plain M-of-N count or a consensus over frames: on LM-O's static scene a
 consensus over frames was tried (session 10) and failed, as a clutter find is as stable in the base
@@ -41,7 +55,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..errors import InputError
-from ..estimation.estimators import BaseEstimator, HandEstimator, _PoseFilter
+from ..estimation.estimators import BaseEstimator, HandEstimator
 from ..estimation.fusion import to_base, to_hand
 from ..estimation.run import Reconciler, kinematics
 
