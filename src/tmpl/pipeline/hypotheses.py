@@ -74,10 +74,16 @@ class HypothesisParams:
         Hypotheses kept at most (the best scores); 0 switches the bank off (the first step's most
         significant find starts the track, as before).
     seed_steps : int
-        Candidates seed new hypotheses during this many steps of the bank.
+        Candidates seed new hypotheses during this many steps of the bank (from its first seed).
     min_steps, max_steps : int
         The best is chosen at the `min_steps`-th step of the bank or later where it leads by
         `margin_llr`, and at the `max_steps`-th anyway (each at a step where it was found).
+        LM-O (``scripts/lmo_track.py``): every start chosen on a lead was right (duck at step 5,
+        can at 4), every one forced at the 8th step wrong (driller, ape, glue, cat: the right pose
+        among the top 5 in 0-6 of the first frames); seeding and waiting for a lead up to the
+        30th step (both 30, not 3 and 8) started ape at 63 mm / 11 deg (400 / 125 forced), glue
+        60 / 30 (223 / 173), driller 371 / 138 (441 / 175), cat 447 / 90 (625 / 34), duck and
+        can as before.  No estimate before a clear lead is better than a guessed one.
     margin_llr : float
         The lead (natural log units) over the runner-up that decides before `max_steps`.
     drop_llr : float
@@ -102,9 +108,9 @@ class HypothesisParams:
     """
 
     max_hypotheses: int = 12
-    seed_steps: int = 3
+    seed_steps: int = 30
     min_steps: int = 1
-    max_steps: int = 8
+    max_steps: int = 30
     margin_llr: float = 6.0
     drop_llr: float = 40.0
     confirm_hits: int = 2
