@@ -89,6 +89,14 @@ def test_the_start_picks_the_part_over_clutter_that_came_first_and_stays_put(rng
     assert first.significance == 18.0  # the part's find, not the clutter's
     e_new = _errors(out_new, T_base_obj)
     assert np.all(e_new[:, 0] < 0.02) and np.all(e_new[-3:, 1] < 0.05), e_new
+    # what was fed (the chosen hypothesis's measurements) reproduces the estimates, as tmpl fuse does
+    from tmpl.estimation.run import run_estimation
+
+    again, _, _ = run_estimation([o.step for o in out_new], new.ws, p.estimator, "p")
+    for a, b in zip(again, out_new):
+        assert (a.fused is None) == (b.estimate.fused is None)
+        assert a.fused is None or (np.array_equal(a.fused.t, b.estimate.fused.t)
+                                   and np.array_equal(a.fused.q, b.estimate.fused.q))
 
 
 def test_a_lost_track_restarts_from_the_hypotheses_not_the_most_significant_find(rng):
