@@ -33,7 +33,7 @@ With ``--breakdown``, untimed extra passes say per image where tmpl's recall@1 i
 
 Usage: python scripts/bench_detect.py [--model M ...] [--images 30] [--threshold 80] [--threads 1]
        [--breakdown] [--cache DIR] [--seed 0] [--no-linemod] [--chamfer-iter N]
-       [--chamfer-retry N]
+       [--chamfer-retry N] [--set NAME=VALUE ...]
 """
 
 from __future__ import annotations
@@ -249,10 +249,11 @@ def bench_part(model, args):
     retry = DetectParams().chamfer_retry if args.chamfer_retry is None else args.chamfer_retry
     methods = {
         "tmpl": Detector([db], DetectParams(threshold=args.threshold, top_k=5, refinement=refinement,
-                                            chamfer_retry=retry, retry_lift=args.retry_lift)).warm_up(),
+                                            chamfer_retry=retry, retry_lift=args.retry_lift,
+                                            **dict(args.set or ()))).warm_up(),
         "tmpl --no-refine": Detector([db], DetectParams(threshold=args.threshold, top_k=5, refine=False)).warm_up(),
     }
-    if args.chamfer_iter is not None or args.chamfer_retry is not None:  # "tmpl" is not the defaults: beside them
+    if args.chamfer_iter is not None or args.chamfer_retry is not None or args.set:  # not the defaults: beside them
         methods["tmpl defaults"] = Detector([db], DetectParams(threshold=args.threshold, top_k=5)).warm_up()
     renderer = Renderer(part.mesh)
     rng = np.random.default_rng(args.seed)
@@ -298,6 +299,20 @@ def bench_part(model, args):
     renderer.close()
 
 
+def detect_setting(text):
+    """``NAME=VALUE`` -> ``(NAME, VALUE)``: a DetectParams field and a Python literal (argparse type)."""
+    import ast
+    from dataclasses import fields
+
+    name, _, value = text.partition("=")
+    if name not in {f.name for f in fields(DetectParams)} or not value:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME a DetectParams field, got {text!r}")
+    try:
+        return name, ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        return name, value  # a bare word: a string
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, action="append")
@@ -315,6 +330,9 @@ def main():
                     "(RefineParams.chamfer_iter; 0: no such stage; default: the library's)")
     ap.add_argument("--chamfer-retry", type=int, help="DetectParams.chamfer_retry (0: none; default: the library's)")
     ap.add_argument("--retry-lift", type=float, default=DetectParams().retry_lift, help="DetectParams.retry_lift")
+    ap.add_argument("--set", action="append", type=detect_setting, metavar="NAME=VALUE",
+                    help="a DetectParams field of \"tmpl\" (a Python literal, e.g. screen_top=32; repeatable); "
+                         "\"tmpl defaults\" runs beside it")
     args = ap.parse_args()
     if args.threads:
         import numba

@@ -24,7 +24,7 @@ settings (``DatasetDetectConfig``'s notes give what they scored).
 
 Usage: python scripts/eval_lmo.py [--data ../shared/data/lmo-dev] [--out out/lmo] [--threshold 70]
        [--frames N] [--no-linemod] [--reuse-linemod] [--no-refine] [--verified-only] [--all-at-once]
-       [--objects ape,can,...] [--refine-top 8] [--screen-top 64] [--refine-keep 4] [--refine-alternatives 3]
+       [--objects ape,can,...] [--refine-top 8] [--screen-top 64] [--screen-significance 0] [--refine-keep 4] [--refine-alternatives 3]
        [--candidates-per-position 8] [--max-candidates 12000] [--refine-levels 1,0] [--refine-search-px 4]
        [--polish-px 0]
 Databases are cached in --out; delete them to retrain.
@@ -105,6 +105,8 @@ def main():
                     help="tmpl: places refined to the end and verified per object and frame (after screening)")
     ap.add_argument("--screen-top", type=int, default=DatasetDetectConfig.screen_top,
                     help="tmpl: places screened per object and frame, of which --refine-top are refined on")
+    ap.add_argument("--screen-significance", type=float, default=DatasetDetectConfig.screen_significance,
+                    help="tmpl: the places' coarse significance times this added to their screened scores")
     ap.add_argument("--polish-px", type=int, default=0,
                     help="tmpl: a last level-0 refinement of every finished find, +- this many pixels (0: none)")
     ap.add_argument("--refine-alternatives", type=int, default=DetectParams.refine_alternatives,
@@ -133,7 +135,8 @@ def main():
                                    candidates_per_position=args.candidates_per_position,
                                    max_candidates=args.max_candidates,
                                    refine_levels=tuple(int(v) for v in args.refine_levels.split(",")),
-                                   refine_search_px=args.refine_search_px, screen_top=args.screen_top)
+                                   refine_search_px=args.refine_search_px, screen_top=args.screen_top,
+                                   screen_significance=args.screen_significance)
         detect_params = dcfg.detect_params(threshold=args.threshold, refine=not args.no_refine,
                                            refine_top=args.refine_top, refine_keep=args.refine_keep,
                                            polish_px=args.polish_px, refine_alternatives=args.refine_alternatives)

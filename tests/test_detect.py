@@ -439,6 +439,18 @@ def test_a_place_whose_interior_refuses_its_outline_finishes_its_other_screened_
     assert counts[True, True] > counts[True, False], counts
 
 
+def recording_finish(finished):
+    """A stand-in for ``Detector._finish`` that records the finished finds' templates in `finished`
+    and refines nothing (the screened pose kept, unverified)."""
+    def finish(self, d, T, part, view, rest, retry=False):
+        finished.append(d.template_id)
+        d.R_cam_obj_refined, d.t_cam_obj_refined = T[:3, :3].copy(), T[:3, 3].copy()
+        d.verification, d.verification_significance, d.verified, d.outline_verified = 0.0, 0.0, False, False
+        return d
+
+    return finish
+
+
 def test_places_beyond_refine_top_are_screened_and_the_best_screened_finished(bracket_db, renderer, monkeypatch):
     """``screen_top`` places are screened, at most ``refine_top`` of them refined to the end, the
     best screened first: with the screening stubbed to favour the place ranked last by
@@ -455,15 +467,8 @@ def test_places_beyond_refine_top_are_screened_and_the_best_screened_finished(br
         return float(len(order))  # the later screened, the better
 
     finished = []
-
-    def finish(self, d, T, part, view, rest, retry=False):
-        finished.append(d.template_id)
-        d.R_cam_obj_refined, d.t_cam_obj_refined = T[:3, :3].copy(), T[:3, 3].copy()
-        d.verification, d.verification_significance, d.verified, d.outline_verified = 0.0, 0.0, False, False
-        return d
-
     monkeypatch.setattr(detect_module, "confirmed_share", share)
-    monkeypatch.setattr(Detector, "_finish", finish)
+    monkeypatch.setattr(Detector, "_finish", recording_finish(finished))
     base = DetectParams(threshold=50, refine_alternatives=1, turn_tol=0.0, finish_on_outline=False)
     # the places refinement draws from: down to refine_margin below the threshold
     places = Detector([bracket_db], replace_params(base, refine=False, top_k=100,
@@ -475,6 +480,38 @@ def test_places_beyond_refine_top_are_screened_and_the_best_screened_finished(br
         Detector([bracket_db], replace_params(base, refine_top=1, screen_top=screen_top)).detect(img)
         assert len(order) == (screen_top or 1)
         assert finished == [last.template_id], (screen_top, finished)
+
+
+def test_screen_significance_weighs_the_coarse_significance_into_the_screened_order(bracket_db, renderer, monkeypatch):
+    """``screen_significance``: the screened places are finished in the order of their screened
+    score plus this weight times their coarse significance.  With the screening stubbed to favour
+    the place screened last (by a little), the weight 0 finishes that place and a large weight the
+    most significant one."""
+    import tmpl.detect as detect_module
+
+    rng = np.random.default_rng(5)
+    img, _ = plant(renderer, between_pose(bracket_db, rng), DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+    order = []
+
+    def share(model, view, T, params, lift=False):
+        order.append(len(order))
+        return 0.01 * len(order)  # the later screened, the (a little) better
+
+    finished = []
+    monkeypatch.setattr(detect_module, "confirmed_share", share)
+    monkeypatch.setattr(Detector, "_finish", recording_finish(finished))
+    base = DetectParams(threshold=50, refine_alternatives=1, turn_tol=0.0, finish_on_outline=False, rescue_top=0,
+                        refine_top=1, screen_top=6)
+    places = Detector([bracket_db], replace_params(base, refine=False, top_k=100,
+                                                   threshold=base.threshold - base.refine_margin)).detect(img)
+    assert len(places) > 6 and places[0].significance > places[5].significance + 0.1
+    for weight, first in ((0.0, places[5]), (10.0, places[0])):
+        order.clear()
+        finished.clear()
+        Detector([bracket_db], replace_params(base, screen_significance=weight)).detect(img)
+        assert finished[0] == first.template_id, (weight, finished)
+    with pytest.raises(ValueError, match="screen_significance"):
+        DetectParams(screen_significance=-1.0)
 
 
 def replace_params(params, **kw):

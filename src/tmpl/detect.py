@@ -99,6 +99,19 @@ class DetectParams:
         8 by share before: 4), by lift 4, 16 by lift 3, with as many or more right ones; 16 by
         lift cost 29-32 % more CPU per image on the photographs (with the gated polish), so the
         default stays 8 by share.
+    screen_significance : float
+        Added to each screened find's score (`screen_rank`): this weight times its place's coarse
+        significance (that of the place's find kept by NMS; within a place the screened scores
+        alone decide), so that the screening re-weighs the search's own ranking by the contour
+        rather than replacing it; 0: the screened score alone.  Why it is not the default: on
+        the LM-O photographs the coarse significance ranks the truth's place better than every
+        contour score tried (``scripts/screen_ranks.py``: bracket over photographs, seeds 0-1,
+        the truth's place within the first 8 places on 16 of 19 images by significance, 13 by
+        today's screened share, 4-6 by the share at the coarse pose unrefined, 14 by the share
+        of edges within 3 pixels lifted over the contour shifted by 7), and mixing the two
+        (0.1-0.2 with 16 or 24 places screened and 6 finished, dev seeds 0-2 of
+        ``scripts/bench_detect.py``) won one image of 36 on the bracket over photographs and lost
+        one or two of T-LESS obj 05's on either background.
     refinement : tmpl.refine.RefineParams
     refine_alternatives : int
         Templates refined per place at most: the best find kept by NMS and the best of those it
@@ -216,6 +229,7 @@ class DetectParams:
     refine_top: int = 8
     screen_top: int | None = None
     screen_rank: str = "share"
+    screen_significance: float = 0.0
     refinement: RefineParams = field(default_factory=RefineParams)
     keep_unverified: bool = False
     refine_alternatives: int = 3
@@ -259,7 +273,8 @@ class DetectParams:
         for name, lo, hi in (("threshold", 0.0, 100.0), ("coarse_margin", 0.0, 100.0), ("nms_iou", 0.0, 1.0),
                              ("alternative_min_deg", 0.0, 180.0), ("refine_margin", 0.0, math.inf),
                              ("turn_tol", 0.0, math.inf), ("retry_lift", 0.0, 1.0), ("rescue_turn_deg", 0.0, 90.0),
-                             ("rescue_min_share", 0.0, 1.0), ("rescue_interior_lift", 0.0, 1.0), ("polish_min_share", 0.0, 1.0), ("interior_retry_scale", 0.0, 1.0)):
+                             ("rescue_min_share", 0.0, 1.0), ("rescue_interior_lift", 0.0, 1.0), ("polish_min_share", 0.0, 1.0), ("interior_retry_scale", 0.0, 1.0),
+                             ("screen_significance", 0.0, math.inf)):
             number(getattr(self, name), name, lo, hi)
         for name in ("refine", "keep_unverified", "twin_interior", "finish_on_outline"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
@@ -648,10 +663,15 @@ class Detector:
             if (key, cam) not in views:
                 views[key, cam] = CameraView(GradientPyramid.from_matcher(pyramids[key], part.feature_params), cam)
             view = views[key, cam]
+            # The place's coarse significance (its NMS-kept find's) orders it among the places;
+            # within a place its finds' screened scores alone decide.
+            z = group[0].significance
+            bonus = self.params.screen_significance * z if self.params.screen_significance and math.isfinite(z) else 0.0
             for d in group:
                 T = refine_pose(part.contour.thinned(self.params.screen_step), [view], make_T(d.R_cam_obj, d.t_cam_obj),
                                 first).T_base_obj
                 share = confirmed_share(part.contour, view, T, rp, lift=self.params.screen_rank == "lift")
+                share += bonus
                 screened.append((share, d, part, view, T, projected_box(part.contour, view, T)))
         screened.sort(key=lambda r: -r[0])
         verified, failed = [], []

@@ -138,6 +138,9 @@ class DatasetDetectConfig:
         frames: 0.076 / 0.116 -> 0.081 / 0.124.  CPU time per object and image (cat, driller,
         eggbox, duck, 10 frames, interleaved, one thread, under contention): median 0.082 ->
         0.135 s, mean 0.187 -> 0.232 s.
+    screen_significance : float
+        :class:`tmpl.detect.DetectParams` ``screen_significance``: the places' coarse
+        significance, times this, added to their screened scores (0: the screened score alone).
     """
 
     keep_unverified: bool = True
@@ -148,6 +151,7 @@ class DatasetDetectConfig:
     refine_levels: tuple = (1, 0)
     refine_search_px: int = 4
     screen_top: int = 64
+    screen_significance: float = 0.0
 
     def detect_params(self, base=None, **fields):
         """`base` (default :class:`tmpl.detect.DetectParams`'s defaults) with these settings and
@@ -161,7 +165,7 @@ class DatasetDetectConfig:
             base = base.outline_only()
         refinement = replace(base.refinement, levels=tuple(self.refine_levels), search_px=self.refine_search_px)
         return replace(base, keep_unverified=self.keep_unverified, match=match, refinement=refinement,
-                       **{"screen_top": self.screen_top, **fields})
+                       **{"screen_top": self.screen_top, "screen_significance": self.screen_significance, **fields})
 
 
 def parse_obj_map(items):
