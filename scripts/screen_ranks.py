@@ -96,6 +96,7 @@ def find_scores(part, view, d, params):
     sc, tt = {"significance": d.significance}, {}
 
     def timed(name, f):
+        view.__dict__.pop("_projected", None)  # each score projects its own poses (no shared cache)
         t = time.process_time()
         sc[name] = f()
         tt[name] = time.process_time() - t

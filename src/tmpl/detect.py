@@ -634,8 +634,9 @@ class Detector:
         """Refine and verify the finds of each place, in two stages.
 
         Screening: every find is refined at the first of the refinement's levels alone and
-        scored by the share of its contour the image confirms there, or (``screen_rank`` "lift",
-        the default) that share's lift over verification's local chance model.  (With the 8 places
+        scored by the share of its contour the image confirms there (``screen_rank`` "share", the
+        default), or that share's lift over verification's local chance model ("lift"), plus
+        ``screen_significance`` times its place's coarse significance.  (With the 8 places
         screened before, the share less the local chance share lost one of 12 synthetic scenes and
         won none; with 16 places screened the lift let fewer false finds through than the share,
         ``scripts/bench_detect.py``'s scenes, seeds 0-2.)  Finds whose screened contours overlap by

@@ -139,8 +139,17 @@ class DatasetDetectConfig:
         eggbox, duck, 10 frames, interleaved, one thread, under contention): median 0.082 ->
         0.135 s, mean 0.187 -> 0.232 s.
     screen_significance : float
-        :class:`tmpl.detect.DetectParams` ``screen_significance``: the places' coarse
-        significance, times this, added to their screened scores (0: the screened score alone).
+        :class:`tmpl.detect.DetectParams` ``screen_significance``: each screened place's score
+        is its screened share plus this times its coarse significance (a single image's
+        detection: 0, the share alone).  Of the 64 places screened only the best 4 are finished
+        (``refine_keep``, unverified ones kept), and by the share alone clutter places outscreened
+        true ones that the coarse search had ranked first (can and holepuncher lost to 64 places
+        screened, above).  First 30 frames, all eight objects, AR_MSSD / AR_MSPD
+        (``scripts/eval_lmo.py --frames 30 --screen-significance W``, the screening's cost
+        unchanged): 0 -> 0.104 / 0.157, 0.02 -> 0.103 / 0.151, 0.1 -> 0.114 / 0.164 (can 0.140 /
+        0.157 -> 0.197 / 0.217, duck 0.296 / 0.461 -> 0.311 / 0.489, holepuncher 0.013 / 0.053 ->
+        0.027 / 0.053, glue 0.062 / 0.131 -> 0.058 / 0.096, ape, cat and driller unchanged; the
+        best box on the truth 0.204 -> 0.220).
     """
 
     keep_unverified: bool = True
@@ -151,7 +160,7 @@ class DatasetDetectConfig:
     refine_levels: tuple = (1, 0)
     refine_search_px: int = 4
     screen_top: int = 64
-    screen_significance: float = 0.0
+    screen_significance: float = 0.1
 
     def detect_params(self, base=None, **fields):
         """`base` (default :class:`tmpl.detect.DetectParams`'s defaults) with these settings and
