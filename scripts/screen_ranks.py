@@ -147,6 +147,10 @@ def truth_ranks(model, args):
                 p = parts[0]
                 view = CameraView(GradientPyramid.from_matcher(pyramids[p.feature_params, len(p.levels)],
                                                                p.feature_params), DEFAULT_CAMERA)
+                # the image's own maps made before any find is timed (the first would pay for them)
+                view.grads.edge_orientations(params.refinement.min_magnitude)
+                view.grads.level(max(params.refinement.levels))
+                _near(view, params.refinement.min_magnitude, 3)
                 best = {s: np.full(len(groups), -np.inf) for s in SCORES}
                 true = set()
                 for g, group in enumerate(groups):
