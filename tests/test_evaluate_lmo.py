@@ -160,8 +160,6 @@ def test_dataset_detection_screens_more_places_than_it_refines(trained):
 
     p = DatasetDetectConfig().detect_params()
     assert p.screen_top == 64 and p.refine_top == DetectParams().refine_top == 8
-    # the places' coarse significance re-weighs their screened share there (a single image: not)
-    assert p.screen_significance == 0.1 and DetectParams().screen_significance == 0.0
     db = load_db(trained.path)
     rng = np.random.default_rng(3)
     img = (rng.random((db.camera.height, db.camera.width)) < 0.5).astype(np.uint8) * 255  # dense clutter

@@ -111,7 +111,8 @@ class DetectParams:
         of edges within 3 pixels lifted over the contour shifted by 7), and mixing the two
         (0.1-0.2 with 16 or 24 places screened and 6 finished, dev seeds 0-2 of
         ``scripts/bench_detect.py``) won one image of 36 on the bracket over photographs and lost
-        one or two of T-LESS obj 05's on either background.
+        one or two of T-LESS obj 05's on either background; on the LM-O frames it won on the
+        frames it was chosen on and lost on the next ones (:class:`tmpl.dataset.run.DatasetDetectConfig`).
     refinement : tmpl.refine.RefineParams
     refine_alternatives : int
         Templates refined per place at most: the best find kept by NMS and the best of those it

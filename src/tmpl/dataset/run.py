@@ -140,16 +140,18 @@ class DatasetDetectConfig:
         0.135 s, mean 0.187 -> 0.232 s.
     screen_significance : float
         :class:`tmpl.detect.DetectParams` ``screen_significance``: each screened place's score
-        is its screened share plus this times its coarse significance (a single image's
-        detection: 0, the share alone).  Of the 64 places screened only the best 4 are finished
-        (``refine_keep``, unverified ones kept), and by the share alone clutter places outscreened
-        true ones that the coarse search had ranked first (can and holepuncher lost to 64 places
-        screened, above).  First 30 frames, all eight objects, AR_MSSD / AR_MSPD
-        (``scripts/eval_lmo.py --frames 30 --screen-significance W``, the screening's cost
-        unchanged): 0 -> 0.104 / 0.157, 0.02 -> 0.103 / 0.151, 0.1 -> 0.114 / 0.164 (can 0.140 /
-        0.157 -> 0.197 / 0.217, duck 0.296 / 0.461 -> 0.311 / 0.489, holepuncher 0.013 / 0.053 ->
-        0.027 / 0.053, glue 0.062 / 0.131 -> 0.058 / 0.096, ape, cat and driller unchanged; the
-        best box on the truth 0.204 -> 0.220).
+        its screened share plus this times its coarse significance (0: the share alone).  Of the
+        64 places screened only the best 4 are finished (``refine_keep``, unverified ones kept),
+        and by the share alone clutter places outscreen true ones the coarse search ranked first
+        (can and holepuncher lost to 64 places screened, above).  0.1 won on the first 30 frames,
+        where it was chosen, and lost on the next 20, so 0 stays: all eight objects, AR_MSSD /
+        AR_MSPD (``scripts/eval_lmo.py --frames 30|50 --no-linemod --screen-significance W``;
+        frames 31-50 by ``tmpl evaluate`` of the 50 frames' results with those frames' targets):
+        first 30 frames, W 0 -> 0.104 / 0.157, 0.02 -> 0.103 / 0.151, 0.1 -> 0.114 / 0.164 (can
+        0.140 / 0.157 -> 0.197 / 0.217, duck 0.296 / 0.461 -> 0.311 / 0.489, glue 0.062 / 0.131
+        -> 0.058 / 0.096); frames 31-50, W 0 -> 0.043 / 0.070, 0.1 -> 0.039 / 0.064 (can 0.045 /
+        0.065 -> 0 / 0.020, cat 0.050 / 0.062 -> 0 / 0, driller 0.030 / 0.015 -> 0.050 / 0.045,
+        holepuncher 0 / 0 -> 0.035 / 0.035); all 50, 0.081 / 0.124 -> 0.085 / 0.126.
     """
 
     keep_unverified: bool = True
@@ -160,7 +162,7 @@ class DatasetDetectConfig:
     refine_levels: tuple = (1, 0)
     refine_search_px: int = 4
     screen_top: int = 64
-    screen_significance: float = 0.1
+    screen_significance: float = 0.0
 
     def detect_params(self, base=None, **fields):
         """`base` (default :class:`tmpl.detect.DetectParams`'s defaults) with these settings and
