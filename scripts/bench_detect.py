@@ -334,6 +334,10 @@ def main():
                     help="a DetectParams field of \"tmpl\" (a Python literal, e.g. screen_top=32; repeatable); "
                          "\"tmpl defaults\" runs beside it")
     args = ap.parse_args()
+    try:  # a bad value: one argparse line before anything is trained or rendered
+        DetectParams(**dict(args.set or ()))
+    except (ValueError, TypeError) as e:
+        ap.error(f"--set: {e}")
     if args.threads:
         import numba
 
