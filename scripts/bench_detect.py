@@ -33,7 +33,7 @@ With ``--breakdown``, untimed extra passes say per image where tmpl's recall@1 i
 
 Usage: python scripts/bench_detect.py [--model M ...] [--images 30] [--threshold 80] [--threads 1]
        [--breakdown] [--cache DIR] [--seed 0] [--no-linemod] [--chamfer-iter N]
-       [--chamfer-retry N]
+       [--chamfer-retry N] [--depth-starts F,F] [--no-extra-starts]
 """
 
 from __future__ import annotations
@@ -247,12 +247,15 @@ def bench_part(model, args):
     print(f"  symmetries found: {len(sym)}")
     refinement = RefineParams() if args.chamfer_iter is None else RefineParams(chamfer_iter=args.chamfer_iter)
     retry = DetectParams().chamfer_retry if args.chamfer_retry is None else args.chamfer_retry
+    starts = {} if args.depth_starts is None else {"depth_starts": args.depth_starts}
+    if args.no_extra_starts:
+        starts = {"depth_starts": (), "level0_start": False}
     methods = {
         "tmpl": Detector([db], DetectParams(threshold=args.threshold, top_k=5, refinement=refinement,
-                                            chamfer_retry=retry, retry_lift=args.retry_lift)).warm_up(),
+                                            chamfer_retry=retry, retry_lift=args.retry_lift, **starts)).warm_up(),
         "tmpl --no-refine": Detector([db], DetectParams(threshold=args.threshold, top_k=5, refine=False)).warm_up(),
     }
-    if args.chamfer_iter is not None or args.chamfer_retry is not None:  # "tmpl" is not the defaults: beside them
+    if args.chamfer_iter is not None or args.chamfer_retry is not None or starts:  # "tmpl" is not the defaults
         methods["tmpl defaults"] = Detector([db], DetectParams(threshold=args.threshold, top_k=5)).warm_up()
     renderer = Renderer(part.mesh)
     rng = np.random.default_rng(args.seed)
@@ -315,6 +318,11 @@ def main():
                     "(RefineParams.chamfer_iter; 0: no such stage; default: the library's)")
     ap.add_argument("--chamfer-retry", type=int, help="DetectParams.chamfer_retry (0: none; default: the library's)")
     ap.add_argument("--retry-lift", type=float, default=DetectParams().retry_lift, help="DetectParams.retry_lift")
+    ap.add_argument("--depth-starts", type=lambda s: tuple(float(x) for x in s.split(",") if x.strip()),
+                    help="DetectParams.depth_starts, comma-separated factors ('' : none; default: the library's)")
+    ap.add_argument("--no-extra-starts", action="store_true",
+                    help="finish each find from its screened pose alone (DetectParams.depth_starts () and "
+                    "level0_start False)")
     args = ap.parse_args()
     if args.threads:
         import numba

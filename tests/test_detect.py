@@ -669,3 +669,114 @@ def test_rescue_verifies_more_finds_refined_from_15_degrees_over_real_photograph
                 n["rescued"] += bool(right(f) and f.verified)
                 n["wrong"] += bool(f.verified and np.degrees(rotation_angle(f.pose[0], T[:3, :3])) > 5.0)
     assert n["rescued"] >= 3 and n["wrong"] == 0, n
+
+
+def test_extra_starts_finish_a_find_from_the_start_the_image_confirms_most(bracket_db, monkeypatch):
+    """``DetectParams.depth_starts`` / ``level0_start``: a screened find is finished from its
+    screened pose, or from its coarse pose moved along the ray through the part's centre (the
+    distance times each factor) and screened at the first level, or from its coarse pose screened at
+    level 0, whichever the image confirms most of (ties: the screened pose); with neither, from its
+    screened pose, nothing else screened.  The screening refinement is stubbed (it returns its
+    start) and the confirmed share made a function of the depth."""
+    import tmpl.detect as detect_module
+    from tmpl.detect import Detection
+    from tmpl.refine import RefineResult
+
+    det = Detector([bracket_db])
+    part = det.parts[0]
+    T = make_T(bracket_db.R_cam_obj[400], bracket_db.t_cam_obj[400])
+    d = Detection("bracket", 400, 80.0, np.zeros(4), T[:3, :3], T[:3, 3], np.zeros(2))
+    screened_T = T.copy()
+    screened_T[:3, 3] += [0.001, 0.0, 0.0]
+
+    def depth(P):
+        return float(np.linalg.norm(P[:3, :3] @ part.contour.centre + P[:3, 3]))
+
+    calls, levels = [], []
+
+    def screen(model, views, T0, params):
+        levels.append(params.levels)
+        return RefineResult(np.array(T0), True, 1, 0)
+
+    monkeypatch.setattr(detect_module, "refine_pose", screen)
+    first = dataclasses.replace(det.params.refinement, levels=(1,))
+    row = None
+    for prefer, expected in ((1.07, 1.07), (0.93, 0.93), (1.0, 1.0), (None, None)):
+        # the share peaks at the preferred depth; the screened pose's share (the row's) beats any other without one
+        share = (lambda P, f=prefer: -abs(depth(P) / depth(T) - f)) if prefer else (lambda P: -1.0)
+        monkeypatch.setattr(detect_module, "confirmed_share", lambda model, view, P, params=None, lift=False, s=share:
+                            calls.append(1) or s(P))
+        row = (-0.5 if prefer else 0.0, d, part, None, screened_T, None)
+        levels.clear()
+        out = det._start(row, part, None, first)
+        assert levels == [(1,), (1,), (0,)]  # the two depths at the first level, the coarse pose at level 0
+        if expected is None:
+            assert out is screened_T
+        else:
+            assert depth(out) / depth(T) == pytest.approx(expected, rel=1e-9)
+            # moved along the ray through the centre: the centre's pixel unchanged, the rotation too
+            np.testing.assert_allclose(out[:3, :3], T[:3, :3])
+            c0, c1 = T[:3, :3] @ part.contour.centre + T[:3, 3], out[:3, :3] @ part.contour.centre + out[:3, 3]
+            np.testing.assert_allclose(c1 / c1[2], c0 / c0[2], atol=1e-12)
+    calls.clear()
+    levels.clear()
+    plain = det.with_params(replace_params(det.params, depth_starts=(), level0_start=False))
+    assert plain._start(row, part, None, first) is screened_T
+    assert not calls and not levels
+
+
+def test_extra_start_parameters_are_checked_and_off_for_the_tracker():
+    """A depth factor outside [0.5, 2], a non-number or a list is one InputError naming the field;
+    the tracker's parameters (:meth:`DetectParams.outline_only`) have no extra starts (not measured
+    on the tracking cells)."""
+    from tmpl.errors import InputError
+
+    for bad in ((0.2,), ("0.9",), [0.93, 1.07], (float("nan"),)):
+        with pytest.raises(InputError, match="depth_starts"):
+            DetectParams(depth_starts=bad)
+    with pytest.raises(InputError, match="level0_start"):
+        DetectParams(level0_start=1)
+    assert DetectParams().depth_starts and DetectParams().level0_start
+    assert DetectParams().outline_only().depth_starts == () and not DetectParams().outline_only().level0_start
+
+
+def test_extra_starts_bring_back_more_finds_whose_coarse_pose_is_off(bracket_db, renderer):
+    """``DetectParams.depth_starts`` and ``level0_start``: finds whose coarse pose is 7 % too near
+    or too far (the templates' distances lie 15 % apart) and turned 6 degrees, screened and
+    finished as the detector does, over synthetic clutter and the LM-O photographs, are right
+    (within 3 degrees and 1 % of the distance) and verified more often with the extra starts than
+    without, and none verified wrong.  16 scenes (seen: 16 with, 13 without)."""
+    from conftest import shared_data
+    from tmpl.detect import Detection
+    from tmpl.refine import CameraView, apply_increment, confirmed_share, refine_pose
+
+    files = sorted(shared_data("lmo-dev", "test").glob("*/rgb/*.png"))
+    extra = Detector([bracket_db])
+    without = extra.with_params(replace_params(extra.params, depth_starts=(), level0_start=False))
+    part = extra.parts[0]
+    rp = extra.params.refinement
+    first = dataclasses.replace(rp, levels=rp.levels[:1], max_iter=extra.params.screen_iter)
+    rest = dataclasses.replace(rp, levels=rp.levels[1:], chamfer_iter=0)
+    rng = np.random.default_rng(11)
+    n = {"extra": 0, "without": 0, "wrong": 0}
+    for k in range(16):
+        if k % 2:
+            T, img = planted_on_photo(bracket_db, renderer, files, rng)
+        else:
+            T = between_pose(bracket_db, rng, off_axis=0.15)
+            img, _ = plant(renderer, T, DEFAULT_CAMERA, clutter(rng), rng, noise=3.0)
+        view = CameraView.from_image(img, DEFAULT_CAMERA, feature_params=part.feature_params)
+        a = rng.normal(size=3)
+        T0 = apply_increment(T, np.r_[a / np.linalg.norm(a) * np.radians(6.0), 0.0, 0.0, 0.0], part.contour.centre)
+        c = T0[:3, :3] @ part.contour.centre + T0[:3, 3]
+        T0[:3, 3] += (1.07 if rng.random() < 0.5 else 1 / 1.07) * c - c
+        Ts = refine_pose(part.contour.thinned(extra.params.screen_step), [view], T0, first).T_base_obj
+        row_share = confirmed_share(part.contour, view, Ts, rp)
+        for name, det in (("extra", extra), ("without", without)):
+            d = Detection("bracket", 0, 80.0, np.zeros(4), T0[:3, :3], T0[:3, 3], np.zeros(2))
+            f = det._finish(d, det._start((row_share, d, part, view, Ts, None), part, view, first), part, view, rest)
+            right = (np.degrees(rotation_angle(f.pose[0], T[:3, :3])) < 3.0
+                     and np.linalg.norm(f.pose[1] - T[:3, 3]) < 0.01 * np.linalg.norm(T[:3, 3]))
+            n[name] += bool(right and f.verified)
+            n["wrong"] += bool(f.verified and not right)
+    assert n["extra"] > n["without"] and n["wrong"] == 0, n

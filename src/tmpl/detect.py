@@ -22,7 +22,8 @@ the places, best screened first (by the lift of the screened contour over chance
 verification are dropped (so they do not count towards ``refine_keep``, and on a cluttered image
 every screened place may be refined; where a place's finished finds fit the outline and the
 interior points refuse them, its other screened finds are finished too, ``finish_on_outline``)
-and the rest ranked by their verification significance; the ``rescue_top`` failed places that
+and the rest ranked by their verification significance (each finished from the best of its
+screened pose and a few other starts, ``depth_starts``); the ``rescue_top`` failed places that
 confirm most are refined again from other starts and kept where verification and their interior
 points confirm them (:meth:`Detector._rescue`).  Each place's verified best is refined once
 more turned by each near-symmetry of its part (``turn_tol``), and the image decides between the
@@ -197,6 +198,32 @@ class DetectParams:
         nothing (``scripts/bench_against.py``, seed 7).
     rescue_min_share, rescue_turn_deg, rescue_interior_lift : float
         See `rescue_top`.
+    depth_starts : tuple of float
+        Each screened find that is finished starts from the best of several starts
+        (:meth:`Detector._start`): its screened pose; its coarse pose moved along the ray through
+        the part's centre to the distance times each of these factors, screened as screening does;
+        and (`level0_start`) its coarse pose screened at level 0 instead of the first level; the
+        start whose screened contour the image confirms most (:func:`tmpl.refine.confirmed_share`)
+        is finished.  () and False: the screened pose alone, as before.  Why: a coarse pose's
+        distance is its template's (the trained distances lie 15-19 % apart) and its rotation 8-17
+        degrees off; over ``scripts/bench_detect.py``'s scenes (seeds 0-2) the coarse finds on the
+        truth's box were a median 6 % (90th percentile 14 %) of the distance off in translation,
+        and from such starts the first level's wide search (+-8 of its pixels) settles on edges
+        nearby: from the best three such starts per image the bracket over the photographs came
+        back right and verified 50 of 81 times, 55 with the depth starts 0.93 and 1.07 (0.9 and
+        1.1: 49, five depths: 53); level 0 alone (+-8 px, the interior points too) keeps starts
+        that the coarser level's search pulls off (on 11 of the 43 images lost on seeds 0-2,
+        ``--breakdown``'s refinement from the truth drifted at the levels and stayed, verified, at
+        level 0 alone).  With both, the detector over seeds 0-2 (36 images per part and
+        background): the bracket 29 -> 31 right on synthetic clutter and 21 -> 20 over photographs,
+        T-LESS obj 05 31 -> 31 and 20 -> 23, false finds in the top 5 unchanged (4); the depth
+        starts alone 101 -> 103 of 144, the level-0 start alone 101 -> 102, both for the place's
+        best screened find only 102.  The cost: three more screenings per finished find, 16-21 %
+        more time over the photographs (where most places are finished; interleaved, under heavy
+        contention), 0-18 % on synthetic clutter.  Off in :meth:`outline_only` (the tracker: not
+        measured on the tracking cells).
+    level0_start : bool
+        See `depth_starts`.
     keep_unverified : bool
         Keep the refined finds that fail verification, after the verified ones (``verified``
         False), instead of dropping them, and after them the places refinement did not finish
@@ -236,6 +263,8 @@ class DetectParams:
     rescue_min_share: float = 0.5
     rescue_turn_deg: float = 6.0
     rescue_interior_lift: float = 0.6
+    depth_starts: tuple = (0.93, 1.07)
+    level0_start: bool = True
 
     def __post_init__(self):
         # One check per kind of field (tmpl.checks): each bad value, a string included, raises
@@ -261,7 +290,11 @@ class DetectParams:
                              ("turn_tol", 0.0, math.inf), ("retry_lift", 0.0, 1.0), ("rescue_turn_deg", 0.0, 90.0),
                              ("rescue_min_share", 0.0, 1.0), ("rescue_interior_lift", 0.0, 1.0), ("polish_min_share", 0.0, 1.0), ("interior_retry_scale", 0.0, 1.0)):
             number(getattr(self, name), name, lo, hi)
-        for name in ("refine", "keep_unverified", "twin_interior", "finish_on_outline"):
+        if not isinstance(self.depth_starts, tuple):
+            raise InputError(f"depth_starts: expected a tuple of numbers, got {self.depth_starts!r}")
+        for s in self.depth_starts:
+            number(s, "depth_starts", 0.5, 2.0)
+        for name in ("refine", "keep_unverified", "twin_interior", "finish_on_outline", "level0_start"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise InputError(f"{name}: expected true or false, got {getattr(self, name)!r}")
 
@@ -272,7 +305,7 @@ class DetectParams:
         use these: with the polish, the flange's cell fl1 of the lead's tracking cells locked its
         fused estimate on a wrong turn, 156 degrees median over the last half, 0.6 without)."""
         return replace(self, refinement=replace(self.refinement, min_interior_lift=0.0), interior_retry_scale=0.0,
-                       twin_interior=False, polish_px=0, rescue_top=0)
+                       twin_interior=False, polish_px=0, rescue_top=0, depth_starts=(), level0_start=False)
 
     @property
     def cell_px(self):
@@ -670,8 +703,8 @@ class Detector:
             taken[same] = True
             chosen = [same[0]] + [j for j in same[1:] if (np.sum(screened[j][4][:3, :3] * screened[i][4][:3, :3]) - 1) / 2
                                   < cos_min][:1]
-            place = [self._finish(screened[j][1], screened[j][4], part, view, rest, retry=j == chosen[0])
-                     for j in chosen]
+            place = [self._finish(screened[j][1], self._start(screened[j], part, view, first), part, view, rest,
+                                  retry=j == chosen[0]) for j in chosen]
             if self.params.finish_on_outline and not any(d.verified for d in place) \
                     and any(d.outline_verified for d in place):
                 # The outline fits and the interior refuses it: a turn of the part with the same
@@ -700,6 +733,35 @@ class Detector:
         verified.sort(key=lambda d: -d.verification_significance)
         failed.sort(key=lambda d: -d.verification_significance)
         return verified + failed + unrefined
+
+    def _start(self, row, part, view, first):
+        """Where a screened find is finished from: its screened pose, or its coarse pose at another
+        depth (the distance to the part's centre times each of ``depth_starts``) screened as
+        screening does (`first`, the thinned contour), or (``level0_start``) its coarse pose
+        screened so at level 0, whichever the image confirms most of
+        (:func:`tmpl.refine.confirmed_share`; the screened pose on ties).  `row`: the find's
+        screening row ``(score, detection, part, view, pose, box)``.  Returns ``T_cam_obj``."""
+        d, T = row[1], row[4]
+        if not self.params.depth_starts and not self.params.level0_start:
+            return T
+        rp = self.params.refinement
+        thin = part.contour.thinned(self.params.screen_step)
+        coarse = make_T(d.R_cam_obj, d.t_cam_obj)
+        c = coarse[:3, :3] @ part.contour.centre + coarse[:3, 3]  # the part's centre, camera frame
+        best = (row[0] if self.params.screen_rank == "share" else confirmed_share(part.contour, view, T, rp), T)
+        starts = []
+        for s in self.params.depth_starts:
+            T0 = coarse.copy()
+            T0[:3, 3] += (s - 1.0) * c  # along the ray through the centre: the same image, scaled
+            starts.append((T0, first))
+        if self.params.level0_start:
+            starts.append((coarse, replace(first, levels=(0,))))
+        for T0, how in starts:
+            T1 = refine_pose(thin, [view], T0, how).T_base_obj
+            share = confirmed_share(part.contour, view, T1, rp)
+            if share > best[0]:
+                best = (share, T1)
+        return best[1]
 
     def _finish(self, d, T, part, view, rest, retry=False):
         """Refine `d` from `T` at the remaining levels (`rest`), verify it, record both in `d`; with
