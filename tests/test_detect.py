@@ -464,7 +464,9 @@ def test_places_beyond_refine_top_are_screened_and_the_best_screened_finished(br
 
     monkeypatch.setattr(detect_module, "confirmed_share", share)
     monkeypatch.setattr(Detector, "_finish", finish)
-    base = DetectParams(threshold=50, refine_alternatives=1, turn_tol=0.0, finish_on_outline=False)
+    # (no extra starts: their screenings would count here as the screening's)
+    base = DetectParams(threshold=50, refine_alternatives=1, turn_tol=0.0, finish_on_outline=False, depth_starts=(),
+                        level0_start=False)
     # the places refinement draws from: down to refine_margin below the threshold
     places = Detector([bracket_db], replace_params(base, refine=False, top_k=100,
                                                    threshold=base.threshold - base.refine_margin)).detect(img)
@@ -682,7 +684,7 @@ def test_extra_starts_finish_a_find_from_the_start_the_image_confirms_most(brack
     from tmpl.detect import Detection
     from tmpl.refine import RefineResult
 
-    det = Detector([bracket_db])
+    det = Detector([bracket_db], DetectParams(starts_min_share=0.0))
     part = det.parts[0]
     T = make_T(bracket_db.R_cam_obj[400], bracket_db.t_cam_obj[400])
     d = Detection("bracket", 400, 80.0, np.zeros(4), T[:3, :3], T[:3, 3], np.zeros(2))
@@ -723,6 +725,11 @@ def test_extra_starts_finish_a_find_from_the_start_the_image_confirms_most(brack
     plain = det.with_params(replace_params(det.params, depth_starts=(), level0_start=False))
     assert plain._start(row, part, None, first) is screened_T
     assert not calls and not levels
+    # starts_min_share: a find screened below it keeps its screened pose, one at it gets the starts
+    gated = det.with_params(replace_params(det.params, starts_min_share=0.4))
+    assert gated._start((0.39, d, part, None, screened_T, None), part, None, first) is screened_T and not levels
+    gated._start((0.4, d, part, None, screened_T, None), part, None, first)
+    assert levels == [(1,), (1,), (0,)]
 
 
 def test_extra_start_parameters_are_checked_and_off_for_the_tracker():
@@ -751,7 +758,7 @@ def test_extra_starts_bring_back_more_finds_whose_coarse_pose_is_off(bracket_db,
     from tmpl.refine import CameraView, apply_increment, confirmed_share, refine_pose
 
     files = sorted(shared_data("lmo-dev", "test").glob("*/rgb/*.png"))
-    extra = Detector([bracket_db])
+    extra = Detector([bracket_db], DetectParams(starts_min_share=0.0))  # every find (the gate: above)
     without = extra.with_params(replace_params(extra.params, depth_starts=(), level0_start=False))
     part = extra.parts[0]
     rp = extra.params.refinement

@@ -218,12 +218,22 @@ class DetectParams:
         background): the bracket 29 -> 31 right on synthetic clutter and 21 -> 20 over photographs,
         T-LESS obj 05 31 -> 31 and 20 -> 23, false finds in the top 5 unchanged (4); the depth
         starts alone 101 -> 103 of 144, the level-0 start alone 101 -> 102, both for the place's
-        best screened find only 102.  The cost: three more screenings per finished find, 16-21 %
-        more time over the photographs (where most places are finished; interleaved, under heavy
-        contention), 0-18 % on synthetic clutter.  Off in :meth:`outline_only` (the tracker: not
-        measured on the tracking cells).
+        best screened find only 102.  The cost, three more screenings per finished find, is more
+        than the 15 % the issue allows: CPU per image (``scripts/bench_against.py``, seed 7, 10
+        images, one thread, interleaved, under heavy contention) the bracket 32.9 -> 39.0 ms on
+        synthetic clutter (+19 %) and 59.5 -> 77.6 ms over photographs (+30 %, where most places
+        are finished), T-LESS obj 05 32.4 -> 36.5 ms (+13 %) and 71.2 -> 89.6 ms (+26 %).  Off in
+        :meth:`outline_only` (the tracker: not measured on the tracking cells).
     level0_start : bool
         See `depth_starts`.
+    starts_min_share : float
+        Only finds whose screened contour the image confirms this share of (0..1; 0: every find)
+        get the extra starts of `depth_starts`: on the photographs most finished places lie on
+        clutter.  Over seeds 0-2 with 0.4: as many right (105 of 144, against 101 without extra
+        starts) and false finds (4), the bracket 31 and 22, T-LESS obj 05 31 and 21; wall time
+        summed over the images (interleaved, under heavy contention) against no extra starts:
+        bracket +21 % on synthetic clutter and +7 % over photographs, T-LESS obj 05 +5 % and +2 %
+        (every find: +30 %, +16 %, +6 %, +9 %).
     keep_unverified : bool
         Keep the refined finds that fail verification, after the verified ones (``verified``
         False), instead of dropping them, and after them the places refinement did not finish
@@ -265,6 +275,7 @@ class DetectParams:
     rescue_interior_lift: float = 0.6
     depth_starts: tuple = (0.93, 1.07)
     level0_start: bool = True
+    starts_min_share: float = 0.4
 
     def __post_init__(self):
         # One check per kind of field (tmpl.checks): each bad value, a string included, raises
@@ -288,7 +299,7 @@ class DetectParams:
         for name, lo, hi in (("threshold", 0.0, 100.0), ("coarse_margin", 0.0, 100.0), ("nms_iou", 0.0, 1.0),
                              ("alternative_min_deg", 0.0, 180.0), ("refine_margin", 0.0, math.inf),
                              ("turn_tol", 0.0, math.inf), ("retry_lift", 0.0, 1.0), ("rescue_turn_deg", 0.0, 90.0),
-                             ("rescue_min_share", 0.0, 1.0), ("rescue_interior_lift", 0.0, 1.0), ("polish_min_share", 0.0, 1.0), ("interior_retry_scale", 0.0, 1.0)):
+                             ("rescue_min_share", 0.0, 1.0), ("starts_min_share", 0.0, 1.0), ("rescue_interior_lift", 0.0, 1.0), ("polish_min_share", 0.0, 1.0), ("interior_retry_scale", 0.0, 1.0)):
             number(getattr(self, name), name, lo, hi)
         if not isinstance(self.depth_starts, tuple):
             raise InputError(f"depth_starts: expected a tuple of numbers, got {self.depth_starts!r}")
@@ -739,16 +750,19 @@ class Detector:
         depth (the distance to the part's centre times each of ``depth_starts``) screened as
         screening does (`first`, the thinned contour), or (``level0_start``) its coarse pose
         screened so at level 0, whichever the image confirms most of
-        (:func:`tmpl.refine.confirmed_share`; the screened pose on ties).  `row`: the find's
+        (:func:`tmpl.refine.confirmed_share`; the screened pose on ties, and where its share is
+        below ``starts_min_share``).  `row`: the find's
         screening row ``(score, detection, part, view, pose, box)``.  Returns ``T_cam_obj``."""
         d, T = row[1], row[4]
         if not self.params.depth_starts and not self.params.level0_start:
             return T
         rp = self.params.refinement
+        best = (row[0] if self.params.screen_rank == "share" else confirmed_share(part.contour, view, T, rp), T)
+        if self.params.starts_min_share > 0 and best[0] < self.params.starts_min_share:
+            return T  # a find the image hardly confirms: clutter, most of them (see starts_min_share)
         thin = part.contour.thinned(self.params.screen_step)
         coarse = make_T(d.R_cam_obj, d.t_cam_obj)
         c = coarse[:3, :3] @ part.contour.centre + coarse[:3, 3]  # the part's centre, camera frame
-        best = (row[0] if self.params.screen_rank == "share" else confirmed_share(part.contour, view, T, rp), T)
         starts = []
         for s in self.params.depth_starts:
             T0 = coarse.copy()
