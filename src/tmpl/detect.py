@@ -218,8 +218,8 @@ class DetectParams:
         background): the bracket 29 -> 31 right on synthetic clutter and 21 -> 20 over photographs,
         T-LESS obj 05 31 -> 31 and 20 -> 23, false finds in the top 5 unchanged (4); the depth
         starts alone 101 -> 103 of 144, the level-0 start alone 101 -> 102, both for the place's
-        best screened find only 102.  The cost, three more screenings per finished find, is more
-        than the 15 % the issue allows: CPU per image (``scripts/bench_against.py``, seed 7, 10
+        best screened find only 102.  The cost, three more screenings per finished find, was more
+        than 15 % for every find (hence `starts_min_share`): CPU per image (``scripts/bench_against.py``, seed 7, 10
         images, one thread, interleaved, under heavy contention) the bracket 32.9 -> 39.0 ms on
         synthetic clutter (+19 %) and 59.5 -> 77.6 ms over photographs (+30 %, where most places
         are finished), T-LESS obj 05 32.4 -> 36.5 ms (+13 %) and 71.2 -> 89.6 ms (+26 %).  Off in
@@ -233,7 +233,11 @@ class DetectParams:
         starts) and false finds (4), the bracket 31 and 22, T-LESS obj 05 31 and 21; wall time
         summed over the images (interleaved, under heavy contention) against no extra starts:
         bracket +21 % on synthetic clutter and +7 % over photographs, T-LESS obj 05 +5 % and +2 %
-        (every find: +30 %, +16 %, +6 %, +9 %).
+        (every find: +30 %, +16 %, +6 %, +9 %).  CPU per image with 0.4 against session 10's
+        tree (``scripts/bench_against.py``, seed 7, 10 images, one thread, idle machine): the
+        bracket 24.3 -> 25.7 ms on synthetic clutter (+6 %; 1.31x -> 1.40x linemod's match) and
+        43.1 -> 47.4 ms over photographs (+10 %; 0.72x -> 0.78x), T-LESS obj 05 23.6 -> 24.6 ms
+        (+4 %; 1.20x -> 1.22x) and 50.8 -> 55.9 ms (+10 %; 0.93x -> 0.99x).
     keep_unverified : bool
         Keep the refined finds that fail verification, after the verified ones (``verified``
         False), instead of dropping them, and after them the places refinement did not finish
