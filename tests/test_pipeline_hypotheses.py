@@ -185,3 +185,33 @@ def test_hypothesis_params_refuse_bad_settings_in_one_line(bad):
     with pytest.raises(InputError) as e:
         HypothesisParams(**bad)
     assert "\n" not in str(e.value) and "hypotheses" in str(e.value)
+
+
+def test_an_estimator_the_chosen_hypothesis_lacks_starts_from_the_best_other_one(rng):
+    """Where the chosen hypothesis holds only one estimator's cameras (the eye-in-hand camera's find,
+    which gates in none of the fixed cameras' finds: here no pose is ever confident enough to
+    join them), the other estimator starts at the same step from the best other hypothesis
+    fed by its cameras, instead of waiting for the first estimate to gate its finds in."""
+    from tmpl.estimation.types import Measurement, Step
+    from tmpl.pipeline import TrackParams
+    from tmpl.pipeline.hypotheses import HypothesisBank, HypothesisParams
+
+    T_base_left = camera_looking_at(TARGET + np.array([0.6, 0.0, 0.5]), TARGET)
+    ws = isotropic_workspace({"hand": None, "left": T_base_left}, 0.01, 0.02, 0.001, 0.001, SMALL.to_dict())
+    T_base_obj = make_T(exp_so3([0.2, -0.1, 0.4]), TARGET)
+    bank = HypothesisBank(ws, TrackParams().estimator, HypothesisParams(max_steps=3), "part", lambda pred: False)
+    chosen = None
+    for k in range(6):
+        T_base_hand = _approach(k)
+        ms = {}
+        for name, T_base_cam in (("hand", T_base_hand), ("left", T_base_left)):
+            T = invert_T(T_base_cam) @ T_base_obj
+            ms[name] = [Measurement(name, "part", 90.0, T[:3, :3] @ exp_so3(rng.normal(0, 0.005, 3)),
+                                    T[:3, 3] + rng.normal(0, 0.001, 3), 20.0)]
+        chosen = bank.step(Step(k=k, stamp=0.1 * k, T_base_hand=T_base_hand, detections=[]), ms,
+                           {n: [True] for n in ms}, {n: [True] for n in ms})
+        if chosen is not None:
+            break
+    assert chosen is not None and k < 6
+    assert set(chosen) == {"hand", "left"}
+    assert len({id(h) for h in bank.hypotheses if h.fed}) == 2  # two hypotheses, one camera each

@@ -376,7 +376,20 @@ class HypothesisBank:
             if best.score - self.hypotheses[1].score < p.margin_llr and self.age < p.max_steps:
                 return None
         self.chosen = best
-        return dict(best.fed)
+        fed = dict(best.fed)
+        # An estimator the chosen hypothesis has no camera's find for (e.g. the fixed cameras'
+        # where the eye-in-hand camera's find chose it and it gates in none of theirs) starts
+        # from the best other hypothesis fed by its cameras at this step (as the old start took
+        # their most significant find): otherwise it waited for the other estimate's pose to
+        # gate its candidates in (TrackParams.prior_patience; on the flange cells, whose fixed
+        # cameras' first finds flip between bolt-pattern twins, estimator I 18-25 steps).
+        for names in (self.ws.fixed, [self.ws.hand] if self.ws.hand else []):
+            if any(n in fed for n in names):
+                continue
+            other = next((h for h in self.hypotheses[1:] if any(n in h.fed for n in names)), None)
+            if other is not None:
+                fed.update({n: other.fed[n] for n in names if n in other.fed})
+        return fed
 
     def best(self):
         """The best hypothesis where it was found at the last step and confirmed (``confirm_hits``,
