@@ -225,12 +225,14 @@ class TrackParams:
         is the same; the threads only overlap it).  1: one camera after another; also where numba's
         threading layer is not thread-safe (``workqueue``); with a ``detect_many`` given to the
         Tracker its followings and searches run as with 1.  Each thread runs the kernels on
-        ``threads`` threads.  Three by default, one per camera of the paper's cell: on this
-        project's loaded 2-core machine (load 30-35, flange seed 1, 60 steps, one process) 1, 2
-        and 3 threads tracked 2.4-3.6, 3.3-5.2 and 3.9-6.5 wall-clock steps/s for the same CPU
-        steps/s (19-23); an idle machine's gain is bounded by the hand camera's search, the
-        longest of a step's camera work, and by the Python between the kernels, which holds the
-        GIL.
+        ``threads`` threads.  One by default: on this project's 2-core machine, idle, one thread
+        tracked as fast or faster (``scripts/bench_track.py --serial``, 60 steps, two rounds,
+        wall-clock steps/s: bracket 29.6 / 26.7 with 3 threads against 40.3 / 29.8 with 1, flange
+        seed 1 18.0 / 20.3 against 22.0 / 21.0, at less CPU); only under heavy load did 3 threads
+        gain, by taking more of the scheduler (load 30-35: 3.9-6.5 against 2.4-3.6).  A step's
+        gain is bounded by the hand camera's search, the longest of its camera work, and by the
+        Python between the kernels, which holds the GIL; give it the number of cameras on a
+        machine with cores to spare.
     joint : bool
         Refine one ``T_base_obj`` against the fixed cameras' images together each step and feed
         that to estimator I in place of their own measurements (module notes, 4).  On by
@@ -354,7 +356,7 @@ class TrackParams:
     hypothesis_refit_margin: float = 0.005
     hypothesis_refit_cameras: int = 2
     threads: int | None = 1
-    camera_threads: int = 3
+    camera_threads: int = 1
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
     init_agree_m: float | None = None
     corroborate_unverified: bool = False
