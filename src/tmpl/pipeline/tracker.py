@@ -602,12 +602,13 @@ class Tracker:
         agreed = None
         ms = {n: [to_measurement(n, d) for d in found[n]] for n in found}
         strong = {n: [self._strong(d) for d in found[n]] for n in found}
+        verified = {n: [bool(d.verified) for d in found[n]] for n in found}  # (the hypotheses' amplitude term)
         if self._needs_agreement():
             agreed = self._agreeing({n: ms[n] for n in ms if ms[n]}, step.T_base_hand, strong)
         elif self._needs_hypotheses():
-            agreed = self._hypotheses(step, found, ms, strong)
-        guided = self._guided(step, found, ms, strong) if agreed is None else {}
-        guided = {**guided, **self._restart(step, found, ms, strong)} if agreed is None else guided
+            agreed = self._hypotheses(step, ms, strong, verified)
+        guided = self._guided(step, ms, strong, verified) if agreed is None else {}
+        guided = {**guided, **self._restart(step, ms, strong, verified)} if agreed is None else guided
         # Fixed cameras first: their estimate (this step's) judges the eye-in-hand camera's
         # candidates until estimator II has a pose of its own.
         t_joint = 0.0
@@ -866,7 +867,7 @@ class Tracker:
             return False
         return not any(e is not None and e.filter.ready for e in (self.base, self.hand))
 
-    def _restart(self, step, found, ms, strong):
+    def _restart(self, step, ms, strong, verified):
         """A lost track's restart from hypotheses (``TrackParams.hypotheses``): while an
         estimator's gate has rejected every measurement fed since its last accepted one, every
         camera's candidates seed and feed hypotheses as at the start; at the step where the
@@ -882,7 +883,6 @@ class Tracker:
             return {}
         if self._rebank is None:
             self._rebank = HypothesisBank(self.ws, self.params.estimator, hp, self.obj, self._confident)
-        verified = {n: [bool(d.verified) for d in found[n]] for n in found}
         self._rebank.step(step, ms, strong, verified)
         due = [e for e in lost if e.filter.rejected_steps >= self.params.estimator.reinit_after - 1]
         best = self._rebank.best()
@@ -894,26 +894,24 @@ class Tracker:
         self.n_starts += 1
         return {n: m for n, m in best.fed.items() if n in names}
 
-    def _guided(self, step, found, ms, strong):
+    def _guided(self, step, ms, strong, verified):
         """After the start's choice, ``{camera: measurement or None}`` of the chosen hypothesis
         while the estimators are vaguer than it (``HypothesisParams.guide_ratio``), else empty."""
         if self._bank is None or self._bank.chosen is None:
             return {}
-        verified = {n: [bool(d.verified) for d in found[n]] for n in found}
         out = self._bank.guide(step, ms, strong, verified, self.base, self.hand, self.params.lost_after)
         if out is None:
             self._bank = None
             return {}
         return out
 
-    def _hypotheses(self, step, found, ms, strong):
+    def _hypotheses(self, step, ms, strong, verified):
         """This step of the start's hypotheses (:class:`tmpl.pipeline.hypotheses.HypothesisBank`):
         ``{camera: measurement}`` of the chosen one where one is chosen at this step, else empty
         (nothing is fed while they run)."""
         if self._bank is None:
             self._bank = HypothesisBank(self.ws, self.params.estimator, self.params.hypotheses, self.obj,
                                         self._confident)
-        verified = {n: [bool(d.verified) for d in found[n]] for n in found}
         chosen = self._bank.step(step, ms, strong, verified)
         if chosen is None:
             return {}
