@@ -745,7 +745,8 @@ def test_extra_starts_finish_a_find_from_the_start_the_image_confirms_most(brack
         share = (lambda P, f=prefer: -abs(depth(P) / depth(T) - f)) if prefer else (lambda P: -1.0)
         monkeypatch.setattr(detect_module, "confirmed_share", lambda model, view, P, params=None, lift=False, s=share:
                             calls.append(1) or s(P))
-        row = (-0.5 if prefer else 0.0, d, part, None, screened_T, None)
+        s0 = -0.5 if prefer else 0.0
+        row = (s0, d, part, None, screened_T, None, s0)
         levels.clear()
         out = det._start(row, part, None, first)
         assert levels == [(1,), (1,), (0,)]  # the two depths at the first level, the coarse pose at level 0
@@ -764,9 +765,13 @@ def test_extra_starts_finish_a_find_from_the_start_the_image_confirms_most(brack
     assert not calls and not levels
     # starts_min_share: a find screened below it keeps its screened pose, one at it gets the starts
     gated = det.with_params(replace_params(det.params, starts_min_share=0.4))
-    assert gated._start((0.39, d, part, None, screened_T, None), part, None, first) is screened_T and not levels
-    gated._start((0.4, d, part, None, screened_T, None), part, None, first)
+    assert gated._start((0.39, d, part, None, screened_T, None, 0.39), part, None, first) is screened_T and not levels
+    gated._start((0.4, d, part, None, screened_T, None, 0.4), part, None, first)
     assert levels == [(1,), (1,), (0,)]
+    # the gate and the choice read the screened pose's own share, not the place's ranking score
+    # (screen_significance adds the place's coarse significance to that)
+    levels.clear()
+    assert gated._start((5.0, d, part, None, screened_T, None, 0.39), part, None, first) is screened_T and not levels
 
 
 def test_extra_start_parameters_are_checked_and_off_for_the_tracker():
@@ -818,7 +823,7 @@ def test_extra_starts_bring_back_more_finds_whose_coarse_pose_is_off(bracket_db,
         row_share = confirmed_share(part.contour, view, Ts, rp)
         for name, det in (("extra", extra), ("without", without)):
             d = Detection("bracket", 0, 80.0, np.zeros(4), T0[:3, :3], T0[:3, 3], np.zeros(2))
-            f = det._finish(d, det._start((row_share, d, part, view, Ts, None), part, view, first), part, view, rest)
+            f = det._finish(d, det._start((row_share, d, part, view, Ts, None, row_share), part, view, first), part, view, rest)
             right = (np.degrees(rotation_angle(f.pose[0], T[:3, :3])) < 3.0
                      and np.linalg.norm(f.pose[1] - T[:3, 3]) < 0.01 * np.linalg.norm(T[:3, 3]))
             n[name] += bool(right and f.verified)

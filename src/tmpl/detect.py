@@ -721,14 +721,14 @@ class Detector:
                 T = refine_pose(part.contour.thinned(self.params.screen_step), [view], make_T(d.R_cam_obj, d.t_cam_obj),
                                 first).T_base_obj
                 share = confirmed_share(part.contour, view, T, rp, lift=self.params.screen_rank == "lift")
-                share += bonus
-                screened.append((share, d, part, view, T, projected_box(part.contour, view, T)))
+                screened.append((share + bonus, d, part, view, T, projected_box(part.contour, view, T),
+                                 share if self.params.screen_rank == "share" else None))
         screened.sort(key=lambda r: -r[0])
         verified, failed = [], []
         taken = np.zeros(len(screened), bool)
         cos_min = np.cos(np.radians(self.params.alternative_min_deg))
         finished = 0  # places refined to the end
-        for i, (_, _, part, view, _, box) in enumerate(screened):
+        for i, (_, _, part, view, _, box, _) in enumerate(screened):
             if taken[i]:
                 continue
             kept = len(verified) + (len(failed) if self.params.keep_unverified else 0)
@@ -778,12 +778,14 @@ class Detector:
         screened so at level 0, whichever the image confirms most of
         (:func:`tmpl.refine.confirmed_share`; the screened pose on ties, and where its share is
         below ``starts_min_share``).  `row`: the find's
-        screening row ``(score, detection, part, view, pose, box)``.  Returns ``T_cam_obj``."""
+        screening row ``(score, detection, part, view, pose, box, share)`` (`share`: the screened
+        pose's confirmed share, None where screening ranked by another score).  Returns
+        ``T_cam_obj``."""
         d, T = row[1], row[4]
         if not self.params.depth_starts and not self.params.level0_start:
             return T
         rp = self.params.refinement
-        best = (row[0] if self.params.screen_rank == "share" else confirmed_share(part.contour, view, T, rp), T)
+        best = (row[6] if row[6] is not None else confirmed_share(part.contour, view, T, rp), T)
         if self.params.starts_min_share > 0 and best[0] < self.params.starts_min_share:
             return T  # a find the image hardly confirms: clutter, most of them (see starts_min_share)
         thin = part.contour.thinned(self.params.screen_step)
@@ -796,12 +798,7 @@ class Detector:
             starts.append((T0, first))
         if self.params.level0_start:
             starts.append((coarse, replace(first, levels=(0,))))
-        for T0, how in starts:
-            T1 = refine_pose(thin, [view], T0, how).T_base_obj
-            share = confirmed_share(part.contour, view, T1, rp)
-            if share > best[0]:
-                best = (share, T1)
-        return best[1]
+        return _best_screened(part.contour, thin, view, starts, rp, best)[1]
 
     def _finish(self, d, T, part, view, rest, retry=False):
         """Refine `d` from `T` at the remaining levels (`rest`), verify it, record both in `d`; with
@@ -851,11 +848,9 @@ class Detector:
         if not r.verified and self.params.rescue_turn_deg > 0:
             first = replace(level0, max_iter=self.params.screen_iter)
             thin = part.contour.thinned(self.params.screen_step)
-            screened = []
-            for T0 in turned_starts(d.T_cam_obj, part.contour.centre, self.params.rescue_turn_deg):
-                T1 = refine_pose(thin, [view], T0, first).T_base_obj
-                screened.append((confirmed_share(part.contour, view, T1, rp), T1))
-            r, ver = self._finished(replace(d), max(screened, key=lambda s: s[0])[1], part, view, level0)
+            starts = [(T0, first) for T0 in turned_starts(d.T_cam_obj, part.contour.centre, self.params.rescue_turn_deg)]
+            r, ver = self._finished(replace(d), _best_screened(part.contour, thin, view, starts, rp)[1], part, view,
+                                    level0)
         # A second start fits clutter too: the interior must confirm it.
         if r.verified and ver.interior_lift >= self.params.rescue_interior_lift:
             for name in ("R_cam_obj_refined", "t_cam_obj_refined", "verification", "verification_significance",
@@ -896,6 +891,19 @@ class Detector:
         R, tvec = coarse_pose(db.R_cam_obj[ti], db.model_centre, db.distance_m[ti], u, v, camera, db.camera)
         bbox = np.array([corner_x, corner_y, db.bbox[ti, 2], db.bbox[ti, 3]], float)
         return Detection(db.name, ti, score, bbox, R, tvec, np.array([u, v]), z, camera)
+
+
+def _best_screened(contour, thin, view, starts, rp, best=(-math.inf, None)):
+    """The best of `starts` (``[(T_cam_obj, RefineParams), ...]``), each refined with the thinned
+    contour `thin` and scored by the share of `contour` the image confirms at the refined pose
+    (:func:`tmpl.refine.confirmed_share`): ``(share, T_cam_obj)``; `best` where none confirms
+    more (the first of equal ones wins)."""
+    for T0, how in starts:
+        T1 = refine_pose(thin, [view], T0, how).T_base_obj
+        share = confirmed_share(contour, view, T1, rp)
+        if share > best[0]:
+            best = (share, T1)
+    return best
 
 
 def turned_starts(T_cam_obj, centre_obj, deg):
