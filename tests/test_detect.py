@@ -768,6 +768,13 @@ def test_extra_starts_finish_a_find_from_the_start_the_image_confirms_most(brack
     assert gated._start((0.39, d, part, None, screened_T, None, 0.39), part, None, first) is screened_T and not levels
     gated._start((0.4, d, part, None, screened_T, None, 0.4), part, None, first)
     assert levels == [(1,), (1,), (0,)]
+    # one factor alone: the start lies at that factor of the distance (not at its inverse)
+    levels.clear()
+    one = det.with_params(replace_params(det.params, depth_starts=(1.07,), level0_start=False))
+    monkeypatch.setattr(detect_module, "confirmed_share", lambda model, view, P, params=None, lift=False:
+                        -abs(depth(P) / depth(T) - 1.07))
+    assert depth(one._start((-1.0, d, part, None, screened_T, None, -1.0), part, None, first)) / depth(T) \
+        == pytest.approx(1.07, rel=1e-9)
     # the gate and the choice read the screened pose's own share, not the place's ranking score
     # (screen_significance adds the place's coarse significance to that)
     levels.clear()
