@@ -346,6 +346,13 @@ def main():
         DetectParams(**dict(args.set or ()))
     except (ValueError, TypeError) as e:
         ap.error(f"--set: {e}")
+    if args.depth_starts is not None:
+        try:
+            DetectParams(depth_starts=args.depth_starts)
+        except ValueError as e:
+            ap.error(f"--depth-starts: {e}")
+    if args.cache is not None and args.cache.exists() and not args.cache.is_dir():
+        ap.error(f"--cache: {args.cache} is not a folder")
     if args.threads:
         import numba
 
