@@ -190,6 +190,24 @@ def test_per_camera_weights_keep_the_joint_pose_near_the_unbiased_view(tmp_path)
     assert stacked[0] > 0.6, stacked  # the biased view pulls the stack
     assert weighed[0] < 0.5 * stacked[0] and weighed[1] <= stacked[1], (weighed, stacked)
 
+    # `pool_scatter` (TrackParams.joint_weight_steps) decides the weights: a pool that reports
+    # both cameras alike (a history in which B's view fitted as well as A's) discounts B no
+    # longer, and the pose is the stacked one; one that passes this call's scatters through
+    # changes nothing.
+    seen = []
+
+    def alike(var):
+        seen.append(np.array(var))
+        return np.full(len(var), float(np.max(var)))
+
+    weighed_T = joint_refine(model, views, T_base_obj, samplings=5, per_camera=True)[0]
+    stacked_T = joint_refine(model, views, T_base_obj, samplings=5, per_camera=False)[0]
+    np.testing.assert_allclose(joint_refine(model, views, T_base_obj, samplings=5, per_camera=True,
+                                            pool_scatter=alike)[0], stacked_T, atol=1e-9)
+    assert len(seen) == 1 and seen[0].shape == (2,) and seen[0][1] > seen[0][0]  # B scatters more
+    np.testing.assert_allclose(joint_refine(model, views, T_base_obj, samplings=5, per_camera=True,
+                                            pool_scatter=lambda v: v)[0], weighed_T, atol=1e-12)
+
     # The inflation scales the whole covariance, the samplings' scatter included.
     (_, P_t1, P_v1), (_, P_t2, P_v2) = (joint_refine(model, views, T_base_obj, samplings=5, inflation=f)
                                         for f in (1.0, 2.0))

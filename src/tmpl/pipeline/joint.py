@@ -10,7 +10,9 @@ from dataclasses import replace
 
 import numpy as np
 
-__all__ = ["joint_refine", "joint_refine_params", "twin_gains", "refit_gains"]
+from ..errors import InputError
+
+__all__ = ["joint_refine", "joint_refine_params", "ScatterPool", "twin_gains", "refit_gains"]
 
 
 JOINT_RESAMPLE_ITER = 2  # iterations of each further sampling of joint_refine (it starts converged)
@@ -26,7 +28,7 @@ def joint_refine_params():
 
 
 def joint_refine(model, views, T_base_obj, params=None, inflation=1.0, min_sigma_m=0.0, min_sigma_rad=0.0,
-                 samplings=1, per_camera=False, camera_map=map):
+                 samplings=1, per_camera=False, camera_map=map, pool_scatter=None):
     """One ``T_base_obj`` refined against several cameras' images together, with its covariance.
 
     The refiner fits each camera's image with the contour of the training view nearest to the
@@ -63,6 +65,11 @@ def joint_refine(model, views, T_base_obj, params=None, inflation=1.0, min_sigma
         ``camera_map(f, views)``, an iterable of ``f(view)`` in order: how the cameras' own
         refinements of `per_camera` run (e.g. a thread pool's ``map``: the refiner's kernels
         release the GIL); the built-in ``map`` by default.  The result does not depend on it.
+    pool_scatter : callable, optional
+        With `per_camera`: ``pool_scatter(var) -> var``, each camera's rotation scatter of this
+        call (rad^2, ndarray (n_views,), one per view in order) mapped to the scatter its weight
+        is drawn from (e.g. :class:`ScatterPool`: pooled with the same cameras' earlier ones).
+        None: this call's alone.
 
     Returns
     -------
@@ -76,7 +83,7 @@ def joint_refine(model, views, T_base_obj, params=None, inflation=1.0, min_sigma
     params = params or joint_refine_params()
     weights = None
     if per_camera and len(views) > 1:
-        weights = _camera_weights(model, views, T_base_obj, params, samplings, camera_map)
+        weights = _camera_weights(model, views, T_base_obj, params, samplings, camera_map, pool_scatter)
     out = _sampled(model, views, T_base_obj, params, samplings, weights, inflation)
     if out is None:
         return None
@@ -171,21 +178,73 @@ def _moved(T, xi, centre):
     return out
 
 
-def _camera_weights(model, views, T_base_obj, params, samplings, camera_map=map):
+def _camera_weights(model, views, T_base_obj, params, samplings, camera_map=map, pool=None):
     """Each camera's weight in the joint refinement (:func:`joint_refine`'s `per_camera`): the
     camera alone is refined from `T_base_obj` with its nearest training views and the next
     nearest (:func:`_sampled`, `samplings` of them, at least 3), and weighed by the inverse of
-    the variance of those poses' rotations, the least scattered camera's weight 1; all 1 where a
-    camera fails or none scatters.  The cameras' refinements run through `camera_map`."""
+    the variance of those poses' rotations (through `pool` where given: :func:`joint_refine`'s
+    `pool_scatter`), the least scattered camera's weight 1; all 1 where a camera fails or none
+    scatters.  The cameras' refinements run through `camera_map`."""
     var = []
     for out in list(camera_map(lambda v: _sampled(model, [v], T_base_obj, params, max(samplings, 3)), views)):
         if out is None:
             return None
         var.append(out[2])
     var = np.array(var)
+    if pool is not None:
+        var = np.asarray(pool(var), float)
     if not np.all(var > 0):
         return None
     return var.min() / var
+
+
+class ScatterPool:
+    """Each fixed camera's contour-sampling scatter pooled over its recent joint measurements
+    (:attr:`tmpl.pipeline.tracker.TrackParams.joint_weight_steps`): the weight of a camera in the
+    joint refinement (:func:`_camera_weights`) is drawn from the median of its last `steps`
+    scatters instead of this step's alone.
+
+    A variance from 3-5 samplings is itself a noisy estimate (``n - 1`` degrees of freedom: its
+    relative standard deviation is ``sqrt(2 / (n - 1))``, 70-100 %), and the weights, replicated
+    to whole views (:func:`_replicated`), turn that noise into a choice between near-alike poses:
+    on T-LESS obj 05 seed 1 the torso camera's weight flipped between about 0.85 and 0.13 from
+    one joint measurement to the next, and the joint pose with it between 0.55 and 1.4 degrees
+    off (the left camera alone, which the low weight lets dominate, 1.47).  A fixed camera sees a
+    part at rest the same way at every step, so its fit's scatter is a property of its view that
+    several steps estimate better than one; the median keeps one wild step from moving it.
+
+    Parameters
+    ----------
+    steps : int
+        Scatters kept per camera (1: this step's alone, as without the pool).
+    """
+
+    def __init__(self, steps):
+        if not (isinstance(steps, (int, np.integer)) and steps >= 1):
+            raise InputError(f"joint_weight_steps: expected an integer >= 1, got {steps!r}")
+        self.steps = int(steps)
+        self.history = {}
+
+    def clear(self):
+        """Forget every camera's scatters (a restarted track)."""
+        self.history = {}
+
+    def for_cameras(self, names):
+        """``pool(var) -> var`` for :func:`joint_refine`'s `pool_scatter`, the views being the
+        cameras `names` in order: each camera's scatter of this call joins its history, and the
+        median of its last `steps` is returned."""
+        def pool(var):
+            var = np.asarray(var, float)
+            if var.shape != (len(names),):
+                raise ValueError(f"ScatterPool: {var.shape[0] if var.ndim else 0} scatters for {len(names)} cameras")
+            out = []
+            for n, v in zip(names, var):
+                h = self.history.setdefault(n, [])
+                h.append(float(v))
+                del h[:-self.steps]
+                out.append(float(np.median(h)))
+            return np.array(out)
+        return pool
 
 
 def _replicated(views, weights, most=4):

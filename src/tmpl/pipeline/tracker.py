@@ -85,7 +85,7 @@ from ..estimation.run import Reconciler, kinematics, step_estimate, turn_estimat
 from ..estimation.types import JointMeasurement, Measurement, Step, StepEstimate
 from ..frames import invert_T, make_T
 from .hypotheses import HypothesisBank, HypothesisParams
-from .joint import joint_refine, joint_refine_params, refit_gains, twin_gains
+from .joint import ScatterPool, joint_refine, joint_refine_params, refit_gains, twin_gains
 
 __all__ = ["TrackParams", "TrackStep", "Tracker", "detection_pose", "to_measurement"]
 
@@ -272,6 +272,13 @@ class TrackParams:
         0.7 mm / 0.51 against 0.6 / 0.44 (its torso camera, weakly constraining there, scatters
         more and is discounted where it helped), flange seed 2 0.48 against 0.43.  The joint
         step costs 2-3 ms more (each camera refined alone over its samplings).
+    joint_weight_steps : int
+        With `joint_per_camera`: each camera's weight is drawn from the median of its samplings'
+        scatter over its last this many joint refinements (:class:`tmpl.pipeline.joint.ScatterPool`;
+        forgotten when estimator I restarts), not this step's alone (1, as before): a variance of
+        3-5 samplings is too noisy to weigh by, and on T-LESS obj 05 seed 1 the torso camera's
+        weight flipped between about 0.85 and 0.13 from one joint measurement to the next, and
+        the joint pose with it between 0.55 and 1.4 degrees off.
     follow : bool
         Tracking by refinement (module notes, 2): a fixed camera (see `follow_hand`) whose last
         measurement the gate accepted is not searched; the part's contour is refined from its predicted pose against
@@ -368,6 +375,7 @@ class TrackParams:
     joint_min_sigma_rad: float = 1e-3
     joint_samplings: int = 5
     joint_per_camera: bool = True
+    joint_weight_steps: int = 9
     region_turns: bool = False
     follow: bool = True
     follow_search_every: int = 5
@@ -388,6 +396,8 @@ class TrackParams:
         for name in ("joint_min_sigma_m", "joint_min_sigma_rad"):
             if not 0.0 < getattr(self, name) < 1.0:
                 raise InputError(f"{name}: expected a standard deviation in (0, 1), got {getattr(self, name)!r}")
+        if not (isinstance(self.joint_weight_steps, (int, np.integer)) and self.joint_weight_steps >= 1):
+            raise InputError(f"joint_weight_steps: expected an integer >= 1, got {self.joint_weight_steps!r}")
         if not 1.0 <= self.follow_inflation < float("inf"):  # also refuses NaN
             raise InputError(f"follow_inflation: expected a finite factor >= 1, got {self.follow_inflation!r}")
         for name in ("follow", "follow_hand", "follow_joint_searched", "region_turns", "joint_per_camera"):
@@ -522,6 +532,8 @@ class Tracker:
         self.misses = {n: params.lost_after for n in workspace.cameras}
         self._est_misses = {"base": params.lost_after, "hand": params.lost_after}  # per estimator, any camera
         self._model = None
+        self._scatter = ScatterPool(params.joint_weight_steps)  # joint_weight_steps: per camera
+        self._scatter_generation = None  # estimator I's filter generation the pool's scatters are of
         self._votes = (None, 0)    # (twin index, consecutive tests it won)
         self.n_switches = 0
         self._part = part
@@ -829,9 +841,13 @@ class Tracker:
         views = [replace(self._view(n, requests[n]), T_cam_base=invert_T(self.ws.cameras[n].T_base_cam)) for n in names]
         p = self.params
         pool = self._camera_pool()
+        if self._scatter_generation != self.base.filter.generation:  # a restarted track: its own scatters
+            self._scatter.clear()
+            self._scatter_generation = self.base.filter.generation
+        scatter = self._scatter.for_cameras(names) if p.joint_weight_steps > 1 else None
         out = joint_refine(model, views, self.base.filter.estimate().T, p.joint_refine, p.joint_inflation,
                            p.joint_min_sigma_m, p.joint_min_sigma_rad, p.joint_samplings, p.joint_per_camera,
-                           map if pool is None else pool.map)
+                           map if pool is None else pool.map, scatter)
         if out is None:
             return None
         T, P_t, P_v = out
