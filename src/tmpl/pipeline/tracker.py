@@ -275,7 +275,8 @@ class TrackParams:
     joint_weight_steps : int
         With `joint_per_camera`: each camera's weight is drawn from the median of its samplings'
         scatter over its last this many joint refinements (:class:`tmpl.pipeline.joint.ScatterPool`;
-        forgotten when estimator I restarts), not this step's alone (1, as before): a variance of
+        forgotten when estimator I's filter restarts or is reset: a reinitialisation, the
+        reconciliation, a twin's turn), not this step's alone (1, as before): a variance of
         3-5 samplings is too noisy to weigh by, and on T-LESS obj 05 seed 1 the torso camera's
         weight flipped between about 0.85 and 0.13 from one joint measurement to the next, and
         the joint pose with it between 0.55 and 1.4 degrees off.
@@ -841,7 +842,7 @@ class Tracker:
         views = [replace(self._view(n, requests[n]), T_cam_base=invert_T(self.ws.cameras[n].T_base_cam)) for n in names]
         p = self.params
         pool = self._camera_pool()
-        if self._scatter_generation != self.base.filter.generation:  # a restarted track: its own scatters
+        if self._scatter_generation != self.base.filter.generation:  # restarted or reset: scatters of its own
             self._scatter.clear()
             self._scatter_generation = self.base.filter.generation
         scatter = self._scatter.for_cameras(names) if p.joint_weight_steps > 1 else None
