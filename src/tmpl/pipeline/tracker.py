@@ -279,7 +279,11 @@ class TrackParams:
         reconciliation, a twin's turn), not this step's alone (1, as before): a variance of
         3-5 samplings is too noisy to weigh by, and on T-LESS obj 05 seed 1 the torso camera's
         weight flipped between about 0.85 and 0.13 from one joint measurement to the next, and
-        the joint pose with it between 0.55 and 1.4 degrees off.
+        the joint pose with it between 0.55 and 1.4 degrees off.  9 (set before any run): on the
+        ten cells (``scripts/cells.sh``, last half) the fused estimate is closer than every camera
+        on all ten (nine with 1), T-LESS seed 1 0.64 mm / 0.19 deg against 0.80 / 0.24, the others
+        within 0.02 mm and 0.02 deg or closer (docs/results.md); on T-LESS seed 1, 15 and 30 alike,
+        5 not enough (0.8 / 0.23).
     follow : bool
         Tracking by refinement (module notes, 2): a fixed camera (see `follow_hand`) whose last
         measurement the gate accepted is not searched; the part's contour is refined from its predicted pose against
