@@ -762,14 +762,37 @@ def _grad_at(gx, gy, x, y):
     """Bilinear gradient at (x, y); (0, 0, False) outside the image."""
     h, w = gx.shape
     inside = (0.0 <= x) & (x <= w - 1.001) & (0.0 <= y) & (y <= h - 1.001)
-    xs = x if inside else 0.0  # outside (or NaN): pixel (0, 0) is read, and the result dropped
-    ys = y if inside else 0.0
-    x0, y0 = int(xs), int(ys)
-    ax, ay = xs - x0, ys - y0
+    sx, sy = _bilinear(gx, gy, x if inside else 0.0, y if inside else 0.0)  # outside (or NaN): pixel
+    return (sx if inside else 0.0), (sy if inside else 0.0), inside  # (0, 0) is read, the result dropped
+
+
+@njit(cache=True, inline="always")
+def _bilinear(gx, gy, x, y):
+    """The bilinear gradient at (x, y), a place inside the image (``0 <= x <= w - 1.001``, and y
+    alike), in float64."""
+    x0, y0 = int(x), int(y)
+    ax, ay = x - x0, y - y0
     w00, w01, w10, w11 = (1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay
-    sx = w00 * gx[y0, x0] + w01 * gx[y0, x0 + 1] + w10 * gx[y0 + 1, x0] + w11 * gx[y0 + 1, x0 + 1]
-    sy = w00 * gy[y0, x0] + w01 * gy[y0, x0 + 1] + w10 * gy[y0 + 1, x0] + w11 * gy[y0 + 1, x0 + 1]
-    return (sx if inside else 0.0), (sy if inside else 0.0), inside
+    return (w00 * gx[y0, x0] + w01 * gx[y0, x0 + 1] + w10 * gx[y0 + 1, x0] + w11 * gx[y0 + 1, x0 + 1],
+            w00 * gy[y0, x0] + w01 * gy[y0, x0 + 1] + w10 * gy[y0 + 1, x0] + w11 * gy[y0 + 1, x0 + 1])
+
+
+@njit(cache=True, inline="always")
+def _samples_along(gx, gy, u, v, nu, nv, search, sx, sy, inside):
+    """Into `sx`, `sy`, `inside` ``(2 search + 1,)``: :func:`_grad_at` at ``(u, v) + i (nu, nv)``,
+    ``i = -search..search`` (the same floats), the image's bounds and the point's scalars hoisted
+    out of the loop (the moving-edge search's samples, most of a refinement's time: refine_pose
+    0.94-0.96x of its time calling :func:`_grad_at` per sample, interleaved, the same poses)."""
+    h, w = gx.shape
+    x_max, y_max = w - 1.001, h - 1.001
+    for j in range(2 * search + 1):
+        x = u + (j - search) * nu
+        y = v + (j - search) * nv
+        ok = (0.0 <= x) & (x <= x_max) & (0.0 <= y) & (y <= y_max)
+        a, b = _bilinear(gx, gy, x if ok else 0.0, y if ok else 0.0)  # (as in _grad_at)
+        sx[j] = a if ok else 0.0
+        sy[j] = b if ok else 0.0
+        inside[j] = ok
 
 
 @njit(cache=True, inline="always")
@@ -897,8 +920,7 @@ def _correspond_kernel(P, Q, W, R_bo, t_bo, R_cb, t_cb, c_b, K, gx, gy, search, 
         if not ok or not search_on:
             continue
         sx, sy, inside = sxs[k], sys_[k], ins[k]
-        for j in range(ns):
-            sx[j], sy[j], inside[j] = _grad_at(gx, gy, u + (j - search) * nu, v + (j - search) * nv)
+        _samples_along(gx, gy, u, v, nu, nv, search, sx, sy, inside)
         if W[k]:
             s_best = _vote(sx, sy, inside, nu, nv, search, half, min_mag, cos_min)
             if s_best != 0.0:
