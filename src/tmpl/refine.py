@@ -878,6 +878,25 @@ def _vote(sx, sy, ok, nu, nv, search, half, min_mag, cos_min):
 
 
 @njit(cache=True, inline="always")
+def _edge_offset(sx, sy, inside, nu, nv, search, min_mag, cos_min, pol):
+    """One point's edge along its normal from its ``2 search + 1`` samples (:func:`_samples_along`):
+    the strongest response (:func:`_response` with polarity `pol`; the first of equals), its offset
+    refined by the parabola through it and its neighbours (within +-0.5), and whether there is
+    one, ``(offset, found)`` (the offset undefined where not found)."""
+    best, i_best = 0.0, 0
+    r_prev, r_here = 0.0, _response(sx[0], sy[0], inside[0], nu, nv, min_mag, cos_min, pol)
+    r_lo = r_hi = 0.0
+    for i in range(-search, search + 1):
+        j = i + search + 1
+        r_next = _response(sx[j], sy[j], inside[j], nu, nv, min_mag, cos_min, pol) if i < search else 0.0
+        if r_here > best:
+            best, i_best, r_lo, r_hi = r_here, i, r_prev, r_next
+        r_prev, r_here = r_here, r_next
+    den = r_lo - 2.0 * best + r_hi  # (no early return: see _grad_at; 0 where none was found)
+    return i_best + (min(max(0.5 * (r_lo - r_hi) / den, -0.5), 0.5) if den < 0.0 else 0.0), best > 0.0
+
+
+@njit(cache=True, inline="always")
 def _sign_of_votes(votes, voters):
     """The image's polarity of the polar points relative to the render's from their votes: +1 (as
     rendered), -1 (reversed: the lighting differs) or 0 (undecided: no voter, or a majority under
@@ -904,7 +923,10 @@ def _correspond_kernel(P, Q, W, R_bo, t_bo, R_cb, t_cb, c_b, K, gx, gy, search, 
     places along its normal once, the vote taken from the middle ``2 min(search, 2) + 1`` of
     those samples, then each point's strongest edge found among them (the floats of the kernel
     before, which projected and sampled each polar point again for the vote; a refinement 4 %
-    faster: tests/test_kernel_equivalence.py).
+    faster: tests/test_kernel_equivalence.py).  The points of either polarity (not in `W`) need
+    no vote: their edges are found in the first pass, from samples still in the cache (only the
+    polar points' samples are kept for the second; the same floats, refine_pose 0.85-0.90x of its
+    time, session 12: bracket and T-LESS obj 05, both backgrounds).
     """
     n = P.shape[0]
     search_on = not math.isfinite(fixed_s)
@@ -913,45 +935,42 @@ def _correspond_kernel(P, Q, W, R_bo, t_bo, R_cb, t_cb, c_b, K, gx, gy, search, 
     sxs, sys_, ins = np.empty((n, ns)), np.empty((n, ns)), np.empty((n, ns), np.bool_)
     pr = np.empty((n, 10))  # per point: base point, camera point, image normal; pr[k, 9] < 0: not ok
     votes, voters = 0, 0
+    sx1, sy1, in1 = np.empty(ns), np.empty(ns), np.empty(ns, np.bool_)  # a polarity-free point's samples
     for k in range(n):
+        out_ok[k] = False
+        out_polar[k] = False
         pb0, pb1, pb2, X, Y, Z, u, v, nu, nv, ok = _project(P[k], Q[k], R_bo, t_bo, R_cb, t_cb, K)
         pr[k, 0], pr[k, 1], pr[k, 2], pr[k, 3], pr[k, 4], pr[k, 5] = pb0, pb1, pb2, X, Y, Z
         pr[k, 6], pr[k, 7], pr[k, 8] = nu, nv, 1.0 if ok else -1.0
         if not ok or not search_on:
             continue
-        sx, sy, inside = sxs[k], sys_[k], ins[k]
-        _samples_along(gx, gy, u, v, nu, nv, search, sx, sy, inside)
-        if W[k]:
+        if W[k]:  # kept for the second pass (its edge's polarity waits for the vote)
+            sx, sy, inside = sxs[k], sys_[k], ins[k]
+            _samples_along(gx, gy, u, v, nu, nv, search, sx, sy, inside)
             s_best = _vote(sx, sy, inside, nu, nv, search, half, min_mag, cos_min)
             if s_best != 0.0:
                 voters += 1
                 votes += 1 if s_best > 0.0 else -1
+        else:  # either polarity: its edge found now, from samples still in the cache
+            _samples_along(gx, gy, u, v, nu, nv, search, sx1, sy1, in1)
+            s_best, found = _edge_offset(sx1, sy1, in1, nu, nv, search, min_mag, cos_min, 0)
+            if found:
+                _pose_row(-nu, -nv, X, Y, Z, K, R_cb, pb0 - c_b[0], pb1 - c_b[1], pb2 - c_b[2], out_J[k])
+                out_e[k] = s_best
+                out_ok[k] = True
     sign = _sign_of_votes(votes, voters) if search_on else 0
     for k in range(n):
-        out_ok[k] = False
-        out_polar[k] = False
-        if pr[k, 8] < 0.0:
+        if pr[k, 8] < 0.0 or (search_on and not W[k]):  # (the polarity-free points' done)
             continue
         nu, nv = pr[k, 6], pr[k, 7]
         if not search_on:
             s_best = fixed_s
         else:
-            best, i_best = 0.0, 0
-            pol = sign if W[k] else 0
+            pol = sign  # (a polar point)
             out_polar[k] = pol != 0
-            sx, sy, inside = sxs[k], sys_[k], ins[k]
-            r_prev, r_here = 0.0, _response(sx[0], sy[0], inside[0], nu, nv, min_mag, cos_min, pol)
-            r_lo = r_hi = 0.0
-            for i in range(-search, search + 1):
-                j = i + search + 1
-                r_next = _response(sx[j], sy[j], inside[j], nu, nv, min_mag, cos_min, pol) if i < search else 0.0
-                if r_here > best:
-                    best, i_best, r_lo, r_hi = r_here, i, r_prev, r_next
-                r_prev, r_here = r_here, r_next
-            if best <= 0.0:
+            s_best, found = _edge_offset(sxs[k], sys_[k], ins[k], nu, nv, search, min_mag, cos_min, pol)
+            if not found:
                 continue
-            den = r_lo - 2.0 * best + r_hi
-            s_best = i_best + (min(max(0.5 * (r_lo - r_hi) / den, -0.5), 0.5) if den < 0.0 else 0.0)
         # e = n . (x_edge - pi(p)); de/dp_cam = -(nu dpi_u/dp + nv dpi_v/dp)
         _pose_row(-nu, -nv, pr[k, 3], pr[k, 4], pr[k, 5], K, R_cb, pr[k, 0] - c_b[0], pr[k, 1] - c_b[1],
                   pr[k, 2] - c_b[2], out_J[k])
