@@ -113,7 +113,7 @@ def _pixels(path, im):
     """The decoded pixels: uint8 L/RGB/RGBA, or uint16 grey."""
     im.load()
     if im.mode in ("L", "RGB", "RGBA"):
-        return np.asarray(im)
+        return _packed(im)
     if im.mode.startswith("I;16") or im.mode == "I":
         a = np.asarray(im)
         return np.clip(a, 0, 65535).astype(np.uint16)
@@ -122,3 +122,34 @@ def _pixels(path, im):
     if im.mode == "F":
         raise InputError(f"{path}: floating-point pixels are not supported (expected 8 or 16 bits)")
     return np.asarray(im.convert("RGB"))
+
+
+def _packed(im):
+    """A loaded L, RGB or RGBA image's pixels as a read-only uint8 ``(H, W[, C])`` array: the bytes
+    of ``Image.tobytes()`` (Pillow's raw packer), packed in one piece.
+
+    ``np.asarray(im)`` takes the same bytes from ``tobytes()``, which packs them in 64 KiB pieces
+    and joins them: for a 640x480 RGB image 0.9 ms of a JPEG read's 2.3 (the decode 1.3), here
+    0.2.  Where Pillow lacks its raw encoder (a private name), ``np.asarray``."""
+    from PIL import Image
+
+    w, h = im.size
+    channels = len(im.getbands())
+    if w == 0 or h == 0:
+        return np.asarray(im)
+    try:
+        encoder = Image._getencoder(im.mode, "raw", im.mode)
+    except AttributeError:
+        return np.asarray(im)
+    encoder.setimage(im.im, (0, 0, w, h))
+    chunks = []
+    while True:  # as Image.tobytes does, with room for every row at once (one call where it works)
+        _, err, data = encoder.encode(w * h * channels + 64)
+        chunks.append(data)
+        if err:
+            break
+    if err < 0:
+        raise OSError(f"encoder error {err} packing the pixels")
+    data = chunks[0] if len(chunks) == 1 else b"".join(chunks)
+    shape = (h, w) if channels == 1 else (h, w, channels)
+    return np.frombuffer(data, np.uint8).reshape(shape)
