@@ -1028,6 +1028,7 @@ def _refine_level_kernel(Pall, Qall, Wall, count, centre, vdirs, vdist, T_bo, T_
                          tol_rel, max_step, start_scale):
     """Gauss-Newton iterations at one level over every camera; `T_bo` and `picked` updated in place.
 
+    `gxs`, `gys`: the cameras' gradients, the ``len(T_cb)`` first of the tuples (:func:`_slots`).
     Returns (iterations, converged, inliers, failed).
     """
     n_cam = T_cb.shape[0]
@@ -1151,6 +1152,22 @@ def _stack(arrays):
     return arrays[0][None] if len(arrays) == 1 else np.stack(arrays)
 
 
+_VIEW_SLOTS = 8
+"""The stacked refinement kernel takes every camera's gradients as a tuple of this many arrays (a
+multiple of it past 8 cameras), the cameras' own first and 1x1 placeholders after: numba compiles a
+kernel per tuple length, so that one kernel serves one to eight cameras (one per number of cameras
+before: on a cold cache each compiled mid-run, a stall of seconds)."""
+
+
+def _slots(arrays):
+    """`arrays` (each camera's ``(H, W)`` gradient component, float32) as a tuple padded to a
+    multiple of :data:`_VIEW_SLOTS` with 1x1 arrays of their dtype (never read: the kernel reads
+    the first ``len(T_cb)``)."""
+    n = -(-len(arrays) // _VIEW_SLOTS) * _VIEW_SLOTS
+    pad = np.zeros((1, 1), arrays[0].dtype)
+    return tuple(arrays) + (pad,) * (n - len(arrays))
+
+
 def refine_pose(model, views, T_base_obj, params=RefineParams()):
     """Refine one pose against the edges of one or more images (stacked residuals).
 
@@ -1188,7 +1205,7 @@ def refine_pose(model, views, T_base_obj, params=RefineParams()):
         polar = m.polar if params.polarity else np.zeros_like(m.polar)
         it, converged, inliers, failed = _refine_level_kernel(
             m.points, m.normals, polar, m.count, model.centre, model.view_dirs, model.distance, T, T_cb,
-            K, tuple(g[0] for g in grads), tuple(g[1] for g in grads), picked, *search, float(params.tukey_c),
+            K, _slots([g[0] for g in grads]), _slots([g[1] for g in grads]), picked, *search, float(params.tukey_c),
             float(params.min_scale_px), float(params.damping), int(params.min_points), int(params.max_iter),
             scale * float(params.tol_rad), scale * float(params.tol_rel), math.radians(params.max_step_deg),
             float(start))

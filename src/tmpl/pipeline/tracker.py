@@ -535,10 +535,11 @@ class Tracker:
     def warm_up(self):
         """Load (or compile) now the kernels this tracker calls beyond the detector's
         (:meth:`tmpl.detect.Detector.warm_up`): the refinement against several cameras at once
-        (the joint measurement's, the twin test's: one kernel per number of cameras) and the twin
-        test's distinctive points, on a noise image, so that the first steps are timed like the
-        rest (a cold cache compiled them at the first joint measurement and twin test: several
-        seconds).  Returns the tracker."""
+        (the joint measurement's, the twin test's: one kernel for one to eight cameras,
+        :data:`tmpl.refine._VIEW_SLOTS`, which the detector's single camera loaded already; more
+        cameras take another) and the twin test's distinctive points, on a noise image, so that
+        the first steps are timed like the rest (a cold cache compiled them at the first joint
+        measurement and twin test: several seconds).  Returns the tracker."""
         from ..refine import CameraView, distinctive_shares, refine_pose
 
         model = self._contour_model()
@@ -548,8 +549,7 @@ class Tracker:
         noise = np.random.default_rng(0).integers(0, 256, (cam.height, cam.width, 3), dtype=np.uint8)
         view = CameraView.from_image(noise, cam)
         T = make_T(np.eye(3), [0.0, 0.0, float(np.median(model.distance))] - model.centre)  # ahead, at a training distance
-        for n in range(2, len(self.ws.cameras) + 1):
-            refine_pose(model, [view] * n, T, joint_refine_params())
+        refine_pose(model, [view] * max(2, len(self.ws.cameras)), T, joint_refine_params())
         if len(self.twins):
             distinctive_shares(model, view, T, T @ self.twins[0])
         return self
