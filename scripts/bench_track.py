@@ -11,7 +11,9 @@ model (their image tests are the 'twins' stage).  A line per round gives each ca
 searched in a region and on its whole image, with the mean detection time of each (a camera that
 keeps falling back to its whole image shows there).  Each round also tracks with the fixed
 cameras' joint measurement off (``TrackParams.joint``; ``--no-off`` leaves that out): its cost per
-step is the 'joint' stage.
+step is the 'joint' stage.  A line per run gives the steps/s after the start: from the first step at which
+every camera searched a region or followed (a track's start searches whole images, 4-10 times a
+region's cost: over 60 steps the start weighs 10-20 %), wall and CPU of the steps themselves.
 
 ``--follow`` adds a run per round with tracking by refinement (``TrackParams.follow``) the other
 way from its default; with it on, the per-camera line gives each camera's followed frames with
@@ -128,6 +130,33 @@ def same_estimates(a, b):
                for x, y in zip(flat(a), flat(b))) and len(a.estimates) == len(b.estimates)
 
 
+class _StepClock:
+    """Wraps a Tracker's ``step`` to time each step (wall and this process's CPU seconds)."""
+
+    def __init__(self, tracker):
+        self.wall, self.cpu, self._step = [], [], tracker.step
+        tracker.step = self
+
+    def __call__(self, *args, **kwargs):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = self._step(*args, **kwargs)
+        self.wall.append(time.perf_counter() - t0)
+        self.cpu.append(time.process_time() - c0)
+        return out
+
+
+def after_start(run, clock):
+    """One line: steps/s (wall, CPU) of the steps from the first at which every camera searched a
+    region or followed (the start's whole-image searches left out; later ones counted), or None."""
+    first = next((k for k, reg in enumerate(run.regions) if reg and all(v is not None for v in reg.values())), None)
+    if first is None or first >= len(clock.wall):
+        return None
+    n = len(clock.wall) - first
+    return (f"after the start (steps {first}-{len(clock.wall) - 1}): {n / sum(clock.wall[first:]):6.1f} steps/s, "
+            f"CPU {n / sum(clock.cpu[first:]):6.1f} steps/s (the steps alone, reading overlapped; the start's "
+            f"{first} step(s) {1000 * sum(clock.cpu[:first]):.0f} ms CPU)")
+
+
 class _Head:
     """The first `n` steps of a recording."""
 
@@ -204,6 +233,7 @@ def main():
             tracker = Tracker(detector, ws, p, near_symmetries=twins, detect_many=timed)
             if hasattr(tracker, "warm_up"):  # its kernels compiled (or loaded) before the clock, as tmpl track does
                 tracker.warm_up()
+            clock = _StepClock(tracker)
             c0 = time.process_time()
             run = track_recording(_Head(rec, steps), tracker)
             cpu = time.process_time() - c0
@@ -215,6 +245,9 @@ def main():
                   f"twins {1000 * run.seconds['twins'] / steps:4.1f} ms; "
                   f"{cropped}/{steps * len(ws.cameras)} frames searched in a region)")
             print(f"         detection per camera: {per_camera(run, None if timed is None else timed.calls)}")
+            line = after_start(run, clock)
+            if line:
+                print(f"         {line}")
             if first is None:
                 first = run
             elif p.follow == params.follow and p.joint == params.joint:
