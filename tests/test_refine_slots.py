@@ -78,3 +78,32 @@ def test_padding_is_never_read(monkeypatch):
         assert again.T_base_obj.tobytes() == r.T_base_obj.tobytes()
         assert (again.iterations, again.n_inliers, again.converged) == (r.iterations, r.n_inliers, r.converged)
     assert not np.allclose(ref[0].T_base_obj, _start())  # it moved: the test refines something
+
+
+def test_tracker_warm_up_loads_the_kernel_of_the_largest_stack(trained, monkeypatch):
+    """Tracker.warm_up refines on as many stacked views as the tracker can stack, one call per
+    kernel: a workspace of two fixed cameras and a hand camera at most 8 (the per-camera weighed
+    joint stack repeats each fixed camera up to 4 times), three fixed cameras 12 (the 16-slot
+    kernel too), or 4 with the weighing off."""
+    from tmpl.detect import Detector
+    from tmpl.pipeline import TrackParams, Tracker
+    from tmpl.sim.cell import camera_looking_at, default_workspace, isotropic_workspace
+
+    stacks = []
+
+    def counting(model, views, T, params=RF.RefineParams()):
+        stacks.append(len(views))
+        return refine_pose(model, views, T, params)
+
+    monkeypatch.setattr(RF, "refine_pose", counting)
+    detector = Detector([trained.db])
+    target = np.array([0.6, 0.0, 0.0])
+    fixed = {n: camera_looking_at(target + off, target) for n, off in
+             (("a", [-0.9, 0.0, 0.8]), ("b", [0.1, 1.0, 0.65]), ("c", [0.1, -1.0, 0.65]))}
+    three = isotropic_workspace({"hand": None, **fixed}, 0.01, 0.01, 0.001, 0.001)
+    for ws, params, expected in ((default_workspace(), TrackParams(), [8]), (three, TrackParams(), [8, 12]),
+                                 (three, TrackParams(joint_per_camera=False), [4])):
+        stacks.clear()
+        Tracker(detector, ws, params).warm_up()
+        assert stacks == expected
+    assert {RF._VIEW_SLOTS, 2 * RF._VIEW_SLOTS} <= _slot_counts()

@@ -14,6 +14,7 @@ __all__ = ["joint_refine", "joint_refine_params", "twin_gains", "refit_gains"]
 
 
 JOINT_RESAMPLE_ITER = 2  # iterations of each further sampling of joint_refine (it starts converged)
+JOINT_REPEAT_MOST = 4  # a camera's most repeats in the per-camera weighed stack (_replicated)
 
 
 def joint_refine_params():
@@ -188,7 +189,7 @@ def _camera_weights(model, views, T_base_obj, params, samplings, camera_map=map)
     return var.min() / var
 
 
-def _replicated(views, weights, most=4):
+def _replicated(views, weights, most=JOINT_REPEAT_MOST):
     """`views` each repeated in proportion to its weight (the least weighed once, at most `most`
     times), for the refiner's stacked residuals (:func:`tmpl.refine.refine_pose`: its kernel,
     one robust scale for all)."""

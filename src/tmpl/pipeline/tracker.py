@@ -535,12 +535,15 @@ class Tracker:
     def warm_up(self):
         """Load (or compile) now the kernels this tracker calls beyond the detector's
         (:meth:`tmpl.detect.Detector.warm_up`): the refinement against several cameras at once
-        (the joint measurement's, the twin test's: one kernel for one to eight cameras,
-        :data:`tmpl.refine._VIEW_SLOTS`, which the detector's single camera loaded already; more
-        cameras take another) and the twin test's distinctive points, on a noise image, so that
-        the first steps are timed like the rest (a cold cache compiled them at the first joint
-        measurement and twin test: several seconds).  Returns the tracker."""
-        from ..refine import CameraView, distinctive_shares, refine_pose
+        (the joint measurement's, the twin test's: one kernel for one to eight stacked views,
+        :data:`tmpl.refine._VIEW_SLOTS`, which the detector's single camera loads too; one more per
+        further eight, which the per-camera weighed joint stack reaches with three fixed cameras or
+        more, each repeated up to ``JOINT_REPEAT_MOST`` times) and the twin test's distinctive
+        points, on a noise image, so that the first steps are timed like the rest (a cold cache
+        compiled them at the first joint measurement and twin test: several seconds).  Returns
+        the tracker."""
+        from ..refine import _VIEW_SLOTS, CameraView, distinctive_shares, refine_pose
+        from .joint import JOINT_REPEAT_MOST
 
         model = self._contour_model()
         if model is None:
@@ -549,7 +552,10 @@ class Tracker:
         noise = np.random.default_rng(0).integers(0, 256, (cam.height, cam.width, 3), dtype=np.uint8)
         view = CameraView.from_image(noise, cam)
         T = make_T(np.eye(3), [0.0, 0.0, float(np.median(model.distance))] - model.centre)  # ahead, at a training distance
-        refine_pose(model, [view] * max(2, len(self.ws.cameras)), T, joint_refine_params())
+        weighed = JOINT_REPEAT_MOST * len(self.ws.fixed) if self.params.joint_per_camera else 0
+        most = max(2, len(self.ws.cameras), weighed)  # the most views the tracker stacks
+        for k in range(-(-most // _VIEW_SLOTS)):  # one kernel per multiple of _VIEW_SLOTS stacked views
+            refine_pose(model, [view] * min(most, (k + 1) * _VIEW_SLOTS), T, joint_refine_params())
         if len(self.twins):
             distinctive_shares(model, view, T, T @ self.twins[0])
         return self
