@@ -41,22 +41,35 @@ def _start():
     return make_T(exp_so3([0.01, -0.015, 0.02]), [0.003, -0.002, 0.004])
 
 
+_KERNEL = RF._refine_level_kernel
+
+
 def _slot_counts():
-    return {len(sig[10]) for sig in RF._refine_level_kernel.signatures}  # (gxs: the 11th argument)
+    """The lengths of the gradient tuples (gxs: the kernel's 11th argument) of every compiled or
+    loaded kernel of this process."""
+    return {len(sig[10]) for sig in _KERNEL.signatures}
 
 
-def test_one_kernel_for_one_to_eight_cameras():
-    """refine_pose with 1, 2, 3, 5 and 8 cameras runs one kernel (tuples of 8 gradients; one per
-    number of cameras before, each compiled on a cold cache at its first use); 9 cameras take
-    the next multiple, 16."""
+def test_one_kernel_for_one_to_eight_cameras(monkeypatch):
+    """refine_pose with 1, 2, 3, 5 and 8 cameras hands the kernel tuples of 8 gradients (one
+    kernel type; one per number of cameras before, each compiled on a cold cache at its first
+    use), with 9 cameras the next multiple, 16; no other tuple length is ever compiled."""
     model, img = _rectangle()
     views = _views(img, 9)
-    for n in (1, 2, 3, 5, 8):
+    kernel, lengths = RF._refine_level_kernel, []
+
+    def recording(*args):
+        lengths.append((len(args[10]), len(args[11]), len(args[8])))  # gxs, gys, T_cb
+        return kernel(*args)
+
+    monkeypatch.setattr(RF, "_refine_level_kernel", recording)
+    for n in (1, 2, 3, 5, 8, 9):
+        lengths.clear()
         res = refine_pose(model, views[:n], _start())
         assert res.n_inliers >= 100 * n  # the kernel ran on every camera's points
-    assert _slot_counts() == {RF._VIEW_SLOTS}
-    refine_pose(model, views, _start())
-    assert _slot_counts() == {RF._VIEW_SLOTS, 2 * RF._VIEW_SLOTS}
+        slots = RF._VIEW_SLOTS * (1 if n <= RF._VIEW_SLOTS else 2)
+        assert lengths and all(x == (slots, slots, n) for x in lengths)
+    assert _slot_counts() and all(k % RF._VIEW_SLOTS == 0 for k in _slot_counts())
 
 
 def test_padding_is_never_read(monkeypatch):
