@@ -16,6 +16,7 @@ __all__ = ["joint_refine", "joint_refine_params", "ScatterPool", "twin_gains", "
 
 
 JOINT_RESAMPLE_ITER = 2  # iterations of each further sampling of joint_refine (it starts converged)
+JOINT_REPEAT_MOST = 4  # a camera's most repeats in the per-camera weighed stack (_replicated)
 
 
 def joint_refine_params():
@@ -247,7 +248,7 @@ class ScatterPool:
         return pool
 
 
-def _replicated(views, weights, most=4):
+def _replicated(views, weights, most=JOINT_REPEAT_MOST):
     """`views` each repeated in proportion to its weight (the least weighed once, at most `most`
     times), for the refiner's stacked residuals (:func:`tmpl.refine.refine_pose`: its kernel,
     one robust scale for all)."""
