@@ -28,7 +28,8 @@ and the ``contour`` attribute)::
                             edge: the image is brighter along +normal), 0 on the silhouette
 
 Format 1 databases (tmpl before pose refinement) still load, with ``contour_points = None``: the
-detector then skips refinement and says so once.  Format 2 databases load with
+detector then skips refinement and says so once; the first of them kept no ``/model/surface``, and
+their overlays are drawn from ``/model/vertices``.  Format 2 databases load with
 ``contour_polar = None`` (every edge polarity-free, as the refiner matched them before format 3).
 
 Writes go to a temporary file beside the target and are renamed into place only when complete.
@@ -307,8 +308,11 @@ def _read(f, path):
     centre_px = _dataset(t, "centre_px", (n, 2), "f", path)
     if np.abs(centre_px).max() > 2 * side:
         raise _damaged(path, "templates/centre_px lies far outside the training image")
+    version = _attr_int(f, "format", path)
+    stored = ("vertices", "centre", "surface") if version >= 2 or "surface" in f["model"] else ("vertices", "centre")
     model = {key: _dataset(f["model"], key, shape, "f", path)
-             for key, shape in (("vertices", (None, 3)), ("centre", (3,)), ("surface", (None, 3)))}
+             for key, shape in (("vertices", (None, 3)), ("centre", (3,)), ("surface", (None, 3))) if key in stored}
+    model.setdefault("surface", model["vertices"])  # the first format-1 writers kept no surface samples
     if max(np.abs(a).max(initial=0.0) for a in model.values()) > MAX_TRANSLATION_M:
         raise _damaged(path, "model/ holds points beyond 1 km of the part's origin")
     levels = _attr_int(f, "pyramid_levels", path, 1, 8)
@@ -319,7 +323,7 @@ def _read(f, path):
                                 else f.attrs["diameter_m"], f"{path}: attribute 'diameter_m'", 0.0, 1e3, lo_open=True)
     meta["sampling"] = _sampling(_attr_json(f, "sampling", path), path)
     meta["features"] = fp
-    meta["format"] = _attr_int(f, "format", path)
+    meta["format"] = version
     points = normals = polar = None
     if meta["format"] >= 2:
         meta["contour"] = _attr_json(f, "contour", path)

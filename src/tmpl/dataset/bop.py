@@ -7,6 +7,7 @@ A BOP dataset (bop_toolkit's ``docs/bop_datasets_format.md``)::
       models/obj_000001.ply        mm; models_info.json beside (diameter, min_*, size_*, symmetries_*)
       models_eval/                 optional: the models errors are computed on (bop_toolkit prefers them)
       test_targets_bop19.json      [{"scene_id", "im_id", "obj_id", "inst_count"}, ...]
+                                   (BOP24's test_targets_bop24.json may leave out obj_id, inst_count)
       <split>/<scene 6 digits>/    rgb/ (or gray/), depth/, mask/, mask_visib/ images <im 6 digits>.png,
                                    scene_camera.json, scene_gt.json, scene_gt_info.json
 
@@ -27,6 +28,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -149,12 +151,17 @@ class ModelInfo:
 
 @dataclass(frozen=True)
 class Target:
-    """An evaluation target: find `inst_count` instances of `obj_id` in image (`scene_id`, `im_id`)."""
+    """An evaluation target: find `inst_count` instances of `obj_id` in image (`scene_id`, `im_id`).
+
+    A BOP24 targets file may leave `obj_id` out (an image target: every object in the image) or
+    `inst_count` (as many instances as the ground truth has); they are None then, and
+    :meth:`BopSplit.expand_targets` fills them in from the ground truth, as bop_toolkit does.
+    """
 
     scene_id: int
     im_id: int
-    obj_id: int
-    inst_count: int
+    obj_id: Optional[int] = None
+    inst_count: Optional[int] = None
 
 
 @dataclass(frozen=True)
@@ -273,7 +280,7 @@ def read_scene_gt(path):
         for gt_id, rec in enumerate(recs):
             where = f"{path}: image {im_id} instance {gt_id}"
             obj_id = _field(rec, "obj_id", where)
-            if not isinstance(obj_id, int):
+            if not isinstance(obj_id, int) or isinstance(obj_id, bool):
                 raise InputError(f"{where}: obj_id must be an integer, got {obj_id!r}")
             gts.append(GtPose(obj_id, _rotation(_field(rec, "cam_R_m2c", where), where),
                               _floats(_field(rec, "cam_t_m2c", where), 3, f"{where} cam_t_m2c") * MM))
@@ -337,13 +344,16 @@ def read_models_info(path):
 
 
 def read_targets(path):
-    """``test_targets_bop19.json`` as a list of Target (file order).
+    """``test_targets_bop19.json`` (or BOP24's ``test_targets_bop24.json``) as a list of Target (file order).
+
+    Every target names ``scene_id`` and ``im_id``; BOP24 allows leaving out ``obj_id`` (an image
+    target) and ``inst_count`` (Target fields None; see :meth:`BopSplit.expand_targets`).
 
     Raises
     ------
     InputError
         Not a non-empty JSON list of targets; an id that is not a non-negative integer (obj_id
-        positive), an ``inst_count`` below 1.
+        positive), an ``inst_count`` below 1, an ``inst_count`` without an ``obj_id``.
     """
     data = read_json(path, "targets file")
     if not isinstance(data, list):
@@ -353,11 +363,16 @@ def read_targets(path):
     out = []
     for i, rec in enumerate(data):
         where = f"{path}: target {i}"
-        vals = [_field(rec, k, where) for k in ("scene_id", "im_id", "obj_id", "inst_count")]
-        if not all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
+        vals = [_field(rec, k, where) for k in ("scene_id", "im_id")]
+        vals += [rec.get(k) for k in ("obj_id", "inst_count")]
+        given = [v for v in vals if v is not None]
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in given):
             raise InputError(f"{where}: scene_id, im_id, obj_id, inst_count must be integers")
-        if min(vals[:2]) < 0 or min(vals[2:]) < 1:
-            raise InputError(f"{where}: expected scene_id, im_id >= 0 and obj_id, inst_count >= 1, got {vals}")
+        if min(vals[:2]) < 0 or min(given[2:], default=1) < 1:
+            raise InputError(f"{where}: expected scene_id, im_id >= 0 and obj_id, inst_count >= 1, got "
+                             f"{[v for v in vals if v is not None]}")
+        if vals[2] is None and vals[3] is not None:
+            raise InputError(f"{where}: inst_count {vals[3]} without an obj_id")
         out.append(Target(*vals))
     return out
 
@@ -410,8 +425,8 @@ def write_models_info(infos, path):
 
 def write_targets(targets, path):
     """Write a list of Target as ``test_targets_bop19.json``."""
-    return write_bop_json([{"im_id": t.im_id, "inst_count": t.inst_count, "obj_id": t.obj_id,
-                            "scene_id": t.scene_id} for t in targets], path)
+    return write_bop_json([{k: v for k, v in (("im_id", t.im_id), ("inst_count", t.inst_count), ("obj_id", t.obj_id),
+                                              ("scene_id", t.scene_id)) if v is not None} for t in targets], path)
 
 
 # --- results CSV -------------------------------------------------------------------------------------
@@ -688,16 +703,63 @@ class BopSplit:
             raise InputError(f"{path}: not a readable image ({one_line(e)})") from None
 
     def targets(self, path=None):
-        """The targets file (default ``test_targets_bop19.json`` in the dataset or split folder)."""
+        """The targets file (default ``test_targets_bop19.json`` in the dataset or split folder, else
+        BOP24's ``test_targets_bop24.json`` there)."""
         if path is None:
-            for p in (self.root / "test_targets_bop19.json", self.path / "test_targets_bop19.json"):
-                if p.is_file():
-                    path = p
-                    break
-            else:
-                raise InputError(f"{self.root / 'test_targets_bop19.json'}: missing file (targets; "
-                                 f"give --targets)")
+            for p in (self.root / f"test_targets_bop{v}.json" for v in (19, 24)):
+                for p in (p, self.path / p.name):
+                    if p.is_file():
+                        return read_targets(p)
+            raise InputError(f"{self.root / 'test_targets_bop19.json'}: missing file (targets; "
+                             f"give --targets)")
         return read_targets(path)
+
+    def expand_targets(self, targets, visib_min=0.1):
+        """`targets` with every missing ``obj_id`` or ``inst_count`` (BOP24) taken from the ground truth.
+
+        As bop_toolkit's ``get_im_targets`` for 6D localization: an image target becomes one target
+        per object with an instance at least `visib_min` visible in ``scene_gt_info.json``, and its
+        ``inst_count`` is the number of such instances; a target whose object has none is dropped.
+
+        Parameters
+        ----------
+        targets : list of Target
+        visib_min : float
+            The BOP19 targets' visibility threshold (fraction of the object's pixels).
+
+        Returns
+        -------
+        list of Target
+            Every field set, in the order of `targets`.
+
+        Raises
+        ------
+        InputError
+            A scene's ``scene_gt.json`` or ``scene_gt_info.json`` missing or bad, or the two of
+            different lengths for an image.
+        """
+        out = []
+        for t in targets:
+            if t.obj_id is not None and t.inst_count is not None:
+                out.append(t)
+                continue
+            counts = {}
+            for obj_id in self._visible_objects(t.scene_id, t.im_id, visib_min):
+                counts[obj_id] = counts.get(obj_id, 0) + 1
+            out += [Target(t.scene_id, t.im_id, o, n) for o, n in sorted(counts.items())
+                    if t.obj_id is None or o == t.obj_id]
+        return list(dict.fromkeys(out))
+
+    def _visible_objects(self, scene_id, im_id, visib_min):
+        gts = self.scene_gt(scene_id).get(im_id)
+        if gts is None:
+            raise InputError(f"targets: image {im_id} of scene {scene_id} has no ground truth in "
+                             f"{self.scene_dir(scene_id) / 'scene_gt.json'} (its targets name no object)")
+        infos = self.scene_gt_info(scene_id).get(im_id, [])
+        if len(infos) != len(gts):
+            raise InputError(f"{self.scene_dir(scene_id) / 'scene_gt_info.json'}: image {im_id} has {len(infos)} "
+                             f"entries for the {len(gts)} instances of scene_gt.json")
+        return [g.obj_id for g, i in zip(gts, infos) if i.visib_fract >= visib_min]
 
 
 def check_split_name(split):

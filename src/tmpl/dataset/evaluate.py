@@ -353,7 +353,9 @@ def evaluate(split, estimates, targets=None, cfg=EvalConfig(), source="results",
     from tqdm import tqdm
 
     t0 = time.perf_counter()
-    targets = split.targets() if targets is None else targets
+    targets = split.expand_targets(split.targets() if targets is None else targets)
+    if not targets:
+        raise InputError(f"targets: no object of them is visible in the ground truth of {split.path}")
     models = _Models(split, cfg)
     tg, est = _organise(estimates, split, targets, models.info, source)
     notes = []

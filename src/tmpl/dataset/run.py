@@ -292,11 +292,12 @@ def detect_dataset(split, detect_fn, names_to_ids, targets=None, ranking="score"
     images = target_images(targets)
     ids_to_names = {v: k for k, v in names_to_ids.items()}
     if per_object:
-        wanted = {}
+        wanted, every = {}, {(t.scene_id, t.im_id) for t in targets if t.obj_id is None}  # BOP24 image targets
         for t in targets:
             if t.obj_id in ids_to_names:
                 wanted.setdefault((t.scene_id, t.im_id), []).append(ids_to_names[t.obj_id])
-        images = [(s, i, tuple(dict.fromkeys(wanted.get((s, i), ())))) for s, i in images]
+        images = [(s, i, tuple(names_to_ids) if (s, i) in every else tuple(dict.fromkeys(wanted.get((s, i), ()))))
+                  for s, i in images]
     else:
         images = [(s, i, None) for s, i in images]
     check_target_images(split, images)

@@ -1,0 +1,85 @@
+"""Second round of unusual inputs (session 12): files from other tools and older tmpl versions,
+interruptions and write failures, the library's public boundary, CLI edges.
+
+Same contract as test_cli_probe.py / test_bad_input.py: a bad input is one line ``tmpl: error: ...``
+naming what was wrong and where, exit status 2, no traceback, nothing written; a valid but unusual
+input works.  The fixtures are test_cli_probe.py's (a 2-step noise recording, a 2-image BOP split).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.test_cli_probe import _ds, _evaluate, _detect_ds, _jset, _refused, _works, dataset, recording  # noqa: F401
+
+TG = "test_targets_bop19.json"
+
+
+# --- databases written by older tmpl versions -----------------------------------------------------------
+
+def test_a_format_1_database_of_the_first_writer_loads(trained, tmp_path):
+    """The first format-1 writer (before overlays drew surface samples) kept no /model/surface: such a
+    database was refused as "damaged template database (KeyError ...)"; it loads, its overlays drawn
+    from the vertices; a format-2 or -3 database without it is still damaged."""
+    import h5py
+
+    from tmpl.templates import load_db
+
+    old = Path(shutil.copy(trained.path, tmp_path / "old.h5"))
+    with h5py.File(old, "r+") as f:
+        del f["model/surface"], f["contours"]
+        del f.attrs["contour"]
+        f.attrs["format"] = 1
+    db = load_db(old)
+    assert db.contour_points is None and np.array_equal(db.model_surface, trained.db.model_vertices)
+    res = _works(["info", old])
+    assert "format 1" in res.stdout
+    new = Path(shutil.copy(trained.path, tmp_path / "new.h5"))
+    with h5py.File(new, "r+") as f:
+        del f["model/surface"]
+    _refused(["info", new], tmp_path, "new.h5", "damaged")
+
+
+# --- BOP24 targets ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("keep", [("scene_id", "im_id"), ("scene_id", "im_id", "obj_id")])
+def test_bop24_targets_without_objects_or_counts(dataset, trained, tmp_path, keep):
+    """BOP24's targets may name only the image (every object in it) or leave out inst_count (as many
+    as the ground truth has), as bop_toolkit reads them: "missing field 'inst_count'" before.  Detected
+    and scored as the full BOP19 targets are."""
+    d, out = _ds(dataset, tmp_path)
+    _works(_evaluate(dataset, d, out, "--no-vsd"))
+    full = json.loads((out / "scores" / "scores_bop19.json").read_text())
+    _works(_detect_ds(d, out, trained.path))
+    csv = (out / "r.csv").read_text()
+    (d / TG).rename(d / "test_targets_bop24.json")  # found by its BOP24 name too
+    _jset(d / "test_targets_bop24.json", lambda j: [{k: t[k] for k in keep} for t in j])
+    shutil.rmtree(out)
+    _works(_evaluate(dataset, d, out, "--no-vsd"))
+    scores = json.loads((out / "scores" / "scores_bop19.json").read_text())
+    assert {k: v for k, v in scores.items() if "time" not in k} == {k: v for k, v in full.items() if "time" not in k}
+    _works(_detect_ds(d, out, trained.path))
+    assert [ln.rsplit(",", 1)[0] for ln in (out / "r.csv").read_text().splitlines()] == \
+        [ln.rsplit(",", 1)[0] for ln in csv.splitlines()]
+
+
+def test_bop24_targets_read_and_refused(tmp_path):
+    from tmpl.dataset.bop import Target, read_targets, write_targets
+
+    p = tmp_path / "t.json"
+    p.write_text('[{"scene_id": 1, "im_id": 2}, {"scene_id": 1, "im_id": 3, "obj_id": 4}]')
+    tg = read_targets(p)
+    assert tg == [Target(1, 2), Target(1, 3, 4)]
+    write_targets(tg, tmp_path / "u.json")
+    assert read_targets(tmp_path / "u.json") == tg
+    p.write_text('[{"scene_id": 1, "im_id": 2, "inst_count": 2}]')
+    with pytest.raises(Exception, match="inst_count 2 without an obj_id"):
+        read_targets(p)
+    p.write_text('[{"scene_id": 1, "im_id": 2, "obj_id": true}]')
+    with pytest.raises(Exception, match="must be integers"):
+        read_targets(p)
