@@ -83,3 +83,35 @@ def test_bop24_targets_read_and_refused(tmp_path):
     p.write_text('[{"scene_id": 1, "im_id": 2, "obj_id": true}]')
     with pytest.raises(Exception, match="must be integers"):
         read_targets(p)
+
+
+# --- CLI edges ----------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("how", ["same", "symlink", "copy"])
+def test_a_database_given_twice_is_refused(recording, trained, tmp_path, how):
+    """``--db X --db X`` ran with the part twice (each find matched twice, a track of two equal parts);
+    two files of one part are refused as well: which one would a find of it come from?"""
+    import cv2
+
+    from tests.test_cli_probe import _rec, _track
+
+    d, out = _rec(recording, tmp_path)
+    second = {"same": trained.path, "symlink": tmp_path / "link.h5", "copy": tmp_path / "copy.h5"}[how]
+    if how == "symlink":
+        second.symlink_to(trained.path)
+    elif how == "copy":
+        shutil.copy(trained.path, second)
+    words = ["--db", "a second database of part 'block'" if how == "copy" else "given twice"]
+    cv2.imwrite(str(tmp_path / "img.png"), np.zeros((480, 640, 3), np.uint8))
+    _refused(["detect", tmp_path / "img.png", "--db", trained.path, "--db", second, "--no-refine"], tmp_path, *words)
+    _refused(_track(d, out, trained.path, "--db", second), tmp_path, *words)
+
+
+def test_calibrate_without_a_single_measurement_is_refused(recording, trained, tmp_path):
+    """``track --calibrate WS`` on a run that measured nothing wrote the workspace back unchanged
+    (labelled calibrated) with exit status 0."""
+    from tests.test_cli_probe import _rec, _track
+
+    d, out = _rec(recording, tmp_path)
+    _refused(_track(d, out, trained.path, "--calibrate", out / "ws.json"), tmp_path, "--calibrate", "no measurement",
+             "nothing written")

@@ -275,12 +275,14 @@ def detect(
     from .detect import DetectParams, Detector, detect as run_detect
     from .formats import detections_record, write_json
     from .outputs import OutputPlan
+    from .templates import check_distinct_databases
 
     try:
         number(threshold, "--threshold", 0.0, 100.0)
         integer(top, "--top", 1, 10000)
         if rank not in ("significance", "score"):
             raise InputError(f"--rank: expected 'significance' or 'score', got {rank!r}")
+        check_distinct_databases(db)
         plan = OutputPlan({"image": image, "camera file": camera, "database": list(db)})
         plan.add("--json", json_out).add("--overlay", overlay, kind="cv2-image").check()
         img = read_image(image)
@@ -288,6 +290,7 @@ def detect(
         if cam is not None:
             cam.check_image(img.shape, f"{image} with --camera {camera}")
         detector = Detector(db, DetectParams(threshold=threshold, top_k=top, rank=rank, refine=refine))
+        check_distinct_databases(db, [p.db for p in detector.parts])
         if cam is None:
             _check_training_cameras(image, img.shape, detector)
         dets, ms = run_detect(img, detector.warm_up(), cam)
@@ -323,17 +326,20 @@ def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top
     from .detect import Detector
     from .formats import write_json
     from .outputs import OutputPlan
+    from .templates import check_distinct_databases
 
     try:
         if output is None:
             raise InputError("detect --dataset: give -o RESULTS.csv (or a folder)")
         path = results_path(output, dataset, split)
+        check_distinct_databases(db)
         plan = OutputPlan({"targets file": targets, "database": list(db)})
         plan.add("-o", path).add("-o (2D detections)", path.with_suffix(".json")).check()
         sp = BopSplit(dataset, split)
         tg = read_targets(targets) if targets else sp.targets()
         cfg = replace(DatasetDetectConfig(), keep_unverified=not verified_only)
         detector = Detector(db, cfg.detect_params(threshold=threshold, top_k=top, rank=rank, refine=refine))
+        check_distinct_databases(db, [p.db for p in detector.parts])
         ids = object_ids([p.db.name for p in detector.parts], parse_obj_map(obj_map))
         with _dataset_executor(executor, address) as ex:
             ests, boxes = detect_dataset(sp, detector if ex else detector.warm_up().detect, ids, tg, ranking=rank,
@@ -547,6 +553,9 @@ def servo(
         integer(trials, "--trials", 1, 100000)
         integer(seed, "--seed (trial i uses seed + i)", 0, 2 ** 63 - 1 - trials)
         number(rate, "--rate (Hz)", 1.0, 100.0)
+        from .templates import check_distinct_databases
+
+        check_distinct_databases(db)
         cfg = replace(_SERVO, trials=trials, seed=seed, fault=fault, rate_hz=rate)
         others = _parse_paths(distractors)
         done = lambda i, t: typer.echo(f"trial {i}: {'picked' if t.success else t.cause}"
@@ -666,8 +675,10 @@ def export_cmd(
 ):
     """Export a database's training views as a BOP split (or add models and targets to a recording)."""
     from .dataset.export import export_database, export_recording
+    from .templates import check_distinct_databases
 
     try:
+        check_distinct_databases(db or [])
         if (source / "recording.json").is_file():
             for option, given in (("-o", output is not None), ("--obj-id", obj_id is not None),
                                   ("--split", split != "train_tmpl")):

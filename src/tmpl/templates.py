@@ -49,7 +49,7 @@ from .outputs import atomic_write
 from .camera import Camera
 from .errors import InputError
 
-__all__ = ["TemplateDB", "FORMAT_VERSION", "save_db", "load_db"]
+__all__ = ["TemplateDB", "FORMAT_VERSION", "save_db", "load_db", "check_distinct_databases"]
 
 FORMAT_VERSION = 3
 READABLE_FORMATS = (1, 2, 3)
@@ -418,3 +418,38 @@ def _level_features(g, n, level, camera, path):
         raise _damaged(path, f"{name}/xyo holds feature positions outside the training image")
     xyo = xyo.astype(np.int16)
     return [xyo[off[i]:off[i + 1]] for i in range(n)]
+
+
+def check_distinct_databases(paths, dbs=None, option="--db"):
+    """Refuse a database given twice: the same file (also by a symlink or a hard link), or, with the
+    loaded `dbs`, two files of the same part (detections and tracks are keyed by the part's name, so
+    the second would be matched twice, or a stale version of the part with the first).
+
+    Parameters
+    ----------
+    paths : list of path-like
+        The databases as given, in order.
+    dbs : list of TemplateDB, optional
+        The same databases loaded (their names are compared).
+    option : str
+        The option that names them, for the message.
+
+    Raises
+    ------
+    InputError
+        One line naming both.
+    """
+    from .outputs import same_file
+
+    paths = [Path(p) for p in paths]
+    for i, p in enumerate(paths):
+        for q in paths[:i]:
+            if same_file(p, q):
+                raise InputError(f"{option} {p}: given twice (also as {option} {q}); give each database once")
+    if dbs is not None:
+        first = {}
+        for p, db in zip(paths, dbs):
+            if db.name in first:
+                raise InputError(f"{option} {p}: a second database of part {db.name!r} (the first: "
+                                 f"{first[db.name]}); give each part once")
+            first[db.name] = p

@@ -190,6 +190,7 @@ def track_command(recording, databases, workspace=None, output=None, measurement
     from ..formats import estimate_record, measurement_records, write_json, write_jsonl
     from ..outputs import OutputPlan
     from ..recording import open_recording
+    from ..templates import check_distinct_databases
     from ..workspace import load_workspace
 
     recording = Path(recording)
@@ -207,7 +208,10 @@ def track_command(recording, databases, workspace=None, output=None, measurement
     ws = load_workspace(workspace)
     rec = open_recording(recording, ws)
     set_threads(params.threads)
-    detector = Detector(databases, tracking_detect_params() if detect_params is None else detect_params).warm_up()
+    check_distinct_databases(databases)
+    detector = Detector(databases, tracking_detect_params() if detect_params is None else detect_params)
+    check_distinct_databases(databases, [p.db for p in detector.parts])
+    detector.warm_up()
     pool = None
     if executor is not None:
         from ..cluster import DetectorPool
@@ -223,6 +227,10 @@ def track_command(recording, databases, workspace=None, output=None, measurement
     if calibrate is not None:
         ws_cal, counts = calibrate_noise(run.steps, rec, tracker.obj, ws, params.estimator,
                                          slice(len(run.steps) // 2, None), S)
+        if not any(counts.values()):  # the workspace would be written back unchanged, as if calibrated
+            raise InputError(f"--calibrate {calibrate}: no measurement of {tracker.obj!r} in the last half of the "
+                             f"run (steps {len(run.steps) // 2}-{len(run.steps) - 1}) to calibrate the sigmas on; "
+                             f"nothing written")
     est_records = [estimate_record(e.k, e.stamp, e.as_dict()) for e in run.estimates]
     meas_records = measurement_records(run.steps)
     T_plot = T_true if T_true is not None else np.full((4, 4), np.nan)
