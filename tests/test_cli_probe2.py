@@ -115,3 +115,72 @@ def test_calibrate_without_a_single_measurement_is_refused(recording, trained, t
     d, out = _rec(recording, tmp_path)
     _refused(_track(d, out, trained.path, "--calibrate", out / "ws.json"), tmp_path, "--calibrate", "no measurement",
              "nothing written")
+
+
+# --- outputs onto the files of an input folder -----------------------------------------------------------
+
+@pytest.mark.parametrize("option, target", [("-o", "000001/scene_camera.json"), ("--plot", "000002/rgb/000000.jpg"),
+                                            ("--measurements", "models/m.jsonl")])
+def test_track_never_writes_into_the_recordings_folders(recording, trained, tmp_path, option, target):
+    """``track --plot REC/000001/rgb/000000.jpg`` replaced a recording's image with the figure, ``-o
+    REC/000001/scene_camera.json`` its cameras: only recording.json and workspace.json were guarded."""
+    from tests.test_cli_probe import _rec, _track
+
+    d, out = _rec(recording, tmp_path)
+    args = _track(d, out, trained.path)
+    if option == "-o":
+        args[args.index("-o") + 1] = d / target
+    else:
+        args += [option, d / target]
+    _refused(args, tmp_path, option, "inside the recording's scene or models folder", "refusing to write into an input")
+
+
+@pytest.mark.parametrize("name", ["camera.csv", "test/000001/r.csv"])
+def test_detect_dataset_never_writes_over_the_datasets_files(dataset, trained, tmp_path, name):
+    """``detect --dataset DS -o DS/camera.csv`` wrote its 2D detections over DS/camera.json (the
+    JSON beside the CSV); a results file inside a scene folder is refused as well."""
+    d, out = _ds(dataset, tmp_path)
+    args = _detect_ds(d, out, trained.path)
+    args[args.index("-o") + 1] = d / name
+    _refused(args, tmp_path, "-o", "dataset file" if name == "camera.csv" else "scene or models folder")
+
+
+# --- write failures -----------------------------------------------------------------------------------------
+
+def _limited(args, limit_bytes, cwd):
+    """Run ``python -m tmpl ARGS`` with a file size limit (``ulimit -f``: writes past it fail with EFBIG)."""
+    import resource
+    import subprocess
+    import sys
+
+    from tests.test_interrupt import ENV
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+    return subprocess.run([sys.executable, "-m", "tmpl", *map(str, args)], env=ENV, capture_output=True, text=True,
+                          timeout=300, preexec_fn=limit, cwd=cwd)
+
+
+def test_a_file_size_limit_while_saving_a_database_keeps_the_old_one(part_stl, tmp_path):
+    """``ulimit -f`` (EFBIG) while training: HDF5 printed "Exception ignored" tracebacks for every
+    object it freed, then the process died of SIGSEGV, its temporary file left beside the old database."""
+    from tests.test_interrupt import TRAIN, _temporaries
+
+    (tmp_path / "db.h5").write_bytes(b"old")
+    p = _limited(["train", part_stl, "-o", tmp_path / "db.h5", "--workers", "1", *TRAIN], 16 * 1024, tmp_path)
+    err = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(err) == 1 and "File too large" in err[0], (p.returncode, p.stderr[-2000:])
+    assert (tmp_path / "db.h5").read_bytes() == b"old" and _temporaries(tmp_path) == []
+
+
+def test_a_file_size_limit_while_writing_scores_keeps_the_old_ones(dataset, tmp_path):
+    """evaluate's scores folder under ``ulimit -f``: an OSError traceback."""
+    d, out = _ds(dataset, tmp_path)
+    (out / "scores").mkdir()
+    (out / "scores" / "scores_bop19.json").write_text("old")
+    p = _limited(_evaluate(dataset, d, out, "--no-vsd"), 100, tmp_path)
+    err = [ln for ln in p.stderr.splitlines() if ln.strip() and "%|" not in ln]  # less the progress bar
+    assert p.returncode == 2 and len(err) == 1 and "cannot write output (File too large)" in err[0], p.stderr[-2000:]
+    assert sorted(q.name for q in (out / "scores").iterdir()) == ["scores_bop19.json"]
+    assert (out / "scores" / "scores_bop19.json").read_text() == "old"

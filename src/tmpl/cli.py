@@ -333,9 +333,11 @@ def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top
             raise InputError("detect --dataset: give -o RESULTS.csv (or a folder)")
         path = results_path(output, dataset, split)
         check_distinct_databases(db)
-        plan = OutputPlan({"targets file": targets, "database": list(db)})
-        plan.add("-o", path).add("-o (2D detections)", path.with_suffix(".json")).check()
         sp = BopSplit(dataset, split)
+        files, folders = sp.input_paths()
+        plan = OutputPlan({"targets file": targets, "database": list(db), "dataset file": files},
+                          {"dataset's scene or models folder": folders})
+        plan.add("-o", path).add("-o (2D detections)", path.with_suffix(".json")).check()
         tg = read_targets(targets) if targets else sp.targets()
         cfg = replace(DatasetDetectConfig(), keep_unverified=not verified_only)
         detector = Detector(db, cfg.detect_params(threshold=threshold, top_k=top, rank=rank, refine=refine))

@@ -24,7 +24,7 @@ from pathlib import Path
 
 from .errors import InputError, one_line
 
-__all__ = ["OutputPlan", "atomic_write", "same_file", "check_distinct_from", "check_folder"]
+__all__ = ["OutputPlan", "atomic_write", "same_file", "check_distinct_from", "check_folder", "check_outside", "write_failure"]
 
 
 def same_file(a, b):
@@ -54,6 +54,8 @@ class OutputPlan:
     ----------
     inputs : dict of str -> path-like or list of path-like
         The command's input files by label (``"model"``, ``"database"``...); None values are skipped.
+    folders : dict of str -> list of path-like, optional
+        Input folders by label (a recording's scene folders): no output may be written inside one.
 
     Examples
     --------
@@ -66,12 +68,13 @@ class OutputPlan:
 
     KINDS = ("any", "cv2-image", "matplotlib")
 
-    def __init__(self, inputs):
+    def __init__(self, inputs, folders=None):
         self.inputs = []
         for label, p in inputs.items():
             for q in (p if isinstance(p, (list, tuple)) else [p]):
                 if q is not None:
                     self.inputs.append((label, Path(q)))
+        self.folders = [(label, Path(q)) for label, qs in (folders or {}).items() for q in qs]
         self.outputs = []  # (option, path, kind)
 
     def add(self, option, path, kind="any"):
@@ -93,6 +96,7 @@ class OutputPlan:
         for i, (option, path, kind) in enumerate(self.outputs):
             where = f"{option} {path}"
             check_distinct_from(path, self.inputs, option)
+            check_outside(where, path, self.folders)
             for other_option, other, _ in self.outputs[:i]:
                 if same_file(path, other):
                     raise InputError(f"{where}: the same file as {other_option} {other}")
@@ -144,7 +148,12 @@ def _run_writer(writer, tmp, where):
     try:
         writer(tmp)
     except OSError as e:
-        raise InputError(f"{where}: cannot write output ({_reason(e)})") from None
+        raise InputError(write_failure(where, e)) from None
+
+
+def write_failure(where, e):
+    """The one line for a writer's OSError `e` (a full disk, a file size limit) at `where`."""
+    return f"{where}: cannot write output ({_reason(e)})"
 
 
 def _reason(e):
@@ -153,6 +162,15 @@ def _reason(e):
 
     m = re.search(r"error message = '([^']+)'", str(e))
     return m.group(1) if m else one_line(e.strerror or e)
+
+
+def check_outside(where, path, folders):
+    """Refuse `path` inside one of `folders` ((label, folder) pairs: a dataset's scene folders), where
+    it would overwrite or add to an input (``--plot REC/000001/rgb/000000.jpg`` replaced an image)."""
+    real = Path(os.path.realpath(path))
+    for label, folder in folders:
+        if real.is_relative_to(os.path.realpath(folder)):
+            raise InputError(f"{where}: inside the {label} {folder}; refusing to write into an input")
 
 
 def check_folder(where, path):

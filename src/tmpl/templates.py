@@ -132,11 +132,22 @@ def save_db(db, path):
 
 
 def write_db_file(db, path):
-    """Write `db` to `path` directly (a staged temporary file; :func:`save_db` is the atomic one)."""
+    """Write `db` to `path` directly (a staged temporary file; :func:`save_db` is the atomic one).
+
+    The HDF5 file is built in memory and written out in one plain write: HDF5 reports a failed
+    write (a full disk, ``ulimit -f``'s EFBIG) only when its objects are freed, as "Exception ignored"
+    tracebacks, and then crashed the process (SIGSEGV) with the temporary file left behind; a
+    plain write raises OSError, which the caller turns into one line.
+    """
+    import io
+
     import h5py
 
-    with interrupt.deferred(), h5py.File(path, "w") as f:  # h5py's clean-up is not to be cut short
+    buf = io.BytesIO()
+    with interrupt.deferred(), h5py.File(buf, "w") as f:  # h5py's clean-up is not to be cut short
         _write(f, db)
+    with open(path, "wb") as fh:
+        fh.write(buf.getbuffer())
 
 
 def _write(f, db):

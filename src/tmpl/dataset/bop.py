@@ -601,6 +601,15 @@ class BopSplit:
         """The dataset's name: its folder's name."""
         return self.root.resolve().name
 
+    def input_paths(self):
+        """What a command reading this split must not write over: ``(files, folders)``, the dataset's
+        own files (camera.json, the targets files, recording.json, workspace.json) and its folders
+        (every scene folder of the split, models/, models_eval/)."""
+        files = [self.root / n for n in ("camera.json", "test_targets_bop19.json", "test_targets_bop24.json",
+                                         "recording.json", "workspace.json")]
+        folders = _scene_dirs(self.path) + [self.root / n for n in ("models", "models_eval")]
+        return files, [p for p in folders if p.is_dir()]
+
     def scene_ids(self):
         """The scenes of this split, ascending."""
         return sorted(int(p.name) for p in _scene_dirs(self.path))

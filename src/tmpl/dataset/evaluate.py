@@ -515,14 +515,20 @@ def write_evaluation(ev, out_dir):
     from ..formats import write_json
     from .bop import write_bop_json
 
+    from ..errors import InputError
+    from ..outputs import write_failure
+
     out = Path(out_dir)
     with atomic_outputs([out / "recall.png", out / "scores_bop19.json"], folders=[out / "errors"]) as tmps:
         plot, scores, errors = tmps
-        for sign, scenes in ev.errors.items():
-            for scene_id, recs in scenes.items():
-                write_bop_json(recs, errors / sign / f"errors_{scene_id:06d}.json")
-        plot_recalls(ev.curves, plot)
-        write_json(ev.scores, scores)
+        try:
+            for sign, scenes in ev.errors.items():
+                for scene_id, recs in scenes.items():
+                    write_bop_json(recs, errors / sign / f"errors_{scene_id:06d}.json")
+            plot_recalls(ev.curves, plot)
+            write_json(ev.scores, scores)
+        except OSError as e:  # a full disk, a file size limit: one line, the older evaluation kept
+            raise InputError(write_failure(f"-o {out}", e)) from None
     return out / "scores_bop19.json"
 
 

@@ -200,8 +200,10 @@ def track_command(recording, databases, workspace=None, output=None, measurement
         workspace = recording / "workspace.json"
         if not workspace.is_file():
             raise InputError(f"{recording}: no workspace.json in the recording; give --workspace")
+    scenes = [p for p in recording.iterdir() if p.is_dir() and len(p.name) == 6 and p.name.isdigit()]
     plan = OutputPlan({"recording": recording / "recording.json", "workspace file": workspace,
-                       "database": list(databases)})
+                       "database": list(databases)},
+                      {"recording's scene or models folder": scenes + [p for p in (recording / "models",) if p.is_dir()]})
     plan.add("-o", output).add("--measurements", measurements).add("--plot", plot, kind="matplotlib")
     plan.add("--calibrate", calibrate).check()
     truth = truth or calibrate is not None
