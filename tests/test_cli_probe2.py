@@ -184,3 +184,85 @@ def test_a_file_size_limit_while_writing_scores_keeps_the_old_ones(dataset, tmp_
     assert p.returncode == 2 and len(err) == 1 and "cannot write output (File too large)" in err[0], p.stderr[-2000:]
     assert sorted(q.name for q in (out / "scores").iterdir()) == ["scores_bop19.json"]
     assert (out / "scores" / "scores_bop19.json").read_text() == "old"
+
+
+# --- the library at its public boundary -------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def lib(trained, recording):
+    from tmpl.detect import DetectParams, Detector
+    from tmpl.workspace import load_workspace
+
+    return Detector([trained.db], DetectParams(refine=False)), load_workspace(recording / "workspace.json")
+
+
+def _T():
+    T = np.eye(4)
+    T[:3, 3] = [0.6, 0.0, 0.6]
+    return T
+
+
+IMG = np.zeros((480, 640, 3), np.uint8)
+LIBRARY_CASES = {  # each was an AttributeError, IndexError, LinAlgError or a silent wrong answer
+    "detect_camera_K": (lambda det, ws, tr: det.detect(IMG, np.eye(3)), "camera: expected a tmpl.camera.Camera"),
+    "detect_threshold_nan": (lambda det, ws, tr: det.detect(IMG, threshold=float("nan")), "threshold"),
+    "detect_top_k_zero": (lambda det, ws, tr: det.detect(IMG, top_k=0), "top_k"),
+    "detect_top_k_fraction": (lambda det, ws, tr: det.detect(IMG, top_k=1.5), "top_k"),
+    "detector_params_dict": (lambda det, ws, tr: type(det)([det.parts[0].db], {"threshold": 3}), "params"),
+    "camera_from_2x2_K": (lambda det, ws, tr: __import__("tmpl.camera").camera.Camera.from_K(np.eye(2), 640, 480),
+                          "expected shape (3, 3)"),
+    "step_frames_list": (lambda det, ws, tr: tr().step([IMG], _T()), "frames: expected a dict"),
+    "step_unknown_camera": (lambda det, ws, tr: tr().step({"hnad": IMG}, _T()), "no camera 'hnad' in the workspace"),
+    "step_T_nan": (lambda det, ws, tr: tr().step({"hand": IMG}, np.full((4, 4), np.nan)), "T_base_hand"),
+    "step_T_3x3": (lambda det, ws, tr: tr().step({"hand": IMG}, np.eye(3)), "T_base_hand: expected shape (4, 4)"),
+    "step_T_scaled": (lambda det, ws, tr: tr().step({"hand": IMG}, 2 * np.eye(4)), "T_base_hand: not a rotation"),
+    "step_stamp_nan": (lambda det, ws, tr: tr().step({"hand": IMG}, _T(), float("nan")), "stamp"),
+    "step_cameras_K": (lambda det, ws, tr: tr().step({"hand": IMG}, _T(), cameras={"hand": np.eye(3)}),
+                       "cameras['hand']"),
+    "tracker_workspace_dict": (lambda det, ws, tr: type(tr())(det, {"cameras": {}}), "workspace"),
+    "tracker_detector_path": (lambda det, ws, tr: type(tr())("db.h5", ws), "detector"),
+    "measurement_R_nan": (lambda det, ws, tr: _meas(R_cam_obj=np.full((3, 3), np.nan)), "R_cam_obj"),
+    "measurement_R_scaled": (lambda det, ws, tr: _meas(R_cam_obj=2 * np.eye(3)), "not a rotation"),
+    "measurement_t_2": (lambda det, ws, tr: _meas(t_cam_obj=[0.0, 0.5]), "t_cam_obj: expected shape (3,)"),
+    "measurement_score_nan": (lambda det, ws, tr: _meas(score=float("nan")), "score"),
+    "estimator_workspace_dict": (lambda det, ws, tr: _estimator({"cameras": {}}), "workspace"),
+    "estimator_detections_none": (lambda det, ws, tr: _estimator(ws).update([None]), "list of Measurement"),
+}
+
+
+def _meas(**kw):
+    from tmpl.estimation.types import Measurement
+
+    return Measurement(**{"camera": "left", "object": "block", "score": 80.0, "R_cam_obj": np.eye(3),
+                          "t_cam_obj": np.array([0.0, 0.0, 0.5]), **kw})
+
+
+def _estimator(ws):
+    from tmpl.estimation.estimators import BaseEstimator
+
+    return BaseEstimator(ws)
+
+
+@pytest.mark.parametrize("case", sorted(LIBRARY_CASES))
+def test_the_library_refuses_bad_arguments_with_an_input_error(lib, case):
+    from tmpl.errors import InputError
+    from tmpl.pipeline import TrackParams, Tracker
+
+    det, ws = lib
+    call, words = LIBRARY_CASES[case]
+    with pytest.raises(InputError) as e:
+        call(det, ws, lambda: Tracker(det, ws, TrackParams()))
+    assert words in str(e.value) and "\n" not in str(e.value), str(e.value)
+
+
+def test_the_library_accepts_what_it_documents(lib):
+    """One path for the databases, one part's name as a string, a list for T_base_hand and R: accepted."""
+    from tmpl.detect import Detector
+    from tmpl.pipeline import TrackParams, Tracker
+
+    det, ws = lib
+    assert Detector(str(det.parts[0].db.path)).parts[0].db.name == "block"  # was read as one-letter paths
+    assert det.detect(IMG, objects="block") == det.detect(IMG, objects=["block"])  # was its letters
+    Tracker(det, ws, TrackParams()).step({"hand": IMG, "left": None}, _T().tolist(), 0.5)
+    m = _meas(R_cam_obj=np.eye(3).tolist(), score=100)
+    assert m.R_cam_obj.dtype == np.float64 and m.t_cam_obj.shape == (3,)

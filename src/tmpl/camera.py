@@ -76,7 +76,9 @@ class Camera:
     @classmethod
     def from_K(cls, K, width, height):
         """Build from a 3x3 intrinsic matrix (skew must be zero)."""
-        K = np.asarray(K, dtype=float)
+        from .checks import finite_array
+
+        K = finite_array(K, (3, 3), "camera K")
         return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height))
 
     def to_dict(self):

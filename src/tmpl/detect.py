@@ -522,6 +522,7 @@ class Detector:
     """
 
     def __init__(self, databases, params=DetectParams()):
+        databases = _check_detector_args(databases, params)
         self.params = params
         self.parts = [_Prepared(db if isinstance(db, TemplateDB) else load_db(db), params.cell_px) for db in databases]
         if not self.parts:
@@ -595,6 +596,7 @@ class Detector:
             Best first (by significance, or by score with ``params.rank == "score"``), after
             non-maximum suppression across positions, templates and parts.
         """
+        threshold, top_k, objects = _check_detect_args(camera, threshold, top_k, params, objects)
         if objects is not None:
             return self.subset(objects).detect(image, camera, threshold, top_k, params)
         if params is not None and params != self.params:
@@ -947,3 +949,36 @@ def detect(image, databases, camera=None, params=DetectParams()):
     t0 = time.perf_counter()
     out = det.detect(image, camera)
     return out, 1000.0 * (time.perf_counter() - t0)
+
+
+def _check_detector_args(databases, params):
+    """`Detector`'s arguments at the library's boundary: a list of databases (one path alone, a
+    string, was read as a list of one-letter paths), DetectParams; returns the databases as a list."""
+    from os import PathLike
+
+    if isinstance(databases, (str, bytes, PathLike, TemplateDB)):
+        databases = [databases]
+    if not isinstance(params, DetectParams):
+        raise InputError(f"detect: params: expected DetectParams, got {type(params).__name__}")
+    return list(databases)
+
+
+def _check_detect_args(camera, threshold, top_k, params, objects):
+    """`Detector.detect`'s options at the library's boundary (a NaN threshold reached a cast in the
+    matcher, a top_k of 0 or 1.5 returned nothing, a K matrix for the camera an AttributeError, one
+    part's name as a string was read as its letters); returns (threshold, top_k, objects)."""
+    from .camera import Camera
+    from .checks import integer, number
+
+    if camera is not None and not isinstance(camera, Camera):
+        raise InputError(f"detect: camera: expected a tmpl.camera.Camera (Camera.from_K(K, width, height) "
+                         f"for a 3x3 K), got {type(camera).__name__}")
+    if params is not None and not isinstance(params, DetectParams):
+        raise InputError(f"detect: params: expected DetectParams, got {type(params).__name__}")
+    if threshold is not None:
+        threshold = number(threshold, "detect: threshold", 0.0, 100.0)
+    if top_k is not None:
+        top_k = integer(top_k, "detect: top_k", 1, 10 ** 6)
+    if isinstance(objects, str):
+        objects = (objects,)
+    return threshold, top_k, objects

@@ -50,7 +50,7 @@ from ..frames import q_from_R_s, qconj_s, qlog_s, qmul_s
 from ..workspace import MIN_MEASUREMENT_SIGMA
 from .kalman import KalmanFilter, block_diag3, mahalanobis3_s, symmetrize
 from .quat_ukf import QuatUKF
-from .types import PoseEstimate
+from .types import Measurement, PoseEstimate
 
 __all__ = ["EstimatorParams", "PoseEstimate", "BaseEstimator", "HandEstimator", "CHI2_6_999", "noise_factor"]
 
@@ -351,6 +351,12 @@ def _rank(d):
 
 
 def _best_per_camera(detections, names, obj):
+    from ..errors import InputError
+
+    if not isinstance(detections, (list, tuple)) or not all(isinstance(d, Measurement) for d in detections):
+        raise InputError(f"estimator: detections: expected a list of Measurement, got {type(detections).__name__}"
+                         + (f" of {', '.join(sorted({type(d).__name__ for d in detections}))}"
+                            if isinstance(detections, (list, tuple)) else ""))
     best = {}
     for d in detections:
         if d.camera in names and (obj is None or d.object == obj):
@@ -371,6 +377,7 @@ class BaseEstimator:
     """
 
     def __init__(self, workspace, params=EstimatorParams(), obj=None):
+        _check_estimator_args(workspace, params)
         self.ws, self.params, self.obj = workspace, params, obj
         self.filter = _PoseFilter(params)
         self.Q_t = np.diag(workspace.process_base_t ** 2)
@@ -518,6 +525,7 @@ class HandEstimator:
     """
 
     def __init__(self, workspace, params=EstimatorParams(), obj=None):
+        _check_estimator_args(workspace, params)
         self.ws, self.params, self.obj = workspace, params, obj
         self.filter = _PoseFilter(params)
         self.Q_t = np.diag(workspace.process_hand_t ** 2)
@@ -535,7 +543,9 @@ class HandEstimator:
     def predict(self, step):
         """Predict with the displacement from the previous step's ``T_base_hand`` to `step`'s."""
         if step.T_base_hand is None:
-            raise ValueError(f"step {step.k}: T_base_hand is required with an eye-in-hand camera")
+            from ..errors import InputError
+
+            raise InputError(f"step {step.k}: T_base_hand is required with an eye-in-hand camera")
         if self.T_base_hand_prev is not None:
             # u = inv(T_k) @ T_{k-1}: R_u = R_k^T R_{k-1}, t_u = R_k^T (t_{k-1} - t_k)
             Rk_T = step.T_base_hand[:3, :3].T
@@ -560,3 +570,15 @@ class HandEstimator:
         zs = [self.measurement(d) for d in detections]
         return self.filter.distances(zs) if prior is None else _PoseFilter.distances_to(prior, zs)
 
+
+def _check_estimator_args(workspace, params):
+    """An estimator's arguments at the library's boundary (a dict for the workspace was an
+    AttributeError inside)."""
+    from ..errors import InputError
+    from ..workspace import Workspace
+
+    if not isinstance(workspace, Workspace):
+        raise InputError(f"estimator: workspace: expected a Workspace (tmpl.workspace.load_workspace(path)), "
+                         f"got {type(workspace).__name__}")
+    if not isinstance(params, EstimatorParams):
+        raise InputError(f"estimator: params: expected EstimatorParams, got {type(params).__name__}")

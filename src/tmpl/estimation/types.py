@@ -48,6 +48,23 @@ class Measurement:
     t_cam_obj: np.ndarray
     significance: float = float("nan")
 
+    def __post_init__(self):
+        """Checked at the library's boundary (a NaN rotation was a LinAlgError inside the UKF, a
+        translation of 2 values an IndexError, a list for R an AttributeError); R and t become float64."""
+        from ..checks import finite_array, number
+        from ..errors import InputError
+
+        where = f"measurement of camera {self.camera!r}"
+        if not isinstance(self.camera, str) or not isinstance(self.object, str):
+            raise InputError(f"{where}: camera and object must be names (str), got {self.camera!r}, {self.object!r}")
+        self.score = number(self.score, f"{where}: score", 0.0, 100.0)
+        R = finite_array(self.R_cam_obj, (3, 3), f"{where}: R_cam_obj")
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
+            raise InputError(f"{where}: R_cam_obj is not a rotation")
+        self.R_cam_obj, self.t_cam_obj = R, finite_array(self.t_cam_obj, (3,), f"{where}: t_cam_obj")
+        if not np.isnan(self.significance):
+            self.significance = number(self.significance, f"{where}: significance")
+
 
 @dataclass
 class JointMeasurement:

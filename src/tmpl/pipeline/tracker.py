@@ -491,6 +491,7 @@ class Tracker:
 
     def __init__(self, detector, workspace, params=TrackParams(), obj=None, near_symmetries=None, detect_many=None,
                  prior=None):
+        _check_tracker_args(detector, workspace, params)
         self.detector, self.ws, self.params, self.prior = detector, workspace, params, prior
         self._own_detect = detect_many is None  # each camera's detection its own call (timed, threaded)
         self.detect_many = detect_many or (lambda reqs: [detector.detect(im, cam, **kw) for im, cam, kw in reqs])
@@ -573,6 +574,7 @@ class Tracker:
         -------
         TrackStep
         """
+        T_base_hand, stamp = _check_step_args(self.ws, frames, T_base_hand, stamp, cameras)
         k = self.k
         self.k += 1
         if self.hand is not None and T_base_hand is None:
@@ -1155,3 +1157,44 @@ class Tracker:
         p = self.params
         return (np.sqrt(np.linalg.eigvalsh(est.P_t)[-1]) <= p.prior_max_std_m
                 and np.sqrt(np.linalg.eigvalsh(est.P_v)[-1]) <= p.prior_max_std_rad)
+
+
+def _check_tracker_args(detector, workspace, params):
+    """`Tracker`'s arguments at the library's boundary (each was an AttributeError deep inside)."""
+    for name, value, ok, hint in (
+            ("detector", detector, hasattr(detector, "parts") and hasattr(detector, "detect"),
+             "a tmpl.detect.Detector (Detector([db_path, ...]))"),
+            ("workspace", workspace, all(hasattr(workspace, a) for a in ("cameras", "fixed", "hand")),
+             "a tmpl.workspace.Workspace (load_workspace(path))"),
+            ("params", params, isinstance(params, TrackParams), "TrackParams")):
+        if not ok:
+            raise InputError(f"track: {name}: expected {hint}, got {type(value).__name__}")
+
+
+def _check_step_args(ws, frames, T_base_hand, stamp, cameras):
+    """`Tracker.step`'s arguments at the library's boundary: `frames` and `cameras` keyed by the
+    workspace's camera names (a misspelt name was silently a camera without an image), a rigid
+    T_base_hand (a NaN or a 3x3 one went into the estimators), a finite stamp.  Returns
+    (T_base_hand as (4, 4) float64 or None, stamp as float or None)."""
+    from collections.abc import Mapping
+
+    from ..camera import Camera
+    from ..checks import number, rigid
+
+    for what, d in (("frames", frames), ("cameras", cameras)):
+        if d is None and what == "cameras":
+            continue
+        if not isinstance(d, Mapping):
+            raise InputError(f"track: {what}: expected a dict keyed by camera name, got {type(d).__name__}")
+        unknown = [str(n) for n in d if n not in ws.cameras]
+        if unknown:
+            raise InputError(f"track: {what}: no camera {', '.join(map(repr, unknown))} in the workspace "
+                             f"(its cameras: {', '.join(ws.cameras)})")
+    for name, cam in (cameras or {}).items():
+        if cam is not None and not isinstance(cam, Camera):
+            raise InputError(f"track: cameras[{name!r}]: expected a tmpl.camera.Camera, got {type(cam).__name__}")
+    if T_base_hand is not None:
+        T_base_hand = rigid(T_base_hand, "track: T_base_hand")
+    if stamp is not None:
+        stamp = number(stamp, "track: stamp (s)")
+    return T_base_hand, stamp
