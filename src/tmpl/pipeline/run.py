@@ -220,6 +220,10 @@ def track_command(recording, databases, workspace=None, output=None, measurement
 
         pool = DetectorPool(executor, detector)
     name = obj or detector.parts[0].db.name
+    if rec.objects and name not in rec.objects:  # 0 measurements and exit status 0 before
+        raise InputError((f"--object {name}" if obj else f"--db {databases[0]}") + f": part {name!r} is not among "
+                         f"the recording's objects ({', '.join(rec.objects)})"
+                         + ("" if obj else "; a database of another part?"))
     twins = near_symmetries(rec, name, params.near_symmetry_tol) if name in rec.objects else None
     tracker = Tracker(detector, ws, params, obj, twins, detect_many=pool).warm_up()
     T_true = truth_poses(rec, tracker.obj) if truth else None
