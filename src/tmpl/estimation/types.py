@@ -50,20 +50,45 @@ class Measurement:
 
     def __post_init__(self):
         """Checked at the library's boundary (a NaN rotation was a LinAlgError inside the UKF, a
-        translation of 2 values an IndexError, a list for R an AttributeError); R and t become float64."""
+        translation of 2 values an IndexError, a list for R an AttributeError); R and t become
+        float64.  The common case costs a few microseconds; a bad field is named by :meth:`_refuse`."""
+        R = np.asarray(self.R_cam_obj, dtype=float)
+        t = np.asarray(self.t_cam_obj, dtype=float)
+        score, sig = self.score, self.significance
+        if (R.shape != (3, 3) or t.shape != (3,) or type(self.camera) is not str or type(self.object) is not str
+                or not isinstance(score, (int, float, np.floating, np.integer)) or isinstance(score, (bool, np.bool_))
+                or not 0.0 <= score <= 100.0  # NaN fails too
+                or not isinstance(sig, (int, float, np.floating, np.integer)) or isinstance(sig, (bool, np.bool_))
+                or sig in (float("inf"), float("-inf"))
+                or not np.isfinite(R).all() or not np.isfinite(t).all()
+                or np.abs(R @ R.T - _I3).max() > 1e-4 or _det3(R) < 0):
+            self._refuse()
+        self.R_cam_obj, self.t_cam_obj, self.score = R, t, float(score)
+
+    def _refuse(self):
+        """Raise the InputError that names the bad field."""
         from ..checks import finite_array, number
         from ..errors import InputError
 
         where = f"measurement of camera {self.camera!r}"
         if not isinstance(self.camera, str) or not isinstance(self.object, str):
             raise InputError(f"{where}: camera and object must be names (str), got {self.camera!r}, {self.object!r}")
-        self.score = number(self.score, f"{where}: score", 0.0, 100.0)
+        number(self.score, f"{where}: score", 0.0, 100.0)
         R = finite_array(self.R_cam_obj, (3, 3), f"{where}: R_cam_obj")
-        if np.abs(R @ R.T - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
+        finite_array(self.t_cam_obj, (3,), f"{where}: t_cam_obj")
+        if not (isinstance(self.significance, float) and np.isnan(self.significance)):
+            number(self.significance, f"{where}: significance")
+        if np.abs(R @ R.T - _I3).max() > 1e-4 or _det3(R) < 0:
             raise InputError(f"{where}: R_cam_obj is not a rotation")
-        self.R_cam_obj, self.t_cam_obj = R, finite_array(self.t_cam_obj, (3,), f"{where}: t_cam_obj")
-        if not np.isnan(self.significance):
-            self.significance = number(self.significance, f"{where}: significance")
+        raise InputError(f"{where}: bad fields")  # pragma: no cover - every failing test above names one
+
+
+_I3 = np.eye(3)
+
+
+def _det3(R):
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
 
 
 @dataclass
