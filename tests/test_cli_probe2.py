@@ -304,3 +304,31 @@ def test_an_option_of_one_value_given_twice_is_refused(trained, tmp_path, extra,
         _refused(args, tmp_path, words, "give it once")
     _works(["detect", tmp_path / "img.png", "--db", trained.path, "--no-refine", "--top", "3", "--json",
             tmp_path / "a.json"])
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    ({"level": -1}, "TrainConfig.level"), ({"distances": (float("nan"),)}, "TrainConfig.distances"),
+    ({"distances": "0.3"}, "TrainConfig.distances"), ({"inplane_step_deg": 0}, "TrainConfig.inplane_step_deg"),
+    ({"units": "inch"}, "TrainConfig.units"), ({"sphere": "lower"}, "TrainConfig.sphere"),
+    ({"camera": {"fx": 500}}, "TrainConfig.camera")])
+def test_train_config_refuses_what_the_cli_refuses(kwargs, words):
+    """TrainConfig took a level of -1, a NaN or text distance, an in-plane step of 0 (the CLI checks
+    them; the library did not)."""
+    from tmpl.errors import InputError
+    from tmpl.train import TrainConfig
+
+    with pytest.raises(InputError, match=words):
+        TrainConfig(**kwargs)
+    assert TrainConfig(distances=[0.3, 0.4]).distances == (0.3, 0.4)
+
+
+@pytest.mark.parametrize("workers", [0, -1, 1.5])
+def test_train_refuses_a_worker_count_that_is_not_positive(part_stl, workers):
+    """``train(..., workers=0)`` (and -1, 1.5) trained on one worker in silence."""
+    from tmpl.errors import InputError
+    from tmpl.train import TrainConfig, train
+
+    with pytest.raises(InputError, match="workers"):
+        train(part_stl, TrainConfig(level=0, distances=(0.3,), inplane_range_deg=0.0), workers=workers)
+    with pytest.raises(InputError, match="config: expected a TrainConfig"):
+        train(part_stl, {"level": 0}, workers=1)

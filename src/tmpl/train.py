@@ -9,6 +9,7 @@ so every level's coordinates agree with the full training image.
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,6 +76,28 @@ class TrainConfig:
     features: FeatureParams = field(default_factory=FeatureParams)
     contour: ContourParams = field(default_factory=ContourParams)
     min_features: int = 16
+
+    def __post_init__(self):
+        """The library's boundary: the CLI's ranges (a level of -1, a NaN or text distance, an
+        in-plane step of 0, a camera dict were accepted and failed, or hung, inside the planning)."""
+        from .checks import integer, number
+
+        integer(self.level, "TrainConfig.level", 0, 5)
+        if self.sphere not in ("upper", "full"):
+            raise InputError(f"TrainConfig.sphere: expected 'upper' or 'full', got {self.sphere!r}")
+        if self.distances is not None:
+            if isinstance(self.distances, (str, bytes)) or not hasattr(self.distances, "__len__") or not self.distances:
+                raise InputError(f"TrainConfig.distances: expected a tuple of distances (m), got {self.distances!r}")
+            object.__setattr__(self, "distances", tuple(number(d, "TrainConfig.distances (m)", 0.0, 1e3, lo_open=True)
+                                                        for d in self.distances))
+        number(self.inplane_step_deg, "TrainConfig.inplane_step_deg", 0.0, 360.0, lo_open=True)
+        number(self.inplane_range_deg, "TrainConfig.inplane_range_deg", 0.0, 360.0)
+        if self.units not in ("mm", "cm", "m"):
+            raise InputError(f"TrainConfig.units: expected 'mm', 'cm' or 'm', got {self.units!r}")
+        for name, cls in (("camera", Camera), ("features", FeatureParams), ("contour", ContourParams)):
+            if not isinstance(getattr(self, name), cls):
+                raise InputError(f"TrainConfig.{name}: expected a {cls.__name__}, got {type(getattr(self, name)).__name__}")
+        integer(self.min_features, "TrainConfig.min_features", 1, 1 << 15)
 
     def sampling_dict(self, distances):
         return {"level": self.level, "sphere": self.sphere, "distances_m": list(map(float, distances)),
@@ -263,10 +286,19 @@ def render_rate(model_path, config=TrainConfig(), workers=None):
         Wall time of the rendering, worker start-up included (as in `train`).
     """
     part, views, _, _, chunks = _prepare(model_path, config)
-    workers = default_workers() if workers is None else max(1, int(workers))
+    workers = default_workers() if workers is None else _workers(workers)
     t0 = time.perf_counter()
     _run_pool(_render_only, part, config, chunks, workers, lambda n: None)
     return len(views), time.perf_counter() - t0
+
+
+def _workers(workers):
+    """`workers` given to the library: a positive integer (0, -1 and 1.5 were taken as 1)."""
+    from .checks import integer
+
+    if not isinstance(workers, (int, np.integer)) or isinstance(workers, bool):
+        raise InputError(f"workers: expected a positive integer, got {workers!r}")
+    return integer(workers, "workers", 1, 4096)
 
 
 def _chunks(views, windows, size):
@@ -311,6 +343,10 @@ def train(model_path, config=TrainConfig(), output=None, workers=None, progress=
     from tqdm import tqdm
 
     log = log or (lambda msg: None)
+    if not isinstance(config, TrainConfig):
+        raise InputError(f"train: config: expected a TrainConfig, got {type(config).__name__}")
+    if not isinstance(model_path, (str, os.PathLike)) or not str(model_path):
+        raise InputError(f"train: model_path: expected the path of a CAD file, got {model_path!r}")
     if output is not None:
         OutputPlan({"model": model_path, **(inputs or {})}).add("-o", output).check()
     part, views, centre, distances, chunks = _prepare(model_path, config)
@@ -320,7 +356,7 @@ def train(model_path, config=TrainConfig(), output=None, workers=None, progress=
         f"{len(views.viewpoints)} viewpoints ({spacing:.1f} deg apart) x {len(distances)} distances "
         f"({', '.join(f'{d:.3f}' for d in distances)} m) x {len(views.inplane)} in-plane rotations "
         f"= {len(views)} views")
-    workers = default_workers() if workers is None else max(1, int(workers))
+    workers = default_workers() if workers is None else _workers(workers)
     t0 = time.perf_counter()
     results = []
     bar = tqdm(total=len(views), unit="view", disable=not progress, leave=False)
