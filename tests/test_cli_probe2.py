@@ -332,3 +332,11 @@ def test_train_refuses_a_worker_count_that_is_not_positive(part_stl, workers):
         train(part_stl, TrainConfig(level=0, distances=(0.3,), inplane_range_deg=0.0), workers=workers)
     with pytest.raises(InputError, match="config: expected a TrainConfig"):
         train(part_stl, {"level": 0}, workers=1)
+
+
+def test_obj_map_of_one_name_twice_is_refused(dataset, trained, tmp_path):
+    """``--obj-map block=1 --obj-map block=2`` kept one of the two in silence."""
+    d, out = _ds(dataset, tmp_path)
+    _refused([*_detect_ds(d, out, trained.path), "--obj-map", "block=2"], tmp_path, "--obj-map block=2",
+             "mapped twice (block=1, then block=2)")
+    _works([*_detect_ds(d, out, trained.path), "--obj-map", "block=1"])  # the same mapping again is no conflict

@@ -187,6 +187,8 @@ def parse_obj_map(items):
         name, sep, value = it.partition("=")
         if not sep or not name or not value.strip().isdigit() or int(value) < 1:
             raise InputError(f"--obj-map: expected NAME=ID (ID a positive integer), got {it!r}")
+        if name in out and out[name] != int(value):  # one of them would have been dropped in silence
+            raise InputError(f"--obj-map {it}: {name} is mapped twice ({name}={out[name]}, then {it})")
         out[name] = int(value)
     return out
 
