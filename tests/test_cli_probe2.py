@@ -340,3 +340,30 @@ def test_obj_map_of_one_name_twice_is_refused(dataset, trained, tmp_path):
     _refused([*_detect_ds(d, out, trained.path), "--obj-map", "block=2"], tmp_path, "--obj-map block=2",
              "mapped twice (block=1, then block=2)")
     _works([*_detect_ds(d, out, trained.path), "--obj-map", "block=1"])  # the same mapping again is no conflict
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+@pytest.mark.parametrize("command", ["info", "fuse"])
+def test_a_full_standard_output_is_one_line(trained, tmp_path, command):
+    """``tmpl info DB > /dev/full`` (stdout on a full disk) was a 20-line OSError traceback, exit 1;
+    fuse's estimates file is written all the same."""
+    import subprocess
+    import sys
+
+    from tests.test_interrupt import ENV
+    from tmpl.formats import write_json_atomic, write_jsonl_atomic
+    from tmpl.sim.cell import default_workspace, simulate_approach, steps_to_records
+
+    if command == "info":
+        args = ["info", trained.path]
+    else:
+        ws = default_workspace()
+        write_json_atomic(ws.to_dict(), tmp_path / "ws.json")
+        write_jsonl_atomic(steps_to_records(simulate_approach(ws, 3, np.random.default_rng(1)).steps), tmp_path / "m.jsonl")
+        args = ["fuse", tmp_path / "m.jsonl", "--workspace", tmp_path / "ws.json", "-o", tmp_path / "e.jsonl"]
+    with open("/dev/full", "w") as full:
+        p = subprocess.run([sys.executable, "-m", "tmpl", *map(str, args)], env=ENV, stdout=full, stderr=subprocess.PIPE,
+                           text=True, timeout=120)
+    assert p.returncode == 2 and p.stderr.strip() == "tmpl: error: standard output: cannot write (No space left on device)", \
+        (p.returncode, p.stderr[-1500:])
+    assert command == "info" or (tmp_path / "e.jsonl").stat().st_size > 0

@@ -774,7 +774,13 @@ def main():
         except SystemExit as e:
             if e.code in (0, None):
                 interrupt.check()  # an interrupt swallowed by a dependency: the run did not finish as asked
+            _flush_stdout()
             raise
+        except OSError as e:
+            interrupt.check()
+            if not _printing_failed(e):
+                raise
+            _stdout_failed(e)
         except Exception:
             interrupt.check()  # e.g. trimesh half-imported after it swallowed a Ctrl-C: that Ctrl-C is the cause
             raise
@@ -783,6 +789,46 @@ def main():
         sys.exit(e.exit_status)
     finally:
         interrupt.settle()
+
+
+def _printing_failed(e):
+    """Whether OSError `e` came from printing to stdout (``tmpl info DB > /dev/full``: a full disk, a
+    closed pipe), not from the work: the last frames of its traceback are click's ``echo``."""
+    import traceback
+
+    frames = traceback.extract_tb(e.__traceback__)[-3:]
+    return any(f.name == "echo" and ("click" in f.filename or "typer" in f.filename) for f in frames)
+
+
+def _stdout_failed(e):
+    """One line on stderr, exit status 2, and no second traceback when Python flushes stdout at exit."""
+    from .errors import one_line
+
+    _silence_stdout()
+    typer.echo(f"tmpl: error: standard output: cannot write ({one_line(e.strerror or e)})", err=True)
+    sys.exit(2)
+
+
+def _flush_stdout():
+    """Flush stdout before exiting: a failure there (a full disk behind ``>``) is the one line of
+    :func:`_stdout_failed`, not "Exception ignored" at the interpreter's exit."""
+    try:
+        sys.stdout.flush()
+    except OSError as e:
+        _stdout_failed(e)
+    except (AttributeError, ValueError):  # no stdout, or closed
+        pass
+
+
+def _silence_stdout():
+    import os
+
+    try:
+        fd = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(fd, sys.stdout.fileno())
+        os.close(fd)
+    except (OSError, AttributeError, ValueError):
+        pass
 
 
 if __name__ == "__main__":
