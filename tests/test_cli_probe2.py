@@ -367,3 +367,17 @@ def test_a_full_standard_output_is_one_line(trained, tmp_path, command):
     assert p.returncode == 2 and p.stderr.strip() == "tmpl: error: standard output: cannot write (No space left on device)", \
         (p.returncode, p.stderr[-1500:])
     assert command == "info" or (tmp_path / "e.jsonl").stat().st_size > 0
+
+
+@pytest.mark.parametrize("name", ["", " ", "le\nft"])
+def test_a_workspace_camera_needs_a_name(tmp_path, name):
+    """A camera named "" (or a line break) was accepted: "camera '' skips step 3"."""
+    from tmpl.errors import InputError
+    from tmpl.sim.cell import default_workspace
+    from tmpl.workspace import load_workspace
+
+    d = default_workspace().to_dict()
+    d["cameras"][name] = d["cameras"].pop(next(n for n in d["cameras"] if n != "hand"))
+    (tmp_path / "ws.json").write_text(json.dumps(d))
+    with pytest.raises(InputError, match="is not a camera name"):
+        load_workspace(tmp_path / "ws.json")

@@ -186,6 +186,10 @@ def workspace_from_dict(data, source="workspace"):
     cams = data.get("cameras")
     if not isinstance(cams, dict) or not cams:
         raise InputError(f"{source}: 'cameras' must be a non-empty object")
+    for name in cams:  # a name is how every message, measurement and option names the camera
+        if not name.strip() or not name.isprintable():
+            raise InputError(f"{source}: cameras: {name!r} is not a camera name (empty, blank or with control "
+                             f"characters)")
     out = {name: _camera_spec(name, c, f"{source}: cameras.{name}") for name, c in cams.items()}
     if sum(c.mount == "eye_in_hand" for c in out.values()) > 1:
         raise InputError(f"{source}: at most one eye_in_hand camera, got "
