@@ -227,7 +227,23 @@ LIBRARY_CASES = {  # each was an AttributeError, IndexError, LinAlgError or a si
     "measurement_score_nan": (lambda det, ws, tr: _meas(score=float("nan")), "score"),
     "estimator_workspace_dict": (lambda det, ws, tr: _estimator({"cameras": {}}), "workspace"),
     "estimator_detections_none": (lambda det, ws, tr: _estimator(ws).update([None]), "list of Measurement"),
+    "kalman_shapes": (lambda det, ws, tr: _kf([0.0, 0.0], [[1.0]]), "covariance P (n, n)"),
+    "kalman_nan": (lambda det, ws, tr: _kf([np.nan], [[1.0]]), "NaN"),
+    "ukf_zero_quaternion": (lambda det, ws, tr: _ukf([0, 0, 0, 0], np.eye(3)), "non-zero quaternion"),
+    "ukf_2x2": (lambda det, ws, tr: _ukf([1, 0, 0, 0], np.eye(2)), "P (3, 3)"),
 }
+
+
+def _kf(x, P):
+    from tmpl.estimation.kalman import KalmanFilter
+
+    return KalmanFilter(x, P)
+
+
+def _ukf(q, P):
+    from tmpl.estimation.quat_ukf import QuatUKF
+
+    return QuatUKF(q, P)
 
 
 def _meas(**kw):

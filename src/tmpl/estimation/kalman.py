@@ -86,6 +86,13 @@ class KalmanFilter:
     def __init__(self, x, P):
         self.x = np.array(x, dtype=float)
         self.P = np.array(P, dtype=float)
+        n = self.x.shape[0] if self.x.ndim == 1 else -1
+        if n < 1 or self.P.shape != (n, n) or not (np.isfinite(self.x).all() and np.isfinite(self.P).all()):
+            from ..errors import InputError
+
+            raise InputError(f"KalmanFilter: expected a finite state x (n,) and covariance P (n, n), got shapes "
+                             f"{self.x.shape} and {self.P.shape}" + ("" if n < 1 or self.P.shape != (n, n) else
+                                                                       " with NaN or infinite values"))
         self.y = None
         self.S = None
         self._I = np.eye(len(self.x))

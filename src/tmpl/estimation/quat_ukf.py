@@ -158,8 +158,15 @@ class QuatUKF:
     """
 
     def __init__(self, q, P, kappa=1.0, tol=1e-12, max_iter=30):
-        self.q = quat_canonical(np.asarray(q, dtype=float))
-        self.P = _cap(np.asarray(P, dtype=float))
+        q, P = np.asarray(q, dtype=float), np.asarray(P, dtype=float)
+        if (q.shape != (4,) or P.shape != (3, 3) or not (np.isfinite(q).all() and np.isfinite(P).all())
+                or not np.linalg.norm(q) > 1e-12):
+            from ..errors import InputError
+
+            raise InputError(f"QuatUKF: expected a finite non-zero quaternion q (4,) and covariance P (3, 3), got "
+                             f"shapes {q.shape} and {P.shape}")
+        self.q = quat_canonical(q)
+        self.P = _cap(P)
         self.kappa, self.tol, self.max_iter = kappa, tol, max_iter
         self._W = _weights(kappa)
         self._Wa = np.array(self._W)
