@@ -40,7 +40,8 @@ class OneLineErrors(TyperGroup):
         except ImportError:  # pragma: no cover - older typer on click
             from click import exceptions as cx
 
-        empty = _empty_argument(sys.argv[1:] if args is None else list(args))
+        words = sys.argv[1:] if args is None else list(args)
+        empty = _empty_argument(words) or _repeated_option(self, words)
         if empty is not None:
             if not standalone_mode:
                 raise cx.UsageError(empty)
@@ -89,6 +90,39 @@ def _empty_argument(args):
         if a == "":
             prev = args[i - 1] if i else ""
             return f"{prev}: empty value" if prev.startswith("-") else f"empty argument after '{prev}'"
+    return None
+
+
+def _repeated_option(group, args):
+    """The message for the first option of one value given twice (``-o a.jsonl -o b.jsonl``, ``--refine
+    --no-refine``), or None: click keeps the last silently, and the user meant one of them.  Options
+    that repeat (``--db``) are left alone."""
+    cmd = group.commands.get(args[0]) if args else None
+    if cmd is None:
+        return None
+    names = {}
+    for p in cmd.params:
+        if getattr(p, "param_type_name", "") == "option" and not p.multiple and not p.count:
+            for n in (*p.opts, *p.secondary_opts):
+                names[n] = p
+    seen, i = {}, 1
+    while i < len(args):
+        a = args[i]
+        if a == "--":
+            break
+        p = names.get(a.split("=", 1)[0] if a.startswith("--") else a)
+        if p is not None:
+            value = a.split("=", 1)[1] if "=" in a else None
+            if value is None and not p.is_flag and i + 1 < len(args):
+                value, i = args[i + 1], i + 1
+            word = a.split("=", 1)[0] + (f" {value}" if value is not None else "")
+            if p.name in seen:
+                first = seen[p.name]
+                label = first.split()[0] if first.split()[0] == word.split()[0] else \
+                    f"{first.split()[0]}/{word.split()[0]}"
+                return f"{args[0]}: {label} given twice ({first}, then {word}); give it once"
+            seen[p.name] = word
+        i += 1
     return None
 
 
@@ -275,12 +309,14 @@ def detect(
     from .detect import DetectParams, Detector, detect as run_detect
     from .formats import detections_record, write_json
     from .outputs import OutputPlan
+    from .templates import check_distinct_databases
 
     try:
         number(threshold, "--threshold", 0.0, 100.0)
         integer(top, "--top", 1, 10000)
         if rank not in ("significance", "score"):
             raise InputError(f"--rank: expected 'significance' or 'score', got {rank!r}")
+        check_distinct_databases(db)
         plan = OutputPlan({"image": image, "camera file": camera, "database": list(db)})
         plan.add("--json", json_out).add("--overlay", overlay, kind="cv2-image").check()
         img = read_image(image)
@@ -288,6 +324,7 @@ def detect(
         if cam is not None:
             cam.check_image(img.shape, f"{image} with --camera {camera}")
         detector = Detector(db, DetectParams(threshold=threshold, top_k=top, rank=rank, refine=refine))
+        check_distinct_databases(db, [p.db for p in detector.parts])
         if cam is None:
             _check_training_cameras(image, img.shape, detector)
         dets, ms = run_detect(img, detector.warm_up(), cam)
@@ -323,17 +360,22 @@ def _detect_dataset(dataset, split, targets, db, obj_map, output, threshold, top
     from .detect import Detector
     from .formats import write_json
     from .outputs import OutputPlan
+    from .templates import check_distinct_databases
 
     try:
         if output is None:
             raise InputError("detect --dataset: give -o RESULTS.csv (or a folder)")
         path = results_path(output, dataset, split)
-        plan = OutputPlan({"targets file": targets, "database": list(db)})
-        plan.add("-o", path).add("-o (2D detections)", path.with_suffix(".json")).check()
+        check_distinct_databases(db)
         sp = BopSplit(dataset, split)
+        files, folders = sp.input_paths()
+        plan = OutputPlan({"targets file": targets, "database": list(db), "dataset file": files},
+                          {"dataset's scene or models folder": folders})
+        plan.add("-o", path).add("-o (2D detections)", path.with_suffix(".json")).check()
         tg = read_targets(targets) if targets else sp.targets()
         cfg = replace(DatasetDetectConfig(), keep_unverified=not verified_only)
         detector = Detector(db, cfg.detect_params(threshold=threshold, top_k=top, rank=rank, refine=refine))
+        check_distinct_databases(db, [p.db for p in detector.parts])
         ids = object_ids([p.db.name for p in detector.parts], parse_obj_map(obj_map))
         with _dataset_executor(executor, address) as ex:
             ests, boxes = detect_dataset(sp, detector if ex else detector.warm_up().detect, ids, tg, ranking=rank,
@@ -547,6 +589,9 @@ def servo(
         integer(trials, "--trials", 1, 100000)
         integer(seed, "--seed (trial i uses seed + i)", 0, 2 ** 63 - 1 - trials)
         number(rate, "--rate (Hz)", 1.0, 100.0)
+        from .templates import check_distinct_databases
+
+        check_distinct_databases(db)
         cfg = replace(_SERVO, trials=trials, seed=seed, fault=fault, rate_hz=rate)
         others = _parse_paths(distractors)
         done = lambda i, t: typer.echo(f"trial {i}: {'picked' if t.success else t.cause}"
@@ -666,8 +711,10 @@ def export_cmd(
 ):
     """Export a database's training views as a BOP split (or add models and targets to a recording)."""
     from .dataset.export import export_database, export_recording
+    from .templates import check_distinct_databases
 
     try:
+        check_distinct_databases(db or [])
         if (source / "recording.json").is_file():
             for option, given in (("-o", output is not None), ("--obj-id", obj_id is not None),
                                   ("--split", split != "train_tmpl")):
@@ -727,7 +774,13 @@ def main():
         except SystemExit as e:
             if e.code in (0, None):
                 interrupt.check()  # an interrupt swallowed by a dependency: the run did not finish as asked
+            _flush_stdout()
             raise
+        except OSError as e:
+            interrupt.check()
+            if not _printing_failed(e):
+                raise
+            _stdout_failed(e)
         except Exception:
             interrupt.check()  # e.g. trimesh half-imported after it swallowed a Ctrl-C: that Ctrl-C is the cause
             raise
@@ -736,6 +789,46 @@ def main():
         sys.exit(e.exit_status)
     finally:
         interrupt.settle()
+
+
+def _printing_failed(e):
+    """Whether OSError `e` came from printing to stdout (``tmpl info DB > /dev/full``: a full disk, a
+    closed pipe), not from the work: the last frames of its traceback are click's ``echo``."""
+    import traceback
+
+    frames = traceback.extract_tb(e.__traceback__)[-3:]
+    return any(f.name == "echo" and ("click" in f.filename or "typer" in f.filename) for f in frames)
+
+
+def _stdout_failed(e):
+    """One line on stderr, exit status 2, and no second traceback when Python flushes stdout at exit."""
+    from .errors import one_line
+
+    _silence_stdout()
+    typer.echo(f"tmpl: error: standard output: cannot write ({one_line(e.strerror or e)})", err=True)
+    sys.exit(2)
+
+
+def _flush_stdout():
+    """Flush stdout before exiting: a failure there (a full disk behind ``>``) is the one line of
+    :func:`_stdout_failed`, not "Exception ignored" at the interpreter's exit."""
+    try:
+        sys.stdout.flush()
+    except OSError as e:
+        _stdout_failed(e)
+    except (AttributeError, ValueError):  # no stdout, or closed
+        pass
+
+
+def _silence_stdout():
+    import os
+
+    try:
+        fd = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(fd, sys.stdout.fileno())
+        os.close(fd)
+    except (OSError, AttributeError, ValueError):
+        pass
 
 
 if __name__ == "__main__":

@@ -28,7 +28,8 @@ and the ``contour`` attribute)::
                             edge: the image is brighter along +normal), 0 on the silhouette
 
 Format 1 databases (tmpl before pose refinement) still load, with ``contour_points = None``: the
-detector then skips refinement and says so once.  Format 2 databases load with
+detector then skips refinement and says so once; the first of them kept no ``/model/surface``, and
+their overlays are drawn from ``/model/vertices``.  Format 2 databases load with
 ``contour_polar = None`` (every edge polarity-free, as the refiner matched them before format 3).
 
 Writes go to a temporary file beside the target and are renamed into place only when complete.
@@ -48,7 +49,7 @@ from .outputs import atomic_write
 from .camera import Camera
 from .errors import InputError
 
-__all__ = ["TemplateDB", "FORMAT_VERSION", "save_db", "load_db"]
+__all__ = ["TemplateDB", "FORMAT_VERSION", "save_db", "load_db", "check_distinct_databases"]
 
 FORMAT_VERSION = 3
 READABLE_FORMATS = (1, 2, 3)
@@ -131,11 +132,22 @@ def save_db(db, path):
 
 
 def write_db_file(db, path):
-    """Write `db` to `path` directly (a staged temporary file; :func:`save_db` is the atomic one)."""
+    """Write `db` to `path` directly (a staged temporary file; :func:`save_db` is the atomic one).
+
+    The HDF5 file is built in memory and written out in one plain write: HDF5 reports a failed
+    write (a full disk, ``ulimit -f``'s EFBIG) only when its objects are freed, as "Exception ignored"
+    tracebacks, and then crashed the process (SIGSEGV) with the temporary file left behind; a
+    plain write raises OSError, which the caller turns into one line.
+    """
+    import io
+
     import h5py
 
-    with interrupt.deferred(), h5py.File(path, "w") as f:  # h5py's clean-up is not to be cut short
+    buf = io.BytesIO()
+    with interrupt.deferred(), h5py.File(buf, "w") as f:  # h5py's clean-up is not to be cut short
         _write(f, db)
+    with open(path, "wb") as fh:
+        fh.write(buf.getbuffer())
 
 
 def _write(f, db):
@@ -307,8 +319,11 @@ def _read(f, path):
     centre_px = _dataset(t, "centre_px", (n, 2), "f", path)
     if np.abs(centre_px).max() > 2 * side:
         raise _damaged(path, "templates/centre_px lies far outside the training image")
+    version = _attr_int(f, "format", path)
+    stored = ("vertices", "centre", "surface") if version >= 2 or "surface" in f["model"] else ("vertices", "centre")
     model = {key: _dataset(f["model"], key, shape, "f", path)
-             for key, shape in (("vertices", (None, 3)), ("centre", (3,)), ("surface", (None, 3)))}
+             for key, shape in (("vertices", (None, 3)), ("centre", (3,)), ("surface", (None, 3))) if key in stored}
+    model.setdefault("surface", model["vertices"])  # the first format-1 writers kept no surface samples
     if max(np.abs(a).max(initial=0.0) for a in model.values()) > MAX_TRANSLATION_M:
         raise _damaged(path, "model/ holds points beyond 1 km of the part's origin")
     levels = _attr_int(f, "pyramid_levels", path, 1, 8)
@@ -319,7 +334,7 @@ def _read(f, path):
                                 else f.attrs["diameter_m"], f"{path}: attribute 'diameter_m'", 0.0, 1e3, lo_open=True)
     meta["sampling"] = _sampling(_attr_json(f, "sampling", path), path)
     meta["features"] = fp
-    meta["format"] = _attr_int(f, "format", path)
+    meta["format"] = version
     points = normals = polar = None
     if meta["format"] >= 2:
         meta["contour"] = _attr_json(f, "contour", path)
@@ -414,3 +429,38 @@ def _level_features(g, n, level, camera, path):
         raise _damaged(path, f"{name}/xyo holds feature positions outside the training image")
     xyo = xyo.astype(np.int16)
     return [xyo[off[i]:off[i + 1]] for i in range(n)]
+
+
+def check_distinct_databases(paths, dbs=None, option="--db"):
+    """Refuse a database given twice: the same file (also by a symlink or a hard link), or, with the
+    loaded `dbs`, two files of the same part (detections and tracks are keyed by the part's name, so
+    the second would be matched twice, or a stale version of the part with the first).
+
+    Parameters
+    ----------
+    paths : list of path-like
+        The databases as given, in order.
+    dbs : list of TemplateDB, optional
+        The same databases loaded (their names are compared).
+    option : str
+        The option that names them, for the message.
+
+    Raises
+    ------
+    InputError
+        One line naming both.
+    """
+    from .outputs import same_file
+
+    paths = [Path(p) for p in paths]
+    for i, p in enumerate(paths):
+        for q in paths[:i]:
+            if same_file(p, q):
+                raise InputError(f"{option} {p}: given twice (also as {option} {q}); give each database once")
+    if dbs is not None:
+        first = {}
+        for p, db in zip(paths, dbs):
+            if db.name in first:
+                raise InputError(f"{option} {p}: a second database of part {db.name!r} (the first: "
+                                 f"{first[db.name]}); give each part once")
+            first[db.name] = p

@@ -353,7 +353,9 @@ def evaluate(split, estimates, targets=None, cfg=EvalConfig(), source="results",
     from tqdm import tqdm
 
     t0 = time.perf_counter()
-    targets = split.targets() if targets is None else targets
+    targets = split.expand_targets(split.targets() if targets is None else targets)
+    if not targets:
+        raise InputError(f"targets: no object of them is visible in the ground truth of {split.path}")
     models = _Models(split, cfg)
     tg, est = _organise(estimates, split, targets, models.info, source)
     notes = []
@@ -513,14 +515,20 @@ def write_evaluation(ev, out_dir):
     from ..formats import write_json
     from .bop import write_bop_json
 
+    from ..errors import InputError
+    from ..outputs import write_failure
+
     out = Path(out_dir)
     with atomic_outputs([out / "recall.png", out / "scores_bop19.json"], folders=[out / "errors"]) as tmps:
         plot, scores, errors = tmps
-        for sign, scenes in ev.errors.items():
-            for scene_id, recs in scenes.items():
-                write_bop_json(recs, errors / sign / f"errors_{scene_id:06d}.json")
-        plot_recalls(ev.curves, plot)
-        write_json(ev.scores, scores)
+        try:
+            for sign, scenes in ev.errors.items():
+                for scene_id, recs in scenes.items():
+                    write_bop_json(recs, errors / sign / f"errors_{scene_id:06d}.json")
+            plot_recalls(ev.curves, plot)
+            write_json(ev.scores, scores)
+        except OSError as e:  # a full disk, a file size limit: one line, the older evaluation kept
+            raise InputError(write_failure(f"-o {out}", e)) from None
     return out / "scores_bop19.json"
 
 

@@ -187,6 +187,8 @@ def parse_obj_map(items):
         name, sep, value = it.partition("=")
         if not sep or not name or not value.strip().isdigit() or int(value) < 1:
             raise InputError(f"--obj-map: expected NAME=ID (ID a positive integer), got {it!r}")
+        if name in out and out[name] != int(value):  # one of them would have been dropped in silence
+            raise InputError(f"--obj-map {it}: {name} is mapped twice ({name}={out[name]}, then {it})")
         out[name] = int(value)
     return out
 
@@ -292,11 +294,12 @@ def detect_dataset(split, detect_fn, names_to_ids, targets=None, ranking="score"
     images = target_images(targets)
     ids_to_names = {v: k for k, v in names_to_ids.items()}
     if per_object:
-        wanted = {}
+        wanted, every = {}, {(t.scene_id, t.im_id) for t in targets if t.obj_id is None}  # BOP24 image targets
         for t in targets:
             if t.obj_id in ids_to_names:
                 wanted.setdefault((t.scene_id, t.im_id), []).append(ids_to_names[t.obj_id])
-        images = [(s, i, tuple(dict.fromkeys(wanted.get((s, i), ())))) for s, i in images]
+        images = [(s, i, tuple(names_to_ids) if (s, i) in every else tuple(dict.fromkeys(wanted.get((s, i), ()))))
+                  for s, i in images]
     else:
         images = [(s, i, None) for s, i in images]
     check_target_images(split, images)

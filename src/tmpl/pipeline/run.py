@@ -190,6 +190,7 @@ def track_command(recording, databases, workspace=None, output=None, measurement
     from ..formats import estimate_record, measurement_records, write_json, write_jsonl
     from ..outputs import OutputPlan
     from ..recording import open_recording
+    from ..templates import check_distinct_databases
     from ..workspace import load_workspace
 
     recording = Path(recording)
@@ -199,21 +200,30 @@ def track_command(recording, databases, workspace=None, output=None, measurement
         workspace = recording / "workspace.json"
         if not workspace.is_file():
             raise InputError(f"{recording}: no workspace.json in the recording; give --workspace")
+    scenes = [p for p in recording.iterdir() if p.is_dir() and len(p.name) == 6 and p.name.isdigit()]
     plan = OutputPlan({"recording": recording / "recording.json", "workspace file": workspace,
-                       "database": list(databases)})
+                       "database": list(databases)},
+                      {"recording's scene or models folder": scenes + [p for p in (recording / "models",) if p.is_dir()]})
     plan.add("-o", output).add("--measurements", measurements).add("--plot", plot, kind="matplotlib")
     plan.add("--calibrate", calibrate).check()
     truth = truth or calibrate is not None
     ws = load_workspace(workspace)
     rec = open_recording(recording, ws)
     set_threads(params.threads)
-    detector = Detector(databases, tracking_detect_params() if detect_params is None else detect_params).warm_up()
+    check_distinct_databases(databases)
+    detector = Detector(databases, tracking_detect_params() if detect_params is None else detect_params)
+    check_distinct_databases(databases, [p.db for p in detector.parts])
+    detector.warm_up()
     pool = None
     if executor is not None:
         from ..cluster import DetectorPool
 
         pool = DetectorPool(executor, detector)
     name = obj or detector.parts[0].db.name
+    if rec.objects and name not in rec.objects:  # 0 measurements and exit status 0 before
+        raise InputError((f"--object {name}" if obj else f"--db {databases[0]}") + f": part {name!r} is not among "
+                         f"the recording's objects ({', '.join(rec.objects)})"
+                         + ("" if obj else "; a database of another part?"))
     twins = near_symmetries(rec, name, params.near_symmetry_tol) if name in rec.objects else None
     tracker = Tracker(detector, ws, params, obj, twins, detect_many=pool).warm_up()
     T_true = truth_poses(rec, tracker.obj) if truth else None
@@ -223,6 +233,10 @@ def track_command(recording, databases, workspace=None, output=None, measurement
     if calibrate is not None:
         ws_cal, counts = calibrate_noise(run.steps, rec, tracker.obj, ws, params.estimator,
                                          slice(len(run.steps) // 2, None), S)
+        if not any(counts.values()):  # the workspace would be written back unchanged, as if calibrated
+            raise InputError(f"--calibrate {calibrate}: no measurement of {tracker.obj!r} in the last half of the "
+                             f"run (steps {len(run.steps) // 2}-{len(run.steps) - 1}) to calibrate the sigmas on; "
+                             f"nothing written")
     est_records = [estimate_record(e.k, e.stamp, e.as_dict()) for e in run.estimates]
     meas_records = measurement_records(run.steps)
     T_plot = T_true if T_true is not None else np.full((4, 4), np.nan)
