@@ -298,30 +298,6 @@ def test_track_refuses_a_database_of_a_part_the_recording_does_not_hold(recordin
     _refused(_track(d, out, trained.path, "--db", other, "--object", "flange"), tmp_path, "--object flange")
 
 
-@pytest.mark.parametrize("extra, words", [
-    (["--json", "{t}/a.json", "--json", "{t}/b.json"], "detect: --json given twice (--json {t}/a.json, then --json {t}/b.json)"),
-    (["--threshold=30", "--threshold", "40"], "--threshold given twice (--threshold 30, then --threshold 40)"),
-    (["--refine", "--no-refine"], "--refine/--no-refine given twice"),
-    (["--top", "3", "--", "--top"], None)])  # after "--" a word is an argument: IMAGE given twice
-def test_an_option_of_one_value_given_twice_is_refused(trained, tmp_path, extra, words):
-    """``-o a.jsonl -o b.jsonl`` wrote b.jsonl only, ``--refine --no-refine`` ran without refinement:
-    click keeps the last one silently; the user meant one of them."""
-    import cv2
-
-    cv2.imwrite(str(tmp_path / "img.png"), np.zeros((480, 640, 3), np.uint8))
-    args = ["detect", tmp_path / "img.png", "--db", trained.path, "--no-refine" if "--refine" not in extra else None,
-            *extra]
-    args = [a.format(t=tmp_path) if isinstance(a, str) else a for a in args if a is not None]
-    words = words and words.format(t=tmp_path)
-    if words is None:
-        line = _refused(args, tmp_path)
-        assert "given twice" not in line, line
-    else:
-        _refused(args, tmp_path, words, "give it once")
-    _works(["detect", tmp_path / "img.png", "--db", trained.path, "--no-refine", "--top", "3", "--json",
-            tmp_path / "a.json"])
-
-
 @pytest.mark.parametrize("kwargs, words", [
     ({"level": -1}, "TrainConfig.level"), ({"distances": (float("nan"),)}, "TrainConfig.distances"),
     ({"distances": "0.3"}, "TrainConfig.distances"), ({"inplane_step_deg": 0}, "TrainConfig.inplane_step_deg"),

@@ -41,7 +41,7 @@ class OneLineErrors(TyperGroup):
             from click import exceptions as cx
 
         words = sys.argv[1:] if args is None else list(args)
-        empty = _empty_argument(words) or _repeated_option(self, words)
+        empty = _empty_argument(words)
         if empty is not None:
             if not standalone_mode:
                 raise cx.UsageError(empty)
@@ -90,39 +90,6 @@ def _empty_argument(args):
         if a == "":
             prev = args[i - 1] if i else ""
             return f"{prev}: empty value" if prev.startswith("-") else f"empty argument after '{prev}'"
-    return None
-
-
-def _repeated_option(group, args):
-    """The message for the first option of one value given twice (``-o a.jsonl -o b.jsonl``, ``--refine
-    --no-refine``), or None: click keeps the last silently, and the user meant one of them.  Options
-    that repeat (``--db``) are left alone."""
-    cmd = group.commands.get(args[0]) if args else None
-    if cmd is None:
-        return None
-    names = {}
-    for p in cmd.params:
-        if getattr(p, "param_type_name", "") == "option" and not p.multiple and not p.count:
-            for n in (*p.opts, *p.secondary_opts):
-                names[n] = p
-    seen, i = {}, 1
-    while i < len(args):
-        a = args[i]
-        if a == "--":
-            break
-        p = names.get(a.split("=", 1)[0] if a.startswith("--") else a)
-        if p is not None:
-            value = a.split("=", 1)[1] if "=" in a else None
-            if value is None and not p.is_flag and i + 1 < len(args):
-                value, i = args[i + 1], i + 1
-            word = a.split("=", 1)[0] + (f" {value}" if value is not None else "")
-            if p.name in seen:
-                first = seen[p.name]
-                label = first.split()[0] if first.split()[0] == word.split()[0] else \
-                    f"{first.split()[0]}/{word.split()[0]}"
-                return f"{args[0]}: {label} given twice ({first}, then {word}); give it once"
-            seen[p.name] = word
-        i += 1
     return None
 
 
