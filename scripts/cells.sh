@@ -17,6 +17,7 @@ ROOT=${ROOT:-/tmp/cells}
 SRC=${SRC:-$REPO/src}
 JOBS=${JOBS:-2}
 PY=${PY:-$REPO/.venv/bin/python}
+[ -x "$PY" ] || PY=$(command -v python3)
 SHARED=${SHARED:-$REPO/../shared}
 DISTANCES=0.3,0.37,0.45,0.55,0.67,0.82,1.0
 TAG=${1:?usage: scripts/cells.sh TAG [CELL ...]}

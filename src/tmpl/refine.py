@@ -138,6 +138,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from fractions import Fraction
 from functools import lru_cache
 
 import cv2
@@ -426,7 +427,8 @@ class ContourModel:
         The candidates are turns by 360/n degrees, n = 2, 3, 4, about the principal axes of the
         cloud of every view's contour points, through its centroid; a turn is kept where the
         turned points lie, in the mean, within `tol` of the cloud's extent (its bounding box's
-        diagonal) of the nearest point of the cloud.  Such a turn projects nearly the outline of
+        diagonal) of the nearest point of the cloud, and with it its powers (by k 360/n degrees,
+        k < n: a find on the truth turned by 120 degrees is turned back by 240), each turn once.  Such a turn projects nearly the outline of
         the pose it turns (T-LESS obj 05 turned by 180 degrees about its axis: 0.6 % of its
         extent, its details 7 % at most), so the matcher's templates and the refiner find either
         alike; :func:`distinctive_shares` tells them apart on the image.  An exact symmetry is
@@ -449,12 +451,17 @@ class ContourModel:
                 extent = float(np.linalg.norm(p.max(0) - p.min(0)))
                 tree = cKDTree(p)
                 for axis in np.linalg.eigh(p.T @ p)[1].T:
+                    turns = []  # k / n of a full turn about this axis
                     for n in (2, 3, 4):
-                        R = exp_so3(axis * 2 * np.pi / n)
-                        if _mean_distance_within(tree, p @ R.T, tol * extent):
-                            S = np.eye(4)
-                            S[:3, :3], S[:3, 3] = R, c - R @ c
-                            out.append(S)
+                        if _mean_distance_within(tree, p @ exp_so3(axis * 2 * np.pi / n).T, tol * extent):
+                            # every power of a kept turn: a find on the turn by 1/n of the truth
+                            # needs the turn by (n-1)/n back (by 1/n it lands 2/n off)
+                            turns += [Fraction(k, n) for k in range(1, n) if Fraction(k, n) not in turns]
+                    for f in turns:
+                        R = exp_so3(axis * 2 * np.pi * float(f))
+                        S = np.eye(4)
+                        S[:3, :3], S[:3, 3] = R, c - R @ c
+                        out.append(S)
             cache[tol] = np.array(out).reshape(-1, 4, 4)
         return cache[tol]
 
