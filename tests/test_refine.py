@@ -572,25 +572,27 @@ def test_near_symmetries_of_a_box_and_of_a_box_with_a_bump():
     assert len(bumped.near_symmetries(0.15)) >= 1
 
 
-def test_near_symmetries_hold_every_power_of_a_kept_turn():
-    """A prism on an equilateral triangle (40 mm sides, 60 mm long): its edges map onto themselves
-    by a third of a turn about its axis and by two thirds; a find on the truth turned by 120 degrees
-    comes back by 240, so both are tried, each once (a turn about -axis by 120 is the one by 240)."""
+@pytest.mark.parametrize("sides, turns", [(3, [120, 240]), (6, [60, 120, 180, 240, 300])])
+def test_near_symmetries_hold_every_power_of_a_kept_turn(sides, turns):
+    """A prism on a regular polygon (20 mm to its corners, 60 mm long): its edges map onto
+    themselves by every k/sides of a turn about its axis; a find on the truth turned by 120 degrees
+    comes back by 240, so each power is tried, each once (a turn about -axis by 120 is the one by
+    240), and a hexagon's sixth of a turn is among the candidates."""
     step, L = 0.001, 0.06
-    corners = [np.array([0.02 * math.cos(a), 0.02 * math.sin(a)]) for a in np.radians([90, 210, 330])]
+    corners = [np.array([0.02 * math.cos(a), 0.02 * math.sin(a)])
+               for a in np.radians(90 + 360 / sides * np.arange(sides))]
     pts = []
-    for z in (-L / 2, L / 2):  # the two triangles
+    for z in (-L / 2, L / 2):  # the two end faces' edges
         for a, b in zip(corners, corners[1:] + corners[:1]):
             t = np.arange(0.0, 1.0, step / np.linalg.norm(b - a))[:, None]
             pts.append(np.column_stack([a + t * (b - a), np.full(len(t), z)]))
-    for a in corners:  # the three long edges
+    for a in corners:  # the long edges
         t = np.arange(-L / 2, L / 2, step)
         pts.append(np.column_stack([np.tile(a, (len(t), 1)), t]))
     prism = np.concatenate(pts)
     S = _cloud_model(prism).near_symmetries(0.03)
     about_z = [T for T in S if abs(abs(log_so3(T[:3, :3])[2]) - np.linalg.norm(log_so3(T[:3, :3]))) < 1e-6]
-    turns = sorted(round(math.degrees(math.atan2(T[1, 0], T[0, 0])) % 360) for T in about_z)
-    assert turns == [120, 240]
+    assert sorted(round(math.degrees(math.atan2(T[1, 0], T[0, 0])) % 360) for T in about_z) == turns
     assert len({tuple(np.round(T[:3, :3], 6).ravel()) for T in S}) == len(S)  # each turn once
 
 

@@ -424,7 +424,7 @@ class ContourModel:
         """Turns of the part that map its edges nearly onto themselves: ``(K, 4, 4)`` transforms
         ``S`` (object frame) with ``T_cam_obj @ S`` the turned pose.
 
-        The candidates are turns by 360/n degrees, n = 2, 3, 4, about the principal axes of the
+        The candidates are turns by 360/n degrees, n = 2, 3, 4, 6, about the principal axes of the
         cloud of every view's contour points, through its centroid; a turn is kept where the
         turned points lie, in the mean, within `tol` of the cloud's extent (its bounding box's
         diagonal) of the nearest point of the cloud, and with it its powers (by k 360/n degrees,
@@ -452,7 +452,7 @@ class ContourModel:
                 tree = cKDTree(p)
                 for axis in np.linalg.eigh(p.T @ p)[1].T:
                     turns = []  # k / n of a full turn about this axis
-                    for n in (2, 3, 4):
+                    for n in (2, 3, 4, 6):
                         if _mean_distance_within(tree, p @ exp_so3(axis * 2 * np.pi / n).T, tol * extent):
                             # every power of a kept turn: a find on the turn by 1/n of the truth
                             # needs the turn by (n-1)/n back (by 1/n it lands 2/n off)
