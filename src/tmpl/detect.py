@@ -967,10 +967,9 @@ def _check_detect_args(camera, threshold, top_k, params, objects):
     """`Detector.detect`'s options at the library's boundary (a NaN threshold reached a cast in the
     matcher, a top_k of 0 or 1.5 returned nothing, a K matrix for the camera an AttributeError, one
     part's name as a string was read as its letters); returns (threshold, top_k, objects)."""
-    from .camera import Camera
     from .checks import integer, number
 
-    if camera is not None and not isinstance(camera, Camera):
+    if camera is not None and not _camera_like(camera):
         raise InputError(f"detect: camera: expected a tmpl.camera.Camera (Camera.from_K(K, width, height) "
                          f"for a 3x3 K), got {type(camera).__name__}")
     if params is not None and not isinstance(params, DetectParams):
@@ -982,3 +981,12 @@ def _check_detect_args(camera, threshold, top_k, params, objects):
     if isinstance(objects, str):
         objects = (objects,)
     return threshold, top_k, objects
+
+
+def _camera_like(camera):
+    """Whether `camera` is a :class:`tmpl.camera.Camera` or has its shape (``K``, ``width``,
+    ``height``): a benchmark's second copy of tmpl (``scripts/bench_against.py``) hands its own
+    class's cameras across."""
+    from .camera import Camera
+
+    return isinstance(camera, Camera) or all(hasattr(camera, a) for a in ("K", "width", "height"))

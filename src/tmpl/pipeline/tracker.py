@@ -1205,8 +1205,8 @@ def _check_step_args(ws, frames, T_base_hand, stamp, cameras):
     (T_base_hand as (4, 4) float64 or None, stamp as float or None)."""
     from collections.abc import Mapping
 
-    from ..camera import Camera
     from ..checks import number, rigid
+    from ..detect import _camera_like
 
     for what, d in (("frames", frames), ("cameras", cameras)):
         if d is None and what == "cameras":
@@ -1218,7 +1218,7 @@ def _check_step_args(ws, frames, T_base_hand, stamp, cameras):
             raise InputError(f"track: {what}: no camera {', '.join(map(repr, unknown))} in the workspace "
                              f"(its cameras: {', '.join(ws.cameras)})")
     for name, cam in (cameras or {}).items():
-        if cam is not None and not isinstance(cam, Camera):
+        if cam is not None and not _camera_like(cam):
             raise InputError(f"track: cameras[{name!r}]: expected a tmpl.camera.Camera, got {type(cam).__name__}")
     if T_base_hand is not None:
         T_base_hand = rigid(T_base_hand, "track: T_base_hand")
