@@ -144,6 +144,17 @@ class DetectParams:
         nearly symmetric is found by templates of either turn alike, and the matcher's best is
         often the wrong one (T-LESS obj 05 turned by 180 degrees about its axis was the top find
         on 5 of 24 analysis scenes, seed 100 of the benchmark's scene generator).
+    turn_finish_top : int
+        Of a place's turned starts (``turn_tol``), only this many are refined: those the image
+        confirms most where each differs from the place's best find
+        (:func:`tmpl.refine.distinctive_shares` at the turned start, before any refinement);
+        0: every one.  A near-round part has many turns (the flange 7, T-LESS obj 02 and 04 7),
+        and finishing every one cost the flange 18 % of its time per image.  2 (set before any
+        run; `scripts/bench_detect.py --seed 7`, recall@1 synthetic / photographs against all
+        turns finished): T-LESS obj 02 0.67 / 0.67 -> 0.58 / 0.75, obj 04 0.67 / 0.50 -> 0.67 /
+        0.67, the flange 0.17 / 0.33 -> 0.25 / 0.33, obj 05 and 06 (5 turns) unchanged (0.92 /
+        0.67, 0.75 / 0.50); the flange's time 1.52x -> 1.43x linemod's ``match`` on synthetic
+        clutter, 0.95x -> 0.86x over photographs (`scripts/bench_against.py`, interleaved).
     chamfer_retry : int
         A place's refined find that fails verification is refined again from its coarse pose with
         the directional chamfer stage first (:mod:`tmpl.chamfer`, this many iterations; the
@@ -281,6 +292,7 @@ class DetectParams:
     screen_step: int = 2
     screen_iter: int = 4
     turn_tol: float = 0.03
+    turn_finish_top: int = 2
     chamfer_retry: int = 0
     retry_lift: float = 0.2
     interior_retry_scale: float = 0.04
@@ -306,7 +318,7 @@ class DetectParams:
         if self.screen_rank not in ("share", "lift"):
             raise InputError(f"screen_rank: expected 'share' or 'lift', got {self.screen_rank!r}")
         ints = [("top_k", 1), ("chamfer_retry", 0), ("refine_top", 1), ("refine_alternatives", 1), ("refine_keep", 1),
-                ("screen_step", 1), ("screen_iter", 1), ("polish_px", 0), ("rescue_top", 0)]
+                ("screen_step", 1), ("screen_iter", 1), ("polish_px", 0), ("rescue_top", 0), ("turn_finish_top", 0)]
         for name in ("evidence_cell_px", "screen_top"):
             if getattr(self, name) is not None:
                 ints.append((name, 1))
@@ -334,9 +346,12 @@ class DetectParams:
         counted (``refinement.min_interior_lift`` 0, no `interior_retry_scale`, no
         `twin_interior`), and no `polish_px` stage (``tmpl track`` and ``tmpl detect --dataset``
         use these: with the polish, the flange's cell fl1 of the lead's tracking cells locked its
-        fused estimate on a wrong turn, 156 degrees median over the last half, 0.6 without)."""
+        fused estimate on a wrong turn, 156 degrees median over the last half, 0.6 without), and
+        every near-symmetric turn refined (`turn_finish_top` 0: the tracker chooses among turns
+        over time; with 2, flange seed 1's fused estimate 0.4 mm / 0.49 deg -> 0.8 / 0.80)."""
         return replace(self, refinement=replace(self.refinement, min_interior_lift=0.0), interior_retry_scale=0.0,
-                       twin_interior=False, polish_px=0, rescue_top=0, depth_starts=(), level0_start=False)
+                       twin_interior=False, polish_px=0, rescue_top=0, depth_starts=(), level0_start=False,
+                       turn_finish_top=0)
 
     @property
     def cell_px(self):
@@ -755,7 +770,8 @@ class Detector:
             # A turn of a find the image hardly confirms confirms about as little: tried where the
             # find passes or only its chance checks fail it (a wrong turn can fail the lift).
             if len(turns) and (lead.verified or lead.verification >= rp.min_confirmed):
-                place += [self._finish(replace(lead), lead.T_cam_obj @ S, part, view, rest) for S in turns]
+                place += [self._finish(replace(lead), T, part, view, rest)
+                          for T in self._turned_starts(lead, turns, part, view)]
             best = self._best_of_place(place, part, view)
             if best.verified or self.params.keep_unverified or self.params.rescue_top:
                 (verified if best.verified else failed).append((best, part, view))
@@ -772,6 +788,22 @@ class Detector:
         verified.sort(key=lambda d: -d.verification_significance)
         failed.sort(key=lambda d: -d.verification_significance)
         return verified + failed + unrefined
+
+    def _turned_starts(self, lead, turns, part, view):
+        """A place's best find `lead` turned by each near-symmetry in `turns` ``(K, 4, 4)``, the
+        ``turn_finish_top`` of them the image confirms most where each differs from `lead`
+        (:func:`tmpl.refine.distinctive_shares`; all of them where ``turn_finish_top`` is 0 or
+        there are no more).  Returns a list of ``T_cam_obj``."""
+        starts = [lead.T_cam_obj @ S for S in turns]
+        top = self.params.turn_finish_top
+        if top == 0 or len(starts) <= top:
+            return starts
+        gain = []
+        for T in starts:
+            a, b = distinctive_shares(part.contour, view, lead.T_cam_obj, T, self.params.refinement,
+                                      interior=self.params.twin_interior)
+            gain.append(b - a)
+        return [starts[i] for i in np.argsort(-np.asarray(gain), kind="stable")[:top]]
 
     def _start(self, row, part, view, first):
         """Where a screened find is finished from: its screened pose, or its coarse pose at another
