@@ -429,9 +429,10 @@ class ContourModel:
         turned points lie, in the mean, within `tol` of the cloud's extent (its bounding box's
         diagonal) of the nearest point of the cloud, and with it its powers (by k 360/n degrees,
         k < n: a find on the truth turned by 120 degrees is turned back by 240), each turn once
-        (a near-round part, the flange, has 7; the detector finishes every one at each verified
-        place).  Such a turn projects nearly the outline of the pose it turns (T-LESS obj 05 turned by 180 degrees about its axis: 0.6 % of its
-        extent, its details 7 % at most), so the matcher's templates and the refiner find either
+        (a near-round part, the flange, has 7; the detector refines the
+        ``DetectParams.turn_finish_top`` of them the image prefers at each verified place).  Such
+        a turn projects nearly the outline of the pose it turns (T-LESS obj 05 turned by 180
+        degrees about its axis: 0.6 % of its extent, its details 7 % at most), so the matcher's templates and the refiner find either
         alike; :func:`distinctive_shares` tells them apart on the image.  An exact symmetry is
         kept too (its turned pose verifies alike and changes nothing).  The cloud is the views'
         silhouette points (those not polar): the outline the matcher's templates mostly see.

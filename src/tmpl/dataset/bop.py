@@ -715,8 +715,8 @@ class BopSplit:
         """The targets file (default ``test_targets_bop19.json`` in the dataset or split folder, else
         BOP24's ``test_targets_bop24.json`` there)."""
         if path is None:
-            for p in (self.root / f"test_targets_bop{v}.json" for v in (19, 24)):
-                for p in (p, self.path / p.name):
+            for name in ("test_targets_bop19.json", "test_targets_bop24.json"):
+                for p in (self.root / name, self.path / name):
                     if p.is_file():
                         return read_targets(p)
             raise InputError(f"{self.root / 'test_targets_bop19.json'}: missing file (targets; "

@@ -189,6 +189,7 @@ def track_command(recording, databases, workspace=None, output=None, measurement
     from ..estimation.report import format_table_ii, plot_run, table_ii
     from ..formats import estimate_record, measurement_records, write_json, write_jsonl
     from ..outputs import OutputPlan
+    from ..dataset.bop import _scene_dirs
     from ..recording import open_recording
     from ..templates import check_distinct_databases
     from ..workspace import load_workspace
@@ -200,7 +201,7 @@ def track_command(recording, databases, workspace=None, output=None, measurement
         workspace = recording / "workspace.json"
         if not workspace.is_file():
             raise InputError(f"{recording}: no workspace.json in the recording; give --workspace")
-    scenes = [p for p in recording.iterdir() if p.is_dir() and len(p.name) == 6 and p.name.isdigit()]
+    scenes = _scene_dirs(recording)  # the recording's BOP scene folders
     plan = OutputPlan({"recording": recording / "recording.json", "workspace file": workspace,
                        "database": list(databases)},
                       {"recording's scene or models folder": scenes + [p for p in (recording / "models",) if p.is_dir()]})
