@@ -36,6 +36,7 @@ part_of() {  # cell -> part name, CAD file, seed, distractors
   esac
 }
 
+for cell in "${CELLS[@]}"; do part_of "$cell" > /dev/null || exit 2; done  # every cell known, before anything is made
 mkdir -p "$ROOT/rec" "$ROOT/db" "$ROOT/out/$TAG"
 # Renders and databases with the repository's own tmpl (they are the fixed input).
 for cell in "${CELLS[@]}"; do

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import re
-import sys
 from pathlib import Path
 
 ORDER = ["main", "s1", "s2", "s3", "s4", "t5", "t5s1", "fl0", "fl1", "fl2"]
@@ -63,11 +62,14 @@ def main(argv=None):
     ap.add_argument("run", type=Path)
     ap.add_argument("--against", type=Path)
     args = ap.parse_args(argv)
+    for option, path in (("RUN", args.run), ("--against", args.against)):
+        if path is not None and not path.is_dir():
+            ap.error(f"{option} {path}: not a folder (expected ROOT/out/TAG of scripts/cells.sh)")
     cells = [c for c in ORDER if (args.run / c / "report.txt").exists()]
     cells += sorted(p.name for p in args.run.iterdir() if p.is_dir() and p.name not in ORDER
                     and (p / "report.txt").exists())
     if not cells:
-        sys.exit(f"{args.run}: no report.txt under it")
+        ap.error(f"{args.run}: no CELL/report.txt under it")
     print("| cell | fused | vs | I | II | left | torso | hand (own) | hand (base) | joint | closer than every camera "
           "| NEES I / II / fused | steps/s |")
     print("|" + "---|" * 13)
